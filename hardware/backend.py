@@ -1,0 +1,143 @@
+"""The ``ArmBackend`` contract: what the control loop needs from an arm, sim or real.
+
+Units are SI inside (rad, rad/s, N·m, °C, V); raw register values never leave
+``hardware/``. Joint arrays have 6 entries (J1..J6); servo arrays have 7, in
+bus order (see :data:`hardware.servos.SERVOS`: joint 2 has a master and a slave).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from hardware.servos import N_SERVOS, SERVOS, ServoError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: Joints driven in torque mode (J1..J5); J6 takes a goal position.
+N_TORQUE_JOINTS = 5
+
+
+def _frozen(
+    a: npt.ArrayLike, shape: tuple[int, ...], name: str, dtype: type = np.float64
+) -> npt.NDArray[np.generic]:
+    out: npt.NDArray[np.generic] = np.array(a, dtype=dtype)
+    if out.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class JointReading:
+    """One read of the whole arm.
+
+    Attributes:
+        t_s: Time of the read on the backend's clock [s].
+        q_rad: Joint angles J1..J6 as the encoders report them [rad].
+        dq_rad_s: Joint speeds [rad/s].
+        load: Per servo, Present Load as a signed fraction of the maximum torque.
+        temperature_c: Per servo, Present Temperature [°C].
+        voltage_v: Per servo, Present Voltage [V].
+        errors: Per servo, the status error byte (:class:`ServoError` bits).
+        torque_limit: Per servo, Torque Limit as a fraction of maximum; 0 after a
+            shutdown (Protocol 1.0 semantics), until it is rewritten.
+        torque_enabled: Whether torque is enabled on the arm.
+        magnet_on: Whether the electromagnet is energised.
+    """
+
+    t_s: float
+    q_rad: FloatArray
+    dq_rad_s: FloatArray
+    load: FloatArray
+    temperature_c: FloatArray
+    voltage_v: FloatArray
+    errors: IntArray
+    torque_limit: FloatArray
+    torque_enabled: bool
+    magnet_on: bool
+
+    def __post_init__(self) -> None:
+        for name, shape, dtype in (
+            ("q_rad", (6,), np.float64),
+            ("dq_rad_s", (6,), np.float64),
+            ("load", (N_SERVOS,), np.float64),
+            ("temperature_c", (N_SERVOS,), np.float64),
+            ("voltage_v", (N_SERVOS,), np.float64),
+            ("errors", (N_SERVOS,), np.int64),
+            ("torque_limit", (N_SERVOS,), np.float64),
+        ):
+            object.__setattr__(self, name, _frozen(getattr(self, name), shape, name, dtype))
+
+    def servo_errors(self) -> dict[str, ServoError]:
+        """Servos with a non-zero error byte, by label."""
+        return {s.name: ServoError(int(e)) for s, e in zip(SERVOS, self.errors, strict=True) if e}
+
+    def shut_down(self) -> tuple[str, ...]:
+        """Labels of the servos whose Torque Limit is 0 (shut down by an alarm)."""
+        return tuple(s.name for s, lim in zip(SERVOS, self.torque_limit, strict=True) if lim <= 0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class JointCommand:
+    """What the loop sends each tick.
+
+    Attributes:
+        torque_nm: Joint torques for J1..J5 [N·m]; joint 2's is the total of its
+            two servos, which share it.
+        q6_goal_rad: Goal position of the J6 position servo [rad].
+    """
+
+    torque_nm: FloatArray = field()
+    q6_goal_rad: float
+
+    def __post_init__(self) -> None:
+        tau = _frozen(self.torque_nm, (N_TORQUE_JOINTS,), "torque_nm")
+        if not np.all(np.isfinite(tau)) or not np.isfinite(self.q6_goal_rad):
+            raise ValueError("JointCommand must be finite")
+        object.__setattr__(self, "torque_nm", tau)
+        object.__setattr__(self, "q6_goal_rad", float(self.q6_goal_rad))
+
+
+class ArmBackend(Protocol):
+    """An arm the loop can drive. Only the control-loop thread may call it.
+
+    Preconditions, the same on every backend: nothing works before ``open``;
+    ``write`` needs torque enabled; ``close`` removes torque.
+    """
+
+    def open(self) -> None:
+        """Connect and configure; the arm starts with torque off."""
+        ...
+
+    def close(self) -> None:
+        """Remove torque and disconnect. Safe to call twice."""
+        ...
+
+    def enable_torque(self) -> None:
+        """Enable torque on every servo (commands start at zero torque)."""
+        ...
+
+    def disable_torque(self) -> None:
+        """Disable torque on every servo: a brakeless arm falls."""
+        ...
+
+    def read(self) -> JointReading:
+        """Read every servo once."""
+        ...
+
+    def write(self, command: JointCommand) -> JointCommand:
+        """Send one command; returns what was actually applied (clipped, quantised)."""
+        ...
+
+    def set_magnet(self, on: bool) -> None:
+        """Energise or release the end-effector electromagnet."""
+        ...
+
+    def restore_torque_limit(self, servo: int | None = None) -> None:
+        """Rewrite Torque Limit after a shutdown (one servo by bus index, or all)."""
+        ...

@@ -1,0 +1,874 @@
+"""A simulated RoboShip arm with real dynamics, behind the :class:`ArmBackend` contract.
+
+What it models (the controller's model is wrong the way a real one is, rule 4):
+
+* **Rigid-body dynamics** of a *true* arm built from the URDF and then
+  perturbed from a seed: extra payload, link masses and centres of mass, reflected
+  rotor inertia (armature), per-joint friction and encoder offsets. Pinocchio's
+  ABA (or CRBA + RNEA when joints stick), semi-implicit Euler at ``physics_dt_s``
+  (1 kHz by default); commands are held between control ticks.
+* **Friction**: Coulomb + viscous + Stribeck per joint, with true stiction: a
+  joint below ``stick_speed_rad_s`` is held at rest while the torque needed to
+  hold it (solved from the coupled dynamics) stays under its static friction.
+* **Servos**: MX-106 torque mode (current loop limited by the supply voltage and
+  back-EMF, Goal Torque quantised to 4.5 mA units and capped by Torque Limit);
+  joint 2 as two MX-106 sharing the joint torque (hardware master/slave: the slave
+  follows the master's output); J6 an MX-28 position servo with its own P loop on
+  PWM. Encoder (4096/rev) and speed (0.114 rpm) quantisation in readings.
+* **Faults as the Protocol 1.0 firmware has them**: overload (command at the
+  servo's limit for ``overload_dwell_s``) and overheat (Present Temperature
+  ≥ 80 °C, from a thermal model driven by I²R) set the error bit and drop Torque
+  Limit to 0, so the joint goes limp until :meth:`restore_torque_limit` is called
+  with the cause gone; input voltage out of range sets its bit.
+* **Contact**: the tool point against the walls (stiff unilateral spring-damper
+  with a stick-slip tangential spring and Coulomb limit); the electromagnet's
+  pull on the nearest wall, decaying with the gap; hard joint stops. Link
+  collisions with the rail, pipes, robot body, walls and the turret are detected
+  and reported (:attr:`SimulatedArm.collisions`), not resolved physically.
+
+Time comes from an injected :class:`~hardware.clock.Clock`: each ``read`` and
+``write`` first integrates the physics up to ``clock.now()``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from controller.geometry import points_rectangles_distance_batch, segments_distance_batch
+from controller.model import NQ, ArmModel
+from hardware import _sim_kernels as kernels
+from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
+from hardware.clock import Clock
+from hardware.errors import BackendStateError
+from hardware.servos import (
+    DEFAULT_SHUTDOWN_MASK,
+    MAGNITUDE_MAX,
+    N_SERVOS,
+    RAD_PER_COUNT,
+    RAD_S_PER_SPEED_UNIT,
+    SERVO_JOINT,
+    SERVOS,
+    ServoError,
+)
+
+if TYPE_CHECKING:
+    from controller.tank import Tank
+
+FloatArray = npt.NDArray[np.float64]
+
+#: A folded, parked pose (upper arm up, forearm folded down beside it) [rad].
+PARK_Q_RAD: tuple[float, ...] = (0.0, 1.35, -2.45, 0.0, 1.0, 0.0)
+
+_SJ = np.array(SERVO_JOINT)
+_MX106 = np.array([s.spec.torque_mode for s in SERVOS])
+_J2_MASTER, _J2_SLAVE, _J6 = 1, 2, 6
+# Servo → joint summation matrix (6 × 7): joint torque = S @ servo torque.
+_S = np.zeros((NQ, N_SERVOS))
+_S[_SJ, np.arange(N_SERVOS)] = 1.0
+_ZERO_SERVOS = np.zeros(N_SERVOS)
+_ZERO_SERVOS.flags.writeable = False
+_ZERO_JOINTS = np.zeros(NQ)
+_ZERO_JOINTS.flags.writeable = False
+_LOWER = np.tril_indices(NQ, -1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimConfig:
+    """Everything that makes the simulated arm what it is. All fields have defaults.
+
+    Attributes:
+        seed: Seed of the true arm's deviations from the nominal model.
+        physics_dt_s: Integration step [s].
+        servo_period_s: Period of the servos' housekeeping (thermal, faults, voltage) [s].
+        collision_period_s: Period of link-collision detection [s].
+        model_error: Whether the true arm differs from the URDF (payload, masses, CoMs).
+        payload_extra_kg: Mass at the tool beyond the URDF's; ``None`` draws 0.05–0.20 kg.
+        mass_error_frac: Relative spread of link masses (uniform ±).
+        com_error_m: Spread of link centres of mass (uniform ± per axis) [m].
+        friction: Whether joints have friction.
+        coulomb_nm: Nominal Coulomb friction per joint [N·m] (joint 2: both servos).
+        static_over_coulomb: Static (breakaway) friction as a multiple of Coulomb.
+        viscous_nm_s_rad: Viscous friction per joint [N·m·s/rad].
+        stribeck_rad_s: Stribeck speed [rad/s].
+        friction_spread: Relative spread of each joint's friction (uniform ±).
+        stick_speed_rad_s: Below this speed a joint may stick [rad/s].
+        armature_kg_m2: Reflected rotor inertia per joint [kg·m²] (gear ratio² × rotor).
+        encoder_offset_max_counts: Largest encoder offset error drawn per joint [counts].
+        torque_quantization: Whether Goal Torque is rounded to whole 4.5 mA units.
+        gravity: Whether gravity acts.
+        supply_voltage_v: Supply voltage at no load [V].
+        supply_resistance_ohm: Source plus harness resistance [Ω].
+        min_voltage_v: Min Voltage Limit (address 12) [V].
+        max_voltage_v: Max Voltage Limit (address 13) [V].
+        ambient_c: Air temperature in the tank [°C].
+        heat_capacity_j_k: Heat capacity of an (MX-106, MX-28) servo [J/K].
+        thermal_resistance_k_w: Servo-to-air thermal resistance (MX-106, MX-28) [K/W].
+        overload_dwell_s: Time at the torque limit before an overload shutdown [s].
+        overheat_hysteresis_c: The overheat bit clears this far below the limit [°C].
+        shutdown_mask: Errors that drop Torque Limit to 0 (address 18).
+        joint2_hardware_pair: Whether the J2 slave follows the master's output (dual mode).
+        joint_stop_stiffness_nm_rad: Hard joint stops' stiffness [N·m/rad].
+        joint_stop_damping_nm_s_rad: Hard joint stops' damping [N·m·s/rad].
+        wall_stiffness_n_m: Tool-wall normal stiffness [N/m].
+        wall_damping_n_s_m: Tool-wall normal damping [N·s/m].
+        wall_friction: Tool-wall Coulomb coefficient.
+        wall_tangential_stiffness_n_m: Stiffness of the stick spring along the wall [N/m].
+        magnet_force_n: Electromagnet pull at zero gap [N].
+        magnet_decay_m: Gap over which the pull falls by e [m].
+        magnet_range_m: Beyond this gap the pull is zero [m].
+        mx28_full_pwm_error_rad: J6 position error that saturates the MX-28's P loop [rad].
+        initial_q_rad: Joint angles at start [rad].
+        initial_temperature_c: Servo temperatures at start; ``None`` = ambient [°C].
+    """
+
+    seed: int = 0
+    physics_dt_s: float = 0.001
+    servo_period_s: float = 0.01
+    collision_period_s: float = 0.02
+    model_error: bool = True
+    payload_extra_kg: float | None = None
+    mass_error_frac: float = 0.05
+    com_error_m: float = 0.005
+    friction: bool = True
+    coulomb_nm: tuple[float, ...] = (0.20, 0.40, 0.20, 0.15, 0.15, 0.06)
+    static_over_coulomb: float = 1.5
+    viscous_nm_s_rad: tuple[float, ...] = (0.10, 0.20, 0.10, 0.08, 0.08, 0.03)
+    stribeck_rad_s: float = 0.05
+    friction_spread: float = 0.3
+    stick_speed_rad_s: float = 2e-3
+    armature_kg_m2: tuple[float, ...] = (0.012, 0.024, 0.012, 0.012, 0.012, 0.004)
+    encoder_offset_max_counts: int = 2
+    torque_quantization: bool = True
+    gravity: bool = True
+    supply_voltage_v: float = 12.0
+    supply_resistance_ohm: float = 0.05
+    min_voltage_v: float = 6.0
+    max_voltage_v: float = 16.0
+    ambient_c: float = 25.0
+    heat_capacity_j_k: tuple[float, float] = (110.0, 45.0)
+    thermal_resistance_k_w: tuple[float, float] = (2.4, 5.0)
+    overload_dwell_s: float = 1.0
+    overheat_hysteresis_c: float = 2.0
+    shutdown_mask: int = int(DEFAULT_SHUTDOWN_MASK)
+    joint2_hardware_pair: bool = True
+    joint_stop_stiffness_nm_rad: float = 400.0
+    joint_stop_damping_nm_s_rad: float = 2.0
+    wall_stiffness_n_m: float = 8.0e4
+    wall_damping_n_s_m: float = 250.0
+    wall_friction: float = 0.5
+    wall_tangential_stiffness_n_m: float = 2.0e4
+    magnet_force_n: float = 80.0
+    magnet_decay_m: float = 0.008
+    magnet_range_m: float = 0.05
+    mx28_full_pwm_error_rad: float = 64 * RAD_PER_COUNT
+    initial_q_rad: tuple[float, ...] = PARK_Q_RAD
+    initial_temperature_c: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("coulomb_nm", "viscous_nm_s_rad", "armature_kg_m2", "initial_q_rad"):
+            values = getattr(self, name)
+            if len(values) != NQ or not all(math.isfinite(x) for x in values):
+                raise ValueError(f"SimConfig.{name} needs {NQ} finite values, got {values!r}")
+        positive = ("physics_dt_s", "servo_period_s", "collision_period_s", "overload_dwell_s")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SimConfig.{name} must be positive")
+        if self.servo_period_s < self.physics_dt_s:
+            raise ValueError("SimConfig.servo_period_s must be at least physics_dt_s")
+
+    def without_model_error(self) -> SimConfig:
+        """The same simulator with the true arm equal to the URDF (no offsets, no payload)."""
+        return replace(self, model_error=False, payload_extra_kg=0.0, encoder_offset_max_counts=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrueArm:
+    """What the seed drew: how the simulated arm differs from the nominal URDF.
+
+    Attributes:
+        payload_extra_kg: Mass at the tool beyond the URDF's [kg].
+        coulomb_nm: Coulomb friction per joint [N·m].
+        static_nm: Static friction per joint [N·m].
+        viscous_nm_s_rad: Viscous friction per joint [N·m·s/rad].
+        encoder_offset_counts: Encoder reading minus truth, per joint [counts].
+    """
+
+    payload_extra_kg: float
+    coulomb_nm: FloatArray
+    static_nm: FloatArray
+    viscous_nm_s_rad: FloatArray
+    encoder_offset_counts: npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CollisionEvent:
+    """A link touching an obstacle.
+
+    Attributes:
+        t_s: Time the contact began [s].
+        link: Link name (``link2`` … ``link5``, ``ee``).
+        obstacle: Obstacle name (``rail``, a pipe's or wall's name, ``robot_body``, ``link1``).
+        depth_m: Penetration of the link's capsule into the obstacle [m].
+    """
+
+    t_s: float
+    link: str
+    obstacle: str
+    depth_m: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimTruth:
+    """The simulator's ground truth, for tests and benchmarks (a real arm has none).
+
+    Attributes:
+        t_s: Simulated time [s].
+        q_rad: True joint angles [rad].
+        dq_rad_s: True joint speeds [rad/s].
+        p_tool_world_m: True tool point (magnet face) in the tank frame [m].
+        R_world_tool: True tool orientation.
+        servo_torque_nm: Torque each servo delivers [N·m].
+        contact_wall: Wall the tool touches, or ``None``.
+        contact_force_n: Normal force of the wall on the tool [N].
+        magnet_force_n: Magnet pull toward the wall [N].
+        collisions: Link collisions now.
+    """
+
+    t_s: float
+    q_rad: FloatArray
+    dq_rad_s: FloatArray
+    p_tool_world_m: FloatArray
+    R_world_tool: FloatArray
+    servo_torque_nm: FloatArray
+    contact_wall: str | None
+    contact_force_n: float
+    magnet_force_n: float
+    collisions: tuple[CollisionEvent, ...] = field(default=())
+
+    @property
+    def latched(self) -> bool:
+        """The magnet is pulling and the tool is on a wall."""
+        return self.contact_wall is not None and self.magnet_force_n > 0.0
+
+
+def _draw_true_arm(config: SimConfig) -> TrueArm:
+    rng = np.random.default_rng(config.seed)
+    spread = config.friction_spread if config.model_error else 0.0
+    scale = rng.uniform(1.0 - spread, 1.0 + spread, NQ)
+    on = 1.0 if config.friction else 0.0
+    coulomb = on * np.asarray(config.coulomb_nm) * scale
+    n = config.encoder_offset_max_counts if config.model_error else 0
+    offsets = rng.integers(-n, n + 1, NQ)
+    payload = (
+        config.payload_extra_kg
+        if config.payload_extra_kg is not None
+        else float(rng.uniform(0.05, 0.20))
+    )
+    return TrueArm(
+        payload_extra_kg=payload,
+        coulomb_nm=coulomb,
+        static_nm=coulomb * config.static_over_coulomb,
+        viscous_nm_s_rad=on * np.asarray(config.viscous_nm_s_rad) * scale,
+        encoder_offset_counts=offsets.astype(np.int64),
+    )
+
+
+def _build_true_model(nominal: ArmModel, config: SimConfig, truth: TrueArm) -> pin.Model:
+    model = nominal.model.copy()
+    rng = np.random.default_rng(config.seed + 7919)
+    if config.model_error:
+        for j in range(1, model.njoints):
+            inertia = model.inertias[j]
+            mass = inertia.mass * (
+                1.0 + rng.uniform(-config.mass_error_frac, config.mass_error_frac)
+            )
+            lever = inertia.lever + rng.uniform(-config.com_error_m, config.com_error_m, 3)
+            model.inertias[j] = pin.Inertia(mass, lever, inertia.inertia * mass / inertia.mass)
+    if truth.payload_extra_kg > 0.0:
+        # Extra payload lumped at the tool body's centre of mass, as a 3 cm sphere.
+        last = model.njoints - 1
+        lever = model.inertias[last].lever.copy()
+        extra = pin.Inertia.FromSphere(truth.payload_extra_kg, 0.03)
+        model.inertias[last] = model.inertias[last] + pin.SE3(np.eye(3), lever).act(extra)
+    model.armature = np.asarray(config.armature_kg_m2, dtype=np.float64)
+    if not config.gravity:
+        model.gravity = pin.Motion.Zero()
+    return model
+
+
+# Link capsules for collision checks: (name, from joint, to joint or "ee", radius [m],
+# trim of the far end [m], checked against walls).
+_LINKS: tuple[tuple[str, int, int, float, float, bool], ...] = (
+    ("link2", 2, 3, 0.035, 0.0, True),
+    ("link3", 3, 4, 0.035, 0.0, True),
+    ("link4", 4, 5, 0.030, 0.0, True),
+    ("link5", 5, 6, 0.030, 0.0, True),
+    ("ee", 6, -1, 0.040, 0.06, True),
+)
+
+
+class SimulatedArm:
+    """The simulated arm. Implements :class:`hardware.backend.ArmBackend`.
+
+    Args:
+        clock: Time source; ``read``/``write`` integrate up to ``clock.now()``.
+        tank: The compartment (walls, rail, pipes, robot body); ``None`` for free space.
+        nominal: The nominal arm, mounted where it is in the tank; the true arm is
+            derived from it. ``None`` loads the packaged URDF at the tank's default
+            carriage position (or at the origin without a tank).
+        config: Simulator parameters.
+    """
+
+    def __init__(
+        self,
+        clock: Clock,
+        *,
+        tank: Tank | None = None,
+        nominal: ArmModel | None = None,
+        config: SimConfig | None = None,
+    ) -> None:
+        self.config = config or SimConfig()
+        if nominal is None:
+            base = tank.T_world_base() if tank is not None else pin.SE3.Identity()
+            nominal = ArmModel.load(T_world_base=base)
+        self.nominal = nominal
+        self.tank = tank
+        self.true_arm = _draw_true_arm(self.config)
+        self.model = _build_true_model(nominal, self.config, self.true_arm)
+        self._data = self.model.createData()
+        self._clock = clock
+        self._dt = self.config.physics_dt_s
+        self._steps_per_servo_tick = max(1, round(self.config.servo_period_s / self._dt))
+        self._steps_per_collision = max(1, round(self.config.collision_period_s / self._dt))
+        self._ee = nominal.ee_frame_id
+        self._lo = np.asarray(self.model.lowerPositionLimit, dtype=np.float64).copy()
+        self._hi = np.asarray(self.model.upperPositionLimit, dtype=np.float64).copy()
+        specs = [s.spec for s in SERVOS]
+        self._stall12 = np.array([s.stall_torque_nm for s in specs])
+        self._wnl12 = np.array([s.no_load_speed_rad_s for s in specs])
+        self._vnom = np.array([s.nominal_voltage_v for s in specs])
+        self._kt = np.array([s.torque_constant_nm_per_a for s in specs])
+        self._r_wind = np.array([s.winding_resistance_ohm for s in specs])
+        self._i_standby = np.array([s.standby_current_a for s in specs])
+        self._goal_max = np.array([s.goal_torque_max_nm for s in specs])
+        self._unit_nm = np.array([s.nm_per_torque_unit for s in specs])
+        self._t_limit = np.array([s.temperature_limit_c for s in specs])
+        heat_c, heat_r = self.config.heat_capacity_j_k, self.config.thermal_resistance_k_w
+        self._heat_c = np.where(_MX106, heat_c[0], heat_c[1])
+        self._heat_r = np.where(_MX106, heat_r[0], heat_r[1])
+        truth = self.true_arm
+        self._coulomb = truth.coulomb_nm
+        self._static = truth.static_nm
+        self._viscous = truth.viscous_nm_s_rad
+        self._stribeck_extra = truth.static_nm - truth.coulomb_nm
+        self._inv_stribeck = 1.0 / self.config.stribeck_rad_s
+        self._stick_speed = self.config.stick_speed_rad_s
+        has_friction = bool(truth.static_nm.any() or truth.viscous_nm_s_rad.any())
+        cfg = self.config
+        self._servo_params = np.zeros((kernels.N_SERVO_ROWS, N_SERVOS))
+        self._joint_params = np.zeros((kernels.N_JOINT_ROWS, NQ))
+        J = self._joint_params
+        J[0], J[1], J[2], J[3], J[4], J[5] = (
+            self._lo,
+            self._hi,
+            self._coulomb,
+            self._static,
+            self._viscous,
+            self._stribeck_extra,
+        )
+        self._scalars = np.zeros(kernels.N_SCALARS)
+        self._scalars[2:] = (
+            cfg.mx28_full_pwm_error_rad, self._inv_stribeck, self._stick_speed,
+            cfg.joint_stop_stiffness_nm_rad, cfg.joint_stop_damping_nm_s_rad,
+            1.0 if has_friction else 0.0,
+        )  # fmt: skip
+        self._tau = np.zeros(NQ)
+        self._stuck = np.zeros(NQ, dtype=np.bool_)
+        self._no_minv = np.zeros((NQ, NQ))
+        self._wall_geometry()
+        self._opened = False
+        self.reset()
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def reset(self, q_rad: npt.ArrayLike | None = None) -> None:
+        """Put the arm at rest at ``q_rad`` (default ``config.initial_q_rad``), servos cold."""
+        cfg = self.config
+        q = np.array(cfg.initial_q_rad if q_rad is None else q_rad, dtype=np.float64)
+        if q.shape != (NQ,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"reset needs {NQ} finite joint angles")
+        self._q = q
+        self._v = np.zeros(NQ)
+        self._t = self._clock.now()
+        self._step_count = 0
+        self._torque_enabled = False
+        self._magnet_on = False
+        self._goal_servo = np.zeros(N_SERVOS)  # requested output torque per servo [N·m]
+        self._q6_goal = float(q[5])  # J6 goal, true-angle frame [rad]
+        self._tau_servo = np.zeros(N_SERVOS)  # delivered output torque per servo [N·m]
+        self._tau_ext = np.zeros(NQ)
+        t0 = cfg.ambient_c if cfg.initial_temperature_c is None else cfg.initial_temperature_c
+        self._temp_c = np.full(N_SERVOS, t0)
+        self._limit = np.ones(N_SERVOS)  # Torque Limit as a fraction of Max Torque
+        self._errors = np.zeros(N_SERVOS, dtype=np.int64)
+        self._sat_time_s = np.zeros(N_SERVOS)
+        self._voltage_v = cfg.supply_voltage_v
+        self._supply_v = cfg.supply_voltage_v
+        self._near_wall = True  # conservative until the first broad phase
+        self._anchor: FloatArray | None = None
+        self._contact_wall: int | None = None
+        self._contact_force_n = 0.0
+        self._magnet_force_n = 0.0
+        self._collisions: dict[tuple[str, str], CollisionEvent] = {}
+        self.collision_log: list[CollisionEvent] = []
+        self._refresh_servos()
+        self._housekeeping()
+        self._check_collisions()
+
+    def open(self) -> None:
+        self._opened = True
+        self.advance_to(self._clock.now())
+
+    def close(self) -> None:
+        if self._opened:
+            self.disable_torque()
+        self._opened = False
+
+    def __enter__(self) -> SimulatedArm:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _require_open(self) -> None:
+        if not self._opened:
+            raise BackendStateError("the simulated arm is not open; call open() first")
+
+    def enable_torque(self) -> None:
+        self._require_open()
+        self.advance_to(self._clock.now())
+        self._goal_servo[:] = 0.0
+        self._q6_goal = float(self._q[5])  # the MX-28 holds where it is
+        self._torque_enabled = True
+        self._refresh_servos()
+
+    def disable_torque(self) -> None:
+        self._require_open()
+        self.advance_to(self._clock.now())
+        self._goal_servo[:] = 0.0
+        self._torque_enabled = False
+        self._refresh_servos()
+
+    # --- the backend contract --------------------------------------------------------------
+
+    def read(self) -> JointReading:
+        self._require_open()
+        self.advance_to(self._clock.now())
+        q_counts = np.round((self._q / RAD_PER_COUNT) + self.true_arm.encoder_offset_counts)
+        speed = np.clip(np.round(self._v / RAD_S_PER_SPEED_UNIT), -MAGNITUDE_MAX, MAGNITUDE_MAX)
+        return JointReading(
+            t_s=self._t,
+            q_rad=q_counts * RAD_PER_COUNT,
+            dq_rad_s=speed * RAD_S_PER_SPEED_UNIT,
+            load=np.round(self._tau_servo / self._goal_max * 1000.0) / 1000.0,
+            temperature_c=np.round(self._temp_c),
+            voltage_v=np.full(N_SERVOS, round(self._voltage_v, 1)),
+            errors=self._errors.copy(),
+            torque_limit=np.round(self._limit * MAGNITUDE_MAX) / MAGNITUDE_MAX,
+            torque_enabled=self._torque_enabled,
+            magnet_on=self._magnet_on,
+        )
+
+    def write(self, command: JointCommand) -> JointCommand:
+        self._require_open()
+        if not self._torque_enabled:
+            raise BackendStateError("torque is disabled; call enable_torque() before write()")
+        self.advance_to(self._clock.now())
+        tau = np.asarray(command.torque_nm)
+        per_servo = np.zeros(N_SERVOS)
+        per_servo[[0, 3, 4, 5]] = tau[[0, 2, 3, 4]]
+        per_servo[[_J2_MASTER, _J2_SLAVE]] = 0.5 * tau[1]
+        units = per_servo / self._unit_nm
+        if self.config.torque_quantization:
+            units = np.round(units)
+        units = np.clip(units, -MAGNITUDE_MAX, MAGNITUDE_MAX)
+        units[_J6] = 0.0
+        self._goal_servo = units * self._unit_nm
+        offset6 = float(self.true_arm.encoder_offset_counts[5])
+        goal_counts = round(
+            float(np.clip(command.q6_goal_rad, self._lo[5], self._hi[5])) / RAD_PER_COUNT
+        )
+        # The servo drives its encoder reading to the goal; the truth is offset from it.
+        self._q6_goal = (goal_counts - offset6) * RAD_PER_COUNT
+        self._refresh_servos()
+        sent = _S[:N_TORQUE_JOINTS] @ self._goal_servo
+        return JointCommand(torque_nm=sent, q6_goal_rad=goal_counts * RAD_PER_COUNT)
+
+    def set_magnet(self, on: bool) -> None:
+        self._require_open()
+        self.advance_to(self._clock.now())
+        self._magnet_on = bool(on)
+
+    def restore_torque_limit(self, servo: int | None = None) -> None:
+        """Rewrite Torque Limit (one servo by bus index 0–6, or all).
+
+        As on the real servo: an overload is cleared by the rewrite; an overheat that
+        is still present shuts the servo down again at once.
+        """
+        self._require_open()
+        self.advance_to(self._clock.now())
+        servos = range(N_SERVOS) if servo is None else [servo]
+        for i in servos:
+            if not 0 <= i < N_SERVOS:
+                raise ValueError(f"servo index {i} outside 0..{N_SERVOS - 1}")
+            self._errors[i] &= ~int(ServoError.OVERLOAD)
+            self._sat_time_s[i] = 0.0
+            self._limit[i] = 1.0
+        self._faults()
+
+    # --- fault injection and ground truth (simulator only) --------------------------------
+
+    def set_supply_voltage(self, voltage_v: float) -> None:
+        """Change the supply voltage at no load [V] (fault injection)."""
+        if not math.isfinite(voltage_v) or voltage_v < 0.0:
+            raise ValueError("supply voltage must be finite and non-negative")
+        self.advance_to(self._clock.now())
+        self._supply_v = float(voltage_v)
+
+    def set_temperature(self, servo: int, temperature_c: float) -> None:
+        """Force one servo's temperature [°C] (fault injection: a hot servo)."""
+        self.advance_to(self._clock.now())
+        self._temp_c[servo] = float(temperature_c)
+        self._faults()
+
+    def force_overload(self, servo: int) -> None:
+        """Trip an overload shutdown on one servo now (fault injection)."""
+        self.advance_to(self._clock.now())
+        self._sat_time_s[servo] = self.config.overload_dwell_s
+        self._errors[servo] |= int(ServoError.OVERLOAD)
+        if self.config.shutdown_mask & ServoError.OVERLOAD:
+            self._limit[servo] = 0.0
+        self._refresh_servos()
+
+    @property
+    def collisions(self) -> tuple[CollisionEvent, ...]:
+        """Link collisions at the last check (every ``collision_period_s``)."""
+        return tuple(self._collisions.values())
+
+    def truth(self) -> SimTruth:
+        """Ground truth now (after integrating up to the clock)."""
+        self.advance_to(self._clock.now())
+        oM = self._tool_placement()
+        return SimTruth(
+            t_s=self._t,
+            q_rad=self._q.copy(),
+            dq_rad_s=self._v.copy(),
+            p_tool_world_m=oM.translation.copy(),
+            R_world_tool=oM.rotation.copy(),
+            servo_torque_nm=self._tau_servo.copy(),
+            contact_wall=None
+            if self._contact_wall is None
+            else self._wall_names[self._contact_wall],
+            contact_force_n=self._contact_force_n,
+            magnet_force_n=self._magnet_force_n,
+            collisions=self.collisions,
+        )
+
+    def energy_j(self) -> tuple[float, float]:
+        """(kinetic, potential) energy of the true arm now [J], armature included."""
+        self.advance_to(self._clock.now())
+        M = pin.crba(self.model, self._data, self._q)
+        M = np.triu(M) + np.triu(M, 1).T
+        kinetic = 0.5 * float(self._v @ M @ self._v)
+        potential = float(pin.computePotentialEnergy(self.model, self._data, self._q))
+        return kinetic, potential
+
+    def gravity_torque(self, q_rad: npt.ArrayLike | None = None) -> FloatArray:
+        """The true arm's gravity torque at ``q_rad`` (default: now) [N·m]."""
+        q = self._q if q_rad is None else np.asarray(q_rad, dtype=np.float64)
+        return np.asarray(pin.computeGeneralizedGravity(self.model, self._data, q)).copy()
+
+    # --- integration -----------------------------------------------------------------------
+
+    def advance_to(self, t_s: float) -> None:
+        """Integrate the physics in whole steps up to ``t_s`` (never backwards)."""
+        n = int((t_s - self._t) / self._dt + 1e-9)
+        for _ in range(n):
+            self._physics_step()
+            self._t += self._dt
+            self._step_count += 1
+            if self._step_count % self._steps_per_servo_tick == 0:
+                self._housekeeping()
+            if self._step_count % self._steps_per_collision == 0:
+                self._check_collisions()
+
+    def _refresh_servos(self) -> None:
+        """Recompute what stays constant between physics steps (voltage-dependent stall
+        torque and back-EMF, register caps, the goal) into the kernels' packed arrays."""
+        volt = self._voltage_v / self._vnom
+        stall = self._stall12 * volt
+        self._stall = stall
+        bemf = stall / np.maximum(self._wnl12 * volt, 1e-9)
+        limit = self._limit.copy()
+        if self.config.joint2_hardware_pair:
+            limit[_J2_SLAVE] = min(limit[_J2_SLAVE], limit[_J2_MASTER])
+        self._cap_static = np.where(_MX106, limit * self._goal_max, limit * stall)
+        goal = self._goal_servo if self._torque_enabled else np.zeros(N_SERVOS)
+        sign = np.sign(goal)
+        self._bemf_signed = bemf * sign
+        P = self._servo_params
+        P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7] = (
+            sign,
+            np.abs(goal),
+            self._cap_static,
+            stall,
+            bemf,
+            self._bemf_signed,
+            limit,
+            _SJ,
+        )
+        self._scalars[0] = 1.0 if self._torque_enabled else 0.0
+        self._scalars[1] = self._q6_goal
+
+    def _physics_step(self) -> None:
+        q, v = self._q, self._v
+        if self._near_wall:
+            self._tau_ext = self._wall_forces()
+        n_stuck = kernels.prepare_step(
+            q, v, self._tau_ext, self._servo_params, self._joint_params, self._scalars,
+            self._tau_servo, self._tau, self._stuck,
+        )  # fmt: skip
+        a = pin.aba(self.model, self._data, q, v, self._tau)
+        Minv = pin.computeMinverse(self.model, self._data, q) if n_stuck else self._no_minv
+        kernels.finish_step(q, v, a, Minv, self._stuck, self._static, n_stuck, self._dt)
+
+    # --- servos: thermal, faults, supply ------------------------------------------------------
+
+    def _housekeeping(self) -> None:
+        period = self._steps_per_servo_tick * self._dt
+        tau = self._tau_servo
+        current = np.abs(tau) / self._kt + self._i_standby
+        self._voltage_v = max(
+            0.0, self._supply_v - self.config.supply_resistance_ohm * float(current.sum())
+        )
+        heat_w = current**2 * self._r_wind
+        self._temp_c += (
+            period
+            * (heat_w - (self._temp_c - self.config.ambient_c) / self._heat_r)
+            / (self._heat_c)
+        )
+        if self._torque_enabled:
+            demand = np.abs(self._goal_servo)
+            available = np.maximum(self._stall - self._bemf_signed * self._v[_SJ], 0.0)
+            cap = np.minimum(available, self._cap_static)
+            saturated = (demand > 0.05) & (demand >= 0.995 * cap) & (self._limit > 0.0)
+            saturated[_J6] = (
+                abs(self._q6_goal - self._q[5]) > 4 * self.config.mx28_full_pwm_error_rad
+            )
+            self._sat_time_s = np.where(saturated, self._sat_time_s + period, 0.0)
+        else:
+            self._sat_time_s[:] = 0.0
+        self._faults()
+        self._broad_phase()
+
+    def _faults(self) -> None:
+        cfg = self.config
+        errors = self._errors
+        hot = self._temp_c >= self._t_limit
+        cool = self._temp_c < self._t_limit - cfg.overheat_hysteresis_c
+        errors[hot] |= int(ServoError.OVERHEATING)
+        errors[cool] &= ~int(ServoError.OVERHEATING)
+        overloaded = self._sat_time_s >= cfg.overload_dwell_s
+        errors[overloaded] |= int(ServoError.OVERLOAD)
+        bad_v = not cfg.min_voltage_v <= self._voltage_v <= cfg.max_voltage_v
+        if bad_v:
+            errors |= int(ServoError.INPUT_VOLTAGE)
+        else:
+            errors &= ~int(ServoError.INPUT_VOLTAGE)
+        shut = (errors & cfg.shutdown_mask) != 0
+        self._limit[shut] = 0.0
+        self._refresh_servos()
+
+    # --- walls, contact, magnet ---------------------------------------------------------------
+
+    def _wall_geometry(self) -> None:
+        walls = self.tank.walls if self.tank is not None else ()
+        self._wall_names = [w.name for w in walls]
+        self._w_origin = np.array([w.rect.origin_m for w in walls]).reshape(-1, 3)
+        self._w_u = np.array([w.rect.u_axis for w in walls]).reshape(-1, 3)
+        self._w_v = np.array([w.rect.v_axis for w in walls]).reshape(-1, 3)
+        self._w_n = np.array([w.rect.normal for w in walls]).reshape(-1, 3)
+        self._w_size = np.array([[w.rect.size_u_m, w.rect.size_v_m] for w in walls]).reshape(-1, 2)
+        self._walls = walls
+
+    def _tool_placement(self) -> pin.SE3:
+        pin.forwardKinematics(self.model, self._data, self._q)
+        return pin.updateFramePlacement(self.model, self._data, self._ee)
+
+    def _wall_under(self, p: FloatArray) -> tuple[int, float] | None:
+        """The wall whose face ``p`` is over (inside its rectangle, not in an opening) and its
+        signed distance along the inward normal; the nearest such wall."""
+        if not self._walls:
+            return None
+        rel = p - self._w_origin
+        d = np.einsum("ij,ij->i", rel, self._w_n)
+        best: tuple[int, float] | None = None
+        for i in np.argsort(d):
+            if d[i] > self.config.magnet_range_m + 0.02:
+                break
+            u, w = float(rel[i] @ self._w_u[i]), float(rel[i] @ self._w_v[i])
+            if self._walls[i].contains(u, w):
+                best = (int(i), float(d[i]))
+                break
+        return best
+
+    def _broad_phase(self) -> None:
+        if not self._walls:
+            self._near_wall = False
+            return
+        p = self._tool_placement().translation
+        d = np.einsum("ij,ij->i", p - self._w_origin, self._w_n)
+        # The tool cannot travel 3 cm in one servo period at the arm's speeds.
+        self._near_wall = bool(d.min() < self.config.magnet_range_m + 0.03)
+        if not self._near_wall:
+            self._anchor, self._contact_wall = None, None
+            self._contact_force_n = self._magnet_force_n = 0.0
+            self._tau_ext = np.zeros(NQ)
+
+    def _wall_forces(self) -> FloatArray:
+        """Joint torques of the wall contact and the magnet on the tool point [N·m]."""
+        cfg = self.config
+        J = pin.computeFrameJacobian(
+            self.model, self._data, self._q, self._ee, pin.LOCAL_WORLD_ALIGNED
+        )[:3]
+        oM = pin.updateFramePlacement(self.model, self._data, self._ee)
+        p = oM.translation
+        hit = self._wall_under(p)
+        self._contact_force_n = self._magnet_force_n = 0.0
+        if hit is None:
+            self._anchor, self._contact_wall = None, None
+            return np.zeros(NQ)
+        i, gap = hit
+        n = self._w_n[i]
+        force = np.zeros(3)
+        if self._magnet_on and gap < cfg.magnet_range_m:
+            # Pull toward the wall, weaker when the magnet face is tilted away from it.
+            align = max(0.0, float(-oM.rotation[:, 1] @ n))
+            pull = cfg.magnet_force_n * math.exp(-max(gap, 0.0) / cfg.magnet_decay_m) * align
+            force -= pull * n
+            self._magnet_force_n = pull
+        if gap < 0.0:
+            vel = J @ self._v
+            v_n = float(vel @ n)
+            f_n = max(0.0, -cfg.wall_stiffness_n_m * gap - cfg.wall_damping_n_s_m * v_n)
+            if self._anchor is None or self._contact_wall != i:
+                self._anchor = p - gap * n
+            slip = p - self._anchor
+            slip -= (slip @ n) * n
+            f_t = -cfg.wall_tangential_stiffness_n_m * slip
+            limit = cfg.wall_friction * f_n
+            norm_t = float(np.linalg.norm(f_t))
+            if norm_t > limit:
+                # Sliding: the anchor follows so the spring sits at the Coulomb limit.
+                f_t *= limit / norm_t
+                self._anchor = p - gap * n + f_t / cfg.wall_tangential_stiffness_n_m
+            force += f_n * n + f_t
+            self._contact_wall = i
+            self._contact_force_n = f_n
+        else:
+            self._anchor, self._contact_wall = None, None
+        return np.asarray(J.T @ force)
+
+    # --- link collisions ------------------------------------------------------------------------
+
+    def _link_segments(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        pin.forwardKinematics(self.model, self._data, self._q)
+        oMee = pin.updateFramePlacement(self.model, self._data, self._ee)
+        starts, ends, radii = [], [], []
+        for _name, j0, j1, radius, trim, _walls in _LINKS:
+            a = self._data.oMi[j0].translation
+            b = oMee.translation if j1 < 0 else self._data.oMi[j1].translation
+            if trim > 0.0:
+                axis = b - a
+                length = float(np.linalg.norm(axis))
+                b = a + axis * max(length - trim, 0.0) / max(length, 1e-9)
+            starts.append(a)
+            ends.append(b)
+            radii.append(radius)
+        return np.array(starts), np.array(ends), np.array(radii)
+
+    def _check_collisions(self) -> None:
+        if self.tank is None:
+            return
+        a, b, r = self._link_segments()
+        found: dict[tuple[str, str], float] = {}
+        names = [link[0] for link in _LINKS]
+        # Capsules: rail and pipes against every link; the turret against link5 and ee.
+        caps = self.tank.obstacle_capsules()
+        turret_a = self._data.oMi[1].translation
+        turret_b = self._data.oMi[2].translation
+        P0, P1, Q0, Q1, rr, labels = [], [], [], [], [], []
+        for k, name in enumerate(names):
+            others = [(c.start_m, c.end_m, c.radius_m, c.name) for c in caps]
+            if name in ("link5", "ee"):
+                others.append((turret_a, turret_b, 0.05, "link1"))
+            for start, end, radius, obstacle in others:
+                P0.append(a[k])
+                P1.append(b[k])
+                Q0.append(start)
+                Q1.append(end)
+                rr.append(r[k] + radius)
+                labels.append((name, obstacle))
+        dist, _, _ = segments_distance_batch(np.array(P0), np.array(P1), np.array(Q0), np.array(Q1))
+        for label, depth in zip(labels, np.asarray(rr) - dist, strict=True):
+            if depth > 0.0:
+                found[label] = float(depth)
+        # Walls and the robot body: points along each link against rectangles and a box.
+        s = np.linspace(0.0, 1.0, 5)
+        pts = (a[:, None, :] * (1 - s)[None, :, None] + b[:, None, :] * s[None, :, None]).reshape(
+            -1, 3
+        )
+        link_of = np.repeat(np.arange(len(names)), len(s))
+        if self._walls:
+            dist_w, offset_w = points_rectangles_distance_batch(
+                pts, self._w_origin, self._w_u, self._w_v, self._w_size
+            )
+            # Outside the wall's half-space counts as penetrating (distance measured inward).
+            depth_w = r[link_of][:, None] - np.where(offset_w < 0.0, -dist_w, dist_w)
+            for idx, w in zip(*np.nonzero(depth_w > 0.0), strict=True):
+                label = (names[link_of[idx]], self._wall_names[w])
+                found[label] = max(found.get(label, 0.0), float(depth_w[idx, w]))
+        body = self.tank.robot_body()
+        gap = np.abs(pts - body.center_m) - body.half_extents_m
+        outside = np.linalg.norm(np.maximum(gap, 0.0), axis=1) + np.minimum(gap.max(axis=1), 0.0)
+        depth_b = r[link_of] - outside
+        for idx in np.flatnonzero(depth_b > 0.0):
+            if names[link_of[idx]] == "link2" and idx % len(s) == 0:
+                continue  # the shoulder sits on the body by design
+            label = (names[link_of[idx]], "robot_body")
+            found[label] = max(found.get(label, 0.0), float(depth_b[idx]))
+        current: dict[tuple[str, str], CollisionEvent] = {}
+        for (link, obstacle), depth in found.items():
+            event = self._collisions.get((link, obstacle))
+            if event is None:
+                event = CollisionEvent(t_s=self._t, link=link, obstacle=obstacle, depth_m=depth)
+                self.collision_log.append(event)
+            current[(link, obstacle)] = replace(event, depth_m=depth)
+        self._collisions = current
+
+
+def default_sim(
+    clock: Clock, *, tank_path: str | Path | None = None, config: SimConfig | None = None
+) -> SimulatedArm:
+    """The simulator in the packaged (or given) tank at its default carriage position."""
+    from controller.tank import load_tank
+
+    return SimulatedArm(clock, tank=load_tank(tank_path), config=config)
