@@ -337,7 +337,9 @@ class Carriage:
         if not np.all(size > 0.0):
             raise ValueError(f"body_size_m must all be > 0, got {size.tolist()}")
         object.__setattr__(self, "body_size_m", size)
-        object.__setattr__(self, "arm_base_offset_m", _ro(self.arm_base_offset_m, "offset"))
+        object.__setattr__(
+            self, "arm_base_offset_m", _ro(self.arm_base_offset_m, "arm_base_offset_m")
+        )
 
 
 @dataclass(frozen=True, kw_only=True)

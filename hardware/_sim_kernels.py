@@ -188,3 +188,178 @@ def finish_step(
             vn = 0.0  # friction cannot reverse a joint within one step: it stops it
         v[i] = vn
         q[i] += dt * vn
+
+
+@njit(cache=True)
+def wall_contact(
+    q: FloatArray,
+    v: FloatArray,
+    q0: FloatArray,
+    p0: FloatArray,
+    J: FloatArray,
+    y_tool: FloatArray,
+    n: FloatArray,
+    offset: float,
+    anchor: FloatArray,
+    contact: FloatArray,
+    params: FloatArray,
+    tau_out: FloatArray,
+) -> None:
+    """Tool–wall contact and magnet pull, as joint torques ``Jᵀ F``.
+
+    The tool point is ``p0 + J (q − q0)``: the kinematics linearised at the last
+    servo tick (``J`` = rows 0–2 of the tool Jacobian there). Over one servo period
+    the tool moves millimetres, so the error is micrometres, and the step needs
+    no pinocchio call. The wall plane is ``n · p = offset``.
+
+    ``params``: 0 normal stiffness [N/m], 1 normal damping [N·s/m], 2 Coulomb
+    coefficient, 3 tangential stick stiffness [N/m], 4 magnet pull at zero gap [N],
+    5 magnet decay length [m], 6 magnet range [m], 7 magnet on (0/1).
+    ``contact`` (in/out): 0 anchor valid (0/1), 1 normal force [N], 2 magnet pull [N].
+    ``anchor`` (in/out): stick point of the tangential spring on the wall [m].
+    """
+    p = np.empty(3)
+    for k in range(3):
+        acc = p0[k]
+        for j in range(q.shape[0]):
+            acc += J[k, j] * (q[j] - q0[j])
+        p[k] = acc
+    gap = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] - offset
+    f = np.zeros(3)
+    contact[1] = 0.0
+    contact[2] = 0.0
+    if not (gap < 0.0 or (params[7] > 0.5 and gap < params[6])):
+        contact[0] = 0.0
+        for j in range(tau_out.shape[0]):
+            tau_out[j] = 0.0
+        return
+    if params[7] > 0.5 and gap < params[6]:
+        # Pull toward the wall, weaker when the magnet face is tilted away from it.
+        align = max(0.0, -(y_tool[0] * n[0] + y_tool[1] * n[1] + y_tool[2] * n[2]))
+        pull = params[4] * math.exp(-max(gap, 0.0) / params[5]) * align
+        for k in range(3):
+            f[k] -= pull * n[k]
+        contact[2] = pull
+    if gap < 0.0:
+        vel = np.zeros(3)
+        for k in range(3):
+            for j in range(v.shape[0]):
+                vel[k] += J[k, j] * v[j]
+        v_n = vel[0] * n[0] + vel[1] * n[1] + vel[2] * n[2]
+        f_n = max(0.0, -params[0] * gap - params[1] * v_n)
+        if contact[0] < 0.5:
+            for k in range(3):
+                anchor[k] = p[k] - gap * n[k]
+            contact[0] = 1.0
+        slip = np.empty(3)
+        for k in range(3):
+            slip[k] = p[k] - anchor[k]
+        s_n = slip[0] * n[0] + slip[1] * n[1] + slip[2] * n[2]
+        f_t = np.empty(3)
+        for k in range(3):
+            f_t[k] = -params[3] * (slip[k] - s_n * n[k])
+        norm_t = math.sqrt(f_t[0] ** 2 + f_t[1] ** 2 + f_t[2] ** 2)
+        limit = params[2] * f_n
+        if norm_t > limit:
+            # Sliding: the anchor follows so the spring sits at the Coulomb limit.
+            for k in range(3):
+                f_t[k] *= limit / norm_t
+                anchor[k] = p[k] - gap * n[k] + f_t[k] / params[3]
+        for k in range(3):
+            f[k] += f_n * n[k] + f_t[k]
+        contact[1] = f_n
+    else:
+        contact[0] = 0.0
+    for j in range(tau_out.shape[0]):
+        acc = 0.0
+        for k in range(3):
+            acc += J[k, j] * f[k]
+        tau_out[j] = acc
+
+
+# Rows of the per-servo constants passed to :func:`servo_tick`.
+C_KT, C_I_STANDBY, C_R_WIND, C_HEAT_C, C_HEAT_R, C_STALL12, C_WNL12, C_VNOM, C_GOAL_MAX = range(9)
+C_T_LIMIT, C_MX106, N_CONST_ROWS = 9, 10, 11
+# Entries of the scalars passed to :func:`servo_tick`.
+(H_PERIOD, H_SUPPLY_V, H_R_SUPPLY, H_AMBIENT, H_MIN_V, H_MAX_V, H_HYSTERESIS, H_DWELL,
+ H_MASK, H_ENABLED, H_PAIR, H_Q6_GOAL, H_FULL_PWM, N_H) = range(14)  # fmt: skip
+_OVERHEAT, _OVERLOAD, _VOLTAGE = 0x04, 0x20, 0x01
+
+
+@njit(cache=True)
+def pack_servo(
+    servo: FloatArray, const: FloatArray, goal: FloatArray, limit: FloatArray,
+    voltage_v: float, enabled: bool, pair: bool,
+) -> None:  # fmt: skip
+    """Fill the packed servo parameters of :func:`prepare_step` (see the module doc)."""
+    n = goal.shape[0]
+    for s in range(n):
+        volt = voltage_v / const[C_VNOM, s]
+        stall = const[C_STALL12, s] * volt
+        bemf = stall / max(const[C_WNL12, s] * volt, 1e-9)
+        lim = limit[s]
+        if pair and s == 2:
+            lim = min(limit[2], limit[1])  # the J2 slave follows its master's output
+        g = goal[s] if enabled else 0.0
+        sign = 1.0 if g > 0.0 else (-1.0 if g < 0.0 else 0.0)
+        servo[0, s] = sign
+        servo[1, s] = abs(g)
+        servo[2, s] = lim * (const[C_GOAL_MAX, s] if const[C_MX106, s] > 0.5 else stall)
+        servo[3, s] = stall
+        servo[4, s] = bemf
+        servo[5, s] = bemf * sign
+        servo[6, s] = lim
+
+
+@njit(cache=True)
+def servo_tick(
+    servo: FloatArray, const: FloatArray, temp_c: FloatArray, limit: FloatArray,
+    sat_time_s: FloatArray, errors: npt.NDArray[np.int64], tau_servo: FloatArray,
+    goal: FloatArray, q: FloatArray, v: FloatArray, sj: npt.NDArray[np.int64], h: FloatArray,
+) -> float:  # fmt: skip
+    """One servo housekeeping period: supply sag, I²R heating, overload timers, error
+    bits and Protocol 1.0 shutdowns (Torque Limit → 0). Returns the supply voltage [V]."""
+    n = temp_c.shape[0]
+    period = h[H_PERIOD]
+    total = 0.0
+    for s in range(n):
+        total += abs(tau_servo[s]) / const[C_KT, s] + const[C_I_STANDBY, s]
+    voltage = max(0.0, h[H_SUPPLY_V] - h[H_R_SUPPLY] * total)
+    enabled = h[H_ENABLED] > 0.5
+    mask = int(h[H_MASK])
+    bad_v = voltage < h[H_MIN_V] or voltage > h[H_MAX_V]
+    for s in range(n):
+        current = abs(tau_servo[s]) / const[C_KT, s] + const[C_I_STANDBY, s]
+        heat_w = current * current * const[C_R_WIND, s]
+        temp_c[s] += (
+            period
+            * (heat_w - (temp_c[s] - h[H_AMBIENT]) / const[C_HEAT_R, s])
+            / (const[C_HEAT_C, s])
+        )
+        saturated = False
+        if enabled:
+            if const[C_MX106, s] > 0.5:
+                demand = abs(goal[s])
+                sign = 1.0 if goal[s] > 0.0 else -1.0
+                available = max(servo[3, s] - servo[4, s] * sign * v[sj[s]], 0.0)
+                cap = min(available, servo[2, s])
+                saturated = demand > 0.05 and demand >= 0.995 * cap and limit[s] > 0.0
+            else:
+                saturated = abs(h[H_Q6_GOAL] - q[sj[s]]) > 4.0 * h[H_FULL_PWM]
+        sat_time_s[s] = sat_time_s[s] + period if saturated else 0.0
+        e = errors[s]
+        if temp_c[s] >= const[C_T_LIMIT, s]:
+            e |= _OVERHEAT
+        elif temp_c[s] < const[C_T_LIMIT, s] - h[H_HYSTERESIS]:
+            e &= ~_OVERHEAT
+        if sat_time_s[s] >= h[H_DWELL]:
+            e |= _OVERLOAD
+        if bad_v:
+            e |= _VOLTAGE
+        else:
+            e &= ~_VOLTAGE
+        errors[s] = e
+        if e & mask:
+            limit[s] = 0.0
+    pack_servo(servo, const, goal, limit, voltage, enabled, h[H_PAIR] > 0.5)
+    return voltage

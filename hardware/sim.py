@@ -41,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from controller.geometry import points_rectangles_distance_batch, segments_distance_batch
+from controller.geometry import segments_distance_batch
 from controller.model import NQ, ArmModel
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
@@ -314,6 +314,12 @@ _LINKS: tuple[tuple[str, int, int, float, float, bool], ...] = (
 )
 
 
+_N_SAMPLES = 4
+_SAMPLES = np.linspace(0.0, 1.0, _N_SAMPLES)[None, :, None]
+_SAMPLES_1 = 1.0 - _SAMPLES
+_SAMPLE_LINK = np.repeat(np.arange(len(_LINKS)), _N_SAMPLES)
+
+
 class SimulatedArm:
     """The simulated arm. Implements :class:`hardware.backend.ArmBackend`.
 
@@ -373,6 +379,7 @@ class SimulatedArm:
         has_friction = bool(truth.static_nm.any() or truth.viscous_nm_s_rad.any())
         cfg = self.config
         self._servo_params = np.zeros((kernels.N_SERVO_ROWS, N_SERVOS))
+        self._servo_params[7] = _SJ
         self._joint_params = np.zeros((kernels.N_JOINT_ROWS, NQ))
         J = self._joint_params
         J[0], J[1], J[2], J[3], J[4], J[5] = (
@@ -392,7 +399,38 @@ class SimulatedArm:
         self._tau = np.zeros(NQ)
         self._stuck = np.zeros(NQ, dtype=np.bool_)
         self._no_minv = np.zeros((NQ, NQ))
+        C = np.zeros((kernels.N_CONST_ROWS, N_SERVOS))
+        C[kernels.C_KT], C[kernels.C_I_STANDBY], C[kernels.C_R_WIND] = (
+            self._kt,
+            self._i_standby,
+            self._r_wind,
+        )
+        C[kernels.C_HEAT_C], C[kernels.C_HEAT_R] = self._heat_c, self._heat_r
+        C[kernels.C_STALL12], C[kernels.C_WNL12], C[kernels.C_VNOM] = (
+            self._stall12,
+            self._wnl12,
+            self._vnom,
+        )
+        C[kernels.C_GOAL_MAX], C[kernels.C_T_LIMIT] = self._goal_max, self._t_limit
+        C[kernels.C_MX106] = _MX106
+        self._servo_const = C
+        self._hk = np.zeros(kernels.N_H)
+        self._hk[kernels.H_PERIOD] = self._steps_per_servo_tick * self._dt
+        self._hk[kernels.H_R_SUPPLY] = cfg.supply_resistance_ohm
+        self._hk[kernels.H_AMBIENT] = cfg.ambient_c
+        self._hk[kernels.H_MIN_V], self._hk[kernels.H_MAX_V] = cfg.min_voltage_v, cfg.max_voltage_v
+        self._hk[kernels.H_HYSTERESIS] = cfg.overheat_hysteresis_c
+        self._hk[kernels.H_DWELL] = cfg.overload_dwell_s
+        self._hk[kernels.H_MASK] = cfg.shutdown_mask
+        self._hk[kernels.H_PAIR] = 1.0 if cfg.joint2_hardware_pair else 0.0
+        self._hk[kernels.H_FULL_PWM] = cfg.mx28_full_pwm_error_rad
         self._wall_geometry()
+        self._collision_pairs()
+        self._contact_params = np.array([
+            cfg.wall_stiffness_n_m, cfg.wall_damping_n_s_m, cfg.wall_friction,
+            cfg.wall_tangential_stiffness_n_m, cfg.magnet_force_n, cfg.magnet_decay_m,
+            cfg.magnet_range_m, 0.0,
+        ])  # fmt: skip
         self._opened = False
         self.reset()
 
@@ -421,11 +459,10 @@ class SimulatedArm:
         self._sat_time_s = np.zeros(N_SERVOS)
         self._voltage_v = cfg.supply_voltage_v
         self._supply_v = cfg.supply_voltage_v
-        self._near_wall = True  # conservative until the first broad phase
-        self._anchor: FloatArray | None = None
-        self._contact_wall: int | None = None
-        self._contact_force_n = 0.0
-        self._magnet_force_n = 0.0
+        self._near_wall = False
+        self._candidate_wall = -1
+        self._anchor = np.zeros(3)
+        self._contact_state = np.zeros(3)  # anchor valid, normal force [N], magnet pull [N]
         self._collisions: dict[tuple[str, str], CollisionEvent] = {}
         self.collision_log: list[CollisionEvent] = []
         self._refresh_servos()
@@ -516,6 +553,7 @@ class SimulatedArm:
         self._require_open()
         self.advance_to(self._clock.now())
         self._magnet_on = bool(on)
+        self._contact_params[7] = 1.0 if self._magnet_on else 0.0
 
     def restore_torque_limit(self, servo: int | None = None) -> None:
         """Rewrite Torque Limit (one servo by bus index 0–6, or all).
@@ -577,8 +615,8 @@ class SimulatedArm:
             contact_wall=None
             if self._contact_wall is None
             else self._wall_names[self._contact_wall],
-            contact_force_n=self._contact_force_n,
-            magnet_force_n=self._magnet_force_n,
+            contact_force_n=float(self._contact_state[1]),
+            magnet_force_n=float(self._contact_state[2]),
             collisions=self.collisions,
         )
 
@@ -613,35 +651,21 @@ class SimulatedArm:
     def _refresh_servos(self) -> None:
         """Recompute what stays constant between physics steps (voltage-dependent stall
         torque and back-EMF, register caps, the goal) into the kernels' packed arrays."""
-        volt = self._voltage_v / self._vnom
-        stall = self._stall12 * volt
-        self._stall = stall
-        bemf = stall / np.maximum(self._wnl12 * volt, 1e-9)
-        limit = self._limit.copy()
-        if self.config.joint2_hardware_pair:
-            limit[_J2_SLAVE] = min(limit[_J2_SLAVE], limit[_J2_MASTER])
-        self._cap_static = np.where(_MX106, limit * self._goal_max, limit * stall)
-        goal = self._goal_servo if self._torque_enabled else np.zeros(N_SERVOS)
-        sign = np.sign(goal)
-        self._bemf_signed = bemf * sign
-        P = self._servo_params
-        P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7] = (
-            sign,
-            np.abs(goal),
-            self._cap_static,
-            stall,
-            bemf,
-            self._bemf_signed,
-            limit,
-            _SJ,
-        )
+        kernels.pack_servo(
+            self._servo_params, self._servo_const, self._goal_servo, self._limit,
+            self._voltage_v, self._torque_enabled, self.config.joint2_hardware_pair,
+        )  # fmt: skip
         self._scalars[0] = 1.0 if self._torque_enabled else 0.0
         self._scalars[1] = self._q6_goal
 
     def _physics_step(self) -> None:
         q, v = self._q, self._v
         if self._near_wall:
-            self._tau_ext = self._wall_forces()
+            kernels.wall_contact(
+                q, v, self._lin_q0, self._lin_p0, self._lin_J, self._lin_y, self._lin_n,
+                self._lin_offset, self._anchor, self._contact_state, self._contact_params,
+                self._tau_ext,
+            )  # fmt: skip
         n_stuck = kernels.prepare_step(
             q, v, self._tau_ext, self._servo_params, self._joint_params, self._scalars,
             self._tau_servo, self._tau, self._stuck,
@@ -653,49 +677,24 @@ class SimulatedArm:
     # --- servos: thermal, faults, supply ------------------------------------------------------
 
     def _housekeeping(self) -> None:
-        period = self._steps_per_servo_tick * self._dt
-        tau = self._tau_servo
-        current = np.abs(tau) / self._kt + self._i_standby
-        self._voltage_v = max(
-            0.0, self._supply_v - self.config.supply_resistance_ohm * float(current.sum())
-        )
-        heat_w = current**2 * self._r_wind
-        self._temp_c += (
-            period
-            * (heat_w - (self._temp_c - self.config.ambient_c) / self._heat_r)
-            / (self._heat_c)
-        )
-        if self._torque_enabled:
-            demand = np.abs(self._goal_servo)
-            available = np.maximum(self._stall - self._bemf_signed * self._v[_SJ], 0.0)
-            cap = np.minimum(available, self._cap_static)
-            saturated = (demand > 0.05) & (demand >= 0.995 * cap) & (self._limit > 0.0)
-            saturated[_J6] = (
-                abs(self._q6_goal - self._q[5]) > 4 * self.config.mx28_full_pwm_error_rad
-            )
-            self._sat_time_s = np.where(saturated, self._sat_time_s + period, 0.0)
-        else:
-            self._sat_time_s[:] = 0.0
-        self._faults()
+        h = self._hk
+        h[kernels.H_SUPPLY_V] = self._supply_v
+        h[kernels.H_ENABLED] = 1.0 if self._torque_enabled else 0.0
+        h[kernels.H_Q6_GOAL] = self._q6_goal
+        self._voltage_v = kernels.servo_tick(
+            self._servo_params, self._servo_const, self._temp_c, self._limit, self._sat_time_s,
+            self._errors, self._tau_servo, self._goal_servo, self._q, self._v, _SJ, h,
+        )  # fmt: skip
         self._broad_phase()
 
     def _faults(self) -> None:
-        cfg = self.config
-        errors = self._errors
-        hot = self._temp_c >= self._t_limit
-        cool = self._temp_c < self._t_limit - cfg.overheat_hysteresis_c
-        errors[hot] |= int(ServoError.OVERHEATING)
-        errors[cool] &= ~int(ServoError.OVERHEATING)
-        overloaded = self._sat_time_s >= cfg.overload_dwell_s
-        errors[overloaded] |= int(ServoError.OVERLOAD)
-        bad_v = not cfg.min_voltage_v <= self._voltage_v <= cfg.max_voltage_v
-        if bad_v:
-            errors |= int(ServoError.INPUT_VOLTAGE)
-        else:
-            errors &= ~int(ServoError.INPUT_VOLTAGE)
-        shut = (errors & cfg.shutdown_mask) != 0
-        self._limit[shut] = 0.0
-        self._refresh_servos()
+        """Re-evaluate error bits and shutdowns now, without letting time pass."""
+        period = self._hk[kernels.H_PERIOD]
+        self._hk[kernels.H_PERIOD] = 0.0
+        try:
+            self._housekeeping()
+        finally:
+            self._hk[kernels.H_PERIOD] = period
 
     # --- walls, contact, magnet ---------------------------------------------------------------
 
@@ -708,6 +707,10 @@ class SimulatedArm:
         self._w_n = np.array([w.rect.normal for w in walls]).reshape(-1, 3)
         self._w_size = np.array([[w.rect.size_u_m, w.rect.size_v_m] for w in walls]).reshape(-1, 2)
         self._walls = walls
+        self._w_offset = np.einsum("ij,ij->i", self._w_origin, self._w_n)
+        # Rows (n, u, v) per wall: frames @ p − b = (inward distance, u, v).
+        self._w_frames = np.stack([self._w_n, self._w_u, self._w_v], axis=1)
+        self._w_b = np.einsum("wij,wj->wi", self._w_frames, self._w_origin)
 
     def _tool_placement(self) -> pin.SE3:
         pin.forwardKinematics(self.model, self._data, self._q)
@@ -718,74 +721,50 @@ class SimulatedArm:
         signed distance along the inward normal; the nearest such wall."""
         if not self._walls:
             return None
-        rel = p - self._w_origin
-        d = np.einsum("ij,ij->i", rel, self._w_n)
-        best: tuple[int, float] | None = None
-        for i in np.argsort(d):
-            if d[i] > self.config.magnet_range_m + 0.02:
-                break
-            u, w = float(rel[i] @ self._w_u[i]), float(rel[i] @ self._w_v[i])
-            if self._walls[i].contains(u, w):
-                best = (int(i), float(d[i]))
-                break
-        return best
+        d, u, v = (self._w_frames @ p - self._w_b).T
+        over = (u >= 0.0) & (v >= 0.0) & (u <= self._w_size[:, 0]) & (v <= self._w_size[:, 1])
+        for i in np.flatnonzero(over)[np.argsort(d[over])]:
+            if self._walls[i].contains(float(u[i]), float(v[i])):  # openings
+                return int(i), float(d[i])
+        return None
 
     def _broad_phase(self) -> None:
-        if not self._walls:
-            self._near_wall = False
-            return
-        p = self._tool_placement().translation
-        d = np.einsum("ij,ij->i", p - self._w_origin, self._w_n)
-        # The tool cannot travel 3 cm in one servo period at the arm's speeds.
-        self._near_wall = bool(d.min() < self.config.magnet_range_m + 0.03)
-        if not self._near_wall:
-            self._anchor, self._contact_wall = None, None
-            self._contact_force_n = self._magnet_force_n = 0.0
-            self._tau_ext = np.zeros(NQ)
+        """Once per servo period: which wall the tool is over, if it is near one, and the
+        tool kinematics linearised there for the physics steps.
 
-    def _wall_forces(self) -> FloatArray:
-        """Joint torques of the wall contact and the magnet on the tool point [N·m]."""
-        cfg = self.config
-        J = pin.computeFrameJacobian(
-            self.model, self._data, self._q, self._ee, pin.LOCAL_WORLD_ALIGNED
-        )[:3]
+        The tool cannot cross 3 cm or pass from one wall's face to another's in one
+        servo period, so the physics steps only look at that wall.
+        """
+        pin.forwardKinematics(self.model, self._data, self._q)
         oM = pin.updateFramePlacement(self.model, self._data, self._ee)
-        p = oM.translation
-        hit = self._wall_under(p)
-        self._contact_force_n = self._magnet_force_n = 0.0
-        if hit is None:
-            self._anchor, self._contact_wall = None, None
-            return np.zeros(NQ)
-        i, gap = hit
-        n = self._w_n[i]
-        force = np.zeros(3)
-        if self._magnet_on and gap < cfg.magnet_range_m:
-            # Pull toward the wall, weaker when the magnet face is tilted away from it.
-            align = max(0.0, float(-oM.rotation[:, 1] @ n))
-            pull = cfg.magnet_force_n * math.exp(-max(gap, 0.0) / cfg.magnet_decay_m) * align
-            force -= pull * n
-            self._magnet_force_n = pull
-        if gap < 0.0:
-            vel = J @ self._v
-            v_n = float(vel @ n)
-            f_n = max(0.0, -cfg.wall_stiffness_n_m * gap - cfg.wall_damping_n_s_m * v_n)
-            if self._anchor is None or self._contact_wall != i:
-                self._anchor = p - gap * n
-            slip = p - self._anchor
-            slip -= (slip @ n) * n
-            f_t = -cfg.wall_tangential_stiffness_n_m * slip
-            limit = cfg.wall_friction * f_n
-            norm_t = float(np.linalg.norm(f_t))
-            if norm_t > limit:
-                # Sliding: the anchor follows so the spring sits at the Coulomb limit.
-                f_t *= limit / norm_t
-                self._anchor = p - gap * n + f_t / cfg.wall_tangential_stiffness_n_m
-            force += f_n * n + f_t
-            self._contact_wall = i
-            self._contact_force_n = f_n
+        hit = self._wall_under(oM.translation) if self._walls else None
+        near = hit is not None and hit[1] < self.config.magnet_range_m + 0.03
+        if near and hit is not None:
+            i = hit[0]
+            pin.computeJointJacobians(self.model, self._data, self._q)
+            if i != self._candidate_wall:
+                self._contact_state[0] = 0.0  # a new wall: a new stick point
+            self._candidate_wall = i
+            self._lin_q0 = self._q.copy()
+            self._lin_p0 = oM.translation.copy()
+            self._lin_J = np.array(
+                pin.getFrameJacobian(self.model, self._data, self._ee, pin.LOCAL_WORLD_ALIGNED)[:3]
+            )
+            self._lin_y = oM.rotation[:, 1].copy()
+            self._lin_n = self._w_n[i].copy()
+            self._lin_offset = float(self._w_offset[i])
+            self._contact_params[7] = 1.0 if self._magnet_on else 0.0
+            self._tau_ext = np.zeros(NQ)
         else:
-            self._anchor, self._contact_wall = None, None
-        return np.asarray(J.T @ force)
+            self._candidate_wall = -1
+            self._contact_state[:] = 0.0
+            self._tau_ext = np.zeros(NQ)
+        self._near_wall = near
+
+    @property
+    def _contact_wall(self) -> int | None:
+        in_contact = self._near_wall and self._contact_state[1] > 0.0
+        return self._candidate_wall if in_contact else None
 
     # --- link collisions ------------------------------------------------------------------------
 
@@ -805,56 +784,72 @@ class SimulatedArm:
             radii.append(radius)
         return np.array(starts), np.array(ends), np.array(radii)
 
+    def _collision_pairs(self) -> None:
+        """Precompute the capsule pairs of table C.1 (rail, pipes; the turret vs link5/ee)."""
+        names = [link[0] for link in _LINKS]
+        caps = self.tank.obstacle_capsules() if self.tank is not None else ()
+        link_idx, q0, q1, radii, labels, turret = [], [], [], [], [], []
+        for k, name in enumerate(names):
+            for cap in caps:
+                link_idx.append(k)
+                q0.append(cap.start_m)
+                q1.append(cap.end_m)
+                radii.append(_LINKS[k][3] + cap.radius_m)
+                labels.append((name, cap.name))
+                turret.append(False)
+            if name in ("link5", "ee"):
+                link_idx.append(k)
+                q0.append(np.zeros(3))
+                q1.append(np.zeros(3))
+                radii.append(_LINKS[k][3] + 0.05)
+                labels.append((name, "link1"))
+                turret.append(True)
+        self._pair_link = np.array(link_idx, dtype=np.intp)
+        self._pair_q0 = np.array(q0).reshape(-1, 3)
+        self._pair_q1 = np.array(q1).reshape(-1, 3)
+        self._pair_radius = np.array(radii)
+        self._pair_labels = labels
+        self._pair_turret = np.flatnonzero(turret)
+        self._link_names = names
+        self._link_radius = np.array([link[3] for link in _LINKS])
+        if self.tank is not None:
+            body = self.tank.robot_body()
+            self._body_center, self._body_half = body.center_m, body.half_extents_m
+
     def _check_collisions(self) -> None:
         if self.tank is None:
             return
         a, b, r = self._link_segments()
         found: dict[tuple[str, str], float] = {}
-        names = [link[0] for link in _LINKS]
-        # Capsules: rail and pipes against every link; the turret against link5 and ee.
-        caps = self.tank.obstacle_capsules()
-        turret_a = self._data.oMi[1].translation
-        turret_b = self._data.oMi[2].translation
-        P0, P1, Q0, Q1, rr, labels = [], [], [], [], [], []
-        for k, name in enumerate(names):
-            others = [(c.start_m, c.end_m, c.radius_m, c.name) for c in caps]
-            if name in ("link5", "ee"):
-                others.append((turret_a, turret_b, 0.05, "link1"))
-            for start, end, radius, obstacle in others:
-                P0.append(a[k])
-                P1.append(b[k])
-                Q0.append(start)
-                Q1.append(end)
-                rr.append(r[k] + radius)
-                labels.append((name, obstacle))
-        dist, _, _ = segments_distance_batch(np.array(P0), np.array(P1), np.array(Q0), np.array(Q1))
-        for label, depth in zip(labels, np.asarray(rr) - dist, strict=True):
-            if depth > 0.0:
-                found[label] = float(depth)
-        # Walls and the robot body: points along each link against rectangles and a box.
-        s = np.linspace(0.0, 1.0, 5)
-        pts = (a[:, None, :] * (1 - s)[None, :, None] + b[:, None, :] * s[None, :, None]).reshape(
-            -1, 3
-        )
-        link_of = np.repeat(np.arange(len(names)), len(s))
+        q0, q1 = self._pair_q0.copy(), self._pair_q1.copy()
+        q0[self._pair_turret] = self._data.oMi[1].translation
+        q1[self._pair_turret] = self._data.oMi[2].translation
+        dist, _, _ = segments_distance_batch(a[self._pair_link], b[self._pair_link], q0, q1)
+        for k in np.flatnonzero(dist < self._pair_radius):
+            found[self._pair_labels[k]] = float(self._pair_radius[k] - dist[k])
+        # Walls and the robot body: points along each link against planes and a box.
+        pts = (a[:, None, :] * _SAMPLES_1 + b[:, None, :] * _SAMPLES).reshape(-1, 3)
+        link_of = _SAMPLE_LINK
+        r_pts = r[link_of]
         if self._walls:
-            dist_w, offset_w = points_rectangles_distance_batch(
-                pts, self._w_origin, self._w_u, self._w_v, self._w_size
-            )
-            # Outside the wall's half-space counts as penetrating (distance measured inward).
-            depth_w = r[link_of][:, None] - np.where(offset_w < 0.0, -dist_w, dist_w)
-            for idx, w in zip(*np.nonzero(depth_w > 0.0), strict=True):
-                label = (names[link_of[idx]], self._wall_names[w])
-                found[label] = max(found.get(label, 0.0), float(depth_w[idx, w]))
-        body = self.tank.robot_body()
-        gap = np.abs(pts - body.center_m) - body.half_extents_m
+            # Inward distance to each wall plane; only points over the wall count.
+            d = np.einsum("ij,kj->ik", pts, self._w_n) - self._w_offset
+            for idx, w in zip(*np.nonzero(d < r_pts[:, None]), strict=True):
+                rel = pts[idx] - self._w_origin[w]
+                if self._walls[w].rect.size_u_m >= float(rel @ self._w_u[w]) >= 0.0 and (
+                    self._walls[w].rect.size_v_m >= float(rel @ self._w_v[w]) >= 0.0
+                ):
+                    label = (self._link_names[link_of[idx]], self._wall_names[w])
+                    found[label] = max(found.get(label, 0.0), float(r_pts[idx] - d[idx, w]))
+        gap = np.abs(pts - self._body_center) - self._body_half
         outside = np.linalg.norm(np.maximum(gap, 0.0), axis=1) + np.minimum(gap.max(axis=1), 0.0)
-        depth_b = r[link_of] - outside
-        for idx in np.flatnonzero(depth_b > 0.0):
-            if names[link_of[idx]] == "link2" and idx % len(s) == 0:
+        for idx in np.flatnonzero(outside < r_pts):
+            if link_of[idx] == 0 and idx % _N_SAMPLES == 0:
                 continue  # the shoulder sits on the body by design
-            label = (names[link_of[idx]], "robot_body")
-            found[label] = max(found.get(label, 0.0), float(depth_b[idx]))
+            label = (self._link_names[link_of[idx]], "robot_body")
+            found[label] = max(found.get(label, 0.0), float(r_pts[idx] - outside[idx]))
+        if not found and not self._collisions:
+            return
         current: dict[tuple[str, str], CollisionEvent] = {}
         for (link, obstacle), depth in found.items():
             event = self._collisions.get((link, obstacle))

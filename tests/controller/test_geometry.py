@@ -220,7 +220,11 @@ def test_point_rectangle_region_semantics(rect: Rectangle, p: np.ndarray) -> Non
 )
 def test_region_numbering(uv: tuple[float, float], region: int, distance: float) -> None:
     rect = Rectangle(
-        origin_m=[1.0, 2.0, 3.0], u_axis=[0, 1, 0], v_axis=[0, 0, 1], size_u_m=2.0, size_v_m=1.0
+        origin_m=np.array([1.0, 2.0, 3.0]),
+        u_axis=np.array([0.0, 1.0, 0.0]),
+        v_axis=np.array([0.0, 0.0, 1.0]),
+        size_u_m=2.0,
+        size_v_m=1.0,
     )
     p = rect.point(*uv) + 0.3 * rect.normal
     res = point_rectangle_closest(p, rect)

@@ -1,0 +1,609 @@
+"""The three-stage operational-space impedance controller of the report (eqs. 2.1–2.8).
+
+A pure function: :func:`step` takes the arm model, a ``pin.Data`` owned by the
+caller's thread, the measured state, the target, the gains and the controller
+memory, and returns the command, the new memory and diagnostics. No threads,
+no clock, no I/O.
+
+Stages (names used by the API and the UI):
+
+* ``approach`` (stage 1): stiff spatial spring (eq. 2.5) mapped by Jᵀ (eq. 2.3),
+  joint damping −G_d q̇ (eq. 2.4) and gravity compensation G(q).
+* ``integrate`` (stage 2): adds the integral action J^T G_i ∫e dt (eq. 2.7) once
+  the arm is in steady state outside the margin (see :class:`SteadyState`).
+* ``compliant`` (stage 3): once within 2 cm and 10° (section 4), springs divided
+  by 10, damping and integral per Table 2, the integral output frozen and added as
+  a constant torque (eq. 2.8), electromagnet on. Latched until a new setpoint or
+  an operator release.
+* ``hold``: no setpoint; the spring holds the pose where the setpoint was cleared.
+
+Frames: the geometric Jacobian is ``LOCAL_WORLD_ALIGNED`` (``[v; ω]`` of the tool
+origin in tank-frame axes); the spring wrench of eq. 2.5 is computed in the tool
+frame ψ_e and rotated to tank axes before ``τ = Jᵀ W``; the integral error
+``e = (e_p, e_o)`` is in tank axes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from controller.model import NQ, ArmModel
+from controller.spatial import (
+    SpringStiffness,
+    cross,
+    orientation_error,
+    relative_placement,
+    spring_wrench,
+    swing_toward,
+)
+from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, Target
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+class Stage(StrEnum):
+    """Controller stage, as the API and the UI name it."""
+
+    HOLD = "hold"
+    APPROACH = "approach"
+    INTEGRATE = "integrate"
+    COMPLIANT = "compliant"
+
+
+def _vec(values: npt.ArrayLike, n: int, name: str) -> FloatArray:
+    out = np.array(values, dtype=np.float64)
+    if out.shape != (n,) or not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {values!r}")
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageGains:
+    """Gains of one stage.
+
+    Attributes:
+        spring: Spatial spring stiffness (K_t [N/m], K_o [N·m/rad], K_c [N/rad]).
+        damping_nm_s_rad: Joint damping G_d, per joint [N·m·s/rad].
+        integral: Integral gain G_i on ``(e_p, e_o)``: three [N/(m·s)] then three
+            [N·m/(rad·s)] (task-space integral); per joint [N·m/(rad·s)] for the
+            joint-space integral of the improved mode.
+    """
+
+    spring: SpringStiffness
+    damping_nm_s_rad: FloatArray
+    integral: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "damping_nm_s_rad", _vec(self.damping_nm_s_rad, NQ, "damping_nm_s_rad")
+        )
+        object.__setattr__(self, "integral", _vec(self.integral, NQ, "integral"))
+        if np.any(self.damping_nm_s_rad < 0) or np.any(self.integral < 0):
+            raise ValueError("damping and integral gains must be non-negative")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SteadyState:
+    """When stage 1 counts as settled, so the integral may start (section 2.7).
+
+    The arm is in steady state when every joint speed is below ``speed_rad_s``, the
+    position error changes slower than ``error_rate_m_s`` and the orientation error
+    slower than ``error_rate_rad_s``, continuously for ``dwell_s`` — or when stage 1
+    has lasted ``timeout_s`` (a stalled creep counts as settled).
+    """
+
+    speed_rad_s: float = 0.02
+    error_rate_m_s: float = 0.005
+    error_rate_rad_s: float = 0.02
+    dwell_s: float = 0.5
+    timeout_s: float = 20.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Gains:
+    """Everything that tunes the controller.
+
+    Attributes:
+        mode: ``seed`` (the report's law and Tables 1–2) or ``improved``.
+        free: Gains of stages 1–2 (Table 1).
+        compliant: Gains of stage 3 (Table 2).
+        steady: The steady-state detector.
+        integral_enabled: ``False`` gives the report's PD controller.
+        gravity_compensation: ``False`` drops G(q) (figures 12–13).
+        integral_space: ``task`` integrates ``e`` and maps by Jᵀ (eq. 2.7);
+            ``joint`` integrates the joint motion ``J⁺ e`` that would fix the error.
+        integral_limit: Anti-windup clamp of each integral output: three [N] and
+            three [N·m] in task space, or six [N·m] in joint space.
+        torque_limit_nm: Largest joint torque commanded, per joint [N·m]
+            (J6: the virtual torque before eq. 2.1).
+        alpha_rad_per_nm: ``α`` of eq. 2.1, ``Δq6 = α τ6`` [rad/(N·m)].
+        ramp_speed_m_s: Speed of the virtual setpoint from the measured pose to
+            the target [m/s] (a new setpoint must not make a torque jump).
+        ramp_rate_rad_s: Turn rate of the virtual setpoint's tool axis [rad/s].
+        handover_s: Time over which the integral/constant torque of the previous
+            setpoint fades out [s].
+        margin_position_m: Translational margin of error (2 cm).
+        margin_orientation_rad: Rotational margin of error (10°).
+    """
+
+    mode: Literal["seed", "improved"]
+    free: StageGains
+    compliant: StageGains
+    steady: SteadyState = field(default_factory=SteadyState)
+    integral_enabled: bool = True
+    gravity_compensation: bool = True
+    integral_space: Literal["task", "joint"] = "task"
+    integral_limit: FloatArray = field(
+        default_factory=lambda: np.array([20.0, 20.0, 20.0, 3.0, 3.0, 3.0])
+    )
+    torque_limit_nm: FloatArray = field(
+        default_factory=lambda: np.array([7.4, 14.8, 7.4, 7.4, 7.4, 2.5])
+    )
+    alpha_rad_per_nm: float = 0.04
+    ramp_speed_m_s: float = 0.25
+    ramp_rate_rad_s: float = 1.0
+    handover_s: float = 0.5
+    margin_position_m: float = MARGIN_POSITION_M
+    margin_orientation_rad: float = MARGIN_ORIENTATION_RAD
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "integral_limit", _vec(self.integral_limit, NQ, "integral_limit"))
+        object.__setattr__(
+            self, "torque_limit_nm", _vec(self.torque_limit_nm, NQ, "torque_limit_nm")
+        )
+        for name in ("alpha_rad_per_nm", "ramp_speed_m_s", "ramp_rate_rad_s", "handover_s",
+                     "margin_position_m", "margin_orientation_rad"):  # fmt: skip
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"Gains.{name} must be positive, got {value!r}")
+        if np.any(self.torque_limit_nm <= 0):
+            raise ValueError("torque_limit_nm must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ArmState:
+    """What the controller is told each tick.
+
+    Attributes:
+        t_s: Time of the reading [s] (injected; the law never reads a clock).
+        q_rad: Measured joint angles [rad].
+        dq_rad_s: Measured joint speeds [rad/s].
+    """
+
+    t_s: float
+    q_rad: FloatArray
+    dq_rad_s: FloatArray
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlCommand:
+    """What the controller asks of the arm.
+
+    Attributes:
+        torque_nm: Joint torques J1..J5 [N·m] and, last, J6's virtual torque.
+        q6_goal_rad: Goal position for the J6 position servo, ``q6 + α τ6`` [rad].
+        magnet_on: Whether the electromagnet should be energised.
+    """
+
+    torque_nm: FloatArray
+    q6_goal_rad: float
+    magnet_on: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class Transition:
+    """A stage change, with its reason for the operator's timeline."""
+
+    stage: Stage
+    t_s: float
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class Memory:
+    """The controller's state between ticks; an explicit value, never mutated.
+
+    Attributes:
+        stage: Current stage.
+        target: The setpoint being pursued (``None`` in ``hold``).
+        t_stage_s: When the stage was entered [s].
+        integral: ∫e dt (task space, ``(m·s, rad·s)``) or ∫J⁺e dt (joint, rad·s).
+        constant_nm: Frozen integral output added in stage 3 [N·m].
+        fade_nm: Torque of the previous setpoint, fading out [N·m].
+        fade_start_s: When the fade began [s].
+        steady_since_s: Since when the arm has looked settled, or ``None``.
+        last_t_s: Time of the previous tick [s].
+        last_errors: Position [m] and orientation [rad] errors at the previous tick.
+        p_virtual_m: Virtual setpoint (ramping toward the target), tank frame [m].
+        y_virtual: Virtual tool axis (turning toward the target's), tank frame.
+        hold_pose: Placement held in ``hold``.
+        latch_allowed: ``False`` after an operator release, until a new setpoint.
+    """
+
+    stage: Stage
+    target: Target | None
+    t_stage_s: float
+    integral: FloatArray
+    constant_nm: FloatArray
+    fade_nm: FloatArray
+    fade_start_s: float
+    steady_since_s: float | None
+    last_t_s: float
+    last_errors: tuple[float, float]
+    p_virtual_m: FloatArray
+    y_virtual: FloatArray
+    hold_pose: pin.SE3
+    latch_allowed: bool = True
+
+    @property
+    def magnet_on(self) -> bool:
+        """The magnet is on exactly in the compliant stage."""
+        return self.stage is Stage.COMPLIANT
+
+
+@dataclass(frozen=True, kw_only=True)
+class Diagnostics:
+    """What one tick computed, for plots, alarms and tests.
+
+    Attributes:
+        stage: Stage after this tick.
+        transition: The stage change of this tick, if any.
+        position_error_m: ‖p_d − p_e‖ to the target (not the virtual setpoint) [m].
+        orientation_error_rad: acos(y_e · y_d) (eq. 4.1) [rad].
+        e_p_world_m: p_d − p_e in tank axes [m].
+        tau_spring_nm: Jᵀ W of the spring [N·m].
+        tau_damping_nm: −G_d q̇ [N·m].
+        tau_gravity_nm: G(q) [N·m].
+        tau_integral_nm: Integral torque (stage 2) [N·m].
+        tau_constant_nm: Frozen integral plus fading handover torque [N·m].
+        tau_total_nm: Sum, after saturation [N·m].
+        saturated: Joints whose torque was clipped.
+        within_margin: Inside 2 cm and 10° of the target.
+        ramp_done: The virtual setpoint has reached the target.
+        p_ee_world_m: Tool point, tank frame [m].
+        R_world_ee: Tool orientation.
+    """
+
+    stage: Stage
+    transition: Transition | None
+    position_error_m: float
+    orientation_error_rad: float
+    e_p_world_m: FloatArray
+    tau_spring_nm: FloatArray
+    tau_damping_nm: FloatArray
+    tau_gravity_nm: FloatArray
+    tau_integral_nm: FloatArray
+    tau_constant_nm: FloatArray
+    tau_total_nm: FloatArray
+    saturated: BoolArray
+    within_margin: bool
+    ramp_done: bool
+    p_ee_world_m: FloatArray
+    R_world_ee: FloatArray
+
+
+# --- the two modes ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReportTable:
+    """A parameter table of the report, as printed (the report gives no units).
+
+    Attributes:
+        k_t: Translational spring constant of ``diag([k, k, k])``.
+        k_o: Orientational spring constant.
+        k_c: Coupled spring constant.
+        I: Integral gains on ``(e_p, e_o)``; ``None`` = "output is kept constant".
+        D: Joint damping gains.
+    """
+
+    k_t: float
+    k_o: float
+    k_c: float
+    I: tuple[float, ...] | None
+    D: tuple[float, ...]
+
+
+#: Table 1: free-space stage.
+TABLE_1 = ReportTable(k_t=5.0, k_o=0.6, k_c=0.0, I=(0.25,) * 3 + (0.5,) * 3, D=(0.5,) * 6)
+#: Table 2: interaction stage.
+TABLE_2 = ReportTable(k_t=0.5, k_o=0.06, k_c=0.0, I=None, D=(0.0,) * 6)
+
+#: Scale applied to the tables in ``seed`` mode; see docs/controller.md for why.
+SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
+
+
+def seed_gains(
+    *, integral: bool = True, gravity: bool = True, scale: dict[str, float] | None = None
+) -> Gains:
+    """The report's controller: Tables 1 and 2, scaled by ``SEED_SCALE`` (documented)."""
+    s = SEED_SCALE if scale is None else scale
+    assert TABLE_1.I is not None
+    free = StageGains(
+        spring=SpringStiffness.diagonal(TABLE_1.k_t, TABLE_1.k_o, TABLE_1.k_c).scaled(s["spring"]),
+        damping_nm_s_rad=np.asarray(TABLE_1.D) * s["damping"],
+        integral=np.asarray(TABLE_1.I) * s["integral"],
+    )
+    compliant = StageGains(
+        spring=SpringStiffness.diagonal(TABLE_2.k_t, TABLE_2.k_o, TABLE_2.k_c).scaled(s["spring"]),
+        damping_nm_s_rad=np.asarray(TABLE_2.D) * s["damping"],
+        integral=np.zeros(NQ),  # "output is kept constant"
+    )
+    return Gains(
+        mode="seed", free=free, compliant=compliant, integral_enabled=integral,
+        gravity_compensation=gravity,
+    )  # fmt: skip
+
+
+def improved_gains(*, integral: bool = True, gravity: bool = True) -> Gains:
+    """Our tuning; every change from ``seed`` is argued in docs/controller.md."""
+    free = StageGains(
+        spring=SpringStiffness.diagonal(400.0, 8.0),
+        damping_nm_s_rad=np.array([2.0, 3.0, 1.5, 0.6, 0.6, 0.2]),
+        integral=np.array([3.0, 6.0, 3.0, 1.5, 1.5, 0.5]),
+    )
+    compliant = StageGains(
+        spring=SpringStiffness.diagonal(40.0, 0.8),
+        damping_nm_s_rad=np.array([1.0, 1.5, 0.8, 0.3, 0.3, 0.1]),
+        integral=np.zeros(NQ),
+    )
+    return Gains(
+        mode="improved", free=free, compliant=compliant, integral_enabled=integral,
+        gravity_compensation=gravity, integral_space="joint",
+        steady=SteadyState(speed_rad_s=0.03, error_rate_m_s=0.01, error_rate_rad_s=0.03,
+                           dwell_s=0.15, timeout_s=6.0),
+        integral_limit=np.array([1.5, 3.0, 1.5, 1.0, 1.0, 0.5]),
+        torque_limit_nm=np.array([6.3, 12.6, 6.3, 6.3, 6.3, 2.1]),
+        ramp_speed_m_s=0.3, ramp_rate_rad_s=1.2,
+    )  # fmt: skip
+
+
+def gains_for(mode: str, *, integral: bool = True, gravity: bool = True) -> Gains:
+    """Gains of a mode by name."""
+    if mode == "seed":
+        return seed_gains(integral=integral, gravity=gravity)
+    if mode == "improved":
+        return improved_gains(integral=integral, gravity=gravity)
+    raise ValueError(f"unknown mode {mode!r}; use 'seed' or 'improved'")
+
+
+# --- the law ------------------------------------------------------------------------------------
+
+
+def initial_memory(arm: ArmModel, data: pin.Data, state: ArmState) -> Memory:
+    """Memory for a controller that starts by holding the measured pose."""
+    oMee = arm.forward(data, state.q_rad)
+    return Memory(
+        stage=Stage.HOLD, target=None, t_stage_s=state.t_s, integral=np.zeros(NQ),
+        constant_nm=np.zeros(NQ), fade_nm=np.zeros(NQ), fade_start_s=state.t_s,
+        steady_since_s=None, last_t_s=state.t_s, last_errors=(0.0, 0.0),
+        p_virtual_m=oMee.translation.copy(), y_virtual=oMee.rotation[:, 1].copy(),
+        hold_pose=oMee,
+    )  # fmt: skip
+
+
+def release(memory: Memory, t_s: float) -> tuple[Memory, Transition]:
+    """Operator release of the latch: magnet off, stiff springs, no re-latch until a
+    new setpoint. The frozen torque fades out over the handover time."""
+    fade = _fade_torque(memory, t_s) + memory.constant_nm
+    new = replace(
+        memory, stage=Stage.APPROACH, t_stage_s=t_s, latch_allowed=False,
+        constant_nm=np.zeros(NQ), fade_nm=fade, fade_start_s=t_s, integral=np.zeros(NQ),
+        steady_since_s=None,
+    )  # fmt: skip
+    return new, Transition(stage=Stage.APPROACH, t_s=t_s, reason="operator released the latch")
+
+
+def _fade_torque(memory: Memory, t_s: float, handover_s: float = 0.5) -> FloatArray:
+    k = max(0.0, 1.0 - (t_s - memory.fade_start_s) / handover_s)
+    return memory.fade_nm * k
+
+
+def _rotate_toward(y: FloatArray, target: FloatArray, max_angle: float) -> FloatArray:
+    if float(y @ target) >= 1.0 - 1e-12:
+        return target
+    axis = cross(y, target)
+    s = math.sqrt(float(axis @ axis))
+    angle = math.atan2(s, max(-1.0, min(1.0, float(y @ target))))
+    if angle <= max_angle or s < 1e-12:
+        return target.copy() if angle <= max_angle else y.copy()
+    return np.asarray(pin.exp3(axis / s * max_angle)) @ y
+
+
+def _integral_torque(
+    gains: Gains, stage_gains: StageGains, J: FloatArray, integral: FloatArray
+) -> FloatArray:
+    if gains.integral_space == "task":
+        return np.asarray(J.T @ (stage_gains.integral * integral))
+    return np.asarray(stage_gains.integral * integral)
+
+
+def _task_error_rate(
+    gains: Gains, J: FloatArray, y_ee: FloatArray, e: FloatArray
+) -> FloatArray:  # fmt: skip
+    """What the integral integrates: ``e`` (task) or ``J⁺ e`` (joint, 5-DOF task rows)."""
+    if gains.integral_space == "task":
+        return e
+    # 5-DOF task: drop the orientation component about the tool axis.
+    P = np.eye(3) - np.outer(y_ee, y_ee)
+    Jt = np.vstack([J[:3], P @ J[3:]])
+    et = np.concatenate([e[:3], P @ e[3:]])
+    return np.asarray(Jt.T @ np.linalg.solve(Jt @ Jt.T + 1e-4 * np.eye(6), et))
+
+
+def step(
+    arm: ArmModel,
+    data: pin.Data,
+    state: ArmState,
+    target: Target | None,
+    gains: Gains,
+    memory: Memory,
+) -> tuple[ControlCommand, Memory, Diagnostics]:
+    """One tick of the controller.
+
+    Args:
+        arm: The nominal arm model.
+        data: ``pin.Data`` of ``arm`` owned by the calling thread.
+        state: Measured joint state and its time.
+        target: The setpoint, or ``None`` to hold.
+        gains: Controller gains (applied from this tick).
+        memory: The memory returned by the previous tick (or :func:`initial_memory`).
+
+    Returns:
+        ``(command, memory, diagnostics)``.
+    """
+    q, dq, t = state.q_rad, state.dq_rad_s, state.t_s
+    oMee = arm.forward(data, q)
+    J = arm.jacobian(data, q)
+    R_ee, p_ee = oMee.rotation, oMee.translation
+    y_ee = R_ee[:, 1]
+    transition: Transition | None = None
+    mem = memory
+
+    # A new setpoint (or none) restarts from the measured pose without a torque jump.
+    if target is not mem.target:
+        fade = _fade_torque(mem, t, gains.handover_s) + mem.constant_nm
+        if mem.stage is Stage.INTEGRATE:
+            fade = fade + _integral_torque(gains, gains.free, J, mem.integral)
+        stage = Stage.APPROACH if target is not None else Stage.HOLD
+        reason = (
+            f"new setpoint on {target.wall} at ({target.u_m:.3f}, {target.v_m:.3f}) m"
+            if target is not None
+            else "setpoint cleared: holding the pose"
+        )
+        mem = replace(
+            mem, stage=stage, target=target, t_stage_s=t, integral=np.zeros(NQ),
+            constant_nm=np.zeros(NQ), fade_nm=fade, fade_start_s=t, steady_since_s=None,
+            p_virtual_m=p_ee.copy(), y_virtual=y_ee.copy(), hold_pose=oMee,
+            latch_allowed=True,
+        )  # fmt: skip
+        transition = Transition(stage=stage, t_s=t, reason=reason)
+
+    dt = max(t - mem.last_t_s, 0.0)
+
+    # The virtual setpoint walks from where the arm was toward the target.
+    if mem.target is not None:
+        tgt = mem.target
+        step_p = tgt.p_desired_world_m - mem.p_virtual_m
+        dist = math.sqrt(float(step_p @ step_p))
+        max_step = gains.ramp_speed_m_s * dt
+        p_virtual = (
+            tgt.p_desired_world_m.copy() if dist <= max_step else mem.p_virtual_m + step_p * (
+                max_step / dist)
+        )  # fmt: skip
+        y_virtual = _rotate_toward(mem.y_virtual, tgt.y_desired_world, gains.ramp_rate_rad_s * dt)
+        ramp_done = dist <= max_step and float(y_virtual @ tgt.y_desired_world) >= 1.0 - 1e-12
+        e_target = tgt.p_desired_world_m - p_ee
+        pos_err = math.sqrt(float(e_target @ e_target))
+        ori_err = math.acos(max(-1.0, min(1.0, float(y_ee @ tgt.y_desired_world))))
+        oMd = pin.SE3(swing_toward(R_ee, y_virtual), p_virtual)
+    else:
+        p_virtual, y_virtual, ramp_done = mem.p_virtual_m, mem.y_virtual, True
+        e_target = mem.hold_pose.translation - p_ee
+        pos_err = float(np.linalg.norm(e_target))
+        ori_err = math.acos(float(np.clip(y_ee @ mem.hold_pose.rotation[:, 1], -1.0, 1.0)))
+        oMd = mem.hold_pose
+    within = pos_err <= gains.margin_position_m and ori_err <= gains.margin_orientation_rad
+
+    # Steady-state detector (stage 1 → 2).
+    rate_p = abs(pos_err - mem.last_errors[0]) / dt if dt > 0 else 0.0
+    rate_o = abs(ori_err - mem.last_errors[1]) / dt if dt > 0 else 0.0
+    calm = (
+        ramp_done
+        and float(np.max(np.abs(dq))) < gains.steady.speed_rad_s
+        and rate_p < gains.steady.error_rate_m_s
+        and rate_o < gains.steady.error_rate_rad_s
+    )
+    steady_since = (mem.steady_since_s if mem.steady_since_s is not None else t) if calm else None
+    stage = mem.stage
+    constant = mem.constant_nm
+    integral = mem.integral
+    J_task_integral = _integral_torque(gains, gains.free, J, integral)
+    if transition is None or stage is not Stage.HOLD:
+        if (
+            stage in (Stage.APPROACH, Stage.INTEGRATE)
+            and within
+            and ramp_done
+            and (mem.latch_allowed)
+        ):
+            frozen = J_task_integral if stage is Stage.INTEGRATE else np.zeros(NQ)
+            constant = constant + frozen
+            integral = np.zeros(NQ)
+            reason = (
+                f"within margin: {pos_err * 100:.1f} cm ≤ {gains.margin_position_m * 100:.0f} cm, "
+                f"{math.degrees(ori_err):.1f}° ≤ {math.degrees(gains.margin_orientation_rad):.0f}°"
+                "; integral frozen, springs softened, magnet on"
+            )
+            stage = Stage.COMPLIANT
+            transition = Transition(stage=stage, t_s=t, reason=reason)
+        elif stage is Stage.APPROACH and gains.integral_enabled and ramp_done:
+            settled = steady_since is not None and t - steady_since >= gains.steady.dwell_s
+            stalled = t - mem.t_stage_s >= gains.steady.timeout_s
+            if settled or stalled:
+                why = (
+                    f"steady for {gains.steady.dwell_s:.2f} s"
+                    if settled
+                    else f"still outside after {gains.steady.timeout_s:.0f} s"
+                )
+                reason = (
+                    f"{why} at {pos_err * 100:.1f} cm, {math.degrees(ori_err):.1f}° "
+                    "outside the margin: integral action on"
+                )
+                stage = Stage.INTEGRATE
+                transition = Transition(stage=stage, t_s=t, reason=reason)
+    stage_gains = gains.compliant if stage is Stage.COMPLIANT else gains.free
+
+    # Spatial spring (eq. 2.5) → tank axes → joint torques (eq. 2.3).
+    m_e, f_e = spring_wrench(relative_placement(oMee, oMd), stage_gains.spring)
+    wrench_world = np.concatenate([R_ee @ f_e, R_ee @ m_e])
+    tau_spring = J.T @ wrench_world
+    tau_damping = -stage_gains.damping_nm_s_rad * dq
+    tau_gravity = arm.gravity(data, q) if gains.gravity_compensation else np.zeros(NQ)
+
+    # Integral (eq. 2.7) in stage 2 only, with anti-windup.
+    tau_integral = np.zeros(NQ)
+    if stage is Stage.INTEGRATE and mem.target is not None:
+        e = np.concatenate([p_virtual - p_ee, orientation_error(R_ee, oMd.rotation)])
+        rate = _task_error_rate(gains, J, y_ee, e)
+        candidate = integral + rate * dt
+        limit = gains.integral_limit / np.maximum(gains.free.integral, 1e-12)
+        candidate = np.clip(candidate, -limit, limit)
+        integral = candidate
+        tau_integral = _integral_torque(gains, gains.free, J, integral)
+    tau_constant = constant + _fade_torque(mem, t, gains.handover_s)
+
+    tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
+    saturated = np.abs(tau) > gains.torque_limit_nm
+    if saturated.any() and stage is Stage.INTEGRATE:
+        # Anti-windup: do not grow the integral while the output saturates.
+        integral = mem.integral if transition is None else integral
+        tau_integral = _integral_torque(gains, gains.free, J, integral)
+        tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
+    tau = np.minimum(np.maximum(tau, -gains.torque_limit_nm), gains.torque_limit_nm)
+
+    q6_goal = float(q[5] + gains.alpha_rad_per_nm * tau[5])  # eq. 2.1
+    new_memory = replace(
+        mem, stage=stage, t_stage_s=t if transition is not None else mem.t_stage_s,
+        integral=integral, constant_nm=constant, steady_since_s=steady_since if stage is
+        Stage.APPROACH else None, last_t_s=t, last_errors=(pos_err, ori_err),
+        p_virtual_m=p_virtual, y_virtual=y_virtual,
+    )  # fmt: skip
+    command = ControlCommand(torque_nm=tau, q6_goal_rad=q6_goal, magnet_on=new_memory.magnet_on)
+    diagnostics = Diagnostics(
+        stage=stage, transition=transition, position_error_m=pos_err,
+        orientation_error_rad=ori_err, e_p_world_m=e_target, tau_spring_nm=tau_spring,
+        tau_damping_nm=tau_damping, tau_gravity_nm=tau_gravity, tau_integral_nm=tau_integral,
+        tau_constant_nm=tau_constant, tau_total_nm=tau, saturated=saturated,
+        within_margin=within, ramp_done=ramp_done, p_ee_world_m=p_ee.copy(),
+        R_world_ee=R_ee.copy(),
+    )  # fmt: skip
+    return command, new_memory, diagnostics

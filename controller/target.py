@@ -1,0 +1,161 @@
+"""Wall setpoints: a point on a named wall (or a point and normal) → the desired tool frame.
+
+The desired frame puts the tool point at ``standoff_m`` in front of the wall and
+the tool y-axis along the wall's inward normal reversed (pointing into the
+wall), so the magnet can pull the last bit. Bad requests are rejected with a
+reason and change nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.ik import solve_tool_pose
+from controller.model import ArmModel
+from controller.tank import Tank
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Translational margin of error of the report [m].
+MARGIN_POSITION_M = 0.02
+#: Rotational margin of error of the report [rad].
+MARGIN_ORIENTATION_RAD = math.radians(10.0)
+#: Default distance of the desired tool point in front of the wall [m].
+DEFAULT_STANDOFF_M = 0.01
+
+
+@dataclass(frozen=True, kw_only=True)
+class Target:
+    """A validated, reachable wall setpoint.
+
+    Attributes:
+        wall: Name of the wall.
+        u_m: Coordinate along the wall's u-axis [m].
+        v_m: Coordinate along the wall's v-axis [m].
+        p_wall_world_m: The point on the wall, tank frame [m].
+        normal_world: Inward unit normal of the wall, tank frame.
+        p_desired_world_m: Desired tool point (standoff in front of the wall) [m].
+        y_desired_world: Desired tool y-axis (= −normal: into the wall).
+        standoff_m: Distance of the desired tool point from the wall [m].
+        q_ik_rad: A joint configuration that reaches it (reachability evidence) [rad].
+    """
+
+    wall: str
+    u_m: float
+    v_m: float
+    p_wall_world_m: FloatArray
+    normal_world: FloatArray
+    p_desired_world_m: FloatArray
+    y_desired_world: FloatArray
+    standoff_m: float
+    q_ik_rad: FloatArray
+
+    def desired_frame(self, R_world_ee: FloatArray) -> pin.SE3:
+        """The desired frame for the 5-DOF task given the present tool orientation
+        (rotation about the tool axis left free; see :func:`controller.spatial.swing_toward`)."""
+        from controller.spatial import swing_toward
+
+        return pin.SE3(swing_toward(R_world_ee, self.y_desired_world), self.p_desired_world_m)
+
+
+def _finite(value: float, field: str) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise InvalidTargetError(f"must be a number, got {value!r}", field=field) from None
+    if not math.isfinite(out):
+        raise InvalidTargetError(f"must be finite, got {value!r}", field=field)
+    return out
+
+
+def _vector(value: npt.ArrayLike, field: str) -> FloatArray:
+    try:
+        out = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidTargetError("must be three numbers", field=field) from None
+    if out.shape != (3,):
+        raise InvalidTargetError(f"must be three numbers, got shape {out.shape}", field=field)
+    if not np.all(np.isfinite(out)):
+        raise InvalidTargetError(f"must be finite, got {out.tolist()}", field=field)
+    return out
+
+
+def _reachable(
+    arm: ArmModel, data: pin.Data, wall: str, u: float, v: float, p: FloatArray, n: FloatArray,
+    standoff_m: float, q_hint: FloatArray | None,
+) -> Target:  # fmt: skip
+    p_desired = p + standoff_m * n
+    ik = solve_tool_pose(arm, data, p_desired, -n, q_init_rad=q_hint, tolerance_m=1e-3,
+                         tolerance_rad=math.radians(0.5))  # fmt: skip
+    if not ik.converged:
+        raise UnreachableTargetError(
+            f"{wall} at u={u:.3f} m, v={v:.3f} m is out of reach from this carriage position: "
+            f"the best pose within the joint limits misses it by {ik.position_error_m * 100:.1f} "
+            f"cm and {math.degrees(ik.axis_error_rad):.1f}°; move the carriage along the rail "
+            "or pick a point nearer the arm",
+            residual_m=ik.position_error_m,
+            residual_rad=ik.axis_error_rad,
+        )
+    return Target(
+        wall=wall, u_m=u, v_m=v, p_wall_world_m=p, normal_world=n,
+        p_desired_world_m=p_desired, y_desired_world=-n, standoff_m=standoff_m,
+        q_ik_rad=ik.q_rad,
+    )  # fmt: skip
+
+
+def wall_target(
+    tank: Tank, arm: ArmModel, data: pin.Data, wall: str, u_m: float, v_m: float, *,
+    standoff_m: float = DEFAULT_STANDOFF_M, q_hint_rad: FloatArray | None = None,
+) -> Target:  # fmt: skip
+    """Validate a (wall, u, v) setpoint and check that it is reachable.
+
+    Raises:
+        InvalidTargetError: NaN, unknown wall, off the wall, in an opening.
+        UnreachableTargetError: No pose within the joint limits reaches it.
+    """
+    u = _finite(u_m, "u_m")
+    v = _finite(v_m, "v_m")
+    standoff = _finite(standoff_m, "standoff_m")
+    if not 0.0 <= standoff <= 0.05:
+        raise InvalidTargetError("must be between 0 and 0.05 m", field="standoff_m")
+    p, n = tank.point_on_wall(wall, u, v)
+    return _reachable(arm, data, wall, u, v, p, n, standoff, q_hint_rad)
+
+
+def point_target(
+    tank: Tank, arm: ArmModel, data: pin.Data, p_world_m: npt.ArrayLike,
+    normal_world: npt.ArrayLike | None = None, *, standoff_m: float = DEFAULT_STANDOFF_M,
+    q_hint_rad: FloatArray | None = None, tolerance_m: float = 0.005,
+) -> Target:  # fmt: skip
+    """Validate a setpoint given as a tank-frame point (and optionally the wall normal).
+
+    The point must lie on a wall (within ``tolerance_m``); a given normal must agree
+    with that wall's inward normal within 10°.
+    """
+    p = _vector(p_world_m, "p_world_m")
+    standoff = _finite(standoff_m, "standoff_m")
+    if not 0.0 <= standoff <= 0.05:
+        raise InvalidTargetError("must be between 0 and 0.05 m", field="standoff_m")
+    wall, u, v = tank.locate(p, tolerance_m=tolerance_m)
+    n_wall = wall.normal
+    if normal_world is not None:
+        n = _vector(normal_world, "normal")
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-9:
+            raise InvalidTargetError("must not be the zero vector", field="normal")
+        n = n / norm
+        angle = math.degrees(math.acos(float(np.clip(n @ n_wall, -1.0, 1.0))))
+        if angle > 10.0:
+            raise InvalidTargetError(
+                f"is {angle:.0f}° away from the inward normal of {wall.name} "
+                f"{np.round(n_wall, 3).tolist()}; give the inward normal (into the tank)",
+                field="normal",
+            )
+    p_on = wall.point(u, v)
+    return _reachable(arm, data, wall.name, u, v, p_on, n_wall, standoff, q_hint_rad)
