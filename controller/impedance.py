@@ -302,21 +302,24 @@ class ReportTable:
         k_t: Translational spring constant of ``diag([k, k, k])``.
         k_o: Orientational spring constant.
         k_c: Coupled spring constant.
-        I: Integral gains on ``(e_p, e_o)``; ``None`` = "output is kept constant".
-        D: Joint damping gains.
+        integral: Row ``I``: integral gains on ``(e_p, e_o)``; ``None`` = "output is
+            kept constant".
+        damping: Row ``D``: joint damping gains.
     """
 
     k_t: float
     k_o: float
     k_c: float
-    I: tuple[float, ...] | None
-    D: tuple[float, ...]
+    integral: tuple[float, ...] | None
+    damping: tuple[float, ...]
 
 
 #: Table 1: free-space stage.
-TABLE_1 = ReportTable(k_t=5.0, k_o=0.6, k_c=0.0, I=(0.25,) * 3 + (0.5,) * 3, D=(0.5,) * 6)
+TABLE_1 = ReportTable(
+    k_t=5.0, k_o=0.6, k_c=0.0, integral=(0.25,) * 3 + (0.5,) * 3, damping=(0.5,) * 6
+)
 #: Table 2: interaction stage.
-TABLE_2 = ReportTable(k_t=0.5, k_o=0.06, k_c=0.0, I=None, D=(0.0,) * 6)
+TABLE_2 = ReportTable(k_t=0.5, k_o=0.06, k_c=0.0, integral=None, damping=(0.0,) * 6)
 
 #: Scale applied to the tables in ``seed`` mode; see docs/controller.md for why.
 SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
@@ -327,15 +330,15 @@ def seed_gains(
 ) -> Gains:
     """The report's controller: Tables 1 and 2, scaled by ``SEED_SCALE`` (documented)."""
     s = SEED_SCALE if scale is None else scale
-    assert TABLE_1.I is not None
+    assert TABLE_1.integral is not None
     free = StageGains(
         spring=SpringStiffness.diagonal(TABLE_1.k_t, TABLE_1.k_o, TABLE_1.k_c).scaled(s["spring"]),
-        damping_nm_s_rad=np.asarray(TABLE_1.D) * s["damping"],
-        integral=np.asarray(TABLE_1.I) * s["integral"],
+        damping_nm_s_rad=np.asarray(TABLE_1.damping) * s["damping"],
+        integral=np.asarray(TABLE_1.integral) * s["integral"],
     )
     compliant = StageGains(
         spring=SpringStiffness.diagonal(TABLE_2.k_t, TABLE_2.k_o, TABLE_2.k_c).scaled(s["spring"]),
-        damping_nm_s_rad=np.asarray(TABLE_2.D) * s["damping"],
+        damping_nm_s_rad=np.asarray(TABLE_2.damping) * s["damping"],
         integral=np.zeros(NQ),  # "output is kept constant"
     )
     return Gains(
