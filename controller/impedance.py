@@ -264,6 +264,9 @@ class Diagnostics:
         tau_damping_nm: −G_d q̇ [N·m].
         tau_gravity_nm: G(q) [N·m].
         tau_integral_nm: Integral torque (stage 2) [N·m].
+        tau_integral_position_nm: Its part from the position error (task-space integral;
+            zero for the joint-space integral) [N·m] — figure 11 of the report.
+        tau_integral_orientation_nm: Its part from the orientation error [N·m].
         tau_constant_nm: Frozen integral plus fading handover torque [N·m].
         tau_total_nm: Sum, after saturation [N·m].
         saturated: Joints whose torque was clipped.
@@ -282,6 +285,8 @@ class Diagnostics:
     tau_damping_nm: FloatArray
     tau_gravity_nm: FloatArray
     tau_integral_nm: FloatArray
+    tau_integral_position_nm: FloatArray
+    tau_integral_orientation_nm: FloatArray
     tau_constant_nm: FloatArray
     tau_total_nm: FloatArray
     saturated: BoolArray
@@ -583,6 +588,12 @@ def step(
         integral = candidate
         tau_integral = _integral_torque(gains, gains.free, J, integral)
     tau_constant = constant + _fade_torque(mem, t, gains.handover_s)
+    if stage is Stage.INTEGRATE and gains.integral_space == "task":
+        weighted = gains.free.integral * integral
+        tau_i_pos = J[:3].T @ weighted[:3]
+        tau_i_ori = J[3:].T @ weighted[3:]
+    else:
+        tau_i_pos = tau_i_ori = np.zeros(NQ)
 
     tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
     saturated = np.abs(tau) > gains.torque_limit_nm
@@ -605,6 +616,7 @@ def step(
         stage=stage, transition=transition, position_error_m=pos_err,
         orientation_error_rad=ori_err, e_p_world_m=e_target, tau_spring_nm=tau_spring,
         tau_damping_nm=tau_damping, tau_gravity_nm=tau_gravity, tau_integral_nm=tau_integral,
+        tau_integral_position_nm=tau_i_pos, tau_integral_orientation_nm=tau_i_ori,
         tau_constant_nm=tau_constant, tau_total_nm=tau, saturated=saturated,
         within_margin=within, ramp_done=ramp_done, p_ee_world_m=p_ee.copy(),
         R_world_ee=R_ee.copy(),

@@ -1,0 +1,159 @@
+"""``roboship``: the command line of the console.
+
+Subcommands:
+    simulate   one wall setpoint on the simulator, headless, with a summary
+    campaign   many reachable wall setpoints, aggregate figures
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from controller.errors import InvalidTargetError, ModelFileError, UnreachableTargetError
+
+EXIT_BAD_INPUT = 2
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers") from None
+    if len(values) != n:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers")
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{what} must be finite numbers")
+    return values
+
+
+def _uv(text: str) -> tuple[float, ...]:
+    return _floats(text, 2, "--at U,V")
+
+
+def _xyz(text: str) -> tuple[float, ...]:
+    return _floats(text, 3, "a point X,Y,Z")
+
+
+def _add_controller_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=("seed", "improved"), default="improved",
+                   help="the report's controller (seed) or ours (improved)")  # fmt: skip
+    p.add_argument("--no-integral", action="store_true", help="PD only (no integral stage)")
+    p.add_argument("--no-gravity", action="store_true", help="no gravity compensation")
+    p.add_argument("--duration", type=float, default=30.0, help="longest simulated time [s]")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--tank", default=None, help="tank TOML (default: the packaged compartment)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="roboship", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="one wall setpoint on the simulator, headless")
+    where = sim.add_mutually_exclusive_group(required=True)
+    where.add_argument("--wall", help="wall name (see the tank file), with --at U,V")
+    where.add_argument("--target", type=_xyz, help="a point X,Y,Z [m] on a wall, tank frame")
+    sim.add_argument("--at", type=_uv, help="U,V [m] on the wall")
+    sim.add_argument("--normal", type=_xyz, help="inward normal NX,NY,NZ with --target")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the simulated arm")
+    sim.add_argument("--carriage", type=float, default=None, help="carriage position [m]")
+    sim.add_argument("--trace", default=None, help="write a per-tick CSV trace here")
+    sim.add_argument("--settle", type=float, default=3.0, help="run on after latching [s]")
+    _add_controller_options(sim)
+
+    camp = sub.add_parser("campaign", help="many reachable wall setpoints, aggregate figures")
+    camp.add_argument("--n", type=int, default=20, help="number of setpoints")
+    camp.add_argument("--seed", type=int, default=0, help="seed of the draw and the arms")
+    _add_controller_options(camp)
+    return parser
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    t = summary["target"]
+    print(f"setpoint {t['wall']} (u={t['u_m']:.3f}, v={t['v_m']:.3f}) m, "
+          f"mode {summary['mode']}, {summary['simulated_s']:.1f} s simulated")  # fmt: skip
+    for s in summary["stages"]:
+        print(f"  {s['t_s']:7.2f} s  {s['stage']:<10} {s['reason']}")
+    ttm = summary["time_to_margin_s"]
+    print(f"reached the margin: {'yes, at %.2f s' % ttm if ttm is not None else 'no'}")
+    print(f"final error: {summary['final_position_error_m'] * 100:.1f} cm, "
+          f"{summary['final_orientation_error_deg']:.1f}°")  # fmt: skip
+    if summary["latched"]:
+        print(f"latched on the wall {summary['latch_offset_from_setpoint_m'] * 100:.1f} cm from "
+              "the setpoint (small stroke reach 10 cm)")  # fmt: skip
+    else:
+        print("not latched")
+    for f in summary["faults"]:
+        print(f"  fault at {f['t_s']:.2f} s on {f['servo']}: {', '.join(f['errors'])}")
+    for c in summary["collisions"]:
+        print(f"  collision at {c['t_s']:.2f} s: {c['link']} hit {c['obstacle']}")
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from server.simulate import Scenario, run_scenario
+
+    if args.wall is not None and args.at is None:
+        print("roboship simulate: --wall needs --at U,V", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    scenario = Scenario(
+        wall=args.wall, u_m=args.at[0] if args.at else math.nan,
+        v_m=args.at[1] if args.at else math.nan, point_m=args.target, normal=args.normal,
+        mode=args.mode, integral=not args.no_integral, gravity=not args.no_gravity,
+        duration_s=args.duration, settle_s=args.settle, seed=args.seed,
+        carriage_m=args.carriage, tank_path=args.tank,
+    )  # fmt: skip
+    if args.trace:
+        with open(args.trace, "w", newline="") as trace:
+            summary = run_scenario(scenario, trace=trace)
+    else:
+        summary = run_scenario(scenario)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    from server.simulate import run_campaign
+
+    if args.n < 1:
+        print("roboship campaign: --n must be at least 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    result = run_campaign(
+        args.n, args.seed, mode=args.mode, integral=not args.no_integral,
+        gravity=not args.no_gravity, duration_s=args.duration, tank_path=args.tank,
+    )  # fmt: skip
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{result['n']} setpoints, mode {result['mode']}: reached "
+              f"{result['reached_fraction']:.0%}, latched {result['latched_fraction']:.0%}; "
+              f"time to margin median {result['median_time_to_margin_s']} s, worst "
+              f"{result['worst_time_to_margin_s']} s; overloads {result['runs_with_overload']}, "
+              f"overheats {result['runs_with_overheat']}, collisions "
+              f"{result['runs_with_collision']}")  # fmt: skip
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``roboship`` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return _simulate(args)
+        if args.command == "campaign":
+            return _campaign(args)
+    except (InvalidTargetError, UnreachableTargetError, ModelFileError) as exc:
+        print(f"roboship {args.command}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
