@@ -61,11 +61,16 @@ def main() -> None:
             "median_us": round(float(np.median(us)), 1),
             "p99_us": round(float(np.percentile(us, 99)), 1),
         }
-    print(json.dumps({
-        "benchmark": "controller_step",
-        "machine": f"{platform.machine()} python {platform.python_version()}",
-        "results": results,
-    }, indent=2))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "benchmark": "controller_step",
+                "machine": f"{platform.machine()} python {platform.python_version()}",
+                "results": results,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

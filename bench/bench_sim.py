@@ -76,14 +76,19 @@ def approach() -> dict[str, float]:
 def main() -> None:
     limp_fall()  # compile the kernels outside the timing
     results = {"limp_fall_real_time_factor": round(limp_fall(), 1), **approach()}
-    print(json.dumps({
-        "benchmark": "simulator",
-        "physics_hz": 1000,
-        "control_hz": 100,
-        "simulated_s": SIM_S,
-        "machine": f"{platform.machine()} python {platform.python_version()}",
-        "results": results,
-    }, indent=2))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "benchmark": "simulator",
+                "physics_hz": 1000,
+                "control_hz": 100,
+                "simulated_s": SIM_S,
+                "machine": f"{platform.machine()} python {platform.python_version()}",
+                "results": results,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

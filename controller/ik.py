@@ -36,8 +36,9 @@ class IKResult:
     converged: bool
 
 
-def _errors(arm: ArmModel, data: pin.Data, q: FloatArray, p_target: FloatArray,
-            y_target: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:  # fmt: skip
+def _errors(
+    arm: ArmModel, data: pin.Data, q: FloatArray, p_target: FloatArray, y_target: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     oMee = arm.forward(data, q)
     y_ee = oMee.rotation[:, 1]
     e = np.concatenate([p_target - oMee.translation, np.cross(y_ee, y_target)])
@@ -104,9 +105,11 @@ def solve_tool_pose(
         pos_err = float(np.linalg.norm(e[:3]))
         axis_err = float(np.arccos(np.clip(y_ee @ y_target, -1.0, 1.0)))
         result = IKResult(
-            q_rad=q, position_error_m=pos_err, axis_error_rad=axis_err,
+            q_rad=q,
+            position_error_m=pos_err,
+            axis_error_rad=axis_err,
             converged=pos_err < tolerance_m and axis_err < tolerance_rad,
-        )  # fmt: skip
+        )
         if best is None or pos_err + 0.1 * axis_err < (
             best.position_error_m + 0.1 * best.axis_error_rad
         ):

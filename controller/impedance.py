@@ -160,8 +160,14 @@ class Gains:
         object.__setattr__(
             self, "torque_limit_nm", _vec(self.torque_limit_nm, NQ, "torque_limit_nm")
         )
-        for name in ("alpha_rad_per_nm", "ramp_speed_m_s", "ramp_rate_rad_s", "handover_s",
-                     "margin_position_m", "margin_orientation_rad"):  # fmt: skip
+        for name in (
+            "alpha_rad_per_nm",
+            "ramp_speed_m_s",
+            "ramp_rate_rad_s",
+            "handover_s",
+            "margin_position_m",
+            "margin_orientation_rad",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"Gains.{name} must be positive, got {value!r}")
@@ -227,6 +233,8 @@ class Memory:
         y_virtual: Virtual tool axis (turning toward the target's), tank frame.
         hold_pose: Placement held in ``hold``.
         latch_allowed: ``False`` after an operator release, until a new setpoint.
+        task_torque_nm: Spring + integral + constant torque of the last tick [N·m]; it
+            fades out when the setpoint changes, so the command does not jump.
     """
 
     stage: Stage
@@ -243,6 +251,7 @@ class Memory:
     y_virtual: FloatArray
     hold_pose: pin.SE3
     latch_allowed: bool = True
+    task_torque_nm: FloatArray = field(default_factory=lambda: np.zeros(NQ))
 
     @property
     def magnet_on(self) -> bool:
@@ -347,9 +356,12 @@ def seed_gains(
         integral=np.zeros(NQ),  # "output is kept constant"
     )
     return Gains(
-        mode="seed", free=free, compliant=compliant, integral_enabled=integral,
+        mode="seed",
+        free=free,
+        compliant=compliant,
+        integral_enabled=integral,
         gravity_compensation=gravity,
-    )  # fmt: skip
+    )
 
 
 def improved_gains(*, integral: bool = True, gravity: bool = True) -> Gains:
@@ -365,14 +377,24 @@ def improved_gains(*, integral: bool = True, gravity: bool = True) -> Gains:
         integral=np.zeros(NQ),
     )
     return Gains(
-        mode="improved", free=free, compliant=compliant, integral_enabled=integral,
-        gravity_compensation=gravity, integral_space="joint",
-        steady=SteadyState(speed_rad_s=0.03, error_rate_m_s=0.01, error_rate_rad_s=0.03,
-                           dwell_s=0.15, timeout_s=6.0),
+        mode="improved",
+        free=free,
+        compliant=compliant,
+        integral_enabled=integral,
+        gravity_compensation=gravity,
+        integral_space="joint",
+        steady=SteadyState(
+            speed_rad_s=0.03,
+            error_rate_m_s=0.01,
+            error_rate_rad_s=0.03,
+            dwell_s=0.15,
+            timeout_s=6.0,
+        ),
         integral_limit=np.array([1.5, 3.0, 1.5, 1.0, 1.0, 0.5]),
         torque_limit_nm=np.array([6.3, 12.6, 6.3, 6.3, 6.3, 2.1]),
-        ramp_speed_m_s=0.3, ramp_rate_rad_s=1.2,
-    )  # fmt: skip
+        ramp_speed_m_s=0.3,
+        ramp_rate_rad_s=1.2,
+    )
 
 
 def gains_for(mode: str, *, integral: bool = True, gravity: bool = True) -> Gains:
@@ -391,23 +413,37 @@ def initial_memory(arm: ArmModel, data: pin.Data, state: ArmState) -> Memory:
     """Memory for a controller that starts by holding the measured pose."""
     oMee = arm.forward(data, state.q_rad)
     return Memory(
-        stage=Stage.HOLD, target=None, t_stage_s=state.t_s, integral=np.zeros(NQ),
-        constant_nm=np.zeros(NQ), fade_nm=np.zeros(NQ), fade_start_s=state.t_s,
-        steady_since_s=None, last_t_s=state.t_s, last_errors=(0.0, 0.0),
-        p_virtual_m=oMee.translation.copy(), y_virtual=oMee.rotation[:, 1].copy(),
+        stage=Stage.HOLD,
+        target=None,
+        t_stage_s=state.t_s,
+        integral=np.zeros(NQ),
+        constant_nm=np.zeros(NQ),
+        fade_nm=np.zeros(NQ),
+        fade_start_s=state.t_s,
+        steady_since_s=None,
+        last_t_s=state.t_s,
+        last_errors=(0.0, 0.0),
+        p_virtual_m=oMee.translation.copy(),
+        y_virtual=oMee.rotation[:, 1].copy(),
         hold_pose=oMee,
-    )  # fmt: skip
+    )
 
 
 def release(memory: Memory, t_s: float) -> tuple[Memory, Transition]:
     """Operator release of the latch: magnet off, stiff springs, no re-latch until a
     new setpoint. The frozen torque fades out over the handover time."""
-    fade = _fade_torque(memory, t_s) + memory.constant_nm
+    fade = memory.task_torque_nm
     new = replace(
-        memory, stage=Stage.APPROACH, t_stage_s=t_s, latch_allowed=False,
-        constant_nm=np.zeros(NQ), fade_nm=fade, fade_start_s=t_s, integral=np.zeros(NQ),
+        memory,
+        stage=Stage.APPROACH,
+        t_stage_s=t_s,
+        latch_allowed=False,
+        constant_nm=np.zeros(NQ),
+        fade_nm=fade,
+        fade_start_s=t_s,
+        integral=np.zeros(NQ),
         steady_since_s=None,
-    )  # fmt: skip
+    )
     return new, Transition(stage=Stage.APPROACH, t_s=t_s, reason="operator released the latch")
 
 
@@ -435,9 +471,7 @@ def _integral_torque(
     return np.asarray(stage_gains.integral * integral)
 
 
-def _task_error_rate(
-    gains: Gains, J: FloatArray, y_ee: FloatArray, e: FloatArray
-) -> FloatArray:  # fmt: skip
+def _task_error_rate(gains: Gains, J: FloatArray, y_ee: FloatArray, e: FloatArray) -> FloatArray:
     """What the integral integrates: ``e`` (task) or ``J⁺ e`` (joint, 5-DOF task rows)."""
     if gains.integral_space == "task":
         return e
@@ -479,9 +513,7 @@ def step(
 
     # A new setpoint (or none) restarts from the measured pose without a torque jump.
     if target is not mem.target:
-        fade = _fade_torque(mem, t, gains.handover_s) + mem.constant_nm
-        if mem.stage is Stage.INTEGRATE:
-            fade = fade + _integral_torque(gains, gains.free, J, mem.integral)
+        fade = mem.task_torque_nm
         stage = Stage.APPROACH if target is not None else Stage.HOLD
         reason = (
             f"new setpoint on {target.wall} at ({target.u_m:.3f}, {target.v_m:.3f}) m"
@@ -489,11 +521,20 @@ def step(
             else "setpoint cleared: holding the pose"
         )
         mem = replace(
-            mem, stage=stage, target=target, t_stage_s=t, integral=np.zeros(NQ),
-            constant_nm=np.zeros(NQ), fade_nm=fade, fade_start_s=t, steady_since_s=None,
-            p_virtual_m=p_ee.copy(), y_virtual=y_ee.copy(), hold_pose=oMee,
+            mem,
+            stage=stage,
+            target=target,
+            t_stage_s=t,
+            integral=np.zeros(NQ),
+            constant_nm=np.zeros(NQ),
+            fade_nm=fade,
+            fade_start_s=t,
+            steady_since_s=None,
+            p_virtual_m=p_ee.copy(),
+            y_virtual=y_ee.copy(),
+            hold_pose=oMee,
             latch_allowed=True,
-        )  # fmt: skip
+        )
         transition = Transition(stage=stage, t_s=t, reason=reason)
 
     dt = max(t - mem.last_t_s, 0.0)
@@ -505,9 +546,10 @@ def step(
         dist = math.sqrt(float(step_p @ step_p))
         max_step = gains.ramp_speed_m_s * dt
         p_virtual = (
-            tgt.p_desired_world_m.copy() if dist <= max_step else mem.p_virtual_m + step_p * (
-                max_step / dist)
-        )  # fmt: skip
+            tgt.p_desired_world_m.copy()
+            if dist <= max_step
+            else mem.p_virtual_m + step_p * (max_step / dist)
+        )
         y_virtual = _rotate_toward(mem.y_virtual, tgt.y_desired_world, gains.ramp_rate_rad_s * dt)
         ramp_done = dist <= max_step and float(y_virtual @ tgt.y_desired_world) >= 1.0 - 1e-12
         e_target = tgt.p_desired_world_m - p_ee
@@ -606,19 +648,37 @@ def step(
 
     q6_goal = float(q[5] + gains.alpha_rad_per_nm * tau[5])  # eq. 2.1
     new_memory = replace(
-        mem, stage=stage, t_stage_s=t if transition is not None else mem.t_stage_s,
-        integral=integral, constant_nm=constant, steady_since_s=steady_since if stage is
-        Stage.APPROACH else None, last_t_s=t, last_errors=(pos_err, ori_err),
-        p_virtual_m=p_virtual, y_virtual=y_virtual,
-    )  # fmt: skip
+        mem,
+        stage=stage,
+        t_stage_s=t if transition is not None else mem.t_stage_s,
+        integral=integral,
+        constant_nm=constant,
+        steady_since_s=steady_since if stage is Stage.APPROACH else None,
+        last_t_s=t,
+        last_errors=(pos_err, ori_err),
+        p_virtual_m=p_virtual,
+        y_virtual=y_virtual,
+        task_torque_nm=tau - tau_damping - tau_gravity,
+    )
     command = ControlCommand(torque_nm=tau, q6_goal_rad=q6_goal, magnet_on=new_memory.magnet_on)
     diagnostics = Diagnostics(
-        stage=stage, transition=transition, position_error_m=pos_err,
-        orientation_error_rad=ori_err, e_p_world_m=e_target, tau_spring_nm=tau_spring,
-        tau_damping_nm=tau_damping, tau_gravity_nm=tau_gravity, tau_integral_nm=tau_integral,
-        tau_integral_position_nm=tau_i_pos, tau_integral_orientation_nm=tau_i_ori,
-        tau_constant_nm=tau_constant, tau_total_nm=tau, saturated=saturated,
-        within_margin=within, ramp_done=ramp_done, p_ee_world_m=p_ee.copy(),
+        stage=stage,
+        transition=transition,
+        position_error_m=pos_err,
+        orientation_error_rad=ori_err,
+        e_p_world_m=e_target,
+        tau_spring_nm=tau_spring,
+        tau_damping_nm=tau_damping,
+        tau_gravity_nm=tau_gravity,
+        tau_integral_nm=tau_integral,
+        tau_integral_position_nm=tau_i_pos,
+        tau_integral_orientation_nm=tau_i_ori,
+        tau_constant_nm=tau_constant,
+        tau_total_nm=tau,
+        saturated=saturated,
+        within_margin=within,
+        ramp_done=ramp_done,
+        p_ee_world_m=p_ee.copy(),
         R_world_ee=R_ee.copy(),
-    )  # fmt: skip
+    )
     return command, new_memory, diagnostics

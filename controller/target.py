@@ -87,12 +87,26 @@ def _vector(value: npt.ArrayLike, field: str) -> FloatArray:
 
 
 def _reachable(
-    arm: ArmModel, data: pin.Data, wall: str, u: float, v: float, p: FloatArray, n: FloatArray,
-    standoff_m: float, q_hint: FloatArray | None,
-) -> Target:  # fmt: skip
+    arm: ArmModel,
+    data: pin.Data,
+    wall: str,
+    u: float,
+    v: float,
+    p: FloatArray,
+    n: FloatArray,
+    standoff_m: float,
+    q_hint: FloatArray | None,
+) -> Target:
     p_desired = p + standoff_m * n
-    ik = solve_tool_pose(arm, data, p_desired, -n, q_init_rad=q_hint, tolerance_m=1e-3,
-                         tolerance_rad=math.radians(0.5))  # fmt: skip
+    ik = solve_tool_pose(
+        arm,
+        data,
+        p_desired,
+        -n,
+        q_init_rad=q_hint,
+        tolerance_m=1e-3,
+        tolerance_rad=math.radians(0.5),
+    )
     if not ik.converged:
         raise UnreachableTargetError(
             f"{wall} at u={u:.3f} m, v={v:.3f} m is out of reach from this carriage position: "
@@ -103,16 +117,29 @@ def _reachable(
             residual_rad=ik.axis_error_rad,
         )
     return Target(
-        wall=wall, u_m=u, v_m=v, p_wall_world_m=p, normal_world=n,
-        p_desired_world_m=p_desired, y_desired_world=-n, standoff_m=standoff_m,
+        wall=wall,
+        u_m=u,
+        v_m=v,
+        p_wall_world_m=p,
+        normal_world=n,
+        p_desired_world_m=p_desired,
+        y_desired_world=-n,
+        standoff_m=standoff_m,
         q_ik_rad=ik.q_rad,
-    )  # fmt: skip
+    )
 
 
 def wall_target(
-    tank: Tank, arm: ArmModel, data: pin.Data, wall: str, u_m: float, v_m: float, *,
-    standoff_m: float = DEFAULT_STANDOFF_M, q_hint_rad: FloatArray | None = None,
-) -> Target:  # fmt: skip
+    tank: Tank,
+    arm: ArmModel,
+    data: pin.Data,
+    wall: str,
+    u_m: float,
+    v_m: float,
+    *,
+    standoff_m: float = DEFAULT_STANDOFF_M,
+    q_hint_rad: FloatArray | None = None,
+) -> Target:
     """Validate a (wall, u, v) setpoint and check that it is reachable.
 
     Raises:
@@ -129,10 +156,16 @@ def wall_target(
 
 
 def point_target(
-    tank: Tank, arm: ArmModel, data: pin.Data, p_world_m: npt.ArrayLike,
-    normal_world: npt.ArrayLike | None = None, *, standoff_m: float = DEFAULT_STANDOFF_M,
-    q_hint_rad: FloatArray | None = None, tolerance_m: float = 0.005,
-) -> Target:  # fmt: skip
+    tank: Tank,
+    arm: ArmModel,
+    data: pin.Data,
+    p_world_m: npt.ArrayLike,
+    normal_world: npt.ArrayLike | None = None,
+    *,
+    standoff_m: float = DEFAULT_STANDOFF_M,
+    q_hint_rad: FloatArray | None = None,
+    tolerance_m: float = 0.005,
+) -> Target:
     """Validate a setpoint given as a tank-frame point (and optionally the wall normal).
 
     The point must lie on a wall (within ``tolerance_m``); a given normal must agree

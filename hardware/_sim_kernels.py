@@ -281,16 +281,35 @@ def wall_contact(
 C_KT, C_I_STANDBY, C_R_WIND, C_HEAT_C, C_HEAT_R, C_STALL12, C_WNL12, C_VNOM, C_GOAL_MAX = range(9)
 C_T_LIMIT, C_MX106, N_CONST_ROWS = 9, 10, 11
 # Entries of the scalars passed to :func:`servo_tick`.
-(H_PERIOD, H_SUPPLY_V, H_R_SUPPLY, H_AMBIENT, H_MIN_V, H_MAX_V, H_HYSTERESIS, H_DWELL,
- H_MASK, H_ENABLED, H_PAIR, H_Q6_GOAL, H_FULL_PWM, N_H) = range(14)  # fmt: skip
+(
+    H_PERIOD,
+    H_SUPPLY_V,
+    H_R_SUPPLY,
+    H_AMBIENT,
+    H_MIN_V,
+    H_MAX_V,
+    H_HYSTERESIS,
+    H_DWELL,
+    H_MASK,
+    H_ENABLED,
+    H_PAIR,
+    H_Q6_GOAL,
+    H_FULL_PWM,
+    N_H,
+) = range(14)
 _OVERHEAT, _OVERLOAD, _VOLTAGE = 0x04, 0x20, 0x01
 
 
 @njit(cache=True)
 def pack_servo(
-    servo: FloatArray, const: FloatArray, goal: FloatArray, limit: FloatArray,
-    voltage_v: float, enabled: bool, pair: bool,
-) -> None:  # fmt: skip
+    servo: FloatArray,
+    const: FloatArray,
+    goal: FloatArray,
+    limit: FloatArray,
+    voltage_v: float,
+    enabled: bool,
+    pair: bool,
+) -> None:
     """Fill the packed servo parameters of :func:`prepare_step` (see the module doc)."""
     n = goal.shape[0]
     for s in range(n):
@@ -313,10 +332,19 @@ def pack_servo(
 
 @njit(cache=True)
 def servo_tick(
-    servo: FloatArray, const: FloatArray, temp_c: FloatArray, limit: FloatArray,
-    sat_time_s: FloatArray, errors: npt.NDArray[np.int64], tau_servo: FloatArray,
-    goal: FloatArray, q: FloatArray, v: FloatArray, sj: npt.NDArray[np.int64], h: FloatArray,
-) -> float:  # fmt: skip
+    servo: FloatArray,
+    const: FloatArray,
+    temp_c: FloatArray,
+    limit: FloatArray,
+    sat_time_s: FloatArray,
+    errors: npt.NDArray[np.int64],
+    tau_servo: FloatArray,
+    goal: FloatArray,
+    q: FloatArray,
+    v: FloatArray,
+    sj: npt.NDArray[np.int64],
+    h: FloatArray,
+) -> float:
     """One servo housekeeping period: supply sag, I²R heating, overload timers, error
     bits and Protocol 1.0 shutdowns (Torque Limit → 0). Returns the supply voltage [V]."""
     n = temp_c.shape[0]

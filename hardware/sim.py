@@ -392,10 +392,13 @@ class SimulatedArm:
         )
         self._scalars = np.zeros(kernels.N_SCALARS)
         self._scalars[2:] = (
-            cfg.mx28_full_pwm_error_rad, self._inv_stribeck, self._stick_speed,
-            cfg.joint_stop_stiffness_nm_rad, cfg.joint_stop_damping_nm_s_rad,
+            cfg.mx28_full_pwm_error_rad,
+            self._inv_stribeck,
+            self._stick_speed,
+            cfg.joint_stop_stiffness_nm_rad,
+            cfg.joint_stop_damping_nm_s_rad,
             1.0 if has_friction else 0.0,
-        )  # fmt: skip
+        )
         self._tau = np.zeros(NQ)
         self._stuck = np.zeros(NQ, dtype=np.bool_)
         self._no_minv = np.zeros((NQ, NQ))
@@ -426,11 +429,18 @@ class SimulatedArm:
         self._hk[kernels.H_FULL_PWM] = cfg.mx28_full_pwm_error_rad
         self._wall_geometry()
         self._collision_pairs()
-        self._contact_params = np.array([
-            cfg.wall_stiffness_n_m, cfg.wall_damping_n_s_m, cfg.wall_friction,
-            cfg.wall_tangential_stiffness_n_m, cfg.magnet_force_n, cfg.magnet_decay_m,
-            cfg.magnet_range_m, 0.0,
-        ])  # fmt: skip
+        self._contact_params = np.array(
+            [
+                cfg.wall_stiffness_n_m,
+                cfg.wall_damping_n_s_m,
+                cfg.wall_friction,
+                cfg.wall_tangential_stiffness_n_m,
+                cfg.magnet_force_n,
+                cfg.magnet_decay_m,
+                cfg.magnet_range_m,
+                0.0,
+            ]
+        )
         self._opened = False
         self.reset()
 
@@ -652,9 +662,14 @@ class SimulatedArm:
         """Recompute what stays constant between physics steps (voltage-dependent stall
         torque and back-EMF, register caps, the goal) into the kernels' packed arrays."""
         kernels.pack_servo(
-            self._servo_params, self._servo_const, self._goal_servo, self._limit,
-            self._voltage_v, self._torque_enabled, self.config.joint2_hardware_pair,
-        )  # fmt: skip
+            self._servo_params,
+            self._servo_const,
+            self._goal_servo,
+            self._limit,
+            self._voltage_v,
+            self._torque_enabled,
+            self.config.joint2_hardware_pair,
+        )
         self._scalars[0] = 1.0 if self._torque_enabled else 0.0
         self._scalars[1] = self._q6_goal
 
@@ -662,14 +677,30 @@ class SimulatedArm:
         q, v = self._q, self._v
         if self._near_wall:
             kernels.wall_contact(
-                q, v, self._lin_q0, self._lin_p0, self._lin_J, self._lin_y, self._lin_n,
-                self._lin_offset, self._anchor, self._contact_state, self._contact_params,
+                q,
+                v,
+                self._lin_q0,
+                self._lin_p0,
+                self._lin_J,
+                self._lin_y,
+                self._lin_n,
+                self._lin_offset,
+                self._anchor,
+                self._contact_state,
+                self._contact_params,
                 self._tau_ext,
-            )  # fmt: skip
+            )
         n_stuck = kernels.prepare_step(
-            q, v, self._tau_ext, self._servo_params, self._joint_params, self._scalars,
-            self._tau_servo, self._tau, self._stuck,
-        )  # fmt: skip
+            q,
+            v,
+            self._tau_ext,
+            self._servo_params,
+            self._joint_params,
+            self._scalars,
+            self._tau_servo,
+            self._tau,
+            self._stuck,
+        )
         a = pin.aba(self.model, self._data, q, v, self._tau)
         Minv = pin.computeMinverse(self.model, self._data, q) if n_stuck else self._no_minv
         kernels.finish_step(q, v, a, Minv, self._stuck, self._static, n_stuck, self._dt)
@@ -682,9 +713,19 @@ class SimulatedArm:
         h[kernels.H_ENABLED] = 1.0 if self._torque_enabled else 0.0
         h[kernels.H_Q6_GOAL] = self._q6_goal
         self._voltage_v = kernels.servo_tick(
-            self._servo_params, self._servo_const, self._temp_c, self._limit, self._sat_time_s,
-            self._errors, self._tau_servo, self._goal_servo, self._q, self._v, _SJ, h,
-        )  # fmt: skip
+            self._servo_params,
+            self._servo_const,
+            self._temp_c,
+            self._limit,
+            self._sat_time_s,
+            self._errors,
+            self._tau_servo,
+            self._goal_servo,
+            self._q,
+            self._v,
+            _SJ,
+            h,
+        )
         self._broad_phase()
 
     def _faults(self) -> None:

@@ -40,8 +40,12 @@ def _xyz(text: str) -> tuple[float, ...]:
 
 
 def _add_controller_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=("seed", "improved"), default="improved",
-                   help="the report's controller (seed) or ours (improved)")  # fmt: skip
+    p.add_argument(
+        "--mode",
+        choices=("seed", "improved"),
+        default="improved",
+        help="the report's controller (seed) or ours (improved)",
+    )
     p.add_argument("--no-integral", action="store_true", help="PD only (no integral stage)")
     p.add_argument("--no-gravity", action="store_true", help="no gravity compensation")
     p.add_argument("--duration", type=float, default=30.0, help="longest simulated time [s]")
@@ -50,8 +54,9 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="roboship", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="roboship", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="one wall setpoint on the simulator, headless")
@@ -75,17 +80,23 @@ def _parser() -> argparse.ArgumentParser:
 
 def _print_summary(summary: dict[str, Any]) -> None:
     t = summary["target"]
-    print(f"setpoint {t['wall']} (u={t['u_m']:.3f}, v={t['v_m']:.3f}) m, "
-          f"mode {summary['mode']}, {summary['simulated_s']:.1f} s simulated")  # fmt: skip
+    print(
+        f"setpoint {t['wall']} (u={t['u_m']:.3f}, v={t['v_m']:.3f}) m, "
+        f"mode {summary['mode']}, {summary['simulated_s']:.1f} s simulated"
+    )
     for s in summary["stages"]:
         print(f"  {s['t_s']:7.2f} s  {s['stage']:<10} {s['reason']}")
     ttm = summary["time_to_margin_s"]
-    print(f"reached the margin: {'yes, at %.2f s' % ttm if ttm is not None else 'no'}")
-    print(f"final error: {summary['final_position_error_m'] * 100:.1f} cm, "
-          f"{summary['final_orientation_error_deg']:.1f}°")  # fmt: skip
+    print(f"reached the margin: {f'yes, at {ttm:.2f} s' if ttm is not None else 'no'}")
+    print(
+        f"final error: {summary['final_position_error_m'] * 100:.1f} cm, "
+        f"{summary['final_orientation_error_deg']:.1f}°"
+    )
     if summary["latched"]:
-        print(f"latched on the wall {summary['latch_offset_from_setpoint_m'] * 100:.1f} cm from "
-              "the setpoint (small stroke reach 10 cm)")  # fmt: skip
+        print(
+            f"latched on the wall {summary['latch_offset_from_setpoint_m'] * 100:.1f} cm from "
+            "the setpoint (small stroke reach 10 cm)"
+        )
     else:
         print("not latched")
     for f in summary["faults"]:
@@ -101,12 +112,20 @@ def _simulate(args: argparse.Namespace) -> int:
         print("roboship simulate: --wall needs --at U,V", file=sys.stderr)
         return EXIT_BAD_INPUT
     scenario = Scenario(
-        wall=args.wall, u_m=args.at[0] if args.at else math.nan,
-        v_m=args.at[1] if args.at else math.nan, point_m=args.target, normal=args.normal,
-        mode=args.mode, integral=not args.no_integral, gravity=not args.no_gravity,
-        duration_s=args.duration, settle_s=args.settle, seed=args.seed,
-        carriage_m=args.carriage, tank_path=args.tank,
-    )  # fmt: skip
+        wall=args.wall,
+        u_m=args.at[0] if args.at else math.nan,
+        v_m=args.at[1] if args.at else math.nan,
+        point_m=args.target,
+        normal=args.normal,
+        mode=args.mode,
+        integral=not args.no_integral,
+        gravity=not args.no_gravity,
+        duration_s=args.duration,
+        settle_s=args.settle,
+        seed=args.seed,
+        carriage_m=args.carriage,
+        tank_path=args.tank,
+    )
     if args.trace:
         with open(args.trace, "w", newline="") as trace:
             summary = run_scenario(scenario, trace=trace)
@@ -126,18 +145,25 @@ def _campaign(args: argparse.Namespace) -> int:
         print("roboship campaign: --n must be at least 1", file=sys.stderr)
         return EXIT_BAD_INPUT
     result = run_campaign(
-        args.n, args.seed, mode=args.mode, integral=not args.no_integral,
-        gravity=not args.no_gravity, duration_s=args.duration, tank_path=args.tank,
-    )  # fmt: skip
+        args.n,
+        args.seed,
+        mode=args.mode,
+        integral=not args.no_integral,
+        gravity=not args.no_gravity,
+        duration_s=args.duration,
+        tank_path=args.tank,
+    )
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{result['n']} setpoints, mode {result['mode']}: reached "
-              f"{result['reached_fraction']:.0%}, latched {result['latched_fraction']:.0%}; "
-              f"time to margin median {result['median_time_to_margin_s']} s, worst "
-              f"{result['worst_time_to_margin_s']} s; overloads {result['runs_with_overload']}, "
-              f"overheats {result['runs_with_overheat']}, collisions "
-              f"{result['runs_with_collision']}")  # fmt: skip
+        print(
+            f"{result['n']} setpoints, mode {result['mode']}: reached "
+            f"{result['reached_fraction']:.0%}, latched {result['latched_fraction']:.0%}; "
+            f"time to margin median {result['median_time_to_margin_s']} s, worst "
+            f"{result['worst_time_to_margin_s']} s; overloads {result['runs_with_overload']}, "
+            f"overheats {result['runs_with_overheat']}, collisions "
+            f"{result['runs_with_collision']}"
+        )
     return 0
 
 

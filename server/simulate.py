@@ -132,18 +132,25 @@ def run_scenario(
         new_bits = rec.reading.errors & ~watch.errors_seen
         for i in np.flatnonzero(new_bits):
             watch.faults.append(
-                {"t_s": round(t, 3), "servo": SERVOS[i].name,
-                 "errors": [e.name for e in ServoError if e and e & int(new_bits[i])]}
-            )  # fmt: skip
+                {
+                    "t_s": round(t, 3),
+                    "servo": SERVOS[i].name,
+                    "errors": [e.name for e in ServoError if e and e & int(new_bits[i])],
+                }
+            )
         watch.errors_seen |= rec.reading.errors
         if writer is not None:
             writer.writerow(
-                [f"{t:.3f}", d.stage.value, f"{d.position_error_m:.5f}",
-                 f"{math.degrees(d.orientation_error_rad):.3f}"]
+                [
+                    f"{t:.3f}",
+                    d.stage.value,
+                    f"{d.position_error_m:.5f}",
+                    f"{math.degrees(d.orientation_error_rad):.3f}",
+                ]
                 + [f"{x:.5f}" for x in rec.reading.q_rad]
                 + [f"{x:.4f}" for x in d.tau_total_nm]
                 + [f"{x:.0f}" for x in rec.reading.temperature_c]
-            )  # fmt: skip
+            )
         if d.stage is Stage.COMPLIANT and watch.t_latched is None and sim.truth().latched:
             watch.t_latched = t
         if watch.t_latched is not None:
@@ -163,8 +170,12 @@ def run_scenario(
     )
     speeds = watch.speeds_after_latch
     return {
-        "target": {"wall": target.wall, "u_m": target.u_m, "v_m": target.v_m,
-                   "p_world_m": [round(float(x), 4) for x in target.p_wall_world_m]},
+        "target": {
+            "wall": target.wall,
+            "u_m": target.u_m,
+            "v_m": target.v_m,
+            "p_world_m": [round(float(x), 4) for x in target.p_wall_world_m],
+        },
         "mode": gains.mode,
         "integral": gains.integral_enabled,
         "gravity_compensation": gains.gravity_compensation,
@@ -177,19 +188,32 @@ def run_scenario(
         "time_to_latch_s": None if watch.t_latched is None else round(watch.t_latched, 3),
         "position_error_after_latch_m": round(d.position_error_m, 4) if latched else None,
         "latch_offset_from_setpoint_m": None if latch_offset is None else round(latch_offset, 4),
-        "latch_within_small_stroke": None if latch_offset is None else bool(
-            latch_offset <= SMALL_STROKE_REACH_M),
-        "stable_after_latch": None if not speeds else bool(
-            max(speeds[len(speeds) // 2:]) <= max(max(speeds[: len(speeds) // 2] or [0.0]), 0.05)),
-        "stages": [{"stage": tr.stage.value, "t_s": round(tr.t_s, 3), "reason": tr.reason}
-                   for tr in runner.transitions],
+        "latch_within_small_stroke": None
+        if latch_offset is None
+        else bool(latch_offset <= SMALL_STROKE_REACH_M),
+        "stable_after_latch": None
+        if not speeds
+        else bool(
+            max(speeds[len(speeds) // 2 :]) <= max(max(speeds[: len(speeds) // 2] or [0.0]), 0.05)
+        ),
+        "stages": [
+            {"stage": tr.stage.value, "t_s": round(tr.t_s, 3), "reason": tr.reason}
+            for tr in runner.transitions
+        ],
         "max_abs_torque_nm": [round(float(x), 3) for x in watch.max_abs_torque],
         "faults": watch.faults,
-        "collisions": [{"t_s": round(c.t_s, 3), "link": c.link, "obstacle": c.obstacle,
-                        "depth_m": round(c.depth_m, 4)} for c in sim.collision_log],
+        "collisions": [
+            {
+                "t_s": round(c.t_s, 3),
+                "link": c.link,
+                "obstacle": c.obstacle,
+                "depth_m": round(c.depth_m, 4),
+            }
+            for c in sim.collision_log
+        ],
         "max_temperature_c": [float(x) for x in last.reading.temperature_c],
         "simulated_s": round(last.reading.t_s, 3),
-    }  # fmt: skip
+    }
 
 
 def draw_reachable_points(
@@ -212,15 +236,22 @@ def draw_reachable_points(
     if len(found) < n:
         raise UnreachableTargetError(
             f"found only {len(found)} reachable wall points in {max_attempts} draws",
-            residual_m=math.nan, residual_rad=math.nan,
-        )  # fmt: skip
+            residual_m=math.nan,
+            residual_rad=math.nan,
+        )
     return found
 
 
 def run_campaign(
-    n: int, seed: int, *, mode: str = "improved", integral: bool = True, gravity: bool = True,
-    duration_s: float = 30.0, tank_path: str | Path | None = None,
-) -> dict[str, Any]:  # fmt: skip
+    n: int,
+    seed: int,
+    *,
+    mode: str = "improved",
+    integral: bool = True,
+    gravity: bool = True,
+    duration_s: float = 30.0,
+    tank_path: str | Path | None = None,
+) -> dict[str, Any]:
     """``n`` reachable wall points, each run from the parked pose; aggregate figures."""
     tank = load_tank(tank_path)
     arm = ArmModel.load(T_world_base=tank.T_world_base())
@@ -228,14 +259,24 @@ def run_campaign(
     gains = gains_for(mode, integral=integral, gravity=gravity)
     runs = []
     for k, target in enumerate(targets):
-        scenario = Scenario(wall=target.wall, u_m=target.u_m, v_m=target.v_m, mode=mode,
-                            duration_s=duration_s, seed=seed * 1000 + k)  # fmt: skip
+        scenario = Scenario(
+            wall=target.wall,
+            u_m=target.u_m,
+            v_m=target.v_m,
+            mode=mode,
+            duration_s=duration_s,
+            seed=seed * 1000 + k,
+        )
         runs.append(run_scenario(scenario, gains=gains, prepared=(tank, arm, target)))
     times = [r["time_to_margin_s"] for r in runs if r["time_to_margin_s"] is not None]
     overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
     overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
     return {
-        "mode": mode, "n": n, "seed": seed, "integral": integral, "gravity_compensation": gravity,
+        "mode": mode,
+        "n": n,
+        "seed": seed,
+        "integral": integral,
+        "gravity_compensation": gravity,
         "reached_fraction": round(sum(r["reached"] for r in runs) / n, 3),
         "latched_fraction": round(sum(r["latched"] for r in runs) / n, 3),
         "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
@@ -243,7 +284,19 @@ def run_campaign(
         "runs_with_overload": overloads,
         "runs_with_overheat": overheats,
         "runs_with_collision": sum(bool(r["collisions"]) for r in runs),
-        "runs": [{k: r[k] for k in ("target", "reached", "time_to_margin_s", "latched",
-                                    "final_position_error_m", "faults", "collisions")}
-                 for r in runs],
-    }  # fmt: skip
+        "runs": [
+            {
+                k: r[k]
+                for k in (
+                    "target",
+                    "reached",
+                    "time_to_margin_s",
+                    "latched",
+                    "final_position_error_m",
+                    "faults",
+                    "collisions",
+                )
+            }
+            for r in runs
+        ],
+    }

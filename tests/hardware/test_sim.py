@@ -35,9 +35,14 @@ def make(config: SimConfig, tank: Tank | None = None) -> tuple[SimulatedArm, Loc
 
 
 def hold_true_gravity(
-    sim: SimulatedArm, clock: LockstepClock, duration_s: float, *, extra: np.ndarray | None = None,
-    q6_goal: float | None = None, period_s: float = 0.01,
-) -> None:  # fmt: skip
+    sim: SimulatedArm,
+    clock: LockstepClock,
+    duration_s: float,
+    *,
+    extra: np.ndarray | None = None,
+    q6_goal: float | None = None,
+    period_s: float = 0.01,
+) -> None:
     """Command the true arm's gravity torque (what perfect gravity compensation would)."""
     goal6 = sim.read().q_rad[5] if q6_goal is None else q6_goal
     steps = round(duration_s / period_s)
