@@ -391,3 +391,47 @@ def servo_tick(
             limit[s] = 0.0
     pack_servo(servo, const, goal, limit, voltage, enabled, h[H_PAIR] > 0.5)
     return voltage
+
+
+@njit(cache=True)
+def _dot3(x: FloatArray, y: FloatArray) -> float:
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+
+@njit(cache=True)
+def segment_distances(
+    p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatArray, out: FloatArray
+) -> None:
+    """Distance between segment pairs ``[p0[i], p1[i]]`` and ``[q0[i], q1[i]]`` [m].
+
+    The clamping algorithm of :func:`controller.geometry.segment_segment_closest`
+    (Ericson), compiled for the simulator's collision checks; tested against it.
+    """
+    for i in range(out.shape[0]):
+        d1 = p1[i] - p0[i]
+        d2 = q1[i] - q0[i]
+        r = p0[i] - q0[i]
+        a = _dot3(d1, d1)
+        e = _dot3(d2, d2)
+        f = _dot3(d2, r)
+        if a <= 1e-24 and e <= 1e-24:
+            s, t = 0.0, 0.0
+        elif a <= 1e-24:
+            s, t = 0.0, min(max(f / e, 0.0), 1.0)
+        else:
+            c = _dot3(d1, r)
+            if e <= 1e-24:
+                t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+            else:
+                b = _dot3(d1, d2)
+                denom = a * e - b * b
+                s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-14 * a * e else 0.0
+                t = (b * s + f) / e
+                if t < 0.0:
+                    t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+                elif t > 1.0:
+                    t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+        dx = r[0] + s * d1[0] - t * d2[0]
+        dy = r[1] + s * d1[1] - t * d2[1]
+        dz = r[2] + s * d1[2] - t * d2[2]
+        out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)

@@ -41,7 +41,6 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from controller.geometry import segments_distance_batch
 from controller.model import NQ, ArmModel
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
@@ -303,15 +302,17 @@ def _build_true_model(nominal: ArmModel, config: SimConfig, truth: TrueArm) -> p
     return model
 
 
-# Link capsules for collision checks: (name, from joint, to joint or "ee", radius [m],
-# trim of the far end [m], checked against walls).
-_LINKS: tuple[tuple[str, int, int, float, float, bool], ...] = (
-    ("link2", 2, 3, 0.035, 0.0, True),
-    ("link3", 3, 4, 0.035, 0.0, True),
-    ("link4", 4, 5, 0.030, 0.0, True),
-    ("link5", 5, 6, 0.030, 0.0, True),
-    ("ee", 6, -1, 0.040, 0.06, True),
+# Link capsules for collision checks, from joint origin to joint origin (J2→J3, …, J6→tool):
+# (name, radius [m]).
+_LINKS: tuple[tuple[str, float], ...] = (
+    ("link2", 0.035),
+    ("link3", 0.035),
+    ("link4", 0.030),
+    ("link5", 0.030),
+    ("ee", 0.040),
 )
+#: The tool capsule stops this short of the magnet face [m].
+_EE_TRIM_M = 0.06
 
 
 _N_SAMPLES = 4
@@ -764,6 +765,11 @@ class SimulatedArm:
             return None
         d, u, v = (self._w_frames @ p - self._w_b).T
         over = (u >= 0.0) & (v >= 0.0) & (u <= self._w_size[:, 0]) & (v <= self._w_size[:, 1])
+        if not over.any():
+            return None
+        nearest = int(np.argmin(np.where(over, d, np.inf)))
+        if self._walls[nearest].contains(float(u[nearest]), float(v[nearest])):
+            return nearest, float(d[nearest])
         for i in np.flatnonzero(over)[np.argsort(d[over])]:
             if self._walls[i].contains(float(u[i]), float(v[i])):  # openings
                 return int(i), float(d[i])
@@ -812,18 +818,16 @@ class SimulatedArm:
     def _link_segments(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         pin.forwardKinematics(self.model, self._data, self._q)
         oMee = pin.updateFramePlacement(self.model, self._data, self._ee)
-        starts, ends, radii = [], [], []
-        for _name, j0, j1, radius, trim, _walls in _LINKS:
-            a = self._data.oMi[j0].translation
-            b = oMee.translation if j1 < 0 else self._data.oMi[j1].translation
-            if trim > 0.0:
-                axis = b - a
-                length = float(np.linalg.norm(axis))
-                b = a + axis * max(length - trim, 0.0) / max(length, 1e-9)
-            starts.append(a)
-            ends.append(b)
-            radii.append(radius)
-        return np.array(starts), np.array(ends), np.array(radii)
+        oMi = self._data.oMi
+        joints = np.array([oMi[j].translation for j in range(2, 7)])  # J2..J6 origins
+        a = joints.copy()
+        b = np.empty_like(a)
+        b[:4] = joints[1:]
+        # The tool body ends short of the magnet face, which touches walls by design.
+        axis = oMee.translation - joints[4]
+        length = math.sqrt(float(axis @ axis))
+        b[4] = joints[4] + axis * max(length - _EE_TRIM_M, 0.0) / max(length, 1e-9)
+        return a, b, self._link_radius
 
     def _collision_pairs(self) -> None:
         """Precompute the capsule pairs of table C.1 (rail, pipes; the turret vs link5/ee)."""
@@ -835,14 +839,14 @@ class SimulatedArm:
                 link_idx.append(k)
                 q0.append(cap.start_m)
                 q1.append(cap.end_m)
-                radii.append(_LINKS[k][3] + cap.radius_m)
+                radii.append(_LINKS[k][1] + cap.radius_m)
                 labels.append((name, cap.name))
                 turret.append(False)
             if name in ("link5", "ee"):
                 link_idx.append(k)
                 q0.append(np.zeros(3))
                 q1.append(np.zeros(3))
-                radii.append(_LINKS[k][3] + 0.05)
+                radii.append(_LINKS[k][1] + 0.05)
                 labels.append((name, "link1"))
                 turret.append(True)
         self._pair_link = np.array(link_idx, dtype=np.intp)
@@ -850,9 +854,10 @@ class SimulatedArm:
         self._pair_q1 = np.array(q1).reshape(-1, 3)
         self._pair_radius = np.array(radii)
         self._pair_labels = labels
+        self._pair_dist = np.zeros(len(labels))
         self._pair_turret = np.flatnonzero(turret)
         self._link_names = names
-        self._link_radius = np.array([link[3] for link in _LINKS])
+        self._link_radius = np.array([link[1] for link in _LINKS])
         if self.tank is not None:
             body = self.tank.robot_body()
             self._body_center, self._body_half = body.center_m, body.half_extents_m
@@ -865,7 +870,8 @@ class SimulatedArm:
         q0, q1 = self._pair_q0.copy(), self._pair_q1.copy()
         q0[self._pair_turret] = self._data.oMi[1].translation
         q1[self._pair_turret] = self._data.oMi[2].translation
-        dist, _, _ = segments_distance_batch(a[self._pair_link], b[self._pair_link], q0, q1)
+        dist = self._pair_dist
+        kernels.segment_distances(a[self._pair_link], b[self._pair_link], q0, q1, dist)
         for k in np.flatnonzero(dist < self._pair_radius):
             found[self._pair_labels[k]] = float(self._pair_radius[k] - dist[k])
         # Walls and the robot body: points along each link against planes and a box.

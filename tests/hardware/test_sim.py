@@ -314,3 +314,18 @@ def test_config_validation() -> None:
         SimConfig(initial_q_rad=(0.0, 1.0))
     with pytest.raises(ValueError, match="physics_dt_s"):
         replace(SimConfig(), physics_dt_s=0.0)
+
+
+def test_compiled_segment_distances_match_the_geometry_module() -> None:
+    from controller.geometry import segments_distance_batch
+    from hardware._sim_kernels import segment_distances
+
+    rng = np.random.default_rng(9)
+    P0, P1, Q0, Q1 = (rng.normal(size=(400, 3)) for _ in range(4))
+    P1[:50] = P0[:50]  # points
+    Q1[50:100] = Q0[50:100] + 1e-12
+    Q1[100:150] = Q0[100:150] + 2.0 * (P1[100:150] - P0[100:150])  # parallel
+    out = np.zeros(400)
+    segment_distances(P0, P1, Q0, Q1, out)
+    expected, _, _ = segments_distance_batch(P0, P1, Q0, Q1)
+    np.testing.assert_allclose(out, expected, atol=1e-9)
