@@ -123,9 +123,9 @@ def _field(data: dict[str, Any], key: str, kind: type, path: Path, where: str) -
     value = data[key]
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
         raise ModelFileError(path, f"{where}{key}", f"must be {kind.__name__}, got {value!r}")
-    if kind is float and not math.isfinite(value) and key != "offset_std_counts":
+    if isinstance(value, float) and not math.isfinite(value) and key != "offset_std_counts":
         raise ModelFileError(path, f"{where}{key}", "must be finite")
     return value
 
