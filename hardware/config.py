@@ -68,6 +68,8 @@ class BusConfig:
         joint2_pairing: ``hardware``: the slave follows the master (Drive Mode bit 1,
             sync cable), only the master is commanded; ``commanded``: both get the
             same Goal Torque in one SYNC_WRITE.
+        magnet_id: Bus ID of the electromagnet's switch board (see
+            :data:`hardware.dynamixel.control_table.MAGNET_TABLE`); 0 = none fitted.
     """
 
     port: str = ""
@@ -76,6 +78,7 @@ class BusConfig:
     retries: int = 3
     max_consecutive_failures: int = 5
     joint2_pairing: Literal["hardware", "commanded"] = "commanded"
+    magnet_id: int = 100
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,19 +147,21 @@ def load_hardware_config(path: str | Path | None = None) -> HardwareConfig:
         raise ModelFileError(path, sorted(unknown)[0], "unknown key")
     bus_data = data.get("bus", {})
     bus_keys = {"port", "baud", "latency_timer_ms", "retries", "max_consecutive_failures",
-                "joint2_pairing"}  # fmt: skip
+                "joint2_pairing", "magnet_id"}  # fmt: skip
     for key in bus_data:
         if key not in bus_keys:
             raise ModelFileError(path, f"bus.{key}", "unknown key")
     defaults = BusConfig()
     kinds = {"port": str, "baud": int, "latency_timer_ms": float, "retries": int,
-             "max_consecutive_failures": int, "joint2_pairing": str}  # fmt: skip
+             "max_consecutive_failures": int, "joint2_pairing": str, "magnet_id": int}  # fmt: skip
     values = {k: _field(bus_data, k, kinds[k], path, "bus.") for k in bus_data}
     bus = replace(defaults, **values)
     if bus.baud <= 0:
         raise ModelFileError(path, "bus.baud", "must be positive")
     if bus.joint2_pairing not in ("hardware", "commanded"):
         raise ModelFileError(path, "bus.joint2_pairing", "must be 'hardware' or 'commanded'")
+    if not 0 <= bus.magnet_id <= 252:
+        raise ModelFileError(path, "bus.magnet_id", "must be 0 (none) or a bus ID 1–252")
     if bus.retries < 1 or bus.max_consecutive_failures < 1:
         raise ModelFileError(path, "bus.retries", "retries and failures must be at least 1")
     rows = data.get("servos")
@@ -211,6 +216,7 @@ def dump_hardware_config(config: HardwareConfig) -> str:
         f"retries = {b.retries}",
         f"max_consecutive_failures = {b.max_consecutive_failures}",
         f'joint2_pairing = "{b.joint2_pairing}"',
+        f"magnet_id = {b.magnet_id}",
     ]
     for s in config.servos:
         lines += [
