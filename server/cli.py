@@ -1,8 +1,9 @@
 """``roboship``: the command line of the console.
 
 Subcommands:
-    simulate   one wall setpoint on the simulator, headless, with a summary
-    campaign   many reachable wall setpoints, aggregate figures
+    simulate     one wall setpoint, headless, with a summary (simulator or Dynamixel bus)
+    campaign     many reachable wall setpoints, aggregate figures
+    emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from controller.errors import InvalidTargetError, ModelFileError, UnreachableTargetError
+from hardware.errors import BackendError
 
 EXIT_BAD_INPUT = 2
 
@@ -69,7 +71,23 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--carriage", type=float, default=None, help="carriage position [m]")
     sim.add_argument("--trace", default=None, help="write a per-tick CSV trace here")
     sim.add_argument("--settle", type=float, default=3.0, help="run on after latching [s]")
+    sim.add_argument(
+        "--backend",
+        choices=("sim", "dynamixel"),
+        default="sim",
+        help="in-process simulator (lock-step) or the Dynamixel driver (real time)",
+    )
+    sim.add_argument("--port", default=None, help="serial device for --backend dynamixel")
+    sim.add_argument("--baud", type=int, default=None, help="baud rate for --backend dynamixel")
+    sim.add_argument("--hardware", default=None, help="hardware file (IDs, offsets)")
     _add_controller_options(sim)
+
+    emu = sub.add_parser(
+        "emulate-bus",
+        help="a virtual Protocol 1.0 bus on a pty, backed by the simulator",
+        add_help=False,
+    )
+    emu.add_argument("args", nargs=argparse.REMAINDER)
 
     camp = sub.add_parser("campaign", help="many reachable wall setpoints, aggregate figures")
     camp.add_argument("--n", type=int, default=20, help="number of setpoints")
@@ -175,7 +193,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "campaign":
             return _campaign(args)
-    except (InvalidTargetError, UnreachableTargetError, ModelFileError) as exc:
+        if args.command == "emulate-bus":
+            from hardware.dynamixel import emulator
+
+            return int(emulator.main(args.args))
+    except (InvalidTargetError, UnreachableTargetError, ModelFileError, BackendError) as exc:
         print(f"roboship {args.command}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     raise AssertionError(f"unhandled command {args.command}")

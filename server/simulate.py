@@ -20,7 +20,8 @@ from controller.impedance import Gains, Stage, gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import Target, point_target, wall_target
-from hardware.clock import LockstepClock
+from hardware.backend import ArmBackend
+from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
 from server.runner import Runner, TickRecord
@@ -49,6 +50,11 @@ class Scenario:
         carriage_m: Carriage position along the rail [m]; ``None`` = the tank's default.
         tank_path: Tank file; ``None`` = the packaged compartment.
         sim: Simulator configuration overrides (``seed`` is taken from above).
+        backend: ``sim`` (in-process, lock-step) or ``dynamixel`` (the real driver on a
+            serial port, e.g. the emulated bus of ``roboship emulate-bus``, real time).
+        port: Serial device for ``dynamixel``.
+        baud: Baud rate for ``dynamixel`` (``None``: the hardware file's).
+        hardware_path: Hardware file for ``dynamixel`` (``None``: the packaged one).
     """
 
     wall: str | None = None
@@ -66,6 +72,10 @@ class Scenario:
     carriage_m: float | None = None
     tank_path: str | None = None
     sim: SimConfig = field(default_factory=SimConfig)
+    backend: str = "sim"
+    port: str | None = None
+    baud: int | None = None
+    hardware_path: str | None = None
 
 
 @dataclass
@@ -105,11 +115,45 @@ def run_scenario(
     """Run one setpoint to the end and summarise it (the ``simulate --json`` object)."""
     tank, arm, target = prepared if prepared is not None else build(scenario)
     gains = gains or gains_for(scenario.mode, integral=scenario.integral, gravity=scenario.gravity)
-    clock = LockstepClock()
-    config = SimConfig(**{**scenario.sim.__dict__, "seed": scenario.seed})
-    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
-    sim.open()
-    runner = Runner(sim, arm, gains, clock, scenario.period_s)
+    sim: SimulatedArm | None = None
+    backend: ArmBackend
+    clock: Clock
+    if scenario.backend == "dynamixel":
+        from hardware.config import load_hardware_config
+        from hardware.dynamixel.driver import DynamixelArm
+
+        clock = RealTimeClock()
+        backend = DynamixelArm(
+            load_hardware_config(scenario.hardware_path),
+            port=scenario.port,
+            baud=scenario.baud,
+            clock=clock,
+        )
+    elif scenario.backend == "sim":
+        clock = LockstepClock()
+        config = SimConfig(**{**scenario.sim.__dict__, "seed": scenario.seed})
+        sim = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
+        backend = sim
+    else:
+        raise InvalidTargetError("must be 'sim' or 'dynamixel'", field="backend")
+    backend.open()
+    try:
+        return _run(scenario, backend, sim, clock, gains, arm, target, trace)
+    finally:
+        backend.close()
+
+
+def _run(
+    scenario: Scenario,
+    backend: ArmBackend,
+    sim: SimulatedArm | None,
+    clock: Clock,
+    gains: Gains,
+    arm: ArmModel,
+    target: Target,
+    trace: TextIO | None,
+) -> dict[str, Any]:
+    runner = Runner(backend, arm, gains, clock, scenario.period_s)
     runner.start()
     runner.set_target(target)
     watch = _Watch()
@@ -151,7 +195,8 @@ def run_scenario(
                 + [f"{x:.4f}" for x in d.tau_total_nm]
                 + [f"{x:.0f}" for x in rec.reading.temperature_c]
             )
-        if d.stage is Stage.COMPLIANT and watch.t_latched is None and sim.truth().latched:
+        on_wall = sim.truth().latched if sim is not None else rec.reading.magnet_on
+        if d.stage is Stage.COMPLIANT and watch.t_latched is None and on_wall:
             watch.t_latched = t
         if watch.t_latched is not None:
             watch.speeds_after_latch.append(float(np.max(np.abs(rec.reading.dq_rad_s))))
@@ -159,15 +204,20 @@ def run_scenario(
         return False
 
     runner.run(scenario.duration_s, on_tick=on_tick)
-    truth = sim.truth()
-    sim.close()
     last = watch.last
     assert last is not None
     d = last.diagnostics
-    latched = truth.latched
-    latch_offset = (
-        float(np.linalg.norm(truth.p_tool_world_m - target.p_wall_world_m)) if latched else None
-    )
+    latch_offset: float | None = None
+    collisions: list[Any] = []
+    if sim is not None:
+        truth = sim.truth()
+        latched = truth.latched
+        if latched:
+            latch_offset = float(np.linalg.norm(truth.p_tool_world_m - target.p_wall_world_m))
+        collisions = sim.collision_log
+    else:
+        # No ground truth on a real bus: latched = the magnet is on in the compliant stage.
+        latched = bool(last.magnet_on and d.stage is Stage.COMPLIANT)
     speeds = watch.speeds_after_latch
     return {
         "target": {
@@ -209,8 +259,10 @@ def run_scenario(
                 "obstacle": c.obstacle,
                 "depth_m": round(c.depth_m, 4),
             }
-            for c in sim.collision_log
+            for c in collisions
         ],
+        "backend": scenario.backend,
+        "ground_truth": sim is not None,
         "max_temperature_c": [float(x) for x in last.reading.temperature_c],
         "simulated_s": round(last.reading.t_s, 3),
     }

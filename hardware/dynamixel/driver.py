@@ -1,0 +1,534 @@
+"""``DynamixelArm``: the real arm over dynamixel-sdk, Protocol 1.0.
+
+Every cycle is **one BULK_READ** (Torque Limit .. Present Temperature, addresses
+34–43, of all seven servos, plus the magnet board's state) and **one SYNC_WRITE**
+of Goal Torque to the MX-106s, plus a SYNC_WRITE of the MX-28's Goal Position
+when it changes. Workarounds for dynamixel-sdk 4.1.0 (``shared/notes/dynamixel.md``):
+
+* ``GroupBulkRead.txPacket`` passes an extra argument to the Protocol 1.0
+  handler (TypeError) and ``GroupBulkRead.rxPacket`` drops each servo's status
+  error byte: we call ``bulkReadTx`` and ``readRx`` per ID ourselves.
+* ``PortHandler.setBaudRate`` refuses 200 kbps (not in its list): a subclass
+  passes any rate to pyserial, which sets it with BOTHER on Linux.
+* ``LATENCY_TIMER`` (16 ms) only sets the reply timeout; it is set from the
+  configuration (keep it ≥ the USB adapter's latency timer, see README).
+
+Joint 2: with ``joint2_pairing = "commanded"`` (the default) both servos get the
+same output torque — half the joint's each, the slave in its own direction — in
+the same SYNC_WRITE packet, so they can never be commanded apart. With
+``"hardware"`` the slave runs in dual mode (Drive Mode bit 1) and follows the
+master's output; only the master is commanded (and then gives half the joint
+torque, its slave the other half).
+
+Communication errors are retried ``bus.retries`` times, counted, and raised as
+:class:`CommunicationError`; a reading is never reused as fresh. After
+``bus.max_consecutive_failures`` failed cycles the error is a :class:`BusFaultError`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+
+import dynamixel_sdk
+import numpy as np
+from dynamixel_sdk import COMM_SUCCESS, GroupSyncWrite, PacketHandler, PortHandler
+
+from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
+from hardware.clock import Clock, RealTimeClock
+from hardware.config import HardwareConfig
+from hardware.dynamixel import control_table as ct
+from hardware.errors import BackendStateError, CommunicationError
+from hardware.servos import (
+    AMPS_PER_TORQUE_UNIT,
+    COUNTS_PER_REV,
+    MAGNITUDE_MAX,
+    RAD_PER_COUNT,
+    ServoError,
+    counts_to_rad,
+    decode_sign_magnitude,
+    encode_sign_magnitude,
+    speed_units_to_rad_s,
+)
+
+_ADDR = ct.MX106_TABLE
+_TORQUE_ENABLE = _ADDR["Torque Enable"].address
+_GOAL_TORQUE = _ADDR["Goal Torque"].address
+_GOAL_POSITION = _ADDR["Goal Position"].address
+_TORQUE_LIMIT = _ADDR["Torque Limit"].address
+_MAGNET_ENABLE = ct.MAGNET_TABLE["Magnet Enable"].address
+_MAGNET_STATE = ct.MAGNET_TABLE["Magnet Energised"].address
+
+PORT_REMEDY = (
+    "check the USB adapter is plugged in (ls /dev/serial/by-id), give the port with "
+    "--port or bus.port in the hardware file, and make sure your user may open it "
+    "(member of the 'dialout' group)"
+)
+
+
+class BusFaultError(CommunicationError):
+    """Consecutive failed cycles beyond ``bus.max_consecutive_failures``: the server
+    must stop the arm (the bus, a cable or a servo is gone)."""
+
+
+@dataclass
+class BusStats:
+    """Counters of the bus since ``open``.
+
+    Attributes:
+        cycles: Successful reads.
+        retries: Transactions repeated after a failure.
+        timeouts: Replies that never came.
+        corrupt: Replies with a bad checksum or length.
+        failed_cycles: Reads that failed after all retries.
+        consecutive_failures: Failed reads since the last good one.
+        last_error: The last communication problem, for the operator.
+    """
+
+    cycles: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    corrupt: int = 0
+    failed_cycles: int = 0
+    consecutive_failures: int = 0
+    last_error: str = ""
+
+
+class _PortHandler(PortHandler):
+    """dynamixel-sdk's port handler, accepting any baud rate (200 kbps included)."""
+
+    def getCFlagBaud(self, baudrate: int) -> int:
+        return int(baudrate)
+
+
+@dataclass(frozen=True)
+class _Cycle:
+    """Raw registers of one bulk read, per servo in bus order."""
+
+    torque_limit: list[int] = field(default_factory=list)
+    position: list[int] = field(default_factory=list)
+    speed: list[int] = field(default_factory=list)
+    load: list[int] = field(default_factory=list)
+    voltage: list[int] = field(default_factory=list)
+    temperature: list[int] = field(default_factory=list)
+    errors: list[int] = field(default_factory=list)
+    magnet: bool = False
+
+
+class DynamixelArm:
+    """The real arm (or the emulated bus). Implements :class:`hardware.backend.ArmBackend`.
+
+    Args:
+        config: The hardware configuration (bus, IDs, offsets, directions).
+        port: Serial device, overriding ``config.bus.port``.
+        baud: Baud rate, overriding ``config.bus.baud``.
+        clock: Time source of reading timestamps (default: real time).
+    """
+
+    def __init__(
+        self,
+        config: HardwareConfig,
+        *,
+        port: str | None = None,
+        baud: int | None = None,
+        clock: Clock | None = None,
+    ) -> None:
+        self.config = config
+        self.port_name = port if port is not None else config.bus.port
+        self.baud = baud if baud is not None else config.bus.baud
+        self._clock = clock or RealTimeClock()
+        self._port: _PortHandler | None = None
+        self._packet = PacketHandler(1.0)
+        self._torque_enabled = False
+        self._magnet_on = False
+        self._last_q6_goal: int | None = None
+        self.stats = BusStats()
+        self._servos = config.servos
+        self._mx106 = [s for s in self._servos if s.model == "MX-106"]
+        self._mx28 = [s for s in self._servos if s.model == "MX-28"]
+        self._slave = next(
+            (s for s in self._servos if s.joint == 1 and s is not config.joint_servo(1)), None
+        )
+        self._torque_unit_nm = AMPS_PER_TORQUE_UNIT * config.torque_constant_nm_per_a
+        # One BULK_READ: [length, id, address] per device.
+        params: list[int] = []
+        for s in self._servos:
+            params += [ct.CYCLE_READ_LENGTH, s.bus_id, ct.CYCLE_READ_ADDRESS]
+        if config.bus.magnet_id:
+            params += [1, config.bus.magnet_id, _MAGNET_STATE]
+        self._bulk_params = params
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the port, check every servo, configure them; torque stays off.
+
+        Raises:
+            CommunicationError: No port, a port that does not open, or servos that
+                are missing or of the wrong model (all listed at once, with a remedy).
+        """
+        if not self.port_name:
+            raise CommunicationError("no serial port configured", remedy=PORT_REMEDY)
+        if not os.path.exists(self.port_name):
+            raise CommunicationError(
+                f"serial port {self.port_name} does not exist",
+                port=self.port_name,
+                remedy=PORT_REMEDY,
+            )
+        dynamixel_sdk.port_handler.LATENCY_TIMER = self.config.bus.latency_timer_ms
+        port = _PortHandler(self.port_name)
+        try:
+            opened = port.openPort() and port.setBaudRate(self.baud)
+        except Exception as exc:  # pyserial raises SerialException / OSError
+            raise CommunicationError(
+                f"cannot open {self.port_name}: {exc}", port=self.port_name, remedy=PORT_REMEDY
+            ) from None
+        if not opened:
+            raise CommunicationError(
+                f"cannot open {self.port_name} at {self.baud} baud",
+                port=self.port_name,
+                remedy=PORT_REMEDY,
+            )
+        self._port = port
+        try:
+            self._check_servos()
+            self._configure()
+        except Exception:
+            self._close_port()
+            raise
+        self.stats = BusStats()
+
+    def close(self) -> None:
+        """Torque off on every servo (best effort), then close the port. Idempotent."""
+        if self._port is None:
+            return
+        try:
+            self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 0)
+            self._set_magnet_raw(False)
+        except CommunicationError:
+            pass
+        finally:
+            self._torque_enabled = False
+            self._close_port()
+
+    def __enter__(self) -> DynamixelArm:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _close_port(self) -> None:
+        if self._port is not None:
+            try:
+                self._port.closePort()
+            finally:
+                self._port = None
+
+    def _require_open(self) -> _PortHandler:
+        if self._port is None:
+            raise BackendStateError("the Dynamixel bus is not open; call open() first")
+        return self._port
+
+    def _check_servos(self) -> None:
+        problems = []
+        devices = [(s.name, s.bus_id, s.spec.model_number) for s in self._servos]
+        if self.config.bus.magnet_id:
+            devices.append(("magnet board", self.config.bus.magnet_id, ct.MODEL_MAGNET_BOARD))
+        port = self._require_open()
+        for name, bus_id, expected in devices:
+            model, result, _ = self._with_retries(partial(self._packet.ping, port, bus_id), 1)
+            if result != COMM_SUCCESS:
+                problems.append(f"{name} (ID {bus_id}): no answer")
+            elif model != expected:
+                got = ct.MODEL_NAMES.get(model, "unknown")
+                want = ct.MODEL_NAMES.get(expected, "?")
+                problems.append(
+                    f"{name} (ID {bus_id}): model {model} ({got}), expected {expected} ({want})"
+                )
+        if problems:
+            raise CommunicationError(
+                f"servo check on {self.port_name} at {self.baud} baud failed: "
+                + "; ".join(problems),
+                port=self.port_name,
+                remedy="check the 12 V supply and the daisy chain from the last servo that "
+                "answers; set IDs and baud with Dynamixel Wizard 2.0; the expected IDs are "
+                f"in {self.config.path or 'the hardware file'}",
+            )
+
+    def _configure(self) -> None:
+        ids = [s.bus_id for s in self._servos]
+        self._sync_write_byte(_TORQUE_ENABLE, ids, 0)
+        for s in self._servos:
+            self._write(s.bus_id, "Return Delay Time", 0)
+            self._write(s.bus_id, "Status Return Level", 2)
+            self._write(s.bus_id, "Torque Limit", MAGNITUDE_MAX)
+            if s.model == "MX-106":
+                slave = s is self._slave and self.config.bus.joint2_pairing == "hardware"
+                self._write(s.bus_id, "Drive Mode", ct.DRIVE_MODE_SLAVE if slave else 0)
+                self._write(s.bus_id, "Torque Ctrl Mode Enable", 1)
+                self._write(s.bus_id, "Goal Torque", 0)
+            else:
+                # Joint mode over the whole turn; software limits keep the joint in range.
+                self._write(s.bus_id, "CW Angle Limit", 0)
+                self._write(s.bus_id, "CCW Angle Limit", COUNTS_PER_REV - 1)
+        if self.config.bus.magnet_id:
+            self._set_magnet_raw(False)
+
+    # --- the backend contract ------------------------------------------------------------------
+
+    def enable_torque(self) -> None:
+        """Goal Torque 0, the MX-28 held where it is, then Torque Enable on all servos."""
+        port = self._require_open()
+        cycle = self._bulk_read(port)
+        self._sync_goal_torque([0] * len(self._mx106))
+        for s in self._mx28:
+            counts = cycle.position[self._servos.index(s)]
+            self._sync_write_word(_GOAL_POSITION, [s.bus_id], [counts])
+            self._last_q6_goal = counts
+        self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 1)
+        self._torque_enabled = True
+
+    def disable_torque(self) -> None:
+        """Goal Torque 0 and Torque Enable off on every servo: the arm falls."""
+        self._require_open()
+        self._sync_goal_torque([0] * len(self._mx106))
+        self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 0)
+        self._torque_enabled = False
+
+    def read(self) -> JointReading:
+        """One BULK_READ of every servo (retried); never returns stale values."""
+        port = self._require_open()
+        cycle = self._bulk_read(port)
+        t = self._clock.now()
+        q = np.zeros(6)
+        dq = np.zeros(6)
+        for joint in range(6):
+            s = self.config.joint_servo(joint)
+            i = self._servos.index(s)
+            q[joint] = counts_to_rad(
+                cycle.position[i], offset_counts=s.offset_counts, direction=s.direction
+            )
+            dq[joint] = s.direction * speed_units_to_rad_s(decode_sign_magnitude(cycle.speed[i]))
+        directions = np.array([s.direction for s in self._servos], dtype=np.float64)
+        loads = np.array([decode_sign_magnitude(v) for v in cycle.load], dtype=np.float64)
+        self._magnet_on = cycle.magnet
+        return JointReading(
+            t_s=t,
+            q_rad=q,
+            dq_rad_s=dq,
+            load=directions * loads / 1000.0,
+            temperature_c=np.array(cycle.temperature, dtype=np.float64),
+            voltage_v=np.array(cycle.voltage, dtype=np.float64) / 10.0,
+            errors=np.array(cycle.errors, dtype=np.int64),
+            torque_limit=np.array(cycle.torque_limit, dtype=np.float64) / MAGNITUDE_MAX,
+            torque_enabled=self._torque_enabled,
+            magnet_on=cycle.magnet,
+        )
+
+    def write(self, command: JointCommand) -> JointCommand:
+        """One SYNC_WRITE of Goal Torque (and of the MX-28's Goal Position if it changed)."""
+        self._require_open()
+        if not self._torque_enabled:
+            raise BackendStateError("torque is disabled; call enable_torque() before write()")
+        tau = np.asarray(command.torque_nm, dtype=np.float64)
+        units = []
+        sent = np.zeros(N_TORQUE_JOINTS)
+        for s in self._mx106:
+            share = 0.5 if s.joint == 1 else 1.0
+            raw = round(share * tau[s.joint] * s.direction / self._torque_unit_nm)
+            raw = max(-MAGNITUDE_MAX, min(MAGNITUDE_MAX, raw))
+            units.append(raw)
+            sent[s.joint] += raw * s.direction * self._torque_unit_nm
+            if s is self._slave and self.config.bus.joint2_pairing == "hardware":
+                # The slave follows its master's output and ignores its own goal.
+                units[-1] = 0
+        self._sync_goal_torque(units)
+        q6 = command.q6_goal_rad
+        s6 = self._mx28[0]
+        counts = round(s6.offset_counts + s6.direction * q6 / RAD_PER_COUNT)
+        counts = max(0, min(COUNTS_PER_REV - 1, counts))
+        if counts != self._last_q6_goal:
+            self._sync_write_word(_GOAL_POSITION, [s6.bus_id], [counts])
+            self._last_q6_goal = counts
+        q6_sent = counts_to_rad(counts, offset_counts=s6.offset_counts, direction=s6.direction)
+        return JointCommand(torque_nm=sent, q6_goal_rad=q6_sent)
+
+    def set_magnet(self, on: bool) -> None:
+        """Switch the electromagnet through its board on the bus."""
+        self._require_open()
+        if not self.config.bus.magnet_id:
+            raise BackendStateError(
+                "no magnet board configured (bus.magnet_id = 0): the magnet cannot be "
+                "switched from the console; set bus.magnet_id in the hardware file"
+            )
+        self._set_magnet_raw(on)
+
+    def restore_torque_limit(self, servo: int | None = None) -> None:
+        """Rewrite Torque Limit = 1023 on one servo (bus index) or all, after a shutdown."""
+        self._require_open()
+        targets = self._servos if servo is None else [self._servos[servo]]
+        for s in targets:
+            self._write(s.bus_id, "Torque Limit", MAGNITUDE_MAX)
+
+    # --- recovery helpers (non-blocking; the server decides when) -----------------------------
+
+    @staticmethod
+    def cause_cleared(reading: JointReading, servo: int, *, margin_c: float = 5.0) -> bool:
+        """Whether a shut-down servo may get its Torque Limit back: no error bit left
+        and, after an overheat, cooled ``margin_c`` below the 80 °C limit."""
+        errors = ServoError(int(reading.errors[servo]))
+        hot = reading.temperature_c[servo] > 80.0 - margin_c
+        return not (errors & (ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE)) and not hot
+
+    # --- bus primitives ------------------------------------------------------------------------
+
+    def _with_retries(
+        self, call: Callable[[], tuple[int, ...]], comm_index: int
+    ) -> tuple[int, ...]:
+        """Call an SDK transaction until its communication result is success."""
+        result: tuple[int, ...] = ()
+        for attempt in range(self.config.bus.retries):
+            result = call()
+            comm = result[comm_index]
+            if comm == COMM_SUCCESS:
+                return result
+            self._count_failure(comm)
+            if attempt + 1 < self.config.bus.retries:
+                self.stats.retries += 1
+        return result
+
+    def _count_failure(self, comm: int) -> None:
+        if comm == dynamixel_sdk.COMM_RX_TIMEOUT:
+            self.stats.timeouts += 1
+        elif comm == dynamixel_sdk.COMM_RX_CORRUPT:
+            self.stats.corrupt += 1
+        self.stats.last_error = str(self._packet.getTxRxResult(comm))
+
+    def _write(self, bus_id: int, register: str, value: int) -> None:
+        port = self._require_open()
+        model = next((s.spec.model_number for s in self._servos if s.bus_id == bus_id), None)
+        table = ct.TABLES.get(model or ct.MODEL_MX106, ct.MX106_TABLE)
+        reg = table[register]
+        writer = self._packet.write1ByteTxRx if reg.size == 1 else self._packet.write2ByteTxRx
+        comm, _ = self._with_retries(lambda: writer(port, bus_id, reg.address, value), 0)
+        if comm != COMM_SUCCESS:
+            raise CommunicationError(
+                f"writing {register} = {value} to ID {bus_id} failed after "
+                f"{self.config.bus.retries} attempts: {self.stats.last_error}",
+                port=self.port_name,
+                servo_id=bus_id,
+            )
+
+    def _set_magnet_raw(self, on: bool) -> None:
+        if self.config.bus.magnet_id:
+            port = self._require_open()
+            comm, _ = self._with_retries(
+                lambda: self._packet.write1ByteTxRx(
+                    port, self.config.bus.magnet_id, _MAGNET_ENABLE, int(on)
+                ),
+                0,
+            )
+            if comm != COMM_SUCCESS:
+                raise CommunicationError(
+                    f"switching the magnet {'on' if on else 'off'} failed: {self.stats.last_error}",
+                    port=self.port_name,
+                    servo_id=self.config.bus.magnet_id,
+                )
+
+    def _sync_write(self, address: int, size: int, ids: list[int], raws: list[int]) -> None:
+        port = self._require_open()
+        group = GroupSyncWrite(port, self._packet, address, size)
+        for bus_id, raw in zip(ids, raws, strict=True):
+            data = [raw & 0xFF] if size == 1 else [raw & 0xFF, (raw >> 8) & 0xFF]
+            group.addParam(bus_id, data)
+        comm = group.txPacket()
+        if comm != COMM_SUCCESS:
+            self._count_failure(comm)
+            raise CommunicationError(
+                f"SYNC_WRITE at address {address} failed: {self.stats.last_error}",
+                port=self.port_name,
+            )
+
+    def _sync_write_byte(self, address: int, ids: list[int], value: int) -> None:
+        self._sync_write(address, 1, ids, [value] * len(ids))
+
+    def _sync_write_word(self, address: int, ids: list[int], values: list[int]) -> None:
+        self._sync_write(address, 2, ids, values)
+
+    def _sync_goal_torque(self, units: list[int]) -> None:
+        raws = [encode_sign_magnitude(u) for u in units]
+        self._sync_write(_GOAL_TORQUE, 2, [s.bus_id for s in self._mx106], raws)
+
+    def _bulk_read(self, port: _PortHandler) -> _Cycle:
+        for attempt in range(self.config.bus.retries):
+            cycle, comm = self._bulk_read_once(port)
+            if cycle is not None:
+                self.stats.cycles += 1
+                self.stats.consecutive_failures = 0
+                return cycle
+            self._count_failure(comm)
+            if attempt + 1 < self.config.bus.retries:
+                self.stats.retries += 1
+        self.stats.failed_cycles += 1
+        self.stats.consecutive_failures += 1
+        kind = (
+            BusFaultError
+            if self.stats.consecutive_failures >= self.config.bus.max_consecutive_failures
+            else CommunicationError
+        )
+        raise kind(
+            f"bulk read failed {self.config.bus.retries} times "
+            f"({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
+            port=self.port_name,
+            remedy="check the bus cable and power; the arm is held by the last good command "
+            "until the loop stops it",
+        )
+
+    def _bulk_read_once(self, port: _PortHandler) -> tuple[_Cycle | None, int]:
+        comm = self._packet.bulkReadTx(port, self._bulk_params, len(self._bulk_params))
+        if comm != COMM_SUCCESS:
+            return None, comm
+        cycle = _Cycle()
+        for s in self._servos:
+            data, comm, error = self._packet.readRx(port, s.bus_id, ct.CYCLE_READ_LENGTH)
+            if comm != COMM_SUCCESS or len(data) != ct.CYCLE_READ_LENGTH:
+                port.is_using = False
+                return None, comm if comm != COMM_SUCCESS else dynamixel_sdk.COMM_RX_CORRUPT
+            word = [data[k] | (data[k + 1] << 8) for k in (0, 2, 4, 6)]
+            cycle.torque_limit.append(word[0])
+            cycle.position.append(word[1])
+            cycle.speed.append(word[2])
+            cycle.load.append(word[3])
+            cycle.voltage.append(data[8])
+            cycle.temperature.append(data[9])
+            cycle.errors.append(int(error))
+        magnet = False
+        if self.config.bus.magnet_id:
+            data, comm, _ = self._packet.readRx(port, self.config.bus.magnet_id, 1)
+            if comm != COMM_SUCCESS or len(data) != 1:
+                port.is_using = False
+                return None, comm if comm != COMM_SUCCESS else dynamixel_sdk.COMM_RX_CORRUPT
+            magnet = bool(data[0])
+        port.is_using = False
+        return _Cycle(**{**cycle.__dict__, "magnet": magnet}), COMM_SUCCESS
+
+
+def cycle_bytes(n_servos: int = 7, n_torque: int = 6, *, read_length: int = 10) -> int:
+    """Bytes on the wire per cycle: the BULK_READ request, its replies and the
+    Goal Torque SYNC_WRITE (the MX-28's goal only when it changes)."""
+    request = 6 + 1 + 3 * n_servos
+    replies = n_servos * (6 + read_length)
+    sync = 8 + 3 * n_torque
+    return request + replies + sync
+
+
+def wire_limited_rate_hz(baud: int, n_bytes: int) -> float:
+    """Cycle rate if the wire were the only cost (10 bits per byte)."""
+    return baud / (10.0 * n_bytes) if n_bytes else math.inf
+
+
+__all__ = ["BusFaultError", "BusStats", "DynamixelArm", "cycle_bytes", "wire_limited_rate_hz"]
