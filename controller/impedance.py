@@ -647,17 +647,22 @@ def step(
     tau = np.minimum(np.maximum(tau, -gains.torque_limit_nm), gains.torque_limit_nm)
 
     q6_goal = float(q[5] + gains.alpha_rad_per_nm * tau[5])  # eq. 2.1
-    new_memory = replace(
-        mem,
+    # Built field by field: dataclasses.replace costs more than the rest of the bookkeeping.
+    new_memory = Memory(
         stage=stage,
+        target=mem.target,
         t_stage_s=t if transition is not None else mem.t_stage_s,
         integral=integral,
         constant_nm=constant,
+        fade_nm=mem.fade_nm,
+        fade_start_s=mem.fade_start_s,
         steady_since_s=steady_since if stage is Stage.APPROACH else None,
         last_t_s=t,
         last_errors=(pos_err, ori_err),
         p_virtual_m=p_virtual,
         y_virtual=y_virtual,
+        hold_pose=mem.hold_pose,
+        latch_allowed=mem.latch_allowed,
         task_torque_nm=tau - tau_damping - tau_gravity,
     )
     command = ControlCommand(torque_nm=tau, q6_goal_rad=q6_goal, magnet_on=new_memory.magnet_on)

@@ -182,4 +182,4 @@ def swing_toward(R_world_ee: FloatArray, y_desired_world: FloatArray) -> FloatAr
         # Antiparallel: any axis perpendicular to y; take the end-effector's x.
         axis, s = R_world_ee[:, 0], 0.0
         return np.asarray(pin.exp3(np.pi * axis)) @ R_world_ee
-    return np.asarray(pin.exp3(axis / s * np.arctan2(s, c))) @ R_world_ee
+    return np.asarray(pin.exp3(axis * (math.atan2(s, c) / s))) @ R_world_ee
