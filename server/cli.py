@@ -4,6 +4,7 @@ Subcommands:
     simulate     one wall setpoint, headless, with a summary (simulator or Dynamixel bus)
     campaign     many reachable wall setpoints, aggregate figures
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
+    calibrate    actuator offsets from a motion-capture log (appendix B)
 """
 
 from __future__ import annotations
@@ -88,6 +89,21 @@ def _parser() -> argparse.ArgumentParser:
         add_help=False,
     )
     emu.add_argument("args", nargs=argparse.REMAINDER)
+
+    cal = sub.add_parser("calibrate", help="actuator offsets from a motion-capture log (app. B)")
+    cal.add_argument("log", help="CSV: t_s, j1_counts..j6_counts, pivot_x_m..pivot_z_m[, m1..m4]")
+    cal.add_argument(
+        "--pivot",
+        type=_xyz,
+        required=True,
+        help="pivot (tracked marker) in joint 6's frame, X,Y,Z [m]",
+    )
+    cal.add_argument("--estimate-pivot", action="store_true", help="also fit the pivot")
+    cal.add_argument("--estimate-base", action="store_true", help="also fit the base pose")
+    cal.add_argument("--hardware", default=None, help="hardware file (default: packaged)")
+    cal.add_argument("--write", action="store_true", help="write the offsets into it")
+    cal.add_argument("--force", action="store_true", help="write even if not identifiable")
+    cal.add_argument("--json", action="store_true", help="print one JSON object")
 
     camp = sub.add_parser("campaign", help="many reachable wall setpoints, aggregate figures")
     camp.add_argument("--n", type=int, default=20, help="number of setpoints")
@@ -185,6 +201,44 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from controller.model import ArmModel
+    from hardware.calibration import (
+        calibrate,
+        format_report,
+        load_mocap_log,
+        marker_area_check,
+        result_to_dict,
+        write_offsets,
+    )
+    from hardware.config import DEFAULT_HARDWARE_PATH, load_hardware_config
+
+    config_path = args.hardware or DEFAULT_HARDWARE_PATH
+    config = load_hardware_config(config_path)
+    log = load_mocap_log(args.log)
+    result = calibrate(
+        log,
+        config,
+        ArmModel.load(),
+        pivot_in_j6_m=args.pivot,
+        estimate_pivot=args.estimate_pivot,
+        estimate_base=args.estimate_base,
+    )
+    area = marker_area_check(log) if log.p_markers_base_m is not None else None
+    if args.json:
+        print(json.dumps(result_to_dict(result), allow_nan=False))
+    else:
+        print(format_report(result, area))
+    if args.write:
+        try:
+            write_offsets(result, config, config_path, force=args.force)
+        except ValueError as exc:
+            print(f"roboship calibrate: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(f"offsets written to {config_path}", file=sys.stderr)
+    return 0 if result.identifiable else 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``roboship`` console script."""
     args = _parser().parse_args(argv)
@@ -193,6 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "campaign":
             return _campaign(args)
+        if args.command == "calibrate":
+            return _calibrate(args)
         if args.command == "emulate-bus":
             from hardware.dynamixel import emulator
 

@@ -1,0 +1,202 @@
+"""The Dynamixel driver against the emulated bus (a separate process on a pty).
+
+Real protocol bytes through the unmodified dynamixel-sdk; the emulator is backed
+by the simulator, so the arm under the bus has real dynamics.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from itertools import pairwise
+
+import numpy as np
+import pytest
+
+from controller.impedance import Stage, gains_for
+from hardware.backend import JointCommand
+from hardware.clock import RealTimeClock
+from hardware.config import HardwareConfig, load_hardware_config
+from hardware.dynamixel.driver import BusFaultError, DynamixelArm
+from hardware.dynamixel.emulator import EmulatorProcess
+from hardware.errors import BackendStateError, CommunicationError
+from hardware.servos import ServoError
+from server.runner import Runner
+from server.simulate import Scenario, build
+
+
+@pytest.fixture(scope="module")
+def emulator() -> Iterator[EmulatorProcess]:
+    with EmulatorProcess(baud=1_000_000, seed=0) as emu:
+        yield emu
+
+
+@pytest.fixture
+def arm(emulator: EmulatorProcess) -> Iterator[DynamixelArm]:
+    emulator.command("drop 0")
+    emulator.command("corrupt 0")
+    emulator.command("delay 0")
+    driver = DynamixelArm(load_hardware_config(), port=emulator.port, baud=emulator.baud)
+    driver.open()
+    try:
+        yield driver
+    finally:
+        driver.close()
+
+
+def test_a_missing_port_is_an_error_with_a_remedy_never_a_fallback() -> None:
+    config = load_hardware_config()
+    with pytest.raises(CommunicationError) as info:
+        DynamixelArm(config, port="/dev/ttyRoboShipNone").open()
+    assert "does not exist" in str(info.value) and "dialout" in info.value.remedy
+    with pytest.raises(CommunicationError, match="no serial port configured"):
+        DynamixelArm(config).open()
+
+
+def test_open_checks_ids_and_models_and_reports_all_problems(emulator: EmulatorProcess) -> None:
+    config = load_hardware_config()
+    servos = list(config.servos)
+    # Expect J6 (an MX-28) at ID 6 (an MX-106), and J5 at an ID nobody has.
+    servos[6] = replace(servos[6], bus_id=6)
+    servos[5] = replace(servos[5], bus_id=42)
+    wrong = HardwareConfig(bus=config.bus, servos=tuple(servos))
+    with pytest.raises(CommunicationError) as info:
+        DynamixelArm(wrong, port=emulator.port, baud=emulator.baud).open()
+    text = str(info.value)
+    assert "J5 (ID 42): no answer" in text
+    assert "J6 (ID 6): model 320 (MX-106), expected 29 (MX-28)" in text
+    assert "Dynamixel Wizard" in text
+
+
+def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
+    first = arm.read()
+    assert first.q_rad.shape == (6,) and not first.torque_enabled
+    assert np.all(first.temperature_c >= 20) and np.all(first.voltage_v > 10)
+    with pytest.raises(BackendStateError, match="enable_torque"):
+        arm.write(JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.0))
+    arm.enable_torque()
+    t0 = time.perf_counter()
+    sent = None
+    while time.perf_counter() - t0 < 0.5:
+        sent = arm.write(JointCommand(torque_nm=np.array([1.5, 0, 0, 0, 0]), q6_goal_rad=0.2))
+        reading = arm.read()
+    assert sent is not None
+    assert sent.torque_nm[0] == pytest.approx(1.5, abs=0.004)
+    assert reading.q_rad[0] - first.q_rad[0] > 0.02  # J1 turned the way it was pushed
+    assert abs(reading.q_rad[5] - 0.2) < 0.05  # the MX-28 went to its goal
+    assert reading.torque_enabled and arm.stats.cycles > 10
+
+
+def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
+    _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
+    clock = RealTimeClock()
+    driver = DynamixelArm(load_hardware_config(), port=emulator.port, baud=emulator.baud,
+                          clock=clock)  # fmt: skip
+    driver.open()
+    try:
+        runner = Runner(driver, model, gains_for("improved"), clock, 0.01)
+        runner.start()
+        runner.set_target(target)
+        latched: list[bool] = []
+
+        def stop(rec) -> bool:  # type: ignore[no-untyped-def]
+            done = rec.diagnostics.stage is Stage.COMPLIANT and rec.reading.magnet_on
+            latched.append(done)
+            return (
+                len(latched) > 1
+                and latched[-2]
+                and done
+                and (
+                    sum(latched) > 100  # 1 s latched
+                )
+            )
+
+        runner.run(15.0, on_tick=stop)
+        assert any(latched)
+        assert runner.memory is not None and runner.memory.stage is Stage.COMPLIANT
+    finally:
+        driver.close()
+
+
+def test_corrupted_and_dropped_packets_are_retried_and_counted(
+    arm: DynamixelArm, emulator: EmulatorProcess
+) -> None:
+    emulator.command("corrupt 0.01")
+    emulator.command("drop 0.01")
+    arm.enable_torque()
+    failures = 0
+    readings = []
+    for _ in range(300):
+        try:
+            readings.append(arm.read())
+        except CommunicationError:
+            failures += 1
+        arm.write(JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.0))
+    assert arm.stats.retries > 0 and arm.stats.timeouts + arm.stats.corrupt > 0
+    assert failures <= 3  # retries absorb 1 % loss
+    # Every reading is fresh: timestamps strictly increase.
+    times = [r.t_s for r in readings]
+    assert all(b > a for a, b in pairwise(times))
+
+
+def test_consecutive_failures_become_a_bus_fault(
+    arm: DynamixelArm, emulator: EmulatorProcess
+) -> None:
+    arm.read()
+    emulator.command("missing 1")
+    try:
+        errors: list[CommunicationError] = []
+        for _ in range(arm.config.bus.max_consecutive_failures):
+            with pytest.raises(CommunicationError) as info:
+                arm.read()
+            errors.append(info.value)
+        assert not isinstance(errors[0], BusFaultError)
+        assert isinstance(errors[-1], BusFaultError)
+        assert arm.stats.consecutive_failures == arm.config.bus.max_consecutive_failures
+    finally:
+        emulator.command("present 1")
+    arm.read()
+    assert arm.stats.consecutive_failures == 0
+
+
+def test_injected_overload_is_a_typed_fault_and_recovers(
+    arm: DynamixelArm, emulator: EmulatorProcess
+) -> None:
+    arm.enable_torque()
+    emulator.command("overload 4")  # J3
+    reading = arm.read()
+    j3 = 3
+    assert reading.errors[j3] & ServoError.OVERLOAD
+    assert reading.torque_limit[j3] == 0.0
+    assert "J3" in reading.shut_down()
+    assert arm.cause_cleared(reading, j3)
+    arm.restore_torque_limit(j3)
+    after = arm.read()
+    assert after.torque_limit[j3] == 1.0 and not after.errors[j3] & ServoError.OVERLOAD
+
+
+def test_200_kbps_works(emulator: EmulatorProcess) -> None:
+    with EmulatorProcess(baud=200_000, seed=1) as slow:
+        driver = DynamixelArm(load_hardware_config(), port=slow.port, baud=200_000)
+        driver.open()
+        try:
+            t0 = time.perf_counter()
+            for _ in range(20):
+                driver.read()
+            per_cycle = (time.perf_counter() - t0) / 20
+        finally:
+            driver.close()
+    # At least the wire time of the bulk read at 200 kbps (request + 7 replies + magnet).
+    assert per_cycle > 0.005
+
+
+@pytest.mark.hardware
+def test_real_arm_answers() -> None:
+    """Against the real arm: ``pytest --run-hardware -m hardware`` (port in the hardware file)."""
+    config = load_hardware_config()
+    if not config.bus.port:
+        pytest.skip("no port configured for the real arm")
+    with DynamixelArm(config) as driver:
+        reading = driver.read()
+        assert np.all(np.isfinite(reading.q_rad))

@@ -1,0 +1,699 @@
+"""The emulated Protocol 1.0 bus: the unmodified dynamixel-sdk against the emulator
+process on a pty (real bytes, real timing), and the in-process core."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from typing import Literal
+
+import numpy as np
+import pytest
+from dynamixel_sdk import (
+    COMM_RX_CORRUPT,
+    COMM_RX_TIMEOUT,
+    COMM_SUCCESS,
+    GroupBulkRead,
+    GroupSyncWrite,
+    PacketHandler,
+    PortHandler,
+)
+from dynamixel_sdk import port_handler as sdk_port_handler
+
+from hardware.backend import JointCommand, JointReading
+from hardware.config import HardwareConfig, load_hardware_config
+from hardware.dynamixel import control_table as ct
+from hardware.dynamixel.emulator import BusEmulator, EmulatorProcess, baud_register
+from hardware.dynamixel.protocol import (
+    BROADCAST_ID,
+    Instruction,
+    instruction_packet,
+    parse_packet,
+    status_packet,
+    wire_time_s,
+)
+from hardware.servos import (
+    AMPS_PER_TORQUE_UNIT,
+    RAD_PER_COUNT,
+    RAD_S_PER_SPEED_UNIT,
+    ServoError,
+    decode_sign_magnitude,
+    encode_sign_magnitude,
+)
+
+BAUD = 200_000
+REG = ct.MX106_TABLE
+CONFIG = load_hardware_config()
+SERVO_IDS = [s.bus_id for s in CONFIG.servos]
+MX106_IDS = [s.bus_id for s in CONFIG.servos if s.model == "MX-106"]
+MAGNET_ID = CONFIG.bus.magnet_id
+
+
+class AnyBaudPortHandler(PortHandler):
+    """dynamixel-sdk 4.1.0 refuses 200 kbps; pyserial sets it with BOTHER on Linux."""
+
+    def getCFlagBaud(self, baudrate: int) -> int:
+        return int(baudrate)
+
+
+# --- the emulator process and the SDK on its pty -------------------------------------------------
+
+
+@pytest.fixture(scope="module", autouse=True)
+def short_timeouts() -> Iterator[None]:
+    old = sdk_port_handler.LATENCY_TIMER
+    sdk_port_handler.LATENCY_TIMER = 4
+    yield
+    sdk_port_handler.LATENCY_TIMER = old
+
+
+@pytest.fixture(scope="module")
+def emu() -> Iterator[EmulatorProcess]:
+    with EmulatorProcess(baud=BAUD, seed=3) as process:
+        yield process
+    assert not process.running
+
+
+@pytest.fixture(scope="module")
+def port(emu: EmulatorProcess) -> Iterator[PortHandler]:
+    handler = AnyBaudPortHandler(emu.port)
+    handler.baudrate = BAUD
+    assert handler.openPort()
+    yield handler
+    handler.closePort()
+
+
+@pytest.fixture(scope="module")
+def ph() -> PacketHandler:
+    return PacketHandler(1.0)
+
+
+@pytest.fixture(autouse=True)
+def clear_faults(request: pytest.FixtureRequest) -> Iterator[None]:
+    yield
+    if "emu" in request.fixturenames:
+        assert request.getfixturevalue("emu").command("clear")["ok"]
+
+
+def raw_transaction(
+    port: PortHandler, ph: PacketHandler, packet: bytes, reply_bytes: int = 6
+) -> tuple[list[int], int]:
+    """Send hand-made bytes, wait for one status packet."""
+    port.clearPort()
+    port.writePort(packet)
+    port.setPacketTimeout(reply_bytes)
+    rx, result = ph.rxPacket(port)
+    return list(rx), int(result)
+
+
+def assert_silent(port: PortHandler, wait_s: float = 0.02) -> None:
+    time.sleep(wait_s)
+    assert port.getBytesAvailable() == 0
+
+
+def bulk_read(
+    port: PortHandler, ph: PacketHandler, blocks: list[tuple[int, int, int]]
+) -> list[tuple[list[int], int, int]]:
+    """BULK_READ of ``(id, address, length)`` blocks the 4.1.0 way: ``bulkReadTx`` by hand
+    (``GroupBulkRead.txPacket`` raises TypeError), then ``readRx`` per ID (keeps the
+    error byte)."""
+    group = GroupBulkRead(port, ph)
+    for bus_id, address, length in blocks:
+        assert group.addParam(bus_id, address, length)
+    group.makeParam()
+    assert ph.bulkReadTx(port, group.param, 3 * len(blocks)) == COMM_SUCCESS
+    out = [ph.readRx(port, bus_id, length) for bus_id, _, length in blocks]
+    port.is_using = False
+    return [(list(d), int(c), int(e)) for d, c, e in out]
+
+
+def sync_write(port: PortHandler, ph: PacketHandler, name: str, values: dict[int, int]) -> None:
+    reg = REG[name]
+    group = GroupSyncWrite(port, ph, reg.address, reg.size)
+    for bus_id, value in values.items():
+        data = [value & 0xFF] if reg.size == 1 else [value & 0xFF, value >> 8]
+        assert group.addParam(bus_id, data)
+    assert group.txPacket() == COMM_SUCCESS
+
+
+def test_ping_every_id_reports_its_model(port: PortHandler, ph: PacketHandler) -> None:
+    for s in CONFIG.servos:
+        model, comm, error = ph.ping(port, s.bus_id)
+        assert (comm, error) == (COMM_SUCCESS, 0), s.name
+        assert model == s.spec.model_number
+    models = [ph.ping(port, i)[0] for i in SERVO_IDS]
+    assert models == [ct.MODEL_MX106] * 6 + [ct.MODEL_MX28]
+    assert ph.ping(port, MAGNET_ID)[:2] == (ct.MODEL_MAGNET_BOARD, COMM_SUCCESS)
+    assert ph.ping(port, 42)[1] == COMM_RX_TIMEOUT
+
+
+def test_sdk_refuses_200k_without_the_cflag_override(emu: EmulatorProcess) -> None:
+    plain = PortHandler(emu.port)
+    assert plain.openPort()  # at the SDK's default 1 Mbps
+    try:
+        assert plain.setBaudRate(BAUD) is False
+    finally:
+        plain.closePort()
+    fixed = AnyBaudPortHandler(emu.port)
+    assert fixed.setBaudRate(BAUD)
+    assert fixed.ser.baudrate == BAUD
+    fixed.closePort()
+
+
+def test_factory_values_and_write_read_back(port: PortHandler, ph: PacketHandler) -> None:
+    assert ph.read1ByteTxRx(port, 4, REG["ID"].address)[:2] == (4, COMM_SUCCESS)
+    assert ph.read1ByteTxRx(port, 4, REG["Baud Rate"].address)[0] == baud_register(BAUD) == 9
+    assert ph.read1ByteTxRx(port, 4, REG["Status Return Level"].address)[0] == 2
+    assert ph.read2ByteTxRx(port, 4, REG["Torque Limit"].address)[0] == 1023
+    assert ph.read1ByteTxRx(port, 4, REG["Shutdown"].address)[0] == 36
+    p_gain = REG["P Gain"].address
+    assert ph.write1ByteTxRx(port, 4, p_gain, 40) == (COMM_SUCCESS, 0)
+    assert ph.read1ByteTxRx(port, 4, p_gain) == (40, COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 4, p_gain, 32) == (COMM_SUCCESS, 0)
+    punch = REG["Punch"].address
+    assert ph.write2ByteTxRx(port, 5, punch, 300) == (COMM_SUCCESS, 0)
+    assert ph.read2ByteTxRx(port, 5, punch) == (300, COMM_SUCCESS, 0)
+    # Read-only register, value out of range, past the end of the table: Range error.
+    position = REG["Present Position"].address
+    assert ph.write2ByteTxRx(port, 5, position, 7) == (COMM_SUCCESS, ServoError.RANGE)
+    assert ph.write2ByteTxRx(port, 5, punch, 5000) == (COMM_SUCCESS, ServoError.RANGE)
+    assert ph.read2ByteTxRx(port, 5, punch)[0] == 300
+    assert ph.write1ByteTxRx(port, 5, ct.TABLE_BYTES, 1) == (COMM_SUCCESS, ServoError.RANGE)
+    assert ph.write2ByteTxRx(port, 5, punch, 0) == (COMM_SUCCESS, 0)
+
+
+def _ping_ms(port: PortHandler, ph: PacketHandler, bus_id: int, n: int = 15) -> float:
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        _, comm, _ = ph.txRxPacket(port, [0xFF, 0xFF, bus_id, 2, Instruction.PING, 0])
+        times.append(time.perf_counter() - t0)
+        assert comm == COMM_SUCCESS
+    return min(times) * 1000.0
+
+
+def test_return_delay_time_and_wire_time_show_in_a_ping(
+    port: PortHandler, ph: PacketHandler
+) -> None:
+    rdt = REG["Return Delay Time"].address
+    wire_ms = wire_time_s(6 + 6, BAUD) * 1000.0  # 6-byte PING + 6-byte status = 0.6 ms
+    slow = _ping_ms(port, ph, 1)  # factory RDT 250 = 500 µs
+    assert ph.write1ByteTxRx(port, 1, rdt, 0) == (COMM_SUCCESS, 0)
+    try:
+        fast = _ping_ms(port, ph, 1)
+    finally:
+        assert ph.write1ByteTxRx(port, 1, rdt, 250) == (COMM_SUCCESS, 0)
+    assert slow >= wire_ms + 0.5
+    assert fast >= wire_ms
+    assert 0.3 < slow - fast < 2.0
+
+
+def test_bulk_read_returns_all_seven_and_the_magnet(port: PortHandler, ph: PacketHandler) -> None:
+    group = GroupBulkRead(port, ph)
+    group.addParam(1, 36, 2)
+    with pytest.raises(TypeError):  # the 4.1.0 defect the workaround exists for
+        group.txPacket()
+    port.is_using = False
+    blocks = [(i, ct.CYCLE_READ_ADDRESS, ct.CYCLE_READ_LENGTH) for i in SERVO_IDS]
+    blocks.append((MAGNET_ID, ct.MAGNET_TABLE["Magnet Energised"].address, 1))
+    results = bulk_read(port, ph, blocks)
+    assert [c for _, c, _ in results] == [COMM_SUCCESS] * 8
+    for data, _, error in results[:7]:
+        assert len(data) == ct.CYCLE_READ_LENGTH and error == 0
+        assert data[0] | data[1] << 8 == 1023  # Torque Limit
+        assert 110 <= data[8] <= 130  # Present Voltage ≈ 12 V
+        assert 20 <= data[9] <= 40  # Present Temperature
+    assert results[7][0] in ([0], [1])
+
+
+def test_magnet_board_switches_the_magnet(port: PortHandler, ph: PacketHandler) -> None:
+    enable = ct.MAGNET_TABLE["Magnet Enable"].address
+    state = ct.MAGNET_TABLE["Magnet Energised"].address
+    assert ph.write1ByteTxRx(port, MAGNET_ID, enable, 1) == (COMM_SUCCESS, 0)
+    assert ph.read1ByteTxRx(port, MAGNET_ID, state) == (1, COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, MAGNET_ID, enable, 0) == (COMM_SUCCESS, 0)
+    assert ph.read1ByteTxRx(port, MAGNET_ID, state) == (0, COMM_SUCCESS, 0)
+
+
+def test_sync_written_goal_torque_moves_the_arm(port: PortHandler, ph: PacketHandler) -> None:
+    sync_write(port, ph, "Torque Ctrl Mode Enable", dict.fromkeys(MX106_IDS, 1))
+    sync_write(port, ph, "Goal Torque", dict.fromkeys(MX106_IDS, 0))
+    sync_write(port, ph, "Torque Enable", dict.fromkeys(SERVO_IDS, 1))
+    try:
+        q0 = ph.read2ByteTxRx(port, 1, REG["Present Position"].address)[0]
+        goals = dict.fromkeys(MX106_IDS, 0)
+        goals[1] = encode_sign_magnitude(400)  # J1 ≈ 2.9 N·m
+        sync_write(port, ph, "Goal Torque", goals)
+        time.sleep(0.25)
+        load, comm, _ = ph.read2ByteTxRx(port, 1, REG["Present Load"].address)
+        assert comm == COMM_SUCCESS and decode_sign_magnitude(load) > 100
+        speed = ph.read2ByteTxRx(port, 1, REG["Present Speed"].address)[0]
+        assert decode_sign_magnitude(speed) > 0
+        q1 = ph.read2ByteTxRx(port, 1, REG["Present Position"].address)[0]
+        assert (q1 - q0) % 4096 > 10  # moved in the positive direction
+    finally:
+        sync_write(port, ph, "Goal Torque", dict.fromkeys(MX106_IDS, 0))
+        sync_write(port, ph, "Torque Enable", dict.fromkeys(SERVO_IDS, 0))
+    assert ph.read1ByteTxRx(port, 1, REG["Torque Enable"].address)[0] == 0
+
+
+def test_overload_sets_the_error_bit_until_torque_limit_is_rewritten(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    limit = REG["Torque Limit"].address
+    answer = emu.command("overload 2")
+    assert answer["ok"] and answer["errors"] & ServoError.OVERLOAD
+    value, comm, error = ph.read2ByteTxRx(port, 2, limit)
+    assert (value, comm) == (0, COMM_SUCCESS) and error & ServoError.OVERLOAD
+    blocks = [(i, ct.CYCLE_READ_ADDRESS, ct.CYCLE_READ_LENGTH) for i in SERVO_IDS]
+    errors = [e for _, _, e in bulk_read(port, ph, blocks)]
+    assert errors[1] & ServoError.OVERLOAD and errors[0] == errors[2] == 0
+    assert ph.ping(port, 2)[2] & ServoError.OVERLOAD
+    assert ph.write2ByteTxRx(port, 2, limit, 1023) == (COMM_SUCCESS, 0)
+    assert ph.read2ByteTxRx(port, 2, limit) == (1023, COMM_SUCCESS, 0)
+
+
+def test_overheat_shuts_down_until_cooled(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    limit = REG["Torque Limit"].address
+    assert emu.command("overheat 4")["ok"]
+    assert ph.read1ByteTxRx(port, 4, REG["Present Temperature"].address)[0] == 85
+    value, _, error = ph.read2ByteTxRx(port, 4, limit)
+    assert value == 0 and error & ServoError.OVERHEATING
+    # Still hot: the rewrite is accepted, and the servo shuts down again at once.
+    assert ph.write2ByteTxRx(port, 4, limit, 1023)[0] == COMM_SUCCESS
+    assert ph.read2ByteTxRx(port, 4, limit)[0] == 0
+    assert emu.command("overheat 4 30")["ok"]
+    assert ph.write2ByteTxRx(port, 4, limit, 1023) == (COMM_SUCCESS, 0)
+    assert ph.read2ByteTxRx(port, 4, limit) == (1023, COMM_SUCCESS, 0)
+
+
+def test_low_supply_voltage_sets_the_voltage_bit(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    voltage = REG["Present Voltage"].address
+    assert emu.command("voltage 5")["ok"]
+    try:
+        time.sleep(0.05)  # the servos sample the supply every 10 ms
+        value, _, error = ph.read1ByteTxRx(port, 6, voltage)
+        assert value <= 50 and error & ServoError.INPUT_VOLTAGE
+    finally:
+        assert emu.command("voltage 12")["ok"]
+    time.sleep(0.05)
+    assert ph.read1ByteTxRx(port, 6, voltage)[2] == 0
+
+
+def test_missing_servo_times_out_and_silences_the_rest_of_a_bulk_read(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    assert emu.command("missing 3")["missing"] == [3]
+    assert ph.ping(port, 3)[1] == COMM_RX_TIMEOUT
+    blocks = [(i, 36, 2) for i in SERVO_IDS]
+    comms = [c for _, c, _ in bulk_read(port, ph, blocks)]
+    assert comms == [COMM_SUCCESS] * 2 + [COMM_RX_TIMEOUT] * 5
+    assert emu.command("present 3")["missing"] == []
+    comms = [c for _, c, _ in bulk_read(port, ph, blocks)]
+    assert comms == [COMM_SUCCESS] * 7
+
+
+def test_corrupted_replies_are_reported_by_the_sdk(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    assert emu.command("corrupt 1.0")["ok"]
+    assert ph.read1ByteTxRx(port, 1, REG["ID"].address)[1] == COMM_RX_CORRUPT
+    assert ph.write1ByteTxRx(port, 1, REG["LED"].address, 0)[0] == COMM_RX_CORRUPT
+    assert emu.command("corrupt 0")["ok"]
+    assert ph.read1ByteTxRx(port, 1, REG["ID"].address) == (1, COMM_SUCCESS, 0)
+    assert emu.command("stats")["stats"]["corrupted"] >= 2
+
+
+def test_drop_and_delay_faults(emu: EmulatorProcess, port: PortHandler, ph: PacketHandler) -> None:
+    assert emu.command("drop 1")["ok"]
+    assert ph.read1ByteTxRx(port, 1, REG["ID"].address)[1] == COMM_RX_TIMEOUT
+    assert emu.command("drop 0")["ok"]
+    assert emu.command("delay 5")["delay_ms"] == 5.0
+    t0 = time.perf_counter()
+    assert ph.read1ByteTxRx(port, 1, REG["ID"].address)[1] == COMM_SUCCESS
+    assert time.perf_counter() - t0 >= 0.005
+    stats = emu.command("stats")["stats"]
+    assert stats["dropped"] >= 1 and stats["packets"] > stats["dropped"]
+    assert emu.command("bogus")["ok"] is False
+    assert emu.command("drop 2")["ok"] is False
+    assert emu.command("missing 77")["ok"] is False
+
+
+def test_bad_checksum_gets_the_checksum_error_bit(
+    emu: EmulatorProcess, port: PortHandler, ph: PacketHandler
+) -> None:
+    before = emu.command("stats")["stats"]["checksum_errors"]
+    bad = bytearray(instruction_packet(1, Instruction.READ, bytes([3, 1])))
+    bad[-1] ^= 0x55
+    rx, comm = raw_transaction(port, ph, bytes(bad))
+    assert comm == COMM_SUCCESS and rx[2] == 1 and rx[4] & ServoError.CHECKSUM
+    bad = bytearray(instruction_packet(BROADCAST_ID, Instruction.WRITE, bytes([25, 1])))
+    bad[-1] ^= 0x55
+    port.clearPort()
+    port.writePort(bytes(bad))
+    assert_silent(port)
+    assert ph.read1ByteTxRx(port, 1, REG["LED"].address)[0] == 0  # dropped, not executed
+    assert emu.command("stats")["stats"]["checksum_errors"] == before + 2
+
+
+def test_broadcast_write_gets_no_reply(port: PortHandler, ph: PacketHandler) -> None:
+    led = REG["LED"].address
+    port.clearPort()
+    port.writePort(instruction_packet(BROADCAST_ID, Instruction.WRITE, bytes([led, 1])))
+    assert_silent(port)
+    assert [ph.read1ByteTxRx(port, i, led)[0] for i in SERVO_IDS] == [1] * 7
+    assert ph.write1ByteTxOnly(port, BROADCAST_ID, led, 0) == COMM_SUCCESS
+    assert_silent(port)
+    assert [ph.read1ByteTxRx(port, i, led)[0] for i in SERVO_IDS] == [0] * 7
+
+
+def test_status_return_level_0_answers_only_ping(port: PortHandler, ph: PacketHandler) -> None:
+    srl = REG["Status Return Level"].address
+    # The reply follows the level the packet arrived under.
+    assert ph.write1ByteTxRx(port, 4, srl, 0) == (COMM_SUCCESS, 0)
+    try:
+        assert ph.read1ByteTxRx(port, 4, REG["ID"].address)[1] == COMM_RX_TIMEOUT
+        ping = [0xFF, 0xFF, 4, 2, Instruction.PING, 0]
+        assert ph.txRxPacket(port, ping)[1] == COMM_SUCCESS
+        assert ph.ping(port, 4)[1] == COMM_RX_TIMEOUT  # the SDK's ping also READs the model
+        assert bulk_read(port, ph, [(4, 3, 1)])[0][1] == COMM_RX_TIMEOUT
+    finally:
+        assert ph.write1ByteTxOnly(port, 4, srl, 2) == COMM_SUCCESS
+        time.sleep(0.01)
+    assert ph.read1ByteTxRx(port, 4, REG["ID"].address) == (4, COMM_SUCCESS, 0)
+
+
+def test_emulator_process_exits_cleanly() -> None:
+    process = EmulatorProcess(baud=1_000_000, wire_timing=False, seed=1).start()
+    try:
+        assert process.info["wire_timing"] is False
+        assert process.command("stats")["stats"]["packets"] == 0
+        proc = process._proc
+    finally:
+        process.close()
+    assert proc is not None and proc.returncode == 0
+    process.close()  # idempotent
+
+
+# --- the core, in-process --------------------------------------------------------------------
+
+
+class FakeSim:
+    """Just enough of SimulatedArm to see what the emulator asks of it."""
+
+    def __init__(self) -> None:
+        self.q = np.zeros(6)
+        self.dq = np.zeros(6)
+        self.load = np.zeros(7)
+        self.errors = np.zeros(7, dtype=np.int64)
+        self.limit = np.ones(7)
+        self.temperature = np.full(7, 30.0)
+        self.voltage = 12.0
+        self.magnet = False
+        self.enabled = False
+        self.commands: list[JointCommand] = []
+        self.restored: list[int | None] = []
+
+    def read(self) -> JointReading:
+        return JointReading(
+            t_s=1.0,
+            q_rad=self.q,
+            dq_rad_s=self.dq,
+            load=self.load,
+            temperature_c=self.temperature,
+            voltage_v=np.full(7, self.voltage),
+            errors=self.errors,
+            torque_limit=self.limit,
+            torque_enabled=self.enabled,
+            magnet_on=self.magnet,
+        )
+
+    def write(self, command: JointCommand) -> JointCommand:
+        assert self.enabled
+        self.commands.append(command)
+        return command
+
+    def enable_torque(self) -> None:
+        self.enabled = True
+
+    def disable_torque(self) -> None:
+        self.enabled = False
+
+    def set_magnet(self, on: bool) -> None:
+        self.magnet = on
+
+    def restore_torque_limit(self, servo: int | None = None) -> None:
+        assert servo is not None
+        self.restored.append(servo)
+        self.errors[servo] &= ~int(ServoError.OVERLOAD)
+        self.limit[servo] = 1.0
+
+    def force_overload(self, servo: int) -> None:
+        self.errors[servo] |= int(ServoError.OVERLOAD)
+        self.limit[servo] = 0.0
+
+    def set_temperature(self, servo: int, temperature_c: float) -> None:
+        self.temperature[servo] = temperature_c
+
+    def set_supply_voltage(self, voltage_v: float) -> None:
+        self.voltage = voltage_v
+
+
+def make(
+    config: HardwareConfig = CONFIG, *, wire_timing: bool = True, seed: int = 0
+) -> tuple[BusEmulator, FakeSim]:
+    sim = FakeSim()
+    return BusEmulator(config, sim, baud=1_000_000, wire_timing=wire_timing, seed=seed), sim
+
+
+def parse(reply: bytes) -> tuple[int, int, bytes]:
+    pkt, _ = parse_packet(reply)
+    assert pkt is not None and pkt.checksum_ok
+    return pkt.servo_id, pkt.code, pkt.params
+
+
+def read(emu: BusEmulator, bus_id: int, name: str, table: dict[str, ct.Register] = REG) -> int:
+    reg = table[name]
+    replies = emu.handle(
+        instruction_packet(bus_id, Instruction.READ, bytes([reg.address, reg.size]))
+    )
+    _, _, data = parse(replies[0][1])
+    return int.from_bytes(data, "little")
+
+
+def write(emu: BusEmulator, bus_id: int, name: str, value: int) -> list[tuple[float, bytes]]:
+    reg = REG[name]
+    data = bytes([reg.address]) + value.to_bytes(reg.size, "little")
+    return emu.handle(instruction_packet(bus_id, Instruction.WRITE, data))
+
+
+def sync(emu: BusEmulator, name: str, values: dict[int, int]) -> None:
+    reg = REG[name]
+    params = bytes([reg.address, reg.size])
+    for bus_id, value in values.items():
+        params += bytes([bus_id]) + value.to_bytes(reg.size, "little")
+    assert emu.handle(instruction_packet(BROADCAST_ID, Instruction.SYNC_WRITE, params)) == []
+
+
+def test_reg_write_waits_for_action() -> None:
+    emu, sim = make()
+    sync(emu, "Torque Enable", dict.fromkeys(SERVO_IDS, 1))
+    assert sim.enabled
+    goal = REG["Goal Position"]
+    before = read(emu, 7, "Goal Position")
+    params = bytes([goal.address]) + (1000).to_bytes(2, "little")
+    replies = emu.handle(instruction_packet(7, Instruction.REG_WRITE, params))
+    assert parse(replies[0][1]) == (7, 0, b"")
+    assert read(emu, 7, "Registered") == 1
+    assert read(emu, 7, "Goal Position") == before
+    n = len(sim.commands)
+    assert emu.handle(instruction_packet(BROADCAST_ID, Instruction.ACTION)) == []
+    assert read(emu, 7, "Goal Position") == 1000
+    assert read(emu, 7, "Registered") == 0
+    assert len(sim.commands) == n + 1
+    assert sim.commands[-1].q6_goal_rad == pytest.approx((1000 - 2048) * RAD_PER_COUNT)
+    # Nothing registered any more: ACTION to one ID is an Instruction error.
+    replies = emu.handle(instruction_packet(7, Instruction.ACTION))
+    assert parse(replies[0][1])[1] == ServoError.INSTRUCTION
+    # A REG_WRITE that could not be written is refused at once, and nothing is registered.
+    bad = bytes([REG["Present Load"].address, 1, 0])
+    assert parse(emu.handle(instruction_packet(7, Instruction.REG_WRITE, bad))[0][1])[1] == 8
+    assert read(emu, 7, "Registered") == 0
+
+
+def test_bulk_read_order_duplicates_and_timing() -> None:
+    emu, sim = make()
+    sim.q[1] = 0.5
+    params = bytes([0, 2, 3, 36, 2, 1, 36, 4, 3, 0])  # ID 3, ID 1, ID 3 again (ignored)
+    packet = instruction_packet(BROADCAST_ID, Instruction.BULK_READ, params)
+    replies = emu.handle(packet, t_s=10.0)
+    assert [parse(r)[0] for _, r in replies] == [3, 1]
+    slave = CONFIG.servos[2]
+    expected = round(slave.offset_counts + slave.direction * 0.5 / RAD_PER_COUNT) % 4096
+    assert parse(replies[0][1])[2] == expected.to_bytes(2, "little")
+    # Wire timing at 1 Mbps: 16-byte request, then per reply 500 µs RDT + 8 bytes.
+    first = wire_time_s(len(packet), 1_000_000) + 500e-6 + wire_time_s(8, 1_000_000)
+    assert replies[0][0] == pytest.approx(first)
+    assert replies[1][0] == pytest.approx(first + 500e-6 + wire_time_s(8, 1_000_000))
+    # A device that does not answer silences every later one.
+    params = bytes([0, 2, 1, 36, 2, 9, 36, 2, 2, 36])
+    replies = emu.handle(instruction_packet(BROADCAST_ID, Instruction.BULK_READ, params))
+    assert [parse(r)[0] for _, r in replies] == [1]
+    emu.faults.missing.add(2)
+    params = bytes([0, 2, 1, 36, 2, 2, 36, 2, 3, 36])
+    replies = emu.handle(instruction_packet(BROADCAST_ID, Instruction.BULK_READ, params))
+    assert [parse(r)[0] for _, r in replies] == [1]
+    # BULK_READ is a broadcast instruction.
+    replies = emu.handle(instruction_packet(1, Instruction.BULK_READ, bytes([0, 2, 1, 36])))
+    assert parse(replies[0][1])[1] == ServoError.INSTRUCTION
+
+
+def test_busy_bus_delays_the_next_transaction() -> None:
+    emu, _ = make()
+    ping = instruction_packet(1, Instruction.PING)
+    one = wire_time_s(6, 1_000_000) + 500e-6 + wire_time_s(6, 1_000_000)
+    assert emu.handle(ping, t_s=0.0)[0][0] == pytest.approx(one)
+    assert emu.handle(ping, t_s=0.0001)[0][0] == pytest.approx(2 * one - 0.0001)
+    assert emu.handle(ping, t_s=5.0)[0][0] == pytest.approx(one)
+    emu, _ = make(wire_timing=False)
+    assert emu.handle(ping, t_s=0.0)[0][0] == 0.0
+
+
+def test_present_registers_follow_the_simulator() -> None:
+    config = replace(
+        CONFIG,
+        servos=tuple(
+            replace(s, offset_counts=1000.0 + 10 * i) for i, s in enumerate(CONFIG.servos)
+        ),
+    )
+    emu, sim = make(config)
+    sim.q[:] = [0.1, -0.3, 0.2, 0.0, 1.0, -0.5]
+    sim.dq[1] = 1.0
+    sim.load[2] = 0.25
+    sim.temperature[4] = 61.0
+    sim.voltage = 11.7
+    for s in config.servos:
+        counts = round(s.offset_counts + s.direction * sim.q[s.joint] / RAD_PER_COUNT) % 4096
+        assert read(emu, s.bus_id, "Present Position") == counts
+    speed = round(1.0 / RAD_S_PER_SPEED_UNIT)
+    assert read(emu, 2, "Present Speed") == speed  # master, direction +1: CCW
+    assert read(emu, 3, "Present Speed") == speed | 0x400  # slave, direction −1: CW
+    assert read(emu, 3, "Present Load") == 250 | 0x400
+    assert read(emu, 3, "Current") == 2048 - round(0.25 * 1023)
+    assert read(emu, 5, "Present Temperature") == 61
+    assert read(emu, 1, "Present Voltage") == 117
+    assert read(emu, 2, "Moving") == 1 and read(emu, 1, "Moving") == 0
+    assert read(emu, 1, "Model Number") == 320 and read(emu, 7, "Model Number") == 29
+    magnet = ct.MAGNET_TABLE
+    assert read(emu, MAGNET_ID, "Model Number", magnet) == ct.MODEL_MAGNET_BOARD
+    write(emu, MAGNET_ID, "Torque Enable", 1)  # address 24 = Magnet Enable on the board
+    assert sim.magnet and read(emu, MAGNET_ID, "Magnet Energised", magnet) == 1
+
+
+@pytest.mark.parametrize("pairing", ["commanded", "hardware"])
+def test_goal_torque_becomes_joint_torque(pairing: Literal["commanded", "hardware"]) -> None:
+    config = replace(CONFIG, bus=replace(CONFIG.bus, joint2_pairing=pairing))
+    emu, sim = make(config)
+    unit = AMPS_PER_TORQUE_UNIT * config.torque_constant_nm_per_a
+    assert read(emu, 3, "Drive Mode") == (ct.DRIVE_MODE_SLAVE if pairing == "hardware" else 0)
+    sync(emu, "Torque Ctrl Mode Enable", {i: 1 for i in MX106_IDS if i != 4})  # not J3
+    sync(emu, "Torque Enable", dict.fromkeys(SERVO_IDS[:-1], 1))
+    assert not sim.enabled  # J6 still off: the simulator has one enable for all
+    sync(emu, "Torque Enable", {7: 1})
+    assert sim.enabled
+    raw = {1: 100, 2: 200, 3: encode_sign_magnitude(-150), 4: 300, 5: encode_sign_magnitude(-5)}
+    sync(emu, "Goal Torque", raw)
+    tau = sim.commands[-1].torque_nm
+    j2 = 2 * 200 if pairing == "hardware" else 200 + 150  # slave's direction is −1
+    assert tau == pytest.approx(np.array([100, j2, 0, -5, 0]) * unit)
+    write(emu, 1, "Torque Limit", 50)  # Goal Torque is capped by Torque Limit
+    assert sim.commands[-1].torque_nm[0] == pytest.approx(50 * unit)
+    write(emu, 2, "Torque Enable", 0)
+    assert not sim.enabled
+
+
+def test_torque_limit_shutdown_and_restore() -> None:
+    emu, sim = make()
+    assert emu.command("overload 2")["errors"] == ServoError.OVERLOAD
+    assert read(emu, 2, "Torque Limit") == 0
+    replies = emu.handle(instruction_packet(2, Instruction.PING))
+    assert parse(replies[0][1])[1] == ServoError.OVERLOAD
+    replies = write(emu, 2, "Torque Limit", 800)
+    assert sim.restored == [1] and parse(replies[0][1])[1] == 0
+    assert read(emu, 2, "Torque Limit") == 800
+    write(emu, 2, "Torque Limit", 900)  # not shut down: just a write
+    assert sim.restored == [1]
+
+
+def test_protocol_errors_and_status_return_levels() -> None:
+    emu, _ = make()
+
+    def error_of(packet: bytes) -> int:
+        return parse(emu.handle(packet)[0][1])[1]
+
+    assert error_of(instruction_packet(1, 0x33)) == ServoError.INSTRUCTION
+    assert error_of(instruction_packet(1, Instruction.READ, bytes([3]))) == ServoError.INSTRUCTION
+    beyond = emu.handle(instruction_packet(1, Instruction.READ, bytes([72, 4])))
+    _, error, data = parse(beyond[0][1])
+    assert error == ServoError.RANGE and len(data) == 4
+    assert error_of(instruction_packet(7, Instruction.READ, bytes([71, 2]))) == 0  # gap: zeros
+    goal_torque = bytes([REG["Goal Torque"].address, 10, 0])
+    assert error_of(instruction_packet(7, Instruction.WRITE, goal_torque)) == ServoError.RANGE
+    bad = bytearray(instruction_packet(1, Instruction.PING))
+    bad[-1] ^= 1
+    assert error_of(bytes(bad)) == ServoError.CHECKSUM
+    bad = bytearray(instruction_packet(BROADCAST_ID, Instruction.PING))
+    bad[-1] ^= 1
+    assert emu.handle(bytes(bad)) == []
+    assert emu.stats.checksum_errors == 2
+    # Lock: EEPROM refuses writes until power-off.
+    write(emu, 1, "Lock", 1)
+    assert parse(write(emu, 1, "Return Delay Time", 0)[0][1])[1] == ServoError.RANGE
+    # SRL 1: READ answered, WRITE not; SRL 0: only PING.
+    write(emu, 5, "Status Return Level", 1)
+    assert write(emu, 5, "LED", 1) == []
+    assert read(emu, 5, "LED") == 1
+    write(emu, 5, "Status Return Level", 0)
+    assert emu.handle(instruction_packet(5, Instruction.READ, bytes([3, 1]))) == []
+    assert parse(emu.handle(instruction_packet(5, Instruction.PING))[0][1])[0] == 5
+    # An ID change answers from the old ID, then the device is at the new one.
+    assert parse(write(emu, 6, "ID", 42)[0][1])[0] == 6
+    assert read(emu, 42, "ID") == 42
+    assert emu.handle(instruction_packet(6, Instruction.PING)) == []
+    # FACTORY_RESET: factory values, ID kept.
+    replies = emu.handle(instruction_packet(42, Instruction.FACTORY_RESET))
+    assert parse(replies[0][1]) == (42, 0, b"")
+    assert read(emu, 42, "Return Delay Time") == 250
+
+
+def test_stream_parsing_and_faults_in_process() -> None:
+    emu, _ = make(seed=7)
+    ping = instruction_packet(1, Instruction.PING)
+    out = emu.feed(b"\x00\x13" + ping + ping[:3], t_s=0.0)
+    assert len(out) == 1
+    assert len(emu.feed(ping[3:], t_s=0.001)) == 1  # the rest of the split packet
+    emu.feed(ping[:4], t_s=1.0)
+    assert emu.feed(ping[4:], t_s=1.5) == []  # more than 100 ms between bytes: dropped
+    t = time.perf_counter() + 10.0
+    assert emu.command("corrupt 1")["ok"]
+    _, reply = emu.handle(ping)[0]
+    pkt, _ = parse_packet(reply)
+    assert pkt is not None and not pkt.checksum_ok and reply[:5] == status_packet(1, 0)[:5]
+    assert emu.command("corrupt 0")["ok"] and emu.command("drop 1")["ok"]
+    assert emu.handle(ping) == []
+    assert emu.command("clear")["faults"]["drop"] == 0.0
+    assert emu.command("delay 3")["ok"]
+    assert emu.handle(ping, t_s=t)[0][0] == pytest.approx(0.003 + 0.00062)
+    stats = emu.command("stats")["stats"]
+    assert (stats["dropped"], stats["corrupted"]) == (1, 1)
+    assert emu.command("overheat 9")["ok"] is False
+    assert "quit" in emu.command("help")["commands"]
+
+
+def test_baud_register_values() -> None:
+    assert [baud_register(b) for b in (1_000_000, 200_000, 57_600, 3_000_000)] == [1, 9, 34, 252]

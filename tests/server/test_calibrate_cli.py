@@ -1,0 +1,66 @@
+"""``roboship calibrate``: a log in, offsets out into the hardware file the driver reads."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from controller.model import ArmModel
+from hardware.calibration import save_mocap_log, synthesize_log
+from hardware.config import DEFAULT_HARDWARE_PATH, load_hardware_config
+
+TRUE = [2060, 2030, 2048, 2070, 2040, 2052]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "server.cli", "calibrate", *args],
+                          capture_output=True, text=True)  # fmt: skip
+
+
+def test_calibrate_writes_offsets_the_driver_reads(tmp_path: Path) -> None:
+    config = load_hardware_config()
+    log = synthesize_log(ArmModel.load(), config, TRUE, n=800, seed=2, pivot_in_j6_m=[0.06, 0.02, 0.0],
+                         noise_m=0.001, gap_fraction=0.1)  # fmt: skip
+    csv = tmp_path / "log.csv"
+    save_mocap_log(log, csv)
+    hw = tmp_path / "arm.toml"
+    shutil.copy(DEFAULT_HARDWARE_PATH, hw)
+    out = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw), "--write", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["identifiable"]
+    written = load_hardware_config(hw)
+    got = [written.joint_servo(j).offset_counts for j in range(6)]
+    np.testing.assert_allclose(got, TRUE, atol=1.0)
+
+
+def test_a_degenerate_log_is_flagged_and_not_written(tmp_path: Path) -> None:
+    config = load_hardware_config()
+    log = synthesize_log(ArmModel.load(), config, TRUE, n=600, seed=3, pivot_in_j6_m=[0.06, 0.02, 0.0],
+                         noise_m=0.001, gap_fraction=0.0, frozen_joints=(3,))  # fmt: skip
+    csv = tmp_path / "log.csv"
+    save_mocap_log(log, csv)
+    hw = tmp_path / "arm.toml"
+    shutil.copy(DEFAULT_HARDWARE_PATH, hw)
+    before = hw.read_text()
+    out = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw), "--write")
+    assert out.returncode == 2
+    assert "not identifiable" in out.stderr and "J4" in out.stderr
+    assert hw.read_text() == before
+
+
+def test_a_malformed_log_names_the_line(tmp_path: Path) -> None:
+    csv = tmp_path / "bad.csv"
+    csv.write_text(
+        "t_s,j1_counts,j2_counts,j3_counts,j4_counts,j5_counts,j6_counts,pivot_x_m,pivot_y_m,pivot_z_m\n"
+        "0.0,2048,2048,2048,2048,2048,2048,0.1,0.2,0.3\n"
+        "0.1,2048,abc,2048,2048,2048,2048,0.1,0.2,0.3\n"
+    )
+    out = _cli(str(csv), "--pivot", "0.06,0.02,0")
+    assert out.returncode == 2
+    assert "line 3" in out.stderr and "j2_counts" in out.stderr
