@@ -18,14 +18,23 @@ TRUE = [2060, 2030, 2048, 2070, 2040, 2052]
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "server.cli", "calibrate", *args],
-                          capture_output=True, text=True)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "server.cli", "calibrate", *args], capture_output=True, text=True
+    )
 
 
 def test_calibrate_writes_offsets_the_driver_reads(tmp_path: Path) -> None:
     config = load_hardware_config()
-    log = synthesize_log(ArmModel.load(), config, TRUE, n=800, seed=2, pivot_in_j6_m=[0.06, 0.02, 0.0],
-                         noise_m=0.001, gap_fraction=0.1)  # fmt: skip
+    log = synthesize_log(
+        ArmModel.load(),
+        config,
+        TRUE,
+        n=800,
+        seed=2,
+        pivot_in_j6_m=[0.06, 0.02, 0.0],
+        noise_m=0.001,
+        gap_fraction=0.1,
+    )
     csv = tmp_path / "log.csv"
     save_mocap_log(log, csv)
     hw = tmp_path / "arm.toml"
@@ -41,8 +50,17 @@ def test_calibrate_writes_offsets_the_driver_reads(tmp_path: Path) -> None:
 
 def test_a_degenerate_log_is_flagged_and_not_written(tmp_path: Path) -> None:
     config = load_hardware_config()
-    log = synthesize_log(ArmModel.load(), config, TRUE, n=600, seed=3, pivot_in_j6_m=[0.06, 0.02, 0.0],
-                         noise_m=0.001, gap_fraction=0.0, frozen_joints=(3,))  # fmt: skip
+    log = synthesize_log(
+        ArmModel.load(),
+        config,
+        TRUE,
+        n=600,
+        seed=3,
+        pivot_in_j6_m=[0.06, 0.02, 0.0],
+        noise_m=0.001,
+        gap_fraction=0.0,
+        frozen_joints=(3,),
+    )
     csv = tmp_path / "log.csv"
     save_mocap_log(log, csv)
     hw = tmp_path / "arm.toml"
