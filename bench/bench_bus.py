@@ -37,7 +37,7 @@ def _driver_rate(arm: DynamixelArm) -> float:
 def _one_at_a_time_rate(arm: DynamixelArm) -> float:
     """The report's scheme: per servo a READ of position/speed/load, then per MX-106 a
     WRITE of Goal Torque that waits for its status packet."""
-    port, ph = arm._port, arm._packet  # noqa: SLF001 - benchmark of the same bus
+    port, ph = arm._port, arm._packet
     ids = [s.bus_id for s in arm.config.servos]
     torque_ids = [s.bus_id for s in arm.config.servos if s.model == "MX-106"]
     n = CYCLES // 3

@@ -241,7 +241,13 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``roboship`` console script."""
-    args = _parser().parse_args(argv)
+    raw = list(sys.argv[1:] if argv is None else argv)
+    if raw[:1] == ["emulate-bus"]:
+        # Its options are the emulator's own; hand them over untouched.
+        from hardware.dynamixel import emulator
+
+        return int(emulator.main(raw[1:]))
+    args = _parser().parse_args(raw)
     try:
         if args.command == "simulate":
             return _simulate(args)
@@ -249,10 +255,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _campaign(args)
         if args.command == "calibrate":
             return _calibrate(args)
-        if args.command == "emulate-bus":
-            from hardware.dynamixel import emulator
-
-            return int(emulator.main(args.args))
     except (InvalidTargetError, UnreachableTargetError, ModelFileError, BackendError) as exc:
         print(f"roboship {args.command}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -41,11 +41,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import heapq
 import json
 import os
 import random
 import select
+import struct
 import subprocess
 import sys
 import time
@@ -53,7 +55,7 @@ import tty
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -78,6 +80,9 @@ from hardware.servos import (
     decode_sign_magnitude,
     encode_sign_magnitude,
 )
+
+if TYPE_CHECKING:
+    from hardware.sim import SimConfig
 
 #: Return Delay Time unit [s].
 RDT_UNIT_S = 2e-6
@@ -153,6 +158,10 @@ class EmulatedArm(Protocol):
     def set_supply_voltage(self, voltage_v: float) -> None: ...
 
 
+def _clamp(value: int, low: int, high: int) -> int:
+    return low if value < low else high if value > high else value
+
+
 def baud_register(baud: int) -> int:
     """The Baud Rate (address 4) value nearest to ``baud``: 2 Mbps / (v + 1), and the
     MX extras 250 = 2.25 M, 251 = 2.5 M, 252 = 3 M."""
@@ -202,6 +211,9 @@ class BusStats:
     max_late_ms: float = 0.0
 
 
+_FORMATS = {1: struct.Struct("<B"), 2: struct.Struct("<H")}
+
+
 class _Device:
     """One device on the bus: its control table as bytes."""
 
@@ -227,6 +239,10 @@ class _Device:
         for reg in self.table.values():
             for a in range(reg.address, reg.address + reg.size):
                 self.owner[a] = reg
+        self.slots = {
+            r.name: (r.address, _FORMATS[r.size], (1 << (8 * r.size)) - 1)
+            for r in self.table.values()
+        }
         self.ram = bytearray(self.size)
         self.registered: tuple[int, bytes] | None = None
         self.torque_limit_set = 0
@@ -267,13 +283,12 @@ class _Device:
         return name in self.table
 
     def get(self, name: str) -> int:
-        reg = self.table[name]
-        return int.from_bytes(self.ram[reg.address : reg.address + reg.size], "little")
+        address, fmt, _ = self.slots[name]
+        return int(fmt.unpack_from(self.ram, address)[0])
 
     def put(self, name: str, value: int) -> None:
-        reg = self.table[name]
-        mask = (1 << (8 * reg.size)) - 1
-        self.ram[reg.address : reg.address + reg.size] = (value & mask).to_bytes(reg.size, "little")
+        address, fmt, mask = self.slots[name]
+        fmt.pack_into(self.ram, address, value & mask)
 
     @property
     def rdt_s(self) -> float:
@@ -408,36 +423,47 @@ class BusEmulator:
 
     def refresh(self) -> JointReading:
         """Read the simulator once and update every Present register."""
-        r = self.sim.read()
-        self._reading = r
-        self.last_refresh_s = time.perf_counter()
+        r = self.sim_read()
+        q, dq, loads = r.q_rad.tolist(), r.dq_rad_s.tolist(), r.load.tolist()
+        volts, temps = r.voltage_v.tolist(), r.temperature_c.tolist()
+        tick = int(r.t_s * 1000.0) % 32768
         for dev in self.servos:
             assert dev.servo is not None and dev.config is not None
             i, s = dev.servo, dev.config
             d = s.direction
-            counts = round(s.offset_counts + d * float(r.q_rad[s.joint]) / RAD_PER_COUNT)
-            speed = round(d * float(r.dq_rad_s[s.joint]) / RAD_S_PER_SPEED_UNIT)
-            load = float(r.load[i]) * d
+            counts = round(s.offset_counts + d * q[s.joint] / RAD_PER_COUNT)
+            speed = round(d * dq[s.joint] / RAD_S_PER_SPEED_UNIT)
+            load = d * loads[i]
             dev.put("Present Position", counts % COUNTS_PER_REV)
             dev.put("Present Speed", encode_sign_magnitude(speed))
             dev.put("Present Load", encode_sign_magnitude(round(load * 1000.0)))
-            dev.put("Present Voltage", int(np.clip(round(float(r.voltage_v[i]) * 10), 0, 255)))
-            dev.put("Present Temperature", int(np.clip(round(float(r.temperature_c[i])), 0, 255)))
+            dev.put("Present Voltage", _clamp(round(volts[i] * 10.0), 0, 255))
+            dev.put("Present Temperature", _clamp(round(temps[i]), 0, 255))
             dev.put("Moving", int(speed != 0))
-            dev.put("Realtime Tick", int(r.t_s * 1000.0) % 32768)
-            shut_down = float(r.torque_limit[i]) <= 0.0
-            dev.put("Torque Limit", 0 if shut_down else dev.torque_limit_set)
+            dev.put("Realtime Tick", tick)
+            dev.put("Torque Limit", self._torque_limit(dev))
             if dev.has("Current"):
-                current = 2048 + round(load * MAGNITUDE_MAX)
-                dev.put("Current", int(np.clip(current, 0, 4095)))
+                dev.put("Current", _clamp(2048 + round(load * MAGNITUDE_MAX), 0, 4095))
         for dev in self.devices:
             if dev.servo is None:
                 dev.put("Magnet Energised", int(r.magnet_on))
         return r
 
+    def sim_read(self) -> JointReading:
+        """Read the simulator once (error bits, shutdowns) without touching the registers."""
+        self._reading = self.sim.read()
+        self.last_refresh_s = time.perf_counter()
+        return self._reading
+
     def tick(self) -> None:
-        """Let the simulator catch up with the clock while the bus is idle."""
-        self.refresh()
+        """Let the simulator catch up with the clock while the bus is idle (the registers
+        are updated when a packet reads them)."""
+        self.sim_read()
+
+    def _torque_limit(self, dev: _Device) -> int:
+        """Torque Limit as the servo has it now: 0 after a shutdown, else the last write."""
+        assert dev.servo is not None
+        return 0 if float(self._reading.torque_limit[dev.servo]) <= 0.0 else dev.torque_limit_set
 
     def servo_errors(self, dev: _Device) -> int:
         """The simulator's error bits of a device (0 for the magnet board)."""
@@ -452,7 +478,7 @@ class BusEmulator:
             assert dev.servo is not None and dev.config is not None
             if not dev.has("Goal Torque") or dev.get("Torque Ctrl Mode Enable") != 1:
                 continue
-            cap = dev.get("Torque Limit")
+            cap = self._torque_limit(dev)
             units = max(-cap, min(cap, decode_sign_magnitude(dev.get("Goal Torque"))))
             servo_nm[dev.servo] = dev.config.direction * units * self._unit_nm
         tau = np.zeros(N_TORQUE_JOINTS)
@@ -504,7 +530,7 @@ class BusEmulator:
             self.sim.write(self.joint_command())
             changed = True
         if changed:
-            self.refresh()
+            self.sim_read()
 
     # --- packets -----------------------------------------------------------------------------
 
@@ -578,9 +604,12 @@ class BusEmulator:
             self.stats.checksum_errors += 1
             if target is None or not self._answers(target.srl, code):
                 return []
-            self.refresh()
+            self.sim_read()
             return [self._status(target, target.rdt_s, int(ServoError.CHECKSUM))]
-        self.refresh()
+        if code in (Instruction.READ, Instruction.BULK_READ, Instruction.FACTORY_RESET):
+            self.refresh()  # one simulator read per packet; registers only when read
+        else:
+            self.sim_read()
         # Settings the reply follows are those the packet arrived under.
         srl = target.srl if target is not None else 0
         rdt = target.rdt_s if target is not None else 0.0
@@ -881,8 +910,40 @@ class PtyBus:
                 while time.perf_counter() < due:
                     pass
                 self._send_due()
-            if time.perf_counter() - emu.last_refresh_s > IDLE_TICK_S:
+            now = time.perf_counter()
+            reply_soon = bool(self._pending) and self._pending[0][0] - now < 2 * SPIN_S
+            if now - emu.last_refresh_s > IDLE_TICK_S and not reply_soon:
                 emu.tick()
+
+
+def warm_up(tank_path: str | None, sim_config: SimConfig) -> None:
+    """Run a throwaway simulator through falling, driven swings, wall contact and the
+    magnet in lock-step (≈0.3 s of CPU), so that no compiled kernel is loaded for the
+    first time — a 5–200 ms stall — while the bus is serving."""
+    from hardware.clock import LockstepClock
+    from hardware.sim import default_sim
+
+    clock = LockstepClock()
+    sim = default_sim(clock, tank_path=tank_path, config=sim_config)
+    sim.open()
+
+    def run(duration_s: float, torque_nm: Sequence[float] | None = None) -> None:
+        end = clock.now() + duration_s
+        while clock.now() < end:
+            clock.sleep_until(clock.now() + 0.01)
+            if torque_nm is None:
+                sim.read()
+            else:
+                sim.write(JointCommand(torque_nm=np.array(torque_nm), q6_goal_rad=0.3))
+
+    run(0.5)
+    sim.enable_torque()
+    run(1.0, [3.0, 0.0, 0.0, 0.0, 0.0])
+    run(1.0, [-3.0, 2.0, 3.0, 1.0, 1.0])
+    sim.set_magnet(True)
+    run(1.0, [0.0, -4.0, -2.0, -1.0, -1.0])
+    sim.restore_torque_limit()
+    sim.close()
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -909,6 +970,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from controller.errors import ModelFileError
 
     parser = _parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--"]:  # ``roboship emulate-bus -- --baud 200000``
+        argv = argv[1:]
     args = parser.parse_args(argv)
     try:
         config = load_hardware_config(args.config)
@@ -921,8 +985,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hardware.clock import RealTimeClock
     from hardware.sim import SimConfig, default_sim
 
+    sim_config = SimConfig(seed=args.seed)
     try:
-        sim = default_sim(RealTimeClock(), tank_path=args.tank, config=SimConfig(seed=args.seed))
+        warm_up(args.tank, sim_config)
+        sim = default_sim(RealTimeClock(), tank_path=args.tank, config=sim_config)
     except ModelFileError as exc:
         print(f"emulate-bus: {exc}", file=sys.stderr)
         return 2
@@ -931,6 +997,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         config, sim, baud=baud, wire_timing=not args.no_wire_timing, seed=args.seed
     )
     bus = PtyBus(emulator)
+    gc.collect()
+    gc.freeze()  # fewer and shorter collections while serving
     try:
         bus.answer(
             {

@@ -1,0 +1,761 @@
+"""The control loop: the one thread that owns the arm.
+
+Rules (ARCHITECTURE.md): only this thread calls the backend and touches the
+controller memory; everyone else sends a :data:`Command` through :meth:`ControlLoop.submit`
+and reads the latest immutable :class:`Snapshot` from :meth:`ControlLoop.latest`.
+
+Safety for a brakeless arm (zero torque means it falls):
+
+* **protective stop** (``POST /api/stop``, K overruns, bus failures, a servo
+  shutdown): hold the pose with gravity compensation — or stay latched on the wall
+  if the magnet holds it; latched until resume.
+* **emergency stop**: acts within one control period (the command is taken at the
+  start of the next tick and the hold torque written in it), then parks the arm at
+  low speed (:mod:`controller.park`) and only then removes torque; latched.
+  This is a software stop; it supplements, never replaces, a hardwired e-stop.
+* **resume** never starts motion: it re-seeds the controller from the measured
+  pose (hold, no jump) and clears the setpoint; the operator sends a new one.
+* An exception in the loop puts the arm in a gravity-compensated hold, marks the
+  loop faulted and raises an alarm; the thread never dies silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.impedance import (
+    ArmState,
+    ControlCommand,
+    Diagnostics,
+    Gains,
+    Memory,
+    Stage,
+    Transition,
+    initial_memory,
+    release,
+    step,
+)
+from controller.model import ArmModel
+from controller.park import ParkGains, ParkMemory, park_step, start_park
+from controller.target import Target
+from hardware.backend import ArmBackend, JointCommand, JointReading
+from hardware.clock import Clock
+from hardware.errors import CommunicationError
+from hardware.servos import SERVOS, ServoError
+from hardware.sim import PARK_Q_RAD
+from server.alarms import AlarmBook, AlarmKind, Severity
+
+log = logging.getLogger(__name__)
+FloatArray = npt.NDArray[np.float64]
+
+
+class LoopState(StrEnum):
+    """What the loop is doing with the arm."""
+
+    STARTING = "starting"
+    RUNNING = "running"
+    PROTECTIVE_STOP = "protective_stop"
+    ESTOP_PARKING = "estop_parking"
+    ESTOPPED = "estopped"
+    FAULTED = "faulted"
+    STOPPED = "stopped"
+
+
+# --- commands (immutable, sent through the queue) ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class SetTarget:
+    """Pursue a validated wall setpoint."""
+
+    target: Target
+    setpoint_id: str
+
+
+@dataclass(frozen=True)
+class ClearTarget:
+    """Drop the setpoint and hold the pose."""
+
+
+@dataclass(frozen=True)
+class ProtectiveStop:
+    """Hold (latched) until resume."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class EmergencyStop:
+    """Hold now, park slowly, then torque off (latched)."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class Resume:
+    """Leave a stop: re-seed from the measured pose and hold; never moves by itself."""
+
+
+@dataclass(frozen=True)
+class ReleaseLatch:
+    """Operator release of the magnet latch."""
+
+
+@dataclass(frozen=True)
+class SetGains:
+    """New controller gains, applied between ticks."""
+
+    gains: Gains
+
+
+@dataclass(frozen=True)
+class AckAlarm:
+    """Acknowledge a latched alarm."""
+
+    alarm_id: int
+
+
+@dataclass(frozen=True)
+class RecoverServo:
+    """Rewrite a shut-down servo's Torque Limit (only once its cause has cleared)."""
+
+    servo: int
+
+
+@dataclass(frozen=True)
+class InjectFault:
+    """Simulator only: force ``overload``/``overheat`` on a servo or set the supply voltage."""
+
+    kind: str
+    servo: int = 0
+    value: float = 0.0
+
+
+Command = (
+    SetTarget | ClearTarget | ProtectiveStop | EmergencyStop | Resume | ReleaseLatch | SetGains
+    | AckAlarm | RecoverServo | InjectFault
+)  # fmt: skip
+
+
+# --- the snapshot --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class Timing:
+    """Loop timing.
+
+    Attributes:
+        period_s: Nominal period [s].
+        last_period_s: Measured period of the last tick [s].
+        last_work_s: Time the last tick's work took [s].
+        cycles: Ticks so far.
+        overruns: Ticks whose work exceeded the period.
+        consecutive_overruns: Overruns in a row now.
+        comm_failures: Failed backend reads so far.
+    """
+
+    period_s: float
+    last_period_s: float
+    last_work_s: float
+    cycles: int
+    overruns: int
+    consecutive_overruns: int
+    comm_failures: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class Snapshot:
+    """Everything the world may know after one tick. Immutable; replaced every tick.
+
+    Attributes:
+        seq: Tick number.
+        t_s: Loop clock time [s].
+        wall_time: Unix time of the tick [s] (for clients' latency figures).
+        state: Loop state and ``reason`` for it.
+        reason: Why the loop is in that state.
+        reading: The backend reading of this tick (``None`` if the read failed).
+        diagnostics: The controller's diagnostics (``None`` when parking or torque off).
+        stage: Controller stage.
+        transitions: The last stage changes, newest last.
+        setpoint_id: Id of the setpoint being pursued.
+        target: The setpoint being pursued.
+        magnet_on: Magnet commanded on.
+        alarms: Latched alarms (JSON-able dicts).
+        collisions: Simulator collisions now (JSON-able dicts; empty on a real arm).
+        timing: Loop timing.
+        backend: ``sim`` or ``dynamixel``.
+    """
+
+    seq: int
+    t_s: float
+    wall_time: float
+    state: LoopState
+    reason: str
+    reading: JointReading | None
+    diagnostics: Diagnostics | None
+    stage: Stage
+    transitions: tuple[Transition, ...]
+    setpoint_id: str | None
+    target: Target | None
+    magnet_on: bool
+    alarms: tuple[dict[str, Any], ...]
+    collisions: tuple[dict[str, Any], ...]
+    timing: Timing
+    backend: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form sent to clients and recorded (see server/schemas.py)."""
+        r, d = self.reading, self.diagnostics
+        tgt = self.target
+        out: dict[str, Any] = {
+            "type": "state",
+            "seq": self.seq,
+            "t_s": round(self.t_s, 4),
+            "wall_time": self.wall_time,
+            "backend": self.backend,
+            "loop": {
+                "state": self.state.value,
+                "reason": self.reason,
+                "period_s": self.timing.period_s,
+                "last_period_s": self.timing.last_period_s,
+                "last_work_s": self.timing.last_work_s,
+                "cycles": self.timing.cycles,
+                "overruns": self.timing.overruns,
+                "comm_failures": self.timing.comm_failures,
+            },
+            "stage": self.stage.value,
+            "stage_reason": self.transitions[-1].reason if self.transitions else "",
+            "transitions": [
+                {"stage": t.stage.value, "t_s": round(t.t_s, 3), "reason": t.reason}
+                for t in self.transitions
+            ],
+            "setpoint": None
+            if tgt is None
+            else {
+                "id": self.setpoint_id,
+                "wall": tgt.wall,
+                "u_m": tgt.u_m,
+                "v_m": tgt.v_m,
+                "p_world_m": _round(tgt.p_wall_world_m),
+                "normal_world": _round(tgt.normal_world),
+                "p_desired_world_m": _round(tgt.p_desired_world_m),
+            },
+            "magnet_on": self.magnet_on,
+            "alarms": list(self.alarms),
+            "collisions": list(self.collisions),
+            "q_rad": None if r is None else _round(r.q_rad),
+            "dq_rad_s": None if r is None else _round(r.dq_rad_s),
+            "servos": None
+            if r is None
+            else [
+                {
+                    "name": s.name,
+                    "temperature_c": float(r.temperature_c[i]),
+                    "load": float(r.load[i]),
+                    "voltage_v": float(r.voltage_v[i]),
+                    "torque_limit": float(r.torque_limit[i]),
+                    "errors": [e.name for e in ServoError if e and e & int(r.errors[i])],
+                }
+                for i, s in enumerate(SERVOS)
+            ],
+        }
+        if d is not None:
+            out.update(
+                {
+                    "p_ee_world_m": _round(d.p_ee_world_m),
+                    "y_ee_world": _round(d.R_world_ee[:, 1]),
+                    "position_error_m": round(d.position_error_m, 5),
+                    "orientation_error_rad": round(d.orientation_error_rad, 5),
+                    "e_p_world_m": _round(d.e_p_world_m),
+                    "within_margin": d.within_margin,
+                    "saturated": [bool(x) for x in d.saturated],
+                    "torques_nm": {
+                        "spring": _round(d.tau_spring_nm),
+                        "damping": _round(d.tau_damping_nm),
+                        "gravity": _round(d.tau_gravity_nm),
+                        "integral": _round(d.tau_integral_nm),
+                        "integral_position": _round(d.tau_integral_position_nm),
+                        "integral_orientation": _round(d.tau_integral_orientation_nm),
+                        "constant": _round(d.tau_constant_nm),
+                        "total": _round(d.tau_total_nm),
+                    },
+                }
+            )
+        else:
+            out.update(
+                {
+                    "p_ee_world_m": None,
+                    "y_ee_world": None,
+                    "position_error_m": None,
+                    "orientation_error_rad": None,
+                    "e_p_world_m": None,
+                    "within_margin": False,
+                    "saturated": None,
+                    "torques_nm": None,
+                }
+            )
+        return out
+
+
+def _round(a: npt.ArrayLike, digits: int = 5) -> list[float]:
+    return [round(float(x), digits) for x in np.asarray(a).ravel()]
+
+
+@dataclass
+class _Shared:
+    """The only mutable state shared across threads: one reference, swapped atomically."""
+
+    snapshot: Snapshot | None = None
+    events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=1000))
+    events_total: int = 0
+
+
+class ControlLoop:
+    """The control loop thread.
+
+    Args:
+        backend: The arm (not yet opened; the loop thread opens and closes it).
+        arm: The nominal model, mounted where the arm is.
+        gains: Initial controller gains.
+        clock: The clock shared with the backend (real time in the server).
+        period_s: Control period [s].
+        backend_name: ``sim`` or ``dynamixel`` (for snapshots).
+        overrun_limit: Consecutive overruns that trigger a protective stop.
+        comm_failure_limit: Consecutive failed reads that trigger a protective stop.
+        park_q_rad: The rest pose of the emergency stop's park move [rad].
+        park_on_shutdown: Park before removing torque when the loop stops (a real,
+            brakeless arm); a simulator can skip it.
+        alarms: The alarm book (owned by this thread once started).
+    """
+
+    def __init__(
+        self,
+        backend: ArmBackend,
+        arm: ArmModel,
+        gains: Gains,
+        clock: Clock,
+        period_s: float,
+        *,
+        backend_name: str = "sim",
+        overrun_limit: int = 5,
+        comm_failure_limit: int = 5,
+        park_q_rad: npt.ArrayLike = PARK_Q_RAD,
+        park_on_shutdown: bool = True,
+        alarms: AlarmBook | None = None,
+    ) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError("period_s must be positive")
+        self.backend = backend
+        self.arm = arm
+        self.clock = clock
+        self.period_s = period_s
+        self.backend_name = backend_name
+        self._gains = gains
+        self._overrun_limit = overrun_limit
+        self._comm_failure_limit = comm_failure_limit
+        self._park_q = np.asarray(park_q_rad, dtype=np.float64)
+        self._park_gains = ParkGains()
+        self._park_on_shutdown = park_on_shutdown
+        self.alarms = alarms or AlarmBook()
+        self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._shared = _Shared()
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._start_error: BaseException | None = None
+        # Loop-thread state (never touched by other threads).
+        self._data = arm.create_data()
+        self._state = LoopState.STARTING
+        self._reason = ""
+        self._memory: Memory | None = None
+        self._park: ParkMemory | None = None
+        self._target: Target | None = None
+        self._setpoint_id: str | None = None
+        self._magnet = False
+        self._transitions: deque[Transition] = deque(maxlen=50)
+        self._seq = 0
+        self._overruns = 0
+        self._consecutive_overruns = 0
+        self._comm_failures = 0
+        self._consecutive_comm = 0
+        self._last_tick_start = 0.0
+        self._last_work = 0.0
+        self._last_period = 0.0
+
+    # --- lifecycle (called from other threads) ---------------------------------------------------
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Start the thread; returns once the arm is open and held, or raises why not."""
+        if self._thread is not None:
+            raise RuntimeError("the control loop is already started")
+        self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            self._stop.set()
+            raise TimeoutError("the control loop did not become ready")
+        if self._start_error is not None:
+            self._thread.join(timeout_s)
+            raise self._start_error
+
+    def stop(self, timeout_s: float = 15.0) -> None:
+        """Park the arm (if torque is on), remove torque, close the backend, join."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.error("control loop did not stop within %.1f s", timeout_s)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        """The thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def submit(self, command: Command) -> None:
+        """Queue a command for the next tick (never blocks)."""
+        self._commands.put_nowait(command)
+
+    def latest(self) -> Snapshot | None:
+        """The snapshot of the last tick."""
+        return self._shared.snapshot
+
+    def events_since(self, index: int) -> tuple[int, list[dict[str, Any]]]:
+        """Events (transitions, alarms) appended after ``index``; returns the new index."""
+        total = self._shared.events_total
+        events = list(self._shared.events)
+        first = total - len(events)
+        return total, events[max(index - first, 0) :]
+
+    # --- the thread -----------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self.backend.open()
+            reading = self.backend.read()
+            self._memory = initial_memory(self.arm, self._data, _state(reading))
+            self.backend.enable_torque()
+            self._state = LoopState.RUNNING
+            self._reason = "holding the pose; waiting for a setpoint"
+        except BaseException as exc:
+            self._start_error = exc
+            self._state = LoopState.STOPPED
+            self._ready.set()
+            try:
+                self.backend.close()
+            except Exception:
+                log.exception("closing the backend after a failed start")
+            return
+        self._ready.set()
+        next_t = self.clock.now()
+        self._last_tick_start = next_t
+        try:
+            while not self._stop.is_set():
+                start = self.clock.now()
+                self._last_period = start - self._last_tick_start
+                self._last_tick_start = start
+                self._tick(start)
+                self._last_work = self.clock.now() - start
+                next_t += self.period_s
+                if self._last_work > self.period_s:
+                    self._overruns += 1
+                    self._consecutive_overruns += 1
+                    if self._consecutive_overruns == self._overrun_limit:
+                        self._alarm(AlarmKind.WATCHDOG, "loop",
+                                    f"{self._overrun_limit} control periods overran in a row",
+                                    Severity.CRITICAL)  # fmt: skip
+                        self._protective_stop("watchdog: the loop overran its period")
+                    if self.clock.now() > next_t:
+                        next_t = self.clock.now()  # skip missed periods, don't burst
+                else:
+                    self._consecutive_overruns = 0
+                self.clock.sleep_until(next_t)
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        """Park if torque is on, then close (torque off)."""
+        try:
+            if self._park_on_shutdown and self._state not in (
+                LoopState.ESTOPPED,
+                LoopState.STOPPED,
+            ):
+                deadline = self.clock.now() + 10.0
+                self._enter_estop("console shutting down: parking before torque off")
+                while self._state is LoopState.ESTOP_PARKING and self.clock.now() < deadline:
+                    t = self.clock.now()
+                    self._tick(t)
+                    self.clock.sleep_until(t + self.period_s)
+        except Exception:
+            log.exception("parking at shutdown failed")
+        finally:
+            try:
+                self.backend.close()
+            except Exception:
+                log.exception("closing the backend")
+            self._state = LoopState.STOPPED
+            self._publish(self.clock.now(), None, None)
+
+    def _tick(self, t: float) -> None:
+        try:
+            self._drain_commands(t)
+            try:
+                reading = self.backend.read()
+            except CommunicationError as exc:
+                self._read_failed(t, exc)
+                return
+            if self._consecutive_comm:
+                self.alarms.clear(AlarmKind.COMMUNICATION, "bus", t)
+            self._consecutive_comm = 0
+            changed = self.alarms.update_from_reading(t, reading)
+            if any(a.kind == AlarmKind.SERVO_SHUTDOWN and a.active for a in changed) and (
+                self._state is LoopState.RUNNING
+            ):
+                names = ", ".join(a.source for a in changed if a.kind == AlarmKind.SERVO_SHUTDOWN)
+                self._protective_stop(f"servo shutdown on {names}: holding with the others")
+            for a in changed:
+                self._event({"type": "alarm", **self.alarms.to_dict(a)})
+            diag = self._control(t, reading)
+            self._publish(t, reading, diag)
+        except Exception as exc:
+            log.exception("control loop tick failed")
+            self._fault(t, exc)
+
+    def _control(self, t: float, reading: JointReading) -> Diagnostics | None:
+        state = _state(reading)
+        if self._state is LoopState.ESTOPPED:
+            return None
+        if self._state is LoopState.ESTOP_PARKING:
+            if self._park is None:
+                self._park = start_park(state)
+            command, self._park, parked = park_step(
+                self.arm, self._data, state, self._park_q, self._park_gains, self._park,
+                self._gains.torque_limit_nm,
+            )  # fmt: skip
+            self._send(command)
+            if parked:
+                self.backend.disable_torque()
+                self._state = LoopState.ESTOPPED
+                self._reason = "parked and torque off (emergency stop); resume to re-enable"
+                self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+            return None
+        if self._state is LoopState.FAULTED:
+            # Gravity-compensated hold without the controller that failed.
+            tau = self.arm.gravity(self._data, state.q_rad)
+            tau = np.clip(tau, -self._gains.torque_limit_nm, self._gains.torque_limit_nm)
+            self._send(ControlCommand(torque_nm=tau, q6_goal_rad=float(state.q_rad[5]),
+                                      magnet_on=self._magnet))  # fmt: skip
+            return None
+        assert self._memory is not None
+        command, self._memory, diag = step(
+            self.arm, self._data, state, self._target, self._gains, self._memory
+        )
+        if diag.transition is not None:
+            self._transitions.append(diag.transition)
+            self._event({"type": "stage", "stage": diag.transition.stage.value,
+                         "t_s": diag.transition.t_s, "reason": diag.transition.reason})  # fmt: skip
+        self._send(command)
+        return diag
+
+    def _send(self, command: ControlCommand) -> None:
+        if command.magnet_on != self._magnet:
+            self.backend.set_magnet(command.magnet_on)
+            self._magnet = command.magnet_on
+        self.backend.write(
+            JointCommand(torque_nm=command.torque_nm[:5], q6_goal_rad=command.q6_goal_rad)
+        )
+
+    # --- commands --------------------------------------------------------------------------------
+
+    def _drain_commands(self, t: float) -> None:
+        while True:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(t, command)
+
+    def _apply(self, t: float, command: Command) -> None:
+        moving_allowed = self._state is LoopState.RUNNING
+        if isinstance(command, SetTarget):
+            if not moving_allowed:
+                self._event({"type": "rejected", "command": "setpoint",
+                             "reason": f"loop is {self._state.value}: resume first"})  # fmt: skip
+                return
+            self._target, self._setpoint_id = command.target, command.setpoint_id
+        elif isinstance(command, ClearTarget):
+            self._target, self._setpoint_id = None, None
+        elif isinstance(command, ProtectiveStop):
+            self._protective_stop(command.reason)
+        elif isinstance(command, EmergencyStop):
+            self._enter_estop(command.reason)
+        elif isinstance(command, Resume):
+            self._resume(t)
+        elif isinstance(command, ReleaseLatch):
+            if self._memory is not None and self._memory.stage is Stage.COMPLIANT:
+                self._memory, transition = release(self._memory, t)
+                self._transitions.append(transition)
+                self._event({"type": "stage", "stage": transition.stage.value, "t_s": t,
+                             "reason": transition.reason})  # fmt: skip
+        elif isinstance(command, SetGains):
+            self._gains = command.gains
+        elif isinstance(command, AckAlarm):
+            try:
+                alarm = self.alarms.ack(command.alarm_id, t)
+                self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
+            except KeyError:
+                self._event({"type": "rejected", "command": "ack",
+                             "reason": f"no alarm {command.alarm_id}"})  # fmt: skip
+        elif isinstance(command, RecoverServo):
+            self._recover(t, command.servo)
+        elif isinstance(command, InjectFault):
+            self._inject(command)
+
+    def _protective_stop(self, reason: str) -> None:
+        if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED, LoopState.STOPPED):
+            return
+        latched = self._memory is not None and self._memory.stage is Stage.COMPLIANT
+        if not latched:
+            self._target, self._setpoint_id = None, None  # hold where it is
+        self._state = LoopState.PROTECTIVE_STOP
+        self._reason = reason + ("; staying latched on the wall" if latched else "; holding")
+        self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
+
+    def _enter_estop(self, reason: str) -> None:
+        if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED):
+            return
+        self._target, self._setpoint_id = None, None
+        self._park = None  # started from the measured pose at the next reading
+        self._state = LoopState.ESTOP_PARKING
+        self._reason = f"{reason}: holding, parking slowly, then torque off"
+        self._alarm(AlarmKind.ESTOP, "operator", self._reason, Severity.CRITICAL)
+
+    def _resume(self, t: float) -> None:
+        if self._state is LoopState.RUNNING:
+            return
+        reading = self.backend.read()
+        if self._state is LoopState.ESTOPPED:
+            self.backend.enable_torque()
+        self._memory = initial_memory(self.arm, self._data, _state(reading))
+        self._target, self._setpoint_id = None, None
+        self._magnet = bool(reading.magnet_on)
+        self._state = LoopState.RUNNING
+        self._reason = "resumed: holding the measured pose; send a setpoint to move"
+        self.alarms.clear(AlarmKind.PROTECTIVE_STOP, "loop", t)
+        self.alarms.clear(AlarmKind.ESTOP, "operator", t)
+        self.alarms.clear(AlarmKind.CONTROLLER_FAULT, "loop", t)
+        self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+
+    def _recover(self, t: float, servo: int) -> None:
+        if not 0 <= servo < len(SERVOS):
+            self._event({"type": "rejected", "command": "recover", "reason": f"no servo {servo}"})
+            return
+        reading = self.backend.read()
+        name = SERVOS[servo].name
+        errors = ServoError(int(reading.errors[servo]))
+        cooling = reading.temperature_c[servo] > 75.0
+        if errors & (ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE) or cooling:
+            self._event({"type": "rejected", "command": "recover",
+                         "reason": f"{name}: the cause is still present ({errors!r}, "
+                                   f"{reading.temperature_c[servo]:.0f} °C); wait"})  # fmt: skip
+            return
+        self.backend.restore_torque_limit(servo)
+        after = self.backend.read()
+        if self._memory is not None and self._state is not LoopState.ESTOPPED:
+            # The joint comes back where it sagged to: hold there, no jump.
+            self._memory = initial_memory(self.arm, self._data, _state(after))
+            self._target, self._setpoint_id = None, None
+        self._event({"type": "recovered", "servo": name, "t_s": t})
+
+    def _inject(self, command: InjectFault) -> None:
+        backend: Any = self.backend
+        if not hasattr(backend, "force_overload"):
+            self._event({"type": "rejected", "command": "inject",
+                         "reason": "fault injection exists on the simulator only"})  # fmt: skip
+            return
+        if command.kind == "overload":
+            backend.force_overload(command.servo)
+        elif command.kind == "overheat":
+            backend.set_temperature(command.servo, command.value or 85.0)
+        elif command.kind == "voltage":
+            backend.set_supply_voltage(command.value)
+
+    # --- failures ------------------------------------------------------------------------------
+
+    def _read_failed(self, t: float, exc: CommunicationError) -> None:
+        self._comm_failures += 1
+        self._consecutive_comm += 1
+        self._alarm(AlarmKind.COMMUNICATION, "bus", f"bus read failed: {exc}", Severity.WARNING)
+        if self._consecutive_comm == self._comm_failure_limit:
+            self._alarm(AlarmKind.BUS_FAULT, "bus",
+                        f"{self._comm_failure_limit} bus cycles failed in a row: the servos hold "
+                        "their last torque; check cable and power", Severity.CRITICAL)  # fmt: skip
+            self._protective_stop("bus failure")
+        self._publish(t, None, None)
+
+    def _fault(self, t: float, exc: BaseException) -> None:
+        self._state = LoopState.FAULTED
+        self._reason = f"controller fault: {type(exc).__name__}: {exc}; gravity hold"
+        try:
+            self._alarm(AlarmKind.CONTROLLER_FAULT, "loop", self._reason, Severity.CRITICAL)
+            self._publish(t, None, None)
+        except Exception:
+            log.exception("publishing the fault")
+
+    def _alarm(self, kind: AlarmKind, source: str, message: str, severity: Severity) -> None:
+        alarm = self.alarms.raise_alarm(self.clock.now(), kind, source, message, severity=severity)
+        self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
+
+    def _event(self, record: dict[str, Any]) -> None:
+        self._shared.events.append({"t_s": round(self.clock.now(), 3), **record})
+        self._shared.events_total += 1
+
+    def _publish(self, t: float, reading: JointReading | None, diag: Diagnostics | None) -> None:
+        self._seq += 1
+        collisions: tuple[dict[str, Any], ...] = ()
+        backend: Any = self.backend
+        if hasattr(backend, "collisions"):
+            collisions = tuple(
+                {"link": c.link, "obstacle": c.obstacle, "depth_m": round(c.depth_m, 4)}
+                for c in backend.collisions
+            )
+        self._shared.snapshot = Snapshot(
+            seq=self._seq,
+            t_s=t,
+            wall_time=time.time(),
+            state=self._state,
+            reason=self._reason,
+            reading=reading,
+            diagnostics=diag,
+            stage=self._memory.stage if self._memory is not None else Stage.HOLD,
+            transitions=tuple(self._transitions),
+            setpoint_id=self._setpoint_id,
+            target=self._target,
+            magnet_on=self._magnet,
+            alarms=tuple(self.alarms.to_dict(a) for a in self.alarms.latched()),
+            collisions=collisions,
+            timing=Timing(
+                period_s=self.period_s,
+                last_period_s=self._last_period,
+                last_work_s=self._last_work,
+                cycles=self._seq,
+                overruns=self._overruns,
+                consecutive_overruns=self._consecutive_overruns,
+                comm_failures=self._comm_failures,
+            ),
+            backend=self.backend_name,
+        )
+
+
+def _state(reading: JointReading) -> ArmState:
+    return ArmState(t_s=reading.t_s, q_rad=np.asarray(reading.q_rad), dq_rad_s=reading.dq_rad_s)
