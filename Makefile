@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/roboship simulate --wall inner_hull --at 1.2,0.75
+	$(BIN)/roboship serve
 
 test: lint typecheck pytest
 

@@ -1,6 +1,7 @@
 """``roboship``: the command line of the console.
 
 Subcommands:
+    serve        the console: control loop, REST/WebSocket API, operator page
     simulate     one wall setpoint, headless, with a summary (simulator or Dynamixel bus)
     campaign     many reachable wall setpoints, aggregate figures
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
@@ -82,6 +83,21 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--baud", type=int, default=None, help="baud rate for --backend dynamixel")
     sim.add_argument("--hardware", default=None, help="hardware file (IDs, offsets)")
     _add_controller_options(sim)
+
+    serve = sub.add_parser("serve", help="the console: control loop, REST/WebSocket API, page")
+    serve.add_argument(
+        "--backend",
+        choices=("sim", "dynamixel"),
+        default=None,
+        help="simulator (default) or the Dynamixel servos",
+    )
+    serve.add_argument("--port", default=None, help="serial device for --backend dynamixel")
+    serve.add_argument("--baud", type=int, default=None, help="bus baud rate")
+    serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    serve.add_argument("--http-port", type=int, default=None, help="HTTP port (default 8000)")
+    serve.add_argument("--viser-port", type=int, default=None, help="3D view port (8080)")
+    serve.add_argument("--config", default=None, help="settings TOML file")
+    serve.add_argument("--mode", choices=("seed", "improved"), default=None)
 
     emu = sub.add_parser(
         "emulate-bus",
@@ -239,6 +255,50 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0 if result.identifiable else 1
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    overrides = {
+        k: v
+        for k, v in {
+            "backend": args.backend,
+            "port": args.port,
+            "baud": args.baud,
+            "host": args.host,
+            "http_port": args.http_port,
+            "viser_port": args.viser_port,
+            "mode": args.mode,
+        }.items()
+        if v is not None
+    }
+    settings = Settings.load(args.config, **overrides)
+    if settings.backend == "dynamixel" and not settings.port:
+        from hardware.config import load_hardware_config
+
+        if not load_hardware_config(settings.hardware_file).bus.port:
+            print(
+                "roboship serve: --backend dynamixel needs --port DEVICE (or bus.port in the "
+                "hardware file); it never falls back to the simulator",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
+    host = settings.host
+    url = f"http://{'localhost' if host in ('127.0.0.1', '0.0.0.0') else host}:{settings.http_port}"
+    print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")
+    print(f"  API docs {url}/docs ; commands need 'Authorization: Bearer {settings.token}'")
+    uvicorn.run(
+        create_app(settings),
+        host=host,
+        port=settings.http_port,
+        log_level="warning",
+        ws_max_size=65536,
+    )
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``roboship`` console script."""
     raw = list(sys.argv[1:] if argv is None else argv)
@@ -253,6 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "campaign":
             return _campaign(args)
+        if args.command == "serve":
+            return _serve(args)
         if args.command == "calibrate":
             return _calibrate(args)
     except (InvalidTargetError, UnreachableTargetError, ModelFileError, BackendError) as exc:

@@ -27,6 +27,7 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -143,9 +144,17 @@ class InjectFault:
 
 
 Command = (
-    SetTarget | ClearTarget | ProtectiveStop | EmergencyStop | Resume | ReleaseLatch | SetGains
-    | AckAlarm | RecoverServo | InjectFault
-)  # fmt: skip
+    SetTarget
+    | ClearTarget
+    | ProtectiveStop
+    | EmergencyStop
+    | Resume
+    | ReleaseLatch
+    | SetGains
+    | AckAlarm
+    | RecoverServo
+    | InjectFault
+)
 
 
 # --- the snapshot --------------------------------------------------------------------------------
@@ -369,6 +378,7 @@ class ControlLoop:
         self._park_on_shutdown = park_on_shutdown
         self.alarms = alarms or AlarmBook()
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._sinks: list[Callable[[Snapshot], None]] = []
         self._shared = _Shared()
         self._ready = threading.Event()
         self._stop = threading.Event()
@@ -418,9 +428,21 @@ class ControlLoop:
             self._thread = None
 
     @property
+    def gains(self) -> Gains:
+        """The gains in use (an immutable value; read from any thread)."""
+        return self._gains
+
+    @property
     def running(self) -> bool:
         """The thread is alive."""
         return self._thread is not None and self._thread.is_alive()
+
+    def add_sink(self, sink: Callable[[Snapshot], None]) -> None:
+        """Call ``sink(snapshot)`` from the loop thread after every tick; it must not block
+        (the recorder's queue put, for instance). Add sinks before :meth:`start`."""
+        if self._thread is not None:
+            raise RuntimeError("add sinks before starting the loop")
+        self._sinks.append(sink)
 
     def submit(self, command: Command) -> None:
         """Queue a command for the next tick (never blocks)."""
@@ -471,9 +493,12 @@ class ControlLoop:
                     self._overruns += 1
                     self._consecutive_overruns += 1
                     if self._consecutive_overruns == self._overrun_limit:
-                        self._alarm(AlarmKind.WATCHDOG, "loop",
-                                    f"{self._overrun_limit} control periods overran in a row",
-                                    Severity.CRITICAL)  # fmt: skip
+                        self._alarm(
+                            AlarmKind.WATCHDOG,
+                            "loop",
+                            f"{self._overrun_limit} control periods overran in a row",
+                            Severity.CRITICAL,
+                        )
                         self._protective_stop("watchdog: the loop overran its period")
                     if self.clock.now() > next_t:
                         next_t = self.clock.now()  # skip missed periods, don't burst
@@ -539,9 +564,14 @@ class ControlLoop:
             if self._park is None:
                 self._park = start_park(state)
             command, self._park, parked = park_step(
-                self.arm, self._data, state, self._park_q, self._park_gains, self._park,
+                self.arm,
+                self._data,
+                state,
+                self._park_q,
+                self._park_gains,
+                self._park,
                 self._gains.torque_limit_nm,
-            )  # fmt: skip
+            )
             self._send(command)
             if parked:
                 self.backend.disable_torque()
@@ -553,8 +583,11 @@ class ControlLoop:
             # Gravity-compensated hold without the controller that failed.
             tau = self.arm.gravity(self._data, state.q_rad)
             tau = np.clip(tau, -self._gains.torque_limit_nm, self._gains.torque_limit_nm)
-            self._send(ControlCommand(torque_nm=tau, q6_goal_rad=float(state.q_rad[5]),
-                                      magnet_on=self._magnet))  # fmt: skip
+            self._send(
+                ControlCommand(
+                    torque_nm=tau, q6_goal_rad=float(state.q_rad[5]), magnet_on=self._magnet
+                )
+            )
             return None
         assert self._memory is not None
         command, self._memory, diag = step(
@@ -562,8 +595,14 @@ class ControlLoop:
         )
         if diag.transition is not None:
             self._transitions.append(diag.transition)
-            self._event({"type": "stage", "stage": diag.transition.stage.value,
-                         "t_s": diag.transition.t_s, "reason": diag.transition.reason})  # fmt: skip
+            self._event(
+                {
+                    "type": "stage",
+                    "stage": diag.transition.stage.value,
+                    "t_s": diag.transition.t_s,
+                    "reason": diag.transition.reason,
+                }
+            )
         self._send(command)
         return diag
 
@@ -589,8 +628,13 @@ class ControlLoop:
         moving_allowed = self._state is LoopState.RUNNING
         if isinstance(command, SetTarget):
             if not moving_allowed:
-                self._event({"type": "rejected", "command": "setpoint",
-                             "reason": f"loop is {self._state.value}: resume first"})  # fmt: skip
+                self._event(
+                    {
+                        "type": "rejected",
+                        "command": "setpoint",
+                        "reason": f"loop is {self._state.value}: resume first",
+                    }
+                )
                 return
             self._target, self._setpoint_id = command.target, command.setpoint_id
         elif isinstance(command, ClearTarget):
@@ -605,8 +649,14 @@ class ControlLoop:
             if self._memory is not None and self._memory.stage is Stage.COMPLIANT:
                 self._memory, transition = release(self._memory, t)
                 self._transitions.append(transition)
-                self._event({"type": "stage", "stage": transition.stage.value, "t_s": t,
-                             "reason": transition.reason})  # fmt: skip
+                self._event(
+                    {
+                        "type": "stage",
+                        "stage": transition.stage.value,
+                        "t_s": t,
+                        "reason": transition.reason,
+                    }
+                )
         elif isinstance(command, SetGains):
             self._gains = command.gains
         elif isinstance(command, AckAlarm):
@@ -614,8 +664,9 @@ class ControlLoop:
                 alarm = self.alarms.ack(command.alarm_id, t)
                 self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
             except KeyError:
-                self._event({"type": "rejected", "command": "ack",
-                             "reason": f"no alarm {command.alarm_id}"})  # fmt: skip
+                self._event(
+                    {"type": "rejected", "command": "ack", "reason": f"no alarm {command.alarm_id}"}
+                )
         elif isinstance(command, RecoverServo):
             self._recover(t, command.servo)
         elif isinstance(command, InjectFault):
@@ -665,9 +716,14 @@ class ControlLoop:
         errors = ServoError(int(reading.errors[servo]))
         cooling = reading.temperature_c[servo] > 75.0
         if errors & (ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE) or cooling:
-            self._event({"type": "rejected", "command": "recover",
-                         "reason": f"{name}: the cause is still present ({errors!r}, "
-                                   f"{reading.temperature_c[servo]:.0f} °C); wait"})  # fmt: skip
+            self._event(
+                {
+                    "type": "rejected",
+                    "command": "recover",
+                    "reason": f"{name}: the cause is still present ({errors!r}, "
+                    f"{reading.temperature_c[servo]:.0f} °C); wait",
+                }
+            )
             return
         self.backend.restore_torque_limit(servo)
         after = self.backend.read()
@@ -680,8 +736,13 @@ class ControlLoop:
     def _inject(self, command: InjectFault) -> None:
         backend: Any = self.backend
         if not hasattr(backend, "force_overload"):
-            self._event({"type": "rejected", "command": "inject",
-                         "reason": "fault injection exists on the simulator only"})  # fmt: skip
+            self._event(
+                {
+                    "type": "rejected",
+                    "command": "inject",
+                    "reason": "fault injection exists on the simulator only",
+                }
+            )
             return
         if command.kind == "overload":
             backend.force_overload(command.servo)
@@ -697,9 +758,13 @@ class ControlLoop:
         self._consecutive_comm += 1
         self._alarm(AlarmKind.COMMUNICATION, "bus", f"bus read failed: {exc}", Severity.WARNING)
         if self._consecutive_comm == self._comm_failure_limit:
-            self._alarm(AlarmKind.BUS_FAULT, "bus",
-                        f"{self._comm_failure_limit} bus cycles failed in a row: the servos hold "
-                        "their last torque; check cable and power", Severity.CRITICAL)  # fmt: skip
+            self._alarm(
+                AlarmKind.BUS_FAULT,
+                "bus",
+                f"{self._comm_failure_limit} bus cycles failed in a row: the servos hold "
+                "their last torque; check cable and power",
+                Severity.CRITICAL,
+            )
             self._protective_stop("bus failure")
         self._publish(t, None, None)
 
@@ -729,7 +794,7 @@ class ControlLoop:
                 {"link": c.link, "obstacle": c.obstacle, "depth_m": round(c.depth_m, 4)}
                 for c in backend.collisions
             )
-        self._shared.snapshot = Snapshot(
+        snapshot = Snapshot(
             seq=self._seq,
             t_s=t,
             wall_time=time.time(),
@@ -755,6 +820,12 @@ class ControlLoop:
             ),
             backend=self.backend_name,
         )
+        self._shared.snapshot = snapshot
+        for sink in self._sinks:
+            try:
+                sink(snapshot)
+            except Exception:
+                log.exception("snapshot sink failed")
 
 
 def _state(reading: JointReading) -> ArmState:

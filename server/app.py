@@ -1,0 +1,312 @@
+"""The console application: ``create_app(settings, backend=...)``.
+
+The lifespan owns the backend (through the control loop), the loop thread, the
+missions database, the recorder and the mission runner; importing this module
+opens nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
+from controller.impedance import Stage, gains_for
+from controller.model import ArmModel
+from controller.tank import Tank, load_tank
+from controller.target import wall_target
+from hardware.backend import ArmBackend
+from hardware.clock import Clock, RealTimeClock
+from hardware.errors import BackendStateError, CommunicationError
+from hardware.sim import SimConfig, SimulatedArm
+from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
+from server.missions import MissionStore, PointResult, PointState
+from server.recorder import Recorder
+from server.security import AuthError, Gatekeeper, LeaseError
+from server.settings import Settings
+
+log = logging.getLogger(__name__)
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+#: Longest a mission waits for one point to latch [s].
+POINT_TIMEOUT_S = 60.0
+
+
+@dataclass
+class Console:
+    """What the routes need; built by the lifespan, one per app."""
+
+    settings: Settings
+    tank: Tank
+    arm: ArmModel
+    loop: ControlLoop
+    gate: Gatekeeper
+    store: MissionStore
+    recorder: Recorder | None
+    started_at: float = field(default_factory=time.monotonic)
+    mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
+    cancelled: set[str] = field(default_factory=set)
+    setpoint_counter: int = 0
+    _frame: tuple[int, str] = (-1, "")
+
+    def frame(self, snapshot: Snapshot) -> str:
+        """The JSON text of a snapshot, serialised once for all WebSocket clients."""
+        seq, text = self._frame
+        if seq != snapshot.seq:
+            text = json.dumps(snapshot.to_dict())
+            self._frame = (snapshot.seq, text)
+        return text
+
+    def next_setpoint_id(self) -> str:
+        self.setpoint_counter += 1
+        return f"sp-{self.setpoint_counter}"
+
+
+def _build_backend(settings: Settings, tank: Tank, arm: ArmModel, clock: Clock) -> ArmBackend:
+    if settings.backend == "sim":
+        return SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=settings.seed))
+    from hardware.config import load_hardware_config
+    from hardware.dynamixel.driver import DynamixelArm
+
+    return DynamixelArm(
+        load_hardware_config(settings.hardware_file),
+        port=settings.port,
+        baud=settings.baud,
+        clock=clock,
+    )
+
+
+def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI:
+    """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        tank = load_tank(settings.tank_file)
+        arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
+        clock = RealTimeClock()
+        arm_backend = backend or _build_backend(settings, tank, arm, clock)
+        loop_clock: Clock = getattr(arm_backend, "_clock", clock)
+        loop = ControlLoop(
+            arm_backend,
+            arm,
+            gains_for(settings.mode),
+            loop_clock,
+            settings.period_s,
+            backend_name=settings.backend,
+            overrun_limit=settings.overrun_limit,
+            comm_failure_limit=settings.comm_failure_limit,
+            park_on_shutdown=settings.backend == "dynamixel",
+        )
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        store = MissionStore(settings.data_dir / "missions.sqlite")
+        interrupted = store.recover_after_restart()
+        if interrupted:
+            log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
+        recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
+        if recorder is not None:
+            recorder.start()
+            loop.add_sink(lambda snap: recorder.submit(snap.to_dict()))
+        await asyncio.to_thread(loop.start)
+        console = Console(
+            settings=settings,
+            tank=tank,
+            arm=arm,
+            loop=loop,
+            gate=Gatekeeper(settings.token, settings.lease_ttl_s),
+            store=store,
+            recorder=recorder,
+        )
+        app.state.console = console
+        runner = asyncio.create_task(_mission_runner(console))
+        try:
+            yield
+        finally:
+            runner.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await runner
+            await asyncio.to_thread(loop.stop)
+            if recorder is not None:
+                await asyncio.to_thread(recorder.stop)
+            store.close()
+
+    app = FastAPI(
+        title="RoboShip console",
+        version="0.1.0",
+        description="Steer the RoboShip inspection arm to wall setpoints in a ballast tank. "
+        "Watching is open; commands need the console token, motion commands also the lease.",
+        lifespan=lifespan,
+    )
+    _install_errors(app)
+    from server.api import router, ws_router
+
+    app.include_router(router)
+    app.include_router(ws_router)
+    if WEB_DIR.is_dir():
+        app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
+
+        @app.get("/", include_in_schema=False)
+        def index() -> FileResponse:
+            return FileResponse(WEB_DIR / "index.html")
+
+    return app
+
+
+def _install_errors(app: FastAPI) -> None:
+    """The one place where errors become HTTP statuses."""
+
+    def problem(status: int, detail: str, field_name: str = "", **extra: Any) -> JSONResponse:
+        return JSONResponse(
+            status_code=status, content={"detail": detail, "field": field_name, "extra": extra}
+        )
+
+    @app.exception_handler(AuthError)
+    async def _auth(_: Any, exc: AuthError) -> JSONResponse:
+        return problem(401, str(exc))
+
+    @app.exception_handler(LeaseError)
+    async def _lease(_: Any, exc: LeaseError) -> JSONResponse:
+        return problem(409, str(exc))
+
+    @app.exception_handler(InvalidTargetError)
+    async def _invalid(_: Any, exc: InvalidTargetError) -> JSONResponse:
+        return problem(422, exc.reason, exc.field)
+
+    @app.exception_handler(UnreachableTargetError)
+    async def _unreachable(_: Any, exc: UnreachableTargetError) -> JSONResponse:
+        extra = {"residual_m": exc.residual_m, "residual_deg": math.degrees(exc.residual_rad)}
+        return problem(422, exc.reason, "target", **extra)
+
+    @app.exception_handler(BackendStateError)
+    async def _state(_: Any, exc: BackendStateError) -> JSONResponse:
+        return problem(409, str(exc))
+
+    @app.exception_handler(CommunicationError)
+    async def _comm(_: Any, exc: CommunicationError) -> JSONResponse:
+        return problem(503, str(exc))
+
+    @app.exception_handler(RoboshipError)
+    async def _other(_: Any, exc: RoboshipError) -> JSONResponse:
+        return problem(400, str(exc))
+
+
+async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) -> dict[str, Any]:
+    """Poll snapshots until the setpoint is latched on the wall, or a stop, or a timeout."""
+    t0 = time.monotonic()
+    reached_at: float | None = None
+    while time.monotonic() - t0 < timeout_s:
+        snap = console.loop.latest()
+        if snap is not None:
+            if snap.state is not LoopState.RUNNING and snap.setpoint_id is None:
+                return {"ok": False, "detail": f"loop {snap.state.value}: {snap.reason}"}
+            if snap.setpoint_id == setpoint_id:
+                d = snap.diagnostics
+                if d is not None and d.within_margin and reached_at is None:
+                    reached_at = time.monotonic() - t0
+                if snap.stage is Stage.COMPLIANT and snap.magnet_on:
+                    return {"ok": True, "reached_s": reached_at or time.monotonic() - t0}
+        await asyncio.sleep(0.05)
+    return {"ok": False, "detail": f"not latched within {timeout_s:.0f} s"}
+
+
+async def _mission_runner(console: Console) -> None:
+    """Missions, one at a time: for each point reach, latch, dwell, release, next."""
+    while True:
+        mission_id = await console.mission_queue.get()
+        mission = await asyncio.to_thread(console.store.get, mission_id)
+        if mission is None or mission_id in console.cancelled:
+            continue
+        await asyncio.to_thread(console.store.start, mission_id)
+        final = "done"
+        for idx, point in enumerate(mission.points):
+            if mission_id in console.cancelled:
+                final = "cancelled"
+                break
+            started = datetime.now(UTC)
+            await asyncio.to_thread(console.store.point_started, mission_id, idx)
+            try:
+                target = await asyncio.to_thread(
+                    wall_target,
+                    console.tank,
+                    console.arm,
+                    console.arm.create_data(),
+                    point.wall,
+                    point.u_m,
+                    point.v_m,
+                )
+            except (InvalidTargetError, UnreachableTargetError) as exc:
+                await asyncio.to_thread(
+                    console.store.record_result,
+                    mission_id,
+                    idx,
+                    PointResult(
+                        state=PointState.FAILED,
+                        reached=False,
+                        detail=str(exc),
+                        started_at=started,
+                        finished_at=datetime.now(UTC),
+                    ),
+                )
+                continue
+            sp = console.next_setpoint_id()
+            console.loop.submit(SetTarget(target=target, setpoint_id=sp))
+            outcome = await _wait_latched(console, sp, POINT_TIMEOUT_S)
+            snap = console.loop.latest()
+            alarms = [a["message"] for a in (snap.alarms if snap is not None else ())]
+            if not outcome["ok"]:
+                await asyncio.to_thread(
+                    console.store.record_result,
+                    mission_id,
+                    idx,
+                    PointResult(
+                        state=PointState.FAILED,
+                        reached=False,
+                        detail=outcome["detail"],
+                        alarms=tuple(alarms),
+                        started_at=started,
+                        finished_at=datetime.now(UTC),
+                    ),
+                )
+                if snap is not None and snap.state is not LoopState.RUNNING:
+                    final = "failed"
+                    break
+                continue
+            await asyncio.sleep(point.dwell_s)
+            snap = console.loop.latest()
+            residual = orientation = offset = None
+            if snap is not None and snap.diagnostics is not None:
+                d = snap.diagnostics
+                residual = d.position_error_m
+                orientation = math.degrees(d.orientation_error_rad)
+                offset = float(((d.p_ee_world_m - target.p_wall_world_m) ** 2).sum() ** 0.5)
+            console.loop.submit(ReleaseLatch())
+            await asyncio.to_thread(
+                console.store.record_result,
+                mission_id,
+                idx,
+                PointResult(
+                    state=PointState.REACHED,
+                    reached=True,
+                    time_to_margin_s=outcome["reached_s"],
+                    residual_m=residual,
+                    orientation_error_deg=orientation,
+                    latch_offset_m=offset,
+                    within_small_stroke=None if offset is None else offset <= 0.10,
+                    alarms=tuple(alarms),
+                    started_at=started,
+                    finished_at=datetime.now(UTC),
+                ),
+            )
+            await asyncio.sleep(0.5)
+        await asyncio.to_thread(console.store.finish, mission_id, final)

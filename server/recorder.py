@@ -1,0 +1,653 @@
+"""Crash-tolerant telemetry recording to MCAP (JSON messages).
+
+:class:`Recorder` takes state snapshots and events from the control loop without
+ever blocking it: :meth:`Recorder.submit` and :meth:`Recorder.event` append to a
+bounded in-memory queue (the oldest entry is dropped and counted when it is
+full) and return. A writer thread encodes and writes them to
+``run-<UTC>.mcap``: channel ``/state`` (snapshots) and ``/events`` (alarm and
+stage events).
+
+Durability (safety notes §5.5, goals H32/H33): mcap's ``Writer`` keeps a chunk in
+memory until it passes ``chunk_size``, so the writer thread calls
+``Writer.flush()`` (finish the chunk in progress, write it, flush the stream)
+every ``flush_period_s``, and ``os.fsync`` every ``fsync_period_s``. A
+``kill -9`` loses at most about ``flush_period_s`` of data (it is in the page
+cache); a power cut at most ``fsync_period_s``. A crashed file has no summary or
+footer; :func:`iter_recording` reads what is readable from such a file (so does
+``mcap recover``).
+
+:meth:`Recorder.dump_alarm` writes ``alarm-<id>-<UTC>.mcap``: the last
+``dump_seconds`` of snapshots (by their ``t_s``), kept in a ring buffer by the
+writer thread, plus the alarm record on channel ``/alarm``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import re
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import InvalidMagic
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+log = logging.getLogger(__name__)
+
+STATE_TOPIC = "/state"
+EVENTS_TOPIC = "/events"
+ALARM_TOPIC = "/alarm"
+
+#: JSON schema of ``/state`` (the keys every snapshot has; others are free).
+STATE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "roboship.State",
+    "description": "One control-loop state snapshot.",
+    "type": "object",
+    "properties": {
+        "t_s": {"type": "number", "description": "controller time [s]"},
+        "seq": {"type": "integer", "description": "tick counter"},
+    },
+    "required": ["t_s", "seq"],
+    "additionalProperties": True,
+}
+#: JSON schema of ``/events`` and ``/alarm``.
+EVENT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "roboship.Event",
+    "description": "An alarm or a stage event.",
+    "type": "object",
+    "additionalProperties": True,
+}
+
+#: Most snapshots the alarm ring holds whatever their times (memory bound).
+_RING_MAX = 100_000
+#: Most alarm dumps waiting to be written.
+_DUMPS_MAX = 64
+#: Longest time the writer thread sleeps between looks at the queue [s].
+_POLL_S = 0.02
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordedMessage:
+    """One message read back from a recording.
+
+    Attributes:
+        topic: Channel topic (``/state``, ``/events``, ``/alarm``).
+        log_time_ns: When it was submitted (UNIX time) [ns].
+        sequence: MCAP sequence number (the snapshot's ``seq`` modulo 2³²).
+        data: The decoded JSON object.
+    """
+
+    topic: str
+    log_time_ns: int
+    sequence: int
+    data: dict[str, Any]
+
+
+@dataclass(kw_only=True)
+class ReadStatus:
+    """How far :func:`iter_recording` got (filled in while it iterates).
+
+    Attributes:
+        messages: Messages yielded so far.
+        complete: The file ended with its footer (it was closed cleanly).
+        error: Why reading stopped early (truncated or corrupt), else empty.
+    """
+
+    messages: int = 0
+    complete: bool = False
+    error: str = ""
+
+
+def iter_recording(
+    path: str | Path, *, topics: Iterable[str] | None = None, status: ReadStatus | None = None
+) -> Iterator[RecordedMessage]:
+    """Messages of an MCAP recording in file order, also from a crashed (truncated) file.
+
+    Reads the data section linearly (no summary needed) and stops quietly at the
+    first truncated or corrupt record; ``status`` tells whether that happened.
+
+    Args:
+        path: The ``.mcap`` file.
+        topics: Only these topics (``None``: all).
+        status: Filled in as messages are read.
+
+    Raises:
+        ValueError: The file is empty or not an MCAP file.
+        OSError: It cannot be opened.
+    """
+    st = status if status is not None else ReadStatus()
+    wanted = None if topics is None else set(topics)
+    with open(path, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise ValueError(f"{path}: empty file (the recorder wrote nothing)")
+        try:
+            reader = NonSeekingReader(f, validate_crcs=True)
+            messages = reader.iter_messages(topics=None, log_time_order=False)
+            for _schema, channel, message in messages:
+                if wanted is not None and channel.topic not in wanted:
+                    continue
+                try:
+                    data = json.loads(message.data)
+                except ValueError:
+                    continue
+                if not isinstance(data, dict):
+                    continue
+                st.messages += 1
+                yield RecordedMessage(
+                    topic=channel.topic,
+                    log_time_ns=message.log_time,
+                    sequence=message.sequence,
+                    data=data,
+                )
+            st.complete = True
+        except InvalidMagic:
+            raise ValueError(f"{path}: not an MCAP file (bad magic bytes)") from None
+        except Exception as exc:
+            # Truncated by a crash or corrupt: keep what was read (like `mcap recover`).
+            st.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
+class Recorder:
+    """Records snapshots and events to ``run-<UTC>.mcap`` from a writer thread.
+
+    ``submit``, ``event`` and ``dump_alarm`` never block and never raise: the
+    control loop may call them every tick. The recorder keeps a reference to
+    each dict and encodes it later in its thread, so callers must not mutate a
+    dict after handing it over. Snapshots need ``"t_s"`` (number) and ``"seq"``
+    (integer); others are counted in :attr:`errors` and not written. Non-finite
+    floats are written as ``null``; numpy values as numbers or lists.
+
+    Args:
+        directory: Where recordings and alarm dumps go (created if missing).
+        flush_period_s: Write the chunk in progress at least this often [s]: the
+            data a ``kill -9`` may lose.
+        fsync_period_s: ``fsync`` the file at least this often [s]: the data a
+            power cut may lose.
+        dump_seconds: Snapshot history in an alarm dump [s of ``t_s``].
+        queue_size: Snapshots (and, separately, events) that may wait for the
+            writer; beyond that the oldest are dropped and counted.
+        stop_timeout_s: How long :meth:`stop` waits for the writer thread [s].
+    """
+
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        flush_period_s: float = 1.0,
+        fsync_period_s: float = 5.0,
+        dump_seconds: float = 10.0,
+        queue_size: int = 2000,
+        stop_timeout_s: float = 10.0,
+    ) -> None:
+        for name, value in (
+            ("flush_period_s", flush_period_s),
+            ("fsync_period_s", fsync_period_s),
+            ("dump_seconds", dump_seconds),
+            ("stop_timeout_s", stop_timeout_s),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number of seconds (got {value!r})")
+        if isinstance(queue_size, bool) or not isinstance(queue_size, int) or queue_size < 1:
+            raise ValueError(f"queue_size must be a positive integer (got {queue_size!r})")
+        self.directory = Path(directory)
+        self.flush_period_s = float(flush_period_s)
+        self.fsync_period_s = float(fsync_period_s)
+        self.dump_seconds = float(dump_seconds)
+        self.queue_size = queue_size
+        self.stop_timeout_s = float(stop_timeout_s)
+
+        self._lock = threading.Lock()
+        # Queued (submission number, UNIX time [ns], record); the numbers order dumps
+        # against snapshots.
+        self._states: deque[tuple[int, int, dict[str, Any]]] = deque()
+        self._events: deque[tuple[int, int, dict[str, Any]]] = deque()
+        self._dumps: deque[tuple[int, int, dict[str, Any]]] = deque()
+        self._submitted = 0
+        self._accepting = True
+        self._dropped = 0
+        self._written = 0
+        self._errors = 0
+        self._error = ""
+        self._path: Path | None = None
+        self._dump_paths: list[Path] = []
+
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._start_error: BaseException | None = None
+
+        # Writer-thread state (touched only by the writer thread once started).
+        self._ring: deque[tuple[float, int, int, bytes]] = deque(maxlen=_RING_MAX)
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._state_channel = 0
+        self._events_channel = 0
+
+    # -- properties ----------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path | None:
+        """The run file (``None`` before :meth:`start`)."""
+        return self._path
+
+    @property
+    def written(self) -> int:
+        """Messages written to the run file (snapshots and events)."""
+        return self._written
+
+    @property
+    def dropped(self) -> int:
+        """Snapshots and events lost to a full queue, or submitted after :meth:`stop`."""
+        return self._dropped
+
+    @property
+    def errors(self) -> int:
+        """Records that could not be encoded, or snapshots without ``t_s``/``seq``."""
+        return self._errors
+
+    @property
+    def error(self) -> str:
+        """The last write failure (e.g. disk full), empty if none."""
+        return self._error
+
+    @property
+    def dumps(self) -> list[Path]:
+        """Alarm dumps written so far."""
+        with self._lock:
+            return list(self._dump_paths)
+
+    @property
+    def running(self) -> bool:
+        """The writer thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def start(self, *, timeout_s: float = 5.0) -> Path:
+        """Create the run file and start the writer thread.
+
+        Returns:
+            The run file's path.
+
+        Raises:
+            RuntimeError: Already started, or the writer did not come up in time.
+            OSError: The file could not be created.
+        """
+        if self._thread is not None or self._stop.is_set():
+            raise RuntimeError("recorder already started or stopped (one run file per Recorder)")
+        self._thread = threading.Thread(target=self._run, name="roboship-recorder", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            self._stop.set()
+            raise RuntimeError(f"recorder writer did not start within {timeout_s} s")
+        if self._start_error is not None:
+            self._thread.join(timeout_s)
+            raise self._start_error
+        assert self._path is not None
+        return self._path
+
+    def stop(self) -> None:
+        """Stop accepting, write what is queued, finish the file (summary and footer),
+        fsync it and join the writer thread. Idempotent."""
+        with self._lock:
+            self._accepting = False
+        self._stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(self.stop_timeout_s)
+            if thread.is_alive():
+                log.error("recorder writer did not stop within %.1f s", self.stop_timeout_s)
+
+    def __enter__(self) -> Recorder:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- producer side (non-blocking) ----------------------------------------------------
+
+    def submit(self, snapshot: dict[str, Any]) -> None:
+        """Queue a state snapshot. Never blocks, never raises."""
+        try:
+            t_ns = time.time_ns()
+            with self._lock:
+                if not self._accepting:
+                    self._dropped += 1
+                    return
+                if len(self._states) >= self.queue_size:
+                    self._states.popleft()
+                    self._dropped += 1
+                self._submitted += 1
+                self._states.append((self._submitted, t_ns, snapshot))
+        except Exception:  # never into the control loop
+            self._dropped += 1
+
+    def event(self, record: dict[str, Any]) -> None:
+        """Queue an alarm or stage event for ``/events``. Never blocks, never raises."""
+        try:
+            t_ns = time.time_ns()
+            with self._lock:
+                if not self._accepting:
+                    self._dropped += 1
+                    return
+                if len(self._events) >= self.queue_size:
+                    self._events.popleft()
+                    self._dropped += 1
+                self._submitted += 1
+                self._events.append((self._submitted, t_ns, record))
+        except Exception:
+            self._dropped += 1
+
+    def dump_alarm(self, alarm: dict[str, Any]) -> None:
+        """Ask for ``alarm-<id>-<UTC>.mcap`` with the last ``dump_seconds`` of snapshots
+        and ``alarm`` (its ``"id"`` names the file). Never blocks, never raises; the
+        file appears (atomically renamed) once written, see :attr:`dumps`."""
+        try:
+            t_ns = time.time_ns()
+            with self._lock:
+                if not self._accepting:
+                    return
+                if len(self._dumps) >= _DUMPS_MAX:
+                    self._dumps.popleft()
+                self._submitted += 1
+                self._dumps.append((self._submitted, t_ns, alarm))
+        except Exception:
+            pass
+
+    # -- writer thread -------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self._open()
+        except BaseException as exc:
+            self._start_error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        last_flush = last_fsync = time.monotonic()
+        unflushed = unsynced = False
+        poll_s = min(_POLL_S, self.flush_period_s / 4)
+        try:
+            while not self._stop.wait(poll_s):
+                if self._drain():
+                    unflushed = unsynced = True
+                now = time.monotonic()
+                if unflushed and now - last_flush >= self.flush_period_s:
+                    self._flush()
+                    unflushed, last_flush = False, now
+                if unsynced and now - last_fsync >= self.fsync_period_s:
+                    if unflushed:
+                        self._flush()
+                        unflushed, last_flush = False, now
+                    self._fsync()
+                    unsynced, last_fsync = False, now
+        except BaseException as exc:  # keep the file readable whatever happened
+            self._fail(exc)
+        finally:
+            self._close()
+
+    def _drain(self) -> bool:
+        """Write everything queued; True if anything went to the run file."""
+        with self._lock:
+            states, self._states = self._states, deque()
+            events, self._events = self._events, deque()
+            dumps, self._dumps = self._dumps, deque()
+        for n, t_ns, snapshot in states:
+            while dumps and dumps[0][0] < n:  # a dump sees exactly the snapshots before it
+                _, dump_ns, alarm = dumps.popleft()
+                self._write_dump(dump_ns, alarm)
+            self._write_snapshot(t_ns, snapshot)
+        for _, dump_ns, alarm in dumps:
+            self._write_dump(dump_ns, alarm)
+        for _, t_ns, record in events:
+            self._write_event(t_ns, record)
+        return bool(states or events)
+
+    def _write_snapshot(self, t_ns: int, snapshot: dict[str, Any]) -> None:
+        if not isinstance(snapshot, dict):
+            self._errors += 1
+            return
+        t_s, seq = snapshot.get("t_s"), snapshot.get("seq")
+        if (
+            isinstance(t_s, bool)
+            or not isinstance(t_s, int | float)
+            or not math.isfinite(t_s)
+            or isinstance(seq, bool)
+            or not isinstance(seq, int)
+        ):
+            self._errors += 1
+            return
+        data = self._encode(snapshot)
+        if data is None:
+            return
+        t = float(t_s)
+        if self._ring and t < self._ring[-1][0]:
+            self._ring.clear()  # time base restarted: history no longer comparable
+        self._ring.append((t, t_ns, seq & 0xFFFFFFFF, data))
+        while self._ring and self._ring[0][0] < t - self.dump_seconds:
+            self._ring.popleft()
+        self._add(self._state_channel, t_ns, data, seq & 0xFFFFFFFF)
+
+    def _write_event(self, t_ns: int, record: dict[str, Any]) -> None:
+        if not isinstance(record, dict):
+            self._errors += 1
+            return
+        data = self._encode(record)
+        if data is not None:
+            self._add(self._events_channel, t_ns, data, 0)
+
+    def _add(self, channel: int, t_ns: int, data: bytes, seq: int) -> None:
+        if self._writer is None:  # the run file failed earlier: count and go on
+            self._dropped += 1
+            return
+        try:
+            self._writer.add_message(
+                channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
+            )
+        except Exception as exc:
+            self._fail(exc)
+            self._dropped += 1
+            return
+        self._written += 1
+
+    def _encode(self, record: dict[str, Any]) -> bytes | None:
+        try:
+            return _dumps(record)
+        except (TypeError, ValueError, RecursionError):
+            self._errors += 1
+            return None
+
+    def _write_dump(self, t_ns: int, alarm: dict[str, Any]) -> None:
+        alarm_data = self._encode(alarm) if isinstance(alarm, dict) else None
+        if alarm_data is None:
+            alarm_data = _dumps({"alarm": repr(alarm)})
+        raw_id = alarm.get("id", "unknown") if isinstance(alarm, dict) else "unknown"
+        alarm_id = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(raw_id))[:64] or "unknown"
+        stem = f"alarm-{alarm_id}-{_utc_stamp(t_ns)}"
+        part: Path | None = None
+        try:
+            part, f = _create_unique(self.directory, stem, ".mcap", part=True)
+            with f:
+                w = _new_writer(f)
+                state_ch, alarm_ch = _register(
+                    w, (STATE_TOPIC, STATE_SCHEMA), (ALARM_TOPIC, EVENT_SCHEMA)
+                )
+                for _t, log_ns, seq, data in self._ring:
+                    w.add_message(
+                        state_ch, log_time=log_ns, data=data, publish_time=log_ns, sequence=seq
+                    )
+                w.add_message(alarm_ch, log_time=t_ns, data=alarm_data, publish_time=t_ns)
+                w.finish()
+                f.flush()
+                os.fsync(f.fileno())
+            target = part.with_name(part.name.removesuffix(".part"))
+            os.replace(part, target)
+            _fsync_dir(self.directory)
+            with self._lock:
+                self._dump_paths.append(target)
+        except Exception as exc:
+            log.error("alarm dump %s failed: %s", stem, exc)
+            self._error = f"alarm dump failed: {exc}"
+            if part is not None:
+                with contextlib.suppress(OSError):
+                    part.unlink()
+
+    def _open(self) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        path, f = _create_unique(self.directory, f"run-{_utc_stamp(time.time_ns())}", ".mcap")
+        try:
+            writer = _new_writer(f)
+            self._state_channel, self._events_channel = _register(
+                writer, (STATE_TOPIC, STATE_SCHEMA), (EVENTS_TOPIC, EVENT_SCHEMA)
+            )
+            writer.flush()  # header, schemas and channels on disk at once
+            os.fsync(f.fileno())
+            _fsync_dir(self.directory)
+        except BaseException:
+            f.close()
+            raise
+        self._stream, self._writer, self._path = f, writer, path
+
+    def _flush(self) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.flush()
+        except Exception as exc:
+            self._fail(exc)
+
+    def _fsync(self) -> None:
+        if self._stream is None or self._writer is None:
+            return
+        try:
+            os.fsync(self._stream.fileno())
+        except Exception as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """The run file is unusable (disk full, I/O error): stop writing to it."""
+        log.error("recorder: writing %s failed: %s", self._path, exc)
+        self._error = f"{type(exc).__name__}: {exc}"
+        self._writer = None
+
+    def _close(self) -> None:
+        try:
+            with self._lock:
+                self._accepting = False
+            self._drain()
+            if self._writer is not None and self._stream is not None:
+                self._writer.finish()
+                self._stream.flush()
+                os.fsync(self._stream.fileno())
+        except Exception as exc:
+            self._fail(exc)
+        finally:
+            if self._stream is not None:
+                with contextlib.suppress(OSError):
+                    self._stream.close()
+            self._writer = None
+
+
+def _new_writer(f: IO[bytes]) -> Writer:
+    writer = Writer(f, compression=CompressionType.ZSTD)
+    writer.start(profile="", library="roboship")
+    return writer
+
+
+def _register(writer: Writer, *channels: tuple[str, dict[str, Any]]) -> tuple[int, ...]:
+    ids = []
+    for topic, schema in channels:
+        schema_id = writer.register_schema(
+            name=str(schema["title"]), encoding="jsonschema", data=json.dumps(schema).encode()
+        )
+        ids.append(
+            writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
+        )
+    return tuple(ids)
+
+
+def _create_unique(
+    directory: Path, stem: str, suffix: str, *, part: bool = False
+) -> tuple[Path, IO[bytes]]:
+    """Create ``directory/stem+suffix`` exclusively (``-2``, ``-3``… if it exists).
+
+    With ``part``, create ``<that name>.part`` instead, for an atomic rename once
+    complete; the final name is also checked to be free.
+    """
+    for n in range(1, 1000):
+        path = directory / (f"{stem}{suffix}" if n == 1 else f"{stem}-{n}{suffix}")
+        if part:
+            if path.exists():
+                continue
+            path = path.with_name(path.name + ".part")
+        try:
+            return path, open(path, "xb")  # noqa: SIM115 — closed by the owner
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{directory / stem}{suffix}: too many files with this name")
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a new directory entry durable (POSIX; a no-op where unsupported)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _utc_stamp(t_ns: int) -> str:
+    t = datetime.fromtimestamp(t_ns / 1e9, UTC)
+    return f"{t:%Y%m%dT%H%M%S}.{t.microsecond // 1000:03d}Z"
+
+
+def _json_default(value: Any) -> Any:
+    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars
+    if callable(tolist):
+        return tolist()
+    if isinstance(value, set | frozenset | tuple):
+        return list(value)
+    if hasattr(value, "value") and isinstance(value.value, str | int | float):  # enums
+        return value.value
+    raise TypeError(f"{type(value).__name__} is not JSON-able")
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):
+        return _finite(tolist())
+    return value
+
+
+def _dumps(record: dict[str, Any]) -> bytes:
+    try:
+        text = json.dumps(record, separators=(",", ":"), allow_nan=False, default=_json_default)
+    except ValueError:  # NaN or infinity somewhere: write them as null
+        text = json.dumps(
+            _finite(record), separators=(",", ":"), allow_nan=False, default=_json_default
+        )
+    return text.encode()

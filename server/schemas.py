@@ -1,0 +1,145 @@
+"""Wire messages of the REST API and the WebSocket, as pydantic models."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SetpointRequest(_Strict):
+    """``POST /api/setpoint``: either ``wall`` + ``u_m``/``v_m`` or ``p_world_m`` (+ ``normal``)."""
+
+    wall: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    u_m: Finite | None = None
+    v_m: Finite | None = None
+    p_world_m: Vec3 | None = None
+    normal: Vec3 | None = None
+    standoff_m: Annotated[float, Field(ge=0.0, le=0.05, allow_inf_nan=False)] = 0.01
+
+    @model_validator(mode="after")
+    def _one_form(self) -> SetpointRequest:
+        by_wall = self.wall is not None
+        by_point = self.p_world_m is not None
+        if by_wall == by_point:
+            raise ValueError("give either wall with u_m and v_m, or p_world_m (and normal)")
+        if by_wall and (self.u_m is None or self.v_m is None):
+            raise ValueError("a wall setpoint needs u_m and v_m")
+        if by_point and (self.u_m is not None or self.v_m is not None):
+            raise ValueError("u_m and v_m belong to a wall setpoint, not to p_world_m")
+        return self
+
+
+class SetpointAccepted(BaseModel):
+    """``202``: the setpoint is valid and reachable and goes to the loop."""
+
+    id: str
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: list[float]
+    normal_world: list[float]
+
+
+class Problem(BaseModel):
+    """An error: what is wrong and how to fix it."""
+
+    detail: str
+    field: str = ""
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class StopRequest(_Strict):
+    """``POST /api/stop`` and ``/api/estop``."""
+
+    reason: Annotated[str, Field(max_length=200)] = "operator"
+
+
+class Accepted(BaseModel):
+    """``202`` for commands that the loop takes at its next tick."""
+
+    accepted: bool = True
+    command: str
+
+
+class StageGainsModel(_Strict):
+    """One stage's gains (isotropic springs)."""
+
+    k_t_n_m: Annotated[float, Field(ge=0.0, le=5000.0, allow_inf_nan=False)]
+    k_o_nm_rad: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)]
+    damping_nm_s_rad: Annotated[list[Finite], Field(min_length=6, max_length=6)]
+    integral: Annotated[list[Finite], Field(min_length=6, max_length=6)]
+
+    @field_validator("damping_nm_s_rad", "integral")
+    @classmethod
+    def _non_negative(cls, values: list[float]) -> list[float]:
+        if any(v < 0 or v > 1000 or not math.isfinite(v) for v in values):
+            raise ValueError("gains must be finite, between 0 and 1000")
+        return values
+
+
+class GainsModel(_Strict):
+    """``GET``/``PUT /api/gains``."""
+
+    mode: Literal["seed", "improved"]
+    free: StageGainsModel
+    compliant: StageGainsModel
+    integral_enabled: bool = True
+    gravity_compensation: bool = True
+    torque_limit_nm: Annotated[list[Finite], Field(min_length=6, max_length=6)]
+
+    @field_validator("torque_limit_nm")
+    @classmethod
+    def _limits(cls, values: list[float]) -> list[float]:
+        caps = [7.45, 14.9, 7.45, 7.45, 7.45, 2.5]
+        for v, cap in zip(values, caps, strict=True):
+            if not 0 < v <= cap:
+                raise ValueError(f"torque limits must be in (0, servo capacity {caps}] N·m")
+        return values
+
+
+class MissionPointModel(_Strict):
+    """One inspection point of a mission."""
+
+    wall: Annotated[str, Field(min_length=1, max_length=64)]
+    u_m: Finite
+    v_m: Finite
+    dwell_s: Annotated[float, Field(ge=0.0, le=600.0, allow_inf_nan=False)] = 5.0
+
+
+class MissionRequest(_Strict):
+    """``POST /api/missions``: visited in order: reach, latch, dwell, release, next."""
+
+    name: Annotated[str, Field(min_length=1, max_length=200)] = "inspection"
+    points: Annotated[list[MissionPointModel], Field(min_length=1, max_length=200)]
+
+
+class FaultRequest(_Strict):
+    """``POST /api/sim/fault`` (simulator only)."""
+
+    kind: Literal["overload", "overheat", "voltage"]
+    servo: Annotated[int, Field(ge=0, le=6)] = 0
+    value: Finite = 0.0
+
+
+class LeaseInfo(BaseModel):
+    """The control lease."""
+
+    lease_id: str | None
+    holder: str | None
+    expires_in_s: float | None
+    fresh: bool
+
+
+class LeaseRequest(_Strict):
+    """``POST /api/lease``: who asks (shown to the others)."""
+
+    holder: Annotated[str, Field(min_length=1, max_length=80)] = "operator"

@@ -1,0 +1,214 @@
+"""The REST API through FastAPI's TestClient (the lifespan runs: a real loop thread on the sim)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.settings import Settings
+
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    settings = Settings(data_dir=tmp_path, token=TOKEN, record=False)
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def lease(client: TestClient) -> dict[str, str]:
+    r = client.post("/api/lease", json={"holder": "test"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return {**AUTH, "X-Lease": r.json()["lease_id"]}
+
+
+def wait_for(client: TestClient, predicate: Any, timeout_s: float = 15.0) -> dict[str, Any]:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        state = client.get("/api/state").json()
+        if predicate(state):
+            return state
+        time.sleep(0.05)
+    raise AssertionError(f"condition not met in {timeout_s} s; last state {state['loop']}")
+
+
+def test_health_state_and_tank_are_open_to_observers(client: TestClient) -> None:
+    assert client.get("/api/health").json()["status"] == "ok"
+    state = wait_for(client, lambda s: s["q_rad"] is not None)
+    assert state["stage"] == "hold" and state["loop"]["state"] == "running"
+    tank = client.get("/api/tank").json()
+    assert {w["name"] for w in tank["walls"]} >= {"floor", "ceiling", "shell", "inner_hull"}
+    assert client.get("/openapi.json").status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "words"),
+    [
+        ({"wall": "inner_hull", "u_m": 9.0, "v_m": 0.5}, "u_m", "outside wall"),
+        ({"wall": "attic", "u_m": 1.0, "v_m": 0.5}, "wall", "unknown wall"),
+        ({"wall": "ceiling", "u_m": 0.1, "v_m": 2.9}, "target", "out of reach"),
+        ({"p_world_m": [1.0, 0.6, 0.7]}, "p_world_m", "not on a wall"),
+        ({"p_world_m": [1.0, 5.0, 0.7]}, "p_world_m", "outside the tank"),
+        ({"wall": "aft_bulkhead", "u_m": 0.6, "v_m": 0.5}, "u_m,v_m", "opening"),
+    ],
+)
+def test_bad_setpoints_are_422_with_the_reason_and_change_nothing(
+    client: TestClient, body: dict[str, Any], field: str, words: str
+) -> None:
+    headers = lease(client)
+    before = wait_for(client, lambda s: s["q_rad"] is not None)
+    r = client.post("/api/setpoint", json=body, headers=headers)
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == field and words in r.json()["detail"]
+    after = client.get("/api/state").json()
+    assert after["setpoint"] is None and after["stage"] == before["stage"] == "hold"
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"wall": "inner_hull", "u_m": "NaN", "v_m": 0.5},
+        {"wall": "inner_hull", "u_m": 0.9},
+        {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.5, "p_world_m": [1, 1, 1]},
+        {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.5, "speed": 3},
+        {"p_world_m": [1.0, 1.0]},
+        {"wall": "x" * 500, "u_m": 0.9, "v_m": 0.5},
+        [1, 2, 3],
+    ],
+)
+def test_malformed_bodies_are_422(client: TestClient, body: Any) -> None:
+    r = client.post("/api/setpoint", json=body, headers=lease(client))
+    assert r.status_code == 422
+
+
+def test_commands_need_the_token_and_the_lease(client: TestClient) -> None:
+    sp = {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}
+    assert client.post("/api/setpoint", json=sp).status_code == 401
+    wrong = {"Authorization": "Bearer nope-nope-nope-nope"}
+    assert client.post("/api/setpoint", json=sp, headers=wrong).status_code == 401
+    r = client.post("/api/setpoint", json=sp, headers=AUTH)
+    assert r.status_code == 409 and "lease" in r.json()["detail"]
+    mine = lease(client)
+    # A second operator cannot acquire a fresh lease, but may take it over explicitly.
+    assert client.post("/api/lease", json={"holder": "other"}, headers=AUTH).status_code == 409
+    taken = client.post("/api/lease/take", json={"holder": "other"}, headers=AUTH).json()
+    r = client.post("/api/setpoint", json=sp, headers=mine)
+    assert r.status_code == 409 and "not the current one" in r.json()["detail"]
+    theirs = {**AUTH, "X-Lease": taken["lease_id"]}
+    assert client.post("/api/setpoint", json=sp, headers=theirs).status_code == 202
+    assert client.get("/api/lease").json()["holder"] == "other"
+    # Stopping needs the token only: anyone trusted may stop the arm.
+    assert client.post("/api/stop", headers=AUTH).status_code == 202
+
+
+def test_a_setpoint_drives_the_stages_to_compliant_and_latched(client: TestClient) -> None:
+    headers = lease(client)
+    r = client.post(
+        "/api/setpoint", json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}, headers=headers
+    )
+    assert r.status_code == 202 and r.json()["id"]
+    state = wait_for(client, lambda s: s["stage"] == "compliant" and s["magnet_on"], 20.0)
+    stages = [t["stage"] for t in state["transitions"]]
+    assert stages[0] == "approach" and stages[-1] == "compliant"
+    assert state["position_error_m"] < 0.05
+    assert all(t["reason"] for t in state["transitions"])
+
+
+def test_stop_holds_and_resume_never_moves_by_itself(client: TestClient) -> None:
+    headers = lease(client)
+    client.post(
+        "/api/setpoint", json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}, headers=headers
+    )
+    wait_for(client, lambda s: s["stage"] == "approach")
+    assert client.post("/api/stop", headers=AUTH).status_code == 202
+    stopped = wait_for(client, lambda s: s["loop"]["state"] == "protective_stop")
+    assert stopped["setpoint"] is None
+    # While stopped, a new setpoint is refused.
+    r = client.post(
+        "/api/setpoint", json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}, headers=headers
+    )
+    assert r.status_code == 409 and "resume" in r.json()["detail"]
+    assert client.post("/api/resume", headers=headers).status_code == 202
+    resumed = wait_for(client, lambda s: s["loop"]["state"] == "running")
+    q0 = resumed["q_rad"]
+    time.sleep(1.0)
+    later = client.get("/api/state").json()
+    assert later["setpoint"] is None and later["stage"] == "hold"
+    assert max(abs(a - b) for a, b in zip(q0, later["q_rad"], strict=True)) < 0.02
+
+
+def test_estop_holds_parks_then_removes_torque(client: TestClient) -> None:
+    headers = lease(client)
+    client.post("/api/estop", headers=AUTH)
+    state = wait_for(client, lambda s: s["loop"]["state"] == "estopped", 30.0)
+    assert state["alarms"] and any(a["kind"] == "estop" for a in state["alarms"])
+    assert client.post("/api/resume", headers=headers).status_code == 202
+    wait_for(client, lambda s: s["loop"]["state"] == "running")
+
+
+def test_alarm_from_an_injected_overload_is_acknowledged(client: TestClient) -> None:
+    headers = lease(client)
+    r = client.post("/api/sim/fault", json={"kind": "overload", "servo": 3}, headers=headers)
+    assert r.status_code == 202
+    state = wait_for(client, lambda s: any(a["kind"] == "overload" for a in s["alarms"]))
+    assert state["loop"]["state"] == "protective_stop"  # a servo shut down: hold with the others
+    alarm = next(a for a in state["alarms"] if a["kind"] == "overload")
+    assert client.post(f"/api/alarms/{alarm['id']}/ack", headers=AUTH).status_code == 202
+    assert client.post("/api/alarms/99999/ack", headers=AUTH).status_code == 404
+    assert client.post("/api/servos/3/recover", headers=headers).status_code == 202
+    wait_for(client, lambda s: s["servos"][3]["torque_limit"] == 1.0)
+
+
+def test_gains_round_trip_and_validation(client: TestClient) -> None:
+    headers = lease(client)
+    gains = client.get("/api/gains").json()
+    gains["free"]["k_t_n_m"] = 350.0
+    r = client.put("/api/gains", json=gains, headers=headers)
+    assert r.status_code == 200 and r.json()["free"]["k_t_n_m"] == 350.0
+    gains["torque_limit_nm"][1] = 99.0
+    assert client.put("/api/gains", json=gains, headers=headers).status_code == 422
+    gains["torque_limit_nm"][1] = 12.0
+    gains["free"]["integral"][0] = -1.0
+    assert client.put("/api/gains", json=gains, headers=headers).status_code == 422
+
+
+def test_mission_visits_points_and_records_results(client: TestClient) -> None:
+    headers = lease(client)
+    body = {
+        "name": "two points",
+        "points": [
+            {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75, "dwell_s": 0.5},
+            {"wall": "inner_hull", "u_m": 1.05, "v_m": 0.6, "dwell_s": 0.5},
+        ],
+    }
+    r = client.post("/api/missions", json=body, headers=headers)
+    assert r.status_code == 201, r.text
+    mission_id = r.json()["id"]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 40:
+        client.post("/api/lease/heartbeat", headers=headers)
+        mission = client.get(f"/api/missions/{mission_id}").json()
+        if mission["state"] in ("done", "failed", "cancelled"):
+            break
+        time.sleep(0.5)
+    assert mission["state"] == "done", mission
+    results = mission["results"]
+    assert [r["state"] for r in results] == ["reached", "reached"]
+    assert all(r["within_small_stroke"] for r in results)
+    bad = {
+        "points": [
+            {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75},
+            {"wall": "ceiling", "u_m": 0.1, "v_m": 2.9},
+        ]
+    }
+    r = client.post("/api/missions", json=bad, headers=headers)
+    assert r.status_code == 422 and "point 1" in r.json()["detail"]
+    assert client.get("/api/missions/nope").status_code == 404

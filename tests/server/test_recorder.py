@@ -1,0 +1,272 @@
+"""Recorder: MCAP round trip, non-blocking submit, alarm dumps, kill -9 durability."""
+
+from __future__ import annotations
+
+import gc
+import io
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from server.recorder import (
+    ALARM_TOPIC,
+    EVENTS_TOPIC,
+    STATE_TOPIC,
+    ReadStatus,
+    Recorder,
+    iter_recording,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _snap(i: int, dt_s: float = 0.01, **extra: Any) -> dict[str, Any]:
+    return {"t_s": i * dt_s, "seq": i, "stage": "approach", "q_rad": [0.1 * i] * 6, **extra}
+
+
+def _messages(path: Path, topic: str | None = None) -> list[tuple[str, int, dict[str, Any]]]:
+    """Read a cleanly closed file with mcap's own (seeking, indexed) reader."""
+    with open(path, "rb") as f:
+        return [
+            (channel.topic, message.log_time, json.loads(message.data))
+            for _schema, channel, message in make_reader(f).iter_messages()
+            if topic is None or channel.topic == topic
+        ]
+
+
+@pytest.fixture
+def recorder(tmp_path: Path) -> Iterator[Recorder]:
+    rec = Recorder(tmp_path)
+    yield rec
+    rec.stop()
+
+
+def test_round_trip_500_snapshots(recorder: Recorder) -> None:
+    path = recorder.start()
+    assert (
+        path.name.startswith("run-")
+        and path.suffix == ".mcap"
+        and path.parent == recorder.directory
+    )
+    for i in range(500):
+        extra: dict[str, Any] = {}
+        if i == 7:
+            extra = {"position_error_m": math.nan, "e_p_world_m": None}
+        if i == 8:
+            extra = {"torques_nm": {"total": np.arange(6, dtype=np.float64)}}
+        recorder.submit(_snap(i, **extra))
+    recorder.event({"kind": "stage", "stage": "integrate", "t_s": 2.0, "reason": "stalled"})
+    recorder.stop()
+    recorder.stop()  # idempotent
+    assert not recorder.running
+    assert recorder.written == 501 and recorder.dropped == 0 and recorder.errors == 0
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None  # finished cleanly: summary and footer present
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {STATE_TOPIC, EVENTS_TOPIC}
+        assert topics[STATE_TOPIC].message_encoding == "json"
+        schema = summary.schemas[topics[STATE_TOPIC].schema_id]
+        assert schema.encoding == "jsonschema"
+        assert json.loads(schema.data)["required"] == ["t_s", "seq"]
+    states = _messages(path, STATE_TOPIC)
+    assert [m[2]["seq"] for m in states] == list(range(500))
+    assert states[42][2] == _snap(42)
+    assert states[7][2]["position_error_m"] is None  # NaN written as null
+    assert states[8][2]["torques_nm"]["total"] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    (event,) = _messages(path, EVENTS_TOPIC)
+    assert event[2]["reason"] == "stalled"
+
+    status = ReadStatus()
+    assert len(list(iter_recording(path, topics=[STATE_TOPIC], status=status))) == 500
+    assert status.complete and status.error == ""
+
+
+def test_bad_records_are_counted_not_raised(recorder: Recorder) -> None:
+    recorder.start()
+    recorder.submit({"seq": 1})  # no t_s
+    recorder.submit("not a dict")  # type: ignore[arg-type]
+    recorder.submit({"t_s": 0.0, "seq": 2, "obj": object()})
+    recorder.event({"bad": object()})
+    recorder.submit(_snap(3))
+    recorder.stop()
+    assert recorder.errors == 4 and recorder.written == 1
+    recorder.submit(_snap(4))  # after stop: dropped, not raised
+    assert recorder.dropped == 1
+    with pytest.raises(RuntimeError):
+        recorder.start()
+
+
+def test_submit_never_blocks_with_a_stalled_writer(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, queue_size=2000)
+    entered, release = threading.Event(), threading.Event()
+    real_write = rec._write_snapshot
+
+    def stalled(t_ns: int, snapshot: dict[str, Any]) -> None:
+        entered.set()
+        release.wait(30)
+        real_write(t_ns, snapshot)
+
+    rec._write_snapshot = stalled  # type: ignore[method-assign]
+    rec.start()
+    try:
+        rec.submit(_snap(0))
+        assert entered.wait(5), "writer thread never picked up the first snapshot"
+        snaps = [_snap(i) for i in range(1, 10_001)]
+        durations_ns = np.empty(len(snaps), dtype=np.int64)
+        gc.collect()
+        clock = time.perf_counter_ns
+        for k, s in enumerate(snaps):
+            t0 = clock()
+            rec.submit(s)
+            durations_ns[k] = clock() - t0
+        assert rec.dropped == 10_000 - 2000  # the oldest went; the queue kept the newest
+    finally:
+        release.set()
+        rec.stop()
+    worst_us = durations_ns.max() / 1e3
+    assert worst_us < 50.0, (
+        f"slowest submit {worst_us:.1f} µs (median {np.median(durations_ns) / 1e3:.2f})"
+    )
+    assert rec.written == 1 + 2000 and rec.written + rec.dropped == 10_001
+    seqs = [m[2]["seq"] for m in _messages(rec.path, STATE_TOPIC)]  # type: ignore[arg-type]
+    assert seqs == [0, *range(8001, 10_001)]
+
+
+def test_alarm_dump_holds_the_last_seconds(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, dump_seconds=2.0)
+    rec.start()
+    for i in range(1001):  # t_s 0 … 10 s at 100 Hz
+        rec.submit(_snap(i))
+    alarm = {"id": "overload/J2", "kind": "alarm", "joint": 2, "t_s": 10.0}
+    rec.dump_alarm(alarm)
+    rec.submit(_snap(1001))  # after the alarm: not required in the dump
+    rec.stop()
+    (dump,) = rec.dumps
+    assert dump.name.startswith("alarm-overload_J2-") and dump.suffix == ".mcap"
+    assert not list(tmp_path.glob("*.part"))
+    states = [m[2] for m in _messages(dump, STATE_TOPIC)]
+    times = [s["t_s"] for s in states]
+    assert min(times) >= 10.0 - 2.0 - 1e-9 and max(times) >= 10.0
+    assert len([t for t in times if t <= 10.0]) == 201  # every snapshot of [8 s, 10 s]
+    (alarm_msg,) = _messages(dump, ALARM_TOPIC)
+    assert alarm_msg[2] == alarm
+    assert len(_messages(rec.path, STATE_TOPIC)) == 1002  # type: ignore[arg-type]
+
+
+def test_flushes_and_fsyncs_on_schedule(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = Recorder(tmp_path, flush_period_s=0.05, fsync_period_s=0.2)
+    rec.start()
+    assert rec.path is not None
+    inode = rec.path.stat().st_ino
+    synced: list[float] = []
+    real_fsync = os.fsync
+
+    def counting_fsync(fd: int) -> None:
+        if os.fstat(fd).st_ino == inode:
+            synced.append(time.monotonic())
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", counting_fsync)
+    t_end = time.monotonic() + 1.0
+    i = 0
+    sizes = []
+    while time.monotonic() < t_end:
+        rec.submit(_snap(i))
+        i += 1
+        time.sleep(0.005)
+        sizes.append(rec.path.stat().st_size)
+    rec.stop()
+    assert 3 <= len(synced) <= 8, synced
+    assert len(set(sizes)) >= 10  # the file grew during the run, not only at the end
+
+
+class _Unseekable(io.RawIOBase):
+    """A file seen as a pipe, so ``make_reader`` reads it linearly (no summary)."""
+
+    def __init__(self, f: io.BufferedReader) -> None:
+        self._f = f
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return False
+
+    def readinto(self, b: Any) -> int:
+        return self._f.readinto(b)
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from server.recorder import Recorder
+    rec = Recorder(sys.argv[1])  # default flush_period_s=1.0
+    print(rec.start(), flush=True)
+    i = 0
+    t0 = time.monotonic()
+    while True:
+        rec.submit({"t_s": time.time(), "seq": i, "q_rad": [0.0] * 6, "stage": "hold"})
+        i += 1
+        time.sleep(max(0.0, t0 + i * 0.01 - time.monotonic()))
+    """
+)
+
+
+def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert child.stdout is not None
+        path = Path(child.stdout.readline().strip())
+        time.sleep(2.7)  # a couple of flushes, then die in the middle of a flush period
+        assert child.poll() is None, "recorder child died on its own"
+        kill_time_s = time.time()
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=10)
+        if child.stdout is not None:
+            child.stdout.close()
+    assert child.returncode == -signal.SIGKILL
+
+    # The indexed reader needs the footer that a killed writer never wrote…
+    with open(path, "rb") as f, pytest.raises((McapError, struct.error)):
+        list(make_reader(f).iter_messages())
+    # …so read the data section linearly and keep what is readable.
+    seqs: list[int] = []
+    last_log_s = 0.0
+    with open(path, "rb") as f:
+        try:
+            for _schema, channel, message in make_reader(_Unseekable(f)).iter_messages(  # type: ignore[arg-type]
+                log_time_order=False
+            ):
+                assert channel.topic == STATE_TOPIC
+                seqs.append(json.loads(message.data)["seq"])
+                last_log_s = message.log_time / 1e9
+        except (McapError, struct.error):
+            pass  # the truncated tail
+    assert seqs == list(range(len(seqs))) and len(seqs) > 100
+    assert kill_time_s - last_log_s <= 1.5, f"lost {kill_time_s - last_log_s:.2f} s"
+
+    status = ReadStatus()
+    salvaged = list(iter_recording(path, status=status))
+    assert not status.complete and len(salvaged) == len(seqs)
