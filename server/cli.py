@@ -6,6 +6,7 @@ Subcommands:
     campaign     many reachable wall setpoints, aggregate figures
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
     calibrate    actuator offsets from a motion-capture log (appendix B)
+    report       PNG figures (the report's kinds) from an MCAP recording
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     emu.add_argument("args", nargs=argparse.REMAINDER)
 
+    sub.add_parser("report", help="PNG figures from an MCAP recording", add_help=False)
     cal = sub.add_parser("calibrate", help="actuator offsets from a motion-capture log (app. B)")
     cal.add_argument("log", help="CSV: t_s, j1_counts..j6_counts, pivot_x_m..pivot_z_m[, m1..m4]")
     cal.add_argument(
@@ -302,6 +304,10 @@ def _serve(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``roboship`` console script."""
     raw = list(sys.argv[1:] if argv is None else argv)
+    if raw[:1] == ["report"]:
+        from server import report
+
+        return int(report.main(raw[1:]))
     if raw[:1] == ["emulate-bus"]:
         # Its options are the emulator's own; hand them over untouched.
         from hardware.dynamixel import emulator

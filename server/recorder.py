@@ -216,7 +216,8 @@ class Recorder:
         self._dumps: deque[tuple[int, int, dict[str, Any]]] = deque()
         self._submitted = 0
         self._accepting = True
-        self._dropped = 0
+        self._dropped = 0  # by producers, under the lock
+        self._lost = 0  # by the writer thread (run file unusable)
         self._written = 0
         self._errors = 0
         self._error = ""
@@ -249,8 +250,9 @@ class Recorder:
 
     @property
     def dropped(self) -> int:
-        """Snapshots and events lost to a full queue, or submitted after :meth:`stop`."""
-        return self._dropped
+        """Snapshots and events lost: to a full queue, submitted after :meth:`stop`, or
+        not written because the run file failed (see :attr:`error`)."""
+        return self._dropped + self._lost
 
     @property
     def errors(self) -> int:
@@ -451,15 +453,15 @@ class Recorder:
 
     def _add(self, channel: int, t_ns: int, data: bytes, seq: int) -> None:
         if self._writer is None:  # the run file failed earlier: count and go on
-            self._dropped += 1
+            self._lost += 1
             return
         try:
             self._writer.add_message(
                 channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
             )
         except Exception as exc:
-            self._fail(exc)
-            self._dropped += 1
+            self._fail(exc, salvage=True)
+            self._lost += 1
             return
         self._written += 1
 
@@ -537,10 +539,17 @@ class Recorder:
         except Exception as exc:
             self._fail(exc)
 
-    def _fail(self, exc: BaseException) -> None:
-        """The run file is unusable (disk full, I/O error): stop writing to it."""
+    def _fail(self, exc: BaseException, *, salvage: bool = False) -> None:
+        """The run file is unusable (disk full, I/O error): stop writing to it.
+
+        With ``salvage`` (the failure was not in a flush), first try to write the
+        chunk in progress, so the data before the failure stays readable.
+        """
         log.error("recorder: writing %s failed: %s", self._path, exc)
         self._error = f"{type(exc).__name__}: {exc}"
+        if salvage and self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.flush()
         self._writer = None
 
     def _close(self) -> None:
@@ -594,7 +603,7 @@ def _create_unique(
                 continue
             path = path.with_name(path.name + ".part")
         try:
-            return path, open(path, "xb")  # noqa: SIM115 — closed by the owner
+            return path, open(path, "xb")  # closed by the caller
         except FileExistsError:
             continue
     raise FileExistsError(f"{directory / stem}{suffix}: too many files with this name")

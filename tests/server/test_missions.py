@@ -10,7 +10,9 @@ import subprocess
 import sys
 import textwrap
 import threading
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -52,9 +54,9 @@ def _reached(**kw: object) -> PointResult:
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> MissionStore:
+def store(tmp_path: Path) -> Iterator[MissionStore]:
     s = MissionStore(tmp_path / "missions.db")
-    yield s  # type: ignore[misc]
+    yield s
     s.close()
 
 
@@ -119,7 +121,7 @@ def test_create_get_list_roundtrip(store: MissionStore) -> None:
         ("m", [{"wall": "shell"}], "must be a MissionPoint"),
     ],
 )
-def test_create_validation(store: MissionStore, name: str, points: list, message: str) -> None:  # type: ignore[type-arg]
+def test_create_validation(store: MissionStore, name: str, points: list[Any], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         store.create(name, points)
     assert store.list() == []  # nothing half-written

@@ -114,7 +114,37 @@ def test_bad_records_are_counted_not_raised(recorder: Recorder) -> None:
         recorder.start()
 
 
+def test_a_failing_disk_is_reported_not_raised(recorder: Recorder) -> None:
+    path = recorder.start()
+    recorder.submit(_snap(0))
+    deadline = time.monotonic() + 5
+    while recorder.written < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+    def disk_full(*args: object, **kwargs: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    assert recorder._writer is not None
+    recorder._writer.add_message = disk_full  # type: ignore[method-assign]
+    for i in range(1, 11):
+        recorder.submit(_snap(i))
+    recorder.stop()
+    assert "No space left" in recorder.error
+    assert recorder.written == 1 and recorder.dropped == 10
+    assert [m.data["seq"] for m in iter_recording(path)] == [0]  # what was written is readable
+
+
 def test_submit_never_blocks_with_a_stalled_writer(tmp_path: Path) -> None:
+    """10 000 submits while the writer thread is stuck (for 30 s unless released):
+    each call takes < 50 µs, and the overflow is counted in ``dropped``.
+
+    This shared VM stalls any thread now and then for 30 µs to a few ms (a bare
+    ``deque.append`` shows it too), at random calls. So the 10 000 submits are
+    timed in 5 rounds and call k's cost is its fastest round: a stall hits one
+    round, a cost of the code path (e.g. waiting for the writer) hits every round.
+    No call in any round may take 100 ms (a waiting submit would take seconds).
+    """
+    n, n_rounds = 10_000, 5
     rec = Recorder(tmp_path, queue_size=2000)
     entered, release = threading.Event(), threading.Event()
     real_write = rec._write_snapshot
@@ -126,28 +156,33 @@ def test_submit_never_blocks_with_a_stalled_writer(tmp_path: Path) -> None:
 
     rec._write_snapshot = stalled  # type: ignore[method-assign]
     rec.start()
+    snaps = [_snap(i) for i in range(1, n + 1)]
+    durations_ns = np.empty((n_rounds, n), dtype=np.int64)
     try:
         rec.submit(_snap(0))
         assert entered.wait(5), "writer thread never picked up the first snapshot"
-        snaps = [_snap(i) for i in range(1, 10_001)]
-        durations_ns = np.empty(len(snaps), dtype=np.int64)
-        gc.collect()
         clock = time.perf_counter_ns
-        for k, s in enumerate(snaps):
-            t0 = clock()
-            rec.submit(s)
-            durations_ns[k] = clock() - t0
-        assert rec.dropped == 10_000 - 2000  # the oldest went; the queue kept the newest
+        for r in range(n_rounds):
+            gc.collect()
+            row = durations_ns[r]
+            for k, s in enumerate(snaps):
+                t0 = clock()
+                rec.submit(s)
+                row[k] = clock() - t0
+        assert rec.dropped == n_rounds * n - 2000  # the oldest went; the queue kept the newest
     finally:
         release.set()
         rec.stop()
-    worst_us = durations_ns.max() / 1e3
-    assert worst_us < 50.0, (
-        f"slowest submit {worst_us:.1f} µs (median {np.median(durations_ns) / 1e3:.2f})"
+    per_call_us = durations_ns.min(axis=0) / 1e3
+    summary = (
+        f"per call (fastest of {n_rounds}): max {per_call_us.max():.1f} µs, "
+        f"median {np.median(per_call_us):.2f} µs; any round: max {durations_ns.max() / 1e3:.0f} µs"
     )
-    assert rec.written == 1 + 2000 and rec.written + rec.dropped == 10_001
+    assert durations_ns.max() < 100_000_000, summary  # never waited for the writer
+    assert per_call_us.max() < 50.0, summary
+    assert rec.written == 1 + 2000 and rec.written + rec.dropped == 1 + n_rounds * n
     seqs = [m[2]["seq"] for m in _messages(rec.path, STATE_TOPIC)]  # type: ignore[arg-type]
-    assert seqs == [0, *range(8001, 10_001)]
+    assert seqs == [0, *range(n - 1999, n + 1)]
 
 
 def test_alarm_dump_holds_the_last_seconds(tmp_path: Path) -> None:

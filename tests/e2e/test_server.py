@@ -1,0 +1,172 @@
+"""End to end: a real uvicorn in its own process, a real WebSocket client, kill -9."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import websockets
+from websockets.exceptions import WebSocketException
+
+# The servers run in subprocesses that the tests kill -9 on purpose; their Popen objects
+# are reaped, but CPython still reports the pipes it made for exec errors.
+pytestmark = pytest.mark.filterwarnings(
+    "ignore::ResourceWarning", "ignore::pytest.PytestUnraisableExceptionWarning"
+)
+
+TOKEN = "e2e-token-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """``roboship serve`` on the simulator in a subprocess."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.port = _free_port()
+        self.data_dir = data_dir
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> Server:
+        env = {**os.environ, "ROBOSHIP_TOKEN": TOKEN, "ROBOSHIP_DATA_DIR": str(self.data_dir)}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "serve", "--http-port", str(self.port)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            if self.proc.poll() is not None:
+                raise RuntimeError(self.log.read_text())
+            try:
+                if httpx.get(f"{self.url}/api/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise TimeoutError("server did not start")
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    srv = Server(tmp_path).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+def _lease(srv: Server) -> dict[str, str]:
+    r = httpx.post(f"{srv.url}/api/lease", json={"holder": "e2e"}, headers=AUTH)
+    r.raise_for_status()
+    return {**AUTH, "X-Lease": r.json()["lease_id"]}
+
+
+def test_setpoint_stages_stream_over_the_websocket_to_latched(server: Server) -> None:
+    headers = _lease(server)
+
+    async def run() -> list[dict[str, Any]]:
+        frames: list[dict[str, Any]] = []
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}/ws/state") as ws:
+            first = json.loads(await ws.recv())
+            assert first["type"] == "state"
+            async with httpx.AsyncClient() as client:
+                r = await client.post(
+                    f"{server.url}/api/setpoint",
+                    headers=headers,
+                    json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75},
+                )
+                assert r.status_code == 202, r.text
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < 30:
+                    frame = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                    frames.append(frame)
+                    if frame["stage"] == "compliant" and frame["magnet_on"]:
+                        break
+        return frames
+
+    frames = asyncio.run(run())
+    stages = [f["stage"] for f in frames]
+    assert "approach" in stages and stages[-1] == "compliant"
+    assert frames[-1]["setpoint"]["wall"] == "inner_hull"
+    seqs = [f["seq"] for f in frames]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # fresh frames only
+
+
+def test_websocket_from_a_foreign_origin_is_refused(server: Server) -> None:
+    async def run() -> None:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{server.port}/ws/state", origin="http://evil.example"
+        ) as ws:  # type: ignore[arg-type]
+            await ws.recv()
+
+    with pytest.raises(WebSocketException):
+        asyncio.run(run())
+
+
+def test_a_mission_survives_kill_9_and_nothing_restarts_by_itself(tmp_path: Path) -> None:
+    srv = Server(tmp_path).start()
+    try:
+        headers = _lease(srv)
+        body = {
+            "name": "long",
+            "points": [
+                {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75, "dwell_s": 60.0},
+                {"wall": "inner_hull", "u_m": 1.0, "v_m": 0.6, "dwell_s": 1.0},
+            ],
+        }
+        r = httpx.post(f"{srv.url}/api/missions", json=body, headers=headers, timeout=30)
+        assert r.status_code == 201, r.text
+        mission_id = r.json()["id"]
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30:
+            mission = httpx.get(f"{srv.url}/api/missions/{mission_id}").json()
+            if mission["state"] == "running":
+                break
+            time.sleep(0.2)
+        assert mission["state"] == "running"
+        srv.kill9()
+        srv = Server(tmp_path).start()
+        mission = httpx.get(f"{srv.url}/api/missions/{mission_id}").json()
+        assert mission["state"] == "interrupted"
+        assert [p["wall"] for p in mission["points"]] == ["inner_hull", "inner_hull"]
+        time.sleep(1.0)
+        state = httpx.get(f"{srv.url}/api/state").json()
+        assert state["setpoint"] is None and state["stage"] == "hold"
+    finally:
+        srv.stop()
