@@ -12,6 +12,8 @@ import contextlib
 import json
 import logging
 import math
+import queue
+import threading
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -74,6 +76,33 @@ class Console:
         return f"sp-{self.setpoint_counter}"
 
 
+class _RecorderFeed:
+    """Turns snapshots into JSON-able dicts for the recorder on its own thread, so the
+    control loop only pays for a queue put."""
+
+    def __init__(self, recorder: Recorder) -> None:
+        self._recorder = recorder
+        self._queue: queue.SimpleQueue[Snapshot | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="recorder-feed", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, snapshot: Snapshot) -> None:
+        self._queue.put_nowait(snapshot)
+
+    def stop(self) -> None:
+        self._queue.put_nowait(None)
+        self._thread.join(10.0)
+
+    def _run(self) -> None:
+        while True:
+            snapshot = self._queue.get()
+            if snapshot is None:
+                return
+            self._recorder.submit(snapshot.to_dict())
+
+
 def _build_backend(settings: Settings, tank: Tank, arm: ArmModel, clock: Clock) -> ArmBackend:
     if settings.backend == "sim":
         return SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=settings.seed))
@@ -115,9 +144,11 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         if interrupted:
             log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
         recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
-        if recorder is not None:
+        feeder = _RecorderFeed(recorder) if recorder is not None else None
+        if recorder is not None and feeder is not None:
             recorder.start()
-            loop.add_sink(lambda snap: recorder.submit(snap.to_dict()))
+            feeder.start()
+            loop.add_sink(feeder.put)
         await asyncio.to_thread(loop.start)
         console = Console(
             settings=settings,
@@ -137,6 +168,8 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             with contextlib.suppress(asyncio.CancelledError):
                 await runner
             await asyncio.to_thread(loop.stop)
+            if feeder is not None:
+                await asyncio.to_thread(feeder.stop)
             if recorder is not None:
                 await asyncio.to_thread(recorder.stop)
             store.close()

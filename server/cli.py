@@ -287,6 +287,9 @@ def _serve(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return EXIT_BAD_INPUT
+    # Hand the GIL over every 0.5 ms instead of 5 ms: the control-loop thread waits
+    # less behind the web server's and the recorder's Python work.
+    sys.setswitchinterval(0.0005)
     host = settings.host
     url = f"http://{'localhost' if host in ('127.0.0.1', '0.0.0.0') else host}:{settings.http_port}"
     print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")

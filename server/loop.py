@@ -172,6 +172,9 @@ class Timing:
         overruns: Ticks whose work exceeded the period.
         consecutive_overruns: Overruns in a row now.
         comm_failures: Failed backend reads so far.
+        period_p50_s: Median measured period over the last minute [s].
+        period_p99_s: 99th percentile of the measured period over the last minute [s].
+        period_max_s: Longest measured period over the last minute [s].
     """
 
     period_s: float
@@ -181,6 +184,9 @@ class Timing:
     overruns: int
     consecutive_overruns: int
     comm_failures: int
+    period_p50_s: float = 0.0
+    period_p99_s: float = 0.0
+    period_max_s: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -242,6 +248,9 @@ class Snapshot:
                 "cycles": self.timing.cycles,
                 "overruns": self.timing.overruns,
                 "comm_failures": self.timing.comm_failures,
+                "period_p50_s": self.timing.period_p50_s,
+                "period_p99_s": self.timing.period_p99_s,
+                "period_max_s": self.timing.period_max_s,
             },
             "stage": self.stage.value,
             "stage_reason": self.transitions[-1].reason if self.transitions else "",
@@ -402,6 +411,9 @@ class ControlLoop:
         self._last_tick_start = 0.0
         self._last_work = 0.0
         self._last_period = 0.0
+        # The last minute of measured periods, summarised once a second (not every tick).
+        self._periods = np.zeros(max(int(60.0 / period_s), 1))
+        self._period_stats = (0.0, 0.0, 0.0)
 
     # --- lifecycle (called from other threads) ---------------------------------------------------
 
@@ -486,6 +498,12 @@ class ControlLoop:
                 start = self.clock.now()
                 self._last_period = start - self._last_tick_start
                 self._last_tick_start = start
+                self._periods[self._seq % self._periods.size] = self._last_period
+                if self._seq % max(int(1.0 / self.period_s), 1) == 0:
+                    window = self._periods[self._periods > 0.0]
+                    if window.size > 10:
+                        p50, p99 = np.percentile(window, [50, 99])
+                        self._period_stats = (float(p50), float(p99), float(window.max()))
                 self._tick(start)
                 self._last_work = self.clock.now() - start
                 next_t += self.period_s
@@ -817,6 +835,9 @@ class ControlLoop:
                 overruns=self._overruns,
                 consecutive_overruns=self._consecutive_overruns,
                 comm_failures=self._comm_failures,
+                period_p50_s=self._period_stats[0],
+                period_p99_s=self._period_stats[1],
+                period_max_s=self._period_stats[2],
             ),
             backend=self.backend_name,
         )

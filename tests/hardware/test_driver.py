@@ -26,6 +26,13 @@ from server.runner import Runner
 from server.simulate import Scenario, build
 
 
+def tolerant_config() -> HardwareConfig:
+    """The packaged configuration with the SDK's default reply budget (16 ms): this
+    shared test machine stalls processes for 10–40 ms now and then."""
+    config = load_hardware_config()
+    return replace(config, bus=replace(config.bus, latency_timer_ms=16.0))
+
+
 @pytest.fixture(scope="module")
 def emulator() -> Iterator[EmulatorProcess]:
     with EmulatorProcess(baud=1_000_000, seed=0) as emu:
@@ -37,7 +44,7 @@ def arm(emulator: EmulatorProcess) -> Iterator[DynamixelArm]:
     emulator.command("drop 0")
     emulator.command("corrupt 0")
     emulator.command("delay 0")
-    driver = DynamixelArm(load_hardware_config(), port=emulator.port, baud=emulator.baud)
+    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud)
     driver.open()
     try:
         yield driver
@@ -91,7 +98,7 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
 def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
     _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
     clock = RealTimeClock()
-    driver = DynamixelArm(load_hardware_config(), port=emulator.port, baud=emulator.baud,
+    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud,
                           clock=clock)  # fmt: skip
     driver.open()
     try:
@@ -178,7 +185,7 @@ def test_injected_overload_is_a_typed_fault_and_recovers(
 
 def test_200_kbps_works(emulator: EmulatorProcess) -> None:
     with EmulatorProcess(baud=200_000, seed=1) as slow:
-        driver = DynamixelArm(load_hardware_config(), port=slow.port, baud=200_000)
+        driver = DynamixelArm(tolerant_config(), port=slow.port, baud=200_000)
         driver.open()
         try:
             t0 = time.perf_counter()
