@@ -80,8 +80,10 @@ class _RecorderFeed:
     """Turns snapshots into JSON-able dicts for the recorder on its own thread, so the
     control loop only pays for a queue put."""
 
-    def __init__(self, recorder: Recorder) -> None:
+    def __init__(self, recorder: Recorder, loop: ControlLoop) -> None:
         self._recorder = recorder
+        self._loop = loop
+        self._events = 0
         self._queue: queue.SimpleQueue[Snapshot | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="recorder-feed", daemon=True)
 
@@ -101,6 +103,16 @@ class _RecorderFeed:
             if snapshot is None:
                 return
             self._recorder.submit(snapshot.to_dict())
+            self._events, events = self._loop.events_since(self._events)
+            for event in events:
+                self._recorder.event(event)
+                if (
+                    event.get("type") == "alarm"
+                    and event.get("count") == 1
+                    and (event.get("severity") == "critical" and not event.get("acknowledged"))
+                ):
+                    # The last seconds before a critical alarm, in a file of their own.
+                    self._recorder.dump_alarm(event)
 
 
 def _build_backend(settings: Settings, tank: Tank, arm: ArmModel, clock: Clock) -> ArmBackend:
@@ -144,7 +156,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         if interrupted:
             log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
         recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
-        feeder = _RecorderFeed(recorder) if recorder is not None else None
+        feeder = _RecorderFeed(recorder, loop) if recorder is not None else None
         if recorder is not None and feeder is not None:
             recorder.start()
             feeder.start()

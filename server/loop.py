@@ -403,6 +403,7 @@ class ControlLoop:
         self._setpoint_id: str | None = None
         self._magnet = False
         self._transitions: deque[Transition] = deque(maxlen=50)
+        self._colliding: set[str] = set()
         self._seq = 0
         self._overruns = 0
         self._consecutive_overruns = 0
@@ -568,6 +569,7 @@ class ControlLoop:
                 self._protective_stop(f"servo shutdown on {names}: holding with the others")
             for a in changed:
                 self._event({"type": "alarm", **self.alarms.to_dict(a)})
+            self._collision_alarms(t)
             diag = self._control(t, reading)
             self._publish(t, reading, diag)
         except Exception as exc:
@@ -623,6 +625,24 @@ class ControlLoop:
             )
         self._send(command)
         return diag
+
+    def _collision_alarms(self, t: float) -> None:
+        """Collisions the simulator reports (a real arm has no such sensor)."""
+        backend: Any = self.backend
+        if not hasattr(backend, "collisions"):
+            return
+        now = {f"{c.link}/{c.obstacle}": c for c in backend.collisions}
+        for source, c in now.items():
+            if source not in self._colliding:
+                self._alarm(
+                    AlarmKind.COLLISION,
+                    source,
+                    f"{c.link} hit {c.obstacle} ({c.depth_m * 1000:.0f} mm deep)",
+                    Severity.CRITICAL,
+                )
+        for source in self._colliding - now.keys():
+            self.alarms.clear(AlarmKind.COLLISION, source, t)
+        self._colliding = set(now)
 
     def _send(self, command: ControlCommand) -> None:
         if command.magnet_on != self._magnet:

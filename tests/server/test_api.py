@@ -212,3 +212,25 @@ def test_mission_visits_points_and_records_results(client: TestClient) -> None:
     r = client.post("/api/missions", json=bad, headers=headers)
     assert r.status_code == 422 and "point 1" in r.json()["detail"]
     assert client.get("/api/missions/nope").status_code == 404
+
+
+def test_runs_are_recorded_and_a_critical_alarm_dumps_its_last_seconds(tmp_path: Path) -> None:
+    from server.report import render_report
+
+    settings = Settings(data_dir=tmp_path, token=TOKEN, record=True)
+    with TestClient(create_app(settings)) as c:
+        headers = lease(c)
+        c.post(
+            "/api/setpoint", json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}, headers=headers
+        )
+        wait_for(c, lambda s: s["stage"] == "compliant", 20.0)
+        c.post("/api/sim/fault", json={"kind": "overload", "servo": 3}, headers=headers)
+        wait_for(c, lambda s: any(a["kind"] == "overload" for a in s["alarms"]))
+        time.sleep(1.5)
+    recordings = tmp_path / "recordings"
+    runs = sorted(recordings.glob("run-*.mcap"))
+    dumps = sorted(recordings.glob("alarm-*.mcap"))
+    assert runs and runs[0].stat().st_size > 10_000
+    assert dumps, list(recordings.iterdir())
+    figures = render_report(runs[0], tmp_path / "report")
+    assert len(figures) == 6 and all(f.stat().st_size > 5_000 for f in figures)
