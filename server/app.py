@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
@@ -198,12 +198,18 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
 
     app.include_router(router)
     app.include_router(ws_router)
-    if WEB_DIR.is_dir():
+    if (WEB_DIR / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
 
         @app.get("/", include_in_schema=False)
         def index() -> FileResponse:
             return FileResponse(WEB_DIR / "index.html")
+
+    else:
+        # The operator page is not built yet: send the operator to the API docs.
+        @app.get("/", include_in_schema=False)
+        def index_docs() -> RedirectResponse:
+            return RedirectResponse("/docs")
 
     return app
 

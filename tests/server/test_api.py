@@ -234,3 +234,9 @@ def test_runs_are_recorded_and_a_critical_alarm_dumps_its_last_seconds(tmp_path:
     assert dumps, list(recordings.iterdir())
     figures = render_report(runs[0], tmp_path / "report")
     assert len(figures) == 6 and all(f.stat().st_size > 5_000 for f in figures)
+
+
+def test_root_leads_somewhere_useful(client: TestClient) -> None:
+    r = client.get("/", follow_redirects=False)
+    assert r.status_code in (200, 307)
+    assert client.get("/", follow_redirects=True).status_code == 200
