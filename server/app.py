@@ -24,6 +24,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
 from controller.impedance import Stage, gains_for
@@ -194,6 +195,14 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         lifespan=lifespan,
     )
     _install_errors(app)
+    hosts = list(settings.allowed_hosts)
+    if (
+        settings.host not in ("127.0.0.1", "localhost", "::1", "0.0.0.0")
+        and settings.host not in hosts
+    ):
+        hosts.append(settings.host)
+    # Also covers the WebSocket handshake (CORS does not); a rebinding page gets 400.
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=hosts)
     from server.api import router, ws_router
 
     app.include_router(router)

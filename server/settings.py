@@ -38,6 +38,8 @@ class Settings(BaseSettings):
         lease_ttl_s: A control lease expires this long after its last heartbeat [s].
         ws_rate_hz: State frames per second per WebSocket client.
         allowed_origins: Extra WebSocket origins allowed besides this server's own.
+        allowed_hosts: ``Host`` headers accepted (DNS-rebinding defence); the bind
+            address is added when it is not a loopback one.
         data_dir: Missions database and recordings.
         record: Record every run to MCAP.
         overrun_limit: Consecutive overruns that trigger a protective stop.
@@ -62,6 +64,7 @@ class Settings(BaseSettings):
     lease_ttl_s: float = Field(default=5.0, gt=0.5, le=60.0)
     ws_rate_hz: float = Field(default=30.0, gt=0.0, le=100.0)
     allowed_origins: list[str] = Field(default_factory=list)
+    allowed_hosts: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1", "::1"])
     data_dir: Path = Path("roboship-data")
     record: bool = True
     overrun_limit: int = Field(default=5, ge=1)

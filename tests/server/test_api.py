@@ -19,7 +19,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
-    settings = Settings(data_dir=tmp_path, token=TOKEN, record=False)
+    settings = Settings(data_dir=tmp_path, token=TOKEN, record=False, allowed_hosts=["testserver"])
     with TestClient(create_app(settings)) as c:
         yield c
 
@@ -217,7 +217,7 @@ def test_mission_visits_points_and_records_results(client: TestClient) -> None:
 def test_runs_are_recorded_and_a_critical_alarm_dumps_its_last_seconds(tmp_path: Path) -> None:
     from server.report import render_report
 
-    settings = Settings(data_dir=tmp_path, token=TOKEN, record=True)
+    settings = Settings(data_dir=tmp_path, token=TOKEN, record=True, allowed_hosts=["testserver"])
     with TestClient(create_app(settings)) as c:
         headers = lease(c)
         c.post(
@@ -240,3 +240,8 @@ def test_root_leads_somewhere_useful(client: TestClient) -> None:
     r = client.get("/", follow_redirects=False)
     assert r.status_code in (200, 307)
     assert client.get("/", follow_redirects=True).status_code == 200
+
+
+def test_a_foreign_host_header_is_refused(client: TestClient) -> None:
+    """DNS rebinding: a page on evil.example resolving to 127.0.0.1 sends its own Host."""
+    assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 400

@@ -21,7 +21,9 @@ from server.settings import Settings
 
 TOKEN = "fuzz-token-0123456789ab"
 _DATA = Path(tempfile.gettempdir()) / f"roboship-fuzz-{os.getpid()}"
-_app = create_app(Settings(data_dir=_DATA, token=TOKEN, record=False))
+_app = create_app(
+    Settings(data_dir=_DATA, token=TOKEN, record=False, allowed_hosts=["testserver", "localhost"])
+)
 schema = schemathesis.openapi.from_asgi("/openapi.json", _app)
 
 
