@@ -18,7 +18,7 @@ from controller.tank import load_tank
 from controller.target import wall_target
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
-from server.runner import Runner
+from server.loop import ControlLoop, SetTarget, Snapshot
 
 
 def _record_states(mode: str, arm: ArmModel, duration_s: float = 8.0) -> list[ArmState]:
@@ -26,16 +26,19 @@ def _record_states(mode: str, arm: ArmModel, duration_s: float = 8.0) -> list[Ar
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=1))
     sim.open()
-    runner = Runner(sim, arm, gains_for(mode), clock, 0.01)
-    runner.start()
-    runner.set_target(wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75))
+    loop = ControlLoop(sim, arm, gains_for(mode), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+    loop.submit(SetTarget(target=target, setpoint_id="bench"))
     states: list[ArmState] = []
-    runner.run(
-        duration_s,
-        on_tick=lambda rec: states.append(
-            ArmState(t_s=rec.reading.t_s, q_rad=rec.reading.q_rad, dq_rad_s=rec.reading.dq_rad_s)
-        ),
-    )
+
+    def record(snapshot: Snapshot) -> None:
+        r = snapshot.reading
+        if r is not None:
+            states.append(ArmState(t_s=r.t_s, q_rad=r.q_rad, dq_rad_s=r.dq_rad_s))
+
+    loop.run_lockstep(duration_s, on_tick=record)
+    loop.close_lockstep()
     return states
 
 

@@ -22,7 +22,7 @@ from controller.target import wall_target
 from hardware.backend import JointCommand
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
-from server.runner import Runner
+from server.loop import ControlLoop, SetTarget
 
 SIM_S = 20.0
 
@@ -44,9 +44,10 @@ def approach() -> dict[str, float]:
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=1))
     sim.open()
-    runner = Runner(sim, arm, gains_for("improved"), clock, 0.01)
-    runner.start()
-    runner.set_target(wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75))
+    loop = ControlLoop(sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+    loop.submit(SetTarget(target=target, setpoint_id="bench"))
     sim_time = [0.0]
     read, write = sim.read, sim.write
 
@@ -64,7 +65,7 @@ def approach() -> dict[str, float]:
 
     sim.read, sim.write = timed_read, timed_write  # type: ignore[method-assign]
     t0 = time.perf_counter()
-    runner.run(SIM_S)
+    loop.run_lockstep(SIM_S)
     wall = time.perf_counter() - t0
     return {
         "loop_real_time_factor": round(SIM_S / wall, 1),

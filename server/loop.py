@@ -472,24 +472,65 @@ class ControlLoop:
         first = total - len(events)
         return total, events[max(index - first, 0) :]
 
+    # --- lock-step: the same tick in the caller's thread (simulate, campaign, tests) --------------
+
+    def open_lockstep(self) -> Snapshot:
+        """Open the arm and hold it, in the caller's thread, which becomes its one owner.
+
+        Then :meth:`tick_once` / :meth:`run_lockstep` drive the loop on the clock the
+        backend shares (a :class:`~hardware.clock.LockstepClock` runs as fast as the CPU
+        allows); :meth:`close_lockstep` ends it. Do not mix with :meth:`start`.
+        """
+        if self._thread is not None:
+            raise RuntimeError("the loop runs in its own thread; use submit()")
+        self._open()
+        return self.tick_once()
+
+    def tick_once(self) -> Snapshot:
+        """One tick now; returns its snapshot."""
+        self._tick(self.clock.now())
+        snapshot = self._shared.snapshot
+        assert snapshot is not None
+        return snapshot
+
+    def run_lockstep(
+        self, duration_s: float, *, on_tick: Callable[[Snapshot], bool | None] | None = None
+    ) -> Snapshot | None:
+        """Tick at the fixed period for ``duration_s``; ``on_tick`` returning True stops."""
+        t0 = self.clock.now()
+        last: Snapshot | None = None
+        for k in range(round(duration_s / self.period_s)):
+            last = self.tick_once()
+            if on_tick is not None and on_tick(last):
+                break
+            self.clock.sleep_until(t0 + (k + 1) * self.period_s)
+        return last
+
+    def close_lockstep(self) -> None:
+        """Park if configured, remove torque, close the backend."""
+        self._shutdown()
+
     # --- the thread -----------------------------------------------------------------------------
 
-    def _run(self) -> None:
+    def _open(self) -> None:
+        self.backend.open()
         try:
-            self.backend.open()
             reading = self.backend.read()
             self._memory = initial_memory(self.arm, self._data, _state(reading))
             self.backend.enable_torque()
-            self._state = LoopState.RUNNING
-            self._reason = "holding the pose; waiting for a setpoint"
+        except BaseException:
+            self.backend.close()
+            raise
+        self._state = LoopState.RUNNING
+        self._reason = "holding the pose; waiting for a setpoint"
+
+    def _run(self) -> None:
+        try:
+            self._open()
         except BaseException as exc:
             self._start_error = exc
             self._state = LoopState.STOPPED
             self._ready.set()
-            try:
-                self.backend.close()
-            except Exception:
-                log.exception("closing the backend after a failed start")
             return
         self._ready.set()
         next_t = self.clock.now()

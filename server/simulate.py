@@ -1,6 +1,6 @@
 """Headless runs on the simulator: one setpoint (``simulate``) or many (``campaign``).
 
-Both run the real control loop body (:class:`server.runner.Runner`) in lock-step
+Both run the console's control loop (:class:`server.loop.ControlLoop`) in lock-step
 against :class:`hardware.sim.SimulatedArm`, as fast as the CPU allows.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.errors import InvalidTargetError, UnreachableTargetError
-from controller.impedance import Gains, Stage, gains_for
+from controller.impedance import Gains, Stage, Transition, gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import Target, point_target, wall_target
@@ -24,7 +24,7 @@ from hardware.backend import ArmBackend
 from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
-from server.runner import Runner, TickRecord
+from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
 
 #: Reach of the small stroke around the latch point (report, section 1) [m].
 SMALL_STROKE_REACH_M = 0.10
@@ -85,7 +85,7 @@ class _Watch:
     max_abs_torque: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(6))
     faults: list[dict[str, Any]] = field(default_factory=list)
     errors_seen: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(7, np.int64))
-    last: TickRecord | None = None
+    last: Snapshot | None = None
     speeds_after_latch: list[float] = field(default_factory=list)
 
 
@@ -136,27 +136,33 @@ def run_scenario(
         backend = sim
     else:
         raise InvalidTargetError("must be 'sim' or 'dynamixel'", field="backend")
-    backend.open()
+    loop = ControlLoop(
+        backend,
+        arm,
+        gains,
+        clock,
+        scenario.period_s,
+        backend_name=scenario.backend,
+        park_on_shutdown=False,
+    )
+    loop.open_lockstep()
     try:
-        return _run(scenario, backend, sim, clock, gains, arm, target, trace)
+        return _run(scenario, loop, sim, target, trace)
     finally:
-        backend.close()
+        loop.close_lockstep()
 
 
 def _run(
     scenario: Scenario,
-    backend: ArmBackend,
+    loop: ControlLoop,
     sim: SimulatedArm | None,
-    clock: Clock,
-    gains: Gains,
-    arm: ArmModel,
     target: Target,
     trace: TextIO | None,
 ) -> dict[str, Any]:
-    runner = Runner(backend, arm, gains, clock, scenario.period_s)
-    runner.start()
-    runner.set_target(target)
+    gains = loop.gains
+    loop.submit(SetTarget(target=target, setpoint_id="simulate"))
     watch = _Watch()
+    transitions: list[Transition] = []
     writer = csv.writer(trace) if trace is not None else None
     if writer is not None:
         writer.writerow(
@@ -166,14 +172,18 @@ def _run(
             + [f"temp_{s.name.replace(' ', '_')}_c" for s in SERVOS]
         )
 
-    def on_tick(rec: TickRecord) -> bool:
-        d = rec.diagnostics
-        t = rec.reading.t_s
+    def on_tick(rec: Snapshot) -> bool:
+        d, reading = rec.diagnostics, rec.reading
+        if d is None or reading is None:
+            return rec.state is not LoopState.RUNNING  # stopped, faulted: the run is over
+        t = reading.t_s
         watch.last = rec
+        if d.transition is not None:
+            transitions.append(d.transition)
         if d.within_margin and watch.t_margin is None:
             watch.t_margin = t
         np.maximum(watch.max_abs_torque, np.abs(d.tau_total_nm), out=watch.max_abs_torque)
-        new_bits = rec.reading.errors & ~watch.errors_seen
+        new_bits = reading.errors & ~watch.errors_seen
         for i in np.flatnonzero(new_bits):
             watch.faults.append(
                 {
@@ -182,7 +192,7 @@ def _run(
                     "errors": [e.name for e in ServoError if e and e & int(new_bits[i])],
                 }
             )
-        watch.errors_seen |= rec.reading.errors
+        watch.errors_seen |= reading.errors
         if writer is not None:
             writer.writerow(
                 [
@@ -191,21 +201,21 @@ def _run(
                     f"{d.position_error_m:.5f}",
                     f"{math.degrees(d.orientation_error_rad):.3f}",
                 ]
-                + [f"{x:.5f}" for x in rec.reading.q_rad]
+                + [f"{x:.5f}" for x in reading.q_rad]
                 + [f"{x:.4f}" for x in d.tau_total_nm]
-                + [f"{x:.0f}" for x in rec.reading.temperature_c]
+                + [f"{x:.0f}" for x in reading.temperature_c]
             )
-        on_wall = sim.truth().latched if sim is not None else rec.reading.magnet_on
+        on_wall = sim.truth().latched if sim is not None else reading.magnet_on
         if d.stage is Stage.COMPLIANT and watch.t_latched is None and on_wall:
             watch.t_latched = t
         if watch.t_latched is not None:
-            watch.speeds_after_latch.append(float(np.max(np.abs(rec.reading.dq_rad_s))))
+            watch.speeds_after_latch.append(float(np.max(np.abs(reading.dq_rad_s))))
             return t - watch.t_latched >= scenario.settle_s
         return False
 
-    runner.run(scenario.duration_s, on_tick=on_tick)
+    loop.run_lockstep(scenario.duration_s, on_tick=on_tick)
     last = watch.last
-    assert last is not None
+    assert last is not None and last.diagnostics is not None and last.reading is not None
     d = last.diagnostics
     latch_offset: float | None = None
     collisions: list[Any] = []
@@ -248,7 +258,7 @@ def _run(
         ),
         "stages": [
             {"stage": tr.stage.value, "t_s": round(tr.t_s, 3), "reason": tr.reason}
-            for tr in runner.transitions
+            for tr in transitions
         ],
         "max_abs_torque_nm": [round(float(x), 3) for x in watch.max_abs_torque],
         "faults": watch.faults,

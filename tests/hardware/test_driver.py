@@ -22,7 +22,7 @@ from hardware.dynamixel.driver import BusFaultError, DynamixelArm
 from hardware.dynamixel.emulator import EmulatorProcess
 from hardware.errors import BackendStateError, CommunicationError
 from hardware.servos import ServoError
-from server.runner import Runner
+from server.loop import ControlLoop, SetTarget, Snapshot
 from server.simulate import Scenario, build
 
 
@@ -98,17 +98,23 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
 def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
     _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
     clock = RealTimeClock()
-    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud,
-                          clock=clock)  # fmt: skip
-    driver.open()
+    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud, clock=clock)
+    loop = ControlLoop(
+        driver,
+        model,
+        gains_for("improved"),
+        clock,
+        0.01,
+        backend_name="dynamixel",
+        park_on_shutdown=False,
+    )
+    loop.open_lockstep()
     try:
-        runner = Runner(driver, model, gains_for("improved"), clock, 0.01)
-        runner.start()
-        runner.set_target(target)
+        loop.submit(SetTarget(target=target, setpoint_id="bus"))
         latched: list[bool] = []
 
-        def stop(rec) -> bool:  # type: ignore[no-untyped-def]
-            done = rec.diagnostics.stage is Stage.COMPLIANT and rec.reading.magnet_on
+        def stop(rec: Snapshot) -> bool:
+            done = rec.stage is Stage.COMPLIANT and rec.magnet_on
             latched.append(done)
             return (
                 len(latched) > 1
@@ -119,11 +125,12 @@ def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProc
                 )
             )
 
-        runner.run(15.0, on_tick=stop)
+        last = loop.run_lockstep(15.0, on_tick=stop)
         assert any(latched)
-        assert runner.memory is not None and runner.memory.stage is Stage.COMPLIANT
+        assert last is not None and last.stage is Stage.COMPLIANT
+        assert last.reading is not None and last.reading.magnet_on
     finally:
-        driver.close()
+        loop.close_lockstep()
 
 
 def test_corrupted_and_dropped_packets_are_retried_and_counted(

@@ -14,14 +14,25 @@ import sys
 import numpy as np
 import pytest
 
-from controller.impedance import Stage, gains_for
+from controller.impedance import Diagnostics, Stage, gains_for
+from hardware.backend import JointReading
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
-from server.runner import Runner, TickRecord
+from server.loop import ControlLoop, SetTarget, Snapshot
 from server.simulate import Scenario, build, run_campaign, run_scenario
 
 # Setpoints where the PD controller stalls on friction in the default tank.
 PD_STALLS = [("ceiling", 0.9, 0.6), ("inner_hull", 1.3, 0.9), ("inner_hull", 0.9, 0.75)]
+
+
+def _diag(snapshot: Snapshot) -> Diagnostics:
+    assert snapshot.diagnostics is not None
+    return snapshot.diagnostics
+
+
+def _reading(snapshot: Snapshot) -> JointReading:
+    assert snapshot.reading is not None
+    return snapshot.reading
 
 
 def _run(wall: str, u: float, v: float, **kw: object) -> dict[str, object]:
@@ -59,24 +70,24 @@ def test_c_magnet_pulls_onto_the_wall_error_grows_and_the_arm_stays_stable() -> 
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
     sim.open()
-    runner = Runner(sim, arm, gains_for("seed"), clock, 0.01)
-    runner.start()
-    runner.set_target(target)
-    log: list[TickRecord] = []
-    runner.run(40.0, on_tick=lambda rec: log.append(rec) or False)
-    switch = next(i for i, r in enumerate(log) if r.diagnostics.stage is Stage.COMPLIANT)
-    at_switch = log[switch].diagnostics.position_error_m
+    loop = ControlLoop(sim, arm, gains_for("seed"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    loop.submit(SetTarget(target=target, setpoint_id="c"))
+    log: list[Snapshot] = []
+    loop.run_lockstep(40.0, on_tick=lambda rec: log.append(rec) or False)
+    switch = next(i for i, r in enumerate(log) if r.stage is Stage.COMPLIANT)
+    at_switch = _diag(log[switch]).position_error_m
     assert at_switch <= 0.02
     truth = sim.truth()
     assert truth.latched and truth.contact_wall == "inner_hull"
-    after = [r.diagnostics.position_error_m for r in log[switch:]]
+    after = [_diag(r).position_error_m for r in log[switch:]]
     assert max(after) > at_switch + 0.003  # the magnet pulled it away from the setpoint
     assert max(after) < 0.10  # but the small stroke (10 cm) still reaches the point
     assert np.linalg.norm(truth.p_tool_world_m - target.p_wall_world_m) < 0.10
-    speeds = np.array([np.abs(r.reading.dq_rad_s).max() for r in log[switch:]])
+    speeds = np.array([np.abs(_reading(r).dq_rad_s).max() for r in log[switch:]])
     tail = speeds[-200:]  # the last 2 s
     assert tail.max() < 0.02  # settled, no growing oscillation
-    assert all(r.diagnostics.stage is Stage.COMPLIANT for r in log[switch:])  # latched
+    assert all(r.stage is Stage.COMPLIANT for r in log[switch:])  # latched
 
 
 def test_d_seed_stalls_in_the_integral_conflict_and_improved_reaches() -> None:
@@ -88,13 +99,17 @@ def test_d_seed_stalls_in_the_integral_conflict_and_improved_reaches() -> None:
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=seed))
     sim.open()
-    runner = Runner(sim, arm, gains_for("seed"), clock, 0.01)
-    runner.start()
-    runner.set_target(target)
-    log: list[TickRecord] = []
-    runner.run(30.0, on_tick=lambda rec: log.append(rec) or False)
-    integrating = [r.diagnostics for r in log if r.diagnostics.stage is Stage.INTEGRATE]
-    assert integrating and not any(r.diagnostics.within_margin for r in log)
+    loop = ControlLoop(sim, arm, gains_for("seed"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    loop.submit(SetTarget(target=target, setpoint_id="d"))
+    log: list[Snapshot] = []
+    loop.run_lockstep(30.0, on_tick=lambda rec: log.append(rec) or False)
+    integrating = [
+        r.diagnostics for r in log if r.diagnostics is not None and r.stage is Stage.INTEGRATE
+    ]
+    assert integrating and not any(
+        r.diagnostics is not None and r.diagnostics.within_margin for r in log
+    )
     late = integrating[len(integrating) // 2 :]
     opposed = [d.tau_integral_position_nm[1] * d.tau_integral_orientation_nm[1] < 0 for d in late]
     assert all(opposed)  # joint 2: position part and orientation part fight
@@ -119,16 +134,18 @@ def test_a_new_setpoint_while_latched_makes_no_torque_jump() -> None:
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
     sim.open()
-    runner = Runner(sim, arm, gains_for("improved"), clock, 0.01)
-    runner.start()
-    runner.set_target(target)
-    runner.run(8.0)
-    assert runner.memory is not None and runner.memory.stage is Stage.COMPLIANT
-    before = runner.tick().diagnostics.tau_total_nm
+    loop = ControlLoop(sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    loop.submit(SetTarget(target=target, setpoint_id="first"))
+    loop.run_lockstep(8.0)
+    snapshot = loop.tick_once()
+    assert snapshot.stage is Stage.COMPLIANT and snapshot.diagnostics is not None
+    before = snapshot.diagnostics.tau_total_nm
     clock.sleep_until(clock.now() + 0.01)
     _, _, other = build(Scenario(wall="inner_hull", u_m=0.7, v_m=0.6))
-    runner.set_target(other)
-    after = runner.tick()
+    loop.submit(SetTarget(target=other, setpoint_id="second"))
+    after = loop.tick_once()
+    assert after.diagnostics is not None
     assert after.diagnostics.stage is Stage.APPROACH and not after.magnet_on
     assert np.abs(after.diagnostics.tau_total_nm - before).max() < 0.5  # [N·m]
 
