@@ -15,7 +15,7 @@ Safety for a brakeless arm (zero torque means it falls):
   This is a software stop; it supplements, never replaces, a hardwired e-stop.
 * **resume** never starts motion: it re-seeds the controller from the measured
   pose (hold, no jump) and clears the setpoint; the operator sends a new one.
-* An exception in the loop puts the arm in a gravity-compensated hold, marks the
+* An exception in the loop holds the joints where they are (spring + gravity), marks the
   loop faulted and raises an alarm; the thread never dies silently.
 """
 
@@ -399,6 +399,7 @@ class ControlLoop:
         self._reason = ""
         self._memory: Memory | None = None
         self._park: ParkMemory | None = None
+        self._fault_hold: tuple[FloatArray, ParkMemory] | None = None
         self._target: Target | None = None
         self._setpoint_id: str | None = None
         self._magnet = False
@@ -641,14 +642,22 @@ class ControlLoop:
                 self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
             return None
         if self._state is LoopState.FAULTED:
-            # Gravity-compensated hold without the controller that failed.
-            tau = self.arm.gravity(self._data, state.q_rad)
-            tau = np.clip(tau, -self._gains.torque_limit_nm, self._gains.torque_limit_nm)
-            self._send(
-                ControlCommand(
-                    torque_nm=tau, q6_goal_rad=float(state.q_rad[5]), magnet_on=self._magnet
-                )
+            # Hold where the fault happened with a joint-space spring and gravity compensation
+            # (the park move toward the pose it is in), without the controller that failed.
+            if self._fault_hold is None:
+                self._fault_hold = (np.array(state.q_rad), start_park(state))
+            q_hold, memory = self._fault_hold
+            command, memory, _ = park_step(
+                self.arm,
+                self._data,
+                state,
+                q_hold,
+                self._park_gains,
+                memory,
+                self._gains.torque_limit_nm,
             )
+            self._fault_hold = (q_hold, memory)
+            self._send(command)
             return None
         assert self._memory is not None
         command, self._memory, diag = step(
@@ -848,8 +857,10 @@ class ControlLoop:
         self._publish(t, None, None)
 
     def _fault(self, t: float, exc: BaseException) -> None:
+        if self._state is not LoopState.FAULTED:
+            self._fault_hold = None  # hold the pose of this moment
         self._state = LoopState.FAULTED
-        self._reason = f"controller fault: {type(exc).__name__}: {exc}; gravity hold"
+        self._reason = f"controller fault: {type(exc).__name__}: {exc}; holding the joints"
         try:
             self._alarm(AlarmKind.CONTROLLER_FAULT, "loop", self._reason, Severity.CRITICAL)
             self._publish(t, None, None)
