@@ -71,11 +71,6 @@ _J2_MASTER, _J2_SLAVE, _J6 = 1, 2, 6
 # Servo → joint summation matrix (6 × 7): joint torque = S @ servo torque.
 _S = np.zeros((NQ, N_SERVOS))
 _S[_SJ, np.arange(N_SERVOS)] = 1.0
-_ZERO_SERVOS = np.zeros(N_SERVOS)
-_ZERO_SERVOS.flags.writeable = False
-_ZERO_JOINTS = np.zeros(NQ)
-_ZERO_JOINTS.flags.writeable = False
-_LOWER = np.tril_indices(NQ, -1)
 
 
 @dataclass(frozen=True, kw_only=True)
