@@ -41,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from controller.avoidance import ARM_CAPSULES
 from controller.model import NQ, ArmModel
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
@@ -297,17 +298,11 @@ def _build_true_model(nominal: ArmModel, config: SimConfig, truth: TrueArm) -> p
     return model
 
 
-# Link capsules for collision checks, from joint origin to joint origin (J2→J3, …, J6→tool):
-# (name, radius [m]).
-_LINKS: tuple[tuple[str, float], ...] = (
-    ("link2", 0.035),
-    ("link3", 0.035),
-    ("link4", 0.030),
-    ("link5", 0.030),
-    ("ee", 0.040),
-)
+# Link capsules for collision checks (J2→J3, …, J6→tool), the same ones the avoidance
+# layer of the controller uses: (name, radius [m]).
+_LINKS: tuple[tuple[str, float], ...] = tuple((c.name, c.radius_m) for c in ARM_CAPSULES)
 #: The tool capsule stops this short of the magnet face [m].
-_EE_TRIM_M = 0.06
+_EE_TRIM_M = ARM_CAPSULES[-1].end_trim_m
 
 
 _N_SAMPLES = 4
