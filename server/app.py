@@ -231,14 +231,6 @@ def _install_errors(app: FastAPI) -> None:
             status_code=status, content={"detail": detail, "field": field_name, "extra": extra}
         )
 
-    @app.exception_handler(AuthError)
-    async def _auth(_: Any, exc: AuthError) -> JSONResponse:
-        return problem(401, str(exc))
-
-    @app.exception_handler(LeaseError)
-    async def _lease(_: Any, exc: LeaseError) -> JSONResponse:
-        return problem(409, str(exc))
-
     @app.exception_handler(InvalidTargetError)
     async def _invalid(_: Any, exc: InvalidTargetError) -> JSONResponse:
         return problem(422, exc.reason, exc.field)
@@ -248,17 +240,19 @@ def _install_errors(app: FastAPI) -> None:
         extra = {"residual_m": exc.residual_m, "residual_deg": math.degrees(exc.residual_rad)}
         return problem(422, exc.reason, "target", **extra)
 
-    @app.exception_handler(BackendStateError)
-    async def _state(_: Any, exc: BackendStateError) -> JSONResponse:
-        return problem(409, str(exc))
+    # Errors whose message is the whole story: the class decides the status.
+    for kind, status_code in (
+        (AuthError, 401),
+        (LeaseError, 409),
+        (BackendStateError, 409),
+        (CommunicationError, 503),
+        (RoboshipError, 400),
+    ):
 
-    @app.exception_handler(CommunicationError)
-    async def _comm(_: Any, exc: CommunicationError) -> JSONResponse:
-        return problem(503, str(exc))
+        async def _plain(_: Any, exc: Exception, status_code: int = status_code) -> JSONResponse:
+            return problem(status_code, str(exc))
 
-    @app.exception_handler(RoboshipError)
-    async def _other(_: Any, exc: RoboshipError) -> JSONResponse:
-        return problem(400, str(exc))
+        app.add_exception_handler(kind, _plain)
 
 
 async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) -> dict[str, Any]:

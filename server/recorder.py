@@ -323,34 +323,25 @@ class Recorder:
 
     def submit(self, snapshot: dict[str, Any]) -> None:
         """Queue a state snapshot. Never blocks, never raises."""
-        try:
-            t_ns = time.time_ns()
-            with self._lock:
-                if not self._accepting:
-                    self._dropped += 1
-                    return
-                if len(self._states) >= self.queue_size:
-                    self._states.popleft()
-                    self._dropped += 1
-                self._submitted += 1
-                self._states.append((self._submitted, t_ns, snapshot))
-        except Exception:  # never into the control loop
-            self._dropped += 1
+        self._enqueue(self._states, snapshot)
 
     def event(self, record: dict[str, Any]) -> None:
         """Queue an alarm or stage event for ``/events``. Never blocks, never raises."""
+        self._enqueue(self._events, record)
+
+    def _enqueue(self, queue: deque[tuple[int, int, dict[str, Any]]], item: dict[str, Any]) -> None:
         try:
             t_ns = time.time_ns()
             with self._lock:
                 if not self._accepting:
                     self._dropped += 1
                     return
-                if len(self._events) >= self.queue_size:
-                    self._events.popleft()
+                if len(queue) >= self.queue_size:
+                    queue.popleft()
                     self._dropped += 1
                 self._submitted += 1
-                self._events.append((self._submitted, t_ns, record))
-        except Exception:
+                queue.append((self._submitted, t_ns, item))
+        except Exception:  # never into the control loop
             self._dropped += 1
 
     def dump_alarm(self, alarm: dict[str, Any]) -> None:
