@@ -433,6 +433,7 @@ class SimulatedArm:
             ]
         )
         self._opened = False
+        self._ever_opened = False
         self.reset()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -471,6 +472,11 @@ class SimulatedArm:
         self._check_collisions()
 
     def open(self) -> None:
+        """Power the simulated bus: the first open starts the physics clock (the arm was
+        resting at its initial pose until then, as a parked arm rests on its support)."""
+        if not self._ever_opened:
+            self._t = self._clock.now()
+            self._ever_opened = True
         self._opened = True
         self.advance_to(self._clock.now())
 

@@ -41,6 +41,8 @@ from server.schemas import (
     LeaseInfo,
     LeaseRequest,
     MissionRequest,
+    ProposalModel,
+    SceneInfo,
     SetpointAccepted,
     SetpointRequest,
     StageGainsModel,
@@ -159,6 +161,24 @@ def tank(console: ConsoleDep) -> dict[str, Any]:
         },
         "carriage_m": console.settings.carriage_m,
     }
+
+
+@router.get("/scene", response_model=SceneInfo)
+def scene(console: ConsoleDep, request: Request) -> SceneInfo:
+    """The 3D view's address (as seen from this request's host) and the latest wall point
+    proposed by a click in it, with its reachability verdict (``null`` while checking).
+    A proposal never moves the arm: confirm it with ``POST /api/setpoint``."""
+    view = console.scene
+    if view is None:
+        return SceneInfo(viser_url=None, proposal=None)
+    host = request.url.hostname or console.settings.host
+    if ":" in host:
+        host = f"[{host}]"
+    proposal = view.proposals.latest()
+    return SceneInfo(
+        viser_url=f"http://{host}:{view.port}/",
+        proposal=None if proposal is None else ProposalModel(**proposal.to_dict()),
+    )
 
 
 # --- setpoints and stops -----------------------------------------------------------------------

@@ -1,8 +1,8 @@
 """The console application: ``create_app(settings, backend=...)``.
 
 The lifespan owns the backend (through the control loop), the loop thread, the
-missions database, the recorder and the mission runner; importing this module
-opens nothing.
+missions database, the recorder, the viser 3D view and the mission runner;
+importing this module opens nothing.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from hardware.sim import SimConfig, SimulatedArm
 from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 from server.missions import MissionStore, PointResult, PointState
 from server.recorder import Recorder
+from server.scene import SceneView
 from server.security import AuthError, Gatekeeper, LeaseError
 from server.settings import Settings
 
@@ -58,6 +59,7 @@ class Console:
     gate: Gatekeeper
     store: MissionStore
     recorder: Recorder | None
+    scene: SceneView | None = None
     started_at: float = field(default_factory=time.monotonic)
     mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
     cancelled: set[str] = field(default_factory=set)
@@ -163,6 +165,17 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             feeder.start()
             loop.add_sink(feeder.put)
         await asyncio.to_thread(loop.start)
+        scene: SceneView | None = None
+        if settings.scene:
+            scene = SceneView(
+                arm,
+                tank,
+                loop.latest,
+                host=settings.host,
+                port=settings.viser_port,
+                carriage_m=settings.carriage_m,
+            )
+            await asyncio.to_thread(scene.start)
         console = Console(
             settings=settings,
             tank=tank,
@@ -171,6 +184,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             gate=Gatekeeper(settings.token, settings.lease_ttl_s),
             store=store,
             recorder=recorder,
+            scene=scene,
         )
         app.state.console = console
         runner = asyncio.create_task(_mission_runner(console))
@@ -180,6 +194,8 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             runner.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await runner
+            if scene is not None:
+                await asyncio.to_thread(scene.stop)
             await asyncio.to_thread(loop.stop)
             if feeder is not None:
                 await asyncio.to_thread(feeder.stop)

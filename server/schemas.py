@@ -143,3 +143,23 @@ class LeaseRequest(_Strict):
     """``POST /api/lease``: who asks (shown to the others)."""
 
     holder: Annotated[str, Field(min_length=1, max_length=80)] = "operator"
+
+
+class ProposalModel(BaseModel):
+    """A wall point picked in the 3D view, waiting for the operator's confirmation."""
+
+    id: int
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: list[float]
+    normal_world: list[float]
+    reachable: bool | None = Field(description="null while the check runs")
+    detail: str
+
+
+class SceneInfo(BaseModel):
+    """``GET /api/scene``: where the 3D view is, and its latest proposal."""
+
+    viser_url: str | None
+    proposal: ProposalModel | None

@@ -33,7 +33,8 @@ class Settings(BaseSettings):
         period_s: Control period [s].
         host: Address the HTTP server binds (localhost by default).
         http_port: HTTP port.
-        viser_port: Port of the 3D view (bound to ``host`` too).
+        viser_port: Port of the 3D view (bound to ``host`` too); the next free one if busy.
+        scene: Serve the viser 3D view.
         token: Bearer token for commands; generated at start if not set.
         lease_ttl_s: A control lease expires this long after its last heartbeat [s].
         ws_rate_hz: State frames per second per WebSocket client.
@@ -59,7 +60,8 @@ class Settings(BaseSettings):
     period_s: float = Field(default=0.01, gt=0.001, le=0.1)
     host: str = "127.0.0.1"
     http_port: int = Field(default=8000, ge=0, le=65535)
-    viser_port: int = Field(default=8080, ge=0, le=65535)
+    viser_port: int = Field(default=8080, ge=1, le=65535)
+    scene: bool = True
     token: str = Field(default_factory=lambda: secrets.token_urlsafe(24), min_length=16)
     lease_ttl_s: float = Field(default=5.0, gt=0.5, le=60.0)
     ws_rate_hz: float = Field(default=30.0, gt=0.0, le=100.0)

@@ -103,7 +103,8 @@
       <inertia ixx="0.0002" iyy="0.0012" izz="0.0012" ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
-      <origin xyz="0.09 0 0"/>
+      <!-- URDF cylinders run along their z-axis: turned onto the link's x-axis. -->
+      <origin xyz="0.09 0 0" rpy="0 1.5707963267948966 0"/>
       <geometry><cylinder radius="0.02" length="0.18"/></geometry>
     </visual>
   </link>
@@ -145,7 +146,7 @@
       <inertia ixx="0.0008" iyy="0.0010" izz="0.0010" ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
-      <origin xyz="0.065 0 0"/>
+      <origin xyz="0.065 0 0" rpy="0 1.5707963267948966 0"/>
       <geometry><cylinder radius="0.045" length="0.13"/></geometry>
     </visual>
   </link>

@@ -19,7 +19,9 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
-    settings = Settings(data_dir=tmp_path, token=TOKEN, record=False, allowed_hosts=["testserver"])
+    settings = Settings(
+        data_dir=tmp_path, token=TOKEN, record=False, scene=False, allowed_hosts=["testserver"]
+    )
     with TestClient(create_app(settings)) as c:
         yield c
 
@@ -217,7 +219,9 @@ def test_mission_visits_points_and_records_results(client: TestClient) -> None:
 def test_runs_are_recorded_and_a_critical_alarm_dumps_its_last_seconds(tmp_path: Path) -> None:
     from server.report import render_report
 
-    settings = Settings(data_dir=tmp_path, token=TOKEN, record=True, allowed_hosts=["testserver"])
+    settings = Settings(
+        data_dir=tmp_path, token=TOKEN, record=True, scene=False, allowed_hosts=["testserver"]
+    )
     with TestClient(create_app(settings)) as c:
         headers = lease(c)
         c.post(

@@ -1,0 +1,648 @@
+"""The 3D view (viser): the arm, the tank, the setpoint with its error margin, and
+click-to-propose.
+
+Threads: viser runs its own server thread; :class:`SceneView` redraws from the control
+loop's latest snapshot on a thread of its own at a bounded rate (``rate_hz``), never
+from the control thread; a click's reachability verdict is computed on a one-worker
+executor (:class:`ProposalDesk`), also off the control thread. A click never commands
+the arm: it becomes a *proposal* that the operator confirms on the page, which sends it
+through the authenticated API like any other setpoint.
+
+What is drawn (all in the tank frame, z up, metres):
+
+* the compartment: each wall as a one-sided mesh whose front face looks into the tank
+  (so, as in :meth:`controller.tank.Tank.raycast`, the near walls vanish when the camera
+  is outside), manholes left open; the rail and piping as cylinders; the robot body;
+* the arm from the same URDF the controller uses (its visual geometry, placed by
+  pinocchio's forward kinematics of the measured joints); a link in collision is red,
+  a link near an obstacle orange;
+* the setpoint frame, a 2 cm sphere and a 10° cone about the wall normal (the margin of
+  stage 3), the live error vector from the tool to the desired point;
+* the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
+* after latching, the small stroke's 10 cm reach circle on the wall;
+* the latest proposal: green reachable, red not, grey still being checked.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.impedance import Stage
+from controller.model import ArmModel
+from controller.tank import Tank, Wall
+from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, wall_target
+from server.loop import LoopState, Snapshot
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Redraws per second at most.
+SCENE_RATE_HZ = 20.0
+#: Radius of the small stroke's reach around the latch point [m].
+SMALL_STROKE_REACH_M = 0.10
+#: A link nearer than this to an obstacle is drawn as a near miss [m].
+NEAR_MISS_M = 0.03
+#: Length of the drawn orientation cone [m].
+CONE_LENGTH_M = 0.12
+
+STAGE_COLOURS: dict[Stage, tuple[int, int, int]] = {
+    Stage.HOLD: (150, 150, 160),
+    Stage.APPROACH: (70, 140, 255),
+    Stage.INTEGRATE: (255, 170, 40),
+    Stage.COMPLIANT: (40, 200, 110),
+}
+LINK_COLOUR = (205, 210, 215)
+NEAR_COLOUR = (255, 150, 30)
+HIT_COLOUR = (230, 40, 40)
+WALL_COLOUR = (120, 135, 150)
+PIPE_COLOUR = (170, 120, 70)
+RAIL_COLOUR = (90, 90, 100)
+BODY_COLOUR = (60, 80, 110)
+
+
+def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
+    """Rotation matrix → viser's (w, x, y, z) quaternion."""
+    x, y, z, w = pin.Quaternion(np.asarray(R, dtype=np.float64)).coeffs()
+    return (float(w), float(x), float(y), float(z))
+
+
+def _frame_z_along(axis: FloatArray) -> FloatArray:
+    """A rotation whose z-axis is ``axis`` (unit)."""
+    z = np.asarray(axis, dtype=np.float64) / float(np.linalg.norm(axis))
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _frame_y_along(axis: FloatArray) -> FloatArray:
+    """A rotation whose y-axis is ``axis`` (the tool axis of a desired tool frame)."""
+    x0, y0, z = _frame_z_along(axis).T
+    return np.column_stack([y0, z, x0])
+
+
+# ------------------------------------------------------------------ geometry (pure)
+
+
+def wall_pieces(wall: Wall) -> list[tuple[float, float, float, float]]:
+    """The solid rectangles of a wall in its (u, v) coordinates: the wall cut along
+    its openings' edges, the cells inside an opening left out."""
+    us = sorted({0.0, wall.size_u_m, *(b for o in wall.openings for b in (o.u_min_m, o.u_max_m))})
+    vs = sorted({0.0, wall.size_v_m, *(b for o in wall.openings for b in (o.v_min_m, o.v_max_m))})
+    pieces = []
+    for u0, u1 in itertools.pairwise(us):
+        for v0, v1 in itertools.pairwise(vs):
+            if wall.opening_at(0.5 * (u0 + u1), 0.5 * (v0 + v1)) is None:
+                pieces.append((u0, u1, v0, v1))
+    return pieces
+
+
+def wall_mesh(wall: Wall) -> tuple[FloatArray, npt.NDArray[np.uint32]]:
+    """Vertices (tank frame) and triangles of a wall; each triangle's right-hand
+    normal is the wall's inward normal (the face a camera inside the tank sees)."""
+    verts: list[FloatArray] = []
+    faces: list[tuple[int, int, int]] = []
+    for u0, u1, v0, v1 in wall_pieces(wall):
+        k = len(verts)
+        verts += [wall.point(u0, v0), wall.point(u1, v0), wall.point(u1, v1), wall.point(u0, v1)]
+        a, b, c = verts[k], verts[k + 1], verts[k + 2]
+        if float(np.dot(np.cross(b - a, c - a), wall.normal)) > 0.0:
+            faces += [(k, k + 1, k + 2), (k, k + 2, k + 3)]
+        else:
+            faces += [(k, k + 2, k + 1), (k, k + 3, k + 2)]
+    return np.array(verts, dtype=np.float64), np.array(faces, dtype=np.uint32)
+
+
+def cone_mesh(
+    apex_m: FloatArray, axis: FloatArray, half_angle_rad: float, length_m: float, n: int = 32
+) -> tuple[FloatArray, npt.NDArray[np.uint32]]:
+    """An open cone (double-sided use) from ``apex_m`` along ``axis``."""
+    R = _frame_z_along(axis)
+    radius = length_m * math.tan(half_angle_rad)
+    ring = [
+        apex_m + R @ np.array([radius * math.cos(a), radius * math.sin(a), length_m])
+        for a in np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    ]
+    verts = np.array([apex_m, *ring], dtype=np.float64)
+    faces = np.array([(0, 1 + i, 1 + (i + 1) % n) for i in range(n)], dtype=np.uint32)
+    return verts, faces
+
+
+def circle_segments(
+    center_m: FloatArray, normal: FloatArray, radius_m: float, n: int = 48
+) -> FloatArray:
+    """Line segments (n, 2, 3) of a circle about ``normal``."""
+    R = _frame_z_along(normal)
+    pts = [
+        center_m + R @ np.array([radius_m * math.cos(a), radius_m * math.sin(a), 0.0])
+        for a in np.linspace(0.0, 2.0 * math.pi, n + 1)
+    ]
+    return np.array([[pts[i], pts[i + 1]] for i in range(n)], dtype=np.float64)
+
+
+# ------------------------------------------------------------------ proposals
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A wall point picked in the 3D view, waiting for the operator's confirmation.
+
+    ``reachable`` is ``None`` while the check runs, then the verdict; ``detail`` says
+    why not (or the residual of the reachability check when it is reachable).
+    """
+
+    id: int
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: tuple[float, float, float]
+    normal_world: tuple[float, float, float]
+    reachable: bool | None
+    detail: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "wall": self.wall,
+            "u_m": round(self.u_m, 4),
+            "v_m": round(self.v_m, 4),
+            "p_world_m": [round(x, 4) for x in self.p_world_m],
+            "normal_world": [round(x, 4) for x in self.normal_world],
+            "reachable": self.reachable,
+            "detail": self.detail,
+        }
+
+
+class ProposalDesk:
+    """Turns a click ray into a proposal and checks it on its own worker thread."""
+
+    def __init__(self, tank: Tank, arm: ArmModel) -> None:
+        self._tank = tank
+        self._arm = arm
+        self._lock = threading.Lock()
+        self._latest: Proposal | None = None
+        self._count = 0
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scene-verdict")
+        self._listeners: list[Callable[[Proposal], None]] = []
+
+    def on_change(self, listener: Callable[[Proposal], None]) -> None:
+        self._listeners.append(listener)
+
+    def latest(self) -> Proposal | None:
+        with self._lock:
+            return self._latest
+
+    def propose_ray(self, origin_m: npt.ArrayLike, direction: npt.ArrayLike) -> Proposal | None:
+        """The wall point under a click ray as a new proposal (verdict pending), or
+        ``None`` when the ray hits no solid wall (the previous proposal stays)."""
+        hit = self._tank.raycast(origin_m, direction)
+        if hit is None:
+            return None
+        return self.propose(hit.wall, hit.u_m, hit.v_m)
+
+    def propose(self, wall: str, u_m: float, v_m: float) -> Proposal:
+        """A proposal at a wall point; the verdict follows on the worker thread."""
+        p, normal = self._tank.point_on_wall(wall, u_m, v_m)
+        with self._lock:
+            self._count += 1
+            proposal = Proposal(
+                id=self._count,
+                wall=wall,
+                u_m=float(u_m),
+                v_m=float(v_m),
+                p_world_m=(float(p[0]), float(p[1]), float(p[2])),
+                normal_world=(float(normal[0]), float(normal[1]), float(normal[2])),
+                reachable=None,
+                detail="checking reachability",
+            )
+            self._latest = proposal
+        self._notify(proposal)
+        self._executor.submit(self._check, proposal)
+        return proposal
+
+    def _check(self, proposal: Proposal) -> None:
+        data = self._arm.create_data()
+        try:
+            wall_target(self._tank, self._arm, data, proposal.wall, proposal.u_m, proposal.v_m)
+        except UnreachableTargetError as exc:
+            verdict = replace(proposal, reachable=False, detail=exc.reason)
+        except InvalidTargetError as exc:
+            verdict = replace(proposal, reachable=False, detail=exc.reason)
+        except Exception as exc:  # a verdict must come back whatever happens
+            log.exception("reachability check failed")
+            verdict = replace(proposal, reachable=False, detail=f"check failed: {exc}")
+        else:
+            verdict = replace(proposal, reachable=True, detail="reachable")
+        with self._lock:
+            if self._latest is None or self._latest.id != proposal.id:
+                return  # a newer click superseded it
+            self._latest = verdict
+        self._notify(verdict)
+
+    def _notify(self, proposal: Proposal) -> None:
+        for listener in self._listeners:
+            try:
+                listener(proposal)
+            except Exception:
+                log.exception("proposal listener failed")
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+# ------------------------------------------------------------------ the view
+
+
+class SceneView:
+    """The viser server and the thread that redraws it from the latest snapshot.
+
+    Args:
+        arm: The arm model (its URDF's visual geometry is drawn).
+        tank: The compartment.
+        latest: Returns the control loop's latest snapshot (thread-safe, cheap).
+        host: Interface viser binds (the console's, 127.0.0.1 by default).
+        port: Requested port; viser takes the next free one if it is busy.
+        rate_hz: Redraws per second at most.
+        carriage_m: Carriage position along the rail, for the robot body.
+    """
+
+    def __init__(
+        self,
+        arm: ArmModel,
+        tank: Tank,
+        latest: Callable[[], Snapshot | None],
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        rate_hz: float = SCENE_RATE_HZ,
+        carriage_m: float | None = None,
+    ) -> None:
+        if not rate_hz > 0.0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.arm = arm
+        self.tank = tank
+        self.proposals = ProposalDesk(tank, arm)
+        self._latest = latest
+        self._host = host
+        self._port = port
+        self._period_s = 1.0 / rate_hz
+        self._carriage_m = carriage_m
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server: Any = None
+        self._handles: dict[str, Any] = {}
+        self._links: list[tuple[int, Any, str]] = []
+        self._data = arm.create_data()
+        self._geom_model, self._geom_data = self._visual_geometry()
+        self._last_seq = -1
+        self._latch_point: FloatArray | None = None
+        self._proposal_dirty = threading.Event()
+        self.redraws = 0
+
+    # -------------------------------------------------------------- lifecycle
+
+    @property
+    def port(self) -> int:
+        return int(self._server.get_port()) if self._server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        return f"http://{self._host}:{self.port}"
+
+    def start(self) -> None:
+        import viser  # imported here: importing the server package opens nothing
+
+        self._server = viser.ViserServer(
+            host=self._host, port=self._port, label="RoboShip", verbose=False
+        )
+        self._server.scene.set_up_direction("+z")
+        # No share button: it would open a tunnel to the internet.
+        self._server.gui.configure_theme(
+            control_layout="floating", dark_mode=True, show_logo=False, show_share_button=False
+        )
+        self._server.gui.add_markdown(
+            "**Click a wall** to propose a setpoint; confirm it on the console page. "
+            "Tool colour: grey hold, blue approach, orange integrate, green compliant."
+        )
+        self._build_static()
+        self._server.scene.on_click()(self._on_click)
+        self.proposals.on_change(lambda _: self._proposal_dirty.set())
+        self._thread = threading.Thread(target=self._run, name="scene", daemon=True)
+        self._thread.start()
+        log.info("3D view on %s", self.url)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        self.proposals.close()
+        if self._server is not None:
+            self._server.stop()
+
+    # -------------------------------------------------------------- building
+
+    def _visual_geometry(self) -> tuple[pin.GeometryModel, pin.GeometryData]:
+        gm = pin.buildGeomFromUrdf(self.arm.model, str(self.arm.urdf_path), pin.GeometryType.VISUAL)
+        for g in gm.geometryObjects:
+            if g.parentJoint == 0:  # the base: mounted where the model's base is
+                g.placement = self.arm.T_world_base * g.placement
+        return gm, pin.GeometryData(gm)
+
+    def _build_static(self) -> None:
+        scene = self._server.scene
+        tank = self.tank
+        # The camera outside the shell, looking at the inner hull over the arm: the near
+        # walls are culled, a click at the centre lands on the inner hull.
+        size = np.max([w.corners_m().max(axis=0) for w in tank.walls], axis=0)
+        base = np.asarray(self.arm.T_world_base.translation)
+        cam = self._server.initial_camera
+        cam.position = (float(base[0]), float(-0.6 * size[1]), float(1.1 * size[2]))
+        cam.look_at = (float(base[0]), float(size[1]), float(base[2]))
+        scene.add_light_ambient("/light/ambient", intensity=0.6)
+        scene.add_light_directional(
+            "/light/sun", intensity=1.2, wxyz=_wxyz(_frame_z_along(np.array([0.3, -0.4, 1.0])))
+        )
+        for wall in tank.walls:
+            verts, faces = wall_mesh(wall)
+            scene.add_mesh_simple(
+                f"/tank/walls/{wall.name}",
+                verts,
+                faces,
+                color=WALL_COLOUR,
+                side="front",
+                flat_shading=True,
+                receive_shadow=0.3,
+            )
+            scene.add_label(
+                f"/tank/labels/{wall.name}",
+                wall.name.replace("_", " "),
+                position=tuple(wall.point(0.5 * wall.size_u_m, 0.5 * wall.size_v_m)),
+                font_screen_scale=0.7,
+            )
+        for capsule in (tank.rail, *tank.pipes):
+            axis = capsule.end_m - capsule.start_m
+            colour = RAIL_COLOUR if capsule.name.startswith("rail") else PIPE_COLOUR
+            scene.add_cylinder(
+                f"/tank/{capsule.name}",
+                radius=capsule.radius_m,
+                height=float(np.linalg.norm(axis)),
+                color=colour,
+                wxyz=_wxyz(_frame_z_along(axis)),
+                position=tuple(0.5 * (capsule.start_m + capsule.end_m)),
+            )
+        body = tank.robot_body(self._carriage_m)
+        scene.add_box(
+            "/tank/robot_body",
+            color=BODY_COLOUR,
+            dimensions=tuple(2.0 * body.half_extents_m),
+            position=tuple(body.center_m),
+        )
+        # The arm: one node per visual geometry of the URDF.
+        for i, g in enumerate(self._geom_model.geometryObjects):
+            link = self.arm.model.names[g.parentJoint] if g.parentJoint > 0 else "base"
+            shape = g.geometry
+            name = f"/arm/{g.name}"
+            kind = type(shape).__name__
+            if kind == "Box":
+                handle = scene.add_box(
+                    name, color=LINK_COLOUR, dimensions=tuple(2.0 * np.asarray(shape.halfSide))
+                )
+            elif kind == "Cylinder":
+                handle = scene.add_cylinder(
+                    name,
+                    radius=float(shape.radius),
+                    height=2.0 * float(shape.halfLength),
+                    color=LINK_COLOUR,
+                )
+            elif kind == "Sphere":
+                handle = scene.add_icosphere(name, radius=float(shape.radius), color=LINK_COLOUR)
+            else:
+                log.warning("3D view: %s has a %s visual, not drawn", g.name, kind)
+                continue
+            self._links.append((i, handle, link))
+        h = self._handles
+        h["ee"] = scene.add_icosphere("/ee/marker", radius=0.025, color=STAGE_COLOURS[Stage.HOLD])
+        h["ee_label"] = scene.add_label("/ee/label", "hold", font_screen_scale=0.9)
+        h["sp_frame"] = scene.add_frame(
+            "/setpoint/frame", axes_length=0.08, axes_radius=0.004, visible=False
+        )
+        h["sp_sphere"] = scene.add_icosphere(
+            "/setpoint/margin_sphere",
+            radius=MARGIN_POSITION_M,
+            color=(40, 200, 110),
+            opacity=0.35,
+            visible=False,
+        )
+        h["sp_wall"] = scene.add_icosphere(
+            "/setpoint/wall_point", radius=0.008, color=(255, 255, 255), visible=False
+        )
+        h["error"] = None
+        h["cone"] = None
+        h["reach"] = None
+        h["proposal"] = None
+
+    # -------------------------------------------------------------- updating
+
+    def _on_click(self, event: Any) -> None:
+        try:
+            self.proposals.propose_ray(event.ray_origin, event.ray_direction)
+        except InvalidTargetError as exc:
+            log.info("3D view click ignored: %s", exc)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                snap = self._latest()
+                if snap is not None and snap.seq != self._last_seq:
+                    self._last_seq = snap.seq
+                    self.draw(snap)
+                if self._proposal_dirty.is_set():
+                    self._proposal_dirty.clear()
+                    self._draw_proposal(self.proposals.latest())
+            except Exception:  # the view must never die or take the console down
+                log.exception("3D view update failed")
+            self._stop.wait(max(0.0, self._period_s - (time.monotonic() - t0)))
+
+    def draw(self, snap: Snapshot) -> None:
+        """Redraw the arm, the setpoint and the stage from one snapshot."""
+        if snap.reading is None:
+            return
+        q = np.asarray(snap.reading.q_rad, dtype=np.float64)
+        pin.forwardKinematics(self.arm.model, self._data, q)
+        pin.updateGeometryPlacements(self.arm.model, self._data, self._geom_model, self._geom_data)
+        hit = {c["link"] for c in snap.collisions}
+        near = _near_links(snap)
+        oMee = pin.updateFramePlacement(self.arm.model, self._data, self.arm.ee_frame_id)
+        p_ee = np.array(oMee.translation)
+        with self._server.atomic():
+            for i, handle, link in self._links:
+                M = self._geom_data.oMg[i]
+                handle.position = tuple(M.translation)
+                handle.wxyz = _wxyz(M.rotation)
+                name = _capsule_name(link)
+                handle.color = (
+                    HIT_COLOUR if name in hit else NEAR_COLOUR if name in near else LINK_COLOUR
+                )
+            h = self._handles
+            colour = STAGE_COLOURS.get(snap.stage, LINK_COLOUR)
+            h["ee"].position = tuple(p_ee)
+            h["ee"].color = colour
+            text = snap.stage.value
+            if snap.state is not LoopState.RUNNING:
+                text = f"{snap.state.value}: {snap.stage.value}"
+            d = snap.diagnostics
+            if d is not None and snap.target is not None:
+                text += f"  {100.0 * d.position_error_m:.1f} cm"
+                text += f"  {math.degrees(d.orientation_error_rad):.1f}°"
+            if snap.magnet_on:
+                text += "  magnet ON"
+            h["ee_label"].text = text
+            h["ee_label"].position = tuple(p_ee + np.array([0.0, 0.0, 0.05]))
+            self._draw_setpoint(snap, p_ee)
+        self.redraws += 1
+
+    def _draw_setpoint(self, snap: Snapshot, p_ee: FloatArray) -> None:
+        scene = self._server.scene
+        h = self._handles
+        target = snap.target
+        visible = target is not None
+        for key in ("sp_frame", "sp_sphere", "sp_wall"):
+            h[key].visible = visible
+        if target is None:
+            for key in ("error", "cone", "reach"):
+                if h[key] is not None:
+                    h[key].remove()
+                    h[key] = None
+            self._latch_point = None
+            return
+        p_des = np.asarray(target.p_desired_world_m)
+        n = np.asarray(target.normal_world)
+        R = _frame_y_along(np.asarray(target.y_desired_world))
+        h["sp_frame"].position = tuple(p_des)
+        h["sp_frame"].wxyz = _wxyz(R)
+        h["sp_sphere"].position = tuple(p_des)
+        h["sp_wall"].position = tuple(target.p_wall_world_m)
+        segment = np.array([[p_ee, p_des]], dtype=np.float64)
+        if h["error"] is None:
+            h["error"] = scene.add_line_segments(
+                "/setpoint/error",
+                points=segment,
+                colors=(255, 80, 80),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        else:
+            h["error"].points = segment
+        if h["cone"] is None or getattr(self, "_cone_for", None) != snap.setpoint_id:
+            if h["cone"] is not None:
+                h["cone"].remove()
+            verts, faces = cone_mesh(
+                np.asarray(target.p_wall_world_m), n, MARGIN_ORIENTATION_RAD, CONE_LENGTH_M
+            )
+            h["cone"] = scene.add_mesh_simple(
+                "/setpoint/margin_cone",
+                verts,
+                faces,
+                color=(40, 200, 110),
+                opacity=0.25,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            self._cone_for = snap.setpoint_id
+        if snap.magnet_on and self._latch_point is None:
+            self._latch_point = np.array(p_ee)
+            on_wall = (
+                self._latch_point - float(np.dot(self._latch_point - target.p_wall_world_m, n)) * n
+            )
+            h["reach"] = scene.add_line_segments(
+                "/setpoint/small_stroke_reach",
+                points=circle_segments(on_wall + 0.002 * n, n, SMALL_STROKE_REACH_M),
+                colors=(255, 220, 60),
+                thickness=2.5,
+                thickness_units="screen",
+            )
+        elif not snap.magnet_on and self._latch_point is not None:
+            self._latch_point = None
+            if h["reach"] is not None:
+                h["reach"].remove()
+                h["reach"] = None
+
+    def _draw_proposal(self, proposal: Proposal | None) -> None:
+        scene = self._server.scene
+        h = self._handles
+        if h["proposal"] is not None:
+            h["proposal"].remove()
+            h["proposal"] = None
+        if proposal is None:
+            return
+        colour = (
+            (150, 150, 150)
+            if proposal.reachable is None
+            else (40, 200, 110)
+            if proposal.reachable
+            else (230, 40, 40)
+        )
+        p = np.asarray(proposal.p_world_m)
+        n = np.asarray(proposal.normal_world)
+        node = scene.add_frame(
+            "/proposal", show_axes=False, position=tuple(p), wxyz=_wxyz(_frame_z_along(n))
+        )
+        scene.add_icosphere("/proposal/point", radius=0.015, color=colour)
+        scene.add_arrows(
+            "/proposal/normal",
+            points=np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.1]]]),
+            colors=colour,
+            shaft_radius=0.004,
+            head_radius=0.012,
+            head_length=0.025,
+        )
+        verdict = (
+            "checking…"
+            if proposal.reachable is None
+            else "reachable"
+            if proposal.reachable
+            else "NOT reachable"
+        )
+        scene.add_label(
+            "/proposal/label",
+            f"proposal {proposal.id}: {proposal.wall} ({proposal.u_m:.2f}, {proposal.v_m:.2f}) "
+            f"{verdict}",
+            position=(0.0, 0.0, 0.05),
+        )
+        h["proposal"] = node
+
+
+def _capsule_name(urdf_joint: str) -> str:
+    """The avoidance capsule (and simulator collision) name of the link a joint moves."""
+    # Joint jN moves URDF link N; the capsules are link2..link5 and "ee" (link 6).
+    digits = "".join(ch for ch in urdf_joint if ch.isdigit())
+    if not digits:
+        return urdf_joint
+    k = int(digits)
+    return "ee" if k >= 6 else f"link{k}"
+
+
+def _near_links(snap: Snapshot) -> set[str]:
+    """Links nearer than :data:`NEAR_MISS_M` to an obstacle, where the controller
+    reports its clearances."""
+    d = snap.diagnostics
+    clearances = getattr(d, "clearances_m", None) if d is not None else None
+    if not clearances:
+        return set()
+    return {link for link, dist in clearances.items() if dist < NEAR_MISS_M}

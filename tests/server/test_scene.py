@@ -1,0 +1,226 @@
+"""The 3D view: its geometry, click-to-propose with the verdict off the control thread,
+and a real viser server drawn from real snapshots."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from controller.avoidance import ARM_CAPSULES
+from controller.impedance import Stage, gains_for
+from controller.model import ArmModel
+from controller.tank import Tank, load_tank
+from controller.target import MARGIN_ORIENTATION_RAD, wall_target
+from hardware.clock import LockstepClock
+from hardware.sim import SimConfig, SimulatedArm
+from server.loop import ControlLoop, SetTarget, Snapshot
+from server.scene import (
+    ProposalDesk,
+    SceneView,
+    _capsule_name,
+    circle_segments,
+    cone_mesh,
+    wall_mesh,
+    wall_pieces,
+)
+
+
+@pytest.fixture(scope="module")
+def tank() -> Tank:
+    return load_tank()
+
+
+@pytest.fixture(scope="module")
+def arm(tank: Tank) -> ArmModel:
+    return ArmModel.load(T_world_base=tank.T_world_base())
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait(predicate: object, timeout_s: float = 10.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if predicate():  # type: ignore[operator]
+            return
+        time.sleep(0.02)
+    raise AssertionError("condition not met in time")
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def test_wall_meshes_face_into_the_tank_and_leave_the_manholes_open(tank: Tank) -> None:
+    for wall in tank.walls:
+        verts, faces = wall_mesh(wall)
+        area = 0.0
+        for a, b, c in verts[faces]:
+            cross = np.cross(b - a, c - a)
+            area += 0.5 * float(np.linalg.norm(cross))
+            # Each triangle's front face looks along the inward normal.
+            assert np.allclose(cross / np.linalg.norm(cross), wall.normal, atol=1e-12)
+        holes = sum((o.u_max_m - o.u_min_m) * (o.v_max_m - o.v_min_m) for o in wall.openings)
+        assert area == pytest.approx(wall.size_u_m * wall.size_v_m - holes, rel=1e-12)
+        # No piece covers an opening, and every vertex lies on the wall plane.
+        for u0, u1, v0, v1 in wall_pieces(wall):
+            assert wall.opening_at(0.5 * (u0 + u1), 0.5 * (v0 + v1)) is None
+        heights = [wall.to_uv(p)[2] for p in verts]
+        assert np.allclose(heights, 0.0, atol=1e-12)
+    assert any(w.openings for w in tank.walls)  # the manholes are really exercised
+
+
+def test_the_cone_opens_at_the_orientation_margin_and_the_circle_has_its_radius() -> None:
+    apex = np.array([0.3, 1.2, 0.7])
+    axis = np.array([0.0, -1.0, 0.0])
+    verts, faces = cone_mesh(apex, axis, MARGIN_ORIENTATION_RAD, 0.12)
+    assert faces.max() == len(verts) - 1
+    for p in verts[1:]:
+        d = p - apex
+        angle = math.acos(float(np.dot(d, axis)) / float(np.linalg.norm(d)))
+        assert angle == pytest.approx(MARGIN_ORIENTATION_RAD, abs=1e-12)
+    segments = circle_segments(apex, axis, 0.10)
+    radii = np.linalg.norm(segments.reshape(-1, 3) - apex, axis=1)
+    assert np.allclose(radii, 0.10)
+    assert np.allclose((segments.reshape(-1, 3) - apex) @ axis, 0.0)  # in the wall plane
+
+
+def test_link_names_match_the_collision_capsules(arm: ArmModel) -> None:
+    names = {_capsule_name(arm.model.names[j]) for j in range(2, arm.model.njoints)}
+    assert {c.name for c in ARM_CAPSULES} <= names
+
+
+# ------------------------------------------------------------------ proposals
+
+
+def test_a_click_on_a_wall_becomes_a_proposal_with_a_verdict(tank: Tank, arm: ArmModel) -> None:
+    desk = ProposalDesk(tank, arm)
+    try:
+        wall = tank.wall("inner_hull")
+        p = wall.point(0.9, 0.75)
+        origin = p + 1.0 * wall.normal + np.array([0.0, 0.0, 0.2])
+        proposal = desk.propose_ray(origin, p - origin)
+        assert proposal is not None
+        assert proposal.wall == "inner_hull"
+        assert (proposal.u_m, proposal.v_m) == pytest.approx((0.9, 0.75), abs=1e-9)
+        assert np.allclose(proposal.normal_world, wall.normal)
+        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        verdict = desk.latest()
+        assert verdict is not None and verdict.id == proposal.id
+        # The same verdict as the API's own check.
+        wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+        assert verdict.reachable is True
+    finally:
+        desk.close()
+
+
+def test_an_unreachable_click_says_why_and_a_miss_keeps_the_last_proposal(
+    tank: Tank, arm: ArmModel
+) -> None:
+    desk = ProposalDesk(tank, arm)
+    try:
+        far = tank.wall("fore_bulkhead")  # 2 m from the base: out of reach
+        p = far.point(0.1, 1.3)
+        proposal = desk.propose_ray(p + 0.5 * far.normal, -far.normal)
+        assert proposal is not None and proposal.wall == "fore_bulkhead"
+        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        verdict = desk.latest()
+        assert verdict is not None and verdict.reachable is False
+        assert verdict.detail and verdict.detail != "reachable"
+        # A ray through the manhole from inside leaves the tank: no new proposal.
+        aft = tank.wall("aft_bulkhead")
+        hole = aft.openings[0]
+        centre = aft.point(0.5 * (hole.u_min_m + hole.u_max_m), 0.5 * (hole.v_min_m + hole.v_max_m))
+        assert desk.propose_ray(centre + 0.5 * aft.normal, -aft.normal) is None
+        assert desk.latest() == verdict
+    finally:
+        desk.close()
+
+
+def test_a_newer_click_supersedes_a_pending_verdict(tank: Tank, arm: ArmModel) -> None:
+    desk = ProposalDesk(tank, arm)
+    gate = threading.Event()
+    try:
+        desk._executor.submit(gate.wait)  # hold the worker: both checks queue behind it
+        first = desk.propose("inner_hull", 0.9, 0.75)
+        second = desk.propose("inner_hull", 1.0, 0.7)
+        gate.set()
+        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        latest = desk.latest()
+        assert latest is not None and latest.id == second.id != first.id
+    finally:
+        gate.set()
+        desk.close()
+
+
+# ------------------------------------------------------------------ the real view
+
+
+@pytest.fixture
+def lockstep(tank: Tank, arm: ArmModel) -> Iterator[ControlLoop]:
+    clock = LockstepClock()
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
+    loop = ControlLoop(sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    try:
+        yield loop
+    finally:
+        loop.close_lockstep()
+
+
+def test_the_view_draws_the_arm_where_the_snapshot_says(
+    tank: Tank, arm: ArmModel, lockstep: ControlLoop
+) -> None:
+    latest: list[Snapshot | None] = [lockstep.tick_once()]
+    view = SceneView(arm, tank, lambda: latest[0], port=_free_port(), rate_hz=50.0)
+    view.start()
+    try:
+        assert view.url.startswith("http://127.0.0.1:")
+        target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+        lockstep.submit(SetTarget(target=target, setpoint_id="sp-test"))
+        snap = lockstep.run_lockstep(
+            20.0, on_tick=lambda s: s.stage is Stage.COMPLIANT and s.magnet_on
+        )
+        assert snap is not None and snap.magnet_on
+        before = view.redraws
+        latest[0] = snap
+        _wait(lambda: view.redraws > before)
+        time.sleep(0.1)  # the redraw that saw this snapshot has finished
+        # Every link node sits at pinocchio's placement of its URDF visual.
+        assert snap.reading is not None
+        data = arm.create_data()
+        gm, gd = view._geom_model, pin.GeometryData(view._geom_model)
+        pin.forwardKinematics(arm.model, data, snap.reading.q_rad)
+        pin.updateGeometryPlacements(arm.model, data, gm, gd)
+        assert len(view._links) == len(gm.geometryObjects)
+        for i, handle, _ in view._links:
+            assert np.allclose(handle.position, gd.oMg[i].translation, atol=1e-6)
+        h = view._handles
+        assert h["sp_frame"].visible and h["sp_sphere"].visible
+        assert np.allclose(h["sp_sphere"].position, target.p_desired_world_m)
+        assert "compliant" in h["ee_label"].text and "magnet ON" in h["ee_label"].text
+        assert h["reach"] is not None and h["cone"] is not None  # latched: 10 cm circle shown
+        # A click through the view becomes a proposal, drawn on the next redraw.
+        wall = tank.wall("inner_hull")
+        p = wall.point(1.1, 0.6)
+        view._on_click(_Click(tuple(p + wall.normal), tuple(-wall.normal)))
+        _wait(lambda: h["proposal"] is not None)
+    finally:
+        view.stop()
+
+
+class _Click:
+    """The two fields of viser's ``SceneClickEvent`` that the view reads."""
+
+    def __init__(self, origin: tuple[float, ...], direction: tuple[float, ...]) -> None:
+        self.ray_origin = origin
+        self.ray_direction = direction
