@@ -603,7 +603,7 @@ class SceneView:
         node = scene.add_frame(
             "/proposal", show_axes=False, position=tuple(p), wxyz=_wxyz(_frame_z_along(n))
         )
-        scene.add_icosphere("/proposal/point", radius=0.015, color=colour)
+        scene.add_icosphere("/proposal/point", radius=0.025, color=colour)
         scene.add_arrows(
             "/proposal/normal",
             points=np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.1]]]),
