@@ -48,6 +48,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _verdict_in(desk: ProposalDesk) -> bool:
+    latest = desk.latest()
+    return latest is not None and latest.reachable is not None
+
+
 def _wait(predicate: object, timeout_s: float = 10.0) -> None:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
@@ -113,7 +118,7 @@ def test_a_click_on_a_wall_becomes_a_proposal_with_a_verdict(tank: Tank, arm: Ar
         assert proposal.wall == "inner_hull"
         assert (proposal.u_m, proposal.v_m) == pytest.approx((0.9, 0.75), abs=1e-9)
         assert np.allclose(proposal.normal_world, wall.normal)
-        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        _wait(lambda: _verdict_in(desk))
         verdict = desk.latest()
         assert verdict is not None and verdict.id == proposal.id
         # The same verdict as the API's own check.
@@ -132,7 +137,7 @@ def test_an_unreachable_click_says_why_and_a_miss_keeps_the_last_proposal(
         p = far.point(0.1, 1.3)
         proposal = desk.propose_ray(p + 0.5 * far.normal, -far.normal)
         assert proposal is not None and proposal.wall == "fore_bulkhead"
-        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        _wait(lambda: _verdict_in(desk))
         verdict = desk.latest()
         assert verdict is not None and verdict.reachable is False
         assert verdict.detail and verdict.detail != "reachable"
@@ -154,7 +159,7 @@ def test_a_newer_click_supersedes_a_pending_verdict(tank: Tank, arm: ArmModel) -
         first = desk.propose("inner_hull", 0.9, 0.75)
         second = desk.propose("inner_hull", 1.0, 0.7)
         gate.set()
-        _wait(lambda: desk.latest() is not None and desk.latest().reachable is not None)
+        _wait(lambda: _verdict_in(desk))
         latest = desk.latest()
         assert latest is not None and latest.id == second.id != first.id
     finally:
