@@ -102,6 +102,9 @@ _INPUT_VOLTAGE = int(ServoError.INPUT_VOLTAGE)
 _PACKET = int(PACKET_ERROR_BITS)
 #: Slopes below this are "not rising" [°C/s] (0.3 °C per minute).
 _MIN_SLOPE_C_S = 0.005
+#: Fastest temperature change a servo can physically have [°C/s]; a larger step in the
+#: readings is a jump (sensor, reconnect, injected fault), not a trend.
+_MAX_RATE_C_S = 1.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -716,20 +719,29 @@ class AlarmBook:
         samples = self._samples
         while samples and samples[0][0] < t_s - self.slope_window_s:
             samples.popleft()
-        n = len(samples)
-        if n < self._min_samples or samples[-1][0] - samples[0][0] < self._min_span_s:
-            self._fit = [None] * self._n
-        else:
-            ts = [s[0] for s in samples]
+        fit: list[tuple[float, float, float] | None] = []
+        for j in range(self._n):
+            # A step no servo's thermal mass allows (a sensor jump, a reconnect, an
+            # injected fault) starts the trend afresh: fitting across it would predict
+            # the limit "in 0 s".
+            start = 0
+            for k in range(1, len(samples)):
+                dt = samples[k][0] - samples[k - 1][0]
+                if abs(samples[k][1][j] - samples[k - 1][1][j]) > _MAX_RATE_C_S * dt + 1.0:
+                    start = k
+            part = list(samples)[start:]
+            n = len(part)
+            if n < self._min_samples or part[-1][0] - part[0][0] < self._min_span_s:
+                fit.append(None)
+                continue
+            ts = [p[0] for p in part]
             t_mean = sum(ts) / n
             dts = [t - t_mean for t in ts]
             stt = sum(d * d for d in dts)
-            fit: list[tuple[float, float, float] | None] = []
-            for j in range(self._n):
-                ys = [s[1][j] for s in samples]
-                slope = sum(d * y for d, y in zip(dts, ys, strict=True)) / stt
-                fit.append((t_mean, sum(ys) / n, slope))
-            self._fit = fit
+            ys = [p[1][j] for p in part]
+            slope = sum(d * y for d, y in zip(dts, ys, strict=True)) / stt
+            fit.append((t_mean, sum(ys) / n, slope))
+        self._fit = fit
         for sv in self._servos:
             ttl, _, _ = self._trend(sv.index, t_s)
             bound = self.horizon_s * (1.5 if sv.predict_on else 1.0)

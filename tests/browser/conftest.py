@@ -21,6 +21,7 @@ from typing import Any
 import httpx
 import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright, sync_playwright
+from playwright.sync_api import Error as PlaywrightError
 
 CHROMIUM = Path(os.environ.get("ROBOSHIP_CHROMIUM", "/usr/bin/chromium"))
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -116,7 +117,9 @@ class Console:
         return out
 
     def inject_fault(self, kind: str, servo: int = 0, value: float = 0.0) -> httpx.Response:
-        return self.api("POST", "/api/sim/fault", {"kind": kind, "servo": servo, "value": value})
+        """``POST /api/sim/fault`` (a motion-class command: it takes the lease)."""
+        body = {"kind": kind, "servo": servo, "value": value}
+        return self.api("POST", "/api/sim/fault", body, lease=True)
 
 
 @pytest.fixture(scope="module")
@@ -167,14 +170,18 @@ def page(browser: Browser, request: pytest.FixtureRequest) -> Iterator[Page]:
         yield pg
     finally:
         try:
-            shot(pg, request.node.name)
+            shot(pg, request.node.name, full_page=False)
+        except PlaywrightError as exc:
+            # The last-state picture is an artifact, not a verdict: software WebGL in
+            # an embedded 3D view can make a screenshot slow on a loaded machine.
+            print(f"screenshot of {request.node.name} failed: {exc}")
         finally:
             context.close()
 
 
-def shot(page: Page, name: str) -> Path:
+def shot(page: Page, name: str, *, full_page: bool = True) -> Path:
     """Save a screenshot of ``page`` as ``artifacts/screenshots/<name>.png``."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTIFACTS / f"{name}.png"
-    page.screenshot(path=str(path), full_page=True)
+    page.screenshot(path=str(path), full_page=full_page, timeout=60_000)
     return path

@@ -214,6 +214,25 @@ def test_temperature_ramp_warns_early_with_time_to_limit_within_20_percent() -> 
     assert [a.kind for a in book.latched()] == [AlarmKind.OVERHEAT_WARNING]
 
 
+def test_a_jump_in_temperature_is_not_a_trend() -> None:
+    """A servo read at 40 °C that suddenly reads 75 °C (sensor step, reconnect, injected
+    fault) is warned about at its level, but no time to the limit is made up from the
+    jump; a real rise after it is a trend again."""
+    book = AlarmBook()
+    t, _ = feed(book, 0.0, 40.0, temps={J2M: 40.0})
+    t, changes = feed(book, t, t + 5.0, temps={J2M: 75.0})
+    warnings = only(changes, AlarmKind.OVERHEAT_WARNING, "J2 master")
+    assert warnings and warnings[-1].details["time_to_limit_s"] is None, warnings[-1].message
+    assert "in about" not in warnings[-1].message
+    assert book.time_to_limit_s("J2 master", t) is None
+    # Then a genuine 0.1 °C/s rise: the trend comes back with its real time to 80 °C.
+    for k in range(3000):
+        tk = t + k * DT
+        book.update_from_reading(tk, reading(tk, temps={J2M: float(round(75.0 + 0.1 * k * DT))}))
+    ttl = book.time_to_limit_s("J2 master", t + 30.0)
+    assert ttl is not None and 10.0 < ttl < 35.0  # truth: 80 °C at +50 s, 20 s from now
+
+
 @pytest.mark.parametrize("noise_c", [0.0, 0.5])
 def test_a_steady_65_c_raises_nothing(noise_c: float) -> None:
     rng = np.random.default_rng(7)

@@ -1,0 +1,417 @@
+// Setpoint entry (wall + u, v), the wall map, the 3D view's proposal and the viser iframe.
+//
+// Nothing here moves the arm except the "Send setpoint" and "Confirm and send" buttons,
+// which go through the authenticated API with the lease.
+
+import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
+import { notify } from "./messages.js";
+
+const $ = (id) => document.getElementById(id);
+const SCENE_POLL_MS = 500;
+const SCENE_RETRY_MS = 10000;
+
+export const tank = { walls: [], byName: new Map() };
+let lastFrame = null;
+let proposal = null;
+let proposalId = null;
+let mapDirty = true;
+
+// --- tank and form ---------------------------------------------------------------------
+
+export function wallOptions(select, selected, withSize = true) {
+  select.textContent = "";
+  for (const w of tank.walls) {
+    const text = withSize ? `${w.name} (${w.size_m[0]} × ${w.size_m[1]} m)` : w.name;
+    select.append(el("option", { value: w.name, text }));
+  }
+  if (selected && tank.byName.has(selected)) select.value = selected;
+}
+
+async function loadTank() {
+  try {
+    const data = await api.get("/api/tank");
+    tank.walls = data.walls || [];
+    tank.byName = new Map(tank.walls.map((w) => [w.name, w]));
+    const select = $("sp-wall");
+    const prev = select.value;
+    wallOptions(select, prev || (tank.byName.has("inner_hull") ? "inner_hull" : undefined));
+    showExtent();
+    document.dispatchEvent(new Event("tank-loaded"));
+  } catch (err) {
+    notify("error", `Cannot read the tank (GET /api/tank): ${err.detail || err}; retrying.`, { key: "tank" });
+    window.setTimeout(loadTank, 5000);
+  }
+}
+
+function showExtent() {
+  const w = tank.byName.get($("sp-wall").value);
+  if (!w) {
+    setText($("sp-extent"), "—");
+    return;
+  }
+  const [su, sv] = w.size_m;
+  let text = `u 0 – ${su.toFixed(2)} m, v 0 – ${sv.toFixed(2)} m`;
+  if (w.openings && w.openings.length) {
+    text += "; no setpoint in: " + w.openings
+      .map((o) => `${o.name} u ${o.u_m[0].toFixed(2)}–${o.u_m[1].toFixed(2)}, v ${o.v_m[0].toFixed(2)}–${o.v_m[1].toFixed(2)}`)
+      .join("; ");
+  }
+  setText($("sp-extent"), text);
+  mapDirty = true;
+}
+
+export function formPoint() {
+  return {
+    wall: $("sp-wall").value,
+    u_m: Number.parseFloat($("sp-u").value),
+    v_m: Number.parseFloat($("sp-v").value),
+  };
+}
+
+function checkNumbers(p) {
+  const bad = ["u_m", "v_m"].filter((k) => !Number.isFinite(p[k]));
+  if (bad.length) {
+    notify("error", `Setpoint not sent: ${bad.join(" and ")} must be numbers (metres).`);
+    return false;
+  }
+  if (!p.wall) {
+    notify("error", "Setpoint not sent: pick a wall.");
+    return false;
+  }
+  return true;
+}
+
+async function sendSetpoint(point, label) {
+  const r = await command(label, "POST", "/api/setpoint", { json: point, lease: true });
+  if (r.ok) {
+    const b = r.body;
+    notify(
+      "ok",
+      `Setpoint ${b.id} accepted: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`,
+    );
+  }
+  return r;
+}
+
+// --- wall map --------------------------------------------------------------------------
+
+function project(w, p) {
+  const d = [0, 1, 2].map((k) => p[k] - w.origin_m[k]);
+  const dot = (a) => a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+  return { u: dot(w.u_axis), v: dot(w.v_axis), n: dot(w.normal) };
+}
+
+function drawMap() {
+  mapDirty = false;
+  const canvas = $("sp-map");
+  const w = tank.byName.get($("sp-wall").value);
+  const dpr = window.devicePixelRatio || 1;
+  const cssW = canvas.clientWidth;
+  const cssH = canvas.clientHeight;
+  if (!cssW || !cssH) return;
+  if (canvas.width !== Math.round(cssW * dpr)) canvas.width = Math.round(cssW * dpr);
+  if (canvas.height !== Math.round(cssH * dpr)) canvas.height = Math.round(cssH * dpr);
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, cssW, cssH);
+  if (!w) return;
+  const [su, sv] = w.size_m;
+  const pad = 16;
+  const scale = Math.min((cssW - 2 * pad) / su, (cssH - 2 * pad) / sv);
+  const ox = (cssW - su * scale) / 2;
+  const oy = (cssH + sv * scale) / 2;
+  const X = (u) => ox + u * scale;
+  const Y = (v) => oy - v * scale;
+  canvas._map = { ox, oy, scale, su, sv };
+
+  ctx.fillStyle = "#1b2733";
+  ctx.fillRect(X(0), Y(sv), su * scale, sv * scale);
+  ctx.strokeStyle = "#4a5d70";
+  ctx.lineWidth = 1;
+  ctx.strokeRect(X(0) + 0.5, Y(sv) + 0.5, su * scale - 1, sv * scale - 1);
+  // grid every 0.5 m
+  ctx.strokeStyle = "#24323f";
+  for (let u = 0.5; u < su; u += 0.5) {
+    ctx.beginPath();
+    ctx.moveTo(X(u) + 0.5, Y(0));
+    ctx.lineTo(X(u) + 0.5, Y(sv));
+    ctx.stroke();
+  }
+  for (let v = 0.5; v < sv; v += 0.5) {
+    ctx.beginPath();
+    ctx.moveTo(X(0), Y(v) + 0.5);
+    ctx.lineTo(X(su), Y(v) + 0.5);
+    ctx.stroke();
+  }
+  for (const o of w.openings || []) {
+    ctx.fillStyle = "#0b1015";
+    ctx.fillRect(X(o.u_m[0]), Y(o.v_m[1]), (o.u_m[1] - o.u_m[0]) * scale, (o.v_m[1] - o.v_m[0]) * scale);
+    ctx.strokeStyle = "#6b7b8c";
+    ctx.strokeRect(X(o.u_m[0]), Y(o.v_m[1]), (o.u_m[1] - o.u_m[0]) * scale, (o.v_m[1] - o.v_m[0]) * scale);
+    ctx.fillStyle = "#93a1b0";
+    ctx.font = "10px system-ui, sans-serif";
+    ctx.fillText(o.name, X(o.u_m[0]) + 3, Y(o.v_m[1]) + 11);
+  }
+  ctx.fillStyle = "#93a1b0";
+  ctx.font = "10px system-ui, sans-serif";
+  ctx.fillText("u →", X(su) - 22, oy + 12);
+  ctx.fillText("v ↑", X(0) - 14, Y(sv) - 4);
+  ctx.fillText("0", X(0) - 9, oy + 10);
+
+  // the end effector, projected on this wall when it is near it
+  if (lastFrame && lastFrame.p_ee_world_m) {
+    const p = project(w, lastFrame.p_ee_world_m);
+    if (p.n > -0.05 && p.n < 0.6) {
+      ctx.fillStyle = "#f0f4f8";
+      ctx.beginPath();
+      ctx.arc(X(p.u), Y(p.v), 3, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+  }
+  // the setpoint being pursued
+  const sp = lastFrame && lastFrame.setpoint;
+  if (sp && sp.wall === w.name) {
+    ctx.strokeStyle = "#3fb950";
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    ctx.arc(X(sp.u_m), Y(sp.v_m), 7, 0, 2 * Math.PI);
+    ctx.stroke();
+  }
+  // the 3D view's proposal
+  if (proposal && proposal.wall === w.name) {
+    ctx.strokeStyle = "#4ea1ff";
+    ctx.lineWidth = 2;
+    const x = X(proposal.u_m);
+    const y = Y(proposal.v_m);
+    ctx.beginPath();
+    ctx.moveTo(x, y - 7);
+    ctx.lineTo(x + 7, y);
+    ctx.lineTo(x, y + 7);
+    ctx.lineTo(x - 7, y);
+    ctx.closePath();
+    ctx.stroke();
+  }
+  // the form's point
+  const f = formPoint();
+  if (Number.isFinite(f.u_m) && Number.isFinite(f.v_m)) {
+    const inside = f.u_m >= 0 && f.u_m <= su && f.v_m >= 0 && f.v_m <= sv;
+    ctx.strokeStyle = inside ? "#e3a82b" : "#ff5a4f";
+    ctx.lineWidth = 1.5;
+    const x = X(Math.min(Math.max(f.u_m, 0), su));
+    const y = Y(Math.min(Math.max(f.v_m, 0), sv));
+    ctx.beginPath();
+    ctx.moveTo(x - 8, y);
+    ctx.lineTo(x + 8, y);
+    ctx.moveTo(x, y - 8);
+    ctx.lineTo(x, y + 8);
+    ctx.stroke();
+  }
+}
+
+function mapClick(ev) {
+  const canvas = $("sp-map");
+  const m = canvas._map;
+  if (!m) return;
+  const rect = canvas.getBoundingClientRect();
+  const u = (ev.clientX - rect.left - m.ox) / m.scale;
+  const v = (m.oy - (ev.clientY - rect.top)) / m.scale;
+  if (u < 0 || v < 0 || u > m.su || v > m.sv) return;
+  $("sp-u").value = u.toFixed(2);
+  $("sp-v").value = v.toFixed(2);
+  mapDirty = true;
+}
+
+// --- proposal and viser ----------------------------------------------------------------
+
+function renderProposal() {
+  const box = $("proposal");
+  const confirm = $("proposal-confirm");
+  const edit = $("proposal-edit");
+  if (!proposal) {
+    setAttr(box, "data-state", "none");
+    $("proposal-empty").hidden = false;
+    $("proposal-body").hidden = true;
+    setBlocked(confirm, "No proposal: click a wall in the 3D view");
+    edit.disabled = true;
+    return;
+  }
+  $("proposal-empty").hidden = true;
+  $("proposal-body").hidden = false;
+  setText($("proposal-wall"), `${proposal.wall}  (#${proposal.id})`);
+  setText($("proposal-uv"), `(${num(proposal.u_m)}, ${num(proposal.v_m)}) m`);
+  setText($("proposal-p"), `${vec(proposal.p_world_m)} m`);
+  setText($("proposal-n"), vec(proposal.normal_world, 2));
+  const verdict = $("proposal-verdict");
+  let state;
+  if (proposal.reachable === true) {
+    state = "reachable";
+    const extra = proposal.detail && proposal.detail.trim().toLowerCase() !== "reachable";
+    setText(verdict, `reachable${extra ? ": " + proposal.detail : ""}`);
+    setBlocked(confirm, "");
+  } else if (proposal.reachable === false) {
+    state = "unreachable";
+    setText(verdict, `not reachable: ${proposal.detail || "no reason given"}`);
+    setBlocked(confirm, `Not reachable: ${proposal.detail || ""}`);
+  } else {
+    state = "pending";
+    setText(verdict, `computing reachability…${proposal.detail ? " " + proposal.detail : ""}`);
+    setBlocked(confirm, "The reachability check is still running");
+  }
+  setAttr(verdict, "data-verdict", state);
+  setAttr(box, "data-state", state);
+  edit.disabled = false;
+}
+
+const VISER_KEY = "roboship.viser";
+let viserUrl = null;
+
+function viserWanted() {
+  try {
+    return localStorage.getItem(VISER_KEY) !== "off";
+  } catch {
+    return true;
+  }
+}
+
+function toggleViser() {
+  const on = !viserWanted();
+  try {
+    localStorage.setItem(VISER_KEY, on ? "on" : "off");
+  } catch {
+    /* ignore */
+  }
+  showViser(viserUrl);
+}
+
+function showViser(url) {
+  viserUrl = url;
+  const frame = $("viser");
+  const note = $("viser-note");
+  const wanted = viserWanted();
+  const open = $("viser-open");
+  open.hidden = !url;
+  if (url) open.href = url;
+  $("viser-toggle").textContent = wanted ? "hide" : "show";
+  $("viser-toggle").hidden = !url;
+  $("viser").parentElement.dataset.off = String(!(url && wanted));
+  if (url && !wanted) {
+    frame.hidden = true;
+    if (frame.dataset.src) {
+      delete frame.dataset.src;
+      frame.removeAttribute("src");
+    }
+    note.textContent = "3D view hidden in this browser (press show to load it).";
+    note.hidden = false;
+    return;
+  }
+  if (url) {
+    if (frame.dataset.src !== url) {
+      frame.dataset.src = url;
+      frame.src = url;
+    }
+    frame.hidden = false;
+    note.hidden = true;
+  } else {
+    frame.hidden = true;
+    if (frame.dataset.src) {
+      delete frame.dataset.src;
+      frame.removeAttribute("src");
+    }
+    if (!note.dataset.custom) note.textContent = "The 3D view is not running on this server.";
+    note.hidden = false;
+  }
+}
+
+async function pollScene() {
+  let delay = SCENE_POLL_MS;
+  try {
+    const scene = await api.get("/api/scene");
+    showViser(scene.viser_url);
+    const p = scene.proposal || null;
+    const changed = JSON.stringify(p) !== JSON.stringify(proposal);
+    proposal = p;
+    if (changed) {
+      if (p && p.id !== proposalId) {
+        proposalId = p.id;
+        const box = $("proposal");
+        box.dataset.fresh = "false";
+        void box.offsetWidth; // restart the highlight animation
+        box.dataset.fresh = "true";
+      }
+      renderProposal();
+      mapDirty = true;
+    }
+  } catch (err) {
+    if (err.status === 404) {
+      $("viser-note").textContent = "This server has no 3D view (GET /api/scene is missing).";
+      $("viser-note").dataset.custom = "true";
+      showViser(null);
+      delay = SCENE_RETRY_MS;
+    } else {
+      delay = 2000;
+    }
+  }
+  window.setTimeout(pollScene, delay);
+}
+
+// --- wiring ----------------------------------------------------------------------------
+
+export function updateSetpointFrame(frame) {
+  lastFrame = frame;
+  const sp = frame.setpoint;
+  setText(
+    $("current-setpoint"),
+    sp ? `${sp.id}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "none (holding)",
+  );
+}
+
+export function initSetpoint() {
+  const send = $("sp-send");
+  const clear = $("sp-clear");
+  const confirm = $("proposal-confirm");
+  send.dataset.needs = "lease";
+  clear.dataset.needs = "lease";
+  confirm.dataset.needs = "lease";
+  [send, clear, confirm].forEach(applyPermission);
+
+  $("sp-wall").addEventListener("change", showExtent);
+  $("sp-u").addEventListener("input", () => (mapDirty = true));
+  $("sp-v").addEventListener("input", () => (mapDirty = true));
+  $("sp-map").addEventListener("click", mapClick);
+  $("setpoint-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const point = formPoint();
+    if (send.disabled || !checkNumbers(point)) return;
+    withBusy(send, () => sendSetpoint(point, "Setpoint"));
+  });
+  clear.addEventListener("click", () =>
+    withBusy(clear, async () => {
+      const r = await command("Clear setpoint", "DELETE", "/api/setpoint", { lease: true });
+      if (r.ok) notify("info", "Setpoint cleared: the arm holds its pose.");
+    }),
+  );
+  confirm.addEventListener("click", () => {
+    if (!proposal || proposal.reachable !== true) return;
+    const point = { wall: proposal.wall, u_m: proposal.u_m, v_m: proposal.v_m };
+    withBusy(confirm, () => sendSetpoint(point, `Proposal #${proposal.id}`));
+  });
+  $("proposal-edit").addEventListener("click", () => {
+    if (!proposal) return;
+    $("sp-wall").value = proposal.wall;
+    showExtent();
+    $("sp-u").value = proposal.u_m.toFixed(3);
+    $("sp-v").value = proposal.v_m.toFixed(3);
+    mapDirty = true;
+  });
+  $("viser-toggle").addEventListener("click", toggleViser);
+  renderProposal();
+  // Redraw the map on changes, and 4 times a second for the moving end effector.
+  let ticks = 0;
+  window.setInterval(() => {
+    ticks += 1;
+    if (ticks % 5 === 0) mapDirty = true;
+    if (mapDirty && !document.hidden) drawMap();
+  }, 50);
+  loadTank();
+  pollScene();
+}
