@@ -1,14 +1,48 @@
 """Benchmark: loop period jitter under WebSocket load, and WebSocket latency. Prints JSON.
 
-Starts ``roboship serve`` on the simulator (its own process, real time, 100 Hz),
-connects N WebSocket clients plus one that never reads, lets them run, then reads
-the loop's own period statistics (last minute) and each client's latency from the
-snapshot's time stamp to its arrival.
+Goal (issue 5): at 100 Hz with 10 WebSocket clients and one viser client, period jitter
+p99 ≤ 1 ms and no overrun in 60 s; WebSocket latency p95 ≤ 50 ms.
+
+The machine is noisy (a shared VM), so every figure is taken side by side, in one
+window, with one estimator. Each *phase* starts ``roboship serve`` on the simulator
+(its own process, real time, 100 Hz) in one server variant, connects 10 WebSocket
+clients plus one that never reads, and runs beside it, over the same window:
+
+* a bare Python 100 Hz loop at normal priority (what any Python loop gets here),
+* the same bare loop in ``SCHED_FIFO`` (what the OS gives a real-time thread here).
+
+Every loop's tick times (``time.perf_counter``, the same ``CLOCK_MONOTONIC`` in every
+process) are recorded and cut to the window: the server's through a wrapper that
+timestamps ``ControlLoop._tick`` and names the loop thread ``control-loop`` (so its
+scheduler counters can be read from ``/proc``). Jitter is ``|period - 10 ms|``.
+Attribution: per loop thread, involuntary context switches and run-queue wait; per
+machine, steal time (hypervisor), CPU pressure (PSI) and load average. An optional
+probe phase first spins a ``SCHED_FIFO`` thread and counts the gaps in its own time
+line, pinned to one CPU: time the virtual CPU was taken away (steal, interrupts, or
+neither: the host), which no scheduling class can win back.
+
+Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_swi5``):
+
+* ``as_is``: the server as ``roboship serve`` runs it (normal priority; the CLI sets
+  the GIL switch interval to 0.5 ms),
+* ``fifo``: the loop thread in ``SCHED_FIFO`` (``BENCH_PRIORITY``, default 50) with the
+  process's memory locked; through the server's own setting when it has one
+  (``ROBOSHIP_REALTIME_PRIORITY``; then ``/api/health`` field ``loop_realtime`` says
+  whether it was applied), else injected by the wrapper at the top of
+  ``ControlLoop._run``,
+* ``fifo_swi5``, ``as_is_swi5``: with CPython's default 5 ms GIL switch interval, to
+  show what the CLI's 0.5 ms buys,
+* ``*_plain_sleep``, ``*_yield_sleep``: the loop's clock sleeping all the way (no
+  spin), or doing as ``RealTimeClock`` did before (``sleep(0)`` in the last
+  millisecond, handing the GIL over each time), to see what the spin buys.
+
+``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import platform
@@ -18,125 +52,488 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 import websockets
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hardware.realtime import (
+    MachineCounters,
+    ThreadCounters,
+    find_thread,
+    read_machine_counters,
+    read_thread_counters,
+)
+
 DURATION_S = float(os.environ.get("BENCH_SECONDS", "60"))
+PROBE_S = float(os.environ.get("BENCH_PROBE_SECONDS", "5"))
+PRIORITY = int(os.environ.get("BENCH_PRIORITY", "50"))
+# name: (loop thread in SCHED_FIFO, GIL switch interval override [s], clock's sleep)
+VARIANT_OPTIONS: dict[str, tuple[bool, float | None, str]] = {
+    "as_is": (False, None, "spin"),
+    "as_is_swi5": (False, 0.005, "spin"),
+    "as_is_plain_sleep": (False, None, "plain"),
+    "as_is_yield_sleep": (False, None, "yield"),
+    "fifo": (True, None, "spin"),
+    "fifo_swi5": (True, 0.005, "spin"),
+    "fifo_plain_sleep": (True, None, "plain"),
+    "fifo_yield_sleep": (True, None, "yield"),
+}
+VARIANTS = [
+    v.strip() for v in os.environ.get("BENCH_VARIANTS", "as_is,fifo,fifo_swi5").split(",") if v
+]
 CLIENTS = 10
 TOKEN = "bench-token-0123456789ab"
+PERIOD_S = 0.01
+GOAL_JITTER_P99_MS = 1.0
+GOAL_WS_P95_MS = 50.0
+ROOT = Path(__file__).resolve().parents[1]
+
+# --- the processes under test ---------------------------------------------------------------------
+
+# The server, wrapped: timestamps each tick, names the loop thread and, when asked and
+# the server has no setting for it, promotes the loop thread (the hook proposed for
+# ControlLoop._run). Writes what it did to BENCH_INFO at start and the ticks at exit.
+_SERVER = r"""
+import json, os, sys, time
+from array import array
+from hardware.realtime import name_current_thread, promote_current_thread
+import server.loop as L
+
+info_path, ticks_path = os.environ["BENCH_INFO"], os.environ["BENCH_TICKS"]
+prio = int(os.environ.get("BENCH_WRAPPER_PRIORITY", "0"))
+swi = os.environ.get("BENCH_SWITCH_INTERVAL_S")
+ticks = array("d")
+info = {"wrapper_promotion": None, "switch_interval_s": None}
+run, tick = L.ControlLoop._run, L.ControlLoop._tick
+
+def _run(self):
+    name_current_thread("control-loop")
+    if prio > 0:
+        info["wrapper_promotion"] = promote_current_thread(prio, lock_memory_too=True)
+    info["switch_interval_s"] = sys.getswitchinterval()
+    with open(info_path, "w") as f:
+        json.dump(info, f)
+    run(self)
+
+def _tick(self, t):
+    ticks.append(time.perf_counter())
+    tick(self, t)
+
+L.ControlLoop._run, L.ControlLoop._tick = _run, _tick
+
+import hardware.clock as C
+
+def _yield_sleep(self, t_s):  # RealTimeClock before this bench: sleep(0) in the last ms
+    while True:
+        remaining = t_s - self.now()
+        if remaining <= 0.0:
+            return
+        if remaining > 0.002:
+            time.sleep(remaining - 0.001)
+        else:
+            time.sleep(0)
+
+def _plain_sleep(self, t_s):
+    while (remaining := t_s - self.now()) > 0.0:
+        time.sleep(remaining)
+
+clock_mode = os.environ.get("BENCH_CLOCK", "spin")
+if clock_mode != "spin":  # spin: RealTimeClock as it is
+    C.RealTimeClock.sleep_until = {"yield": _yield_sleep, "plain": _plain_sleep}[clock_mode]
+if swi:  # override the CLI's own setswitchinterval
+    sys.setswitchinterval(float(swi))
+    sys.setswitchinterval = lambda _interval: None
+from server.cli import main
+try:
+    main(sys.argv[1:])
+finally:
+    with open(ticks_path, "wb") as f:
+        ticks.tofile(f)
+"""
+
+# A bare 100 Hz loop on the same clock and the same skip-nothing catch-up as the server.
+_BARE_LOOP = r"""
+import dataclasses, json, sys, time
+from hardware.clock import RealTimeClock
+from hardware.realtime import promote_current_thread, read_thread_counters
+prio, t_start, t_end, out = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+promotion = promote_current_thread(prio)
+clock, ticks, c0, c1 = RealTimeClock(), [], None, None
+t_next = clock.now()
+while True:
+    t_next += 0.01
+    clock.sleep_until(t_next)
+    now = time.perf_counter()
+    ticks.append(now)
+    if c0 is None and now >= t_start:
+        c0 = read_thread_counters()
+    if now >= t_end:
+        c1 = read_thread_counters()
+        break
+delta = None if c0 is None or c1 is None else dataclasses.asdict(c1 - c0)
+with open(out, "w") as f:
+    json.dump({"promotion": promotion, "ticks": ticks, "counters": delta}, f)
+"""
+
+# Spin in SCHED_FIFO and count the holes in our own time line (hwlat-style). Half duty
+# cycle, far from the kernel's RT throttling (950 ms per second).
+_PROBE = r"""
+import json, os, sys, time
+from hardware.realtime import promote_current_thread, read_thread_counters
+secs, prio = float(sys.argv[1]), int(sys.argv[2])
+cpu = max(os.sched_getaffinity(0))
+os.sched_setaffinity(0, {cpu})  # one CPU, so its own /proc/stat line attributes the gaps
+promotion = promote_current_thread(prio)
+hz = os.sysconf("SC_CLK_TCK")
+
+def cpu_line():
+    for line in open("/proc/stat"):
+        if line.startswith(f"cpu{cpu} "):
+            v = [int(x) for x in line.split()[1:9]]
+            return {"irq_softirq": (v[5] + v[6]) / hz, "steal": v[7] / hz}
+
+pc, gaps, spun = time.perf_counter, [], 0.0
+c0, s0 = read_thread_counters(), cpu_line()
+end = pc() + secs
+while pc() < end:
+    burst_end = last = pc()
+    burst_end += 0.2
+    while last < burst_end:
+        now = pc()
+        if now - last > 0.0001:
+            gaps.append(now - last)
+        last = now
+    spun += 0.2
+    time.sleep(0.2)
+c, s1 = read_thread_counters() - c0, cpu_line()
+gaps.sort(reverse=True)
+lost = sum(gaps)
+irq = s1["irq_softirq"] - s0["irq_softirq"]
+steal = s1["steal"] - s0["steal"]
+print(json.dumps({
+    "promotion": promotion,
+    "cpu": cpu,
+    "spun_s": round(spun, 1),
+    "gaps_over_0_1ms": len(gaps),
+    "gaps_over_1ms": sum(g > 1e-3 for g in gaps),
+    "longest_gaps_ms": [round(g * 1e3, 2) for g in gaps[:5]],
+    "time_lost_ms": round(lost * 1e3, 1),
+    "time_lost_fraction": round(lost / spun, 4),
+    "thread_run_queue_wait_ms": round(c.run_delay_s * 1e3, 1),
+    "thread_involuntary_switches": c.involuntary_switches,
+    "this_cpu_steal_ms": round(steal * 1e3),
+    "this_cpu_irq_softirq_ms": round(irq * 1e3),
+    "unaccounted_ms": round((lost - steal - irq) * 1e3, 1),
+    "proc_stat_resolution_ms": round(1e3 / hz),
+}))
+"""
 
 
-async def _client(port: int, until: float, latencies: list[float]) -> None:
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def _has_setting(name: str) -> bool:
+    from server.settings import Settings
+
+    return name in Settings.model_fields
+
+
+def _kernel_preemption() -> str:
+    with contextlib.suppress(OSError):
+        return Path("/sys/kernel/debug/sched/preempt").read_text().strip()
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        out = subprocess.run(["dmesg"], capture_output=True, text=True, timeout=5).stdout
+        for line in out.splitlines():
+            if "Dynamic Preempt:" in line:
+                return "dynamic: " + line.split("Dynamic Preempt:")[1].strip()
+    return platform.version()
+
+
+# --- statistics ----------------------------------------------------------------------------------
+
+
+def _tick_stats(ticks: np.ndarray, t0: float, t1: float) -> dict[str, Any]:
+    t = ticks[(ticks >= t0) & (ticks <= t1)]
+    if t.size < 3:
+        return {"ticks": int(t.size)}
+    period = np.diff(t)
+    jitter = np.abs(period - PERIOD_S) * 1e3
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return round(float(np.percentile(a, q)), 3)
+
+    return {
+        "ticks": int(t.size),
+        "ticks_missing": max(round((t1 - t0) / PERIOD_S) - int(t.size), 0),
+        "period_p50_ms": pct(period * 1e3, 50),
+        "period_p99_ms": pct(period * 1e3, 99),
+        "period_max_ms": round(float(period.max()) * 1e3, 3),
+        "jitter_p50_ms": pct(jitter, 50),
+        "jitter_p99_ms": pct(jitter, 99),
+        "jitter_p99_9_ms": pct(jitter, 99.9),
+        "jitter_max_ms": round(float(jitter.max()), 3),
+        "periods_off_by_more_than_1ms": int((jitter > 1.0).sum()),
+    }
+
+
+def _thread(c: ThreadCounters | None, window_s: float) -> dict[str, Any] | None:
+    """A loop thread's counters over the window. One tick sleeps once: voluntary switches
+    beyond one a tick are waits for the GIL (or a lock)."""
+    if c is None:
+        return None
+    return {
+        "involuntary_switches": c.involuntary_switches,
+        "voluntary_switches_per_tick": round(c.voluntary_switches * PERIOD_S / window_s, 2),
+        "run_queue_wait_ms": round(c.run_delay_s * 1e3, 1),
+        "cpu_ms": round(c.cpu_s * 1e3, 1),
+    }
+
+
+def _machine(d: MachineCounters | None, start: MachineCounters | None, window_s: float) -> Any:
+    if d is None or start is None:
+        return None
+    return {
+        "cpus": d.cpus,
+        "steal_ms": round(d.steal_s * 1e3),
+        "steal_fraction_of_cpu_time": round(d.steal_s / max(d.total_s, 1e-9), 4),
+        "busy_fraction": round(d.busy_s / max(d.total_s, 1e-9), 3),
+        "cpu_pressure_some_fraction": None
+        if d.cpu_pressure_s is None
+        else round(d.cpu_pressure_s / window_s, 3),
+        "loadavg_1m_start": start.loadavg_1m,
+        "loadavg_1m_end": d.loadavg_1m,
+    }
+
+
+# --- the load ------------------------------------------------------------------------------------
+
+
+async def _client(port: int, t0: float, t1: float, latencies: list[float]) -> None:
     async with websockets.connect(f"ws://127.0.0.1:{port}/ws/state") as ws:
-        while time.time() < until:
+        while time.perf_counter() < t1:
             frame = json.loads(await ws.recv())
-            latencies.append(time.time() - frame["wall_time"])
+            if time.perf_counter() >= t0:
+                latencies.append(time.time() - frame["wall_time"])
 
 
-async def _stalled(port: int, until: float) -> None:
+async def _stalled(port: int, t1: float) -> None:
     async with websockets.connect(f"ws://127.0.0.1:{port}/ws/state", max_queue=1) as ws:
-        while time.time() < until:
+        while time.perf_counter() < t1:
             await asyncio.sleep(0.5)  # never reads: the server must drop frames for it
         del ws
 
 
-async def _load(port: int) -> list[list[float]]:
-    until = time.time() + DURATION_S
+async def _window(port: int, pid: int, t0: float, t1: float) -> dict[str, Any]:
+    """Counters and the loop's own figures at the window's two ends."""
+    tid = find_thread(pid, "control-loop")
+    out: dict[str, Any] = {"loop_tid": tid}
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=10) as http:
+        await asyncio.sleep(max(t0 - time.perf_counter(), 0.0))
+        m0, c0 = read_machine_counters(), read_thread_counters(pid, tid)
+        loop0 = (await http.get("/api/state")).json()["loop"]
+        await asyncio.sleep(max(t1 - time.perf_counter(), 0.0))
+        m1, c1 = read_machine_counters(), read_thread_counters(pid, tid)
+        loop1 = (await http.get("/api/state")).json()["loop"]
+        out["health"] = (await http.get("/api/health")).json()
+    out["machine"] = _machine(None if m0 is None or m1 is None else m1 - m0, m0, t1 - t0)
+    out["loop_thread"] = _thread(None if c0 is None or c1 is None else c1 - c0, t1 - t0)
+    out["overruns"] = loop1["overruns"] - loop0["overruns"]
+    out["loop_self_reported_last_60s"] = {
+        k: round(loop1[k] * 1e3, 3) for k in ("period_p50_s", "period_p99_s", "period_max_s")
+    }
+    out["last_work_ms"] = round(loop1["last_work_s"] * 1e3, 3)
+    return out
+
+
+async def _load(port: int, pid: int, t0: float, t1: float) -> tuple[list[float], dict[str, Any]]:
     latencies: list[list[float]] = [[] for _ in range(CLIENTS)]
-    await asyncio.gather(
-        *(_client(port, until, latencies[i]) for i in range(CLIENTS)), _stalled(port, until)
+    results = await asyncio.gather(
+        _window(port, pid, t0, t1),
+        _stalled(port, t1),
+        *(_client(port, t0, t1, latencies[i]) for i in range(CLIENTS)),
     )
-    return latencies
+    return [x for lat in latencies for x in lat], results[0]
 
 
-_BARE_LOOP = """
-import sys, time, numpy as np
-from hardware.clock import RealTimeClock
-clock, periods, t_next = RealTimeClock(), [], 0.0
-last = clock.now()
-end = last + float(sys.argv[1])
-while clock.now() < end:
-    t_next += 0.01
-    clock.sleep_until(t_next)
-    now = clock.now(); periods.append(now - last); last = now
-print(np.percentile(periods[1:], 99) * 1e3, max(periods[1:]) * 1e3)
-"""
+# --- one phase -----------------------------------------------------------------------------------
 
 
-def main() -> None:
+def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]:
+    fifo, switch_interval_s, clock = VARIANT_OPTIONS[variant]
+    env = {
+        **_env(),
+        "ROBOSHIP_TOKEN": TOKEN,
+        "ROBOSHIP_DATA_DIR": str(tmp / "data"),
+        "BENCH_INFO": str(tmp / "info.json"),
+        "BENCH_TICKS": str(tmp / "ticks.bin"),
+        "BENCH_CLOCK": clock,
+    }
+    if fifo:
+        if _has_setting("realtime_priority"):
+            env["ROBOSHIP_REALTIME_PRIORITY"] = str(PRIORITY)
+        else:
+            env["BENCH_WRAPPER_PRIORITY"] = str(PRIORITY)
+    if switch_interval_s is not None:
+        env["BENCH_SWITCH_INTERVAL_S"] = str(switch_interval_s)
+    with open(tmp / "server.log", "wb") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(
+            [sys.executable, "-c", _SERVER, "serve", "--http-port", str(port)],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+        )
+
+
+def _phase(variant: str) -> dict[str, Any]:
+    tmp = Path(tempfile.mkdtemp(prefix=f"roboship-bench-{variant}-"))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    data = tempfile.mkdtemp(prefix="roboship-bench-")
-    env = {**os.environ, "ROBOSHIP_TOKEN": TOKEN, "ROBOSHIP_DATA_DIR": data}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--http-port", str(port)],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = _start_server(variant, tmp, port)
+    bare: dict[str, subprocess.Popen[bytes]] = {}
     try:
-        for _ in range(300):
+        for _ in range(600):
             try:
                 if httpx.get(f"http://127.0.0.1:{port}/api/health").status_code == 200:
                     break
             except httpx.HTTPError:
-                time.sleep(0.2)
+                pass
+            if proc.poll() is not None:
+                raise RuntimeError(f"server exited: {(tmp / 'server.log').read_text()[-2000:]}")
+            time.sleep(0.2)
         auth = {"Authorization": f"Bearer {TOKEN}"}
-        lease = httpx.post(f"http://127.0.0.1:{port}/api/lease", headers=auth).json()["lease_id"]
+        base = f"http://127.0.0.1:{port}"
+        lease = httpx.post(f"{base}/api/lease", headers=auth).json()["lease_id"]
         httpx.post(
-            f"http://127.0.0.1:{port}/api/setpoint",
+            f"{base}/api/setpoint",
             headers={**auth, "X-Lease": lease},
             json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75},
             timeout=30,
         )
-        start = httpx.get(f"http://127.0.0.1:{port}/api/state").json()["loop"]
-        # A bare 100 Hz loop in its own process, at the same time: what this machine gives
-        # any Python loop under the same load (the ratio is the figure to look at).
-        bare = subprocess.Popen(
-            [sys.executable, "-c", _BARE_LOOP, str(DURATION_S)], stdout=subprocess.PIPE, text=True
-        )
-        latencies = asyncio.run(_load(port))
-        bare_p99_ms, bare_max_ms = (float(x) for x in bare.communicate(timeout=60)[0].split())
-        loop = httpx.get(f"http://127.0.0.1:{port}/api/state").json()["loop"]
+        # The window opens once the bare loops have imported numpy and settled.
+        t0 = time.perf_counter() + 3.0
+        t1 = t0 + DURATION_S
+        for name, prio in (("bare_normal", 0), ("bare_fifo", PRIORITY)):
+            bare[name] = subprocess.Popen(
+                [sys.executable, "-c", _BARE_LOOP, str(prio), str(t0), str(t1), str(tmp / name)],
+                env=_env(),
+                cwd=ROOT,
+            )
+        latencies, window = asyncio.run(_load(port, proc.pid, t0, t1))
+        for p in bare.values():
+            p.wait(60)
     finally:
+        for p in bare.values():
+            if p.poll() is None:
+                p.kill()
         proc.send_signal(signal.SIGINT)
-        proc.wait(30)
-    lat = np.concatenate([np.array(x) for x in latencies]) * 1e3
-    print(
-        json.dumps(
-            {
-                "benchmark": "server_under_load",
-                "duration_s": DURATION_S,
-                "websocket_clients": CLIENTS,
-                "stalled_clients": 1,
-                "viser_clients": 0,
-                "machine": f"{platform.machine()} python {platform.python_version()}",
-                "loop": {
-                    "period_s": loop["period_s"],
-                    "period_p50_ms": round(loop["period_p50_s"] * 1e3, 3),
-                    "period_p99_ms": round(loop["period_p99_s"] * 1e3, 3),
-                    "period_max_ms": round(loop["period_max_s"] * 1e3, 3),
-                    "jitter_p99_ms": round((loop["period_p99_s"] - loop["period_s"]) * 1e3, 3),
-                    "overruns_during_run": loop["overruns"] - start["overruns"],
-                    "cycles": loop["cycles"],
-                },
-                "bare_python_100hz_loop_same_time": {
-                    "period_p99_ms": round(bare_p99_ms, 3),
-                    "period_max_ms": round(bare_max_ms, 3),
-                },
-                "websocket_latency_ms": {
-                    "frames": int(lat.size),
-                    "p50": round(float(np.percentile(lat, 50)), 2),
-                    "p95": round(float(np.percentile(lat, 95)), 2),
-                    "max": round(float(lat.max()), 2),
-                },
-            },
-            indent=2,
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    info = json.loads((tmp / "info.json").read_text())
+    server_ticks = np.fromfile(tmp / "ticks.bin", dtype=np.float64)
+    loops: dict[str, Any] = {}
+    for name in bare:
+        rec = json.loads((tmp / name).read_text())
+        loops[name] = {
+            "promotion": rec["promotion"],
+            **_tick_stats(np.array(rec["ticks"]), t0, t1),
+            "thread": _thread(
+                None if rec["counters"] is None else ThreadCounters(**rec["counters"]), t1 - t0
+            ),
+        }
+    health = window.pop("health")
+    promotion = health.get("loop_realtime") or info["wrapper_promotion"] or "normal scheduling"
+    loops["server"] = {
+        "promotion": promotion,
+        "promotion_applied_by": "server setting (/api/health loop_realtime)"
+        if "loop_realtime" in health
+        else ("bench wrapper" if info["wrapper_promotion"] else "none"),
+        "gil_switch_interval_ms": round(info["switch_interval_s"] * 1e3, 3),
+        "clock_sleep": VARIANT_OPTIONS[variant][2],
+        **_tick_stats(server_ticks, t0, t1),
+        "overruns_during_window": window.pop("overruns"),
+        "last_work_ms": window.pop("last_work_ms"),
+        "thread": window.pop("loop_thread"),
+        "self_reported_last_60s_ms": window.pop("loop_self_reported_last_60s"),
+    }
+    lat = np.array(latencies) * 1e3
+    server, ref_n, ref_f = loops["server"], loops["bare_normal"], loops["bare_fifo"]
+
+    def ratio(a: dict[str, Any], b: dict[str, Any]) -> float | None:
+        if "jitter_p99_ms" not in a or "jitter_p99_ms" not in b:
+            return None
+        return round(a["jitter_p99_ms"] / max(b["jitter_p99_ms"], 1e-6), 2)
+
+    return {
+        "variant": variant,
+        "window_s": DURATION_S,
+        "machine": window["machine"],
+        "loops": loops,
+        "jitter_p99_ratio": {
+            "server_to_bare_normal": ratio(server, ref_n),
+            "server_to_bare_fifo": ratio(server, ref_f),
+            "bare_fifo_to_bare_normal": ratio(ref_f, ref_n),
+        },
+        "websocket_latency_ms": {
+            "frames": int(lat.size),
+            "p50": round(float(np.percentile(lat, 50)), 2) if lat.size else None,
+            "p95": round(float(np.percentile(lat, 95)), 2) if lat.size else None,
+            "max": round(float(lat.max()), 2) if lat.size else None,
+        },
+        "goal_met": bool(
+            server.get("jitter_p99_ms", 1e9) <= GOAL_JITTER_P99_MS
+            and server["overruns_during_window"] == 0
+            and lat.size
+            and float(np.percentile(lat, 95)) <= GOAL_WS_P95_MS
+        ),
+        "machine_allows_goal": ref_f.get("jitter_p99_ms", 1e9) <= GOAL_JITTER_P99_MS,
+    }
+
+
+def main() -> None:
+    out: dict[str, Any] = {
+        "benchmark": "server_under_load",
+        "goal": "jitter |period - 10 ms| p99 <= 1 ms, no overrun; websocket latency p95 <= 50 ms",
+        "duration_s_per_phase": DURATION_S,
+        "websocket_clients": CLIENTS,
+        "stalled_clients": 1,
+        "viser_clients": 0,  # the console has no viser server yet
+        "machine": {
+            "arch": platform.machine(),
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "kernel": platform.release(),
+            "preemption": _kernel_preemption(),
+            "counters_now": None
+            if (m := read_machine_counters()) is None
+            else {k: v for k, v in asdict(m).items() if k in ("cpus", "loadavg_1m")},
+        },
+    }
+    if PROBE_S > 0:
+        probe = subprocess.run(
+            [sys.executable, "-c", _PROBE, str(PROBE_S), str(PRIORITY)],
+            env=_env(),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=PROBE_S + 60,
         )
-    )
+        out["cpu_availability_probe"] = (
+            json.loads(probe.stdout) if probe.returncode == 0 else probe.stderr[-500:]
+        )
+    out["phases"] = [_phase(v) for v in VARIANTS]
+    print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
