@@ -435,3 +435,40 @@ def segment_distances(
         dy = r[1] + s * d1[1] - t * d2[1]
         dz = r[2] + s * d1[2] - t * d2[2]
         out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True)
+def link_contacts(
+    q: FloatArray,
+    v: FloatArray,
+    q0: FloatArray,
+    jn: FloatArray,
+    gap0: FloatArray,
+    n_active: int,
+    params: FloatArray,
+    tau_out: FloatArray,
+) -> None:
+    """Link–obstacle contact (rail, pipes, robot body, walls, turret), as joint torques.
+
+    Each candidate contact ``i`` is linearised at the last servo tick: the clearance
+    along its normal is ``gap0[i] + jn[i] · (q − q0)``, with ``jn[i] = nᵀ J_p`` the
+    normal row of the contact point's (relative) Jacobian. A negative clearance is a
+    penetration and pushes back with a unilateral spring-damper along the normal
+    (``params``: 0 stiffness [N/m], 1 damping [N·s/m]); the contact is frictionless.
+    Writes the total torque ``Σ jn[i]ᵀ f_i`` into ``tau_out``.
+    """
+    for j in range(tau_out.shape[0]):
+        tau_out[j] = 0.0
+    for i in range(n_active):
+        gap = gap0[i]
+        vn = 0.0
+        for j in range(q.shape[0]):
+            gap += jn[i, j] * (q[j] - q0[j])
+            vn += jn[i, j] * v[j]
+        if gap >= 0.0:
+            continue
+        f = -params[0] * gap - params[1] * vn
+        if f <= 0.0:
+            continue  # separating faster than the spring pushes: no pull
+        for j in range(tau_out.shape[0]):
+            tau_out[j] += jn[i, j] * f

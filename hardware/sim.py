@@ -22,9 +22,10 @@ What it models (the controller's model is wrong the way a real one is, rule 4):
   with the cause gone; input voltage out of range sets its bit.
 * **Contact**: the tool point against the walls (stiff unilateral spring-damper
   with a stick-slip tangential spring and Coulomb limit); the electromagnet's
-  pull on the nearest wall, decaying with the gap; hard joint stops. Link
-  collisions with the rail, pipes, robot body, walls and the turret are detected
-  and reported (:attr:`SimulatedArm.collisions`), not resolved physically.
+  pull on the nearest wall, decaying with the gap; hard joint stops; the links
+  push off the rail, pipes, robot body, walls and turret (a unilateral
+  spring-damper per contact, linearised each servo period), and every collision
+  is reported (:attr:`SimulatedArm.collisions`).
 
 Time comes from an injected :class:`~hardware.clock.Clock`: each ``read`` and
 ``write`` first integrates the physics up to ``clock.now()``.
@@ -42,6 +43,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from controller.avoidance import ARM_CAPSULES
+from controller.geometry import segments_distance_batch
 from controller.model import NQ, ArmModel
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
@@ -115,6 +117,10 @@ class SimConfig:
         wall_damping_n_s_m: Tool-wall normal damping [N·s/m].
         wall_friction: Tool-wall Coulomb coefficient.
         wall_tangential_stiffness_n_m: Stiffness of the stick spring along the wall [N/m].
+        link_contact: Links push off the rail, pipes, robot body, walls and turret (a
+            unilateral spring-damper); ``False``: collisions are only reported.
+        link_stiffness_n_m: Link-obstacle contact stiffness [N/m].
+        link_damping_n_s_m: Link-obstacle contact damping [N·s/m].
         magnet_force_n: Electromagnet pull at zero gap [N].
         magnet_decay_m: Gap over which the pull falls by e [m].
         magnet_range_m: Beyond this gap the pull is zero [m].
@@ -159,6 +165,9 @@ class SimConfig:
     wall_damping_n_s_m: float = 250.0
     wall_friction: float = 0.5
     wall_tangential_stiffness_n_m: float = 2.0e4
+    link_contact: bool = True
+    link_stiffness_n_m: float = 5.0e4
+    link_damping_n_s_m: float = 200.0
     magnet_force_n: float = 80.0
     magnet_decay_m: float = 0.008
     magnet_range_m: float = 0.05
@@ -171,7 +180,13 @@ class SimConfig:
             values = getattr(self, name)
             if len(values) != NQ or not all(math.isfinite(x) for x in values):
                 raise ValueError(f"SimConfig.{name} needs {NQ} finite values, got {values!r}")
-        positive = ("physics_dt_s", "servo_period_s", "collision_period_s", "overload_dwell_s")
+        positive = (
+            "physics_dt_s",
+            "servo_period_s",
+            "collision_period_s",
+            "overload_dwell_s",
+            "link_stiffness_n_m",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SimConfig.{name} must be positive")
@@ -309,6 +324,14 @@ _N_SAMPLES = 4
 _SAMPLES = np.linspace(0.0, 1.0, _N_SAMPLES)[None, :, None]
 _SAMPLES_1 = 1.0 - _SAMPLES
 _SAMPLE_LINK = np.repeat(np.arange(len(_LINKS)), _N_SAMPLES)
+#: The joint each link capsule rides on (link2 = J2→J3 moves with J2; ee with J6).
+_LINK_JOINT = tuple(c.start_joint for c in ARM_CAPSULES)
+_EE_LINK = len(ARM_CAPSULES) - 1
+#: Link contacts linearised per servo tick at most.
+_MAX_LINK_CONTACTS = 32
+#: A link pair this close (surface to surface) is linearised for contact [m]: more
+#: than a link moves in one servo period.
+_LINK_CONTACT_MARGIN_M = 0.015
 
 
 class SimulatedArm:
@@ -420,6 +443,13 @@ class SimulatedArm:
         self._hk[kernels.H_FULL_PWM] = cfg.mx28_full_pwm_error_rad
         self._wall_geometry()
         self._collision_pairs()
+        self._link_contact_params = np.array([cfg.link_stiffness_n_m, cfg.link_damping_n_s_m])
+        self._lc_jn = np.zeros((_MAX_LINK_CONTACTS, NQ))
+        self._lc_gap0 = np.zeros(_MAX_LINK_CONTACTS)
+        self._lc_q0 = np.zeros(NQ)
+        self._lc_n = 0
+        self._tau_links = np.zeros(NQ)
+        self._tau_sum = np.zeros(NQ)
         self._contact_params = np.array(
             [
                 cfg.wall_stiffness_n_m,
@@ -467,6 +497,8 @@ class SimulatedArm:
         self._contact_state = np.zeros(3)  # anchor valid, normal force [N], magnet pull [N]
         self._collisions: dict[tuple[str, str], CollisionEvent] = {}
         self.collision_log: list[CollisionEvent] = []
+        self._lc_n = 0
+        self._tau_links[:] = 0.0
         self._refresh_servos()
         self._housekeeping()
         self._check_collisions()
@@ -687,10 +719,24 @@ class SimulatedArm:
                 self._contact_params,
                 self._tau_ext,
             )
+        tau_ext = self._tau_ext
+        if self._lc_n:
+            kernels.link_contacts(
+                q,
+                v,
+                self._lc_q0,
+                self._lc_jn,
+                self._lc_gap0,
+                self._lc_n,
+                self._link_contact_params,
+                self._tau_links,
+            )
+            np.add(self._tau_ext, self._tau_links, out=self._tau_sum)
+            tau_ext = self._tau_sum
         n_stuck = kernels.prepare_step(
             q,
             v,
-            self._tau_ext,
+            tau_ext,
             self._servo_params,
             self._joint_params,
             self._scalars,
@@ -724,6 +770,8 @@ class SimulatedArm:
             h,
         )
         self._broad_phase()
+        if self.config.link_contact:
+            self._link_broad_phase()
 
     def _faults(self) -> None:
         """Re-evaluate error bits and shutdowns now, without letting time pass."""
@@ -852,11 +900,101 @@ class SimulatedArm:
         self._pair_labels = labels
         self._pair_dist = np.zeros(len(labels))
         self._pair_turret = np.flatnonzero(turret)
+        self._pair_turret_set = frozenset(int(i) for i in self._pair_turret)
         self._link_names = names
         self._link_radius = np.array([link[1] for link in _LINKS])
         if self.tank is not None:
             body = self.tank.robot_body()
             self._body_center, self._body_half = body.center_m, body.half_extents_m
+
+    def _link_broad_phase(self) -> None:
+        """Once per servo period: the link-obstacle pairs closer than a margin, each
+        linearised for the physics steps as a clearance ``gap0`` along its normal and
+        the normal row ``nᵀ J_p`` of the contact point's Jacobian (relative to the
+        turret for the turret pairs). The link capsules and pairs are table C.1's, the
+        same as the collision report."""
+        self._lc_n = 0
+        if self.tank is None:
+            return
+        a, b, r = self._link_segments()  # also runs the forward kinematics at q
+        contacts: list[tuple[int, FloatArray, FloatArray, float, int]] = []
+        # Capsule obstacles (rail, posts, pipes) and the turret: exact closest points.
+        q0, q1 = self._pair_q0.copy(), self._pair_q1.copy()
+        q0[self._pair_turret] = self._data.oMi[1].translation
+        q1[self._pair_turret] = self._data.oMi[2].translation
+        dist = self._pair_dist
+        kernels.segment_distances(a[self._pair_link], b[self._pair_link], q0, q1, dist)
+        near = np.flatnonzero(dist < self._pair_radius + _LINK_CONTACT_MARGIN_M)
+        if near.size:
+            k = self._pair_link[near]
+            d, c_link, c_obs = segments_distance_batch(a[k], b[k], q0[near], q1[near])
+            for m, pair in enumerate(near):
+                normal = c_link[m] - c_obs[m]
+                length = float(np.linalg.norm(normal))
+                if length < 1e-9:
+                    continue  # axes cross: no defined direction this tick
+                other = 1 if pair in self._pair_turret_set else -1
+                contacts.append(
+                    (
+                        int(k[m]),
+                        c_link[m],
+                        normal / length,
+                        float(d[m] - self._pair_radius[pair]),
+                        other,
+                    )
+                )
+        # Walls (solid parts only) and the robot body: sample points along each link.
+        pts = (a[:, None, :] * _SAMPLES_1 + b[:, None, :] * _SAMPLES).reshape(-1, 3)
+        r_pts = r[_SAMPLE_LINK]
+        if self._walls:
+            dw = np.einsum("ij,kj->ik", pts, self._w_n) - self._w_offset
+            close = np.nonzero(dw < r_pts[:, None] + _LINK_CONTACT_MARGIN_M)
+            for idx, w in zip(*close, strict=True):
+                if _SAMPLE_LINK[idx] == _EE_LINK:
+                    continue  # the tool on a wall is the tool-wall contact's (friction, magnet)
+                uvw = self._w_frames[w] @ pts[idx] - self._w_b[w]
+                if self._walls[w].contains(float(uvw[1]), float(uvw[2])):
+                    gap = float(dw[idx, w] - r_pts[idx])
+                    contacts.append((int(_SAMPLE_LINK[idx]), pts[idx], self._w_n[w], gap, -1))
+        rel = pts - self._body_center
+        gap_box = np.abs(rel) - self._body_half
+        outside = np.linalg.norm(np.maximum(gap_box, 0.0), axis=1) + np.minimum(
+            gap_box.max(axis=1), 0.0
+        )
+        for idx in np.flatnonzero(outside < r_pts + _LINK_CONTACT_MARGIN_M):
+            if _SAMPLE_LINK[idx] == 0 and idx % _N_SAMPLES == 0:
+                continue  # the shoulder sits on the body by design
+            if outside[idx] > 0.0:
+                closest = self._body_center + np.clip(rel[idx], -self._body_half, self._body_half)
+                normal = (pts[idx] - closest) / max(float(outside[idx]), 1e-12)
+            else:  # inside: out through the nearest face
+                axis = int(np.argmax(gap_box[idx]))
+                normal = np.zeros(3)
+                normal[axis] = 1.0 if rel[idx, axis] >= 0.0 else -1.0
+            contacts.append(
+                (int(_SAMPLE_LINK[idx]), pts[idx], normal, float(outside[idx] - r_pts[idx]), -1)
+            )
+        if not contacts:
+            return
+        contacts.sort(key=lambda c: c[3])
+        contacts = contacts[:_MAX_LINK_CONTACTS]
+        pin.computeJointJacobians(self.model, self._data, self._q)
+        for i, (link, point, normal, gap, other) in enumerate(contacts):
+            row = normal @ self._point_jacobian(_LINK_JOINT[link], point)
+            if other > 0:  # the turret moves too: the relative velocity counts
+                row = row - normal @ self._point_jacobian(other, point)
+            self._lc_jn[i] = row
+            self._lc_gap0[i] = gap
+        self._lc_q0[:] = self._q
+        self._lc_n = len(contacts)
+
+    def _point_jacobian(self, joint: int, point: FloatArray) -> FloatArray:
+        """Linear velocity Jacobian (3, nv) of a point rigidly moving with ``joint``
+        (``computeJointJacobians`` already done at the current q)."""
+        J = pin.getJointJacobian(self.model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
+        arm = point - self._data.oMi[joint].translation
+        skew = np.array([[0.0, -arm[2], arm[1]], [arm[2], 0.0, -arm[0]], [-arm[1], arm[0], 0.0]])
+        return np.asarray(J[:3] - skew @ J[3:])
 
     def _check_collisions(self) -> None:
         if self.tank is None:

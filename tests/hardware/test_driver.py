@@ -6,6 +6,7 @@ by the simulator, so the arm under the bus has real dynamics.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -85,13 +86,17 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
     arm.enable_torque()
     t0 = time.perf_counter()
     sent = None
+    q6_error = math.inf
     while time.perf_counter() - t0 < 0.5:
         sent = arm.write(JointCommand(torque_nm=np.array([1.5, 0, 0, 0, 0]), q6_goal_rad=0.2))
         reading = arm.read()
+        q6_error = min(q6_error, abs(reading.q_rad[5] - 0.2))
     assert sent is not None
     assert sent.torque_nm[0] == pytest.approx(1.5, abs=0.004)
     assert reading.q_rad[0] - first.q_rad[0] > 0.02  # J1 turned the way it was pushed
-    assert abs(reading.q_rad[5] - 0.2) < 0.05  # the MX-28 went to its goal
+    # The MX-28 went to its goal (the limp arm then falls onto the rail, which may knock
+    # the tool off it again).
+    assert q6_error < 0.05
     assert reading.torque_enabled and arm.stats.cycles > 10
 
 

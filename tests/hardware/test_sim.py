@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from controller.avoidance import Obstacles, clearances
 from controller.ik import solve_tool_pose
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
@@ -250,11 +251,22 @@ def test_low_supply_voltage_flags_input_voltage() -> None:
 
 
 def _facing_wall(tank: Tank, gap_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A pose with the tool ``gap_m`` off the inner hull and every link clear of the
+    rail, the carriage and the walls (the links push off obstacles in the simulator)."""
     arm = ArmModel.load(T_world_base=tank.T_world_base())
+    data = arm.create_data()
+    obstacles = Obstacles.from_tank(tank)
     p, n = tank.point_on_wall("inner_hull", 0.9, 0.75)
-    ik = solve_tool_pose(arm, arm.create_data(), p + gap_m * n, -n)
-    assert ik.converged
-    return ik.q_rad, n
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        q_init = rng.uniform(arm.q_min_rad, arm.q_max_rad)
+        ik = solve_tool_pose(arm, data, p + gap_m * n, -n, q_init_rad=q_init)
+        if not ik.converged:
+            continue
+        cl = clearances(arm, data, ik.q_rad, obstacles, target_wall="inner_hull", target_point=p)
+        if min(c.distance_m for c in cl) > 0.005:
+            return ik.q_rad, n
+    raise AssertionError("no collision-free pose facing the wall")
 
 
 @pytest.mark.parametrize(("gap_m", "latches"), [(0.012, True), (0.02, True), (0.06, False)])
@@ -329,3 +341,52 @@ def test_compiled_segment_distances_match_the_geometry_module() -> None:
     segment_distances(P0, P1, Q0, Q1, out)
     expected, _, _ = segments_distance_batch(P0, P1, Q0, Q1)
     np.testing.assert_allclose(out, expected, atol=1e-9)
+
+
+# --- link contact ------------------------------------------------------------------------
+
+
+def _limp_fall(tank: Tank, config: SimConfig, seconds: float) -> tuple[SimulatedArm, float]:
+    """Let the arm fall limp from its park pose; the deepest link penetration seen [m]."""
+    sim, clock = make(config, tank)
+    deepest = 0.0
+    for k in range(round(seconds / 0.01)):
+        clock.sleep_until((k + 1) * 0.01)
+        sim.read()
+        for event in sim.collisions:
+            deepest = max(deepest, event.depth_m)
+    return sim, deepest
+
+
+def test_a_limp_arm_comes_to_rest_on_the_rail_instead_of_through_it(tank: Tank) -> None:
+    through, deep_without = _limp_fall(tank, SimConfig(link_contact=False), 4.0)
+    resting, deep_with = _limp_fall(tank, SimConfig(), 4.0)
+    assert deep_without > 0.05  # without contact the links sink into the rail and carriage
+    assert deep_with < 0.01  # with it they stop on the surface (the spring gives a little)
+    truth = resting.truth()
+    assert truth.collisions, "it rests on something"
+    assert np.abs(truth.dq_rad_s).max() < 0.02  # at rest, not jittering
+    # It came to rest higher than the arm that fell through.
+    assert resting.energy_j()[1] > through.energy_j()[1] + 1.0
+
+
+def test_link_contact_is_passive() -> None:
+    """Frictionless joints, a link falling onto the rail: the contact spring-damper never
+    adds energy (no more than the integrator's 1 % drift of what is exchanged)."""
+    tank = load_tank()
+    sim, clock = make(SimConfig(friction=False), tank)
+    kinetic, potential = sim.energy_j()
+    e0 = kinetic + potential
+    energies, kinetics, touched = [], [], False
+    for k in range(300):
+        clock.sleep_until((k + 1) * 0.01)
+        sim.read()
+        kinetic, potential = sim.energy_j()
+        energies.append(kinetic + potential)
+        kinetics.append(kinetic)
+        touched = touched or bool(sim.collisions)
+    assert touched
+    exchanged = max(kinetics)
+    assert exchanged > 0.5
+    assert max(energies) <= e0 + 0.01 * exchanged
+    assert energies[-1] < e0 - 0.1 * exchanged  # the damper took some
