@@ -382,6 +382,20 @@ class AvoidanceParams:
         obstacle_margin_m: Safety margin added to the rail, posts, pipes and body [m].
         wall_margin_m: Safety margin added to the walls [m].
         self_margin_m: Safety margin added to the turret (self-collision) [m].
+        waypoint_pass_radius_m: An intermediate setpoint (C.4) counts as passed once the
+            virtual setpoint sits on it and the tool is this close to it [m], > 0.
+        waypoint_timeout_s: ... or once the virtual setpoint has sat on it this long
+            (the field may hold the tool off a waypoint that is itself too close) [s],
+            > 0.
+        goal_fade_radius_m: Within this distance of the setpoint, the repulsion on
+            link5 and the end-effector fades linearly to zero at the setpoint (Ge and
+            Cui's goal-distance factor: no repulsive field at the goal, so the goal is
+            reachable even next to an obstacle) [m], > 0.
+        max_lead_m: The controller keeps its virtual setpoint within this distance of
+            the tool (a saturated attraction, as Khatib's velocity-limited one): when
+            the field holds a link back, the spring pulls with at most
+            ``K_t * max_lead_m`` instead of a force growing with the whole remaining
+            path, so the repulsion can win [m], > 0.
     """
 
     critical_distance_m: float = 0.08
@@ -390,6 +404,10 @@ class AvoidanceParams:
     obstacle_margin_m: float = 0.01
     wall_margin_m: float = 0.01
     self_margin_m: float = 0.01
+    waypoint_pass_radius_m: float = 0.04
+    waypoint_timeout_s: float = 3.0
+    goal_fade_radius_m: float = 0.15
+    max_lead_m: float = 0.05
 
     def __post_init__(self) -> None:
         for name in (
@@ -399,13 +417,24 @@ class AvoidanceParams:
             "obstacle_margin_m",
             "wall_margin_m",
             "self_margin_m",
+            "waypoint_pass_radius_m",
+            "waypoint_timeout_s",
+            "goal_fade_radius_m",
+            "max_lead_m",
         ):
             value = float(getattr(self, name))
             if not math.isfinite(value) or value < 0.0:
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
             object.__setattr__(self, name, value)
-        if self.critical_distance_m <= 0.0:
-            raise ValueError(f"critical_distance_m must be > 0, got {self.critical_distance_m}")
+        for name in (
+            "critical_distance_m",
+            "waypoint_pass_radius_m",
+            "waypoint_timeout_s",
+            "goal_fade_radius_m",
+            "max_lead_m",
+        ):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
     def margin_for(self, obstacle_class: str) -> float:
         """Safety margin [m] of an obstacle class (:data:`RAIL`, ..., :data:`SELF`)."""
@@ -489,11 +518,16 @@ class Repulsion:
         min_clearance_m: Smallest surface distance over all pairs [m] (margins not
             subtracted).
         active: The pairs inside the critical distance, with their forces.
+        slack_m: Smallest margin of any distance entry above its threshold [m]
+            (negative when some entry is below it). While every link point has moved
+            by less than this since the evaluation, no pair can have become active
+            (see :func:`motion_bound_m`).
     """
 
     tau_nm: FloatArray
     min_clearance_m: float
     active: tuple[ActivePair, ...]
+    slack_m: float = -math.inf
 
 
 # --------------------------------------------------------------------------- primitives
@@ -997,6 +1031,9 @@ class _Work:
                 lin[4 * nl + 3 * i + k, starts[i]] += 1.0 - lm * keep[i]
                 lin[4 * nl + 3 * i + k, ends[i]] += lm * keep[i]
         self.lin = lin
+        # Chain length from each joint's origin to the tool (constant: rigid links).
+        seg = np.linalg.norm(np.diff(E, axis=0), axis=1)  # J1→J2, ..., J6→tool
+        self.reach = np.array([seg[j:].sum() for j in range(model.nv)])
         self.parent_joint = np.array([lk.start_joint for lk in ARM_CAPSULES], dtype=np.intp)
         tr = TURRET_CAPSULE
         self.turret_rows = (tr.start_joint - 1, 6 if tr.end_joint is None else tr.end_joint - 1)
@@ -1316,6 +1353,18 @@ def _work(arm: ArmModel, data: pin.Data, obstacles: Obstacles) -> _Work:
     return work
 
 
+def motion_bound_m(
+    arm: ArmModel, data: pin.Data, obstacles: Obstacles, dq_rad: npt.ArrayLike
+) -> float:
+    """An upper bound [m] on how much any distance entry of :func:`repulsion_torque` can
+    have shrunk after the joints moved by ``dq_rad`` (any path): ``2 Σ_j ρ_j |Δq_j|``,
+    ``ρ_j`` the length of the chain from joint j's origin to the tool (by the triangle
+    inequality no link point is farther from joint j's axis), doubled for the self pairs
+    whose both ends move. Static obstacles do not move."""
+    work = _work(arm, data, obstacles)
+    return float(2.0 * (work.reach @ np.abs(np.asarray(dq_rad, dtype=np.float64))))
+
+
 def _q(q_rad: npt.ArrayLike, nq: int) -> FloatArray:
     q = np.asarray(q_rad, dtype=np.float64)
     if q.shape != (nq,):
@@ -1371,6 +1420,7 @@ def repulsion_torque(
     *,
     target_wall: str | None = None,
     target_point: npt.ArrayLike | None = None,
+    released_scale: float = 1.0,
 ) -> Repulsion:
     """Joint torques that push the links away from the obstacles (C.1).
 
@@ -1400,6 +1450,12 @@ def repulsion_torque(
         params: The field's tuning.
         target_wall: Name of the wall carrying the setpoint (C.2 release), or None.
         target_point: The setpoint on that wall, tank frame [m], shape (3,), or None.
+        released_scale: Factor in [0, 1] on the forces of the links that must reach the
+            setpoint (:data:`RELEASED_LINKS`: link5 and the end-effector) against every
+            obstacle. The controller fades it with the tool's distance to the setpoint
+            (:attr:`AvoidanceParams.goal_fade_radius_m`), so a setpoint that lies
+            legitimately near a pipe or the rail can be reached (the goal is not
+            inside a repulsive field).
 
     Returns:
         Torques [N·m], the smallest clearance [m] and the active pairs.
@@ -1412,10 +1468,14 @@ def repulsion_torque(
     work.evaluate(_q(q_rad, arm.model.nq), release)
     flat = work.flat
     thr = work.thresholds(params)
-    entries = np.flatnonzero(flat < thr)
+    margin_left = flat - thr
+    slack = float(margin_left.min())
+    entries = np.flatnonzero(margin_left < 0.0)
     min_clear = float(flat.min())
     if entries.size == 0:
-        return Repulsion(tau_nm=np.zeros(arm.model.nv), min_clearance_m=min_clear, active=())
+        return Repulsion(
+            tau_nm=np.zeros(arm.model.nv), min_clearance_m=min_clear, active=(), slack_m=slack
+        )
     dc = params.critical_distance_m
     recs: list[Clearance] = []
     effective: list[float] = []
@@ -1438,7 +1498,8 @@ def repulsion_torque(
     active: list[ActivePair] = []
     for rec, d in zip(recs, effective, strict=True):
         x = (dc - d) / dc
-        F = (gain * x * x) * rec.normal
+        scale = released_scale if rec.link in RELEASED_LINKS else 1.0
+        F = (gain * scale * x * x) * rec.normal
         active.append(ActivePair(clearance=rec, force_n=F))
         fx, fy, fz = F.tolist()
         for p, sign, joint in (
@@ -1500,14 +1561,23 @@ def plan_waypoints(
     obstacle_margin_m``, the tool is routed around the side of the rail, in the rail's
     frame (x along the rail, z up, y lateral):
 
+    Tool and target on opposite sides of the rail, both farther out than ``c`` (below):
+    back off the tool's wall to ``c`` on its side, up to ``rail radius + clear + 2 cm``
+    above the rail's axis (higher if the crossing passes the body, or to the tool's or
+    target's height if higher), across to ``c`` on the target's side, down to the
+    target's height. Otherwise:
+
     1. out sideways to the lateral offset ``c = max(rail radius, body half width) +
        clear + 2 cm`` on the target's side (the tool's side, then the wrist's side, if
        the target is straight under the rail), at the tool's height, raised first over
        the body if that lateral move is itself blocked;
-    2. down (or up) to the rail's height, still at ``c``;
+    2. if the tool and the target are on opposite sides of the rail's height (the C.4
+       case: a setpoint below the rail): down (or up) to the rail's height, still at
+       ``c``;
     3. along the rail to the target's position along the rail, at the target's height
        (lifted by ``clear`` if the target is on an upward-facing wall such as the floor),
-       still at ``c``;
+       still at ``c`` — on the same side of the rail's height only if the leg from the
+       first point straight to the target is still blocked;
 
     and then, by the caller, to the target. Points closer than 1 cm to the previous one
     are dropped. Deterministic; no search. The obstacles other than the rail, posts and
@@ -1568,16 +1638,44 @@ def plan_waypoints(
             z_target += clear
             break
     route: list[FloatArray] = []
+    rail_r = float(obstacles.capsule_radius_m[ri])
+    if lt[1] * lg[1] < 0.0 and min(abs(float(lt[1])), abs(float(lg[1]))) > lateral:
+        # Tool and target on opposite sides of the rail, the straight leg under or
+        # through it: back off the tool's wall, up over the rail (and over the body if
+        # the crossing passes it), across, and down beside the target's wall.
+        y_from = math.copysign(lateral, float(lt[1]))
+        y_to = math.copysign(lateral, float(lg[1]))
+        z_over = max(rail_r + clear + 0.02, float(lt[2]), z_target)
+        if _segment_blocked(
+            world(float(lt[0]), y_from, z_over), world(float(lg[0]), y_to, z_over), obstacles, clear
+        ):
+            z_over = max(z_over, body_top + clear + 0.02)
+        route += [
+            world(float(lt[0]), y_from, float(lt[2])),
+            world(float(lt[0]), y_from, z_over),
+            world(float(lg[0]), y_to, z_over),
+            world(float(lg[0]), y_to, z_target),
+        ]
+        return _drop_close(tool, route)
     out = world(float(lt[0]), y_out, float(lt[2]))
     if lt[2] >= 0.0 and _segment_blocked(tool, out, obstacles, clear):
         z_over = body_top + clear + 0.02
         route.append(world(float(lt[0]), float(lt[1]), max(float(lt[2]), z_over)))
         out = world(float(lt[0]), y_out, max(float(lt[2]), z_over))
     route.append(out)
-    route.append(world(float(lt[0]), y_out, 0.0))
-    route.append(world(float(lg[0]), y_out, z_target))
+    along = world(float(lg[0]), y_out, z_target)
+    if (lt[2] > 0.0) != (lg[2] > 0.0):
+        route.append(world(float(lt[0]), y_out, 0.0))
+        route.append(along)
+    elif _segment_blocked(out, target, obstacles, clear):
+        route.append(along)
+    return _drop_close(tool, route)
+
+
+def _drop_close(start: FloatArray, route: list[FloatArray]) -> list[FloatArray]:
+    """``route`` without the points closer than 1 cm to the previous one kept."""
     result: list[FloatArray] = []
-    prev = tool
+    prev = start
     for p in route:
         if float(np.linalg.norm(p - prev)) >= 0.01:
             result.append(p)

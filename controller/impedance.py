@@ -17,6 +17,20 @@ Stages (names used by the API and the UI):
   an operator release.
 * ``hold``: no setpoint; the spring holds the pose where the setpoint was cleared.
 
+Optional terms (``Gains`` flags, all off in ``seed``; see docs/controller.md, "Avoidance
+and redundancy"):
+
+* obstacle avoidance (appendix C): the repulsive torque of
+  :func:`controller.avoidance.repulsion_torque` and, where the straight approach is
+  blocked by the rail or the robot body, intermediate setpoints (C.4) that the virtual
+  setpoint passes through before it heads for the target; needs the ``obstacles``
+  argument of :func:`step`;
+* redundancy: the null-space torque of :func:`controller.redundancy.redundancy_torque`
+  (joint limits, joint 2's gravity load), dynamically consistent, whenever a setpoint
+  is pursued;
+* load sharing: once latched, the wall carries part of the arm's weight through the
+  magnet's holding force and friction (:class:`LoadSharing`), relieving joint 2.
+
 Frames: the geometric Jacobian is ``LOCAL_WORLD_ALIGNED`` (``[v; ω]`` of the tool
 origin in tank-frame axes); the spring wrench of eq. 2.5 is computed in the tool
 frame ψ_e and rotated to tank axes before ``τ = Jᵀ W``; the integral error
@@ -34,7 +48,15 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from controller.avoidance import (
+    AvoidanceParams,
+    Obstacles,
+    motion_bound_m,
+    plan_waypoints,
+    repulsion_torque,
+)
 from controller.model import NQ, ArmModel
+from controller.redundancy import RedundancyParams, redundancy_torque
 from controller.spatial import (
     SpringStiffness,
     cross,
@@ -47,6 +69,11 @@ from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, Target
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+
+_ZERO = np.zeros(NQ)
+_ZERO.flags.writeable = False
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
 
 
 class Stage(StrEnum):
@@ -109,6 +136,64 @@ class SteadyState:
 
 
 @dataclass(frozen=True, kw_only=True)
+class LoadSharing:
+    """How much of the arm's weight the wall may carry once the magnet has latched.
+
+    Latched, the arm is a closed chain: the wall can push or pull on the tool (magnet
+    pull, contact normal force, friction), so the joints need not hold the whole
+    weight. The controller lowers its gravity compensation by ``J_vᵀ F``, ``F`` the
+    force of the wall on the tool that minimises the copper loss of the servos (each
+    joint's torque squared, divided by its number of servos) within a conservative
+    contact budget, and checks that the wall really carries it: if the tool moves
+    more than ``slip_limit_m`` from where sharing began, sharing stops until the next
+    setpoint.
+
+    Attributes:
+        holding_force_n: Magnet pull the controller counts on at contact [N] (the
+            magnet's rating derated for paint, rust and a rough wall).
+        friction: Friction coefficient counted on between tool face and wall [-].
+        pull_fraction: Largest share of ``holding_force_n`` that may carry load along
+            the wall normal (away from the wall), the rest keeps the latch [-].
+        push_n: Largest extra push of the tool into the wall [N].
+        delay_s: Sharing starts this long after the compliant stage began (the magnet
+            pulls the tool onto the wall first) [s].
+        ramp_s: ... and ramps in over this time (no torque step) [s].
+        slip_limit_m: Tool motion from where sharing began that proves the wall is not
+            carrying the load [m].
+        servos_per_joint: Servos driving each joint, J1..J6 (joint 2 has two); weights
+            of the copper-loss objective. J6 is included: its virtual torque (eq. 2.1)
+            makes its position servo hold the torque asked of it, so the wall's force
+            on J6 must be accounted for like on the others, or the wrist turns about the
+            contact point.
+    """
+
+    holding_force_n: float = 40.0
+    friction: float = 0.3
+    pull_fraction: float = 0.5
+    push_n: float = 10.0
+    delay_s: float = 0.5
+    ramp_s: float = 1.0
+    slip_limit_m: float = 0.01
+    servos_per_joint: tuple[int, ...] = (1, 2, 1, 1, 1, 1)
+
+    def __post_init__(self) -> None:
+        for name in ("holding_force_n", "friction", "push_n", "delay_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"LoadSharing.{name} must be finite and >= 0, got {value!r}")
+        for name in ("ramp_s", "slip_limit_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"LoadSharing.{name} must be positive, got {value!r}")
+        if not 0.0 <= self.pull_fraction < 1.0:
+            raise ValueError(
+                f"LoadSharing.pull_fraction must be in [0, 1), got {self.pull_fraction}"
+            )
+        if len(self.servos_per_joint) != NQ or min(self.servos_per_joint) < 1:
+            raise ValueError(f"LoadSharing.servos_per_joint needs {NQ} counts >= 1")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Gains:
     """Everything that tunes the controller.
 
@@ -133,6 +218,13 @@ class Gains:
             setpoint fades out [s].
         margin_position_m: Translational margin of error (2 cm).
         margin_orientation_rad: Rotational margin of error (10°).
+        avoidance_enabled: Repulsion from the obstacles and C.4 intermediate setpoints
+            (needs the ``obstacles`` argument of :func:`step`).
+        avoidance: Tuning of the repulsive field and the intermediate setpoints.
+        redundancy_enabled: Null-space torque (joint limits, joint 2's load).
+        redundancy: Tuning of the null-space task.
+        load_sharing_enabled: Let the wall carry part of the weight once latched.
+        load_sharing: Budget and timing of the load sharing.
     """
 
     mode: Literal["seed", "improved"]
@@ -154,6 +246,12 @@ class Gains:
     handover_s: float = 0.5
     margin_position_m: float = MARGIN_POSITION_M
     margin_orientation_rad: float = MARGIN_ORIENTATION_RAD
+    avoidance_enabled: bool = False
+    avoidance: AvoidanceParams = field(default_factory=AvoidanceParams)
+    redundancy_enabled: bool = False
+    redundancy: RedundancyParams = field(default_factory=RedundancyParams)
+    load_sharing_enabled: bool = False
+    load_sharing: LoadSharing = field(default_factory=LoadSharing)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "integral_limit", _vec(self.integral_limit, NQ, "integral_limit"))
@@ -235,6 +333,20 @@ class Memory:
         latch_allowed: ``False`` after an operator release, until a new setpoint.
         task_torque_nm: Spring + integral + constant torque of the last tick [N·m]; it
             fades out when the setpoint changes, so the command does not jump.
+        waypoints: Intermediate setpoints (C.4) of the tool point on the way to the
+            target, tank frame [m]; empty when the straight approach is clear.
+        waypoint_index: Index of the waypoint the virtual setpoint heads for;
+            ``len(waypoints)`` once it heads for the target.
+        waypoint_since_s: Since when the virtual setpoint sits on the current waypoint.
+        t_leg_s: When the current leg (to a waypoint or the target) began [s].
+        share_anchor_m: Tool point where load sharing began, tank frame [m], or None.
+        share_force_n: The full shared force chosen when sharing began (the latched arm
+            does not move, so it is not re-solved every tick), tank frame [N], or None.
+        share_lost: The tool slipped while sharing: no sharing until a new setpoint.
+        avoid_q_rad: Joint angles at the last full evaluation of the repulsion, or None.
+        avoid_slack_m: Its :attr:`~controller.avoidance.Repulsion.slack_m` [m].
+        avoid_key: The avoidance parameters and obstacles it was evaluated with.
+        avoid_min_clearance_m: Its smallest clearance [m].
     """
 
     stage: Stage
@@ -252,6 +364,22 @@ class Memory:
     hold_pose: pin.SE3
     latch_allowed: bool = True
     task_torque_nm: FloatArray = field(default_factory=lambda: np.zeros(NQ))
+    waypoints: tuple[FloatArray, ...] = ()
+    waypoint_index: int = 0
+    waypoint_since_s: float | None = None
+    t_leg_s: float = -math.inf
+    share_anchor_m: FloatArray | None = None
+    share_force_n: FloatArray | None = None
+    share_lost: bool = False
+    avoid_q_rad: FloatArray | None = None
+    avoid_slack_m: float = -math.inf
+    avoid_key: tuple[AvoidanceParams, Obstacles] | None = None
+    avoid_min_clearance_m: float | None = None
+
+    @property
+    def heading_for_waypoint(self) -> bool:
+        """The virtual setpoint is on its way to an intermediate setpoint."""
+        return self.waypoint_index < len(self.waypoints)
 
     @property
     def magnet_on(self) -> bool:
@@ -283,6 +411,22 @@ class Diagnostics:
         ramp_done: The virtual setpoint has reached the target.
         p_ee_world_m: Tool point, tank frame [m].
         R_world_ee: Tool orientation.
+        tau_avoidance_nm: Repulsion from the obstacles [N·m] (zero when off).
+        tau_redundancy_nm: Null-space torque [N·m] (zero when off).
+        tau_load_share_nm: Gravity load taken off the joints by the wall [N·m]
+            (``−J_vᵀ F``; zero when off or not latched).
+        min_clearance_m: Smallest link–obstacle surface distance the avoidance saw [m]
+            at its last full evaluation (skipped while no pair can have become active,
+            see :func:`controller.avoidance.motion_bound_m`), ``None`` when it is off.
+        active_pairs: Pairs of table C.1 inside the critical distance, e.g.
+            ``("ee/rail",)``.
+        waypoint_index: Waypoint being headed for (``waypoint_count`` = the target).
+        waypoint_count: Number of intermediate setpoints of this approach.
+        p_goal_world_m: Where the virtual setpoint is heading: the current waypoint or
+            the target's tool point, tank frame [m]; ``None`` in ``hold``.
+        joint2_gravity_nm: ``G₂(q)``, the nominal gravity load of joint 2 [N·m].
+        load_share_force_n: ``F``, the force the wall is asked to carry, tank frame [N]
+            (already scaled by the ramp).
     """
 
     stage: Stage
@@ -303,6 +447,16 @@ class Diagnostics:
     ramp_done: bool
     p_ee_world_m: FloatArray
     R_world_ee: FloatArray
+    tau_avoidance_nm: FloatArray = field(default_factory=lambda: _ZERO)
+    tau_redundancy_nm: FloatArray = field(default_factory=lambda: _ZERO)
+    tau_load_share_nm: FloatArray = field(default_factory=lambda: _ZERO)
+    min_clearance_m: float | None = None
+    active_pairs: tuple[str, ...] = ()
+    waypoint_index: int = 0
+    waypoint_count: int = 0
+    p_goal_world_m: FloatArray | None = None
+    joint2_gravity_nm: float = 0.0
+    load_share_force_n: FloatArray = field(default_factory=lambda: _ZERO3)
 
 
 # --- the two modes ---------------------------------------------------------------------------
@@ -340,9 +494,17 @@ SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
 
 
 def seed_gains(
-    *, integral: bool = True, gravity: bool = True, scale: dict[str, float] | None = None
+    *,
+    integral: bool = True,
+    gravity: bool = True,
+    scale: dict[str, float] | None = None,
+    avoidance: bool = False,
+    redundancy: bool = False,
+    load_sharing: bool = False,
 ) -> Gains:
-    """The report's controller: Tables 1 and 2, scaled by ``SEED_SCALE`` (documented)."""
+    """The report's controller: Tables 1 and 2, scaled by ``SEED_SCALE`` (documented).
+
+    The report has neither avoidance nor redundancy; the flags add ours to its law."""
     s = SEED_SCALE if scale is None else scale
     assert TABLE_1.integral is not None
     free = StageGains(
@@ -361,11 +523,27 @@ def seed_gains(
         compliant=compliant,
         integral_enabled=integral,
         gravity_compensation=gravity,
+        avoidance_enabled=avoidance,
+        redundancy_enabled=redundancy,
+        load_sharing_enabled=load_sharing,
     )
 
 
-def improved_gains(*, integral: bool = True, gravity: bool = True) -> Gains:
-    """Our tuning; every change from ``seed`` is argued in docs/controller.md."""
+#: What ``improved`` turns on by default (measured in docs/controller.md).
+IMPROVED_DEFAULTS = {"avoidance": True, "redundancy": False, "load_sharing": True}
+
+
+def improved_gains(
+    *,
+    integral: bool = True,
+    gravity: bool = True,
+    avoidance: bool | None = None,
+    redundancy: bool | None = None,
+    load_sharing: bool | None = None,
+) -> Gains:
+    """Our tuning; every change from ``seed`` is argued in docs/controller.md.
+
+    ``None`` for a flag takes :data:`IMPROVED_DEFAULTS`."""
     free = StageGains(
         spring=SpringStiffness.diagonal(400.0, 8.0),
         damping_nm_s_rad=np.array([2.0, 3.0, 1.5, 0.6, 0.6, 0.2]),
@@ -394,15 +572,41 @@ def improved_gains(*, integral: bool = True, gravity: bool = True) -> Gains:
         torque_limit_nm=np.array([6.3, 12.6, 6.3, 6.3, 6.3, 2.1]),
         ramp_speed_m_s=0.3,
         ramp_rate_rad_s=1.2,
+        avoidance_enabled=IMPROVED_DEFAULTS["avoidance"] if avoidance is None else avoidance,
+        redundancy_enabled=IMPROVED_DEFAULTS["redundancy"] if redundancy is None else redundancy,
+        load_sharing_enabled=IMPROVED_DEFAULTS["load_sharing"]
+        if load_sharing is None
+        else load_sharing,
     )
 
 
-def gains_for(mode: str, *, integral: bool = True, gravity: bool = True) -> Gains:
-    """Gains of a mode by name."""
+def gains_for(
+    mode: str,
+    *,
+    integral: bool = True,
+    gravity: bool = True,
+    avoidance: bool | None = None,
+    redundancy: bool | None = None,
+    load_sharing: bool | None = None,
+) -> Gains:
+    """Gains of a mode by name; a flag left ``None`` takes the mode's default (all off
+    in ``seed``, :data:`IMPROVED_DEFAULTS` in ``improved``)."""
     if mode == "seed":
-        return seed_gains(integral=integral, gravity=gravity)
+        return seed_gains(
+            integral=integral,
+            gravity=gravity,
+            avoidance=bool(avoidance),
+            redundancy=bool(redundancy),
+            load_sharing=bool(load_sharing),
+        )
     if mode == "improved":
-        return improved_gains(integral=integral, gravity=gravity)
+        return improved_gains(
+            integral=integral,
+            gravity=gravity,
+            avoidance=avoidance,
+            redundancy=redundancy,
+            load_sharing=load_sharing,
+        )
     raise ValueError(f"unknown mode {mode!r}; use 'seed' or 'improved'")
 
 
@@ -482,6 +686,62 @@ def _task_error_rate(gains: Gains, J: FloatArray, y_ee: FloatArray, e: FloatArra
     return np.asarray(Jt.T @ np.linalg.solve(Jt @ Jt.T + 1e-4 * np.eye(6), et))
 
 
+def _load_share_force(
+    params: LoadSharing, J: FloatArray, g: FloatArray, n: FloatArray
+) -> FloatArray:
+    """The force of the wall on the tool, tank frame [N], that minimises the servos'
+    copper loss ``Σ (g − J_vᵀ F)ᵢ² / nᵢ`` over the joints within the contact budget.
+
+    The normal part (along the wall's inward normal ``n``) is solved first and clamped
+    to ``[−pull_fraction·P, push_n]``; the tangential part is then re-solved with that
+    normal part fixed and clamped to the friction budget ``μ (P + F_n)``; finally the
+    force is scaled by the best factor in [0, 1] along it (a clamp can leave a force
+    that costs more than it saves; scaling keeps it inside the budget, which is convex
+    and contains 0). The result is the exact optimum whenever no clamp acts, and never
+    costs more than carrying the whole weight (``F = 0``).
+    """
+    Jv = J[:3]
+    w = 1.0 / np.asarray(params.servos_per_joint, dtype=np.float64)
+    gj = g
+    A = Jv * w
+    F = np.linalg.solve(A @ Jv.T + 1e-9 * np.eye(3), A @ gj)
+    P = params.holding_force_n
+    f_n = min(max(float(F @ n), -params.pull_fraction * P), params.push_n)
+    T = np.array(_tangent_basis(n)).reshape(2, 3)
+    Jt = T @ Jv
+    At = Jt * w
+    rest = gj - f_n * (n @ Jv)
+    t = np.linalg.solve(At @ Jt.T + 1e-9 * np.eye(2), At @ rest)
+    budget = params.friction * (P + f_n)
+    size = math.hypot(float(t[0]), float(t[1]))
+    if size > budget:
+        t = t * (budget / size)
+    F = np.asarray(f_n * n + T.T @ t)
+    # Best scale s of F: minimise Σ w (g − s JᵀF)², a parabola in s.
+    jf = F @ Jv
+    den = float((w * jf) @ jf)
+    scale = min(max(float((w * jf) @ gj) / den, 0.0), 1.0) if den > 0.0 else 0.0
+    return np.asarray(F * scale, dtype=np.float64)
+
+
+def _inertia(arm: ArmModel, data: pin.Data, q: FloatArray) -> FloatArray:
+    """M(q) [kg·m²]. Recent pinocchio fills both triangles in ``crba``; older ones only
+    the upper one (then it is mirrored here)."""
+    M = np.asarray(pin.crba(arm.model, data, q), dtype=np.float64)
+    if M[1, 0] == 0.0 and M[0, 1] != 0.0:
+        M = np.asarray(np.triu(M) + np.triu(M, 1).T, dtype=np.float64)
+    return M
+
+
+def _tangent_basis(n: FloatArray) -> list[float]:
+    """Two orthonormal vectors ⟂ the unit vector ``n``, one flat list (Duff et al. 2017)."""
+    x0, x1, x2 = (float(v) for v in n)
+    sgn = math.copysign(1.0, x2)
+    a = -1.0 / (sgn + x2)
+    b = x0 * x1 * a
+    return [1.0 + sgn * x0 * x0 * a, sgn * b, -sgn * x0, b, sgn + x1 * x1 * a, -x1]
+
+
 def step(
     arm: ArmModel,
     data: pin.Data,
@@ -489,6 +749,7 @@ def step(
     target: Target | None,
     gains: Gains,
     memory: Memory,
+    obstacles: Obstacles | None = None,
 ) -> tuple[ControlCommand, Memory, Diagnostics]:
     """One tick of the controller.
 
@@ -499,27 +760,37 @@ def step(
         target: The setpoint, or ``None`` to hold.
         gains: Controller gains (applied from this tick).
         memory: The memory returned by the previous tick (or :func:`initial_memory`).
+        obstacles: The compartment the arm works in (built once, e.g.
+            :meth:`Obstacles.from_tank`, with the arm mounted where it expects);
+            avoidance acts only when it is given and ``gains.avoidance_enabled``.
 
     Returns:
         ``(command, memory, diagnostics)``.
     """
     q, dq, t = state.q_rad, state.dq_rad_s, state.t_s
     oMee = arm.forward(data, q)
-    J = arm.jacobian(data, q)
     R_ee, p_ee = oMee.rotation, oMee.translation
     y_ee = R_ee[:, 1]
     transition: Transition | None = None
     mem = memory
+    avoid = obstacles if gains.avoidance_enabled else None
 
     # A new setpoint (or none) restarts from the measured pose without a torque jump.
     if target is not mem.target:
         fade = mem.task_torque_nm
         stage = Stage.APPROACH if target is not None else Stage.HOLD
+        waypoints: tuple[FloatArray, ...] = ()
+        if target is not None and avoid is not None:
+            waypoints = tuple(
+                plan_waypoints(arm, data, q, p_ee, target.p_desired_world_m, avoid, gains.avoidance)
+            )
         reason = (
             f"new setpoint on {target.wall} at ({target.u_m:.3f}, {target.v_m:.3f}) m"
             if target is not None
             else "setpoint cleared: holding the pose"
         )
+        if waypoints:
+            reason += f"; the straight path is blocked: via {len(waypoints)} intermediate points"
         mem = replace(
             mem,
             stage=stage,
@@ -534,24 +805,99 @@ def step(
             y_virtual=y_ee.copy(),
             hold_pose=oMee,
             latch_allowed=True,
+            waypoints=waypoints,
+            waypoint_index=0,
+            waypoint_since_s=None,
+            t_leg_s=t,
+            share_anchor_m=None,
+            share_force_n=None,
+            share_lost=False,
+            avoid_q_rad=None,
         )
         transition = Transition(stage=stage, t_s=t, reason=reason)
 
+    # Obstacle avoidance (appendix C): repulsion at the links' closest points.
+    tau_avoid = _ZERO
+    min_clearance: float | None = None
+    active_pairs: tuple[str, ...] = ()
+    avoid_q, avoid_slack = mem.avoid_q_rad, mem.avoid_slack_m
+    avoid_min = mem.avoid_min_clearance_m
+    if avoid is not None:
+        # Broad phase: while no link point can have moved by the last slack since the
+        # last full evaluation (same setpoint, same parameters), no pair is active and
+        # the field is exactly zero.
+        skip = (
+            avoid_q is not None
+            and mem.avoid_key is not None
+            and mem.avoid_key[0] is gains.avoidance
+            and mem.avoid_key[1] is avoid
+            and avoid_slack > motion_bound_m(arm, data, avoid, q - avoid_q)
+        )
+        if not skip:
+            tgt0 = mem.target
+            goal_scale = 1.0
+            if tgt0 is not None:
+                to_goal = tgt0.p_desired_world_m - p_ee
+                goal_scale = min(
+                    math.sqrt(float(to_goal @ to_goal)) / gains.avoidance.goal_fade_radius_m, 1.0
+                )
+            rep = repulsion_torque(
+                arm,
+                data,
+                q,
+                avoid,
+                gains.avoidance,
+                target_wall=None if tgt0 is None else tgt0.wall,
+                target_point=None if tgt0 is None else tgt0.p_wall_world_m,
+                released_scale=goal_scale,
+            )
+            tau_avoid = rep.tau_nm
+            active_pairs = tuple(a.clearance.name for a in rep.active)
+            avoid_q, avoid_slack, avoid_min = q.copy(), rep.slack_m, rep.min_clearance_m
+        min_clearance = avoid_min
+    J = arm.jacobian(data, q)
+
     dt = max(t - mem.last_t_s, 0.0)
 
-    # The virtual setpoint walks from where the arm was toward the target.
+    # The virtual setpoint walks from where the arm was toward the target, through the
+    # intermediate setpoints if any (passed through: no stage logic on the way).
+    waypoint_index = mem.waypoint_index
+    waypoint_since = mem.waypoint_since_s
+    t_leg = mem.t_leg_s
+    p_goal: FloatArray | None = None
     if mem.target is not None:
         tgt = mem.target
-        step_p = tgt.p_desired_world_m - mem.p_virtual_m
+        via = waypoint_index < len(mem.waypoints)
+        p_goal = mem.waypoints[waypoint_index] if via else tgt.p_desired_world_m
+        step_p = p_goal - mem.p_virtual_m
         dist = math.sqrt(float(step_p @ step_p))
         max_step = gains.ramp_speed_m_s * dt
-        p_virtual = (
-            tgt.p_desired_world_m.copy()
-            if dist <= max_step
-            else mem.p_virtual_m + step_p * (max_step / dist)
-        )
+        at_goal = dist <= max_step
+        p_virtual = p_goal.copy() if at_goal else mem.p_virtual_m + step_p * (max_step / dist)
+        leashed = False
+        if avoid is not None:
+            # Saturated attraction: the virtual setpoint stays on a leash ahead of the tool.
+            lead = p_virtual - p_ee
+            lead_m = math.sqrt(float(lead @ lead))
+            if lead_m > gains.avoidance.max_lead_m:
+                p_virtual = p_ee + lead * (gains.avoidance.max_lead_m / lead_m)
+                at_goal = False
+                leashed = True
         y_virtual = _rotate_toward(mem.y_virtual, tgt.y_desired_world, gains.ramp_rate_rad_s * dt)
-        ramp_done = dist <= max_step and float(y_virtual @ tgt.y_desired_world) >= 1.0 - 1e-12
+        ramp_done = not via and at_goal and float(y_virtual @ tgt.y_desired_world) >= 1.0 - 1e-12
+        if via and (at_goal or leashed):
+            # Waiting for the tool (on the waypoint, or held back on the leash).
+            waypoint_since = t if waypoint_since is None else waypoint_since
+            off = p_ee - p_goal
+            if (
+                math.sqrt(float(off @ off)) <= gains.avoidance.waypoint_pass_radius_m
+                or t - waypoint_since >= gains.avoidance.waypoint_timeout_s
+            ):
+                waypoint_index += 1
+                waypoint_since = None
+                t_leg = t
+        elif via:
+            waypoint_since = None
         e_target = tgt.p_desired_world_m - p_ee
         pos_err = math.sqrt(float(e_target @ e_target))
         ori_err = math.acos(max(-1.0, min(1.0, float(y_ee @ tgt.y_desired_world))))
@@ -597,7 +943,8 @@ def step(
             transition = Transition(stage=stage, t_s=t, reason=reason)
         elif stage is Stage.APPROACH and gains.integral_enabled and ramp_done:
             settled = steady_since is not None and t - steady_since >= gains.steady.dwell_s
-            stalled = t - mem.t_stage_s >= gains.steady.timeout_s
+            # The stall timer runs from the start of the last leg (after the waypoints).
+            stalled = t - max(mem.t_stage_s, t_leg) >= gains.steady.timeout_s
             if settled or stalled:
                 why = (
                     f"steady for {gains.steady.dwell_s:.2f} s"
@@ -619,11 +966,59 @@ def step(
     tau_damping = -stage_gains.damping_nm_s_rad * dq
     tau_gravity = arm.gravity(data, q) if gains.gravity_compensation else np.zeros(NQ)
 
+    # Null-space task (joint limits, joint 2's load) while a 5-DOF setpoint is pursued.
+    tau_red = _ZERO
+    g2 = 0.0
+    if gains.redundancy_enabled and mem.target is not None:
+        red = redundancy_torque(arm, data, q, dq, J, y_ee, gains.redundancy, _inertia(arm, data, q))
+        tau_red = red.tau_nm
+        g2 = red.joint2_load_nm
+
+    # Load sharing: latched on the wall, the wall carries part of the weight.
+    tau_share = _ZERO
+    share_force = _ZERO3
+    share_anchor = mem.share_anchor_m
+    share_full = mem.share_force_n
+    share_lost = mem.share_lost
+    if (
+        gains.load_sharing_enabled
+        and stage is Stage.COMPLIANT
+        and transition is None
+        and mem.target is not None
+        and not share_lost
+    ):
+        ls = gains.load_sharing
+        k = min(max((t - mem.t_stage_s - ls.delay_s) / ls.ramp_s, 0.0), 1.0)
+        if k > 0.0:
+            if share_anchor is None or share_full is None:
+                share_anchor = p_ee.copy()
+                g_full = tau_gravity if gains.gravity_compensation else arm.gravity(data, q)
+                share_full = _load_share_force(ls, J, g_full, mem.target.normal_world)
+            slip = p_ee - share_anchor
+            if math.sqrt(float(slip @ slip)) > ls.slip_limit_m:
+                # The wall is not carrying it: take the weight back now (the arm sags).
+                share_lost = True
+            else:
+                share_force = k * share_full
+                tau_share = -(share_force @ J[:3])
+    elif stage is not Stage.COMPLIANT:
+        share_anchor = share_full = None
+    if gains.gravity_compensation:
+        g2 = float(tau_gravity[1])
+    extra = gains.avoidance_enabled or gains.redundancy_enabled or gains.load_sharing_enabled
+    tau_extra = tau_avoid + tau_red + tau_share if extra else _ZERO
+
     # Integral (eq. 2.7) in stage 2 only, with anti-windup.
     tau_integral = np.zeros(NQ)
     if stage is Stage.INTEGRATE and mem.target is not None:
         e = np.concatenate([p_virtual - p_ee, orientation_error(R_ee, oMd.rotation)])
         rate = _task_error_rate(gains, J, y_ee, e)
+        if avoid is not None and tau_avoid is not _ZERO:
+            # Conditional integration: the integral is for friction and model error, it
+            # must not wind up against the repulsion and push a link into an obstacle.
+            push = _integral_torque(gains, gains.free, J, rate)
+            if float(push @ tau_avoid) < 0.0:
+                rate = np.zeros(NQ)
         candidate = integral + rate * dt
         limit = gains.integral_limit / np.maximum(gains.free.integral, 1e-12)
         candidate = np.clip(candidate, -limit, limit)
@@ -638,15 +1033,26 @@ def step(
         tau_i_pos = tau_i_ori = np.zeros(NQ)
 
     tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
+    if extra:
+        tau = tau + tau_extra
     saturated = np.abs(tau) > gains.torque_limit_nm
     if saturated.any() and stage is Stage.INTEGRATE:
         # Anti-windup: do not grow the integral while the output saturates.
         integral = mem.integral if transition is None else integral
         tau_integral = _integral_torque(gains, gains.free, J, integral)
         tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
+        if extra:
+            tau = tau + tau_extra
     tau = np.minimum(np.maximum(tau, -gains.torque_limit_nm), gains.torque_limit_nm)
 
     q6_goal = float(q[5] + gains.alpha_rad_per_nm * tau[5])  # eq. 2.1
+    task_torque = tau - tau_damping - tau_gravity
+    if extra:
+        # Repulsion and null-space torque follow the state, not the setpoint: they must
+        # not fade out into the next setpoint. The shared load does fade out with the
+        # latch's torque: the magnet lets go at once, and taking the weight back in one
+        # tick would be the torque jump a new setpoint must not make.
+        task_torque = task_torque - tau_avoid - tau_red
     # Built field by field: dataclasses.replace costs more than the rest of the bookkeeping.
     new_memory = Memory(
         stage=stage,
@@ -663,7 +1069,18 @@ def step(
         y_virtual=y_virtual,
         hold_pose=mem.hold_pose,
         latch_allowed=mem.latch_allowed,
-        task_torque_nm=tau - tau_damping - tau_gravity,
+        task_torque_nm=task_torque,
+        waypoints=mem.waypoints,
+        waypoint_index=waypoint_index,
+        waypoint_since_s=waypoint_since,
+        t_leg_s=t_leg,
+        share_anchor_m=share_anchor,
+        share_force_n=share_full,
+        share_lost=share_lost,
+        avoid_q_rad=avoid_q,
+        avoid_slack_m=avoid_slack,
+        avoid_key=(gains.avoidance, avoid) if avoid is not None else None,
+        avoid_min_clearance_m=avoid_min,
     )
     command = ControlCommand(torque_nm=tau, q6_goal_rad=q6_goal, magnet_on=new_memory.magnet_on)
     diagnostics = Diagnostics(
@@ -685,5 +1102,15 @@ def step(
         ramp_done=ramp_done,
         p_ee_world_m=p_ee.copy(),
         R_world_ee=R_ee.copy(),
+        tau_avoidance_nm=tau_avoid,
+        tau_redundancy_nm=tau_red,
+        tau_load_share_nm=tau_share,
+        min_clearance_m=min_clearance,
+        active_pairs=active_pairs,
+        waypoint_index=waypoint_index,
+        waypoint_count=len(mem.waypoints),
+        p_goal_world_m=p_goal,
+        joint2_gravity_nm=g2,
+        load_share_force_n=share_force,
     )
     return command, new_memory, diagnostics

@@ -4,6 +4,11 @@ The desired frame puts the tool point at ``standoff_m`` in front of the wall and
 the tool y-axis along the wall's inward normal reversed (pointing into the
 wall), so the magnet can pull the last bit. Bad requests are rejected with a
 reason and change nothing.
+
+With ``obstacles`` (obstacle avoidance on), a setpoint is also rejected when every
+pose found for it puts a link inside an obstacle (a floor point right beside the
+carriage, say): the avoiding controller would stall in front of it, the plain one
+would reach it through a collision.
 """
 
 from __future__ import annotations
@@ -15,8 +20,9 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from controller.avoidance import Obstacles, clearances
 from controller.errors import InvalidTargetError, UnreachableTargetError
-from controller.ik import solve_tool_pose
+from controller.ik import IKResult, solve_tool_pose
 from controller.model import ArmModel
 from controller.tank import Tank
 
@@ -28,6 +34,8 @@ MARGIN_POSITION_M = 0.02
 MARGIN_ORIENTATION_RAD = math.radians(10.0)
 #: Default distance of the desired tool point in front of the wall [m].
 DEFAULT_STANDOFF_M = 0.01
+#: Poses tried for a collision-free goal before a setpoint is rejected (with obstacles).
+COLLISION_FREE_ATTEMPTS = 12
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,6 +104,7 @@ def _reachable(
     n: FloatArray,
     standoff_m: float,
     q_hint: FloatArray | None,
+    obstacles: Obstacles | None = None,
 ) -> Target:
     p_desired = p + standoff_m * n
     ik = solve_tool_pose(
@@ -107,6 +116,8 @@ def _reachable(
         tolerance_m=1e-3,
         tolerance_rad=math.radians(0.5),
     )
+    if ik.converged and obstacles is not None:
+        ik = _collision_free(arm, data, ik, wall, u, v, p, p_desired, n, obstacles)
     if not ik.converged:
         raise UnreachableTargetError(
             f"{wall} at u={u:.3f} m, v={v:.3f} m is out of reach from this carriage position: "
@@ -129,6 +140,58 @@ def _reachable(
     )
 
 
+def _collision_free(
+    arm: ArmModel,
+    data: pin.Data,
+    ik: IKResult,
+    wall: str,
+    u: float,
+    v: float,
+    p: FloatArray,
+    p_desired: FloatArray,
+    n: FloatArray,
+    obstacles: Obstacles,
+) -> IKResult:
+    """A converged pose with every link clear of the obstacles (surface distance > 0; the
+    setpoint wall released around the setpoint, C.2), trying other initial guesses if
+    the first pose collides.
+
+    Raises:
+        UnreachableTargetError: Every converged pose puts a link inside an obstacle.
+    """
+    rng = np.random.default_rng(7)
+    worst: tuple[float, str] = (-math.inf, "")
+    candidate = ik
+    for attempt in range(COLLISION_FREE_ATTEMPTS):
+        if attempt:
+            candidate = solve_tool_pose(
+                arm,
+                data,
+                p_desired,
+                -n,
+                q_init_rad=rng.uniform(arm.q_min_rad, arm.q_max_rad),
+                restarts=4,
+                seed=attempt,
+                tolerance_m=1e-3,
+                tolerance_rad=math.radians(0.5),
+            )
+            if not candidate.converged:
+                continue
+        cl = clearances(arm, data, candidate.q_rad, obstacles, target_wall=wall, target_point=p)
+        nearest = min(cl, key=lambda c: c.distance_m)
+        if nearest.distance_m > 0.0:
+            return candidate
+        if nearest.distance_m > worst[0]:
+            worst = (nearest.distance_m, nearest.name)
+    raise UnreachableTargetError(
+        f"{wall} at u={u:.3f} m, v={v:.3f} m is reachable only through a collision: in the "
+        f"best pose found {worst[1]} is {-worst[0] * 100:.1f} cm inside; move the carriage "
+        "along the rail or pick a point farther from it",
+        residual_m=0.0,
+        residual_rad=0.0,
+    )
+
+
 def wall_target(
     tank: Tank,
     arm: ArmModel,
@@ -139,12 +202,18 @@ def wall_target(
     *,
     standoff_m: float = DEFAULT_STANDOFF_M,
     q_hint_rad: FloatArray | None = None,
+    obstacles: Obstacles | None = None,
 ) -> Target:
     """Validate a (wall, u, v) setpoint and check that it is reachable.
 
+    Args:
+        obstacles: If given (obstacle avoidance on), the setpoint must also be
+            reachable with every link clear of them.
+
     Raises:
         InvalidTargetError: NaN, unknown wall, off the wall, in an opening.
-        UnreachableTargetError: No pose within the joint limits reaches it.
+        UnreachableTargetError: No pose within the joint limits reaches it (with
+            ``obstacles``: none without a collision).
     """
     u = _finite(u_m, "u_m")
     v = _finite(v_m, "v_m")
@@ -152,7 +221,7 @@ def wall_target(
     if not 0.0 <= standoff <= 0.05:
         raise InvalidTargetError("must be between 0 and 0.05 m", field="standoff_m")
     p, n = tank.point_on_wall(wall, u, v)
-    return _reachable(arm, data, wall, u, v, p, n, standoff, q_hint_rad)
+    return _reachable(arm, data, wall, u, v, p, n, standoff, q_hint_rad, obstacles)
 
 
 def point_target(
@@ -165,11 +234,12 @@ def point_target(
     standoff_m: float = DEFAULT_STANDOFF_M,
     q_hint_rad: FloatArray | None = None,
     tolerance_m: float = 0.005,
+    obstacles: Obstacles | None = None,
 ) -> Target:
     """Validate a setpoint given as a tank-frame point (and optionally the wall normal).
 
     The point must lie on a wall (within ``tolerance_m``); a given normal must agree
-    with that wall's inward normal within 10°.
+    with that wall's inward normal within 10°. ``obstacles`` as in :func:`wall_target`.
     """
     p = _vector(p_world_m, "p_world_m")
     standoff = _finite(standoff_m, "standoff_m")
@@ -191,4 +261,4 @@ def point_target(
                 field="normal",
             )
     p_on = wall.point(u, v)
-    return _reachable(arm, data, wall.name, u, v, p_on, n_wall, standoff, q_hint_rad)
+    return _reachable(arm, data, wall.name, u, v, p_on, n_wall, standoff, q_hint_rad, obstacles)

@@ -407,6 +407,23 @@ def segment_distances(
     The clamping algorithm of :func:`controller.geometry.segment_segment_closest`
     (Ericson), compiled for the simulator's collision checks; tested against it.
     """
+    s_out = np.empty(out.shape[0])
+    t_out = np.empty(out.shape[0])
+    segment_closest(p0, p1, q0, q1, out, s_out, t_out)
+
+
+@njit(cache=True)
+def segment_closest(
+    p0: FloatArray,
+    p1: FloatArray,
+    q0: FloatArray,
+    q1: FloatArray,
+    out: FloatArray,
+    s_out: FloatArray,
+    t_out: FloatArray,
+) -> None:
+    """:func:`segment_distances` with the closest points' parameters: the closest point
+    on ``P`` is ``p0 + s (p1 − p0)``, on ``Q`` ``q0 + t (q1 − q0)``."""
     for i in range(out.shape[0]):
         d1 = p1[i] - p0[i]
         d2 = q1[i] - q0[i]
@@ -435,6 +452,8 @@ def segment_distances(
         dy = r[1] + s * d1[1] - t * d2[1]
         dz = r[2] + s * d1[2] - t * d2[2]
         out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        s_out[i] = s
+        t_out[i] = t
 
 
 @njit(cache=True)

@@ -43,7 +43,6 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from controller.avoidance import ARM_CAPSULES
-from controller.geometry import segments_distance_batch
 from controller.model import NQ, ArmModel
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
@@ -327,6 +326,11 @@ _SAMPLE_LINK = np.repeat(np.arange(len(_LINKS)), _N_SAMPLES)
 #: The joint each link capsule rides on (link2 = J2→J3 moves with J2; ee with J6).
 _LINK_JOINT = tuple(c.start_joint for c in ARM_CAPSULES)
 _EE_LINK = len(ARM_CAPSULES) - 1
+_NOT_EE_SAMPLE = _SAMPLE_LINK != _EE_LINK
+#: Contacts are linearised only while the last collision check (every
+#: ``collision_period_s``) saw a link this close to something [m]: a link moving slower
+#: than 1.5 m/s cannot close the rest before the next check.
+_LINK_CONTACT_GATE_M = 0.045
 #: Link contacts linearised per servo tick at most.
 _MAX_LINK_CONTACTS = 32
 #: A link pair this close (surface to surface) is linearised for contact [m]: more
@@ -499,6 +503,7 @@ class SimulatedArm:
         self.collision_log: list[CollisionEvent] = []
         self._lc_n = 0
         self._tau_links[:] = 0.0
+        self._nearest_m = 0.0  # unknown until the first check: linearise
         self._refresh_servos()
         self._housekeeping()
         self._check_collisions()
@@ -770,8 +775,10 @@ class SimulatedArm:
             h,
         )
         self._broad_phase()
-        if self.config.link_contact:
+        if self.config.link_contact and self._nearest_m < _LINK_CONTACT_GATE_M:
             self._link_broad_phase()
+        else:
+            self._lc_n = 0
 
     def _faults(self) -> None:
         """Re-evaluate error bits and shutdowns now, without letting time pass."""
@@ -899,6 +906,8 @@ class SimulatedArm:
         self._pair_radius = np.array(radii)
         self._pair_labels = labels
         self._pair_dist = np.zeros(len(labels))
+        self._pair_s = np.zeros(len(labels))
+        self._pair_t = np.zeros(len(labels))
         self._pair_turret = np.flatnonzero(turret)
         self._pair_turret_set = frozenset(int(i) for i in self._pair_turret)
         self._link_names = names
@@ -923,26 +932,18 @@ class SimulatedArm:
         q0[self._pair_turret] = self._data.oMi[1].translation
         q1[self._pair_turret] = self._data.oMi[2].translation
         dist = self._pair_dist
-        kernels.segment_distances(a[self._pair_link], b[self._pair_link], q0, q1, dist)
-        near = np.flatnonzero(dist < self._pair_radius + _LINK_CONTACT_MARGIN_M)
-        if near.size:
-            k = self._pair_link[near]
-            d, c_link, c_obs = segments_distance_batch(a[k], b[k], q0[near], q1[near])
-            for m, pair in enumerate(near):
-                normal = c_link[m] - c_obs[m]
-                length = float(np.linalg.norm(normal))
-                if length < 1e-9:
-                    continue  # axes cross: no defined direction this tick
-                other = 1 if pair in self._pair_turret_set else -1
-                contacts.append(
-                    (
-                        int(k[m]),
-                        c_link[m],
-                        normal / length,
-                        float(d[m] - self._pair_radius[pair]),
-                        other,
-                    )
-                )
+        sp, tq = self._pair_s, self._pair_t
+        kernels.segment_closest(a[self._pair_link], b[self._pair_link], q0, q1, dist, sp, tq)
+        for pair in np.flatnonzero(dist < self._pair_radius + _LINK_CONTACT_MARGIN_M):
+            k = int(self._pair_link[pair])
+            c_link = a[k] + sp[pair] * (b[k] - a[k])
+            normal = c_link - (q0[pair] + tq[pair] * (q1[pair] - q0[pair]))
+            length = math.sqrt(float(normal @ normal))
+            if length < 1e-9:
+                continue  # axes cross: no defined direction this tick
+            other = 1 if pair in self._pair_turret_set else -1
+            gap = float(dist[pair] - self._pair_radius[pair])
+            contacts.append((k, c_link, normal / length, gap, other))
         # Walls (solid parts only) and the robot body: sample points along each link.
         pts = (a[:, None, :] * _SAMPLES_1 + b[:, None, :] * _SAMPLES).reshape(-1, 3)
         r_pts = r[_SAMPLE_LINK]
@@ -979,22 +980,40 @@ class SimulatedArm:
         contacts.sort(key=lambda c: c[3])
         contacts = contacts[:_MAX_LINK_CONTACTS]
         pin.computeJointJacobians(self.model, self._data, self._q)
+        jacobians: dict[int, FloatArray] = {}
         for i, (link, point, normal, gap, other) in enumerate(contacts):
-            row = normal @ self._point_jacobian(_LINK_JOINT[link], point)
+            row = self._normal_row(_LINK_JOINT[link], point, normal, jacobians)
             if other > 0:  # the turret moves too: the relative velocity counts
-                row = row - normal @ self._point_jacobian(other, point)
+                row = row - self._normal_row(other, point, normal, jacobians)
             self._lc_jn[i] = row
             self._lc_gap0[i] = gap
         self._lc_q0[:] = self._q
         self._lc_n = len(contacts)
 
-    def _point_jacobian(self, joint: int, point: FloatArray) -> FloatArray:
-        """Linear velocity Jacobian (3, nv) of a point rigidly moving with ``joint``
-        (``computeJointJacobians`` already done at the current q)."""
-        J = pin.getJointJacobian(self.model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
-        arm = point - self._data.oMi[joint].translation
-        skew = np.array([[0.0, -arm[2], arm[1]], [arm[2], 0.0, -arm[0]], [-arm[1], arm[0], 0.0]])
-        return np.asarray(J[:3] - skew @ J[3:])
+    def _normal_row(
+        self, joint: int, point: FloatArray, normal: FloatArray, cache: dict[int, FloatArray]
+    ) -> FloatArray:
+        """``nᵀ J_p``: the normal velocity of a point rigidly moving with ``joint`` per
+        joint rate (``computeJointJacobians`` already done at the current q).
+
+        With the joint's world-aligned Jacobian ``[v; ω]``, the point moves at
+        ``v + ω × r`` (``r`` from the joint origin), so ``nᵀ J_p = nᵀ J_v + (r × n)ᵀ J_ω``.
+        """
+        J = cache.get(joint)
+        if J is None:
+            J = np.asarray(
+                pin.getJointJacobian(self.model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
+            )
+            cache[joint] = J
+        r = point - self._data.oMi[joint].translation
+        r_x_n = np.array(
+            [
+                r[1] * normal[2] - r[2] * normal[1],
+                r[2] * normal[0] - r[0] * normal[2],
+                r[0] * normal[1] - r[1] * normal[0],
+            ]
+        )  # np.cross costs 40 µs here
+        return np.asarray(normal @ J[:3] + r_x_n @ J[3:])
 
     def _check_collisions(self) -> None:
         if self.tank is None:
@@ -1006,6 +1025,7 @@ class SimulatedArm:
         q1[self._pair_turret] = self._data.oMi[2].translation
         dist = self._pair_dist
         kernels.segment_distances(a[self._pair_link], b[self._pair_link], q0, q1, dist)
+        nearest = float((dist - self._pair_radius).min()) if dist.size else math.inf
         for k in np.flatnonzero(dist < self._pair_radius):
             found[self._pair_labels[k]] = float(self._pair_radius[k] - dist[k])
         # Walls and the robot body: points along each link against planes and a box.
@@ -1015,6 +1035,8 @@ class SimulatedArm:
         if self._walls:
             # Inward distance to each wall plane; only points over the wall count.
             d = np.einsum("ij,kj->ik", pts, self._w_n) - self._w_offset
+            # (The tool's own wall contact is not a link contact: its samples don't gate.)
+            nearest = min(nearest, float((d - r_pts[:, None])[_NOT_EE_SAMPLE].min()))
             for idx, w in zip(*np.nonzero(d < r_pts[:, None]), strict=True):
                 rel = pts[idx] - self._w_origin[w]
                 if self._walls[w].rect.size_u_m >= float(rel @ self._w_u[w]) >= 0.0 and (
@@ -1024,6 +1046,10 @@ class SimulatedArm:
                     found[label] = max(found.get(label, 0.0), float(r_pts[idx] - d[idx, w]))
         gap = np.abs(pts - self._body_center) - self._body_half
         outside = np.linalg.norm(np.maximum(gap, 0.0), axis=1) + np.minimum(gap.max(axis=1), 0.0)
+        nearest = min(nearest, float((outside - r_pts)[1:].min()))  # [0]: the shoulder
+        # Clearance of the nearest pair, for gating the contact linearisation (walls are
+        # taken as whole planes here: it only has to be a lower bound).
+        self._nearest_m = nearest
         for idx in np.flatnonzero(outside < r_pts):
             if link_of[idx] == 0 and idx % _N_SAMPLES == 0:
                 continue  # the shoulder sits on the body by design

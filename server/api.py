@@ -100,6 +100,7 @@ def health(console: ConsoleDep) -> dict[str, Any]:
         "loop_state": state,
         "backend": console.settings.backend,
         "cycles": snap.timing.cycles if snap is not None else 0,
+        "loop_realtime": console.loop.realtime,
         "uptime_s": round(time.monotonic() - console.started_at, 1),
     }
 
@@ -204,11 +205,18 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
             body.u_m,
             body.v_m,
             standoff_m=body.standoff_m,
+            obstacles=console.obstacles,
         )
     else:
         assert body.p_world_m is not None
         target = point_target(
-            console.tank, console.arm, data, body.p_world_m, body.normal, standoff_m=body.standoff_m
+            console.tank,
+            console.arm,
+            data,
+            body.p_world_m,
+            body.normal,
+            standoff_m=body.standoff_m,
+            obstacles=console.obstacles,
         )
     sp = console.next_setpoint_id()
     console.loop.submit(SetTarget(target=target, setpoint_id=sp))
@@ -428,7 +436,9 @@ def create_mission(body: MissionRequest, console: Controlling) -> dict[str, Any]
     data = console.arm.create_data()
     for i, p in enumerate(body.points):
         try:
-            wall_target(console.tank, console.arm, data, p.wall, p.u_m, p.v_m)
+            wall_target(
+                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=console.obstacles
+            )
         except Exception as exc:
             raise HTTPException(
                 status.HTTP_422_UNPROCESSABLE_CONTENT,

@@ -26,8 +26,9 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
+from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
-from controller.impedance import Stage, gains_for
+from controller.impedance import Stage
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import wall_target
@@ -59,6 +60,7 @@ class Console:
     gate: Gatekeeper
     store: MissionStore
     recorder: Recorder | None
+    obstacles: Obstacles | None = None
     scene: SceneView | None = None
     started_at: float = field(default_factory=time.monotonic)
     mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
@@ -142,16 +144,20 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         clock = RealTimeClock()
         arm_backend = backend or _build_backend(settings, tank, arm, clock)
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
+        # One obstacle model for the law (avoidance), setpoint checks and the 3D view.
+        obstacles = Obstacles.from_tank(tank, settings.carriage_m)
         loop = ControlLoop(
             arm_backend,
             arm,
-            gains_for(settings.mode),
+            settings.controller_gains(),
             loop_clock,
             settings.period_s,
             backend_name=settings.backend,
             overrun_limit=settings.overrun_limit,
             comm_failure_limit=settings.comm_failure_limit,
             park_on_shutdown=settings.backend == "dynamixel",
+            obstacles=obstacles,
+            realtime_priority=settings.realtime_priority,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = MissionStore(settings.data_dir / "missions.sqlite")
@@ -174,6 +180,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 host=settings.host,
                 port=settings.viser_port,
                 carriage_m=settings.carriage_m,
+                obstacles=obstacles,
             )
             await asyncio.to_thread(scene.start)
         console = Console(
@@ -184,6 +191,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             gate=Gatekeeper(settings.token, settings.lease_ttl_s),
             store=store,
             recorder=recorder,
+            obstacles=obstacles,
             scene=scene,
         )
         app.state.console = console
@@ -314,6 +322,7 @@ async def _mission_runner(console: Console) -> None:
                     point.wall,
                     point.u_m,
                     point.v_m,
+                    obstacles=console.obstacles,
                 )
             except (InvalidTargetError, UnreachableTargetError) as exc:
                 await asyncio.to_thread(

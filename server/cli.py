@@ -53,9 +53,40 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-integral", action="store_true", help="PD only (no integral stage)")
     p.add_argument("--no-gravity", action="store_true", help="no gravity compensation")
+    _add_option_flags(p)
     p.add_argument("--duration", type=float, default=30.0, help="longest simulated time [s]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--tank", default=None, help="tank TOML (default: the packaged compartment)")
+
+
+def _add_option_flags(p: argparse.ArgumentParser) -> None:
+    """The controller's optional terms; left out, each takes the mode's default."""
+    p.add_argument(
+        "--avoidance",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="obstacle avoidance, appendix C (default: on in improved, off in seed)",
+    )
+    p.add_argument(
+        "--redundancy",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="null-space task: joint limits, joint 2's load (default: off)",
+    )
+    p.add_argument(
+        "--load-sharing",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the wall carries part of the weight once latched (default: on in improved)",
+    )
+
+
+def _option_kwargs(args: argparse.Namespace) -> dict[str, bool | None]:
+    return {
+        "avoidance": args.avoidance,
+        "redundancy": args.redundancy,
+        "load_sharing": args.load_sharing,
+    }
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -99,6 +130,7 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--viser-port", type=int, default=None, help="3D view port (8080)")
     serve.add_argument("--config", default=None, help="settings TOML file")
     serve.add_argument("--mode", choices=("seed", "improved"), default=None)
+    _add_option_flags(serve)
 
     emu = sub.add_parser(
         "emulate-bus",
@@ -126,6 +158,22 @@ def _parser() -> argparse.ArgumentParser:
     camp = sub.add_parser("campaign", help="many reachable wall setpoints, aggregate figures")
     camp.add_argument("--n", type=int, default=20, help="number of setpoints")
     camp.add_argument("--seed", type=int, default=0, help="seed of the draw and the arms")
+    camp.add_argument(
+        "--compare",
+        action="store_true",
+        help="run the campaign for each option set (plain, avoidance, redundancy, "
+        "load_sharing, all) and report them side by side",
+    )
+    camp.add_argument(
+        "--mission",
+        action="store_true",
+        help="visit the points one after the other in one run (heat carries over)",
+    )
+    camp.add_argument("--dwell", type=float, default=None, help="time latched on each point [s]")
+    camp.add_argument("--ambient", type=float, default=None, help="tank air temperature [°C]")
+    camp.add_argument(
+        "--initial-temperature", type=float, default=None, help="servo temperature at start [°C]"
+    )
     _add_controller_options(camp)
     return parser
 
@@ -155,6 +203,13 @@ def _print_summary(summary: dict[str, Any]) -> None:
         print(f"  fault at {f['t_s']:.2f} s on {f['servo']}: {', '.join(f['errors'])}")
     for c in summary["collisions"]:
         print(f"  collision at {c['t_s']:.2f} s: {c['link']} hit {c['obstacle']}")
+    options = [k for k in ("avoidance", "redundancy", "load_sharing") if summary.get(k)]
+    clearance = summary.get("min_clearance_m")
+    print(
+        f"options: {', '.join(options) or 'none'}"
+        + (f"; smallest clearance {clearance * 100:.1f} cm" if clearance is not None else "")
+        + (f"; via {summary['waypoints']} intermediate points" if summary.get("waypoints") else "")
+    )
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -177,6 +232,9 @@ def _simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         carriage_m=args.carriage,
         tank_path=args.tank,
+        avoidance=args.avoidance,
+        redundancy=args.redundancy,
+        load_sharing=args.load_sharing,
     )
     if args.trace:
         with open(args.trace, "w", newline="") as trace:
@@ -191,22 +249,44 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _campaign(args: argparse.Namespace) -> int:
-    from server.simulate import run_campaign
+    from server.simulate import compare_options, run_campaign
 
     if args.n < 1:
         print("roboship campaign: --n must be at least 1", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.dwell is not None and not (math.isfinite(args.dwell) and args.dwell >= 0.0):
+        print("roboship campaign: --dwell must be a time >= 0 s", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    common: dict[str, Any] = {
+        "mode": args.mode,
+        "integral": not args.no_integral,
+        "gravity": not args.no_gravity,
+        "duration_s": args.duration,
+        "tank_path": args.tank,
+        "dwell_s": args.dwell,
+        "mission": args.mission,
+        "initial_temperature_c": args.initial_temperature,
+        "ambient_c": args.ambient,
+    }
+    if args.compare:
+        compared = compare_options(args.n, args.seed, **common)
+        if args.json:
+            print(json.dumps(compared))
+        else:
+            _print_comparison(compared)
+        return 0
     result = run_campaign(
         args.n,
         args.seed,
-        mode=args.mode,
-        integral=not args.no_integral,
-        gravity=not args.no_gravity,
-        duration_s=args.duration,
-        tank_path=args.tank,
+        **common,
+        avoidance=args.avoidance,
+        redundancy=args.redundancy,
+        load_sharing=args.load_sharing,
     )
     if args.json:
         print(json.dumps(result))
+    elif args.mission:
+        _print_comparison({"n": args.n, "seed": args.seed, "options": {"mission": result}})
     else:
         print(
             f"{result['n']} setpoints, mode {result['mode']}: reached "
@@ -217,6 +297,21 @@ def _campaign(args: argparse.Namespace) -> int:
             f"{result['runs_with_collision']}"
         )
     return 0
+
+
+def _print_comparison(compared: dict[str, Any]) -> None:
+    print(
+        f"{compared['n']} setpoints, seed {compared['seed']}:\n"
+        f"{'option':<13}{'reached':>8}{'refused':>8}{'collisions':>11}{'J2 overheat':>12}"
+        f"{'J2 mean |τ|':>12}{'J2 peak °C':>11}"
+    )
+    for name, r in compared["options"].items():
+        overheat = r.get("runs_with_j2_overheat", int(bool(r.get("j2_overheat"))))
+        print(
+            f"{name:<13}{r['reached_fraction']:>8.0%}{r.get('rejected', 0):>8}"
+            f"{r['runs_with_collision']:>11}{overheat:>12}"
+            f"{r['j2_mean_abs_torque_nm']:>10.2f} N·m{r['j2_max_temperature_c']:>9.0f}"
+        )
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -273,6 +368,7 @@ def _serve(args: argparse.Namespace) -> int:
             "http_port": args.http_port,
             "viser_port": args.viser_port,
             "mode": args.mode,
+            **_option_kwargs(args),
         }.items()
         if v is not None
     }

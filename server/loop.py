@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from controller.avoidance import Obstacles
 from controller.impedance import (
     ArmState,
     ControlCommand,
@@ -53,6 +54,7 @@ from controller.target import Target
 from hardware.backend import ArmBackend, JointCommand, JointReading
 from hardware.clock import Clock
 from hardware.errors import CommunicationError
+from hardware.realtime import promote_current_thread
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import PARK_Q_RAD
 from server.alarms import AlarmBook, AlarmKind, Severity
@@ -210,6 +212,10 @@ class Snapshot:
         collisions: Simulator collisions now (JSON-able dicts; empty on a real arm).
         timing: Loop timing.
         backend: ``sim`` or ``dynamixel``.
+        options: The controller's optional terms and whether each acts: ``avoidance``
+            (enabled in the gains *and* an obstacle model given to the loop),
+            ``avoidance_requested`` (enabled in the gains), ``redundancy``,
+            ``load_sharing``.
     """
 
     seq: int
@@ -228,6 +234,7 @@ class Snapshot:
     collisions: tuple[dict[str, Any], ...]
     timing: Timing
     backend: str
+    options: dict[str, bool] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form sent to clients and recorded (see server/schemas.py)."""
@@ -306,7 +313,29 @@ class Snapshot:
                         "integral_position": _round(d.tau_integral_position_nm),
                         "integral_orientation": _round(d.tau_integral_orientation_nm),
                         "constant": _round(d.tau_constant_nm),
+                        "avoidance": _round(d.tau_avoidance_nm),
+                        "redundancy": _round(d.tau_redundancy_nm),
+                        "load_share": _round(d.tau_load_share_nm),
                         "total": _round(d.tau_total_nm),
+                    },
+                    "avoidance": {
+                        **self._avoidance_flags(),
+                        "min_distance_m": None
+                        if d.min_clearance_m is None
+                        else round(d.min_clearance_m, 4),
+                        "pair": d.active_pairs[0] if d.active_pairs else None,
+                        "pairs": list(d.active_pairs),
+                        "waypoint": d.waypoint_index,
+                        "waypoints": d.waypoint_count,
+                        "p_goal_world_m": None
+                        if d.p_goal_world_m is None
+                        else _round(d.p_goal_world_m),
+                    },
+                    "redundancy": {
+                        "enabled": self.options.get("redundancy", False),
+                        "load_sharing": self.options.get("load_sharing", False),
+                        "joint2_gravity_nm": round(d.joint2_gravity_nm, 4),
+                        "load_share_force_n": _round(d.load_share_force_n),
                     },
                 }
             )
@@ -321,9 +350,17 @@ class Snapshot:
                     "within_margin": False,
                     "saturated": None,
                     "torques_nm": None,
+                    "avoidance": None,
+                    "redundancy": None,
                 }
             )
         return out
+
+    def _avoidance_flags(self) -> dict[str, bool]:
+        return {
+            "enabled": self.options.get("avoidance", False),
+            "requested": self.options.get("avoidance_requested", False),
+        }
 
 
 def _round(a: npt.ArrayLike, digits: int = 5) -> list[float]:
@@ -355,6 +392,10 @@ class ControlLoop:
         park_on_shutdown: Park before removing torque when the loop stops (a real,
             brakeless arm); a simulator can skip it.
         alarms: The alarm book (owned by this thread once started).
+        obstacles: The compartment for obstacle avoidance (built once, e.g.
+            ``Obstacles.from_tank(tank, carriage_m)``, matching ``arm``'s mounting).
+            Without it, gains that enable avoidance run without it, and the snapshots
+            say so (``options``, ``avoidance.enabled`` false, ``requested`` true).
     """
 
     def __init__(
@@ -371,6 +412,8 @@ class ControlLoop:
         park_q_rad: npt.ArrayLike = PARK_Q_RAD,
         park_on_shutdown: bool = True,
         alarms: AlarmBook | None = None,
+        obstacles: Obstacles | None = None,
+        realtime_priority: int = 0,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("period_s must be positive")
@@ -380,6 +423,10 @@ class ControlLoop:
         self.period_s = period_s
         self.backend_name = backend_name
         self._gains = gains
+        self._obstacles = obstacles
+        self._warned_no_obstacles = False
+        self._options_gains: Gains | None = None
+        self._options_cache: dict[str, bool] = {}
         self._overrun_limit = overrun_limit
         self._comm_failure_limit = comm_failure_limit
         self._park_q = np.asarray(park_q_rad, dtype=np.float64)
@@ -393,6 +440,9 @@ class ControlLoop:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._start_error: BaseException | None = None
+        self._realtime_priority = realtime_priority
+        #: What the OS granted the loop thread (``hardware.realtime``); for /api/health.
+        self.realtime = "not started"
         # Loop-thread state (never touched by other threads).
         self._data = arm.create_data()
         self._state = LoopState.STARTING
@@ -440,6 +490,11 @@ class ControlLoop:
             if self._thread.is_alive():
                 log.error("control loop did not stop within %.1f s", timeout_s)
             self._thread = None
+
+    @property
+    def obstacles(self) -> Obstacles | None:
+        """The obstacle model avoidance uses (fixed at construction)."""
+        return self._obstacles
 
     @property
     def gains(self) -> Gains:
@@ -526,6 +581,11 @@ class ControlLoop:
         self._reason = "holding the pose; waiting for a setpoint"
 
     def _run(self) -> None:
+        self.realtime = promote_current_thread(
+            self._realtime_priority,
+            lock_memory_too=self._realtime_priority > 0,
+            name="control-loop",
+        )
         try:
             self._open()
         except BaseException as exc:
@@ -660,8 +720,15 @@ class ControlLoop:
             self._send(command)
             return None
         assert self._memory is not None
+        if (
+            self._gains.avoidance_enabled
+            and self.obstacles is None
+            and not self._warned_no_obstacles
+        ):
+            log.warning("avoidance is enabled in the gains but the loop has no obstacle model")
+            self._warned_no_obstacles = True
         command, self._memory, diag = step(
-            self.arm, self._data, state, self._target, self._gains, self._memory
+            self.arm, self._data, state, self._target, self._gains, self._memory, self.obstacles
         )
         if diag.transition is not None:
             self._transitions.append(diag.transition)
@@ -867,6 +934,13 @@ class ControlLoop:
         except Exception:
             log.exception("publishing the fault")
 
+    def _options(self) -> dict[str, bool]:
+        # Recomputed only when the gains are replaced (SetGains), not every tick.
+        if self._options_gains is not self._gains:
+            self._options_gains = self._gains
+            self._options_cache = _options_of(self._gains, self.obstacles is not None)
+        return self._options_cache
+
     def _alarm(self, kind: AlarmKind, source: str, message: str, severity: Severity) -> None:
         alarm = self.alarms.raise_alarm(self.clock.now(), kind, source, message, severity=severity)
         self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
@@ -912,6 +986,7 @@ class ControlLoop:
                 period_max_s=self._period_stats[2],
             ),
             backend=self.backend_name,
+            options=self._options(),
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:
@@ -919,6 +994,15 @@ class ControlLoop:
                 sink(snapshot)
             except Exception:
                 log.exception("snapshot sink failed")
+
+
+def _options_of(gains: Gains, has_obstacles: bool) -> dict[str, bool]:
+    return {
+        "avoidance": gains.avoidance_enabled and has_obstacles,
+        "avoidance_requested": gains.avoidance_enabled,
+        "redundancy": gains.redundancy_enabled,
+        "load_sharing": gains.load_sharing_enabled,
+    }
 
 
 def _state(reading: JointReading) -> ArmState:

@@ -15,7 +15,7 @@ What is drawn (all in the tank frame, z up, metres):
   is outside), manholes left open; the rail and piping as cylinders; the robot body;
 * the arm from the same URDF the controller uses (its visual geometry, placed by
   pinocchio's forward kinematics of the measured joints); a link in collision is red,
-  a link near an obstacle orange;
+  a link inside avoidance's critical distance of an obstacle orange;
 * the setpoint frame, a 2 cm sphere and a 10° cone about the wall normal (the margin of
   stage 3), the live error vector from the tool to the desired point;
 * the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Stage
 from controller.model import ArmModel
@@ -54,8 +55,6 @@ FloatArray = npt.NDArray[np.float64]
 SCENE_RATE_HZ = 20.0
 #: Radius of the small stroke's reach around the latch point [m].
 SMALL_STROKE_REACH_M = 0.10
-#: A link nearer than this to an obstacle is drawn as a near miss [m].
-NEAR_MISS_M = 0.03
 #: Length of the drawn orientation cone [m].
 CONE_LENGTH_M = 0.12
 
@@ -190,9 +189,10 @@ class Proposal:
 class ProposalDesk:
     """Turns a click ray into a proposal and checks it on its own worker thread."""
 
-    def __init__(self, tank: Tank, arm: ArmModel) -> None:
+    def __init__(self, tank: Tank, arm: ArmModel, obstacles: Obstacles | None = None) -> None:
         self._tank = tank
         self._arm = arm
+        self._obstacles = obstacles
         self._lock = threading.Lock()
         self._latest: Proposal | None = None
         self._count = 0
@@ -237,7 +237,15 @@ class ProposalDesk:
     def _check(self, proposal: Proposal) -> None:
         data = self._arm.create_data()
         try:
-            wall_target(self._tank, self._arm, data, proposal.wall, proposal.u_m, proposal.v_m)
+            wall_target(
+                self._tank,
+                self._arm,
+                data,
+                proposal.wall,
+                proposal.u_m,
+                proposal.v_m,
+                obstacles=self._obstacles,
+            )
         except UnreachableTargetError as exc:
             verdict = replace(proposal, reachable=False, detail=exc.reason)
         except InvalidTargetError as exc:
@@ -278,6 +286,8 @@ class SceneView:
         port: Requested port; viser takes the next free one if it is busy.
         rate_hz: Redraws per second at most.
         carriage_m: Carriage position along the rail, for the robot body.
+        obstacles: The obstacle model the click verdicts check poses against (a point
+            reachable only through a collision is not reachable).
     """
 
     def __init__(
@@ -290,12 +300,13 @@ class SceneView:
         port: int = 8080,
         rate_hz: float = SCENE_RATE_HZ,
         carriage_m: float | None = None,
+        obstacles: Obstacles | None = None,
     ) -> None:
         if not rate_hz > 0.0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.arm = arm
         self.tank = tank
-        self.proposals = ProposalDesk(tank, arm)
+        self.proposals = ProposalDesk(tank, arm, obstacles)
         self._latest = latest
         self._host = host
         self._port = port
@@ -639,10 +650,9 @@ def _capsule_name(urdf_joint: str) -> str:
 
 
 def _near_links(snap: Snapshot) -> set[str]:
-    """Links nearer than :data:`NEAR_MISS_M` to an obstacle, where the controller
-    reports its clearances."""
+    """Links inside avoidance's critical distance of an obstacle (the pairs the
+    repulsion acts on, named ``link/obstacle``), when the controller reports them."""
     d = snap.diagnostics
-    clearances = getattr(d, "clearances_m", None) if d is not None else None
-    if not clearances:
+    if d is None or not d.active_pairs:
         return set()
-    return {link for link, dist in clearances.items() if dist < NEAR_MISS_M}
+    return {pair.split("/", 1)[0] for pair in d.active_pairs}

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import secrets
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import (
@@ -16,6 +16,9 @@ from pydantic_settings import (
     SettingsConfigDict,
     TomlConfigSettingsSource,
 )
+
+if TYPE_CHECKING:
+    from controller.impedance import Gains
 
 
 class Settings(BaseSettings):
@@ -45,6 +48,13 @@ class Settings(BaseSettings):
         record: Record every run to MCAP.
         overrun_limit: Consecutive overruns that trigger a protective stop.
         comm_failure_limit: Consecutive failed bus reads that trigger a protective stop.
+        avoidance: Obstacle avoidance (appendix C); ``None``: the mode's default.
+        redundancy: Null-space task (joint limits, joint 2's load); ``None``: the mode's
+            default.
+        load_sharing: Let the wall carry part of the arm's weight once latched;
+            ``None``: the mode's default.
+        realtime_priority: SCHED_FIFO priority of the control-loop thread; 0: normal
+            scheduling (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO grant).
     """
 
     model_config = SettingsConfigDict(env_prefix="ROBOSHIP_", extra="forbid")
@@ -71,6 +81,10 @@ class Settings(BaseSettings):
     record: bool = True
     overrun_limit: int = Field(default=5, ge=1)
     comm_failure_limit: int = Field(default=5, ge=1)
+    avoidance: bool | None = None
+    redundancy: bool | None = None
+    load_sharing: bool | None = None
+    realtime_priority: int = Field(default=0, ge=0, le=99)
 
     @field_validator("port")
     @classmethod
@@ -89,6 +103,17 @@ class Settings(BaseSettings):
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         return init_settings, env_settings, TomlConfigSettingsSource(settings_cls)
+
+    def controller_gains(self) -> Gains:
+        """The controller gains these settings ask for (mode and optional terms)."""
+        from controller.impedance import gains_for
+
+        return gains_for(
+            self.mode,
+            avoidance=self.avoidance,
+            redundancy=self.redundancy,
+            load_sharing=self.load_sharing,
+        )
 
     @classmethod
     def load(cls, file: str | Path | None = None, **overrides: object) -> Settings:

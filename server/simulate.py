@@ -1,6 +1,7 @@
-"""Headless runs on the simulator: one setpoint (``simulate``) or many (``campaign``).
+"""Headless runs on the simulator: one setpoint (``simulate``), many (``campaign``), or
+a mission (points visited one after the other with a dwell, :func:`run_mission`).
 
-Both run the console's control loop (:class:`server.loop.ControlLoop`) in lock-step
+All run the console's control loop (:class:`server.loop.ControlLoop`) in lock-step
 against :class:`hardware.sim.SimulatedArm`, as fast as the CPU allows.
 """
 
@@ -8,13 +9,14 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
 
+from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Gains, Stage, Transition, gains_for
 from controller.model import ArmModel
@@ -24,7 +26,7 @@ from hardware.backend import ArmBackend
 from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
-from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
+from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 
 #: Reach of the small stroke around the latch point (report, section 1) [m].
 SMALL_STROKE_REACH_M = 0.10
@@ -55,6 +57,10 @@ class Scenario:
         port: Serial device for ``dynamixel``.
         baud: Baud rate for ``dynamixel`` (``None``: the hardware file's).
         hardware_path: Hardware file for ``dynamixel`` (``None``: the packaged one).
+        avoidance: Obstacle avoidance on/off; ``None``: the mode's default.
+        redundancy: Null-space task on/off; ``None``: the mode's default.
+        load_sharing: Load sharing with the wall once latched; ``None``: the mode's
+            default.
     """
 
     wall: str | None = None
@@ -76,6 +82,20 @@ class Scenario:
     port: str | None = None
     baud: int | None = None
     hardware_path: str | None = None
+    avoidance: bool | None = None
+    redundancy: bool | None = None
+    load_sharing: bool | None = None
+
+    def gains(self) -> Gains:
+        """The controller gains this scenario asks for."""
+        return gains_for(
+            self.mode,
+            integral=self.integral,
+            gravity=self.gravity,
+            avoidance=self.avoidance,
+            redundancy=self.redundancy,
+            load_sharing=self.load_sharing,
+        )
 
 
 @dataclass
@@ -87,19 +107,73 @@ class _Watch:
     errors_seen: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(7, np.int64))
     last: Snapshot | None = None
     speeds_after_latch: list[float] = field(default_factory=list)
+    abs_torque_sum: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(6))
+    ticks: int = 0
+    min_clearance_m: float | None = None
+    waypoints: int = 0
+    max_temperature_c: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(7))
+
+    def observe(self, rec: Snapshot) -> None:
+        """Accumulate the figures every run reports (torques, clearance, temperatures)."""
+        d, reading = rec.diagnostics, rec.reading
+        if d is None or reading is None:
+            return
+        self.last = rec
+        self.ticks += 1
+        np.maximum(self.max_abs_torque, np.abs(d.tau_total_nm), out=self.max_abs_torque)
+        self.abs_torque_sum += np.abs(d.tau_total_nm)
+        np.maximum(self.max_temperature_c, reading.temperature_c, out=self.max_temperature_c)
+        if d.min_clearance_m is not None:
+            c = d.min_clearance_m
+            self.min_clearance_m = (
+                c if self.min_clearance_m is None else min(c, self.min_clearance_m)
+            )
+        self.waypoints = max(self.waypoints, d.waypoint_count)
+        new_bits = reading.errors & ~self.errors_seen
+        for i in np.flatnonzero(new_bits):
+            self.faults.append(
+                {
+                    "t_s": round(reading.t_s, 3),
+                    "servo": SERVOS[i].name,
+                    "errors": [e.name for e in ServoError if e and e & int(new_bits[i])],
+                }
+            )
+        self.errors_seen |= reading.errors
+
+    def figures(self) -> dict[str, Any]:
+        """The accumulated figures, JSON-able."""
+        mean = self.abs_torque_sum / max(self.ticks, 1)
+        return {
+            "max_abs_torque_nm": [round(float(x), 3) for x in self.max_abs_torque],
+            "mean_abs_torque_nm": [round(float(x), 3) for x in mean],
+            "min_clearance_m": None
+            if self.min_clearance_m is None
+            else round(self.min_clearance_m, 4),
+            "max_temperature_c": [float(x) for x in self.max_temperature_c],
+        }
 
 
 def build(
     scenario: Scenario,
 ) -> tuple[Tank, ArmModel, Target]:
-    """Load the world and validate the setpoint (raises the typed target errors)."""
+    """Load the world and validate the setpoint (raises the typed target errors; with
+    avoidance on, a setpoint reachable only through a collision is unreachable)."""
     tank = load_tank(scenario.tank_path)
     arm = ArmModel.load(T_world_base=tank.T_world_base(scenario.carriage_m))
     data = arm.create_data()
+    obstacles = (
+        Obstacles.from_tank(tank, scenario.carriage_m)
+        if scenario.gains().avoidance_enabled
+        else None
+    )
     if scenario.wall is not None:
-        target = wall_target(tank, arm, data, scenario.wall, scenario.u_m, scenario.v_m)
+        target = wall_target(
+            tank, arm, data, scenario.wall, scenario.u_m, scenario.v_m, obstacles=obstacles
+        )
     elif scenario.point_m is not None:
-        target = point_target(tank, arm, data, scenario.point_m, scenario.normal)
+        target = point_target(
+            tank, arm, data, scenario.point_m, scenario.normal, obstacles=obstacles
+        )
     else:
         raise InvalidTargetError("give a wall with u, v or a point on a wall", field="target")
     return tank, arm, target
@@ -114,7 +188,7 @@ def run_scenario(
 ) -> dict[str, Any]:
     """Run one setpoint to the end and summarise it (the ``simulate --json`` object)."""
     tank, arm, target = prepared if prepared is not None else build(scenario)
-    gains = gains or gains_for(scenario.mode, integral=scenario.integral, gravity=scenario.gravity)
+    gains = gains or scenario.gains()
     sim: SimulatedArm | None = None
     backend: ArmBackend
     clock: Clock
@@ -144,6 +218,7 @@ def run_scenario(
         scenario.period_s,
         backend_name=scenario.backend,
         park_on_shutdown=False,
+        obstacles=Obstacles.from_tank(tank, scenario.carriage_m),
     )
     loop.open_lockstep()
     try:
@@ -177,22 +252,11 @@ def _run(
         if d is None or reading is None:
             return rec.state is not LoopState.RUNNING  # stopped, faulted: the run is over
         t = reading.t_s
-        watch.last = rec
+        watch.observe(rec)
         if d.transition is not None:
             transitions.append(d.transition)
         if d.within_margin and watch.t_margin is None:
             watch.t_margin = t
-        np.maximum(watch.max_abs_torque, np.abs(d.tau_total_nm), out=watch.max_abs_torque)
-        new_bits = reading.errors & ~watch.errors_seen
-        for i in np.flatnonzero(new_bits):
-            watch.faults.append(
-                {
-                    "t_s": round(t, 3),
-                    "servo": SERVOS[i].name,
-                    "errors": [e.name for e in ServoError if e and e & int(new_bits[i])],
-                }
-            )
-        watch.errors_seen |= reading.errors
         if writer is not None:
             writer.writerow(
                 [
@@ -239,6 +303,7 @@ def _run(
         "mode": gains.mode,
         "integral": gains.integral_enabled,
         "gravity_compensation": gains.gravity_compensation,
+        **options_of(gains),
         "seed": scenario.seed,
         "reached": watch.t_margin is not None,
         "time_to_margin_s": None if watch.t_margin is None else round(watch.t_margin, 3),
@@ -260,7 +325,8 @@ def _run(
             {"stage": tr.stage.value, "t_s": round(tr.t_s, 3), "reason": tr.reason}
             for tr in transitions
         ],
-        "max_abs_torque_nm": [round(float(x), 3) for x in watch.max_abs_torque],
+        **watch.figures(),
+        "waypoints": watch.waypoints,
         "faults": watch.faults,
         "collisions": [
             {
@@ -273,8 +339,17 @@ def _run(
         ],
         "backend": scenario.backend,
         "ground_truth": sim is not None,
-        "max_temperature_c": [float(x) for x in last.reading.temperature_c],
+        "final_temperature_c": [float(x) for x in last.reading.temperature_c],
         "simulated_s": round(last.reading.t_s, 3),
+    }
+
+
+def options_of(gains: Gains) -> dict[str, bool]:
+    """The optional controller terms of ``gains``, as summaries name them."""
+    return {
+        "avoidance": gains.avoidance_enabled,
+        "redundancy": gains.redundancy_enabled,
+        "load_sharing": gains.load_sharing_enabled,
     }
 
 
@@ -304,6 +379,20 @@ def draw_reachable_points(
     return found
 
 
+#: The option sets ``campaign --compare`` runs, by name: (avoidance, redundancy, load sharing).
+OPTION_SETS: dict[str, tuple[bool, bool, bool]] = {
+    "plain": (False, False, False),
+    "avoidance": (True, False, False),
+    "redundancy": (False, True, False),
+    "load_sharing": (False, False, True),
+    "all": (True, True, True),
+}
+
+
+def _j2_overheated(faults: list[dict[str, Any]]) -> bool:
+    return any(f["servo"].startswith("J2") and "OVERHEATING" in f["errors"] for f in faults)
+
+
 def run_campaign(
     n: int,
     seed: int,
@@ -313,39 +402,122 @@ def run_campaign(
     gravity: bool = True,
     duration_s: float = 30.0,
     tank_path: str | Path | None = None,
+    avoidance: bool | None = None,
+    redundancy: bool | None = None,
+    load_sharing: bool | None = None,
+    dwell_s: float | None = None,
+    mission: bool = False,
+    initial_temperature_c: float | None = None,
+    ambient_c: float | None = None,
 ) -> dict[str, Any]:
-    """``n`` reachable wall points, each run from the parked pose; aggregate figures."""
+    """``n`` reachable wall points; aggregate figures.
+
+    Each point is run from the parked pose with cold servos (``settle_s`` = ``dwell_s``
+    or 3 s after the latch), or, with ``mission``, all points in one run, one after the
+    other with ``dwell_s`` latched on each (:func:`run_mission`), so the servos' heat
+    carries over from point to point as on a real inspection. ``ambient_c`` and
+    ``initial_temperature_c`` set the tank air and the servos' starting temperature
+    (a hot tank, an arm that has been working).
+    """
     tank = load_tank(tank_path)
     arm = ArmModel.load(T_world_base=tank.T_world_base())
     targets = draw_reachable_points(n, seed, tank=tank, arm=arm)
-    gains = gains_for(mode, integral=integral, gravity=gravity)
+    gains = gains_for(
+        mode,
+        integral=integral,
+        gravity=gravity,
+        avoidance=avoidance,
+        redundancy=redundancy,
+        load_sharing=load_sharing,
+    )
+    sim = SimConfig(initial_temperature_c=initial_temperature_c)
+    if ambient_c is not None:
+        sim = replace(sim, ambient_c=ambient_c)
+    rejected: list[dict[str, Any]] = []
+    indexed = list(enumerate(targets))  # the index seeds the simulated arm of each point
+    if gains.avoidance_enabled:
+        # The avoiding console refuses setpoints reachable only through a collision.
+        obstacles = Obstacles.from_tank(tank)
+        data = arm.create_data()
+        kept = []
+        for k, target in indexed:
+            try:
+                kept.append(
+                    (
+                        k,
+                        wall_target(
+                            tank,
+                            arm,
+                            data,
+                            target.wall,
+                            target.u_m,
+                            target.v_m,
+                            obstacles=obstacles,
+                        ),
+                    )
+                )
+            except UnreachableTargetError as exc:
+                rejected.append(
+                    {
+                        "target": {"wall": target.wall, "u_m": target.u_m, "v_m": target.v_m},
+                        "reason": str(exc),
+                    }
+                )
+        indexed = kept
+    if mission:
+        result = run_mission(
+            [t for _, t in indexed],
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=30.0 if dwell_s is None else dwell_s,
+            point_timeout_s=duration_s,
+            seed=seed,
+            sim=sim,
+        )
+        return {"n": n, "seed": seed, "rejected": len(rejected), **result}
     runs = []
-    for k, target in enumerate(targets):
+    for k, target in indexed:
         scenario = Scenario(
             wall=target.wall,
             u_m=target.u_m,
             v_m=target.v_m,
             mode=mode,
-            duration_s=duration_s,
+            duration_s=duration_s + (dwell_s or 0.0),
+            settle_s=3.0 if dwell_s is None else dwell_s,
             seed=seed * 1000 + k,
+            sim=sim,
         )
         runs.append(run_scenario(scenario, gains=gains, prepared=(tank, arm, target)))
     times = [r["time_to_margin_s"] for r in runs if r["time_to_margin_s"] is not None]
     overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
     overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
+    clearances = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
     return {
         "mode": mode,
         "n": n,
         "seed": seed,
         "integral": integral,
         "gravity_compensation": gravity,
+        **options_of(gains),
         "reached_fraction": round(sum(r["reached"] for r in runs) / n, 3),
         "latched_fraction": round(sum(r["latched"] for r in runs) / n, 3),
+        "clean_fraction": round(sum(r["reached"] and not r["collisions"] for r in runs) / n, 3),
+        "rejected": len(rejected),
         "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
         "worst_time_to_margin_s": None if len(times) < n else round(max(times), 3),
         "runs_with_overload": overloads,
         "runs_with_overheat": overheats,
+        "runs_with_j2_overheat": sum(_j2_overheated(r["faults"]) for r in runs),
         "runs_with_collision": sum(bool(r["collisions"]) for r in runs),
+        "j2_mean_abs_torque_nm": round(
+            float(np.mean([r["mean_abs_torque_nm"][1] for r in runs])) if runs else 0.0, 3
+        ),
+        "j2_max_temperature_c": max(
+            (max(r["max_temperature_c"][1:3]) for r in runs), default=math.nan
+        ),
+        "min_clearance_m": None if not clearances else min(clearances),
+        "runs_via_waypoints": sum(r["waypoints"] > 0 for r in runs),
         "runs": [
             {
                 k: r[k]
@@ -357,8 +529,159 @@ def run_campaign(
                     "final_position_error_m",
                     "faults",
                     "collisions",
+                    "waypoints",
+                    "min_clearance_m",
+                    "mean_abs_torque_nm",
                 )
             }
             for r in runs
+        ],
+        "rejected_targets": rejected,
+    }
+
+
+def compare_options(
+    n: int,
+    seed: int,
+    *,
+    options: tuple[str, ...] = tuple(OPTION_SETS),
+    **campaign: Any,
+) -> dict[str, Any]:
+    """The same campaign for each option set of :data:`OPTION_SETS` (``campaign
+    --compare``); each entry without its per-point runs."""
+    out: dict[str, Any] = {"n": n, "seed": seed, "options": {}}
+    for name in options:
+        avoid, red, share = OPTION_SETS[name]
+        result = run_campaign(
+            n, seed, avoidance=avoid, redundancy=red, load_sharing=share, **campaign
+        )
+        out["options"][name] = {
+            k: v for k, v in result.items() if k not in ("runs", "points", "rejected_targets")
+        }
+    return out
+
+
+@dataclass
+class _Point:
+    index: int
+    target: Target
+    t_start: float
+    t_latched: float | None = None
+    t_margin: float | None = None
+    collisions: set[tuple[str, str]] = field(default_factory=set)
+    dwell_torque: list[float] = field(default_factory=list)
+
+
+def run_mission(
+    targets: list[Target],
+    *,
+    gains: Gains,
+    tank: Tank,
+    arm: ArmModel,
+    dwell_s: float,
+    point_timeout_s: float = 30.0,
+    period_s: float = 0.01,
+    seed: int = 0,
+    sim: SimConfig | None = None,
+    carriage_m: float | None = None,
+) -> dict[str, Any]:
+    """Visit ``targets`` in order in one lock-step run, as the console's mission runner
+    does: send the setpoint, wait for the latch (at most ``point_timeout_s``), stay
+    latched ``dwell_s``, release, next. The servos' heat carries over.
+
+    The mission stops early if the loop leaves ``running`` (a servo shut down: an
+    overheat or an overload puts it in a protective stop).
+
+    Returns:
+        The summary: per point (reached, latched, time to latch, collisions, joint 2's
+        mean |torque| while latched) and for the mission (faults, J2 overheat, peak
+        temperatures, collisions, simulated time).
+    """
+    clock = LockstepClock()
+    config = SimConfig(**{**(sim or SimConfig()).__dict__, "seed": seed})
+    backend = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
+    loop = ControlLoop(
+        backend,
+        arm,
+        gains,
+        clock,
+        period_s,
+        park_on_shutdown=False,
+        obstacles=Obstacles.from_tank(tank, carriage_m),
+    )
+    watch = _Watch()
+    points: list[_Point] = []
+    stopped: str | None = None
+    loop.open_lockstep()
+    try:
+        for k, target in enumerate(targets):
+            point = _Point(index=k, target=target, t_start=clock.now())
+            points.append(point)
+            loop.submit(SetTarget(target=target, setpoint_id=f"mission-{k}"))
+
+            def reach(rec: Snapshot, point: _Point = point) -> bool:
+                watch.observe(rec)
+                point.collisions |= {(c["link"], c["obstacle"]) for c in rec.collisions}
+                d = rec.diagnostics
+                if rec.state is not LoopState.RUNNING:
+                    return True
+                if d is not None and d.within_margin and point.t_margin is None:
+                    point.t_margin = rec.t_s
+                latched = d is not None and d.stage is Stage.COMPLIANT and backend.truth().latched
+                if latched:
+                    point.t_latched = rec.t_s
+                return latched
+
+            def dwell(rec: Snapshot, point: _Point = point) -> bool:
+                watch.observe(rec)
+                point.collisions |= {(c["link"], c["obstacle"]) for c in rec.collisions}
+                if rec.diagnostics is not None:
+                    point.dwell_torque.append(abs(float(rec.diagnostics.tau_total_nm[1])))
+                return rec.state is not LoopState.RUNNING
+
+            loop.run_lockstep(point_timeout_s, on_tick=reach)
+            if point.t_latched is not None:
+                loop.run_lockstep(dwell_s, on_tick=dwell)
+                loop.submit(ReleaseLatch())
+                loop.run_lockstep(0.5, on_tick=dwell)
+            snap = loop.latest()
+            if snap is not None and snap.state is not LoopState.RUNNING:
+                stopped = f"{snap.state.value}: {snap.reason}"
+                break
+    finally:
+        loop.close_lockstep()
+    faults = watch.faults
+    return {
+        "mode": gains.mode,
+        **options_of(gains),
+        "dwell_s": dwell_s,
+        "points_total": len(targets),
+        "points_visited": len(points),
+        "reached_fraction": round(sum(p.t_margin is not None for p in points) / len(targets), 3),
+        "latched_fraction": round(sum(p.t_latched is not None for p in points) / len(targets), 3),
+        "stopped": stopped,
+        "faults": faults,
+        "j2_overheat": _j2_overheated(faults),
+        "runs_with_overheat": int(any("OVERHEATING" in f["errors"] for f in faults)),
+        "runs_with_overload": int(any("OVERLOAD" in f["errors"] for f in faults)),
+        "runs_with_collision": sum(bool(p.collisions) for p in points),
+        "j2_mean_abs_torque_nm": round(float(watch.abs_torque_sum[1] / max(watch.ticks, 1)), 3),
+        "j2_max_temperature_c": max(watch.max_temperature_c[1:3].tolist()),
+        "simulated_s": round(clock.now(), 3),
+        **watch.figures(),
+        "points": [
+            {
+                "target": {"wall": p.target.wall, "u_m": p.target.u_m, "v_m": p.target.v_m},
+                "reached": p.t_margin is not None,
+                "latched": p.t_latched is not None,
+                "time_to_latch_s": None
+                if p.t_latched is None
+                else round(p.t_latched - p.t_start, 3),
+                "collisions": sorted(f"{a}/{b}" for a, b in p.collisions),
+                "j2_mean_abs_torque_latched_nm": None
+                if not p.dwell_torque
+                else round(float(np.mean(p.dwell_torque)), 3),
+            }
+            for p in points
         ],
     }

@@ -131,7 +131,9 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         srv.stop()
 
 
-@pytest.fixture(scope="session")
+# Module scope, not session: Playwright's sync API keeps an event loop running while it
+# is open, and asyncio.run() in the tests after the browser ones would refuse to start.
+@pytest.fixture(scope="module")
 def playwright_session() -> Iterator[Playwright]:
     if not CHROMIUM.is_file():
         pytest.fail(
@@ -142,7 +144,7 @@ def playwright_session() -> Iterator[Playwright]:
         yield pw
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser(playwright_session: Playwright) -> Iterator[Browser]:
     b = playwright_session.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
     try:

@@ -122,10 +122,17 @@ def test_d_seed_stalls_in_the_integral_conflict_and_improved_reaches() -> None:
 def test_campaign_improved_beats_seed() -> None:
     seed_run = run_campaign(5, 3, mode="seed", duration_s=30.0)
     improved = run_campaign(5, 3, mode="improved", duration_s=30.0)
-    assert improved["reached_fraction"] >= seed_run["reached_fraction"]
+    # Reached without a link hitting anything: the avoiding console refuses a setpoint
+    # that only a collision reaches, which the report's controller would drive into.
+    assert improved["clean_fraction"] >= seed_run["clean_fraction"]
     assert improved["median_time_to_margin_s"] < seed_run["median_time_to_margin_s"]
     assert improved["runs_with_overload"] == 0
-    assert [r["target"] for r in improved["runs"]] == [r["target"] for r in seed_run["runs"]]
+    # The same setpoints, less those refused as reachable only through a collision; and
+    # no link hits anything on the way to the others.
+    kept = [r["target"] for r in improved["runs"]]
+    assert len(kept) + improved["rejected"] == len(seed_run["runs"])
+    assert all(t in [r["target"] for r in seed_run["runs"]] for t in kept)
+    assert improved["runs_with_collision"] == 0
 
 
 def test_a_new_setpoint_while_latched_makes_no_torque_jump() -> None:
