@@ -330,6 +330,27 @@ async def _stalled(port: int, t1: float) -> None:
         del ws
 
 
+async def _viser_client(port: int, t1: float, counts: list[int]) -> None:
+    """One 3D-view client: viser's own WebSocket protocol (its version as subprotocol),
+    receiving the scene and its updates, as a browser tab with the view open does."""
+    import viser
+
+    http = httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=10)
+    async with http:
+        url = (await http.get("/api/scene")).json()["viser_url"]
+    if url is None:
+        return
+    ws_url = url.replace("http://", "ws://").replace("localhost", "127.0.0.1")
+    protocol = websockets.Subprotocol(f"viser-v{viser.__version__}")
+    async with websockets.connect(ws_url, subprotocols=[protocol], max_size=None) as ws:
+        while time.perf_counter() < t1:
+            try:
+                await asyncio.wait_for(ws.recv(), timeout=max(t1 - time.perf_counter(), 0.01))
+            except TimeoutError:
+                break
+            counts[0] += 1
+
+
 async def _window(port: int, pid: int, t0: float, t1: float) -> dict[str, Any]:
     """Counters and the loop's own figures at the window's two ends."""
     tid = find_thread(pid, "control-loop")
@@ -354,11 +375,14 @@ async def _window(port: int, pid: int, t0: float, t1: float) -> dict[str, Any]:
 
 async def _load(port: int, pid: int, t0: float, t1: float) -> tuple[list[float], dict[str, Any]]:
     latencies: list[list[float]] = [[] for _ in range(CLIENTS)]
+    viser_messages = [0]
     results = await asyncio.gather(
         _window(port, pid, t0, t1),
         _stalled(port, t1),
+        _viser_client(port, t1, viser_messages),
         *(_client(port, t0, t1, latencies[i]) for i in range(CLIENTS)),
     )
+    results[0]["viser_messages_received"] = viser_messages[0]
     return [x for lat in latencies for x in lat], results[0]
 
 
@@ -479,6 +503,7 @@ def _phase(variant: str) -> dict[str, Any]:
         "variant": variant,
         "window_s": DURATION_S,
         "machine": window["machine"],
+        "viser_messages_received": window["viser_messages_received"],
         "loops": loops,
         "jitter_p99_ratio": {
             "server_to_bare_normal": ratio(server, ref_n),
@@ -508,7 +533,7 @@ def main() -> None:
         "duration_s_per_phase": DURATION_S,
         "websocket_clients": CLIENTS,
         "stalled_clients": 1,
-        "viser_clients": 0,  # the console has no viser server yet
+        "viser_clients": 1,
         "machine": {
             "arch": platform.machine(),
             "python": platform.python_version(),

@@ -1345,6 +1345,7 @@ def _work(arm: ArmModel, data: pin.Data, obstacles: Obstacles) -> _Work:
     key = (id(arm), id(data), id(obstacles))
     work = _CACHE.get(key)
     if work is not None and work.arm is arm and work.data is data and work.obstacles is obstacles:
+        _CACHE.move_to_end(key)  # least recently used goes first: the loop's stays
         return work
     work = _Work(arm, data, obstacles)
     _CACHE[key] = work

@@ -986,14 +986,14 @@ def step(
         and transition is None
         and mem.target is not None
         and not share_lost
+        and gains.gravity_compensation  # nothing to relieve without it
     ):
         ls = gains.load_sharing
         k = min(max((t - mem.t_stage_s - ls.delay_s) / ls.ramp_s, 0.0), 1.0)
         if k > 0.0:
             if share_anchor is None or share_full is None:
                 share_anchor = p_ee.copy()
-                g_full = tau_gravity if gains.gravity_compensation else arm.gravity(data, q)
-                share_full = _load_share_force(ls, J, g_full, mem.target.normal_world)
+                share_full = _load_share_force(ls, J, tau_gravity, mem.target.normal_world)
             slip = p_ee - share_anchor
             if math.sqrt(float(slip @ slip)) > ls.slip_limit_m:
                 # The wall is not carrying it: take the weight back now (the arm sags).
@@ -1049,10 +1049,10 @@ def step(
     task_torque = tau - tau_damping - tau_gravity
     if extra:
         # Repulsion and null-space torque follow the state, not the setpoint: they must
-        # not fade out into the next setpoint. The shared load does fade out with the
-        # latch's torque: the magnet lets go at once, and taking the weight back in one
-        # tick would be the torque jump a new setpoint must not make.
-        task_torque = task_torque - tau_avoid - tau_red
+        # not fade out into the next setpoint. Nor does the shared load: the magnet lets
+        # go at once, so the wall stops carrying it at once, and the joints take the
+        # weight back in that same tick (a torque step that matches a load step).
+        task_torque = task_torque - tau_avoid - tau_red - tau_share
     # Built field by field: dataclasses.replace costs more than the rest of the bookkeeping.
     new_memory = Memory(
         stage=stage,

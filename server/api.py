@@ -328,7 +328,19 @@ def put_gains(body: GainsModel, console: Controlling) -> GainsModel:
     """New gains (validated), applied between two ticks."""
     from dataclasses import replace
 
-    base = gains_for(body.mode)
+    # The optional terms (avoidance, redundancy, load sharing) are not in this body: they
+    # stay as the console runs them (a new mode takes the console's settings for them).
+    current = console.loop.gains
+    if body.mode == current.mode:
+        base = current
+    else:
+        settings = console.settings
+        base = gains_for(
+            body.mode,
+            avoidance=settings.avoidance,
+            redundancy=settings.redundancy,
+            load_sharing=settings.load_sharing,
+        )
 
     def stage(m: StageGainsModel) -> StageGains:
         return StageGains(

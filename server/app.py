@@ -159,57 +159,57 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             obstacles=obstacles,
             realtime_priority=settings.realtime_priority,
         )
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        store = MissionStore(settings.data_dir / "missions.sqlite")
-        interrupted = store.recover_after_restart()
-        if interrupted:
-            log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
-        recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
-        feeder = _RecorderFeed(recorder, loop) if recorder is not None else None
-        if recorder is not None and feeder is not None:
-            recorder.start()
-            feeder.start()
-            loop.add_sink(feeder.put)
-        await asyncio.to_thread(loop.start)
-        scene: SceneView | None = None
-        if settings.scene:
-            scene = SceneView(
-                arm,
-                tank,
-                loop.latest,
-                host=settings.host,
-                port=settings.viser_port,
-                carriage_m=settings.carriage_m,
-                obstacles=obstacles,
-            )
-            await asyncio.to_thread(scene.start)
-        console = Console(
-            settings=settings,
-            tank=tank,
-            arm=arm,
-            loop=loop,
-            gate=Gatekeeper(settings.token, settings.lease_ttl_s),
-            store=store,
-            recorder=recorder,
-            obstacles=obstacles,
-            scene=scene,
-        )
-        app.state.console = console
-        runner = asyncio.create_task(_mission_runner(console))
-        try:
-            yield
-        finally:
-            runner.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await runner
-            if scene is not None:
-                await asyncio.to_thread(scene.stop)
-            await asyncio.to_thread(loop.stop)
-            if feeder is not None:
-                await asyncio.to_thread(feeder.stop)
+        # Everything opened is closed whatever fails later, newest first: the loop (park,
+        # torque off) before the 3D view, the recorder and the database.
+        async with contextlib.AsyncExitStack() as stack:
+            settings.data_dir.mkdir(parents=True, exist_ok=True)
+            store = MissionStore(settings.data_dir / "missions.sqlite")
+            stack.callback(store.close)
+            interrupted = store.recover_after_restart()
+            if interrupted:
+                log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
+            recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
             if recorder is not None:
-                await asyncio.to_thread(recorder.stop)
-            store.close()
+                recorder.start()
+                stack.push_async_callback(asyncio.to_thread, recorder.stop)
+                feeder = _RecorderFeed(recorder, loop)
+                feeder.start()
+                stack.push_async_callback(asyncio.to_thread, feeder.stop)
+                loop.add_sink(feeder.put)
+            scene: SceneView | None = None
+            if settings.scene:
+                scene = SceneView(
+                    arm,
+                    tank,
+                    loop.latest,
+                    host=settings.host,
+                    port=settings.viser_port,
+                    carriage_m=settings.carriage_m,
+                    obstacles=obstacles,
+                )
+                await asyncio.to_thread(scene.start)
+                stack.push_async_callback(asyncio.to_thread, scene.stop)
+            await asyncio.to_thread(loop.start)
+            stack.push_async_callback(asyncio.to_thread, loop.stop)
+            console = Console(
+                settings=settings,
+                tank=tank,
+                arm=arm,
+                loop=loop,
+                gate=Gatekeeper(settings.token, settings.lease_ttl_s),
+                store=store,
+                recorder=recorder,
+                obstacles=obstacles,
+                scene=scene,
+            )
+            app.state.console = console
+            runner = asyncio.create_task(_mission_runner(console))
+            try:
+                yield
+            finally:
+                runner.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await runner
 
     app = FastAPI(
         title="RoboShip console",

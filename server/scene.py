@@ -55,6 +55,8 @@ FloatArray = npt.NDArray[np.float64]
 SCENE_RATE_HZ = 20.0
 #: Radius of the small stroke's reach around the latch point [m].
 SMALL_STROKE_REACH_M = 0.10
+#: Clicks closer together than this are ignored [s].
+MIN_CLICK_INTERVAL_S = 0.2
 #: Length of the drawn orientation cone [m].
 CONE_LENGTH_M = 0.12
 
@@ -235,6 +237,9 @@ class ProposalDesk:
         return proposal
 
     def _check(self, proposal: Proposal) -> None:
+        with self._lock:
+            if self._latest is None or self._latest.id != proposal.id:
+                return  # superseded before its turn: a click flood costs one check
         data = self._arm.create_data()
         try:
             wall_target(
@@ -322,6 +327,7 @@ class SceneView:
         self._last_seq = -1
         self._latch_point: FloatArray | None = None
         self._proposal_dirty = threading.Event()
+        self._last_click_s = -math.inf
         self.redraws = 0
 
     # -------------------------------------------------------------- lifecycle
@@ -340,6 +346,17 @@ class SceneView:
         self._server = viser.ViserServer(
             host=self._host, port=self._port, label="RoboShip", verbose=False
         )
+        try:
+            self._build()
+        except BaseException:
+            self._server.stop()  # a view that failed to build does not keep its port
+            self._server = None
+            raise
+        self._thread = threading.Thread(target=self._run, name="scene", daemon=True)
+        self._thread.start()
+        log.info("3D view on %s", self.url)
+
+    def _build(self) -> None:
         self._server.scene.set_up_direction("+z")
         # No share button: it would open a tunnel to the internet.
         self._server.gui.configure_theme(
@@ -352,17 +369,14 @@ class SceneView:
         self._build_static()
         self._server.scene.on_click()(self._on_click)
         self.proposals.on_change(lambda _: self._proposal_dirty.set())
-        self._thread = threading.Thread(target=self._run, name="scene", daemon=True)
-        self._thread.start()
-        log.info("3D view on %s", self.url)
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
-        self.proposals.close()
         if self._server is not None:
-            self._server.stop()
+            self._server.stop()  # first: no click may reach a closed verdict worker
+        self.proposals.close()
 
     # -------------------------------------------------------------- building
 
@@ -469,6 +483,10 @@ class SceneView:
     # -------------------------------------------------------------- updating
 
     def _on_click(self, event: Any) -> None:
+        now = time.monotonic()
+        if now - self._last_click_s < MIN_CLICK_INTERVAL_S:
+            return  # a click flood from the (unauthenticated) view port costs nothing
+        self._last_click_s = now
         try:
             self.proposals.propose_ray(event.ray_origin, event.ray_direction)
         except InvalidTargetError as exc:

@@ -500,12 +500,10 @@ def test_a_proposal_from_the_3d_view_is_confirmed_on_the_page(page: Page, consol
     verdict = page.locator("#proposal-verdict")
     confirm = page.locator("#proposal-confirm")
     shot(page, "proposal")
-    if not proposal["reachable"]:
-        expect(verdict).to_have_attribute("data-verdict", "unreachable")
-        expect(confirm).to_be_disabled()
-        return
+    # The initial camera looks at the inner hull in front of the arm: a reachable point.
+    assert proposal["reachable"] is True, proposal
     expect(verdict).to_have_attribute("data-verdict", "reachable")
-    expect(confirm).to_be_enabled()
+    expect(confirm).to_be_enabled(timeout=5_000)  # after the 1.5 s a new proposal settles
     confirm.click()
     expect(page.locator("#messages")).to_contain_text("accepted")
     setpoint = wait_for(lambda: console.state()["setpoint"], 5, "the confirmed setpoint")

@@ -312,14 +312,17 @@ def test_the_integral_never_winds_up_against_the_field(
         p_virtual_m=shell.p_desired_world_m.copy(),
         y_virtual=shell.y_desired_world.copy(),
     )
+    active = 0
     for k in range(1, 30):
         q_k = q + rng.uniform(-0.01, 0.01, 6)
         before = memory.integral.copy()
         _, memory, d = step(arm, data, _state(q_k, 0.01 * k), shell, gains, memory, obstacles)
         grew = gains.free.integral * (memory.integral - before)
         if np.any(d.tau_avoidance_nm != 0.0):
+            active += 1
             assert float(grew @ d.tau_avoidance_nm) >= -1e-12
     assert memory.stage is Stage.INTEGRATE
+    assert active > 10  # the field really acted on most ticks: the check was exercised
 
 
 # --------------------------------------------------------------------------- setpoints

@@ -203,9 +203,13 @@ def test_no_load_sharing_outside_the_compliant_stage(arm: ArmModel, far_target: 
         np.testing.assert_array_equal(d.tau_load_share_nm, 0.0)
 
 
-def test_shared_load_fades_out_after_a_release(arm: ArmModel, far_target: Target) -> None:
-    """The magnet lets go at once; the arm takes its weight back over the handover
-    (with the rest of the latch's torque), not in one tick (no torque jump)."""
+def test_the_weight_comes_back_at_once_when_the_magnet_lets_go(
+    arm: ArmModel, far_target: Target
+) -> None:
+    """The magnet lets go at once, so the wall stops carrying the shared load at once:
+    the joints take the weight back in the same tick (never a tick with the arm short of
+    its gravity compensation and nothing holding it); the rest of the latch's torque
+    fades out over the handover as before."""
     data = arm.create_data()
     gains = improved_gains(avoidance=False, load_sharing=True)
     memory = _latched(arm, data, far_target)
@@ -215,7 +219,9 @@ def test_shared_load_fades_out_after_a_release(arm: ArmModel, far_target: Target
     shared = d.tau_load_share_nm.copy()
     assert abs(shared[1]) > 1.0 and not d.saturated.any()
     np.testing.assert_allclose(
-        memory.task_torque_nm, d.tau_total_nm - d.tau_damping_nm - d.tau_gravity_nm, atol=1e-12
+        memory.task_torque_nm,
+        d.tau_total_nm - d.tau_damping_nm - d.tau_gravity_nm - shared,
+        atol=1e-12,
     )
     before = d.tau_total_nm
     memory, _ = release(memory, 2.5)
@@ -225,11 +231,26 @@ def test_shared_load_fades_out_after_a_release(arm: ArmModel, far_target: Target
         assert d.stage is not Stage.COMPLIANT and not memory.magnet_on
         np.testing.assert_array_equal(d.tau_load_share_nm, 0.0)
         totals.append(d.tau_total_nm)
-    # Faded out: joint 2 holds its own weight again (plus the spring, integral).
+    # The first tick after the release already has the whole weight back: the step is
+    # the shared load, and nothing else jumps.
+    np.testing.assert_allclose(totals[0] - before, -shared, atol=0.5)
     rest = d.tau_gravity_nm + d.tau_spring_nm + d.tau_integral_nm + d.tau_damping_nm
     np.testing.assert_allclose(totals[-1], rest, atol=1e-9)
-    steps = np.abs(np.diff(np.array([before, *totals]), axis=0)).max()
-    assert steps < 0.5  # [N·m] per tick: the weight comes back gradually
+    steps = np.abs(np.diff(np.array(totals), axis=0)).max()
+    assert steps < 0.5  # [N·m] per tick after that: the latch's torque fades out
+
+
+def test_no_load_sharing_without_gravity_compensation(arm: ArmModel, far_target: Target) -> None:
+    """Without gravity compensation there is no weight to hand to the wall: sharing would
+    push the tool along gravity instead."""
+    data = arm.create_data()
+    gains = replace(improved_gains(avoidance=False, load_sharing=True), gravity_compensation=False)
+    memory = _latched(arm, data, far_target)
+    q = far_target.q_ik_rad
+    for k in range(1, 250):
+        _, memory, d = step(arm, data, _state(q, 0.01 * k), far_target, gains, memory)
+    assert d.stage is Stage.COMPLIANT
+    np.testing.assert_array_equal(d.tau_load_share_nm, 0.0)
 
 
 def test_null_space_torque_does_not_accelerate_the_task(arm: ArmModel, far_target: Target) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +180,40 @@ def test_gains_round_trip_and_validation(client: TestClient) -> None:
     gains["torque_limit_nm"][1] = 12.0
     gains["free"]["integral"][0] = -1.0
     assert client.put("/api/gains", json=gains, headers=headers).status_code == 422
+
+
+def test_new_gains_keep_the_options_the_console_runs_with(tmp_path: Path) -> None:
+    """A console started with avoidance off and load sharing off keeps them off through a
+    PUT /api/gains (whose body does not carry them), also when the mode changes."""
+    settings = Settings(
+        data_dir=tmp_path,
+        token=TOKEN,
+        record=False,
+        scene=False,
+        allowed_hosts=["testserver"],
+        avoidance=False,
+        load_sharing=False,
+    )
+    with TestClient(create_app(settings)) as c:
+        loop = c.app.state.console.loop  # type: ignore[attr-defined]
+        assert not loop.gains.avoidance_enabled and not loop.gains.load_sharing_enabled
+        headers = lease(c)
+        gains = c.get("/api/gains").json()
+        gains["free"]["k_t_n_m"] = 350.0
+        assert c.put("/api/gains", json=gains, headers=headers).status_code == 200
+        _wait_for(lambda: loop.gains.free.spring.K_t[0, 0] == 350.0)
+        assert not loop.gains.avoidance_enabled and not loop.gains.load_sharing_enabled
+        gains["mode"] = "seed"
+        assert c.put("/api/gains", json=gains, headers=headers).status_code == 200
+        _wait_for(lambda: loop.gains.mode == "seed")
+        assert not loop.gains.avoidance_enabled and not loop.gains.load_sharing_enabled
+
+
+def _wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> None:
+    t0 = time.monotonic()
+    while not predicate():
+        assert time.monotonic() - t0 < timeout_s, "not applied in time"
+        time.sleep(0.02)
 
 
 def test_mission_visits_points_and_records_results(client: TestClient) -> None:

@@ -148,13 +148,16 @@ def test_a_new_setpoint_while_latched_makes_no_torque_jump() -> None:
     snapshot = loop.tick_once()
     assert snapshot.stage is Stage.COMPLIANT and snapshot.diagnostics is not None
     before = snapshot.diagnostics.tau_total_nm
+    # The part of the weight the wall carried while latched (load sharing) comes back to
+    # the joints in the tick the magnet lets go: that step matches the load's own step.
+    shared = snapshot.diagnostics.tau_load_share_nm
     clock.sleep_until(clock.now() + 0.01)
     _, _, other = build(Scenario(wall="inner_hull", u_m=0.7, v_m=0.6))
     loop.submit(SetTarget(target=other, setpoint_id="second"))
     after = loop.tick_once()
     assert after.diagnostics is not None
     assert after.diagnostics.stage is Stage.APPROACH and not after.magnet_on
-    assert np.abs(after.diagnostics.tau_total_nm - before).max() < 0.5  # [N·m]
+    assert np.abs(after.diagnostics.tau_total_nm - before + shared).max() < 0.5  # [N·m]
 
 
 def test_simulate_cli_json_and_bad_input() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from controller.avoidance import ARM_CAPSULES
+from controller.avoidance import ARM_CAPSULES, Obstacles
 from controller.impedance import Stage, gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
@@ -229,3 +229,24 @@ class _Click:
     def __init__(self, origin: tuple[float, ...], direction: tuple[float, ...]) -> None:
         self.ray_origin = origin
         self.ray_direction = direction
+
+
+def test_a_click_reachable_only_through_a_collision_is_not_reachable(
+    tank: Tank, arm: ArmModel
+) -> None:
+    """The view checks clicks against the console's obstacle model, as the API does: a
+    floor point the arm only reaches with the upper arm in the carriage is refused."""
+    desk = ProposalDesk(tank, arm, Obstacles.from_tank(tank))
+    plain = ProposalDesk(tank, arm)
+    try:
+        for d in (desk, plain):
+            d.propose("floor", 1.13, 0.38)
+            _wait(lambda d=d: _verdict_in(d))  # type: ignore[misc]
+        with_obstacles, without = desk.latest(), plain.latest()
+        assert with_obstacles is not None and without is not None
+        assert without.reachable is True  # the joints can get there...
+        assert with_obstacles.reachable is False  # ...but only through a collision
+        assert "collision" in with_obstacles.detail
+    finally:
+        desk.close()
+        plain.close()

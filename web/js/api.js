@@ -129,11 +129,12 @@ export class Api {
    * @param {{json?: any, lease?: boolean, auth?: boolean, keepalive?: boolean}} [opts]
    */
   async request(method, path, opts = {}) {
-    const { json, lease = false, auth = true, keepalive = false } = opts;
+    const { json, lease = false, auth = true, keepalive = false, timeoutMs = 10000 } = opts;
     const headers = { Accept: "application/json" };
     if (auth && this.session.token) headers.Authorization = `Bearer ${this.session.token}`;
     if (lease && this.session.leaseId) headers["X-Lease"] = this.session.leaseId;
-    const init = { method, headers, cache: "no-store", keepalive };
+    // No request waits forever: a stalled server or network is reported, not hidden.
+    const init = { method, headers, cache: "no-store", keepalive, signal: AbortSignal.timeout(timeoutMs) };
     if (json !== undefined) {
       headers["Content-Type"] = "application/json";
       init.body = JSON.stringify(json);
@@ -142,6 +143,9 @@ export class Api {
     try {
       response = await fetch(path, init);
     } catch (err) {
+      if (err && err.name === "TimeoutError") {
+        throw new ApiError(0, `${method} ${path}: no answer within ${timeoutMs / 1000} s; not confirmed, try again`);
+      }
       throw new ApiError(0, `${method} ${path}: the server is unreachable (${err.message || err})`);
     }
     const text = await response.text();

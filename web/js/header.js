@@ -77,10 +77,19 @@ export function updateHeader(frame) {
   );
 }
 
-function bind(id, needs, label, method, path, opts, after) {
+function bind(id, needs, label, method, path, opts, after, { stop = false } = {}) {
   const button = $(id);
   button.dataset.needs = needs;
   applyPermission(button);
+  if (stop) {
+    // A stop is never blocked behind an earlier one still in flight: every press sends
+    // (the server latches stops, so repeats are harmless), and gives up after 2 s.
+    button.addEventListener("click", async () => {
+      const r = await command(label, method, path, { ...opts, timeoutMs: 2000 });
+      if (r.ok && after) after(r.body);
+    });
+    return;
+  }
   button.addEventListener("click", () =>
     withBusy(button, async () => {
       const r = await command(label, method, path, opts);
@@ -91,11 +100,25 @@ function bind(id, needs, label, method, path, opts, after) {
 
 export function initHeader() {
   // E-stop and stop need only the token (anyone may stop); the rest need the lease too.
-  bind("estop", "token", "E-stop", "POST", "/api/estop", { json: { reason: "operator (page)" } }, () =>
-    notify("warn", "E-STOP sent: the arm holds, parks slowly, then torque goes off. Resume to re-enable."),
+  bind(
+    "estop",
+    "token",
+    "E-stop",
+    "POST",
+    "/api/estop",
+    { json: { reason: "operator (page)" } },
+    () => notify("warn", "E-STOP sent: the arm holds, parks slowly, then torque goes off. Resume to re-enable."),
+    { stop: true },
   );
-  bind("stop", "token", "Stop", "POST", "/api/stop", { json: { reason: "operator (page)" } }, () =>
-    notify("warn", "Protective stop sent: the arm holds its pose. Resume to continue."),
+  bind(
+    "stop",
+    "token",
+    "Stop",
+    "POST",
+    "/api/stop",
+    { json: { reason: "operator (page)" } },
+    () => notify("warn", "Protective stop sent: the arm holds its pose. Resume to continue."),
+    { stop: true },
   );
   bind("resume", "lease", "Resume", "POST", "/api/resume", { lease: true }, () =>
     notify("info", "Resume sent: the arm holds the measured pose; send a setpoint to move."),

@@ -14,6 +14,9 @@ export const tank = { walls: [], byName: new Map() };
 let lastFrame = null;
 let proposal = null;
 let proposalId = null;
+let proposalSeenAt = 0;
+/** A new proposal cannot be confirmed for this long after it appears [ms]. */
+const PROPOSAL_SETTLE_MS = 1500;
 let mapDirty = true;
 
 // --- tank and form ---------------------------------------------------------------------
@@ -247,7 +250,15 @@ function renderProposal() {
     state = "reachable";
     const extra = proposal.detail && proposal.detail.trim().toLowerCase() !== "reachable";
     setText(verdict, `reachable${extra ? ": " + proposal.detail : ""}`);
-    setBlocked(confirm, "");
+    const settling = PROPOSAL_SETTLE_MS - (Date.now() - proposalSeenAt);
+    if (settling > 0) {
+      // A proposal that just changed under the operator's pointer is not confirmed by the
+      // click that was meant for the previous one.
+      setBlocked(confirm, "A new proposal arrived: check it first");
+      setTimeout(renderProposal, settling + 20);
+    } else {
+      setBlocked(confirm, "");
+    }
   } else if (proposal.reachable === false) {
     state = "unreachable";
     setText(verdict, `not reachable: ${proposal.detail || "no reason given"}`);
@@ -333,6 +344,7 @@ async function pollScene() {
     if (changed) {
       if (p && p.id !== proposalId) {
         proposalId = p.id;
+        proposalSeenAt = Date.now();
         const box = $("proposal");
         box.dataset.fresh = "false";
         void box.offsetWidth; // restart the highlight animation
@@ -391,7 +403,7 @@ export function initSetpoint() {
     }),
   );
   confirm.addEventListener("click", () => {
-    if (!proposal || proposal.reachable !== true) return;
+    if (!proposal || proposal.reachable !== true || Date.now() - proposalSeenAt < PROPOSAL_SETTLE_MS) return;
     const point = { wall: proposal.wall, u_m: proposal.u_m, v_m: proposal.v_m };
     withBusy(confirm, () => sendSetpoint(point, `Proposal #${proposal.id}`));
   });
