@@ -3,10 +3,10 @@
 Runs the controller on recorded states of real approaches in the simulator, so every
 stage's code path is timed, and reports median and p99 per case, in one run:
 
-* ``seed``, ``improved``: the law without the optional terms (``improved`` with its
-  defaults: load sharing, which acts once latched);
-* ``improved+avoidance``: the improved defaults plus obstacle avoidance (repulsion
-  and C.4 waypoints against the packaged tank);
+* ``seed``, ``improved``: the law without avoidance (``improved`` with load sharing,
+  which acts once latched);
+* ``improved+avoidance``: the console's default (``improved``: load sharing and
+  obstacle avoidance, repulsion and C.4 waypoints against the packaged tank);
 * ``improved+avoidance+redundancy``: every optional term on (repulsion and C.4
   waypoints against the packaged tank, null-space task, load sharing), on the same
   approach as the others;
@@ -103,7 +103,7 @@ def main() -> None:
     everything = gains_for("improved", avoidance=True, redundancy=True, load_sharing=True)
     cases: list[tuple[str, Gains, Obstacles | None, list[Target]]] = [
         ("seed", gains_for("seed"), None, [hull]),
-        ("improved", gains_for("improved"), None, [hull]),
+        ("improved", gains_for("improved", avoidance=False), None, [hull]),
         ("improved+avoidance", gains_for("improved", avoidance=True), obstacles, [hull]),
         ("improved+avoidance+redundancy", everything, obstacles, [hull]),
         ("improved+avoidance+redundancy, across the rail", everything, obstacles,
