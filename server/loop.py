@@ -60,6 +60,9 @@ from hardware.sim import PARK_Q_RAD
 from server.alarms import AlarmBook, AlarmKind, Severity
 
 log = logging.getLogger(__name__)
+#: An e-stop park that has not arrived this long after its travel at park speed is
+#: taken as blocked [s].
+PARK_SETTLE_MARGIN_S = 10.0
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -432,6 +435,8 @@ class ControlLoop:
         self._park_q = np.asarray(park_q_rad, dtype=np.float64)
         self._park_gains = ParkGains()
         self._park_on_shutdown = park_on_shutdown
+        self._park_deadline_s = math.inf
+        self._blocked_hold: tuple[npt.NDArray[np.float64], ParkMemory] | None = None
         self.alarms = alarms or AlarmBook()
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._sinks: list[Callable[[Snapshot], None]] = []
@@ -681,10 +686,32 @@ class ControlLoop:
     def _control(self, t: float, reading: JointReading) -> Diagnostics | None:
         state = _state(reading)
         if self._state is LoopState.ESTOPPED:
+            if self._blocked_hold is not None:
+                # The park was blocked: hold where it stopped, torque on (a brakeless arm
+                # with its torque off would fall onto whatever blocked it).
+                q_hold, memory = self._blocked_hold
+                command, memory, _ = park_step(
+                    self.arm,
+                    self._data,
+                    state,
+                    q_hold,
+                    self._park_gains,
+                    memory,
+                    self._gains.torque_limit_nm,
+                )
+                self._blocked_hold = (q_hold, memory)
+                self._send(command)
             return None
         if self._state is LoopState.ESTOP_PARKING:
             if self._park is None:
                 self._park = start_park(state)
+                travel = float(np.abs(self._park_q - np.asarray(state.q_rad)).max())
+                self._park_deadline_s = (
+                    t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S
+                )
+            elif t > self._park_deadline_s:
+                self._park_blocked(t, state)
+                return None
             command, self._park, parked = park_step(
                 self.arm,
                 self._data,
@@ -837,11 +864,28 @@ class ControlLoop:
         self._reason = reason + ("; staying latched on the wall" if latched else "; holding")
         self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
 
+    def _park_blocked(self, t: float, state: ArmState) -> None:
+        """The park did not arrive in time (a link against the rail, say): stop walking,
+        hold the pose reached with torque on, and say so; resume leaves as usual."""
+        q = np.array(state.q_rad, dtype=np.float64)
+        off = np.abs(q - self._park_q)
+        worst = int(np.argmax(off))
+        self._blocked_hold = (q, start_park(state))
+        self._state = LoopState.ESTOPPED
+        self._reason = (
+            f"emergency stop: the park did not arrive (J{worst + 1} {np.degrees(off[worst]):.0f}° "
+            "short, blocked?); holding here with torque on, since a brakeless arm would fall; "
+            "clear the obstruction, then resume"
+        )
+        self._alarm(AlarmKind.ESTOP, "park", self._reason, Severity.CRITICAL)
+        self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+
     def _enter_estop(self, reason: str) -> None:
         if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED):
             return
         self._target, self._setpoint_id = None, None
         self._park = None  # started from the measured pose at the next reading
+        self._blocked_hold = None
         self._state = LoopState.ESTOP_PARKING
         self._reason = f"{reason}: holding, parking slowly, then torque off"
         self._alarm(AlarmKind.ESTOP, "operator", self._reason, Severity.CRITICAL)
@@ -850,8 +894,9 @@ class ControlLoop:
         if self._state is LoopState.RUNNING:
             return
         reading = self.backend.read()
-        if self._state is LoopState.ESTOPPED:
+        if self._state is LoopState.ESTOPPED and self._blocked_hold is None:
             self.backend.enable_torque()
+        self._blocked_hold = None
         self._memory = initial_memory(self.arm, self._data, _state(reading))
         self._target, self._setpoint_id = None, None
         self._magnet = bool(reading.magnet_on)
@@ -859,6 +904,7 @@ class ControlLoop:
         self._reason = "resumed: holding the measured pose; send a setpoint to move"
         self.alarms.clear(AlarmKind.PROTECTIVE_STOP, "loop", t)
         self.alarms.clear(AlarmKind.ESTOP, "operator", t)
+        self.alarms.clear(AlarmKind.ESTOP, "park", t)
         self.alarms.clear(AlarmKind.CONTROLLER_FAULT, "loop", t)
         self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
 

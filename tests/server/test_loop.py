@@ -56,6 +56,31 @@ def test_an_overload_alarm_comes_within_one_cycle_and_the_arm_does_not_fall() ->
     loop.close_lockstep()
 
 
+def test_a_blocked_park_holds_with_torque_on_instead_of_dropping_the_arm() -> None:
+    """A park pose the arm cannot reach (the upper arm would have to go through the rail
+    and the carriage): the e-stop stops walking once the park is overdue, holds where it
+    got with torque on and says why; resume takes it back from there."""
+    into_the_carriage = (0.0, -1.3, 0.0, 0.0, 0.0, 0.0)
+    loop, sim, _ = make_loop(park_q_rad=into_the_carriage)
+    loop.run_lockstep(0.5)
+    loop.submit(EmergencyStop(reason="test"))
+    assert loop.tick_once().state is LoopState.ESTOP_PARKING
+    last = loop.run_lockstep(60.0, on_tick=lambda s: s.state is LoopState.ESTOPPED)
+    assert last is not None and last.state is LoopState.ESTOPPED
+    assert "did not arrive" in last.reason and "torque on" in last.reason
+    assert any(a["kind"] == "estop" and a["source"] == "park" for a in last.alarms)
+    assert sim.read().torque_enabled
+    q_blocked = sim.truth().q_rad
+    assert np.abs(q_blocked - np.array(into_the_carriage)).max() > 0.2  # it never got there
+    loop.run_lockstep(3.0)
+    assert np.abs(sim.truth().q_rad - q_blocked).max() < 0.03  # held, not dropped
+    loop.submit(Resume())
+    resumed = loop.tick_once()
+    assert resumed.state is LoopState.RUNNING and sim.read().torque_enabled
+    assert not any(a["source"] == "park" and a["active"] for a in resumed.alarms)
+    loop.close_lockstep()
+
+
 def test_estop_acts_in_the_next_tick_then_parks_and_removes_torque() -> None:
     loop, sim, arm = make_loop()
     tank = load_tank()
