@@ -689,18 +689,7 @@ class ControlLoop:
             if self._blocked_hold is not None:
                 # The park was blocked: hold where it stopped, torque on (a brakeless arm
                 # with its torque off would fall onto whatever blocked it).
-                q_hold, memory = self._blocked_hold
-                command, memory, _ = park_step(
-                    self.arm,
-                    self._data,
-                    state,
-                    q_hold,
-                    self._park_gains,
-                    memory,
-                    self._gains.torque_limit_nm,
-                )
-                self._blocked_hold = (q_hold, memory)
-                self._send(command)
+                self._blocked_hold = self._hold(state, self._blocked_hold)
             return None
         if self._state is LoopState.ESTOP_PARKING:
             if self._park is None:
@@ -733,18 +722,7 @@ class ControlLoop:
             # (the park move toward the pose it is in), without the controller that failed.
             if self._fault_hold is None:
                 self._fault_hold = (np.array(state.q_rad), start_park(state))
-            q_hold, memory = self._fault_hold
-            command, memory, _ = park_step(
-                self.arm,
-                self._data,
-                state,
-                q_hold,
-                self._park_gains,
-                memory,
-                self._gains.torque_limit_nm,
-            )
-            self._fault_hold = (q_hold, memory)
-            self._send(command)
+            self._fault_hold = self._hold(state, self._fault_hold)
             return None
         assert self._memory is not None
         if (
@@ -863,6 +841,24 @@ class ControlLoop:
         self._state = LoopState.PROTECTIVE_STOP
         self._reason = reason + ("; staying latched on the wall" if latched else "; holding")
         self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
+
+    def _hold(
+        self, state: ArmState, hold: tuple[npt.NDArray[np.float64], ParkMemory]
+    ) -> tuple[npt.NDArray[np.float64], ParkMemory]:
+        """One tick of a joint-space hold of ``hold``'s pose (spring + gravity, no
+        controller): the park move toward the pose it is already at."""
+        q_hold, memory = hold
+        command, memory, _ = park_step(
+            self.arm,
+            self._data,
+            state,
+            q_hold,
+            self._park_gains,
+            memory,
+            self._gains.torque_limit_nm,
+        )
+        self._send(command)
+        return q_hold, memory
 
     def _park_blocked(self, t: float, state: ArmState) -> None:
         """The park did not arrive in time (a link against the rail, say): stop walking,
