@@ -194,6 +194,8 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
             status.HTTP_409_CONFLICT,
             f"the loop is {snap.state.value} ({snap.reason}); resume first",
         )
+    if body.proposal_id is not None:
+        _check_proposal(console, body)
     data = console.arm.create_data()
     if body.wall is not None:
         assert body.u_m is not None and body.v_m is not None
@@ -228,6 +230,31 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
         p_world_m=_list(target.p_wall_world_m),
         normal_world=_list(target.normal_world),
     )
+
+
+def _check_proposal(console: Console, body: SetpointRequest) -> None:
+    """A confirmation is for the proposal the operator saw: still the latest, same point."""
+    latest = console.scene.proposals.latest() if console.scene is not None else None
+    if latest is None or latest.id != body.proposal_id:
+        now = "none" if latest is None else f"#{latest.id}"
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"proposal #{body.proposal_id} is no longer the latest (now {now}); check the "
+            "new one and confirm again",
+        )
+    same = (
+        body.wall == latest.wall
+        and body.u_m is not None
+        and body.v_m is not None
+        and abs(body.u_m - latest.u_m) < 1e-3  # GET /api/scene gives them to 0.1 mm
+        and abs(body.v_m - latest.v_m) < 1e-3
+    )
+    if not same:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"this setpoint is not the point of proposal #{latest.id} "
+            f"({latest.wall}, {latest.u_m:.3f}, {latest.v_m:.3f})",
+        )
 
 
 @router.delete("/setpoint", status_code=status.HTTP_202_ACCEPTED)

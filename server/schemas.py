@@ -24,6 +24,11 @@ class SetpointRequest(_Strict):
     p_world_m: Vec3 | None = None
     normal: Vec3 | None = None
     standoff_m: Annotated[float, Field(ge=0.0, le=0.05, allow_inf_nan=False)] = 0.01
+    proposal_id: Annotated[int, Field(ge=1)] | None = Field(
+        default=None,
+        description="Confirming a 3D-view proposal: refused (409) unless it is still the "
+        "latest one and this setpoint is its point",
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> SetpointRequest:

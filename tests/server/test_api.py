@@ -34,12 +34,15 @@ def lease(client: TestClient) -> dict[str, str]:
 
 def wait_for(client: TestClient, predicate: Any, timeout_s: float = 15.0) -> dict[str, Any]:
     t0 = time.monotonic()
+    state: dict[str, Any] = {}
     while time.monotonic() - t0 < timeout_s:
-        state = client.get("/api/state").json()
-        if predicate(state):
-            return state
+        r = client.get("/api/state")
+        if r.status_code == 200:  # 503 until the loop's first tick
+            state = r.json()
+            if predicate(state):
+                return state
         time.sleep(0.05)
-    raise AssertionError(f"condition not met in {timeout_s} s; last state {state['loop']}")
+    raise AssertionError(f"condition not met in {timeout_s} s; last state {state.get('loop')}")
 
 
 def test_health_state_and_tank_are_open_to_observers(client: TestClient) -> None:
@@ -283,3 +286,34 @@ def test_root_leads_somewhere_useful(client: TestClient) -> None:
 def test_a_foreign_host_header_is_refused(client: TestClient) -> None:
     """DNS rebinding: a page on evil.example resolving to 127.0.0.1 sends its own Host."""
     assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 400
+
+
+def test_confirming_a_proposal_needs_it_to_be_the_latest(tmp_path: Path) -> None:
+    """A confirmation names the proposal the operator saw: accepted while it is the latest
+    and the point matches; refused (409, nothing sent) once a newer click replaced it."""
+    settings = Settings(
+        data_dir=tmp_path, token=TOKEN, record=False, scene=True, viser_port=_free_port()
+    )
+    settings.allowed_hosts.append("testserver")
+    with TestClient(create_app(settings)) as c:
+        desk = c.app.state.console.scene.proposals  # type: ignore[attr-defined]
+        headers = lease(c)
+        first = desk.propose("inner_hull", 0.9, 0.75)
+        body = {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75, "proposal_id": first.id}
+        r = c.post("/api/setpoint", json=body, headers=headers)
+        assert r.status_code == 202, r.text
+        wrong_point = {**body, "u_m": 1.0}
+        r = c.post("/api/setpoint", json=wrong_point, headers=headers)
+        assert r.status_code == 409 and "not the point of proposal" in r.json()["detail"]
+        second = desk.propose("inner_hull", 1.0, 0.7)
+        r = c.post("/api/setpoint", json=body, headers=headers)
+        assert r.status_code == 409 and f"now #{second.id}" in r.json()["detail"]
+        assert c.get("/api/state").json()["setpoint"]["id"] == "sp-1"  # nothing new sent
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -404,7 +404,8 @@ export function initSetpoint() {
   );
   confirm.addEventListener("click", () => {
     if (!proposal || proposal.reachable !== true || Date.now() - proposalSeenAt < PROPOSAL_SETTLE_MS) return;
-    const point = { wall: proposal.wall, u_m: proposal.u_m, v_m: proposal.v_m };
+    // The server refuses it unless this is still the latest proposal (409 otherwise).
+    const point = { wall: proposal.wall, u_m: proposal.u_m, v_m: proposal.v_m, proposal_id: proposal.id };
     withBusy(confirm, () => sendSetpoint(point, `Proposal #${proposal.id}`));
   });
   $("proposal-edit").addEventListener("click", () => {
