@@ -326,6 +326,7 @@ class SceneView:
         self._geom_model, self._geom_data = self._visual_geometry()
         self._last_seq = -1
         self._latch_point: FloatArray | None = None
+        self._cone_for: str | None = None  # the setpoint the margin cone was drawn for
         self._proposal_dirty = threading.Event()
         self._last_click_s = -math.inf
         self.redraws = 0
@@ -577,7 +578,7 @@ class SceneView:
             )
         else:
             h["error"].points = segment
-        if h["cone"] is None or getattr(self, "_cone_for", None) != snap.setpoint_id:
+        if h["cone"] is None or self._cone_for != snap.setpoint_id:
             if h["cone"] is not None:
                 h["cone"].remove()
             verts, faces = cone_mesh(

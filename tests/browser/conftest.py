@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,8 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright, sync_playwright
 from playwright.sync_api import Error as PlaywrightError
+
+from tests.net import free_port
 
 CHROMIUM = Path(os.environ.get("ROBOSHIP_CHROMIUM", "/usr/bin/chromium"))
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -46,18 +47,12 @@ CHROMIUM_ARGS = [
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Console:
     """``roboship serve`` on the simulator in a subprocess, with an authenticated client."""
 
     def __init__(self, data_dir: Path) -> None:
-        self.port = _free_port()
-        self.viser_port = _free_port()
+        self.port = free_port()
+        self.viser_port = free_port()
         self.data_dir = data_dir
         self.token = TOKEN
         self.proc: subprocess.Popen[bytes] | None = None

@@ -6,7 +6,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,8 @@ import pytest
 import websockets
 from websockets.exceptions import WebSocketException
 
+from tests.net import free_port
+
 # The servers run in subprocesses that the tests kill -9 on purpose; their Popen objects
 # are reaped, but CPython still reports the pipes it made for exec errors.
 pytestmark = pytest.mark.filterwarnings(
@@ -29,17 +30,11 @@ TOKEN = "e2e-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Server:
     """``roboship serve`` on the simulator in a subprocess."""
 
     def __init__(self, data_dir: Path) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         self.data_dir = data_dir
         self.proc: subprocess.Popen[bytes] | None = None
 

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.settings import Settings
+from tests.net import free_port
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -292,7 +293,7 @@ def test_confirming_a_proposal_needs_it_to_be_the_latest(tmp_path: Path) -> None
     """A confirmation names the proposal the operator saw: accepted while it is the latest
     and the point matches; refused (409, nothing sent) once a newer click replaced it."""
     settings = Settings(
-        data_dir=tmp_path, token=TOKEN, record=False, scene=True, viser_port=_free_port()
+        data_dir=tmp_path, token=TOKEN, record=False, scene=True, viser_port=free_port()
     )
     settings.allowed_hosts.append("testserver")
     with TestClient(create_app(settings)) as c:
@@ -309,11 +310,3 @@ def test_confirming_a_proposal_needs_it_to_be_the_latest(tmp_path: Path) -> None
         r = c.post("/api/setpoint", json=body, headers=headers)
         assert r.status_code == 409 and f"now #{second.id}" in r.json()["detail"]
         assert c.get("/api/state").json()["setpoint"]["id"] == "sp-1"  # nothing new sent
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])

@@ -4,7 +4,6 @@ and a real viser server drawn from real snapshots."""
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -30,6 +29,7 @@ from server.scene import (
     wall_mesh,
     wall_pieces,
 )
+from tests.net import free_port
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +40,6 @@ def tank() -> Tank:
 @pytest.fixture(scope="module")
 def arm(tank: Tank) -> ArmModel:
     return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _verdict_in(desk: ProposalDesk) -> bool:
@@ -186,7 +180,7 @@ def test_the_view_draws_the_arm_where_the_snapshot_says(
     tank: Tank, arm: ArmModel, lockstep: ControlLoop
 ) -> None:
     latest: list[Snapshot | None] = [lockstep.tick_once()]
-    view = SceneView(arm, tank, lambda: latest[0], port=_free_port(), rate_hz=50.0)
+    view = SceneView(arm, tank, lambda: latest[0], port=free_port(), rate_hz=50.0)
     view.start()
     try:
         assert view.url.startswith("http://127.0.0.1:")
