@@ -57,6 +57,8 @@ class AlarmKind(StrEnum):
     ESTOP = "estop"
     PROTECTIVE_STOP = "protective_stop"
     CONTROLLER_FAULT = "controller_fault"
+    RECORDER = "recorder"
+    STALL = "stall"
 
 
 class Severity(StrEnum):
@@ -87,6 +89,8 @@ DEFAULT_SEVERITY: Mapping[AlarmKind, Severity] = MappingProxyType(
         AlarmKind.ESTOP: Severity.CRITICAL,
         AlarmKind.PROTECTIVE_STOP: Severity.CRITICAL,
         AlarmKind.CONTROLLER_FAULT: Severity.CRITICAL,
+        AlarmKind.RECORDER: Severity.WARNING,
+        AlarmKind.STALL: Severity.WARNING,
     }
 )
 

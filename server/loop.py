@@ -148,6 +148,23 @@ class InjectFault:
     value: float = 0.0
 
 
+@dataclass(frozen=True)
+class ExternalAlarm:
+    """Raise (``active``) or clear an alarm found by another thread (the recorder, say);
+    the loop thread owns the alarm book, so others report through the queue."""
+
+    kind: AlarmKind
+    source: str
+    message: str = ""
+    severity: Severity = Severity.WARNING
+    active: bool = True
+
+
+@dataclass(frozen=True)
+class AckAllAlarms:
+    """Acknowledge every latched alarm."""
+
+
 Command = (
     SetTarget
     | ClearTarget
@@ -159,6 +176,8 @@ Command = (
     | AckAlarm
     | RecoverServo
     | InjectFault
+    | ExternalAlarm
+    | AckAllAlarms
 )
 
 
@@ -827,6 +846,16 @@ class ControlLoop:
                 self._event(
                     {"type": "rejected", "command": "ack", "reason": f"no alarm {command.alarm_id}"}
                 )
+        elif isinstance(command, AckAllAlarms):
+            for alarm in self.alarms.ack_all(t):
+                self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
+        elif isinstance(command, ExternalAlarm):
+            if command.active:
+                self._alarm(command.kind, command.source, command.message, command.severity)
+            else:
+                cleared = self.alarms.clear(command.kind, command.source, t)
+                if cleared is not None:
+                    self._event({"type": "alarm", **self.alarms.to_dict(cleared)})
         elif isinstance(command, RecoverServo):
             self._recover(t, command.servo)
         elif isinstance(command, InjectFault):
