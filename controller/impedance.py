@@ -633,9 +633,11 @@ def initial_memory(arm: ArmModel, data: pin.Data, state: ArmState) -> Memory:
     )
 
 
-def release(memory: Memory, t_s: float) -> tuple[Memory, Transition]:
-    """Operator release of the latch: magnet off, stiff springs, no re-latch until a
-    new setpoint. The frozen torque fades out over the handover time."""
+def release(
+    memory: Memory, t_s: float, by: str = "operator"
+) -> tuple[Memory, Transition]:
+    """Release of the latch (by the operator or a mission): magnet off, stiff springs, no
+    re-latch until a new setpoint. The frozen torque fades out over the handover time."""
     fade = memory.task_torque_nm
     new = replace(
         memory,
@@ -648,7 +650,7 @@ def release(memory: Memory, t_s: float) -> tuple[Memory, Transition]:
         integral=np.zeros(NQ),
         steady_since_s=None,
     )
-    return new, Transition(stage=Stage.APPROACH, t_s=t_s, reason="operator released the latch")
+    return new, Transition(stage=Stage.APPROACH, t_s=t_s, reason=f"{by} released the latch")
 
 
 def _fade_torque(memory: Memory, t_s: float, handover_s: float = 0.5) -> FloatArray:

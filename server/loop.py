@@ -58,11 +58,26 @@ from hardware.realtime import promote_current_thread
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import PARK_Q_RAD
 from server.alarms import AlarmBook, AlarmKind, Severity
+from server.guards import (
+    ServoBlocker,
+    cause_present,
+    recover_group,
+    servo_blockers,
+)
 
 log = logging.getLogger(__name__)
 #: An e-stop park that has not arrived this long after its travel at park speed is
 #: taken as blocked [s].
 PARK_SETTLE_MARGIN_S = 10.0
+#: An e-stop while latched keeps the magnet on this long while the controller's torque
+#: is handed over to the joint hold [s]: the wall keeps the arm still meanwhile, so
+#: letting go afterwards starts no motion (letting go at once threw J5 at 0.62 rad/s).
+ESTOP_LATCHED_HANDOVER_S = 0.5
+#: ... and the controller's frozen integral (the real arm's load the nominal gravity
+#: misses, which the wall carried while latched) fades out over this much of the walk [s].
+ESTOP_FEEDFORWARD_FADE_S = 3.0
+#: The same tick error is logged with its traceback once, then summarised this often [s].
+ERROR_LOG_PERIOD_S = 10.0
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -115,7 +130,9 @@ class Resume:
 
 @dataclass(frozen=True)
 class ReleaseLatch:
-    """Operator release of the magnet latch."""
+    """Release of the magnet latch; ``by`` says who (``operator``, ``mission``)."""
+
+    by: str = "operator"
 
 
 @dataclass(frozen=True)
@@ -134,7 +151,8 @@ class AckAlarm:
 
 @dataclass(frozen=True)
 class RecoverServo:
-    """Rewrite a shut-down servo's Torque Limit (only once its cause has cleared)."""
+    """Rewrite a shut-down servo's Torque Limit (only once its cause has cleared); a J2
+    servo recovers the J2 pair (:func:`server.guards.recover_group`)."""
 
     servo: int
 
@@ -238,6 +256,13 @@ class Snapshot:
             (enabled in the gains *and* an obstacle model given to the loop),
             ``avoidance_requested`` (enabled in the gains), ``redundancy``,
             ``load_sharing``.
+        resume_blockers: Servo conditions that refuse resume and setpoints now
+            (:func:`server.guards.servo_blockers`); empty when every servo is fit.
+        torque_on: Whether the servos have torque (the last reading's; false after a
+            completed e-stop park and once stopped).
+        park: During ``estop_parking``: ``progress`` (0..1 of the travel), ``remaining_rad``
+            (the largest joint distance to the rest pose), ``worst_joint``, ``phase``
+            (``handover`` while a latched arm hands over to the hold, then ``walking``).
     """
 
     seq: int
@@ -257,6 +282,9 @@ class Snapshot:
     timing: Timing
     backend: str
     options: dict[str, bool] = field(default_factory=dict)
+    resume_blockers: tuple[ServoBlocker, ...] = ()
+    torque_on: bool = True
+    park: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form sent to clients and recorded (see server/schemas.py)."""
@@ -299,6 +327,9 @@ class Snapshot:
                 "p_desired_world_m": _round(tgt.p_desired_world_m),
             },
             "magnet_on": self.magnet_on,
+            "torque_on": self.torque_on,
+            "resume_blockers": [b.to_dict() for b in self.resume_blockers],
+            "park": self.park,
             "alarms": list(self.alarms),
             "collisions": list(self.collisions),
             "q_rad": None if r is None else _round(r.q_rad),
@@ -477,6 +508,19 @@ class ControlLoop:
         self._target: Target | None = None
         self._setpoint_id: str | None = None
         self._magnet = False
+        self._torque_on = False
+        self._last_command: ControlCommand | None = None
+        self._blockers: tuple[ServoBlocker, ...] = ()
+        self._last_reading: JointReading | None = None
+        self._bus_error = ""
+        # E-stop: (start time, torque at the stop) while a latched arm hands over.
+        self._handover: tuple[float, FloatArray] | None = None
+        # Feed-forward of a park from a latch: (torque [N·m], when its fade starts [s]).
+        self._park_ff: tuple[FloatArray, float] | None = None
+        self._park_travel_rad = 0.0
+        self._park_info: dict[str, Any] | None = None
+        # Repeated tick errors: (text, first time, count since the last log line).
+        self._error_log: tuple[str, float, int] | None = None
         self._transitions: deque[Transition] = deque(maxlen=50)
         self._colliding: set[str] = set()
         self._seq = 0
@@ -598,6 +642,8 @@ class ControlLoop:
             reading = self.backend.read()
             self._memory = initial_memory(self.arm, self._data, _state(reading))
             self.backend.enable_torque()
+            self._torque_on = True
+            self._last_reading = reading
         except BaseException:
             self.backend.close()
             raise
@@ -674,6 +720,7 @@ class ControlLoop:
             except Exception:
                 log.exception("closing the backend")
             self._state = LoopState.STOPPED
+            self._torque_on = False
             self._publish(self.clock.now(), None, None)
 
     def _tick(self, t: float) -> None:
@@ -681,9 +728,14 @@ class ControlLoop:
             self._drain_commands(t)
             try:
                 reading = self.backend.read()
+                _check_finite(reading)
             except CommunicationError as exc:
                 self._read_failed(t, exc)
                 return
+            self._last_reading = reading
+            self._torque_on = bool(reading.torque_enabled)
+            self._blockers = servo_blockers(reading)
+            self._bus_error = ""
             if self._consecutive_comm:
                 self.alarms.clear(AlarmKind.COMMUNICATION, "bus", t)
             self._consecutive_comm = 0
@@ -698,9 +750,36 @@ class ControlLoop:
             self._collision_alarms(t)
             diag = self._control(t, reading)
             self._publish(t, reading, diag)
+            if self._error_log is not None:
+                self._log_error_summary(t, final=True)
         except Exception as exc:
-            log.exception("control loop tick failed")
+            self._log_tick_error(t, exc)
             self._fault(t, exc)
+
+    def _log_tick_error(self, t: float, exc: BaseException) -> None:
+        """The first occurrence of an error with its traceback; repeats only counted
+        and summarised every :data:`ERROR_LOG_PERIOD_S` (a fault repeating every tick
+        must not write a traceback 100 times a second)."""
+        text = f"{type(exc).__name__}: {exc}"
+        if self._error_log is None or self._error_log[0] != text:
+            if self._error_log is not None:
+                self._log_error_summary(t, final=True)
+            log.error("control loop tick failed", exc_info=exc)
+            self._error_log = (text, t, 0)
+            return
+        first, count = self._error_log[1], self._error_log[2] + 1
+        self._error_log = (text, first, count)
+        if t - first >= ERROR_LOG_PERIOD_S:
+            self._log_error_summary(t, final=False)
+
+    def _log_error_summary(self, t: float, *, final: bool) -> None:
+        assert self._error_log is not None
+        text, first, count = self._error_log
+        if count:
+            log.error(
+                "control loop tick failed %d more times in %.1f s: %s", count, t - first, text
+            )
+        self._error_log = None if final else (text, t, 0)
 
     def _control(self, t: float, reading: JointReading) -> Diagnostics | None:
         state = _state(reading)
@@ -711,15 +790,21 @@ class ControlLoop:
                 self._blocked_hold = self._hold(state, self._blocked_hold)
             return None
         if self._state is LoopState.ESTOP_PARKING:
+            if self._handover is not None:
+                self._estop_handover(t, state)
+                return None
             if self._park is None:
                 self._park = start_park(state)
                 travel = float(np.abs(self._park_q - np.asarray(state.q_rad)).max())
+                self._park_travel_rad = travel
                 self._park_deadline_s = (
                     t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S
                 )
             elif t > self._park_deadline_s:
                 self._park_blocked(t, state)
                 return None
+            if self._park_ff is not None and not math.isfinite(self._park_ff[1]):
+                self._park_ff = (self._park_ff[0], t)  # the walk begins: start the fade
             command, self._park, parked = park_step(
                 self.arm,
                 self._data,
@@ -728,10 +813,23 @@ class ControlLoop:
                 self._park_gains,
                 self._park,
                 self._gains.torque_limit_nm,
+                self._park_feedforward(t),
             )
             self._send(command)
+            off = np.abs(self._park_q - np.asarray(state.q_rad))
+            worst = int(np.argmax(off))
+            remaining = float(off[worst])
+            travel = max(self._park_travel_rad, 1e-9)
+            self._park_info = {
+                "phase": "walking",
+                "progress": round(min(max(1.0 - remaining / travel, 0.0), 1.0), 3),
+                "remaining_rad": round(remaining, 4),
+                "worst_joint": f"J{worst + 1}",
+            }
             if parked:
                 self.backend.disable_torque()
+                self._torque_on = False
+                self._park_info = None
                 self._state = LoopState.ESTOPPED
                 self._reason = "parked and torque off (emergency stop); resume to re-enable"
                 self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
@@ -785,7 +883,58 @@ class ControlLoop:
             self.alarms.clear(AlarmKind.COLLISION, source, t)
         self._colliding = set(now)
 
+    def _estop_handover(self, t: float, state: ArmState) -> None:
+        """E-stop while latched: the magnet stays on while the torque fades from the
+        controller's last command to a joint hold of the measured pose; then the magnet
+        lets go and the park walks from where the arm is."""
+        assert self._handover is not None
+        t0, tau_from = self._handover
+        if self._fault_hold is None:
+            self._fault_hold = (np.array(state.q_rad), start_park(state))
+        q_hold, memory = self._fault_hold
+        hold, memory, _ = park_step(
+            self.arm,
+            self._data,
+            state,
+            q_hold,
+            self._park_gains,
+            memory,
+            self._gains.torque_limit_nm,
+            self._park_feedforward(t),
+        )
+        self._fault_hold = (q_hold, memory)
+        k = min(max((t - t0) / ESTOP_LATCHED_HANDOVER_S, 0.0), 1.0)
+        done = k >= 1.0
+        self._send(
+            ControlCommand(
+                torque_nm=(1.0 - k) * tau_from + k * hold.torque_nm,
+                q6_goal_rad=hold.q6_goal_rad,
+                magnet_on=not done,
+            )
+        )
+        self._park_info = {
+            "phase": "handover",
+            "progress": 0.0,
+            "remaining_rad": round(float(np.abs(self._park_q - state.q_rad).max()), 4),
+            "worst_joint": f"J{int(np.argmax(np.abs(self._park_q - state.q_rad))) + 1}",
+        }
+        if done:
+            self._handover = None
+            self._fault_hold = None
+            self._park = None  # the walk starts from the pose at the next tick
+
+    def _park_feedforward(self, t: float) -> FloatArray | None:
+        if self._park_ff is None:
+            return None
+        tau, t_fade = self._park_ff
+        k = 1.0 if not math.isfinite(t_fade) else 1.0 - (t - t_fade) / ESTOP_FEEDFORWARD_FADE_S
+        if k <= 0.0:
+            self._park_ff = None
+            return None
+        return np.asarray(tau * k)
+
     def _send(self, command: ControlCommand) -> None:
+        self._last_command = command
         if command.magnet_on != self._magnet:
             self.backend.set_magnet(command.magnet_on)
             self._magnet = command.magnet_on
@@ -801,17 +950,34 @@ class ControlLoop:
                 command = self._commands.get_nowait()
             except queue.Empty:
                 return
-            self._apply(t, command)
+            try:
+                self._apply(t, command)
+            except CommunicationError as exc:
+                # A command that reads or writes the bus (resume, recover) and finds it
+                # gone is refused; the loop itself goes on (the tick's read decides).
+                self._event(
+                    {
+                        "type": "rejected",
+                        "command": type(command).__name__,
+                        "reason": f"the bus did not answer ({exc}); check it and try again",
+                    }
+                )
 
     def _apply(self, t: float, command: Command) -> None:
         moving_allowed = self._state is LoopState.RUNNING
         if isinstance(command, SetTarget):
-            if not moving_allowed:
+            refusal = (
+                f"loop is {self._state.value}: resume first"
+                if not moving_allowed
+                else _blocked_text(self._blockers)
+            )
+            if refusal:
                 self._event(
                     {
                         "type": "rejected",
                         "command": "setpoint",
-                        "reason": f"loop is {self._state.value}: resume first",
+                        "setpoint_id": command.setpoint_id,
+                        "reason": refusal,
                     }
                 )
                 return
@@ -826,7 +992,7 @@ class ControlLoop:
             self._resume(t)
         elif isinstance(command, ReleaseLatch):
             if self._memory is not None and self._memory.stage is Stage.COMPLIANT:
-                self._memory, transition = release(self._memory, t)
+                self._memory, transition = release(self._memory, t, command.by)
                 self._transitions.append(transition)
                 self._event(
                     {
@@ -908,56 +1074,135 @@ class ControlLoop:
     def _enter_estop(self, reason: str) -> None:
         if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED):
             return
+        latched = (
+            self._magnet
+            and self._memory is not None
+            and self._memory.stage is Stage.COMPLIANT
+            and self._last_command is not None
+        )
         self._target, self._setpoint_id = None, None
         self._park = None  # started from the measured pose at the next reading
         self._blocked_hold = None
+        self._fault_hold = None
+        self._park_travel_rad = 0.0
+        self._handover = None
+        self._park_ff = None
+        if latched:
+            assert self._last_command is not None
+            assert self._memory is not None
+            self._handover = (self.clock.now(), np.array(self._last_command.torque_nm))
+            self._park_ff = (np.array(self._memory.constant_nm), math.inf)
         self._state = LoopState.ESTOP_PARKING
-        self._reason = f"{reason}: holding, parking slowly, then torque off"
+        self._reason = f"{reason}: holding, parking slowly, then torque off" + (
+            " (latched: the magnet lets go once the hold has taken over)" if latched else ""
+        )
         self._alarm(AlarmKind.ESTOP, "operator", self._reason, Severity.CRITICAL)
 
     def _resume(self, t: float) -> None:
         if self._state is LoopState.RUNNING:
             return
+        if self._state in (LoopState.ESTOP_PARKING, LoopState.STOPPED, LoopState.STARTING):
+            self._reject("resume", f"the loop is {self._state.value}: wait until it ends")
+            return
         reading = self.backend.read()
+        _check_finite(reading)
+        blockers = servo_blockers(reading)
+        if blockers:
+            self._blockers = blockers
+            self._reject("resume", _blocked_text(blockers))
+            return
         if self._state is LoopState.ESTOPPED and self._blocked_hold is None:
             self.backend.enable_torque()
+            self._torque_on = True
         self._blocked_hold = None
-        self._memory = initial_memory(self.arm, self._data, _state(reading))
-        self._target, self._setpoint_id = None, None
-        self._magnet = bool(reading.magnet_on)
+        self._fault_hold = None
+        was = self._state
+        latched = (
+            was is LoopState.PROTECTIVE_STOP
+            and self._memory is not None
+            and self._memory.stage is Stage.COMPLIANT
+            and self._target is not None
+            and bool(reading.magnet_on)
+        )
+        if latched:
+            # The stop kept the latch (the magnet holds the arm on the wall): resume
+            # keeps it too, with the setpoint and the compliant stage.
+            self._reason = "resumed: staying latched on the wall; release to move on"
+        else:
+            self._memory = initial_memory(self.arm, self._data, _state(reading))
+            self._target, self._setpoint_id = None, None
+            self._magnet = bool(reading.magnet_on)
+            self._reason = "resumed: holding the measured pose; send a setpoint to move"
+            transition = Transition(stage=Stage.HOLD, t_s=t, reason=self._reason)
+            self._transitions.append(transition)
+            self._event(
+                {"type": "stage", "stage": Stage.HOLD.value, "t_s": t, "reason": self._reason}
+            )
         self._state = LoopState.RUNNING
-        self._reason = "resumed: holding the measured pose; send a setpoint to move"
         self.alarms.clear(AlarmKind.PROTECTIVE_STOP, "loop", t)
         self.alarms.clear(AlarmKind.ESTOP, "operator", t)
         self.alarms.clear(AlarmKind.ESTOP, "park", t)
         self.alarms.clear(AlarmKind.CONTROLLER_FAULT, "loop", t)
         self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
 
+    def _reject(self, command: str, reason: str, **extra: Any) -> None:
+        self._event({"type": "rejected", "command": command, "reason": reason, **extra})
+
     def _recover(self, t: float, servo: int) -> None:
         if not 0 <= servo < len(SERVOS):
-            self._event({"type": "rejected", "command": "recover", "reason": f"no servo {servo}"})
+            self._reject("recover", f"no servo {servo} (bus order 0..{len(SERVOS) - 1})")
             return
+        group = recover_group(servo)
+        names = " and ".join(SERVOS[i].name for i in group)
         reading = self.backend.read()
-        name = SERVOS[servo].name
-        errors = ServoError(int(reading.errors[servo]))
-        cooling = reading.temperature_c[servo] > 75.0
-        if errors & (ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE) or cooling:
+        _check_finite(reading)
+        causes = [c for i in group if (c := cause_present(reading, i)) is not None]
+        if causes:
+            reason = "; ".join(causes)
+            self._event({"type": "recover", "servo": names, "outcome": "refused", "reason": reason})
+            return
+        # Both servos of joint 2 in the same tick: one alone would carry the whole joint
+        # and overload again before the other is back.
+        for i in group:
+            self.backend.restore_torque_limit(i)
+        after = self.backend.read()
+        _check_finite(after)
+        still = [SERVOS[i].name for i in group if after.torque_limit[i] <= 0.0]
+        if still:
             self._event(
                 {
-                    "type": "rejected",
-                    "command": "recover",
-                    "reason": f"{name}: the cause is still present ({errors!r}, "
-                    f"{reading.temperature_c[servo]:.0f} °C); wait",
+                    "type": "recover",
+                    "servo": names,
+                    "outcome": "refused",
+                    "reason": f"{', '.join(still)} still read Torque Limit 0 after the "
+                    "rewrite: check the servo and its cable",
                 }
             )
             return
-        self.backend.restore_torque_limit(servo)
-        after = self.backend.read()
-        if self._memory is not None and self._state is not LoopState.ESTOPPED:
+        latched = (
+            self._memory is not None
+            and self._memory.stage is Stage.COMPLIANT
+            and bool(after.magnet_on)
+            and self._target is not None
+        )
+        if self._memory is not None and self._state is not LoopState.ESTOPPED and not latched:
             # The joint comes back where it sagged to: hold there, no jump.
             self._memory = initial_memory(self.arm, self._data, _state(after))
             self._target, self._setpoint_id = None, None
-        self._event({"type": "recovered", "servo": name, "t_s": t})
+        self._blockers = servo_blockers(after)
+        if self._state is LoopState.FAULTED:
+            self._fault_hold = None  # hold where the arm is now
+        left = _blocked_text(self._blockers)
+        self._event(
+            {
+                "type": "recover",
+                "servo": names,
+                "outcome": "done",
+                "reason": "torque limit restored"
+                + (f"; resume is still blocked: {left}" if left else "; you may resume"),
+                "t_s": t,
+            }
+        )
 
     def _inject(self, command: InjectFault) -> None:
         backend: Any = self.backend
@@ -980,6 +1225,8 @@ class ControlLoop:
     # --- failures ------------------------------------------------------------------------------
 
     def _read_failed(self, t: float, exc: CommunicationError) -> None:
+        self._bus_error = str(exc)
+        self._blockers = servo_blockers(None, bus_error=self._bus_error)
         self._comm_failures += 1
         self._consecutive_comm += 1
         self._alarm(AlarmKind.COMMUNICATION, "bus", f"bus read failed: {exc}", Severity.WARNING)
@@ -1058,6 +1305,9 @@ class ControlLoop:
             ),
             backend=self.backend_name,
             options=self._options(),
+            resume_blockers=self._blockers,
+            torque_on=self._torque_on,
+            park=self._park_info if self._state is LoopState.ESTOP_PARKING else None,
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:
@@ -1074,6 +1324,22 @@ def _options_of(gains: Gains, has_obstacles: bool) -> dict[str, bool]:
         "redundancy": gains.redundancy_enabled,
         "load_sharing": gains.load_sharing_enabled,
     }
+
+
+def _blocked_text(blockers: tuple[ServoBlocker, ...]) -> str:
+    """The refusal for a command that would move the arm ("" when nothing blocks)."""
+    if not blockers:
+        return ""
+    return "a servo cannot hold the arm: " + "; ".join(b.sentence for b in blockers)
+
+
+def _check_finite(reading: JointReading) -> None:
+    """A reading with a non-finite value is a failed read (the controller must not see
+    it); it clears by itself once the values are real numbers again."""
+    for name in ("q_rad", "dq_rad_s", "temperature_c", "voltage_v", "load", "torque_limit"):
+        values = getattr(reading, name)
+        if not np.all(np.isfinite(values)):
+            raise CommunicationError(f"the bus returned non-finite {name}: {values.tolist()}")
 
 
 def _state(reading: JointReading) -> ArmState:
