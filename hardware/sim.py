@@ -34,6 +34,7 @@ Time comes from an injected :class:`~hardware.clock.Clock`: each ``read`` and
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -70,6 +71,16 @@ PARK_Q_RAD: tuple[float, ...] = (0.0, 1.35, -2.45, 0.0, 1.0, 0.0)
 _SJ = np.array(SERVO_JOINT)
 _MX106 = np.array([s.spec.torque_mode for s in SERVOS])
 _J2_MASTER, _J2_SLAVE, _J6 = 1, 2, 6
+
+#: Temperatures fault injection accepts [°C]: colder than a ballast tank in service gets
+#: (the MX-106 is rated from −5 °C) up to well past the 80 °C Temperature Limit (the
+#: register's own maximum is 100 °C), so any overheat can be injected; hotter than 120 °C a
+#: servo is destroyed, not shut down.
+FAULT_TEMPERATURE_RANGE_C: tuple[float, float] = (-20.0, 120.0)
+#: Supply voltages fault injection accepts [V]: from a lost supply (0 V) to 25.5 V, the
+#: largest Present Voltage (one byte of 0.1 V) and a 24 V supply wired by mistake; the
+#: Min/Max Voltage Limits of a 12 V MX-106 (6–16 V) lie inside, so both alarms can be hit.
+FAULT_VOLTAGE_RANGE_V: tuple[float, float] = (0.0, 25.5)
 # Servo → joint summation matrix (6 × 7): joint torque = S @ servo torque.
 _S = np.zeros((NQ, N_SERVOS))
 _S[_SJ, np.arange(N_SERVOS)] = 1.0
@@ -619,25 +630,41 @@ class SimulatedArm:
     # --- fault injection and ground truth (simulator only) --------------------------------
 
     def set_supply_voltage(self, voltage_v: float) -> None:
-        """Change the supply voltage at no load [V] (fault injection)."""
-        if not math.isfinite(voltage_v) or voltage_v < 0.0:
-            raise ValueError("supply voltage must be finite and non-negative")
+        """Change the supply voltage at no load [V] (fault injection).
+
+        Raises:
+            ValueError: ``voltage_v`` is not a finite number in
+                :data:`FAULT_VOLTAGE_RANGE_V`.
+        """
+        volts = _fault_value("voltage_v", voltage_v, FAULT_VOLTAGE_RANGE_V, "V")
         self.advance_to(self._clock.now())
-        self._supply_v = float(voltage_v)
+        self._supply_v = volts
 
     def set_temperature(self, servo: int, temperature_c: float) -> None:
-        """Force one servo's temperature [°C] (fault injection: a hot servo)."""
+        """Force one servo's temperature [°C] (fault injection: a hot servo).
+
+        Raises:
+            ValueError: ``servo`` is not a bus index 0–6, or ``temperature_c`` is not a
+                finite number in :data:`FAULT_TEMPERATURE_RANGE_C`.
+        """
+        i = _servo_index(servo)
+        celsius = _fault_value("temperature_c", temperature_c, FAULT_TEMPERATURE_RANGE_C, "°C")
         self.advance_to(self._clock.now())
-        self._temp_c[servo] = float(temperature_c)
+        self._temp_c[i] = celsius
         self._faults()
 
     def force_overload(self, servo: int) -> None:
-        """Trip an overload shutdown on one servo now (fault injection)."""
+        """Trip an overload shutdown on one servo now (fault injection).
+
+        Raises:
+            ValueError: ``servo`` is not a bus index 0–6.
+        """
+        i = _servo_index(servo)
         self.advance_to(self._clock.now())
-        self._sat_time_s[servo] = self.config.overload_dwell_s
-        self._errors[servo] |= int(ServoError.OVERLOAD)
+        self._sat_time_s[i] = self.config.overload_dwell_s
+        self._errors[i] |= int(ServoError.OVERLOAD)
         if self.config.shutdown_mask & ServoError.OVERLOAD:
-            self._limit[servo] = 0.0
+            self._limit[i] = 0.0
         self._refresh_servos()
 
     @property
@@ -1074,3 +1101,28 @@ def default_sim(
     from controller.tank import load_tank
 
     return SimulatedArm(clock, tank=load_tank(tank_path), config=config)
+
+
+def _servo_index(servo: object) -> int:
+    """A fault's servo as a bus index 0–6; a float (``1.0``, ``-0.0``) or a bool is refused
+    rather than taken for an index."""
+    if isinstance(servo, bool | float) or not hasattr(servo, "__index__"):
+        raise ValueError(f"servo must be an integer bus index 0..{N_SERVOS - 1} (got {servo!r})")
+    i = operator.index(servo)
+    if not 0 <= i < N_SERVOS:
+        raise ValueError(f"servo must be an integer bus index 0..{N_SERVOS - 1} (got {i})")
+    return i
+
+
+def _fault_value(name: str, value: object, bounds: tuple[float, float], unit: str) -> float:
+    """A fault-injection value checked against its physical range (finite, in ``bounds``)."""
+    lo, hi = bounds
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}] {unit} (got {value!r})")
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond any float
+        v = math.inf if value > 0 else -math.inf
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ValueError(f"{name} must be finite, in [{lo:g}, {hi:g}] {unit} (got {v!r})")
+    return v

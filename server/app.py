@@ -249,6 +249,11 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
 
 def _install_errors(app: FastAPI) -> None:
     """The one place where errors become HTTP statuses."""
+    from server.errors import install_validation_errors
+
+    # Strict JSON bodies (no NaN, Infinity, 1e999, lone surrogates) and 422s that never
+    # echo what cannot be serialised.
+    install_validation_errors(app)
 
     def problem(status: int, detail: str, field_name: str = "", **extra: Any) -> JSONResponse:
         return JSONResponse(

@@ -5,7 +5,18 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictInt,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from hardware.servos import N_SERVOS
+from hardware.sim import FAULT_TEMPERATURE_RANGE_C, FAULT_VOLTAGE_RANGE_V
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
@@ -127,12 +138,45 @@ class MissionRequest(_Strict):
     points: Annotated[list[MissionPointModel], Field(min_length=1, max_length=200)]
 
 
+#: ``POST /api/sim/fault`` ``overheat`` with ``value`` 0 (or left out) heats to this [°C].
+DEFAULT_OVERHEAT_C = 85.0
+
+
 class FaultRequest(_Strict):
-    """``POST /api/sim/fault`` (simulator only)."""
+    """``POST /api/sim/fault`` (simulator only).
+
+    ``servo`` is a bus index (0 = J1, 1 = J2 master, 2 = J2 slave, … 6 = J6), a JSON
+    integer: ``1.0``, ``-0.0`` or ``true`` are refused rather than taken for an index.
+    ``value`` is bounded to what the hardware can physically see (the ranges of
+    :mod:`hardware.sim`): ``overheat`` a temperature in [−20, 120] °C (0 or left out:
+    85 °C), ``voltage`` a supply voltage in [0, 25.5] V; ``overload`` takes none.
+    """
 
     kind: Literal["overload", "overheat", "voltage"]
-    servo: Annotated[int, Field(ge=0, le=6)] = 0
+    servo: Annotated[StrictInt, Field(ge=0, le=N_SERVOS - 1)] = 0
     value: Finite = 0.0
+
+    @field_validator("value")
+    @classmethod
+    def _physical(cls, value: float, info: ValidationInfo) -> float:
+        kind = info.data.get("kind")  # validated first (field order); absent if it failed
+        if kind == "overload" and value != 0.0:
+            raise ValueError("not used for an overload: leave it out")
+        if kind == "overheat" and value != 0.0:
+            lo, hi = FAULT_TEMPERATURE_RANGE_C
+            if not lo <= value <= hi:
+                raise ValueError(
+                    f"an overheat temperature must be in [{lo:g}, {hi:g}] °C "
+                    f"(0 or left out: {DEFAULT_OVERHEAT_C:g} °C), got {value:g}"
+                )
+        if kind == "voltage":
+            lo, hi = FAULT_VOLTAGE_RANGE_V
+            if not lo <= value <= hi:
+                raise ValueError(
+                    f"a supply voltage must be in [{lo:g}, {hi:g}] V "
+                    f"(a 12 V MX-106 supply), got {value:g}"
+                )
+        return value
 
 
 class LeaseInfo(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -390,3 +391,61 @@ def test_link_contact_is_passive() -> None:
     assert exchanged > 0.5
     assert max(energies) <= e0 + 0.01 * exchanged
     assert energies[-1] < e0 - 0.1 * exchanged  # the damper took some
+
+
+# --- fault injection is bounded to physical values (issue 12, item 2) ---------------------------
+
+
+@pytest.mark.parametrize(
+    "volts", [math.nan, math.inf, -math.inf, 1e308, -0.5, 25.6, 10**400, "12", True, None]
+)
+def test_supply_voltage_outside_its_physical_range_is_refused_and_changes_nothing(
+    volts: object,
+) -> None:
+    sim, clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    with pytest.raises(ValueError, match=r"voltage_v .*\[0, 25\.5\] V"):
+        sim.set_supply_voltage(volts)  # type: ignore[arg-type]
+    clock.sleep_until(0.05)
+    r = sim.read()
+    assert np.isfinite(r.voltage_v).all() and r.voltage_v.min() > 11.0
+    assert not np.any(r.errors & ServoError.INPUT_VOLTAGE)
+
+
+@pytest.mark.parametrize("celsius", [math.nan, math.inf, -math.inf, 1e308, -20.5, 120.5, 10**400])
+def test_temperature_outside_its_physical_range_is_refused_and_changes_nothing(
+    celsius: float,
+) -> None:
+    sim, _clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    with pytest.raises(ValueError, match=r"temperature_c .*\[-20, 120\] °C"):
+        sim.set_temperature(6, celsius)
+    r = sim.read()
+    assert np.isfinite(r.temperature_c).all() and r.temperature_c.max() < 40.0
+    assert r.torque_limit.min() == 1.0
+
+
+@pytest.mark.parametrize("servo", [-1, 7, -0.0, 1.0, True, False, "1", None, np.float64(2.0)])
+def test_a_fault_on_a_servo_that_is_not_an_integer_bus_index_is_refused(servo: object) -> None:
+    sim, _clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    with pytest.raises(ValueError, match=r"servo must be an integer bus index 0\.\.6"):
+        sim.force_overload(servo)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"servo must be an integer bus index 0\.\.6"):
+        sim.set_temperature(servo, 85.0)  # type: ignore[arg-type]
+    r = sim.read()
+    assert r.torque_limit.min() == 1.0 and not np.any(r.errors & ServoError.OVERLOAD)
+
+
+def test_the_ends_of_the_fault_ranges_are_accepted_and_act() -> None:
+    sim, clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    sim.set_temperature(np.int64(6), 120.0)  # a numpy index is an integer index
+    sim.set_temperature(0, -20.0)
+    sim.force_overload(3)
+    sim.set_supply_voltage(25.5)
+    clock.sleep_until(0.05)
+    r = sim.read()
+    assert r.torque_limit[6] == 0.0 and r.errors[6] & ServoError.OVERHEATING
+    assert r.torque_limit[3] == 0.0 and r.errors[3] & ServoError.OVERLOAD
+    assert r.temperature_c[0] < 0.0
+    assert np.all(r.errors & ServoError.INPUT_VOLTAGE) and r.voltage_v.max() > 16.0
+    sim.set_supply_voltage(0.0)  # the supply lost
+    clock.sleep_until(0.1)
+    assert np.isfinite(sim.read().q_rad).all()

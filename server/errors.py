@@ -1,0 +1,274 @@
+"""Request bodies that are not plain JSON, and 422s that can always be sent.
+
+Python's ``json`` module, which FastAPI uses to decode bodies, accepts more than
+JSON (RFC 8259): the literals ``NaN``, ``Infinity`` and ``-Infinity``, numbers
+beyond a double (``1e999`` becomes ``inf``) and lone UTF-16 surrogates
+(``"\\ud800"``), which are not Unicode text. Such values then either reach a
+route (a surrogate in a wall name or a lease holder cannot be encoded into any
+answer or stored in SQLite) or fail validation, and FastAPI's default 422 echoes
+the input, which cannot be serialised either: a 500 either way.
+
+:func:`install_validation_errors` closes both doors:
+
+* :class:`StrictJsonBody`, an ASGI middleware, decodes every body sent as JSON
+  (no content type, or ``application/json``/``…+json``, as FastAPI decides)
+  strictly first and answers **422** with the field's location and what to send
+  instead, before any route, dependency or command sees it. Other bodies pass
+  untouched.
+* A ``RequestValidationError`` handler keeps FastAPI's 422 shape
+  (``{"detail": [{"type", "loc", "msg", "input"?, "ctx"?}]}``, which the page
+  flattens) but echoes an ``input`` only if it is plain, finite, encodable JSON,
+  and turns ``ctx`` values into text.
+"""
+
+from __future__ import annotations
+
+import email.message
+import json
+import math
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+#: Most problems listed in one 422 (a hostile body may have thousands).
+MAX_PROBLEMS = 20
+#: Longest text echoed from the input in a message [characters].
+_ECHO_MAX = 80
+
+
+class _Rejected:
+    """Stands in for a value that strict JSON has no place for, while the tree is walked."""
+
+    __slots__ = ("literal",)
+
+    def __init__(self, literal: str) -> None:
+        self.literal = literal
+
+
+def json_body_problems(body: bytes) -> list[dict[str, Any]]:
+    """What makes ``body`` not strict JSON, as FastAPI-style error records (empty if fine).
+
+    Refused: bytes that are not UTF-8/16/32 text, syntax errors, ``NaN``/``Infinity``/
+    ``-Infinity``, numbers beyond a double (``1e999``), integers too long to convert,
+    nesting too deep to decode, and strings or keys with a lone surrogate.
+
+    Args:
+        body: The raw request body.
+
+    Returns:
+        Up to :data:`MAX_PROBLEMS` records ``{"type": "json_invalid", "loc": ["body",
+        …], "msg": …}``; ``loc`` names the field (keys and indices) where known.
+    """
+    try:
+        tree = json.loads(body, parse_constant=_rejected_constant, parse_float=_finite_float)
+    except json.JSONDecodeError as exc:
+        return [_problem(["body", exc.pos], f"JSON decode error: {exc.msg}", error=exc.msg)]
+    except UnicodeDecodeError as exc:
+        return [
+            _problem(
+                ["body", exc.start],
+                "the body is not UTF-8 text (JSON must be): invalid byte "
+                f"0x{body[exc.start]:02x} at offset {exc.start}"
+                if exc.start < len(body)
+                else "the body is not UTF-8 text (JSON must be)",
+            )
+        ]
+    except RecursionError:
+        return [_problem(["body"], "JSON nested too deeply to decode")]
+    except ValueError as exc:  # e.g. an integer literal with more than 4300 digits
+        return [_problem(["body"], f"JSON number cannot be decoded: {_safe_text(str(exc))}")]
+    problems: list[dict[str, Any]] = []
+    for loc, message in _walk(tree):
+        problems.append(_problem(["body", *loc], message))
+        if len(problems) >= MAX_PROBLEMS:
+            break
+    return problems
+
+
+def _rejected_constant(literal: str) -> _Rejected:
+    return _Rejected(literal)
+
+
+def _finite_float(text: str) -> float | _Rejected:
+    value = float(text)
+    return value if math.isfinite(value) else _Rejected(text)
+
+
+def _walk(tree: Any) -> Iterator[tuple[list[str | int], str]]:
+    """Depth-first (no recursion: the decoder already bounded the depth, this must not
+    hit Python's limit first) over a decoded body, yielding each bad value's path."""
+    stack: list[tuple[list[str | int], Any]] = [([], tree)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, _Rejected):
+            yield path, _constant_message(value.literal)
+        elif isinstance(value, str):
+            bad = _surrogate_at(value)
+            if bad is not None:
+                yield path, _surrogate_message("string", value, bad)
+        elif isinstance(value, dict):
+            items = list(value.items())
+            for key, item in reversed(items):
+                bad = _surrogate_at(key)
+                if bad is not None:
+                    yield [*path, _safe_text(key)], _surrogate_message("key", key, bad)
+                    continue
+                stack.append(([*path, key], item))
+        elif isinstance(value, list):
+            for index in range(len(value) - 1, -1, -1):
+                stack.append(([*path, index], value[index]))
+
+
+def _constant_message(literal: str) -> str:
+    if literal in ("NaN", "Infinity", "-Infinity"):
+        return f"{literal} is not JSON (RFC 8259 has no NaN or Infinity): send a finite number"
+    return (
+        f"{_safe_text(literal)[:_ECHO_MAX]} is beyond the range of a double (it would be "
+        "infinite): send a finite number"
+    )
+
+
+def _surrogate_at(text: str) -> int | None:
+    """Index of the first lone surrogate in ``text``, or ``None`` if it is Unicode text."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        return exc.start
+    return None
+
+
+def _surrogate_message(what: str, text: str, index: int) -> str:
+    return (
+        f"the {what} has a lone UTF-16 surrogate (\\u{ord(text[index]):04x} at character "
+        f"{index}), which is not Unicode text: send valid UTF-8"
+    )
+
+
+def _problem(loc: list[Any], msg: str, **ctx: str) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "json_invalid", "loc": loc, "msg": msg}
+    if ctx:
+        out["ctx"] = ctx
+    return out
+
+
+def _safe_text(text: str) -> str:
+    """``text`` with anything that is not encodable Unicode as ``\\uXXXX`` escapes."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _json_safe(value: Any) -> bool:
+    """Whether ``value`` encodes as strict JSON in UTF-8 (finite numbers, Unicode text)."""
+    try:
+        json.dumps(value, allow_nan=False, ensure_ascii=False).encode("utf-8")
+    except (TypeError, ValueError, RecursionError):
+        return False
+    return True
+
+
+def sanitize_errors(errors: Any) -> list[dict[str, Any]]:
+    """pydantic/FastAPI validation errors made safe to send: ``type``, ``loc`` and ``msg``
+    as text, ``input`` only when it is plain finite JSON, ``ctx`` values as text."""
+    out: list[dict[str, Any]] = []
+    for error in list(errors)[: MAX_PROBLEMS * 5]:
+        if not isinstance(error, dict):
+            out.append({"type": "value_error", "loc": ["body"], "msg": _safe_text(str(error))})
+            continue
+        loc = [
+            part if isinstance(part, int) and not isinstance(part, bool) else _safe_text(str(part))
+            for part in error.get("loc", ())
+        ]
+        record: dict[str, Any] = {
+            "type": _safe_text(str(error.get("type", "value_error"))),
+            "loc": loc,
+            "msg": _safe_text(str(error.get("msg", ""))),
+        }
+        if "input" in error and _json_safe(error["input"]):
+            record["input"] = error["input"]
+        ctx = error.get("ctx")
+        if isinstance(ctx, dict):
+            record["ctx"] = {
+                _safe_text(str(k)): v
+                if isinstance(v, int | str | bool) and _json_safe(v)
+                else _safe_text(str(v))
+                for k, v in ctx.items()
+            }
+        out.append(record)
+    return out
+
+
+async def _validation_failed(_: Request, exc: Exception) -> JSONResponse:
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else [str(exc)]
+    return JSONResponse(status_code=422, content={"detail": sanitize_errors(errors)})
+
+
+class StrictJsonBody:
+    """ASGI middleware: a request body sent as JSON must be strict JSON (422 if not).
+
+    "Sent as JSON" is what FastAPI would decode as JSON: a non-empty body with no
+    content type, or ``application/json`` / ``application/…+json``. Checked whatever
+    the route (one that takes no body gets the same 422: its client sent something
+    that is not JSON), before routing, dependencies and the route run.
+
+    Args:
+        app: The next ASGI app.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not _sent_as_json(scope):
+            await self.app(scope, receive, send)
+            return
+        messages: list[Message] = []
+        body = bytearray()
+        while True:
+            message = await receive()
+            messages.append(message)
+            if message["type"] != "http.request":
+                break  # the client went away: let the app see it
+            body += message.get("body", b"")
+            if not message.get("more_body", False):
+                break
+        problems = json_body_problems(bytes(body)) if body else []
+        if problems:
+            response = JSONResponse(status_code=422, content={"detail": problems})
+            await response(scope, receive, send)
+            return
+        await self.app(scope, _replay(messages, receive), send)
+
+
+def _sent_as_json(scope: Scope) -> bool:
+    """The content type FastAPI decodes as JSON (none, ``application/json``, ``…+json``)."""
+    content_type = dict(scope.get("headers") or ()).get(b"content-type")
+    if content_type is None:
+        return True
+    message = email.message.Message()
+    message["content-type"] = content_type.decode("latin-1")
+    subtype = message.get_content_subtype()
+    return message.get_content_maintype() == "application" and (
+        subtype == "json" or subtype.endswith("+json")
+    )
+
+
+def _replay(messages: list[Message], receive: Receive) -> Receive:
+    """A ``receive`` that hands out the already-read messages first."""
+    pending = list(messages)
+
+    async def replay() -> Message:
+        if pending:
+            return pending.pop(0)
+        return await receive()
+
+    return replay
+
+
+def install_validation_errors(app: FastAPI) -> None:
+    """Strict JSON bodies and serialisable 422s on ``app`` (see the module docstring)."""
+    handler: Callable[[Request, Exception], Any] = _validation_failed
+    app.add_exception_handler(RequestValidationError, handler)
+    app.add_middleware(StrictJsonBody)
