@@ -22,6 +22,7 @@ from controller.target import point_target, wall_target
 from server.app import Console
 from server.loop import (
     AckAlarm,
+    AckAllAlarms,
     ClearTarget,
     EmergencyStop,
     InjectFault,
@@ -194,6 +195,7 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
             status.HTTP_409_CONFLICT,
             f"the loop is {snap.state.value} ({snap.reason}); resume first",
         )
+    _refuse_if_blocked(console, "no setpoint")
     if body.proposal_id is not None:
         _check_proposal(console, body)
     data = console.arm.create_data()
@@ -279,9 +281,26 @@ def estop(console: Authorized, body: StopRequest | None = None) -> Accepted:
     return Accepted(command="estop")
 
 
+def _refuse_if_blocked(console: Console, what: str) -> None:
+    """409 while a servo cannot hold the arm (the latest snapshot's ``resume_blockers``);
+    the loop checks again when the command arrives."""
+    snap = console.loop.latest()
+    if snap is None or not snap.resume_blockers:
+        return
+    names = ", ".join(b.servo for b in snap.resume_blockers)
+    raise HTTPException(
+        status.HTTP_409_CONFLICT,
+        f"{what}: a servo cannot hold the arm ({names}). "
+        + "; ".join(b.sentence for b in snap.resume_blockers),
+    )
+
+
 @router.post("/resume", status_code=status.HTTP_202_ACCEPTED)
 def resume(console: Controlling) -> Accepted:
-    """Leave a stop: hold the measured pose; nothing moves until a new setpoint."""
+    """Leave a stop. Refused (409) while a servo is shut down, too hot, out of voltage or
+    silent (``resume_blockers`` in the state). Latched on the wall by the stop, it stays
+    latched; otherwise it holds the measured pose and nothing moves until a new setpoint."""
+    _refuse_if_blocked(console, "not resumed")
     console.loop.submit(Resume())
     return Accepted(command="resume")
 
@@ -316,9 +335,18 @@ def ack_alarm(alarm_id: int, console: Authorized) -> Accepted:
     return Accepted(command="ack")
 
 
+@router.post("/alarms/ack", status_code=status.HTTP_202_ACCEPTED)
+def ack_all_alarms(console: Authorized) -> Accepted:
+    """Acknowledge every latched alarm (each leaves the list once its condition is gone)."""
+    console.loop.submit(AckAllAlarms())
+    return Accepted(command="ack_all")
+
+
 @router.post("/servos/{servo}/recover", status_code=status.HTTP_202_ACCEPTED)
 def recover_servo(servo: int, console: Controlling) -> Accepted:
-    """Give a shut-down servo its Torque Limit back once its cause has cleared."""
+    """Give a shut-down servo its Torque Limit back once its cause has cleared; servo 1 or
+    2 (the J2 master and slave) recovers the pair together. The outcome comes as a
+    ``recover`` event (``done`` or ``refused`` with the reason)."""
     if not 0 <= servo <= 6:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "servo index must be 0..6 (bus order)")
     console.loop.submit(RecoverServo(servo=servo))

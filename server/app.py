@@ -36,7 +36,7 @@ from hardware.backend import ArmBackend
 from hardware.clock import Clock, RealTimeClock
 from hardware.errors import BackendStateError, CommunicationError
 from hardware.sim import SimConfig, SimulatedArm
-from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
+from server.loop import ClearTarget, ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 from server.missions import MissionStore, PointResult, PointState
 from server.recorder import Recorder
 from server.scene import SceneView
@@ -285,7 +285,8 @@ def _install_errors(app: FastAPI) -> None:
 
 
 async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) -> dict[str, Any]:
-    """Poll snapshots until the setpoint is latched on the wall, or a stop, or a timeout."""
+    """Poll snapshots until the setpoint is latched on the wall, or a verdict against it
+    (a stop, a stall), or a timeout. ``ok`` comes with the errors at the latch."""
     t0 = time.monotonic()
     reached_at: float | None = None
     while time.monotonic() - t0 < timeout_s:
@@ -293,14 +294,34 @@ async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) ->
         if snap is not None:
             if snap.state is not LoopState.RUNNING and snap.setpoint_id is None:
                 return {"ok": False, "detail": f"loop {snap.state.value}: {snap.reason}"}
+            stalled = getattr(snap, "stalled", None)
+            if stalled is not None and stalled.get("setpoint_id") == setpoint_id:
+                return {
+                    "ok": False,
+                    "stalled": True,
+                    "detail": f"stalled ({stalled['cause']}): {stalled['detail']}",
+                }
             if snap.setpoint_id == setpoint_id:
                 d = snap.diagnostics
                 if d is not None and d.within_margin and reached_at is None:
                     reached_at = time.monotonic() - t0
-                if snap.stage is Stage.COMPLIANT and snap.magnet_on:
-                    return {"ok": True, "reached_s": reached_at or time.monotonic() - t0}
+                if snap.stage is Stage.COMPLIANT and snap.magnet_on and d is not None:
+                    return {
+                        "ok": True,
+                        "reached_s": reached_at or time.monotonic() - t0,
+                        "residual_m": d.position_error_m,
+                        "orientation_deg": math.degrees(d.orientation_error_rad),
+                    }
         await asyncio.sleep(0.05)
     return {"ok": False, "detail": f"not latched within {timeout_s:.0f} s"}
+
+
+def _alarms_since(snap: Snapshot | None, t_s: float) -> list[str]:
+    """Messages of the latched alarms raised or changed since ``t_s`` (loop clock): what
+    happened during one point, not what was already listed before it."""
+    if snap is None:
+        return []
+    return [a["message"] for a in snap.alarms if (a.get("updated_at_s") or 0.0) >= t_s]
 
 
 async def _mission_runner(console: Console) -> None:
@@ -344,17 +365,19 @@ async def _mission_runner(console: Console) -> None:
                 )
                 continue
             sp = console.next_setpoint_id()
+            before = console.loop.latest()
+            point_t0 = before.t_s if before is not None else 0.0
             console.loop.submit(SetTarget(target=target, setpoint_id=sp))
             outcome = await _wait_latched(console, sp, POINT_TIMEOUT_S)
             snap = console.loop.latest()
-            alarms = [a["message"] for a in (snap.alarms if snap is not None else ())]
+            alarms = _alarms_since(snap, point_t0)
             if not outcome["ok"]:
                 await asyncio.to_thread(
                     console.store.record_result,
                     mission_id,
                     idx,
                     PointResult(
-                        state=PointState.FAILED,
+                        state=PointState.STALLED if outcome.get("stalled") else PointState.FAILED,
                         reached=False,
                         detail=outcome["detail"],
                         alarms=tuple(alarms),
@@ -365,16 +388,16 @@ async def _mission_runner(console: Console) -> None:
                 if snap is not None and snap.state is not LoopState.RUNNING:
                     final = "failed"
                     break
+                console.loop.submit(ClearTarget())  # hold, then the next point
                 continue
             await asyncio.sleep(point.dwell_s)
             snap = console.loop.latest()
-            residual = orientation = offset = None
+            offset = None
             if snap is not None and snap.diagnostics is not None:
                 d = snap.diagnostics
-                residual = d.position_error_m
-                orientation = math.degrees(d.orientation_error_rad)
                 offset = float(((d.p_ee_world_m - target.p_wall_world_m) ** 2).sum() ** 0.5)
-            console.loop.submit(ReleaseLatch())
+            alarms = _alarms_since(snap, point_t0)
+            console.loop.submit(ReleaseLatch(by="mission"))
             await asyncio.to_thread(
                 console.store.record_result,
                 mission_id,
@@ -383,8 +406,10 @@ async def _mission_runner(console: Console) -> None:
                     state=PointState.REACHED,
                     reached=True,
                     time_to_margin_s=outcome["reached_s"],
-                    residual_m=residual,
-                    orientation_error_deg=orientation,
+                    # The errors when the magnet latched, inside the margin; after the
+                    # dwell the magnet has pulled the tool onto the wall (latch_offset_m).
+                    residual_m=outcome["residual_m"],
+                    orientation_error_deg=outcome["orientation_deg"],
                     latch_offset_m=offset,
                     within_small_stroke=None if offset is None else offset <= 0.10,
                     alarms=tuple(alarms),
@@ -393,4 +418,7 @@ async def _mission_runner(console: Console) -> None:
                 ),
             )
             await asyncio.sleep(0.5)
+        # Done with the wall: hold where the last release left the arm, with no setpoint
+        # that it would creep toward but never latch on again.
+        console.loop.submit(ClearTarget())
         await asyncio.to_thread(console.store.finish, mission_id, final)

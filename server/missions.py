@@ -42,7 +42,7 @@ from typing import Any
 from controller.errors import RoboshipError
 
 #: Schema version written to ``PRAGMA user_version``.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: Longest mission name [characters].
 MAX_NAME_CHARS = 200
 #: Longest wall name [characters].
@@ -76,6 +76,7 @@ class PointState(StrEnum):
     RUNNING = "running"
     REACHED = "reached"
     FAILED = "failed"
+    STALLED = "stalled"
     SKIPPED = "skipped"
 
 
@@ -84,7 +85,9 @@ TERMINAL_MISSION_STATES = frozenset(
     {MissionState.DONE, MissionState.CANCELLED, MissionState.INTERRUPTED, MissionState.FAILED}
 )
 #: Point states a recorded result may have.
-TERMINAL_POINT_STATES = frozenset({PointState.REACHED, PointState.FAILED, PointState.SKIPPED})
+TERMINAL_POINT_STATES = frozenset(
+    {PointState.REACHED, PointState.FAILED, PointState.STALLED, PointState.SKIPPED}
+)
 
 
 class MissionError(RoboshipError, ValueError):
@@ -129,7 +132,8 @@ class PointResult:
     """What happened at one point. Non-finite numbers are stored as ``None``.
 
     Attributes:
-        state: ``pending``, ``running``, ``reached``, ``failed`` or ``skipped``.
+        state: ``pending``, ``running``, ``reached``, ``failed``, ``stalled`` (the loop gave
+            up: the ``detail`` says why) or ``skipped``.
         reached: The tool got within the position margin.
         time_to_margin_s: Time from the point's start to the margin [s]; ``None`` if never.
         residual_m: Final position error [m].
@@ -232,7 +236,7 @@ CREATE TABLE points (
 CREATE TABLE results (
     mission_id TEXT NOT NULL,
     idx INTEGER NOT NULL,
-    state TEXT NOT NULL CHECK (state IN ({", ".join(f"'{s}'" for s in PointState)})),
+    state TEXT NOT NULL CHECK (state IN ('pending', 'running', 'reached', 'failed', 'skipped')),
     reached INTEGER NOT NULL DEFAULT 0 CHECK (reached IN (0, 1)),
     time_to_margin_s REAL,
     residual_m REAL,
@@ -248,8 +252,34 @@ CREATE TABLE results (
 ) WITHOUT ROWID;
 """
 
-#: ``_MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1``.
-_MIGRATIONS: dict[int, str] = {0: _SCHEMA_V1}
+# Version 2: a point's result may be ``stalled`` (the loop's verdict). SQLite cannot
+# change a CHECK in place: the table is rebuilt and its rows copied.
+_SCHEMA_V2 = f"""
+CREATE TABLE results_v2 (
+    mission_id TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    state TEXT NOT NULL CHECK (state IN ({", ".join(f"'{s}'" for s in PointState)})),
+    reached INTEGER NOT NULL DEFAULT 0 CHECK (reached IN (0, 1)),
+    time_to_margin_s REAL,
+    residual_m REAL,
+    orientation_error_deg REAL,
+    latch_offset_m REAL,
+    within_small_stroke INTEGER CHECK (within_small_stroke IN (0, 1)),
+    alarms TEXT NOT NULL DEFAULT '[]',
+    started_at TEXT,
+    finished_at TEXT,
+    detail TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (mission_id, idx),
+    FOREIGN KEY (mission_id, idx) REFERENCES points (mission_id, idx) ON DELETE CASCADE
+) WITHOUT ROWID;
+INSERT INTO results_v2 SELECT * FROM results;
+DROP TABLE results;
+ALTER TABLE results_v2 RENAME TO results;
+"""
+
+#: ``_MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1`` (version 1's text
+#: is frozen: it is what older files were made with).
+_MIGRATIONS: dict[int, str] = {0: _SCHEMA_V1, 1: _SCHEMA_V2}
 
 _RESULT_COLUMNS = (
     "state, reached, time_to_margin_s, residual_m, orientation_error_deg, latch_offset_m, "
@@ -429,7 +459,8 @@ class MissionStore:
             raise MissionError(f"result state must be one of {_names(PointState)}") from None
         if result_state not in TERMINAL_POINT_STATES:
             raise MissionError(
-                f"a recorded result must be reached, failed or skipped (got {result_state})"
+                "a recorded result must be reached, failed, stalled or skipped "
+                f"(got {result_state})"
             )
         try:
             alarms = json.dumps(list(result.alarms), allow_nan=False)

@@ -167,7 +167,7 @@ def test_state_rules(store: MissionStore) -> None:
         store.start(m.id)
     with pytest.raises(MissionError, match="no point 7"):
         store.point_started(m.id, 7)
-    with pytest.raises(MissionError, match="reached, failed or skipped"):
+    with pytest.raises(MissionError, match="reached, failed, stalled or skipped"):
         store.record_result(m.id, 0, PointResult(state=PointState.RUNNING))
     with pytest.raises(MissionError, match="done or failed"):
         store.finish(m.id, "cancelled")
@@ -336,3 +336,38 @@ def test_closed_store_refuses(tmp_path: Path) -> None:
     store.close()
     with pytest.raises(MissionError, match="closed"):
         store.list()
+
+
+def test_a_version_1_file_migrates_keeping_its_results_and_takes_a_stalled_point(
+    tmp_path: Path,
+) -> None:
+    """Files made before the stall verdict (schema 1, whose CHECK knows no ``stalled``)
+    open, keep every result, and record a stalled point."""
+    from server.missions import _SCHEMA_V1
+
+    path = tmp_path / "v1.db"
+    conn = sqlite3.connect(path)
+    conn.executescript(_SCHEMA_V1)
+    now = "2026-12-01T00:00:00+00:00"
+    conn.execute("INSERT INTO missions VALUES ('m1', 'old', ?, ?, 'done', 0)", (now, now))
+    conn.execute("INSERT INTO points VALUES ('m1', 0, 'inner_hull', 0.9, 0.75, 0)")
+    conn.execute(
+        "INSERT INTO results (mission_id, idx, state, reached, residual_m)"
+        " VALUES ('m1', 0, 'reached', 1, 0.012)"
+    )
+    with pytest.raises(sqlite3.IntegrityError):
+        conn.execute("UPDATE results SET state = 'stalled'")
+    conn.execute("PRAGMA user_version = 1")
+    conn.commit()
+    conn.close()
+    with MissionStore(path) as store:
+        old = store.get("m1")
+        assert old is not None and old.results[0].residual_m == 0.012
+        mission = store.create("new", POINTS[:1])
+        store.start(mission.id)
+        store.point_started(mission.id, 0)
+        store.record_result(
+            mission.id, 0, PointResult(state=PointState.STALLED, detail="stalled (joint_limit)")
+        )
+        got = store.get(mission.id)
+        assert got is not None and got.results[0].state == "stalled"
