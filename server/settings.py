@@ -39,7 +39,11 @@ class Settings(BaseSettings):
         viser_port: Port of the 3D view (bound to ``host`` too); the next free one if busy.
         scene: Serve the viser 3D view.
         token: Bearer token for commands; generated at start if not set.
-        lease_ttl_s: A control lease expires this long after its last heartbeat [s].
+        lease_ttl_s: A control lease expires this long after its last heartbeat [s]. 10 s:
+            the page beats every 1 s from a worker, so nine beats in a row may be late or
+            lost (a browser and the loop on one busy 2-core PC; measured gaps ≤ 1.03 s with
+            the page's main thread blocked for 4 s) before control drops, while a holder
+            that died lets go within 10 s. Stops never need the lease.
         ws_rate_hz: State frames per second per WebSocket client.
         allowed_origins: Extra WebSocket origins allowed besides this server's own.
         allowed_hosts: ``Host`` headers accepted (DNS-rebinding defence); the bind
@@ -73,7 +77,7 @@ class Settings(BaseSettings):
     viser_port: int = Field(default=8080, ge=1, le=65535)
     scene: bool = True
     token: str = Field(default_factory=lambda: secrets.token_urlsafe(24), min_length=16)
-    lease_ttl_s: float = Field(default=5.0, gt=0.5, le=60.0)
+    lease_ttl_s: float = Field(default=10.0, gt=0.5, le=60.0)
     ws_rate_hz: float = Field(default=30.0, gt=0.0, le=100.0)
     allowed_origins: list[str] = Field(default_factory=list)
     allowed_hosts: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1", "::1"])

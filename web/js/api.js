@@ -21,16 +21,53 @@ export class ApiError extends Error {
   }
 }
 
+/** Words for the request fields the server may name (its schemas use unit suffixes). */
+const FIELD_WORDS = {
+  u_m: "u",
+  v_m: "v",
+  wall: "wall",
+  p_world_m: "point",
+  normal: "normal",
+  proposal_id: "proposal",
+  dwell_s: "dwell time",
+  torque_limit_nm: "torque limit",
+  holder: "holder name",
+};
+const JOINTS = ["J1", "J2", "J3", "J4", "J5", "J6", "J7"];
+
+/** One field path of a validation error in words: ["body", "u_m"] → "u". */
+export function fieldWords(loc) {
+  const parts = (Array.isArray(loc) ? loc : [loc]).filter((p) => p !== "body" && p !== "query");
+  const words = [];
+  for (let i = 0; i < parts.length; i++) {
+    const p = parts[i];
+    if (typeof p === "number") {
+      const prev = parts[i - 1];
+      words.push(prev === "points" ? `point ${p + 1}` : /torque|limit|gain|_nm$/.test(String(prev)) ? `(${JOINTS[p] || p + 1})` : `#${p + 1}`);
+      continue;
+    }
+    words.push(FIELD_WORDS[p] ?? String(p).replace(/_(m|nm|rad|s|n|deg|hz|c|v)$/, "").replaceAll("_", " "));
+  }
+  return words.join(" ").replace(/\s+\(/g, " (");
+}
+
+/** Field names written inside a message ("needs u_m and v_m") in words. */
+export function inWords(text) {
+  return String(text)
+    .replace(/^Value error, /, "")
+    .replace(/\b(u_m|v_m|p_world_m|proposal_id|dwell_s|torque_limit_nm)\b/g, (name) => FIELD_WORDS[name]);
+}
+
 /** The operator-readable text of an error body. */
 export function formatDetail(body, status, statusText = "") {
   if (body && typeof body === "object" && "detail" in body) {
     const d = body.detail;
-    if (typeof d === "string") return d;
+    if (typeof d === "string") return inWords(d);
     if (Array.isArray(d)) {
       return d
         .map((e) => {
-          const loc = Array.isArray(e.loc) ? e.loc.filter((p) => p !== "body").join(".") : "";
-          const msg = e.msg || JSON.stringify(e);
+          const loc = Array.isArray(e.loc) ? fieldWords(e.loc) : "";
+          const msg = inWords(e.msg || JSON.stringify(e)).replace(/^Input should be /, "should be ");
           return loc ? `${loc}: ${msg}` : msg;
         })
         .join("; ");
@@ -38,7 +75,7 @@ export function formatDetail(body, status, statusText = "") {
     return JSON.stringify(d);
   }
   if (typeof body === "string" && body) return body;
-  return `HTTP ${status}${statusText ? " " + statusText : ""}`;
+  return status ? `the server answered ${status}${statusText ? " " + statusText : ""}` : "no answer";
 }
 
 /** Session state: the token (sessionStorage) and the control lease (memory only). */
@@ -47,7 +84,7 @@ export class Session extends EventTarget {
     super();
     this.token = null;
     this.leaseId = null;
-    this.leaseTtlS = 5;
+    this.leaseTtlS = 10;
     try {
       this.token = sessionStorage.getItem(TOKEN_KEY);
     } catch {

@@ -83,6 +83,30 @@ export async function withBusy(button, fn) {
   }
 }
 
+// --- one time format for the whole page (messages, alarms, timeline, history) -------------
+
+let clockOffsetS = null; // wall_time − t_s of the latest frame: loop clock → Unix time
+
+/** Remember how the loop's clock maps to wall-clock time (every frame carries both). */
+export function noteFrameClock(frame) {
+  if (frame && Number.isFinite(frame.wall_time) && Number.isFinite(frame.t_s)) {
+    clockOffsetS = frame.wall_time - frame.t_s;
+  }
+}
+
+/** Local clock time "HH:MM:SS" of a Unix time in milliseconds (default: now). */
+export function fmtClock(ms = Date.now()) {
+  const d = new Date(ms);
+  const p = (n) => String(n).padStart(2, "0");
+  return `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
+}
+
+/** Clock time of a loop time [s] (alarms, transitions and events are stamped with it). */
+export function loopClock(tS) {
+  if (tS === null || tS === undefined || !Number.isFinite(tS) || clockOffsetS === null) return "—";
+  return fmtClock((tS + clockOffsetS) * 1000);
+}
+
 /** Format a number or a dash. */
 export function num(value, decimals = 2) {
   return value === null || value === undefined || !Number.isFinite(value) ? "—" : value.toFixed(decimals);

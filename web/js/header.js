@@ -1,20 +1,19 @@
-// The always-visible header: connection, loop state, stage, magnet, errors, and the
-// stop / e-stop / resume / release buttons. Also the loop statistics panel.
+// The always-visible header: connection, loop state, stage, magnet, errors, the stop
+// banner (cause, live facts, park progress, servos blocking resume with their recover
+// buttons), and the stop / e-stop / resume / release buttons. Also the loop panel.
+// Every text comes from status.js's derive(frame): one fact, one key of the frame.
 
-import { applyPermission, command, num, setAttr, setText, withBusy } from "./app.js";
+import { applyPermission, command, el, num, setAttr, setText, withBusy } from "./app.js";
 import { notify } from "./messages.js";
+import { groupKey, groupOf, indexOfServo, recoverButton, showOutcome } from "./recovery.js";
+import { derive, isLatched } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 
-const LOOP_LABELS = {
-  starting: "starting",
-  running: "running",
-  protective_stop: "PROTECTIVE STOP",
-  estop_parking: "E-STOP: parking",
-  estopped: "E-STOPPED (torque off)",
-  faulted: "FAULTED",
-  stopped: "stopped",
-};
+let lastFrame = null;
+let bannerSig = "";
+/** Set when Resume is sent: what the frame showed then, to check what resume kept. */
+let resumeCheck = null;
 
 export function setConnection(connected, text) {
   const conn = $("conn");
@@ -25,44 +24,88 @@ export function setConnection(connected, text) {
   else $("topbar").removeAttribute("data-link");
 }
 
+function renderBanner(s) {
+  const box = $("stop-banner");
+  const b = s.banner;
+  if (!b) {
+    box.hidden = true;
+    bannerSig = "";
+    return;
+  }
+  box.hidden = false;
+  setAttr(box, "data-tone", b.tone);
+  setText($("stop-title"), b.title);
+  setText($("stop-cause"), b.lines.join(" · "));
+  setText($("stop-facts"), s.activity);
+  setText($("stop-next"), b.next);
+  const park = $("park-progress");
+  const p = b.parkProgress;
+  park.hidden = !(p && Number.isFinite(p.progress));
+  if (!park.hidden) {
+    park.value = Math.min(Math.max(p.progress, 0), 1);
+    park.title = s.readout.text;
+    setText($("park-text"), s.readout.text);
+  } else {
+    setText($("park-text"), s.pill.state === "estop_parking" ? s.readout.text : "");
+  }
+  const blockers = $("stop-blockers");
+  const sig = JSON.stringify(b.blockers);
+  if (sig !== bannerSig) {
+    bannerSig = sig;
+    blockers.textContent = "";
+    const seen = new Set();
+    for (const x of b.blockers) {
+      const index = Number.isInteger(x.index) ? x.index : indexOfServo(x.servo, -1);
+      const key = index >= 0 ? groupKey(groupOf(index)) : x.servo;
+      const li = el(
+        "li",
+        { "data-servo": x.servo, "data-group": key },
+        el("strong", { text: x.servo }),
+        `: ${x.reason || "blocks resume"}${x.action ? ` — ${x.action}` : ""} `,
+      );
+      if (index >= 0 && !seen.has(key)) {
+        seen.add(key);
+        li.append(recoverButton(index, "small"), el("span", { class: "recover-status", "data-group": key }));
+      }
+      blockers.append(li);
+    }
+  }
+  blockers.hidden = !b.blockers.length;
+  blockers.querySelectorAll(".recover-status").forEach((node) => showOutcome(node, node.dataset.group));
+}
+
 export function updateHeader(frame) {
+  lastFrame = frame;
+  const s = derive(frame);
   const loop = frame.loop || {};
-  const state = loop.state || "starting";
   const loopNode = $("loop-state");
-  setAttr(loopNode, "data-state", state);
-  setText(loopNode, LOOP_LABELS[state] || state);
+  setAttr(loopNode, "data-state", s.pill.state);
+  setAttr(loopNode, "data-torque", s.torque === null ? "unknown" : String(s.torque));
+  setText(loopNode, s.pill.label);
   loopNode.title = loop.reason || "";
-  setText($("loop-reason"), loop.reason ? `loop: ${loop.reason}` : "");
+  setText($("loop-reason"), s.activity);
   setText($("backend"), frame.backend || "—");
 
   const stage = $("stage");
-  setAttr(stage, "data-stage", frame.stage || "");
-  setText(stage, frame.stage || "—");
-  setText($("stage-reason"), frame.stage_reason ? `stage: ${frame.stage_reason}` : "stage: no change yet");
+  setAttr(stage, "data-stage", s.stage);
+  setText(stage, s.stage || "—");
+  setText($("stage-reason"), s.stageLine);
 
   const magnet = $("magnet");
-  setAttr(magnet, "data-on", String(Boolean(frame.magnet_on)));
-  setText(magnet, frame.magnet_on ? "ON" : "off");
+  setAttr(magnet, "data-on", String(s.magnet));
+  setText(magnet, s.magnet ? "ON" : "off");
 
-  const pos = frame.position_error_m;
-  const ori = frame.orientation_error_rad;
-  const readout =
-    pos === null || pos === undefined
-      ? "—"
-      : `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${frame.within_margin ? " ✓" : ""}`;
-  setText($("err-readout"), readout);
+  const readout = $("err-readout");
+  setAttr(readout, "data-kind", s.readout.kind);
+  setText(readout, s.readout.text);
+  setText($("err-label"), s.readout.kind === "park" ? "e-stop park" : "error");
 
-  const alert =
-    state === "estop_parking" || state === "estopped" || state === "faulted" || state === "stopped"
-      ? "estop"
-      : state === "protective_stop"
-        ? "stop"
-        : "";
-  setAttr($("topbar"), "data-alert", alert);
+  setAttr($("topbar"), "data-alert", s.pill.tone);
+  renderBanner(s);
   // Draw the eye to Resume when the loop waits for it.
-  $("resume").classList.toggle("primary", state !== "running" && state !== "starting");
-  const title = `RoboShip · ${frame.stage || "?"} · ${LOOP_LABELS[state] || state}`;
-  if (document.title !== title) document.title = title;
+  $("resume").classList.toggle("primary", s.pill.state !== "running" && s.pill.state !== "starting");
+  if (document.title !== s.title) document.title = s.title;
+  checkResume(frame);
 
   setText(
     $("loop-period"),
@@ -70,11 +113,33 @@ export function updateHeader(frame) {
   );
   setText($("loop-overruns"), `${loop.overruns ?? "—"} of ${loop.cycles ?? "—"} ticks`);
   setText($("loop-comm"), String(loop.comm_failures ?? "—"));
+  // Live contacts only (the simulator's): latched collision alarms are in the alarm list.
   const coll = frame.collisions || [];
   setText(
     $("loop-collisions"),
-    coll.length ? coll.map((c) => `${c.link}/${c.obstacle} ${num(c.depth_m * 1000, 0)} mm`).join(", ") : "none",
+    coll.length
+      ? coll.map((c) => `${c.link}/${c.obstacle} ${num(c.depth_m * 1000, 0)} mm`).join(", ")
+      : "none now (past ones: see the alarms)",
   );
+}
+
+/** After a resume: say what it kept, from the frames (a dropped latch is said loudly). */
+function checkResume(frame) {
+  if (!resumeCheck) return;
+  const state = (frame.loop || {}).state;
+  if (state !== "running") {
+    if (performance.now() - resumeCheck.at > 5000) resumeCheck = null;
+    return;
+  }
+  const before = resumeCheck;
+  resumeCheck = null;
+  if (before.latched && !isLatched(frame)) {
+    notify("error", "Resumed, but the latch is gone: the magnet is off or the arm left the compliant stage. Check the tool on the wall.", { key: "resume" });
+  } else if (before.latched) {
+    notify("ok", "Resumed: still latched on the wall (magnet on, setpoint kept). Release lets go.", { key: "resume" });
+  } else {
+    notify("ok", "Resumed: the arm holds the measured pose; send a setpoint to move.", { key: "resume" });
+  }
 }
 
 function bind(id, needs, label, method, path, opts, after, { stop = false } = {}) {
@@ -107,7 +172,7 @@ export function initHeader() {
     "POST",
     "/api/estop",
     { json: { reason: "operator (page)" } },
-    () => notify("warn", "E-STOP sent: the arm holds, parks slowly, then torque goes off. Resume to re-enable."),
+    () => notify("warn", "E-STOP sent: the arm holds, parks slowly, then torque goes off. Resume to re-enable.", { key: "stop" }),
     { stop: true },
   );
   bind(
@@ -117,13 +182,23 @@ export function initHeader() {
     "POST",
     "/api/stop",
     { json: { reason: "operator (page)" } },
-    () => notify("warn", "Protective stop sent: the arm holds its pose. Resume to continue."),
+    () => {
+      const latched = lastFrame && isLatched(lastFrame);
+      notify(
+        "warn",
+        latched
+          ? "Protective stop sent: the arm holds, still latched on the wall. Resume to continue."
+          : "Protective stop sent: the arm holds its pose. Resume to continue.",
+        { key: "stop" },
+      );
+    },
     { stop: true },
   );
-  bind("resume", "lease", "Resume", "POST", "/api/resume", { lease: true }, () =>
-    notify("info", "Resume sent: the arm holds the measured pose; send a setpoint to move."),
-  );
+  bind("resume", "lease", "Resume", "POST", "/api/resume", { lease: true }, () => {
+    resumeCheck = { latched: Boolean(lastFrame && isLatched(lastFrame)), at: performance.now() };
+    notify("info", "Resume accepted; waiting for the loop…", { key: "resume" });
+  });
   bind("release", "lease", "Release latch", "POST", "/api/release", { lease: true }, () =>
-    notify("info", "Release sent: the magnet lets go of the wall."),
+    notify("info", "Release sent: the magnet lets go of the wall.", { key: "release" }),
   );
 }

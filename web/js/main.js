@@ -1,13 +1,14 @@
 // Entry point: wires the modules to the state WebSocket.
 
-import { bus } from "./app.js";
+import { bus, noteFrameClock, session, setText } from "./app.js";
 import { initAlarms, resetAlarms, updateAlarms } from "./alarms.js";
-import { initControl } from "./control.js";
+import { initControl, leaseStats } from "./control.js";
 import { initGains } from "./gains.js";
 import { initHeader, setConnection, updateHeader } from "./header.js";
 import { initMessages } from "./messages.js";
 import { initMissions } from "./missions.js";
 import { initPlots, pushFrame } from "./plots.js";
+import { initRecovery, updateRecovery } from "./recovery.js";
 import { updateServos } from "./servos.js";
 import { initSetpoint, updateSetpointFrame } from "./setpoint.js";
 import { StateSocket } from "./socket.js";
@@ -22,9 +23,37 @@ let renderTimer = null;
 let lastRender = 0;
 let lastSeq = -1;
 
+/** Loop events (recover verdicts, rejections, alarms, stage changes), however the server
+ * sends them: as WebSocket messages of their own ({type: "event", event} or the event's
+ * own type), or as a list in the state frame (`events`, each with an increasing `seq` or
+ * `index`). Each goes out once on the bus as "event". */
+const EVENT_TYPES = new Set(["recover", "recovered", "rejected", "alarm", "stage", "loop"]);
+let lastEventKey = -Infinity;
+
+function emitEvent(e) {
+  if (!e || typeof e !== "object") return;
+  bus.dispatchEvent(new CustomEvent("event", { detail: e }));
+}
+
 function onFrame(frame) {
-  if (!frame || frame.type !== "state") return;
-  if (frame.seq < lastSeq) resetAlarms(); // a restarted console counts from 0 again
+  if (!frame) return;
+  if (frame.type === "event") return emitEvent(frame.event || frame);
+  if (EVENT_TYPES.has(frame.type)) return emitEvent(frame);
+  if (frame.type !== "state") return;
+  noteFrameClock(frame);
+  if (Array.isArray(frame.events)) {
+    for (const e of frame.events) {
+      const k = e && (Number.isFinite(e.seq) ? e.seq : Number.isFinite(e.index) ? e.index : null);
+      if (k === null || k > lastEventKey) {
+        if (k !== null) lastEventKey = k;
+        emitEvent(e);
+      }
+    }
+  }
+  if (frame.seq < lastSeq) {
+    resetAlarms(); // a restarted console counts from 0 again
+    lastEventKey = -Infinity;
+  }
   lastSeq = frame.seq;
   try {
     pushFrame(frame);
@@ -53,11 +82,34 @@ function render() {
   }
   try {
     updateAlarms(frame.alarms || []);
-    updateServos(frame.servos);
   } catch (err) {
-    console.warn("alarm/servo update failed", err);
+    console.warn("alarm update failed", err);
   }
+  try {
+    updateRecovery(frame);
+    updateServos(frame.servos, frame);
+  } catch (err) {
+    console.warn("servo update failed", err);
+  }
+  plotsNote(frame);
   bus.dispatchEvent(new CustomEvent("frame", { detail: frame }));
+}
+
+/** Why the error plots have no new points (the e-stop park moves in joint space). */
+function plotsNote(frame) {
+  const note = document.getElementById("plots-note");
+  const state = (frame.loop || {}).state;
+  const p = frame.park;
+  let text = "";
+  if (state === "estop_parking") {
+    text = p && Number.isFinite(p.progress)
+      ? `E-stop park ${Math.round(p.progress * 100)} %: ${((p.remaining_rad * 180) / Math.PI).toFixed(0)}° to go${p.worst_joint ? ` (${p.worst_joint} the farthest)` : ""}. The park moves the joints, not the tool: the error plots pause; temperatures go on.`
+      : "E-stop park in progress: the park moves the joints, not the tool, so the error plots pause; temperatures go on.";
+  } else if (state === "estopped") {
+    text = "E-stopped: no tool error while stopped; temperatures go on.";
+  }
+  setText(note, text);
+  note.hidden = !text;
 }
 
 function start() {
@@ -66,6 +118,7 @@ function start() {
   initControl();
   initPlots();
   initAlarms();
+  initRecovery();
   initSetpoint();
   initGains();
   initMissions();
@@ -74,7 +127,8 @@ function start() {
   socket.addEventListener("status", (ev) => setConnection(ev.detail.connected, ev.detail.text));
   socket.addEventListener("frame", (ev) => onFrame(ev.detail));
   socket.start();
-  window.roboship = { socket, bus }; // for debugging from the devtools console
+  // For the devtools console and the browser tests (heartbeat gaps, the lease id).
+  window.roboship = { socket, bus, session, lease: leaseStats };
 }
 
 start();

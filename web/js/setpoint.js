@@ -15,6 +15,8 @@ let lastFrame = null;
 let proposal = null;
 let proposalId = null;
 let proposalSeenAt = 0;
+/** The proposal last sent with "Confirm and send": not sendable again (a new click makes a new one). */
+let sentProposal = null;
 /** A new proposal cannot be confirmed for this long after it appears [ms]. */
 const PROPOSAL_SETTLE_MS = 1500;
 let mapDirty = true;
@@ -72,26 +74,36 @@ export function formPoint() {
 }
 
 function checkNumbers(p) {
-  const bad = ["u_m", "v_m"].filter((k) => !Number.isFinite(p[k]));
+  const bad = [["u_m", "u"], ["v_m", "v"]].filter(([k]) => !Number.isFinite(p[k])).map(([, w]) => w);
   if (bad.length) {
-    notify("error", `Setpoint not sent: ${bad.join(" and ")} must be numbers (metres).`);
+    result($("sp-result"), "error", `Not sent: ${bad.join(" and ")} must be numbers (metres on the wall).`);
     return false;
   }
   if (!p.wall) {
-    notify("error", "Setpoint not sent: pick a wall.");
+    result($("sp-result"), "error", "Not sent: pick a wall.");
     return false;
   }
   return true;
 }
 
-async function sendSetpoint(point, label) {
+/** The outcome of the panel's last command, on a line of its own whose height is reserved
+ * (the form never moves), and in the header's message line. */
+function result(node, kind, text) {
+  node.dataset.kind = kind;
+  setText(node, text);
+  node.title = text;
+}
+
+async function sendSetpoint(point, label, node) {
+  result(node, "info", `${label}: sending…`);
   const r = await command(label, "POST", "/api/setpoint", { json: point, lease: true });
   if (r.ok) {
     const b = r.body;
-    notify(
-      "ok",
-      `Setpoint ${b.id} accepted: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`,
-    );
+    const text = `${label} accepted as ${b.id}: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`;
+    notify("ok", text, { key: "setpoint" });
+    result(node, "ok", text);
+  } else {
+    result(node, "error", `${label} refused: ${r.error.detail}`);
   }
   return r;
 }
@@ -246,7 +258,11 @@ function renderProposal() {
   setText($("proposal-n"), vec(proposal.normal_world, 2));
   const verdict = $("proposal-verdict");
   let state;
-  if (proposal.reachable === true) {
+  if (sentProposal !== null && proposal.id === sentProposal) {
+    state = proposal.reachable === true ? "reachable" : proposal.reachable === false ? "unreachable" : "pending";
+    setText(verdict, proposal.reachable === true ? "reachable (sent)" : proposal.reachable === false ? `not reachable: ${proposal.detail || ""}` : "computing reachability…");
+    setBlocked(confirm, `Proposal #${proposal.id} was sent; click the wall in the 3D view for a new one`);
+  } else if (proposal.reachable === true) {
     state = "reachable";
     const extra = proposal.detail && proposal.detail.trim().toLowerCase() !== "reachable";
     setText(verdict, `reachable${extra ? ": " + proposal.detail : ""}`);
@@ -394,19 +410,29 @@ export function initSetpoint() {
     ev.preventDefault();
     const point = formPoint();
     if (send.disabled || !checkNumbers(point)) return;
-    withBusy(send, () => sendSetpoint(point, "Setpoint"));
+    withBusy(send, () => sendSetpoint(point, "Setpoint", $("sp-result")));
   });
   clear.addEventListener("click", () =>
     withBusy(clear, async () => {
       const r = await command("Clear setpoint", "DELETE", "/api/setpoint", { lease: true });
-      if (r.ok) notify("info", "Setpoint cleared: the arm holds its pose.");
+      if (r.ok) {
+        notify("info", "Setpoint cleared: the arm holds its pose.", { key: "setpoint" });
+        result($("sp-result"), "ok", "Setpoint cleared: the arm holds its pose.");
+      } else {
+        result($("sp-result"), "error", `Clear refused: ${r.error.detail}`);
+      }
     }),
   );
   confirm.addEventListener("click", () => {
     if (!proposal || proposal.reachable !== true || Date.now() - proposalSeenAt < PROPOSAL_SETTLE_MS) return;
     // The server refuses it unless this is still the latest proposal (409 otherwise).
     const point = { wall: proposal.wall, u_m: proposal.u_m, v_m: proposal.v_m, proposal_id: proposal.id };
-    withBusy(confirm, () => sendSetpoint(point, `Proposal #${proposal.id}`));
+    const id = proposal.id;
+    withBusy(confirm, async () => {
+      const r = await sendSetpoint(point, `Proposal #${id}`, $("proposal-result"));
+      // Sent, or refused because it is no longer the latest: not the same point twice.
+      if (r.ok || (r.error && r.error.status === 409)) sentProposal = id;
+    }).then(renderProposal);
   });
   $("proposal-edit").addEventListener("click", () => {
     if (!proposal) return;

@@ -1,7 +1,7 @@
 // Stage timeline: each transition with its reason (frame.transitions, newest last),
 // and a ribbon of the stages over the last two minutes.
 
-import { el, num } from "./app.js";
+import { el, loopClock } from "./app.js";
 
 const $ = (id) => document.getElementById(id);
 const RIBBON_S = 120;
@@ -26,7 +26,7 @@ export function updateTimeline(frame) {
         el(
           "li",
           { class: "transition", "data-stage": t.stage },
-          el("span", { class: "t", text: `${num(t.t_s, 1)} s` }),
+          el("span", { class: "t", text: loopClock(t.t_s) }),
           el("span", { class: "st", text: t.stage }),
           el("span", { class: "why", text: t.reason }),
         ),
@@ -54,7 +54,7 @@ function drawRibbon(transitions, tNow, stageNow) {
     const seg = el("div", {
       class: "seg",
       "data-stage": points[i].stage,
-      title: `${points[i].stage}: ${num(start, 1)}–${num(end, 1)} s`,
+      title: `${points[i].stage}: ${Number.isFinite(start) ? loopClock(start) : "?"}–${loopClock(end)}`,
     });
     seg.style.flexGrow = String(end - start);
     ribbon.append(seg);

@@ -1,0 +1,222 @@
+// What the page says about the arm, derived from one wire frame in one place.
+//
+// Every status text on the page (the loop pill, the stage line, the activity line, the
+// error readout, the stop banner, the title) comes from `derive(frame)`, and each fact
+// comes from one key of the frame:
+//
+//   loop state ............ frame.loop.state
+//   why it stopped ........ frame.loop.reason (only shown while stopped: it is the cause)
+//   torque ................ frame.torque_on (false only after a finished park / at stop)
+//   magnet ................ frame.magnet_on
+//   latched ............... frame.stage === "compliant" && frame.magnet_on
+//   stage and its reason .. frame.stage; the last transition's reason only if that
+//                           transition entered the stage the frame is in now
+//   setpoint .............. frame.setpoint
+//   park progress ......... frame.park
+//   stall ................. frame.stalled
+//   resume blockers ....... frame.resume_blockers
+//
+// Older servers may lack torque_on / park / stalled / resume_blockers: each has a
+// stated fallback below, never a guess presented as a fact.
+
+import { loopClock, num } from "./app.js";
+
+export const STAGES = ["hold", "approach", "integrate", "compliant", "stalled"];
+
+const STOPPED_STATES = new Set(["protective_stop", "estop_parking", "estopped", "faulted", "stopped"]);
+
+/** Torque on, off, or unknown (null) from the frame. */
+export function torqueOn(frame) {
+  if (typeof frame.torque_on === "boolean") return frame.torque_on;
+  const state = (frame.loop || {}).state;
+  const reason = (frame.loop || {}).reason || "";
+  // Before servers sent torque_on: only the states that say it in words.
+  if (state === "estopped") {
+    if (/torque on/i.test(reason)) return true;
+    if (/torque off/i.test(reason)) return false;
+    return null;
+  }
+  if (state === "stopped") return false;
+  if (state === "running" || state === "protective_stop" || state === "estop_parking" || state === "faulted") {
+    return true;
+  }
+  return null;
+}
+
+export function isLatched(frame) {
+  return frame.stage === "compliant" && Boolean(frame.magnet_on);
+}
+
+function setpointText(sp) {
+  return sp ? `${sp.id}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
+}
+
+/** The loop pill: {state, label, tone}. */
+function loopPill(frame, torque, latched) {
+  const state = (frame.loop || {}).state || "starting";
+  let label;
+  switch (state) {
+    case "running":
+      label = "running";
+      break;
+    case "protective_stop":
+      label = latched ? "PROTECTIVE STOP (latched)" : "PROTECTIVE STOP";
+      break;
+    case "estop_parking":
+      label = "E-STOP: parking";
+      break;
+    case "estopped":
+      label = torque === true ? "E-STOPPED (holding, torque on)" : torque === false ? "E-STOPPED (torque off)" : "E-STOPPED";
+      break;
+    case "faulted":
+      label = "FAULTED (holding the joints)";
+      break;
+    case "stopped":
+      label = torque === true ? "stopped" : "stopped (torque off)";
+      break;
+    default:
+      label = state;
+  }
+  const tone = state === "protective_stop" ? "stop" : STOPPED_STATES.has(state) ? "estop" : "";
+  return { state, label, tone };
+}
+
+/** The server's stop reason without the latch clause it appended at stop time: the page
+ * states the latch from the live frame instead (it may have changed since). */
+export function stopCause(reason) {
+  return (reason || "").replace(/;\s*(staying latched on the wall|holding)\s*$/i, "").trim();
+}
+
+function lastTransition(frame) {
+  const ts = frame.transitions || [];
+  return ts.length ? ts[ts.length - 1] : null;
+}
+
+/** The stage line: the stage now, since when and why — the why only when it belongs to it. */
+function stageLine(frame, latched) {
+  const stage = frame.stage || "";
+  if (!stage) return "stage: —";
+  const last = lastTransition(frame);
+  let line;
+  if (stage === "stalled" && frame.stalled) {
+    const s = frame.stalled;
+    line = `stalled since ${loopClock(s.t_s)}: ${[s.cause, s.detail].filter(Boolean).join(": ") || "the setpoint could not be reached"}`;
+  } else if (last && last.stage === stage) {
+    line = `${stage} since ${loopClock(last.t_s)}: ${last.reason || "no reason given"}`;
+    if (/magnet on/i.test(last.reason || "") && !frame.magnet_on) line += " (the magnet is off now)";
+  } else if (stage === "hold") {
+    line = frame.setpoint ? "hold" : "hold: no setpoint, holding the pose";
+  } else {
+    line = stage;
+  }
+  if ((stage === "approach" || stage === "integrate") && frame.within_margin === true && frame.setpoint) {
+    // A released point is not latched again until a new setpoint: say so when the live
+    // error is inside the margin, or the stage line would contradict the readout.
+    line += " · within the margin now, not latching (after a release only a new setpoint latches)";
+  }
+  if (latched && stage !== "compliant") line += " · magnet on";
+  return `stage: ${line}`;
+}
+
+/** What the arm does now, in one line, from the live facts (not the last reason text). */
+function activityLine(frame, pill, torque, latched) {
+  const sp = frame.setpoint;
+  const where = sp ? `${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
+  switch (pill.state) {
+    case "running":
+      if (frame.stage === "stalled") return `gave up on ${sp ? sp.id : "the setpoint"}: holding; send a new setpoint`;
+      if (latched) return `latched on ${where || "the wall"} (magnet on); Release lets go`;
+      if (sp && (frame.stage === "approach" || frame.stage === "integrate")) return `moving to ${sp.id} on ${where}`;
+      if (sp) return `setpoint ${sp.id} on ${where}`;
+      return "holding the pose; no setpoint";
+    case "starting":
+      return "starting";
+    default: {
+      const facts = [];
+      facts.push(latched ? "latched on the wall (magnet on)" : frame.magnet_on ? "magnet on" : "magnet off");
+      if (torque !== null) facts.push(torque ? "torque on" : "torque off");
+      facts.push(sp ? `setpoint ${sp.id} kept` : "no setpoint");
+      return `now: ${facts.join(" · ")}`;
+    }
+  }
+}
+
+/** The error readout: the live error, or the park's progress, or what stands instead. */
+function readout(frame, pill, torque) {
+  if (pill.state === "estop_parking") {
+    const p = frame.park;
+    if (p && Number.isFinite(p.progress)) {
+      const pct = Math.round(Math.min(Math.max(p.progress, 0), 1) * 100);
+      const rest = Number.isFinite(p.remaining_rad) ? ` · ${num((p.remaining_rad * 180) / Math.PI, 0)}° to go` : "";
+      return { kind: "park", text: `park ${pct} %${rest}${p.worst_joint ? ` (${p.worst_joint})` : ""}`, progress: p.progress };
+    }
+    return { kind: "park", text: "parking… (joint-space move: no tool error)", progress: null };
+  }
+  if (pill.state === "estopped") {
+    return { kind: "none", text: torque === false ? "torque off" : "holding (joint space)", progress: null };
+  }
+  const pos = frame.position_error_m;
+  const ori = frame.orientation_error_rad;
+  if (pos === null || pos === undefined || !Number.isFinite(pos)) {
+    return { kind: "none", text: pill.state === "faulted" ? "— (controller faulted)" : "—", progress: null };
+  }
+  const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${frame.within_margin ? " ✓" : ""}`;
+  return { kind: "error", text: frame.setpoint || isLatched(frame) ? text : `${text} (to the held pose)`, progress: null };
+}
+
+/** The stop banner, or null while running without blockers or a stall. */
+function banner(frame, pill, torque, latched) {
+  const blockers = Array.isArray(frame.resume_blockers) ? frame.resume_blockers : [];
+  const stalled = frame.stage === "stalled" && frame.stalled ? frame.stalled : null;
+  if (pill.state === "running" || pill.state === "starting") {
+    if (!blockers.length && !stalled) return null;
+  }
+  const loop = frame.loop || {};
+  const lines = [];
+  let title = pill.label;
+  let next = "";
+  if (pill.state === "running" || pill.state === "starting") {
+    title = stalled ? "SETPOINT GIVEN UP" : "SERVO NEEDS RECOVERY";
+    if (stalled) lines.push(`${[stalled.cause, stalled.detail].filter(Boolean).join(": ")}`);
+  } else {
+    const cause = stopCause(loop.reason);
+    if (cause) lines.push(cause);
+  }
+  if (pill.state !== "running" && pill.state !== "starting") {
+    if (pill.state === "protective_stop") {
+      next = latched
+        ? "Resume continues latched: the magnet stays on and the setpoint is kept; Release lets go of the wall."
+        : "Resume holds the measured pose; send a setpoint to move.";
+    } else if (pill.state === "estop_parking") {
+      next = "Parking slowly, then torque off. Resume after the park to re-enable.";
+    } else if (pill.state === "estopped") {
+      next = torque === false ? "Resume turns the torque on and holds the parked pose." : "Resume holds the pose reached.";
+    } else if (pill.state === "faulted") {
+      next = "Resume re-seeds the controller from the measured pose (hold).";
+    }
+  }
+  if (blockers.length) {
+    next = `Resume and setpoints are refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered.`;
+  }
+  return { tone: pill.tone || "stop", title, lines, blockers, next, parkProgress: frame.park || null };
+}
+
+/** Everything the page says about the arm's state, from one frame. */
+export function derive(frame) {
+  const torque = torqueOn(frame);
+  const latched = isLatched(frame);
+  const pill = loopPill(frame, torque, latched);
+  return {
+    pill,
+    torque,
+    latched,
+    magnet: Boolean(frame.magnet_on),
+    stage: frame.stage || "",
+    stageLine: stageLine(frame, latched),
+    activity: activityLine(frame, pill, torque, latched),
+    readout: readout(frame, pill, torque),
+    banner: banner(frame, pill, torque, latched),
+    setpoint: setpointText(frame.setpoint),
+    title: `RoboShip · ${frame.stage || "?"} · ${pill.label}`,
+  };
+}
