@@ -93,13 +93,24 @@ def _list(a: Any) -> list[float]:
 
 @router.get("/health")
 def health(console: ConsoleDep) -> dict[str, Any]:
-    """Liveness: is the loop running, and how."""
+    """Liveness: is the loop running, and how; is the run being recorded, and where.
+
+    ``status`` is ``degraded`` while the loop is faulted or stopped, or while the
+    recorder's run file has failed (it restarts on a new file by itself; ``recorder``
+    says which file, the last error, and how often it restarted).
+    """
     snap = console.loop.latest()
     state = snap.state.value if snap is not None else "starting"
-    ok = console.loop.running and state not in ("faulted", "stopped")
+    recorder = console.recorder.health() if console.recorder is not None else {"state": "off"}
+    ok = (
+        console.loop.running
+        and state not in ("faulted", "stopped")
+        and recorder["state"] not in ("failed", "stopped")
+    )
     return {
         "status": "ok" if ok else "degraded",
         "loop_state": state,
+        "recorder": recorder,
         "backend": console.settings.backend,
         "cycles": snap.timing.cycles if snap is not None else 0,
         "loop_realtime": console.loop.realtime,

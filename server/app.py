@@ -83,7 +83,12 @@ class Console:
 
 class _RecorderFeed:
     """Turns snapshots into JSON-able dicts for the recorder on its own thread, so the
-    control loop only pays for a queue put."""
+    control loop only pays for a queue put.
+
+    :meth:`report_failure` and :meth:`report_recovered` are the recorder's callbacks
+    (its writer thread): a failed run file is an alarm in the loop's book (the loop
+    thread owns it, so through its queue), cleared once a new file is being written.
+    """
 
     def __init__(self, recorder: Recorder, loop: ControlLoop) -> None:
         self._recorder = recorder
@@ -102,22 +107,54 @@ class _RecorderFeed:
         self._queue.put_nowait(None)
         self._thread.join(10.0)
 
+    @staticmethod
+    def report_failure(loop: ControlLoop, error: str) -> None:
+        from server.alarms import AlarmKind, Severity
+        from server.loop import ExternalAlarm
+
+        loop.submit(
+            ExternalAlarm(
+                kind=AlarmKind.RECORDER,
+                source="recorder",
+                message=f"recording failed ({error}); restarting on a new file, "
+                "nothing is written until then",
+                severity=Severity.WARNING,
+            )
+        )
+
+    @staticmethod
+    def report_recovered(loop: ControlLoop, path: Path) -> None:
+        from server.alarms import AlarmKind
+        from server.loop import ExternalAlarm
+
+        log.warning("recording again, to %s", path)
+        loop.submit(ExternalAlarm(kind=AlarmKind.RECORDER, source="recorder", active=False))
+
     def _run(self) -> None:
+        failures = 0
         while True:
             snapshot = self._queue.get()
             if snapshot is None:
                 return
-            self._recorder.submit(snapshot.to_dict())
-            self._events, events = self._loop.events_since(self._events)
-            for event in events:
-                self._recorder.event(event)
-                if (
-                    event.get("type") == "alarm"
-                    and event.get("count") == 1
-                    and (event.get("severity") == "critical" and not event.get("acknowledged"))
-                ):
-                    # The last seconds before a critical alarm, in a file of their own.
-                    self._recorder.dump_alarm(event)
+            try:
+                self._feed(snapshot)
+            except Exception:  # never let the feed die unnoticed: log, count, go on
+                failures += 1
+                if failures == 1 or failures % 1000 == 0:
+                    log.exception("recorder feed failed (%d times)", failures)
+
+    def _feed(self, snapshot: Snapshot) -> None:
+        self._recorder.submit(snapshot.to_dict())
+        self._events, events = self._loop.events_since(self._events)
+        for event in events:
+            self._recorder.event(event)
+            if (
+                event.get("type") == "alarm"
+                and event.get("count") == 1
+                and (event.get("severity") == "critical" and not event.get("acknowledged"))
+            ):
+                # The last seconds before a critical alarm, in a file of their own.
+                self._recorder.dump_alarm(event)
 
 
 def _build_backend(settings: Settings, tank: Tank, arm: ArmModel, clock: Clock) -> ArmBackend:
@@ -168,9 +205,18 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             interrupted = store.recover_after_restart()
             if interrupted:
                 log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
-            recorder = Recorder(settings.data_dir / "recordings") if settings.record else None
+            recorder = (
+                Recorder(
+                    settings.data_dir / "recordings",
+                    on_failure=lambda error: _RecorderFeed.report_failure(loop, error),
+                    on_recovered=lambda path: _RecorderFeed.report_recovered(loop, path),
+                )
+                if settings.record
+                else None
+            )
             if recorder is not None:
-                recorder.start()
+                # Started (its run file created) only once the loop holds the arm, below;
+                # stopped after the loop, so the shutdown park is recorded.
                 stack.push_async_callback(asyncio.to_thread, recorder.stop)
                 feeder = _RecorderFeed(recorder, loop)
                 feeder.start()
@@ -191,6 +237,10 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 stack.push_async_callback(asyncio.to_thread, scene.stop)
             await asyncio.to_thread(loop.start)
             stack.push_async_callback(asyncio.to_thread, loop.stop)
+            if recorder is not None:
+                # Snapshots since the loop started are queued; a start that failed before
+                # here (serial port, 3D view) leaves no empty recording behind.
+                await asyncio.to_thread(recorder.start)
             console = Console(
                 settings=settings,
                 tank=tank,

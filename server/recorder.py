@@ -14,7 +14,12 @@ every ``flush_period_s``, and ``os.fsync`` every ``fsync_period_s``. A
 ``kill -9`` loses at most about ``flush_period_s`` of data (it is in the page
 cache); a power cut at most ``fsync_period_s``. A crashed file has no summary or
 footer; :func:`iter_recording` reads what is readable from such a file (so does
-``mcap recover``).
+``mcap recover``) and :func:`repair_recording` rewrites it with a summary and index.
+
+A write failure (disk full, I/O error, a bug) never ends the recording: the
+writer reports it (``on_failure``), keeps what is queued, and after
+``retry_period_s`` restarts on a new ``run-<UTC>.mcap`` (``on_recovered``);
+:meth:`Recorder.health` says which file is being written and the last error.
 
 :meth:`Recorder.dump_alarm` writes ``alarm-<id>-<UTC>.mcap``: the last
 ``dump_seconds`` of snapshots (by their ``t_s``), kept in a ring buffer by the
@@ -32,7 +37,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -179,6 +184,13 @@ class Recorder:
         queue_size: Snapshots (and, separately, events) that may wait for the
             writer; beyond that the oldest are dropped and counted.
         stop_timeout_s: How long :meth:`stop` waits for the writer thread [s].
+        retry_period_s: After a write failure, how long to wait before starting a new
+            run file (and between attempts while that fails) [s]. Meanwhile records
+            stay queued (up to ``queue_size``).
+        on_failure: Called (from the writer thread) with the error when the run file
+            fails; for the console, an alarm.
+        on_recovered: Called (from the writer thread) with the new run file once
+            recording restarted after a failure; for the console, the alarm cleared.
     """
 
     def __init__(
@@ -190,12 +202,16 @@ class Recorder:
         dump_seconds: float = 10.0,
         queue_size: int = 2000,
         stop_timeout_s: float = 10.0,
+        retry_period_s: float = 2.0,
+        on_failure: Callable[[str], None] | None = None,
+        on_recovered: Callable[[Path], None] | None = None,
     ) -> None:
         for name, value in (
             ("flush_period_s", flush_period_s),
             ("fsync_period_s", fsync_period_s),
             ("dump_seconds", dump_seconds),
             ("stop_timeout_s", stop_timeout_s),
+            ("retry_period_s", retry_period_s),
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds (got {value!r})")
@@ -207,6 +223,9 @@ class Recorder:
         self.dump_seconds = float(dump_seconds)
         self.queue_size = queue_size
         self.stop_timeout_s = float(stop_timeout_s)
+        self.retry_period_s = float(retry_period_s)
+        self._on_failure = on_failure
+        self._on_recovered = on_recovered
 
         self._lock = threading.Lock()
         # Queued (submission number, UNIX time [ns], record); the numbers order dumps
@@ -222,7 +241,13 @@ class Recorder:
         self._errors = 0
         self._error = ""
         self._path: Path | None = None
+        self._paths: list[Path] = []
         self._dump_paths: list[Path] = []
+        # Writer-thread written, read by health(): the run file failed at this
+        # monotonic time (None while recording) and how often recording restarted.
+        self._failed_at: float | None = None
+        self._failure = ""
+        self._restarts = 0
 
         self._ready = threading.Event()
         self._stop = threading.Event()
@@ -233,6 +258,7 @@ class Recorder:
         self._ring: deque[tuple[float, int, int, bytes]] = deque(maxlen=_RING_MAX)
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
+        self._retries = 0
         self._state_channel = 0
         self._events_channel = 0
 
@@ -242,6 +268,42 @@ class Recorder:
     def path(self) -> Path | None:
         """The run file (``None`` before :meth:`start`)."""
         return self._path
+
+    @property
+    def paths(self) -> list[Path]:
+        """Every run file of this recorder, oldest first (more than one after a restart)."""
+        with self._lock:
+            return list(self._paths)
+
+    @property
+    def failed(self) -> bool:
+        """The run file failed and no new one is being written yet."""
+        return self._failed_at is not None
+
+    def health(self) -> dict[str, Any]:
+        """For ``/api/health``: ``state`` (``recording``, ``failed``, ``stopped`` or
+        ``not started``), the ``file`` being (or last) written, the last ``error`` of
+        the run file, ``restarts``, and ``written``/``dropped`` counts."""
+        if self._failed_at is not None and self.running:
+            state = "failed"
+        elif self.running:
+            state = "recording"
+        elif self._thread is None:
+            state = "not started"
+        else:
+            state = "stopped"
+        path = self._path
+        return {
+            "state": state,
+            "file": None if path is None else str(path),
+            "error": self._failure,
+            "failed_for_s": None
+            if self._failed_at is None
+            else round(time.monotonic() - self._failed_at, 1),
+            "restarts": self._restarts,
+            "written": self.written,
+            "dropped": self.dropped,
+        }
 
     @property
     def written(self) -> int:
@@ -323,16 +385,19 @@ class Recorder:
 
     def submit(self, snapshot: dict[str, Any]) -> None:
         """Queue a state snapshot. Never blocks, never raises."""
-        self._enqueue(self._states, snapshot)
+        self._enqueue(STATE_TOPIC, snapshot)
 
     def event(self, record: dict[str, Any]) -> None:
         """Queue an alarm or stage event for ``/events``. Never blocks, never raises."""
-        self._enqueue(self._events, record)
+        self._enqueue(EVENTS_TOPIC, record)
 
-    def _enqueue(self, queue: deque[tuple[int, int, dict[str, Any]]], item: dict[str, Any]) -> None:
+    def _enqueue(self, topic: str, item: dict[str, Any]) -> None:
         try:
             t_ns = time.time_ns()
             with self._lock:
+                # The queue is looked up under the lock: the writer swaps in a fresh one
+                # under it and then iterates the old one, which nobody may append to.
+                queue = self._states if topic == STATE_TOPIC else self._events
                 if not self._accepting:
                     self._dropped += 1
                     return
@@ -375,22 +440,59 @@ class Recorder:
         poll_s = min(_POLL_S, self.flush_period_s / 4)
         try:
             while not self._stop.wait(poll_s):
-                if self._drain():
-                    unflushed = unsynced = True
-                now = time.monotonic()
-                if unflushed and now - last_flush >= self.flush_period_s:
-                    self._flush()
-                    unflushed, last_flush = False, now
-                if unsynced and now - last_fsync >= self.fsync_period_s:
-                    if unflushed:
+                try:
+                    if self._writer is None:
+                        # Failed: keep the records queued until a new file is open.
+                        self._restart_if_due()
+                        continue
+                    if self._drain():
+                        unflushed = unsynced = True
+                    now = time.monotonic()
+                    if unflushed and now - last_flush >= self.flush_period_s:
                         self._flush()
                         unflushed, last_flush = False, now
-                    self._fsync()
-                    unsynced, last_fsync = False, now
+                    if unsynced and now - last_fsync >= self.fsync_period_s:
+                        if unflushed:
+                            self._flush()
+                            unflushed, last_flush = False, now
+                        self._fsync()
+                        unsynced, last_fsync = False, now
+                except Exception as exc:  # whatever it was, the run file goes on elsewhere
+                    self._fail(exc)
         except BaseException as exc:  # keep the file readable whatever happened
             self._fail(exc)
         finally:
             self._close()
+
+    def _restart_if_due(self) -> None:
+        """After a failure, start a new run file every ``retry_period_s`` until one opens."""
+        failed_at = self._failed_at
+        if failed_at is None:  # a failure before any report (cannot happen); retry now
+            failed_at = self._failed_at = time.monotonic()
+        if time.monotonic() - failed_at < self.retry_period_s * (1 + self._retries):
+            return
+        old = self._stream
+        self._stream = None
+        if old is not None:
+            with contextlib.suppress(Exception):
+                old.close()  # unfinished: iter_recording and repair_recording read it
+        try:
+            self._open()
+        except Exception as exc:
+            self._retries = min(self._retries + 1, 14)  # at most every 30 s with 2 s
+            self._failure = f"{type(exc).__name__}: {exc}"
+            self._error = f"restarting the recording failed: {self._failure}"
+            log.error("recorder: %s", self._error)
+            return
+        self._restarts += 1
+        self._retries = 0
+        self._failed_at = None
+        log.warning("recorder: recording again, to %s", self._path)
+        if self._on_recovered is not None and self._path is not None:
+            try:
+                self._on_recovered(self._path)
+            except Exception:
+                log.exception("recorder: on_recovered callback failed")
 
     def _drain(self) -> bool:
         """Write everything queued; True if anything went to the run file."""
@@ -511,8 +613,12 @@ class Recorder:
             _fsync_dir(self.directory)
         except BaseException:
             f.close()
+            with contextlib.suppress(OSError):
+                path.unlink()  # a file without even its header is of no use
             raise
         self._stream, self._writer, self._path = f, writer, path
+        with self._lock:
+            self._paths.append(path)
 
     def _flush(self) -> None:
         if self._writer is None:
@@ -537,11 +643,20 @@ class Recorder:
         chunk in progress, so the data before the failure stays readable.
         """
         log.error("recorder: writing %s failed: %s", self._path, exc)
-        self._error = f"{type(exc).__name__}: {exc}"
+        self._error = self._failure = f"{type(exc).__name__}: {exc}"
         if salvage and self._writer is not None:
             with contextlib.suppress(Exception):
                 self._writer.flush()
+        was_writing = self._writer is not None
         self._writer = None
+        if not was_writing:
+            return
+        self._failed_at = time.monotonic()
+        if self._on_failure is not None:
+            try:
+                self._on_failure(self._failure)
+            except Exception:
+                log.exception("recorder: on_failure callback failed")
 
     def _close(self) -> None:
         try:

@@ -305,3 +305,201 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
     status = ReadStatus()
     salvaged = list(iter_recording(path, status=status))
     assert not status.complete and len(salvaged) == len(seqs)
+
+
+def test_producers_on_several_threads_at_once_lose_nothing_and_never_break_the_writer(
+    tmp_path: Path,
+) -> None:
+    """The loop's thread (``submit``), the alarm/event feed (``event``) and alarm dumps
+    (``dump_alarm``), hammered together with a tiny GIL switch interval so that a
+    producer is often interrupted between picking a queue and appending to it. Every
+    record must reach the file and the writer must never fail (it died with "deque
+    mutated during iteration" when a producer appended to a queue it was draining)."""
+    rec = Recorder(tmp_path, flush_period_s=0.05, fsync_period_s=0.5, queue_size=1_000_000)
+    path = rec.start()
+    n_threads, per_thread = 6, 4000
+    go = threading.Barrier(n_threads)
+
+    def produce(k: int) -> None:
+        go.wait()
+        for i in range(per_thread):
+            n = k * per_thread + i
+            if k % 3 == 0:
+                rec.submit(_snap(n))
+            elif k % 3 == 1:
+                rec.event({"type": "alarm", "id": n, "severity": "warning"})
+            elif i % 400 == 0:
+                rec.dump_alarm({"type": "alarm", "id": f"{k}-{i}", "severity": "critical"})
+            else:
+                rec.event({"type": "stage", "n": n})
+
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=produce, args=(k,)) for k in range(n_threads)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        sys.setswitchinterval(old_interval)
+    rec.stop()
+    assert rec.error == "" and rec.errors == 0, rec.error
+    total = n_threads * per_thread
+    n_dumps = (n_threads // 3) * (per_thread // 400)
+    assert rec.dropped == 0
+    assert rec.written == total - n_dumps
+    messages = _messages(path)
+    assert len(messages) == total - n_dumps
+    seqs = sorted(m[2]["seq"] for m in messages if m[0] == STATE_TOPIC)
+    expected = sorted(k * per_thread + i for k in (0, 3) for i in range(per_thread))
+    assert seqs == expected
+    assert len(rec.dumps) == n_dumps
+
+
+def _wait(predicate: Any, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout_s} s")
+        time.sleep(0.01)
+
+
+def test_a_failed_run_file_is_reported_and_recording_restarts_on_a_new_file(
+    tmp_path: Path,
+) -> None:
+    failures: list[str] = []
+    recovered: list[Path] = []
+    rec = Recorder(
+        tmp_path,
+        flush_period_s=0.05,
+        retry_period_s=0.3,
+        on_failure=failures.append,
+        on_recovered=recovered.append,
+    )
+    first = rec.start()
+    assert rec.health()["state"] == "recording"
+    for i in range(10):
+        rec.submit(_snap(i))
+    _wait(lambda: rec.written == 10)
+
+    def io_error(*args: object, **kwargs: object) -> None:
+        raise OSError(5, "Input/output error")
+
+    assert rec._writer is not None
+    rec._writer.add_message = io_error  # type: ignore[method-assign]
+    rec.submit(_snap(10))  # fails, lost with its batch
+    _wait(lambda: bool(failures))
+    health = rec.health()
+    assert health["state"] == "failed" and "Input/output error" in health["error"]
+    assert health["file"] == str(first) and rec.failed
+    for i in range(11, 21):  # while failed: kept queued for the new file
+        rec.submit(_snap(i))
+    _wait(lambda: bool(recovered))
+    assert recovered == [rec.path] and rec.path != first and rec.paths == [first, rec.path]
+    for i in range(21, 31):
+        rec.submit(_snap(i))
+    rec.stop()
+    health = rec.health()
+    assert health["state"] == "stopped" and health["restarts"] == 1 and not rec.failed
+    assert len(failures) == 1 and "Input/output error" in failures[0]
+    # The new file is complete and indexed; the failed one is readable up to the failure.
+    assert [m[2]["seq"] for m in _messages(rec.path)] == list(range(11, 31))
+    assert [m.data["seq"] for m in iter_recording(first)] == list(range(10))
+    assert rec.dropped == 1
+
+
+def test_a_recorder_that_cannot_restart_keeps_trying_and_keeps_the_queue(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full disk: no new file can be made either. The recorder stays failed (and says
+    why), leaves no empty files behind, and records again once the disk has room."""
+    import server.recorder as recorder_module
+
+    failures: list[str] = []
+    recovered: list[Path] = []
+    rec = Recorder(
+        tmp_path,
+        flush_period_s=0.05,
+        retry_period_s=0.1,
+        on_failure=failures.append,
+        on_recovered=recovered.append,
+    )
+    first = rec.start()
+    real_new_writer = recorder_module._new_writer
+    disk_full = threading.Event()
+    disk_full.set()
+
+    def new_writer(f: Any) -> Any:
+        if disk_full.is_set():
+            raise OSError(28, "No space left on device")
+        return real_new_writer(f)
+
+    monkeypatch.setattr(recorder_module, "_new_writer", new_writer)
+
+    def no_space(*args: object, **kwargs: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    assert rec._writer is not None
+    rec._writer.add_message = no_space  # type: ignore[method-assign]
+    rec.submit(_snap(-1))  # the write that finds the disk full
+    _wait(lambda: bool(failures))
+    for i in range(5):
+        rec.submit(_snap(i))
+    time.sleep(0.8)  # several attempts
+    assert rec.health()["state"] == "failed" and "No space left" in rec.health()["error"]
+    assert sorted(tmp_path.glob("run-*.mcap")) == [first]  # no empty files from the attempts
+    assert not recovered
+    disk_full.clear()
+    _wait(lambda: bool(recovered), timeout_s=15.0)
+    rec.stop()
+    assert [m[2]["seq"] for m in _messages(rec.path)] == list(range(5))
+
+
+def test_the_console_raises_an_alarm_and_health_degrades_while_recording_failed(
+    tmp_path: Path,
+) -> None:
+    """A real app (lifespan, loop thread, recorder feed): a failing run file is a
+    recorder alarm and a degraded /api/health naming the file and the error; once the
+    recorder writes a new file, the alarm clears and health is ok again."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(
+        data_dir=tmp_path, token="rec-token-0123456789", scene=False, allowed_hosts=["testserver"]
+    )
+    with TestClient(create_app(settings)) as client:
+        console = client.app.state.console  # type: ignore[attr-defined]
+        rec: Recorder = console.recorder
+        health = client.get("/api/health").json()
+        assert health["status"] == "ok" and health["recorder"]["state"] == "recording"
+        first = rec.path
+        assert first is not None and health["recorder"]["file"] == str(first)
+        _wait(lambda: rec.written > 5)
+
+        def io_error(*args: object, **kwargs: object) -> None:
+            raise OSError(5, "Input/output error")
+
+        rec._writer.add_message = io_error  # type: ignore[union-attr, method-assign]
+        _wait(lambda: client.get("/api/health").json()["status"] == "degraded")
+        health = client.get("/api/health").json()
+        assert health["recorder"]["state"] == "failed", health
+        assert "Input/output error" in health["recorder"]["error"]
+
+        def recorder_alarm() -> dict[str, Any] | None:
+            state = client.get("/api/state").json()
+            return next((a for a in state["alarms"] if a["kind"] == "recorder"), None)
+
+        _wait(lambda: recorder_alarm() is not None)
+        alarm = recorder_alarm()
+        assert alarm is not None and alarm["active"] and "Input/output" in alarm["message"]
+        # The recorder restarts on a new file (default retry 2 s): alarm cleared, health ok.
+        _wait(lambda: client.get("/api/health").json()["status"] == "ok", timeout_s=15.0)
+        health = client.get("/api/health").json()
+        assert health["recorder"]["file"] != str(first) and health["recorder"]["restarts"] == 1
+        _wait(lambda: not (recorder_alarm() or {}).get("active", False))
+        written = rec.written
+        _wait(lambda: rec.written > written + 20)
+    assert rec.paths[-1] != first and len(_messages(rec.paths[-1], STATE_TOPIC)) > 20
