@@ -77,12 +77,18 @@ _ZERO3.flags.writeable = False
 
 
 class Stage(StrEnum):
-    """Controller stage, as the API and the UI name it."""
+    """Controller stage, as the API and the UI name it.
+
+    ``STALLED`` is not a stage of the law (:func:`step` never enters it): it names the
+    hold that follows a stall verdict (:mod:`controller.stall`), so that the stage
+    timeline and the views say why the arm holds short of its setpoint.
+    """
 
     HOLD = "hold"
     APPROACH = "approach"
     INTEGRATE = "integrate"
     COMPLIANT = "compliant"
+    STALLED = "stalled"
 
 
 def _vec(values: npt.ArrayLike, n: int, name: str) -> FloatArray:
@@ -633,9 +639,7 @@ def initial_memory(arm: ArmModel, data: pin.Data, state: ArmState) -> Memory:
     )
 
 
-def release(
-    memory: Memory, t_s: float, by: str = "operator"
-) -> tuple[Memory, Transition]:
+def release(memory: Memory, t_s: float, by: str = "operator") -> tuple[Memory, Transition]:
     """Release of the latch (by the operator or a mission): magnet off, stiff springs, no
     re-latch until a new setpoint. The frozen torque fades out over the handover time."""
     fade = memory.task_torque_nm

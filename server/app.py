@@ -438,7 +438,8 @@ async def _mission_runner(console: Console) -> None:
                 if snap is not None and snap.state is not LoopState.RUNNING:
                     final = "failed"
                     break
-                console.loop.submit(ClearTarget())  # hold, then the next point
+                if not outcome.get("stalled"):  # a stalled point already holds
+                    console.loop.submit(ClearTarget())
                 continue
             await asyncio.sleep(point.dwell_s)
             snap = console.loop.latest()
@@ -469,6 +470,8 @@ async def _mission_runner(console: Console) -> None:
             )
             await asyncio.sleep(0.5)
         # Done with the wall: hold where the last release left the arm, with no setpoint
-        # that it would creep toward but never latch on again.
-        console.loop.submit(ClearTarget())
+        # that it would creep toward but never latch on again (a verdict stays shown).
+        last = console.loop.latest()
+        if last is not None and last.setpoint_id is not None:
+            console.loop.submit(ClearTarget())
         await asyncio.to_thread(console.store.finish, mission_id, final)

@@ -7,6 +7,8 @@ Subcommands:
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
     calibrate    actuator offsets from a motion-capture log (appendix B)
     report       PNG figures (the report's kinds) from an MCAP recording
+    recording    ``recording repair FILE``: a recording left unfinished (kill -9, power
+                 cut) rewritten with its summary and index
 """
 
 from __future__ import annotations
@@ -14,14 +16,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import socket
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from controller.errors import InvalidTargetError, ModelFileError, UnreachableTargetError
 from hardware.errors import BackendError
 
 EXIT_BAD_INPUT = 2
+#: ``simulate``: the loop gave up on the setpoint (a stall verdict, with its cause).
+EXIT_STALLED = 3
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -95,7 +101,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sim = sub.add_parser("simulate", help="one wall setpoint on the simulator, headless")
+    sim = sub.add_parser(
+        "simulate",
+        help="one wall setpoint on the simulator, headless",
+        description="Run one wall setpoint to its verdict. Exit codes: 0 the run ended "
+        "(see 'reached'/'latched'), 2 the setpoint was refused, 3 the loop gave up on it "
+        "(stalled, with the cause).",
+    )
     where = sim.add_mutually_exclusive_group(required=True)
     where.add_argument("--wall", help="wall name (see the tank file), with --at U,V")
     where.add_argument("--target", type=_xyz, help="a point X,Y,Z [m] on a wall, tank frame")
@@ -129,6 +141,9 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--http-port", type=int, default=None, help="HTTP port (default 8000)")
     serve.add_argument("--viser-port", type=int, default=None, help="3D view port (8080)")
     serve.add_argument("--config", default=None, help="settings TOML file")
+    serve.add_argument(
+        "--data-dir", default=None, help="missions database and recordings (roboship-data)"
+    )
     serve.add_argument("--mode", choices=("seed", "improved"), default=None)
     _add_option_flags(serve)
 
@@ -140,6 +155,28 @@ def _parser() -> argparse.ArgumentParser:
     emu.add_argument("args", nargs=argparse.REMAINDER)
 
     sub.add_parser("report", help="PNG figures from an MCAP recording", add_help=False)
+    rec = sub.add_parser("recording", help="recordings: repair one left unfinished by a crash")
+    rec_sub = rec.add_subparsers(dest="recording_command", required=True)
+    repair = rec_sub.add_parser(
+        "repair",
+        help="rewrite an unfinished recording with its summary and index",
+        description="A recording cut by kill -9 or a power cut has no summary, index or "
+        "footer: indexed readers (mcap's make_reader, Foxglove) refuse it. This reads "
+        "every message up to the cut and writes them again with mcap's writer. Exit "
+        "codes: 0 repaired (or already complete), 2 not a recording, or still being "
+        "recorded by a running console.",
+    )
+    repair.add_argument("file", type=Path, help="the recording (run-*.mcap)")
+    repair.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=None,
+        help="write the repaired recording here (default: replace FILE, atomically)",
+    )
+    repair.add_argument(
+        "--force", action="store_true", help="even if a running console still records to it"
+    )
     cal = sub.add_parser("calibrate", help="actuator offsets from a motion-capture log (app. B)")
     cal.add_argument("log", help="CSV: t_s, j1_counts..j6_counts, pivot_x_m..pivot_z_m[, m1..m4]")
     cal.add_argument(
@@ -188,6 +225,9 @@ def _print_summary(summary: dict[str, Any]) -> None:
         print(f"  {s['t_s']:7.2f} s  {s['stage']:<10} {s['reason']}")
     ttm = summary["time_to_margin_s"]
     print(f"reached the margin: {f'yes, at {ttm:.2f} s' if ttm is not None else 'no'}")
+    stalled = summary.get("stalled")
+    if stalled is not None:
+        print(f"stalled at {stalled['t_s']:.2f} s ({stalled['cause']}): {stalled['detail']}")
     print(
         f"final error: {summary['final_position_error_m'] * 100:.1f} cm, "
         f"{summary['final_orientation_error_deg']:.1f}°"
@@ -245,7 +285,7 @@ def _simulate(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         _print_summary(summary)
-    return 0
+    return EXIT_STALLED if summary["stalled"] is not None else 0
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -294,7 +334,12 @@ def _campaign(args: argparse.Namespace) -> int:
             f"time to margin median {result['median_time_to_margin_s']} s, worst "
             f"{result['worst_time_to_margin_s']} s; overloads {result['runs_with_overload']}, "
             f"overheats {result['runs_with_overheat']}, collisions "
-            f"{result['runs_with_collision']}"
+            f"{result['runs_with_collision']}; stalled {result['stalled']}"
+            + (
+                " (" + ", ".join(f"{k} {v}" for k, v in result["stalls_by_cause"].items()) + ")"
+                if result["stalls_by_cause"]
+                else ""
+            )
         )
     return 0
 
@@ -368,6 +413,7 @@ def _serve(args: argparse.Namespace) -> int:
             "http_port": args.http_port,
             "viser_port": args.viser_port,
             "mode": args.mode,
+            "data_dir": args.data_dir,
             **_option_kwargs(args),
         }.items()
         if v is not None
@@ -390,13 +436,58 @@ def _serve(args: argparse.Namespace) -> int:
     url = f"http://{'localhost' if host in ('127.0.0.1', '0.0.0.0') else host}:{settings.http_port}"
     print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")
     print(f"  API docs {url}/docs ; commands need 'Authorization: Bearer {settings.token}'")
-    uvicorn.run(
-        create_app(settings),
-        host=host,
-        port=settings.http_port,
-        log_level="warning",
-        ws_max_size=65536,
-    )
+    # Bind the HTTP port before anything starts: uvicorn would bind only after the
+    # lifespan (loop started, torque on, recording file created), then give up.
+    try:
+        sock = _bind(host, settings.http_port)
+    except OSError as exc:
+        print(
+            f"roboship serve: cannot listen on {host}:{settings.http_port}: "
+            f"{exc.strerror or exc} (is another console running? choose --http-port)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    with sock:
+        config = uvicorn.Config(
+            create_app(settings),
+            host=host,
+            port=settings.http_port,
+            log_level="warning",
+            ws_max_size=65536,
+        )
+        uvicorn.Server(config).run(sockets=[sock])
+    return 0
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` (as uvicorn binds it), not yet listening."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except BaseException:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
+
+
+def _recording(args: argparse.Namespace) -> int:
+    from server.recorder import repair_recording
+
+    try:
+        result = repair_recording(args.file, args.output, force=args.force)
+    except (ValueError, OSError) as exc:
+        print(f"roboship recording repair: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
+    what = f"{result.messages} messages ({topics or 'none'}) over {result.duration_s:.1f} s"
+    if result.output is None:
+        print(f"{result.source}: already complete (summary and index present), {what}")
+        return 0
+    cut = "" if result.was_complete else f"; the unreadable tail was dropped ({result.error})"
+    print(f"{result.output}: {what} written with summary and index{cut}")
     return 0
 
 
@@ -422,6 +513,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _serve(args)
         if args.command == "calibrate":
             return _calibrate(args)
+        if args.command == "recording":
+            return _recording(args)
     except (InvalidTargetError, UnreachableTargetError, ModelFileError, BackendError) as exc:
         print(f"roboship {args.command}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -28,7 +28,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
@@ -50,6 +50,7 @@ from controller.impedance import (
 )
 from controller.model import ArmModel
 from controller.park import ParkGains, ParkMemory, park_step, start_park
+from controller.stall import StallConfig, StallMemory, StallVerdict, integral_clamped, stall_step
 from controller.target import Target
 from hardware.backend import ArmBackend, JointCommand, JointReading
 from hardware.clock import Clock
@@ -263,6 +264,10 @@ class Snapshot:
         park: During ``estop_parking``: ``progress`` (0..1 of the travel), ``remaining_rad``
             (the largest joint distance to the rest pose), ``worst_joint``, ``phase``
             (``handover`` while a latched arm hands over to the hold, then ``walking``).
+        stalled: The verdict on the last setpoint when the loop gave up on it
+            (:class:`controller.stall.StallVerdict` as a dict, with ``setpoint_id`` and
+            ``wall``/``u_m``/``v_m``); the arm then holds and ``stage`` is ``stalled``,
+            until a new setpoint, a clear or a stop.
     """
 
     seq: int
@@ -285,6 +290,7 @@ class Snapshot:
     resume_blockers: tuple[ServoBlocker, ...] = ()
     torque_on: bool = True
     park: dict[str, Any] | None = None
+    stalled: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form sent to clients and recorded (see server/schemas.py)."""
@@ -330,6 +336,7 @@ class Snapshot:
             "torque_on": self.torque_on,
             "resume_blockers": [b.to_dict() for b in self.resume_blockers],
             "park": self.park,
+            "stalled": self.stalled,
             "alarms": list(self.alarms),
             "collisions": list(self.collisions),
             "q_rad": None if r is None else _round(r.q_rad),
@@ -522,6 +529,11 @@ class ControlLoop:
         # Repeated tick errors: (text, first time, count since the last log line).
         self._error_log: tuple[str, float, int] | None = None
         self._transitions: deque[Transition] = deque(maxlen=50)
+        # The stall detector of the setpoint pursued, and its verdict once given.
+        self._stall_config = StallConfig()
+        self._stall = StallMemory()
+        self._stalled: dict[str, Any] | None = None
+        self._stall_hold = False  # the hold after a verdict is shown as ``stalled``
         self._colliding: set[str] = set()
         self._seq = 0
         self._overruns = 0
@@ -852,6 +864,9 @@ class ControlLoop:
         command, self._memory, diag = step(
             self.arm, self._data, state, self._target, self._gains, self._memory, self.obstacles
         )
+        if self._stall_hold and diag.transition is not None:
+            # The hold that follows a stall verdict: the timeline already says why.
+            diag = replace(diag, transition=None)
         if diag.transition is not None:
             self._transitions.append(diag.transition)
             self._event(
@@ -863,7 +878,61 @@ class ControlLoop:
                 }
             )
         self._send(command)
+        if self._target is not None and self._state is LoopState.RUNNING:
+            self._judge(t, state, diag)
         return diag
+
+    def _judge(self, t: float, state: ArmState, diag: Diagnostics) -> None:
+        """The stall verdict (:mod:`controller.stall`): give up on a setpoint that the
+        error stopped approaching, hold the pose, and say why."""
+        assert self._memory is not None and self._target is not None
+        self._stall, verdict = stall_step(
+            self._stall_config,
+            self._stall,
+            t,
+            diag,
+            state.q_rad,
+            self.arm.q_min_rad,
+            self.arm.q_max_rad,
+            self._gains.torque_limit_nm,
+            integral_clamped=integral_clamped(self._gains, self._memory),
+        )
+        if verdict is None:
+            return
+        self._give_up(t, verdict)
+
+    def _give_up(self, t: float, verdict: StallVerdict) -> None:
+        target = self._target
+        assert target is not None
+        self._stalled = {
+            "setpoint_id": self._setpoint_id,
+            "wall": target.wall,
+            "u_m": target.u_m,
+            "v_m": target.v_m,
+            **verdict.to_dict(),
+        }
+        reason = f"stalled ({verdict.cause.value}): {verdict.detail}; holding here"
+        self._target = None  # the law fades its task torque into a hold of this pose
+        self._stall_hold = True
+        self._transitions.append(Transition(stage=Stage.STALLED, t_s=t, reason=reason))
+        self._event({"type": "stage", "stage": Stage.STALLED.value, "t_s": t, "reason": reason})
+        self._event({"type": "verdict", "outcome": "stalled", **self._stalled})
+        self._alarm(
+            AlarmKind.STALL,
+            "setpoint",
+            f"setpoint {self._setpoint_id} ({target.wall} {target.u_m:.2f}, {target.v_m:.2f}) "
+            f"not reachable from here: {verdict.detail}. The arm holds; send another point",
+            Severity.WARNING,
+        )
+
+    def _clear_verdict(self, t: float) -> None:
+        self._stall = StallMemory()
+        self._stall_hold = False
+        if self._stalled is not None:
+            self._stalled = None
+            cleared = self.alarms.clear(AlarmKind.STALL, "setpoint", t)
+            if cleared is not None:
+                self._event({"type": "alarm", **self.alarms.to_dict(cleared)})
 
     def _collision_alarms(self, t: float) -> None:
         """Collisions the simulator reports (a real arm has no such sensor)."""
@@ -981,8 +1050,10 @@ class ControlLoop:
                     }
                 )
                 return
+            self._clear_verdict(t)
             self._target, self._setpoint_id = command.target, command.setpoint_id
         elif isinstance(command, ClearTarget):
+            self._clear_verdict(t)
             self._target, self._setpoint_id = None, None
         elif isinstance(command, ProtectiveStop):
             self._protective_stop(command.reason)
@@ -1033,6 +1104,7 @@ class ControlLoop:
         latched = self._memory is not None and self._memory.stage is Stage.COMPLIANT
         if not latched:
             self._target, self._setpoint_id = None, None  # hold where it is
+        self._clear_verdict(self.clock.now())
         self._state = LoopState.PROTECTIVE_STOP
         self._reason = reason + ("; staying latched on the wall" if latched else "; holding")
         self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
@@ -1081,6 +1153,7 @@ class ControlLoop:
             and self._last_command is not None
         )
         self._target, self._setpoint_id = None, None
+        self._clear_verdict(self.clock.now())
         self._park = None  # started from the measured pose at the next reading
         self._blocked_hold = None
         self._fault_hold = None
@@ -1252,6 +1325,13 @@ class ControlLoop:
         except Exception:
             log.exception("publishing the fault")
 
+    def _shown_stage(self) -> Stage:
+        if self._memory is None:
+            return Stage.HOLD
+        if self._stall_hold and self._target is None:
+            return Stage.STALLED
+        return self._memory.stage
+
     def _options(self) -> dict[str, bool]:
         # Recomputed only when the gains are replaced (SetGains), not every tick.
         if self._options_gains is not self._gains:
@@ -1284,7 +1364,7 @@ class ControlLoop:
             reason=self._reason,
             reading=reading,
             diagnostics=diag,
-            stage=self._memory.stage if self._memory is not None else Stage.HOLD,
+            stage=self._shown_stage(),
             transitions=tuple(self._transitions),
             setpoint_id=self._setpoint_id,
             target=self._target,
@@ -1308,6 +1388,7 @@ class ControlLoop:
             resume_blockers=self._blockers,
             torque_on=self._torque_on,
             park=self._park_info if self._state is LoopState.ESTOP_PARKING else None,
+            stalled=self._stalled,
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:

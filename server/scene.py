@@ -65,6 +65,7 @@ STAGE_COLOURS: dict[Stage, tuple[int, int, int]] = {
     Stage.APPROACH: (70, 140, 255),
     Stage.INTEGRATE: (255, 170, 40),
     Stage.COMPLIANT: (40, 200, 110),
+    Stage.STALLED: (200, 60, 200),
 }
 LINK_COLOUR = (205, 210, 215)
 NEAR_COLOUR = (255, 150, 30)
@@ -539,6 +540,11 @@ class SceneView:
             if d is not None and snap.target is not None:
                 text += f"  {100.0 * d.position_error_m:.1f} cm"
                 text += f"  {math.degrees(d.orientation_error_rad):.1f}°"
+            if snap.stalled is not None:
+                cause = str(snap.stalled["cause"]).replace("_", " ")
+                where = snap.stalled.get("joint") or snap.stalled.get("pair")
+                text += f" ({cause}{', ' + str(where) if where else ''})"
+                text += f"  {100.0 * float(snap.stalled['position_error_m']):.1f} cm short"
             if snap.magnet_on:
                 text += "  magnet ON"
             h["ee_label"].text = text

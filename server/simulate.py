@@ -112,6 +112,7 @@ class _Watch:
     min_clearance_m: float | None = None
     waypoints: int = 0
     max_temperature_c: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(7))
+    stalled: dict[str, Any] | None = None
 
     def observe(self, rec: Snapshot) -> None:
         """Accumulate the figures every run reports (torques, clearance, temperatures)."""
@@ -255,6 +256,11 @@ def _run(
         watch.observe(rec)
         if d.transition is not None:
             transitions.append(d.transition)
+        if rec.stalled is not None:
+            # The loop's verdict: it gave up on the setpoint and holds. The run ends here.
+            watch.stalled = rec.stalled
+            transitions.append(rec.transitions[-1])
+            return True
         if d.within_margin and watch.t_margin is None:
             watch.t_margin = t
         if writer is not None:
@@ -307,6 +313,9 @@ def _run(
         "seed": scenario.seed,
         "reached": watch.t_margin is not None,
         "time_to_margin_s": None if watch.t_margin is None else round(watch.t_margin, 3),
+        "stalled": None
+        if watch.stalled is None
+        else {k: watch.stalled[k] for k in ("t_s", "cause", "detail", "joint", "pair")},
         "final_position_error_m": round(d.position_error_m, 4),
         "final_orientation_error_deg": round(math.degrees(d.orientation_error_rad), 2),
         "latched": latched,
@@ -493,6 +502,10 @@ def run_campaign(
     overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
     overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
     clearances = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
+    stalls: dict[str, int] = {}
+    for r in runs:
+        if r["stalled"] is not None:
+            stalls[r["stalled"]["cause"]] = stalls.get(r["stalled"]["cause"], 0) + 1
     return {
         "mode": mode,
         "n": n,
@@ -504,6 +517,8 @@ def run_campaign(
         "latched_fraction": round(sum(r["latched"] for r in runs) / n, 3),
         "clean_fraction": round(sum(r["reached"] and not r["collisions"] for r in runs) / n, 3),
         "rejected": len(rejected),
+        "stalled": sum(stalls.values()),
+        "stalls_by_cause": dict(sorted(stalls.items())),
         "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
         "worst_time_to_margin_s": None if len(times) < n else round(max(times), 3),
         "runs_with_overload": overloads,
@@ -525,6 +540,7 @@ def run_campaign(
                     "target",
                     "reached",
                     "time_to_margin_s",
+                    "stalled",
                     "latched",
                     "final_position_error_m",
                     "faults",
@@ -568,6 +584,7 @@ class _Point:
     t_start: float
     t_latched: float | None = None
     t_margin: float | None = None
+    stalled: dict[str, Any] | None = None
     collisions: set[tuple[str, str]] = field(default_factory=set)
     dwell_torque: list[float] = field(default_factory=list)
 
@@ -627,6 +644,9 @@ def run_mission(
                     return True
                 if d is not None and d.within_margin and point.t_margin is None:
                     point.t_margin = rec.t_s
+                if rec.stalled is not None:
+                    point.stalled = rec.stalled  # the verdict; on to the next point
+                    return True
                 latched = d is not None and d.stage is Stage.COMPLIANT and backend.truth().latched
                 if latched:
                     point.t_latched = rec.t_s
@@ -642,7 +662,7 @@ def run_mission(
             loop.run_lockstep(point_timeout_s, on_tick=reach)
             if point.t_latched is not None:
                 loop.run_lockstep(dwell_s, on_tick=dwell)
-                loop.submit(ReleaseLatch())
+                loop.submit(ReleaseLatch(by="mission"))
                 loop.run_lockstep(0.5, on_tick=dwell)
             snap = loop.latest()
             if snap is not None and snap.state is not LoopState.RUNNING:
@@ -659,6 +679,7 @@ def run_mission(
         "points_visited": len(points),
         "reached_fraction": round(sum(p.t_margin is not None for p in points) / len(targets), 3),
         "latched_fraction": round(sum(p.t_latched is not None for p in points) / len(targets), 3),
+        "stalled": sum(p.stalled is not None for p in points),
         "stopped": stopped,
         "faults": faults,
         "j2_overheat": _j2_overheated(faults),
@@ -674,6 +695,9 @@ def run_mission(
                 "target": {"wall": p.target.wall, "u_m": p.target.u_m, "v_m": p.target.v_m},
                 "reached": p.t_margin is not None,
                 "latched": p.t_latched is not None,
+                "stalled": None
+                if p.stalled is None
+                else {k: p.stalled[k] for k in ("t_s", "cause", "detail")},
                 "time_to_latch_s": None
                 if p.t_latched is None
                 else round(p.t_latched - p.t_start, 3),
