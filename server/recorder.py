@@ -45,7 +45,14 @@ from typing import IO, Any
 
 from mcap.exceptions import InvalidMagic
 from mcap.reader import NonSeekingReader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no advisory locks, repair cannot tell a live file
+    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 
@@ -604,6 +611,7 @@ class Recorder:
         self.directory.mkdir(parents=True, exist_ok=True)
         path, f = _create_unique(self.directory, f"run-{_utc_stamp(time.time_ns())}", ".mcap")
         try:
+            _lock(f)  # repair_recording refuses a file a live recorder holds
             writer = _new_writer(f)
             self._state_channel, self._events_channel = _register(
                 writer, (STATE_TOPIC, STATE_SCHEMA), (EVENTS_TOPIC, EVENT_SCHEMA)
@@ -674,6 +682,204 @@ class Recorder:
                 with contextlib.suppress(OSError):
                     self._stream.close()
             self._writer = None
+
+
+class RecordingBusyError(ValueError):
+    """The recording is still being written by a running recorder (it holds its lock)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RepairResult:
+    """What :func:`repair_recording` did.
+
+    Attributes:
+        source: The file read.
+        output: The file written (``source`` itself when repaired in place), or ``None``
+            when nothing was written (the source was complete and no output was asked).
+        messages: Messages copied (all that a linear read recovers).
+        per_topic: Messages copied per topic.
+        was_complete: The source already ended with its footer (it was closed cleanly).
+        error: Why reading the source stopped early (its truncated tail), else empty.
+        first_log_time_ns: Log time of the earliest message (UNIX time) [ns], 0 if none.
+        last_log_time_ns: Log time of the latest message [ns], 0 if none.
+    """
+
+    source: Path
+    output: Path | None
+    messages: int
+    per_topic: dict[str, int]
+    was_complete: bool
+    error: str
+    first_log_time_ns: int = 0
+    last_log_time_ns: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        """Span of the recovered messages' log times [s]."""
+        return max(self.last_log_time_ns - self.first_log_time_ns, 0) / 1e9
+
+
+def repair_recording(
+    path: str | Path, output: str | Path | None = None, *, force: bool = False
+) -> RepairResult:
+    """Rewrite a recording left unfinished (``kill -9``, power cut) with a summary and index.
+
+    Reads the data section linearly (as :func:`iter_recording`), keeps every schema,
+    channel, message (log and publish times, sequence), metadata and attachment up
+    to the truncated or corrupt tail, and writes them with mcap's own writer, which
+    adds the summary, the chunk and message indexes and the footer, so that
+    ``mcap.reader.make_reader(f).iter_messages()`` and other tools open the result.
+    The new file is written next to its destination as ``*.part``, fsynced and
+    renamed over it: an interrupted repair leaves the source as it was.
+
+    Args:
+        path: The recording.
+        output: Where to write; ``None``: replace ``path`` (only if it needs repair).
+        force: Repair even a file whose recorder seems alive (it holds its lock).
+
+    Returns:
+        What was recovered and written.
+
+    Raises:
+        ValueError: The file is empty or not MCAP.
+        RecordingBusyError: A running recorder is still writing it (replacing it would
+            lose everything it writes from now on).
+        OSError: It cannot be read, or the output cannot be written.
+    """
+    src = Path(path)
+    dst = src if output is None else Path(output)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    part = dst.with_name(dst.name + ".repair.part")
+    copy = _Copy()
+    try:
+        with open(src, "rb") as f:
+            if os.fstat(f.fileno()).st_size == 0:
+                raise ValueError(f"{src}: empty file (the recorder wrote nothing)")
+            if not force and _locked_by_someone(f):
+                raise RecordingBusyError(
+                    f"{src}: a running console is still recording to it; stop it first "
+                    "(or pass --force to copy what is on disk now)"
+                )
+            with open(part, "wb") as out:
+                copy.run(f, src, out)
+                out.flush()
+                os.fsync(out.fileno())
+        if copy.was_complete and output is None:
+            part.unlink()  # nothing to repair
+        else:
+            os.replace(part, dst)
+            _fsync_dir(dst.parent)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            part.unlink()
+        raise
+    return RepairResult(
+        source=src,
+        output=None if copy.was_complete and output is None else dst,
+        messages=copy.messages,
+        per_topic=dict(copy.per_topic),
+        was_complete=copy.was_complete,
+        error=copy.error,
+        first_log_time_ns=copy.first_ns,
+        last_log_time_ns=copy.last_ns,
+    )
+
+
+class _Copy:
+    """Streams the readable records of one MCAP file into a new writer (one pass: a
+    long shift does not have to fit in memory)."""
+
+    def __init__(self) -> None:
+        self.messages = 0
+        self.per_topic: dict[str, int] = {}
+        self.was_complete = False
+        self.error = ""
+        self.first_ns = 0
+        self.last_ns = 0
+
+    def run(self, f: IO[bytes], src: Path, out: IO[bytes]) -> None:
+        writer: Writer | None = None
+        schema_ids: dict[int, int] = {0: 0}
+        channel_ids: dict[int, int] = {}
+        topics: dict[int, str] = {}
+
+        def started() -> Writer:
+            nonlocal writer
+            if writer is None:  # a file cut before its header still gets one
+                writer = Writer(out, compression=CompressionType.ZSTD)
+                writer.start(profile="", library="roboship (repaired)")
+            return writer
+
+        try:
+            for r in StreamReader(f, validate_crcs=True).records:
+                if isinstance(r, Header) and writer is None:
+                    writer = Writer(out, compression=CompressionType.ZSTD)
+                    writer.start(profile=r.profile, library=r.library or "roboship")
+                elif isinstance(r, Schema) and r.id not in schema_ids:
+                    schema_ids[r.id] = started().register_schema(
+                        name=r.name, encoding=r.encoding, data=r.data
+                    )
+                elif isinstance(r, Channel) and r.id not in channel_ids:
+                    channel_ids[r.id] = started().register_channel(
+                        topic=r.topic,
+                        message_encoding=r.message_encoding,
+                        schema_id=schema_ids.get(r.schema_id, 0),
+                        metadata=dict(r.metadata),
+                    )
+                    topics[r.id] = r.topic
+                elif isinstance(r, Message) and r.channel_id in channel_ids:
+                    started().add_message(
+                        channel_ids[r.channel_id],
+                        log_time=r.log_time,
+                        data=r.data,
+                        publish_time=r.publish_time,
+                        sequence=r.sequence,
+                    )
+                    topic = topics[r.channel_id]
+                    self.per_topic[topic] = self.per_topic.get(topic, 0) + 1
+                    self.first_ns = (
+                        r.log_time if self.messages == 0 else min(self.first_ns, r.log_time)
+                    )
+                    self.last_ns = max(self.last_ns, r.log_time)
+                    self.messages += 1
+                elif isinstance(r, Metadata):
+                    started().add_metadata(r.name, dict(r.metadata))
+                elif isinstance(r, Attachment):
+                    started().add_attachment(
+                        create_time=r.create_time,
+                        log_time=r.log_time,
+                        name=r.name,
+                        media_type=r.media_type,
+                        data=r.data,
+                    )
+            self.was_complete = True
+        except InvalidMagic:
+            raise ValueError(f"{src}: not an MCAP file (bad magic bytes)") from None
+        except Exception as exc:  # the truncated tail of a crash: keep what came before
+            self.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        started().finish()
+
+
+def _lock(f: IO[bytes]) -> None:
+    """Hold an advisory lock on a run file while it is being written (released by the
+    kernel when the process dies, kill -9 included)."""
+    if fcntl is None:
+        return
+    with contextlib.suppress(OSError):
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def _locked_by_someone(f: IO[bytes]) -> bool:
+    if fcntl is None:
+        return False
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    return False
 
 
 def _new_writer(f: IO[bytes]) -> Writer:

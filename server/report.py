@@ -129,7 +129,8 @@ def build_report(mcap_path: str | Path, out_dir: str | Path) -> ReportResult:
     if not status.complete:
         notes.append(
             f"the recording is truncated (the recorder did not stop cleanly: {status.error}); "
-            f"figures show the {len(data.t_s)} snapshots before the cut"
+            f"figures show the {len(data.t_s)} snapshots before the cut; "
+            f"'roboship recording repair {path}' rewrites it with its index"
         )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -503,3 +503,70 @@ def test_the_console_raises_an_alarm_and_health_degrades_while_recording_failed(
         written = rec.written
         _wait(lambda: rec.written > written + 20)
     assert rec.paths[-1] != first and len(_messages(rec.paths[-1], STATE_TOPIC)) > 20
+
+
+def test_a_console_whose_loop_cannot_start_leaves_no_recording(tmp_path: Path) -> None:
+    """The serial port is missing: the lifespan fails before the loop holds the arm, and
+    no (empty) run file may be left behind."""
+    from fastapi.testclient import TestClient
+
+    from hardware.errors import BackendError
+    from server.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(
+        backend="dynamixel",
+        port=str(tmp_path / "no-such-tty"),
+        data_dir=tmp_path,
+        token="rec-token-0123456789",
+        scene=False,
+        allowed_hosts=["testserver"],
+    )
+    with pytest.raises(BackendError), TestClient(create_app(settings)):
+        pass
+    assert not list(tmp_path.glob("recordings/*.mcap")), list(tmp_path.glob("recordings/*"))
+
+
+def test_repair_makes_a_recording_cut_anywhere_readable_by_the_indexed_reader(
+    tmp_path: Path,
+) -> None:
+    """A recording cut at arbitrary byte offsets (as kill -9 or a power cut leaves it):
+    the repaired file opens with mcap's make_reader and holds exactly what a linear read
+    of the cut file recovers, with times and sequence numbers kept."""
+    from server.recorder import RecordingBusyError, repair_recording
+
+    rec = Recorder(tmp_path / "rec", flush_period_s=0.02)
+    path = rec.start()
+    for i in range(600):
+        rec.submit(_snap(i))
+        if i % 100 == 0:
+            rec.event({"type": "stage", "i": i})
+        if i % 50 == 0:
+            time.sleep(0.03)  # several chunks
+    # A live recording is refused (repairing it in place would cut the recorder off).
+    _wait(lambda: rec.written > 100)
+    with pytest.raises(RecordingBusyError):
+        repair_recording(path)
+    rec.stop()
+    whole = path.read_bytes()
+    full = _messages(path)
+    for cut in (len(whole) // 7, len(whole) // 3, len(whole) // 2, len(whole) - 40):
+        broken = tmp_path / f"cut-{cut}.mcap"
+        broken.write_bytes(whole[:cut])
+        with open(broken, "rb") as f, pytest.raises((McapError, struct.error)):
+            list(make_reader(f).iter_messages())
+        linear = [(m.topic, m.log_time_ns, m.data) for m in iter_recording(broken)]
+        result = repair_recording(broken)
+        assert result.output == broken and not result.was_complete and result.error
+        assert result.messages == len(linear)
+        repaired = _messages(broken)
+        assert sorted(repaired, key=lambda m: m[1]) == sorted(linear, key=lambda m: m[1])
+        if cut == len(whole) - 40:  # cut in the summary: the data section is whole
+            assert len(repaired) == len(full) == 606
+    assert repair_recording(path).output is None  # complete: nothing to do
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "text.mcap").write_bytes(b"hello, not a recording at all")
+    for bad in ("empty.mcap", "text.mcap"):
+        with pytest.raises(ValueError):
+            repair_recording(tmp_path / bad)
+    assert sorted(p.name for p in tmp_path.glob("*.part")) == []
