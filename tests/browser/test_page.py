@@ -297,7 +297,7 @@ def test_bad_setpoints_show_the_server_reason_and_change_nothing(
         page.click("#sp-send")
         msg = page.locator("#messages .msg[data-kind='error']").filter(has_text=reason)
         expect(msg).to_be_visible()
-        assert "422" in msg.inner_text()
+        assert "422" not in msg.inner_text()  # words, not status codes
     page.wait_for_timeout(500)
     assert console.state()["setpoint"] == before
     expect(page.locator("#current-setpoint")).to_have_text(current)
@@ -314,7 +314,8 @@ def test_gains_validation_errors_are_shown(page: Page, console: Console) -> None
     page.click("#gains-apply")
     expect(page.locator("#gains-error")).to_be_visible()
     expect(page.locator("#gains-error")).to_contain_text("torque limits must be in")
-    expect(page.locator("#messages")).to_contain_text("torque_limit_nm")
+    expect(page.locator("#messages")).to_contain_text("torque limit")
+    assert "torque_limit_nm" not in page.locator("#messages").inner_text()
     assert console.api("GET", "/api/gains").json() == before
     assert script_errors(page) == []
 

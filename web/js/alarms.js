@@ -67,7 +67,7 @@ function fillRow(entry, a) {
   setText(parts.text, a.message || "");
   setText(parts.raised, `raised ${loopClock(a.raised_at_s)}`);
   setText(parts.state, a.active ? "active" : `cleared ${loopClock(a.cleared_at_s)}`);
-  setText(parts.acked, a.acknowledged ? "acknowledged" : "not acknowledged");
+  setText(parts.acked, a.acknowledged ? "acked" : "not acked");
   setText(parts.count, a.count > 1 ? `×${a.count}` : "");
   const ack = parts.ack;
   setText(ack, a.acknowledged ? "acked" : "Ack");

@@ -284,10 +284,8 @@ async function pollLease() {
       wantControl = false;
       lost(`${info.holder} took the lease over`, false);
       offerTakeOver(info.holder);
-    } else if (session.leaseId && !info.fresh && !retaking) {
-      // The server says our lease is stale although no refusal came back yet: beat now.
-      if (worker) startHeartbeat();
     }
+    // A stale lease of ours is found by the worker's next heartbeat (refused: re-take).
     if (!info.fresh && !session.leaseId) $("take-over").hidden = true;
     renderLease();
     bus.dispatchEvent(new CustomEvent("lease", { detail: info }));

@@ -3,7 +3,7 @@
 // buttons), and the stop / e-stop / resume / release buttons. Also the loop panel.
 // Every text comes from status.js's derive(frame): one fact, one key of the frame.
 
-import { applyPermission, command, el, num, setAttr, setText, withBusy } from "./app.js";
+import { applyPermission, command, el, num, setAttr, setBlocked, setText, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { groupKey, groupOf, indexOfServo, recoverButton, showOutcome } from "./recovery.js";
 import { derive, isLatched } from "./status.js";
@@ -83,7 +83,8 @@ export function updateHeader(frame) {
   setAttr(loopNode, "data-torque", s.torque === null ? "unknown" : String(s.torque));
   setText(loopNode, s.pill.label);
   loopNode.title = loop.reason || "";
-  setText($("loop-reason"), s.activity);
+  // While the stop banner is up it states the facts; the line below the header is for running.
+  setText($("loop-reason"), s.banner ? "" : s.activity);
   setText($("backend"), frame.backend || "—");
 
   const stage = $("stage");
@@ -98,12 +99,19 @@ export function updateHeader(frame) {
   const readout = $("err-readout");
   setAttr(readout, "data-kind", s.readout.kind);
   setText(readout, s.readout.text);
+  readout.parentElement.title = s.readout.toHold
+    ? "No setpoint: the error to the pose the arm holds"
+    : "Position error norm / tool-axis orientation error; the park's progress during an e-stop";
   setText($("err-label"), s.readout.kind === "park" ? "e-stop park" : "error");
 
   setAttr($("topbar"), "data-alert", s.pill.tone);
   renderBanner(s);
-  // Draw the eye to Resume when the loop waits for it.
-  $("resume").classList.toggle("primary", s.pill.state !== "running" && s.pill.state !== "starting");
+  // Draw the eye to Resume when the loop waits for it — unless a servo blocks it.
+  const blockers = Array.isArray(frame.resume_blockers) ? frame.resume_blockers : [];
+  const resume = $("resume");
+  const blockedBy = blockers.length ? `Refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered (see the banner)` : "";
+  if ((resume.dataset.blocked || "") !== blockedBy) setBlocked(resume, blockedBy);
+  resume.classList.toggle("primary", !blockedBy && s.pill.state !== "running" && s.pill.state !== "starting");
   if (document.title !== s.title) document.title = s.title;
   checkResume(frame);
 

@@ -98,6 +98,25 @@ function renderList(missions) {
   }
 }
 
+/** The 2 cm position margin [m] (the controller's; the page's plots draw the same line). */
+const MARGIN_M = 0.02;
+
+/** The final error; a point called reached with an error over the margin is flagged, not
+ * shown as a plain success (the state and the number would contradict each other). */
+function residualCell(r) {
+  if (r.residual_m == null) return el("td", { class: "mono residual", text: "—" });
+  const mm = `${num(r.residual_m * 1000, 1)} mm`;
+  if (r.state === "reached" && r.residual_m > MARGIN_M) {
+    return el("td", {
+      class: "mono residual cell-crit",
+      "data-over-margin": "true",
+      title: "Reported as reached, but the final error is over the 2 cm margin",
+      text: `${mm} > ${MARGIN_M * 1000} mm margin`,
+    });
+  }
+  return el("td", { class: "mono residual", text: mm });
+}
+
 function renderDetail(m) {
   $("mission-detail").hidden = false;
   $("mission-detail").dataset.missionId = m.id;
@@ -125,7 +144,7 @@ function renderDetail(m) {
         el("td", { class: "mono", title: `dwell ${num(p.dwell_s, 1)} s`, text: `${p.wall} ${num(p.u_m)}, ${num(p.v_m)}` }),
         el("td", {}, el("span", { class: "point-state", "data-state": r.state, text: r.state })),
         el("td", { class: "mono", text: r.time_to_margin_s == null ? "—" : `${num(r.time_to_margin_s, 1)} s` }),
-        el("td", { class: "mono", text: r.residual_m == null ? "—" : `${num(r.residual_m * 1000, 1)} mm` }),
+        residualCell(r),
       ),
     );
     if (detail) {

@@ -135,8 +135,9 @@ function onEvent(ev) {
   for (const [key, p] of pending) {
     const names = servoNames(p.indices);
     const reason = e.reason || "";
-    const concerns = (e.servo && names.includes(e.servo)) || names.some((n) => reason.startsWith(`${n}:`));
-    if (!concerns && e.servo) continue;
+    // e.servo names one servo ("J2 slave") or the pair ("J2 master and J2 slave").
+    const concerns = e.servo ? names.some((n) => String(e.servo).includes(n)) : names.some((n) => reason.startsWith(`${n}:`));
+    if (!concerns) continue;
     const refused = e.outcome === "refused" || e.type === "rejected";
     if (refused) finish(key, "refused", `Recover ${p.label}: refused by the loop: ${reason || "no reason given"}`);
     else p.doneByEvent = true; // confirmed by the frames below (both servos back)

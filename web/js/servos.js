@@ -54,17 +54,20 @@ function groupsToRecover(servos, blockers) {
     if (why && !g.reasons.includes(why)) g.reasons.push(why);
     if (action && !g.action) g.action = action;
   };
-  servos.forEach((s, i) => {
-    if (s.torque_limit <= 0) {
-      const errs = (s.errors || []).map((e) => e.toLowerCase()).join(", ");
-      add(i, `${s.name} shut down (Torque Limit 0${errs ? `; ${errs}` : ""}, ${s.temperature_c.toFixed(0)} °C)`, "");
-    }
-  });
+  const named = new Set();
   for (const b of blockers) {
     const i = Number.isInteger(b.index) ? b.index : indexOfServo(b.servo, -1);
     if (i < 0) continue;
+    named.add(i);
     add(i, `${b.servo}: ${b.reason || "blocks resume"}`, b.action || "");
   }
+  // Servos shut down that the server does not name (an older server has no blockers).
+  servos.forEach((s, i) => {
+    if (s.torque_limit <= 0 && !named.has(i)) {
+      const errs = (s.errors || []).map((e) => e.toLowerCase()).join(", ");
+      add(i, `${s.name}: shut down (Torque Limit 0${errs ? `; ${errs}` : ""}, ${s.temperature_c.toFixed(0)} °C)`, "");
+    }
+  });
   return [...groups.values()];
 }
 

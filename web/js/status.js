@@ -161,7 +161,7 @@ function readout(frame, pill, torque) {
     return { kind: "none", text: pill.state === "faulted" ? "— (controller faulted)" : "—", progress: null };
   }
   const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${frame.within_margin ? " ✓" : ""}`;
-  return { kind: "error", text: frame.setpoint || isLatched(frame) ? text : `${text} (to the held pose)`, progress: null };
+  return { kind: "error", text, progress: null, toHold: !(frame.setpoint || isLatched(frame)) };
 }
 
 /** The stop banner, or null while running without blockers or a stall. */
