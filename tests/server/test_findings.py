@@ -46,7 +46,9 @@ def test_a_pd_stops_outside_the_margin_and_pid_reaches_it() -> None:
         pid = _run(wall, u, v, mode="seed", integral=True, duration_s=40.0)
         assert not pd["reached"], (wall, u, v)
         assert pd["final_position_error_m"] > 0.02  # type: ignore[operator]
-        assert [s["stage"] for s in pd["stages"]] == ["approach"]  # type: ignore[union-attr]
+        # The PD never leaves the approach; the loop then calls it a stall (issue 13).
+        assert [s["stage"] for s in pd["stages"]] == ["approach", "stalled"]  # type: ignore[union-attr]
+        assert pd["stalled"] is not None
         assert pid["reached"] and pid["latched"], (wall, u, v)
         assert "integrate" in [s["stage"] for s in pid["stages"]]  # type: ignore[union-attr]
 
