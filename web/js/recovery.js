@@ -85,10 +85,12 @@ function whyStillDown(indices) {
   for (const i of indices) {
     const s = servos[i];
     if (!s || s.torque_limit > 0) continue;
-    const b = blockers.find((x) => x.servo === s.name || x.index === i);
-    if (b && b.reason) parts.push(`${s.name}: ${b.reason}`);
-    else {
-      const errs = (s.errors || []).map((e) => e.toLowerCase()).join(", ");
+    const mine = blockers.filter((x) => x.servo === s.name || x.index === i);
+    const errs = (s.errors || []).map((e) => e.toLowerCase()).join(", ");
+    if (mine.length) {
+      const why = mine.map((b) => [b.reason, b.action].filter(Boolean).join(" — ")).join("; ");
+      parts.push(`${s.name} (${s.temperature_c.toFixed(0)} °C${errs ? `, ${errs}` : ""}): ${why}`);
+    } else {
       parts.push(
         `${s.name} still has Torque Limit 0 (${s.temperature_c.toFixed(0)} °C${errs ? `, ${errs}` : ""}); the loop refuses while the cause is present (hot over 75 °C, overheating or voltage error): wait and try again`,
       );
