@@ -54,7 +54,8 @@ class _Run:
         pe, oe, t = (
             np.asarray(x) for x in (self.position_error_m, self.orientation_error_rad, self.t)
         )
-        k = int(np.searchsorted(t, verdict.t_s))
+        # The loop's verdict carries its tick time, which may pass the last reading's.
+        k = min(int(np.searchsorted(t, verdict.t_s)), len(t) - 1)
         worse = np.flatnonzero((pe[:k] > pe[k] + 0.001) | (oe[:k] > oe[k] + math.radians(0.5)))
         return float(t[worse[-1]]) if len(worse) else float(t[0])
 
@@ -108,6 +109,11 @@ def _judged_run(scenario: Scenario, duration_s: float, *, keep_ticks: bool = Fal
             gains.torque_limit_nm,
             integral_clamped=clamped,
         )
+        if rec.stalled is not None:
+            # The loop runs the same detector and gave up on the setpoint (it may decide
+            # a tick before this external copy, whose memory saw one tick less).
+            run.verdict = loop._stall.verdict
+            return True
         if verdict is not None:
             run.verdict = verdict
             return True
