@@ -295,9 +295,12 @@ def test_bad_setpoints_show_the_server_reason_and_change_nothing(
         page.fill("#sp-u", str(body["u_m"]))
         page.fill("#sp-v", str(body["v_m"]))
         page.click("#sp-send")
-        msg = page.locator("#messages .msg[data-kind='error']").filter(has_text=reason)
+        # The server's reason, with its field names in words ("u", not "u_m").
+        words = re.sub(r"\bv_m\b", "v", re.sub(r"\bu_m\b", "u", reason))
+        msg = page.locator("#messages .msg[data-kind='error']").filter(has_text=words)
         expect(msg).to_be_visible()
         assert "422" not in msg.inner_text()  # words, not status codes
+        assert "u_m" not in msg.inner_text()
     page.wait_for_timeout(500)
     assert console.state()["setpoint"] == before
     expect(page.locator("#current-setpoint")).to_have_text(current)
