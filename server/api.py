@@ -23,7 +23,6 @@ from server.app import Console
 from server.loop import (
     AckAlarm,
     AckAllAlarms,
-    AckAllAlarms,
     ClearTarget,
     EmergencyStop,
     InjectFault,
@@ -345,13 +344,6 @@ def ack_alarm(alarm_id: int, console: Authorized) -> Accepted:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no latched alarm {alarm_id}")
     console.loop.submit(AckAlarm(alarm_id=alarm_id))
     return Accepted(command="ack")
-
-
-@router.post("/alarms/ack", status_code=status.HTTP_202_ACCEPTED)
-def ack_all_alarms(console: Authorized) -> Accepted:
-    """Acknowledge every latched alarm (each leaves the list once its condition is gone)."""
-    console.loop.submit(AckAllAlarms())
-    return Accepted(command="ack_all")
 
 
 @router.post("/alarms/ack", status_code=status.HTTP_202_ACCEPTED)
