@@ -339,7 +339,13 @@ async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) ->
     (a stop, a stall), or a timeout. ``ok`` comes with the errors at the latch."""
     t0 = time.monotonic()
     reached_at: float | None = None
+    mark = 0
     while time.monotonic() - t0 < timeout_s:
+        mark, events = console.loop.events_since(mark)
+        for event in events:
+            if event.get("type") == "rejected" and event.get("setpoint_id") == setpoint_id:
+                # The loop refused it (a servo cannot hold the arm, a stop came first).
+                return {"ok": False, "refused": True, "detail": f"refused: {event['reason']}"}
         snap = console.loop.latest()
         if snap is not None:
             if snap.state is not LoopState.RUNNING and snap.setpoint_id is None:
@@ -435,8 +441,11 @@ async def _mission_runner(console: Console) -> None:
                         finished_at=datetime.now(UTC),
                     ),
                 )
-                if snap is not None and snap.state is not LoopState.RUNNING:
-                    final = "failed"
+                if outcome.get("refused") or (
+                    snap is not None and snap.state is not LoopState.RUNNING
+                ):
+                    final = "failed"  # the arm cannot go on to the next point
+                    console.loop.submit(ClearTarget())
                     break
                 if not outcome.get("stalled"):  # a stalled point already holds
                     console.loop.submit(ClearTarget())

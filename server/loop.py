@@ -429,11 +429,15 @@ def _round(a: npt.ArrayLike, digits: int = 5) -> list[float]:
 
 @dataclass
 class _Shared:
-    """The only mutable state shared across threads: one reference, swapped atomically."""
+    """The only mutable state shared across threads: the snapshot reference (swapped
+    atomically) and the event deque (under its lock)."""
 
     snapshot: Snapshot | None = None
     events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=1000))
     events_total: int = 0
+    #: Guards ``events`` and ``events_total`` together: copying a deque while another
+    #: thread appends raises "deque mutated during iteration" (the recorder died of it).
+    events_lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class ControlLoop:
@@ -603,8 +607,9 @@ class ControlLoop:
 
     def events_since(self, index: int) -> tuple[int, list[dict[str, Any]]]:
         """Events (transitions, alarms) appended after ``index``; returns the new index."""
-        total = self._shared.events_total
-        events = list(self._shared.events)
+        with self._shared.events_lock:
+            total = self._shared.events_total
+            events = list(self._shared.events)
         first = total - len(events)
         return total, events[max(index - first, 0) :]
 
@@ -1344,8 +1349,10 @@ class ControlLoop:
         self._event({"type": "alarm", **self.alarms.to_dict(alarm)})
 
     def _event(self, record: dict[str, Any]) -> None:
-        self._shared.events.append({"t_s": round(self.clock.now(), 3), **record})
-        self._shared.events_total += 1
+        event = {"t_s": round(self.clock.now(), 3), **record}
+        with self._shared.events_lock:
+            self._shared.events.append(event)
+            self._shared.events_total += 1
 
     def _publish(self, t: float, reading: JointReading | None, diag: Diagnostics | None) -> None:
         self._seq += 1

@@ -585,6 +585,7 @@ class _Point:
     t_latched: float | None = None
     t_margin: float | None = None
     stalled: dict[str, Any] | None = None
+    refused: str | None = None
     collisions: set[tuple[str, str]] = field(default_factory=set)
     dwell_torque: list[float] = field(default_factory=list)
 
@@ -634,7 +635,19 @@ def run_mission(
         for k, target in enumerate(targets):
             point = _Point(index=k, target=target, t_start=clock.now())
             points.append(point)
+            mark = loop.events_since(0)[0]
             loop.submit(SetTarget(target=target, setpoint_id=f"mission-{k}"))
+            loop.tick_once()
+            refused = [
+                e["reason"]
+                for e in loop.events_since(mark)[1]
+                if e["type"] == "rejected" and e.get("setpoint_id") == f"mission-{k}"
+            ]
+            if refused:
+                # The loop would not move the arm (a servo at its limit, say): stop here.
+                point.refused = refused[0]
+                stopped = f"point {k} refused: {refused[0]}"
+                break
 
             def reach(rec: Snapshot, point: _Point = point) -> bool:
                 watch.observe(rec)
@@ -698,6 +711,7 @@ def run_mission(
                 "stalled": None
                 if p.stalled is None
                 else {k: p.stalled[k] for k in ("t_s", "cause", "detail")},
+                "refused": p.refused,
                 "time_to_latch_s": None
                 if p.t_latched is None
                 else round(p.t_latched - p.t_start, 3),

@@ -89,23 +89,24 @@ def test_mission_overheats_joint2_with_the_plain_controller_and_not_with_ours(
     """Four far points, 30 s latched on each, in a hot tank (40 °C air) with servos at
     75 °C from earlier work — the thermal model is first order, so this is the tail of a
     long mission, shortened. Holding the stretched arm, joint 2 of the plain controller
-    reaches its 80 °C limit and shuts down (a protective stop ends the mission); with
-    the default improved controller the wall carries the load and joint 2 cools."""
+    reaches its 80 °C limit, and the console refuses to send it to the next point (a
+    servo at its limit cannot be trusted to hold the arm); with the default improved
+    controller the wall carries the load and joint 2 cools."""
     sim = SimConfig(ambient_c=40.0, initial_temperature_c=75.0)
     plain = _mission(world, dwell_s=30.0, sim=sim, avoidance=False, load_sharing=False)
     ours = _mission(world, dwell_s=30.0, sim=sim)
-    assert plain["j2_overheat"]
+    assert plain["j2_max_temperature_c"] >= 80.0
     assert plain["stopped"] is not None and "J2" in plain["stopped"]
-    assert any(
-        f["servo"].startswith("J2") and ServoError.OVERHEATING.name in f["errors"]
-        for f in plain["faults"]
-    )
     assert not ours["j2_overheat"] and ours["faults"] == [] and ours["stopped"] is None
     assert ours["points_visited"] == len(FAR_POINTS) and ours["latched_fraction"] == 1.0
     assert ours["load_sharing"]  # an improved default
     assert ours["j2_max_temperature_c"] <= 75.0  # never warmer than it started
     assert ours["runs_with_collision"] == 0
     # What made the difference: joint 2's torque while latched.
-    j2_plain = np.mean([p["j2_mean_abs_torque_latched_nm"] for p in plain["points"]])
+    # (the plain run's last point is refused: joint 2 is at its 80 °C limit by then)
+    assert plain["points"][-1]["refused"] is not None and "J2" in plain["points"][-1]["refused"]
+    j2_plain = np.mean(
+        [p["j2_mean_abs_torque_latched_nm"] for p in plain["points"] if p["latched"]]
+    )
     j2_ours = np.mean([p["j2_mean_abs_torque_latched_nm"] for p in ours["points"]])
     assert j2_ours < 0.5 * j2_plain
