@@ -18,7 +18,6 @@ from controller.impedance import gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import Target, wall_target
-from hardware.servos import ServoError
 from hardware.sim import SimConfig
 from server.simulate import run_mission
 
