@@ -947,7 +947,9 @@ def step(
             )
             stage = Stage.COMPLIANT
             transition = Transition(stage=stage, t_s=t, reason=reason)
-        elif stage is Stage.APPROACH and gains.integral_enabled and ramp_done:
+        elif stage is Stage.APPROACH and gains.integral_enabled and ramp_done and not within:
+            # (Inside the margin after a release, no latch is allowed and no integral is
+            # needed: it stays in approach instead of "integrating outside the margin".)
             settled = steady_since is not None and t - steady_since >= gains.steady.dwell_s
             # The stall timer runs from the start of the last leg (after the waypoints).
             stalled = t - max(mem.t_stage_s, t_leg) >= gains.steady.timeout_s

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 from typing import Annotated, Any
 
@@ -563,9 +564,15 @@ def cancel_mission(mission_id: str, console: Controlling) -> dict[str, Any]:
 
 
 @ws_router.websocket("/ws/state")
-async def ws_state(websocket: WebSocket) -> None:
+async def ws_state(websocket: WebSocket, events: bool = False) -> None:
     """JSON snapshots at ``ws_rate_hz``. Each client gets the latest state only: a slow
-    client drops frames and never slows the loop or the others."""
+    client drops frames and never slows the loop or the others.
+
+    With ``?events=true`` the loop's events since the client connected come too, each as
+    ``{"type": "event", "event": {...}}`` before the next state frame: recover outcomes,
+    refused commands with their reason, stage changes, alarms, stall verdicts (events
+    are never dropped for a client that keeps up within the loop's last 1000).
+    """
     console: Console = websocket.app.state.console
     origin = websocket.headers.get("origin")
     if origin is not None and not _origin_allowed(origin, websocket, console):
@@ -574,8 +581,14 @@ async def ws_state(websocket: WebSocket) -> None:
     await websocket.accept()
     period = 1.0 / console.settings.ws_rate_hz
     last_seq = -1
+    mark = console.loop.events_since(0)[0]
     try:
         while True:
+            if events:
+                mark, new = console.loop.events_since(mark)
+                for event in new:
+                    text = json.dumps({"type": "event", "event": event})
+                    await asyncio.wait_for(websocket.send_text(text), timeout=2.0)
             snap = console.loop.latest()
             if snap is not None and snap.seq != last_seq:
                 last_seq = snap.seq

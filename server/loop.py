@@ -761,7 +761,7 @@ class ControlLoop:
                 self._state is LoopState.RUNNING
             ):
                 names = ", ".join(a.source for a in changed if a.kind == AlarmKind.SERVO_SHUTDOWN)
-                self._protective_stop(f"servo shutdown on {names}: holding with the others")
+                self._protective_stop(f"servo shutdown on {names} (limp; the other joints hold)")
             for a in changed:
                 self._event({"type": "alarm", **self.alarms.to_dict(a)})
             self._collision_alarms(t)
@@ -1111,7 +1111,9 @@ class ControlLoop:
             self._target, self._setpoint_id = None, None  # hold where it is
         self._clear_verdict(self.clock.now())
         self._state = LoopState.PROTECTIVE_STOP
-        self._reason = reason + ("; staying latched on the wall" if latched else "; holding")
+        self._reason = reason + (
+            "; staying latched on the wall" if latched else "; holding the pose"
+        )
         self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
 
     def _hold(
@@ -1170,6 +1172,13 @@ class ControlLoop:
             assert self._memory is not None
             self._handover = (self.clock.now(), np.array(self._last_command.torque_nm))
             self._park_ff = (np.array(self._memory.constant_nm), math.inf)
+        if self._memory is not None and self._memory.stage is not Stage.HOLD:
+            # The law stops here: the stage says so (the park is not one of its stages).
+            t = self.clock.now()
+            self._memory = replace(self._memory, stage=Stage.HOLD, target=None, t_stage_s=t)
+            why = "e-stop: the controller stops; the park holds, walks, then torque off"
+            self._transitions.append(Transition(stage=Stage.HOLD, t_s=t, reason=why))
+            self._event({"type": "stage", "stage": Stage.HOLD.value, "t_s": t, "reason": why})
         self._state = LoopState.ESTOP_PARKING
         self._reason = f"{reason}: holding, parking slowly, then torque off" + (
             " (latched: the magnet lets go once the hold has taken over)" if latched else ""
@@ -1179,9 +1188,11 @@ class ControlLoop:
     def _resume(self, t: float) -> None:
         if self._state is LoopState.RUNNING:
             return
-        if self._state in (LoopState.ESTOP_PARKING, LoopState.STOPPED, LoopState.STARTING):
-            self._reject("resume", f"the loop is {self._state.value}: wait until it ends")
+        if self._state in (LoopState.STOPPED, LoopState.STARTING):
+            self._reject("resume", f"the loop is {self._state.value}: nothing to resume")
             return
+        self._handover = None  # a resume during the e-stop park holds where the arm is
+        self._park_ff = None
         reading = self.backend.read()
         _check_finite(reading)
         blockers = servo_blockers(reading)

@@ -86,7 +86,7 @@ class FakeState:
         self.base = base
         self.seq = int(base["seq"]) + 1000
         self.ws: WebSocketRoute | None = None
-        page.route_web_socket(re.compile(r".*/ws/state$"), self._accept)
+        page.route_web_socket(re.compile(r".*/ws/state(\?.*)?$"), self._accept)
 
     def _accept(self, ws: WebSocketRoute) -> None:
         self.ws = ws  # never connected to the server: only our frames reach the page

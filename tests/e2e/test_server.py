@@ -123,6 +123,34 @@ def test_setpoint_stages_stream_over_the_websocket_to_latched(server: Server) ->
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # fresh frames only
 
 
+def test_events_stream_over_the_websocket_when_asked_and_only_then(server: Server) -> None:
+    """``?events=true``: a refused command comes back as an event with its reason, and a
+    recover with its outcome; a plain client gets state frames only."""
+    headers = _lease(server)
+
+    async def run() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        url = f"ws://127.0.0.1:{server.port}/ws/state"
+        async with websockets.connect(url + "?events=true") as ws, websockets.connect(url) as plain:
+            await ws.recv()
+            await plain.recv()
+            async with httpx.AsyncClient() as client:
+                r = await client.post(f"{server.url}/api/servos/3/recover", headers=headers)
+                assert r.status_code == 202, r.text
+            events: list[dict[str, Any]] = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 10 and not any(e["type"] == "recover" for e in events):
+                frame = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                if frame["type"] == "event":
+                    events.append(frame["event"])
+            others = [json.loads(await asyncio.wait_for(plain.recv(), 5)) for _ in range(20)]
+        return events, others
+
+    events, others = asyncio.run(run())
+    recover = next(e for e in events if e["type"] == "recover")
+    assert recover["servo"] == "J3" and recover["outcome"] == "done"
+    assert {f["type"] for f in others} == {"state"}
+
+
 def test_websocket_from_a_foreign_origin_is_refused(server: Server) -> None:
     async def run() -> None:
         async with websockets.connect(

@@ -123,7 +123,7 @@ function start() {
   initGains();
   initMissions();
 
-  const socket = new StateSocket("/ws/state");
+  const socket = new StateSocket("/ws/state?events=true");
   socket.addEventListener("status", (ev) => setConnection(ev.detail.connected, ev.detail.text));
   socket.addEventListener("frame", (ev) => onFrame(ev.detail));
   socket.start();
