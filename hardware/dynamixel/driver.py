@@ -23,13 +23,36 @@ torque, its slave the other half).
 Communication errors are retried ``bus.retries`` times, counted, and raised as
 :class:`CommunicationError`; a reading is never reused as fresh. After
 ``bus.max_consecutive_failures`` failed cycles the error is a :class:`BusFaultError`.
+
+Retries are bounded in **time** as well as in number, so that one lost status
+packet does not cost the control period. The SDK alone waits wire + 2 x
+``LATENCY_TIMER`` + 2 ms for a reply (11 ms at 1 Mbps with the packaged 4 ms:
+more than the 10 ms period), three times. Here an attempt gives its replies up one
+``bus.latency_timer_ms`` (the adapter's turnaround) + 1 ms after their wire time,
+or at its share of ``read_budget_s`` if that is later, never later than the SDK
+would; a retry is made only while the budget (from the start of the read) still
+has room for one (as long as recent reads took), and waits no longer than what is
+left of it; otherwise the read fails for this cycle (the loop holds the last
+command) instead of overrunning it. With a 1 ms adapter latency timer, set
+``latency_timer_ms`` to 2: a lost reply then costs 4.2 ms and its retry fits the
+budget at 1 Mbps.
+The first read after ``open`` learns the timing with the SDK's timeouts and all
+retries.
+
+A serial port that disappears (USB adapter unplugged, emulator gone) is a
+:class:`CommunicationError` too, at once and on every later call, never an
+``OSError``/``termios.error`` from inside the SDK; :meth:`DynamixelArm.close` then
+only releases the file descriptor (there is no bus left to send torque-off on).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Callable
+import termios
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -67,6 +90,16 @@ PORT_REMEDY = (
     "--port or bus.port in the hardware file, and make sure your user may open it "
     "(member of the 'dialout' group)"
 )
+
+
+#: Longest a read (one BULK_READ with its retries) takes by default [s]: 70 % of the
+#: console's 10 ms period, leaving the rest for the controller step and the SYNC_WRITE.
+DEFAULT_READ_BUDGET_S = 0.007
+#: Margin over the wire time of the replies below which no attempt times out [s].
+_WIRE_MARGIN_S = 0.001
+#: Errors of a serial port that went away (pyserial raises SerialException, an OSError;
+#: termios raises its own).
+_PORT_ERRORS = (OSError, termios.error)
 
 
 class BusFaultError(CommunicationError):
@@ -126,6 +159,9 @@ class DynamixelArm:
         port: Serial device, overriding ``config.bus.port``.
         baud: Baud rate, overriding ``config.bus.baud``.
         clock: Time source of reading timestamps (default: real time).
+        read_budget_s: Longest a read may take, retries included [s] (see the module
+            docstring); at least one attempt is always made, with the time the wire
+            needs.
     """
 
     def __init__(
@@ -135,7 +171,14 @@ class DynamixelArm:
         port: str | None = None,
         baud: int | None = None,
         clock: Clock | None = None,
+        read_budget_s: float = DEFAULT_READ_BUDGET_S,
     ) -> None:
+        if not (math.isfinite(read_budget_s) and read_budget_s > 0):
+            raise ValueError(f"read_budget_s must be a positive time [s], got {read_budget_s!r}")
+        self.read_budget_s = float(read_budget_s)
+        # Successful attempts' duration [s], a moving average: how long a retry takes.
+        self._attempt_s = 0.0
+        self._port_lost = ""
         self.config = config
         self.port_name = port if port is not None else config.bus.port
         self.baud = baud if baud is not None else config.bus.baud
@@ -193,6 +236,8 @@ class DynamixelArm:
                 remedy=PORT_REMEDY,
             )
         self._port = port
+        self._port_lost = ""
+        self._attempt_s = 0.0
         try:
             self._check_servos()
             self._configure()
@@ -206,8 +251,9 @@ class DynamixelArm:
         if self._port is None:
             return
         try:
-            self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 0)
-            self._set_magnet_raw(False)
+            if not self._port_lost:  # a vanished port has no bus to send torque-off on
+                self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 0)
+                self._set_magnet_raw(False)
         except CommunicationError:
             pass
         finally:
@@ -224,9 +270,34 @@ class DynamixelArm:
     def _close_port(self) -> None:
         if self._port is not None:
             try:
-                self._port.closePort()
+                with contextlib.suppress(*_PORT_ERRORS):  # already gone: nothing to flush
+                    self._port.closePort()
             finally:
                 self._port = None
+
+    @contextlib.contextmanager
+    def _port_io(self) -> Iterator[None]:
+        """SDK calls inside: a port that went away becomes a :class:`CommunicationError`,
+        now and on every later call (no more system calls on a dead descriptor)."""
+        if self._port_lost:
+            raise CommunicationError(
+                f"serial port {self.port_name} is gone ({self._port_lost})",
+                port=self.port_name,
+                remedy=PORT_REMEDY,
+            )
+        try:
+            yield
+        except _PORT_ERRORS as exc:
+            self._port_lost = f"{type(exc).__name__}: {exc}"
+            self.stats.last_error = self._port_lost
+            if self._port is not None:
+                self._port.is_using = False
+            raise CommunicationError(
+                f"serial port {self.port_name} failed: {self._port_lost}; the adapter or "
+                "its cable is gone",
+                port=self.port_name,
+                remedy=PORT_REMEDY,
+            ) from None
 
     def _require_open(self) -> _PortHandler:
         if self._port is None:
@@ -392,7 +463,18 @@ class DynamixelArm:
         """Call an SDK transaction until its communication result is success."""
         result: tuple[int, ...] = ()
         for attempt in range(self.config.bus.retries):
-            result = call()
+            with self._port_io():
+                try:
+                    result = call()
+                except IndexError:
+                    # dynamixel-sdk 4.1 indexes the data of a status packet that was too
+                    # short (a late reply to an earlier instruction): a corrupt reply.
+                    if self._port is not None:
+                        self._port.is_using = False
+                    result = tuple(
+                        dynamixel_sdk.COMM_RX_CORRUPT if i == comm_index else 0
+                        for i in range(comm_index + 2)
+                    )
             comm = result[comm_index]
             if comm == COMM_SUCCESS:
                 return result
@@ -445,7 +527,8 @@ class DynamixelArm:
         for bus_id, raw in zip(ids, raws, strict=True):
             data = [raw & 0xFF] if size == 1 else [raw & 0xFF, (raw >> 8) & 0xFF]
             group.addParam(bus_id, data)
-        comm = group.txPacket()
+        with self._port_io():
+            comm = group.txPacket()
         if comm != COMM_SUCCESS:
             self._count_failure(comm)
             raise CommunicationError(
@@ -464,15 +547,41 @@ class DynamixelArm:
         self._sync_write(_GOAL_TORQUE, 2, [s.bus_id for s in self._mx106], raws)
 
     def _bulk_read(self, port: _PortHandler) -> _Cycle:
+        deadline = time.perf_counter() + self.read_budget_s
+        # Until a first read succeeded (after open) nothing is known of the bus's timing:
+        # the SDK's timeouts and every retry, as a start-up may need.
+        learned = self._attempt_s > 0.0
+        attempts = 0
+        started = time.perf_counter()
         for attempt in range(self.config.bus.retries):
-            cycle, comm = self._bulk_read_once(port)
+            if attempt > 0:
+                # A reply found corrupt ends the attempt early while the later servos'
+                # status packets are still coming (the bus is busy with them anyway):
+                # let them pass, so that the retry does not have to wade through them.
+                quiet_at = started + self._attempt_s
+                if learned and deadline - max(time.perf_counter(), quiet_at) < max(
+                    self._attempt_s, self._wire_s()
+                ):
+                    break  # no room left in this period for another attempt
+                while (wait_s := quiet_at - time.perf_counter()) > 0:
+                    time.sleep(wait_s)
+                self.stats.retries += 1
+            started = time.perf_counter()
+            attempts += 1
+            with self._port_io():
+                cycle, comm = self._bulk_read_once(
+                    port,
+                    deadline,
+                    retry=attempt > 0,
+                    attempts_left=self.config.bus.retries - attempt,
+                )
             if cycle is not None:
+                spent = time.perf_counter() - started
+                self._attempt_s += 0.1 * (spent - self._attempt_s) if learned else spent
                 self.stats.cycles += 1
                 self.stats.consecutive_failures = 0
                 return cycle
             self._count_failure(comm)
-            if attempt + 1 < self.config.bus.retries:
-                self.stats.retries += 1
         self.stats.failed_cycles += 1
         self.stats.consecutive_failures += 1
         kind = (
@@ -481,17 +590,45 @@ class DynamixelArm:
             else CommunicationError
         )
         raise kind(
-            f"bulk read failed {self.config.bus.retries} times "
+            f"bulk read failed {attempts} times within {self.read_budget_s * 1000:.1f} ms "
             f"({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
             port=self.port_name,
             remedy="check the bus cable and power; the arm is held by the last good command "
             "until the loop stops it",
         )
 
-    def _bulk_read_once(self, port: _PortHandler) -> tuple[_Cycle | None, int]:
+    def _reply_timeout_s(self) -> float:
+        """When a BULK_READ's replies are given up: their wire time + 1 ms + one
+        ``bus.latency_timer_ms`` (the USB adapter's turnaround) [s]."""
+        return self._wire_s() + self.config.bus.latency_timer_ms / 1000.0
+
+    def _wire_s(self) -> float:
+        """Time the BULK_READ's status packets need on the wire, plus a margin [s]."""
+        reply_bytes = sum(self._bulk_params[k] + 6 for k in range(0, len(self._bulk_params), 3))
+        return reply_bytes * 10.0 / max(self.baud, 1) + _WIRE_MARGIN_S
+
+    def _bulk_read_once(
+        self,
+        port: _PortHandler,
+        deadline: float,
+        *,
+        retry: bool = False,
+        attempts_left: int = 1,
+    ) -> tuple[_Cycle | None, int]:
         comm = self._packet.bulkReadTx(port, self._bulk_params, len(self._bulk_params))
         if comm != COMM_SUCCESS:
             return None, comm
+        # The SDK waits wire + 2 x LATENCY_TIMER + 2 ms (11 ms at 1 Mbps) for a lost
+        # reply, whatever the period. A reply that has not come one latency timer after
+        # its wire time (+ 1 ms) is lost; wait that long, or this attempt's share of the
+        # budget if it is longer (a generous budget keeps the SDK's patience); a retry
+        # no longer than the budget has left.
+        if self._attempt_s > 0.0:  # the first read after open learns with the SDK's own
+            left_s = deadline - time.perf_counter()
+            wait_s = max(self._reply_timeout_s(), left_s / max(attempts_left, 1))
+            if retry:
+                wait_s = min(wait_s, max(left_s, self._wire_s()))
+            port.packet_timeout = min(port.packet_timeout, wait_s * 1000.0)
         cycle = _Cycle()
         for s in self._servos:
             data, comm, error = self._packet.readRx(port, s.bus_id, ct.CYCLE_READ_LENGTH)

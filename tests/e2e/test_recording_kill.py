@@ -4,6 +4,7 @@ item 6); a console that cannot listen leaves no recording behind (item 7)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -180,3 +181,64 @@ def test_a_console_that_cannot_listen_leaves_no_recording_and_never_starts_the_l
     assert not list(data.glob("recordings/*.mcap")), list(data.glob("recordings/*"))
     assert "cannot listen" in result.stderr and str(port) in result.stderr
     assert elapsed_s < 60
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="needs server/loop.py (_shutdown): give up the shutdown park once the bus has "
+    "failed comm_failure_limit reads in a row, instead of ticking until its 10 s deadline",
+)
+def test_with_its_bus_gone_the_console_stops_within_3_s_of_sigterm(tmp_path: Path) -> None:
+    """The Dynamixel backend on the emulated bus; the bus disappears (the emulator and its
+    pty go, as an unplugged USB adapter); SIGTERM must stop the console within 3 s. The
+    shutdown park cannot run without a bus, and the driver fails every call at once."""
+    from hardware.dynamixel.emulator import EmulatorProcess
+
+    port = free_port()
+    emu = EmulatorProcess(baud=1_000_000, seed=0)
+    emu.__enter__()
+    log = (tmp_path / "serve.log").open("wb")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "serve",
+            "--backend",
+            "dynamixel",
+            "--port",
+            emu.port,
+            "--http-port",
+            str(port),
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        env=_env(),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        t0 = time.monotonic()
+        cycles = 0
+        while time.monotonic() - t0 < 90 and cycles < 100:
+            assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+            with contextlib.suppress(httpx.HTTPError, KeyError, ValueError):
+                cycles = httpx.get(f"{url}/api/health", timeout=1).json()["cycles"]
+            time.sleep(0.2)
+        assert cycles >= 100, "the console did not run on the bus"
+        emu.close()  # the bus is gone
+        time.sleep(0.5)
+        assert proc.poll() is None
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(10)
+        took_s = time.monotonic() - t_term
+        assert proc.poll() is not None and took_s < 3.0, f"stopped after {took_s:.1f} s"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+        log.close()
+        emu.close()

@@ -6,6 +6,7 @@ by the simulator, so the arm under the bus has real dynamics.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Iterator
@@ -34,6 +35,11 @@ def tolerant_config() -> HardwareConfig:
     return replace(config, bus=replace(config.bus, latency_timer_ms=16.0))
 
 
+#: A read budget as tolerant as that configuration, for the tests that are not about
+#: timing: every retry fits, as on a machine that does not stall [s].
+TOLERANT_READ_BUDGET_S = 0.2
+
+
 @pytest.fixture(scope="module")
 def emulator() -> Iterator[EmulatorProcess]:
     with EmulatorProcess(baud=1_000_000, seed=0) as emu:
@@ -45,7 +51,12 @@ def arm(emulator: EmulatorProcess) -> Iterator[DynamixelArm]:
     emulator.command("drop 0")
     emulator.command("corrupt 0")
     emulator.command("delay 0")
-    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud)
+    driver = DynamixelArm(
+        tolerant_config(),
+        port=emulator.port,
+        baud=emulator.baud,
+        read_budget_s=TOLERANT_READ_BUDGET_S,
+    )
     driver.open()
     try:
         yield driver
@@ -103,7 +114,13 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
 def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
     _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
     clock = RealTimeClock()
-    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud, clock=clock)
+    driver = DynamixelArm(
+        tolerant_config(),
+        port=emulator.port,
+        baud=emulator.baud,
+        clock=clock,
+        read_budget_s=TOLERANT_READ_BUDGET_S,
+    )
     loop = ControlLoop(
         driver,
         model,
@@ -197,7 +214,9 @@ def test_injected_overload_is_a_typed_fault_and_recovers(
 
 def test_200_kbps_works(emulator: EmulatorProcess) -> None:
     with EmulatorProcess(baud=200_000, seed=1) as slow:
-        driver = DynamixelArm(tolerant_config(), port=slow.port, baud=200_000)
+        driver = DynamixelArm(
+            tolerant_config(), port=slow.port, baud=200_000, read_budget_s=TOLERANT_READ_BUDGET_S
+        )
         driver.open()
         try:
             t0 = time.perf_counter()
@@ -219,3 +238,74 @@ def test_real_arm_answers() -> None:
     with DynamixelArm(config) as driver:
         reading = driver.read()
         assert np.all(np.isfinite(reading.q_rad))
+
+
+def test_a_lost_reply_costs_at_most_the_read_budget_not_three_sdk_timeouts(
+    emulator: EmulatorProcess,
+) -> None:
+    """The retry time is bounded: with a servo that never answers (every attempt of the
+    BULK_READ loses its reply), a read gives up within the read budget plus one short
+    attempt, inside the 10 ms control period. dynamixel-sdk alone waits wire + 2 x
+    LATENCY_TIMER + 2 ms (11.3 ms at 1 Mbps with the packaged 4 ms) per attempt, three
+    attempts: 34 ms, three and a half periods lost to one missing reply."""
+    config = load_hardware_config()  # the packaged bus settings (4 ms latency timer)
+    emulator.command("drop 0")
+    emulator.command("corrupt 0")
+    driver = DynamixelArm(config, port=emulator.port, baud=emulator.baud)
+    driver.open()
+    try:
+        for _ in range(30):  # the driver learns how long a good read takes
+            with contextlib.suppress(CommunicationError):  # the host may stall one
+                driver.read()
+        assert driver.stats.cycles > 20
+        emulator.command("missing 4")  # J3: it and every servo after it go silent
+        for _ in range(2):  # replies of a read this stalled host made late may still come
+            with contextlib.suppress(CommunicationError):
+                driver.read()
+        spent = []
+        for _ in range(15):
+            t0 = time.perf_counter()
+            with contextlib.suppress(CommunicationError):
+                driver.read()
+                continue  # a late reply taken for this read's (see the module notes)
+            spent.append(time.perf_counter() - t0)
+    finally:
+        emulator.command("present 4")
+        driver.close()
+    assert len(spent) >= 12
+    median_s = float(np.median(spent))
+    assert median_s < 0.0095, [round(t * 1000, 1) for t in spent]
+    assert min(spent) < 0.007 + 0.0015
+    assert driver.read_budget_s == pytest.approx(0.007)  # the default
+
+
+def test_a_port_that_disappears_is_a_communication_error_and_close_is_quick() -> None:
+    """The USB adapter unplugged (here: the emulator and its pty gone). Every call is a
+    typed CommunicationError naming the port (never an OSError or termios.error from
+    inside the SDK), and close() returns at once: there is no bus to send torque-off on."""
+    with EmulatorProcess(baud=1_000_000, seed=2) as emu:
+        driver = DynamixelArm(
+            tolerant_config(), port=emu.port, baud=emu.baud, read_budget_s=TOLERANT_READ_BUDGET_S
+        )
+        driver.open()
+        driver.enable_torque()
+        driver.read()
+        port = emu.port
+    # The emulator process is gone, and its pty with it.
+    errors: list[CommunicationError] = []
+    t0 = time.perf_counter()
+    for _ in range(3):
+        try:
+            driver.read()
+        except CommunicationError as exc:
+            errors.append(exc)
+        with contextlib.suppress(CommunicationError):
+            driver.write(JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.0))
+    took_s = time.perf_counter() - t0
+    assert len(errors) == 3 and all(port in str(e) for e in errors), errors
+    assert "gone" in str(errors[-1])
+    assert took_s < 0.5
+    t0 = time.perf_counter()
+    driver.close()
+    assert time.perf_counter() - t0 < 0.2
+    driver.close()  # idempotent
