@@ -33,9 +33,12 @@ or at its share of ``read_budget_s`` if that is later, never later than the SDK
 would; a retry is made only while the budget (from the start of the read) still
 has room for one (as long as recent reads took), and waits no longer than what is
 left of it; otherwise the read fails for this cycle (the loop holds the last
-command) instead of overrunning it. With a 1 ms adapter latency timer, set
-``latency_timer_ms`` to 2: a lost reply then costs 4.2 ms and its retry fits the
-budget at 1 Mbps.
+command) instead of overrunning it. The bound is opt-in (``read_budget_s``,
+:data:`RECOMMENDED_READ_BUDGET_S` for a 10 ms period): it trades overruns for
+failed reads, which on a host that delays replies beyond one latency timer (a
+loaded machine running the emulator) are many more. With a 1 ms adapter latency
+timer, set ``latency_timer_ms`` to 2: a lost reply then costs 4.2 ms and its retry
+fits the budget at 1 Mbps.
 The first read after ``open`` learns the timing with the SDK's timeouts and all
 retries.
 
@@ -92,9 +95,9 @@ PORT_REMEDY = (
 )
 
 
-#: Longest a read (one BULK_READ with its retries) takes by default [s]: 70 % of the
-#: console's 10 ms period, leaving the rest for the controller step and the SYNC_WRITE.
-DEFAULT_READ_BUDGET_S = 0.007
+#: A read budget for the console's 10 ms period [s]: 70 %, leaving the rest for the
+#: controller step and the SYNC_WRITE (pass ``read_budget_s=0.7 * period_s``).
+RECOMMENDED_READ_BUDGET_S = 0.007
 #: Margin over the wire time of the replies below which no attempt times out [s].
 _WIRE_MARGIN_S = 0.001
 #: Errors of a serial port that went away (pyserial raises SerialException, an OSError;
@@ -161,7 +164,8 @@ class DynamixelArm:
         clock: Time source of reading timestamps (default: real time).
         read_budget_s: Longest a read may take, retries included [s] (see the module
             docstring); at least one attempt is always made, with the time the wire
-            needs.
+            needs. ``None``: no time bound, the SDK's timeouts and every retry (a
+            lost reply then costs wire + 2 x LATENCY_TIMER + 2 ms per attempt).
     """
 
     def __init__(
@@ -171,11 +175,11 @@ class DynamixelArm:
         port: str | None = None,
         baud: int | None = None,
         clock: Clock | None = None,
-        read_budget_s: float = DEFAULT_READ_BUDGET_S,
+        read_budget_s: float | None = None,
     ) -> None:
-        if not (math.isfinite(read_budget_s) and read_budget_s > 0):
+        if read_budget_s is not None and not (math.isfinite(read_budget_s) and read_budget_s > 0):
             raise ValueError(f"read_budget_s must be a positive time [s], got {read_budget_s!r}")
-        self.read_budget_s = float(read_budget_s)
+        self.read_budget_s = read_budget_s
         # Successful attempts' duration [s], a moving average: how long a retry takes.
         self._attempt_s = 0.0
         self._port_lost = ""
@@ -547,7 +551,8 @@ class DynamixelArm:
         self._sync_write(_GOAL_TORQUE, 2, [s.bus_id for s in self._mx106], raws)
 
     def _bulk_read(self, port: _PortHandler) -> _Cycle:
-        deadline = time.perf_counter() + self.read_budget_s
+        budget_s = math.inf if self.read_budget_s is None else self.read_budget_s
+        deadline = time.perf_counter() + budget_s
         # Until a first read succeeded (after open) nothing is known of the bus's timing:
         # the SDK's timeouts and every retry, as a start-up may need.
         learned = self._attempt_s > 0.0
@@ -590,8 +595,9 @@ class DynamixelArm:
             else CommunicationError
         )
         raise kind(
-            f"bulk read failed {attempts} times within {self.read_budget_s * 1000:.1f} ms "
-            f"({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
+            f"bulk read failed {attempts} times"
+            + ("" if self.read_budget_s is None else f" in its {budget_s * 1000:.1f} ms budget")
+            + f" ({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
             port=self.port_name,
             remedy="check the bus cable and power; the arm is held by the last good command "
             "until the loop stops it",

@@ -20,7 +20,7 @@ from controller.impedance import Stage, gains_for
 from hardware.backend import JointCommand
 from hardware.clock import RealTimeClock
 from hardware.config import HardwareConfig, load_hardware_config
-from hardware.dynamixel.driver import BusFaultError, DynamixelArm
+from hardware.dynamixel.driver import RECOMMENDED_READ_BUDGET_S, BusFaultError, DynamixelArm
 from hardware.dynamixel.emulator import EmulatorProcess
 from hardware.errors import BackendStateError, CommunicationError
 from hardware.servos import ServoError
@@ -35,11 +35,6 @@ def tolerant_config() -> HardwareConfig:
     return replace(config, bus=replace(config.bus, latency_timer_ms=16.0))
 
 
-#: A read budget as tolerant as that configuration, for the tests that are not about
-#: timing: every retry fits, as on a machine that does not stall [s].
-TOLERANT_READ_BUDGET_S = 0.2
-
-
 @pytest.fixture(scope="module")
 def emulator() -> Iterator[EmulatorProcess]:
     with EmulatorProcess(baud=1_000_000, seed=0) as emu:
@@ -51,12 +46,7 @@ def arm(emulator: EmulatorProcess) -> Iterator[DynamixelArm]:
     emulator.command("drop 0")
     emulator.command("corrupt 0")
     emulator.command("delay 0")
-    driver = DynamixelArm(
-        tolerant_config(),
-        port=emulator.port,
-        baud=emulator.baud,
-        read_budget_s=TOLERANT_READ_BUDGET_S,
-    )
+    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud)
     driver.open()
     try:
         yield driver
@@ -114,13 +104,7 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
 def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
     _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
     clock = RealTimeClock()
-    driver = DynamixelArm(
-        tolerant_config(),
-        port=emulator.port,
-        baud=emulator.baud,
-        clock=clock,
-        read_budget_s=TOLERANT_READ_BUDGET_S,
-    )
+    driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud, clock=clock)
     loop = ControlLoop(
         driver,
         model,
@@ -214,9 +198,7 @@ def test_injected_overload_is_a_typed_fault_and_recovers(
 
 def test_200_kbps_works(emulator: EmulatorProcess) -> None:
     with EmulatorProcess(baud=200_000, seed=1) as slow:
-        driver = DynamixelArm(
-            tolerant_config(), port=slow.port, baud=200_000, read_budget_s=TOLERANT_READ_BUDGET_S
-        )
+        driver = DynamixelArm(tolerant_config(), port=slow.port, baud=200_000)
         driver.open()
         try:
             t0 = time.perf_counter()
@@ -243,15 +225,18 @@ def test_real_arm_answers() -> None:
 def test_a_lost_reply_costs_at_most_the_read_budget_not_three_sdk_timeouts(
     emulator: EmulatorProcess,
 ) -> None:
-    """The retry time is bounded: with a servo that never answers (every attempt of the
-    BULK_READ loses its reply), a read gives up within the read budget plus one short
-    attempt, inside the 10 ms control period. dynamixel-sdk alone waits wire + 2 x
-    LATENCY_TIMER + 2 ms (11.3 ms at 1 Mbps with the packaged 4 ms) per attempt, three
-    attempts: 34 ms, three and a half periods lost to one missing reply."""
+    """The retry time is bounded, with a read budget: with a servo that never answers
+    (every attempt of the BULK_READ loses its reply), a read gives up within the read
+    budget plus one short attempt, inside the 10 ms control period. dynamixel-sdk
+    alone waits wire + 2 x LATENCY_TIMER + 2 ms (11.3 ms at 1 Mbps with the packaged
+    4 ms) per attempt, three attempts: 34 ms, three and a half periods lost to one
+    missing reply."""
     config = load_hardware_config()  # the packaged bus settings (4 ms latency timer)
     emulator.command("drop 0")
     emulator.command("corrupt 0")
-    driver = DynamixelArm(config, port=emulator.port, baud=emulator.baud)
+    driver = DynamixelArm(
+        config, port=emulator.port, baud=emulator.baud, read_budget_s=RECOMMENDED_READ_BUDGET_S
+    )
     driver.open()
     try:
         for _ in range(30):  # the driver learns how long a good read takes
@@ -276,7 +261,7 @@ def test_a_lost_reply_costs_at_most_the_read_budget_not_three_sdk_timeouts(
     median_s = float(np.median(spent))
     assert median_s < 0.0095, [round(t * 1000, 1) for t in spent]
     assert min(spent) < 0.007 + 0.0015
-    assert driver.read_budget_s == pytest.approx(0.007)  # the default
+    assert pytest.approx(0.007) == RECOMMENDED_READ_BUDGET_S
 
 
 def test_a_port_that_disappears_is_a_communication_error_and_close_is_quick() -> None:
@@ -284,9 +269,7 @@ def test_a_port_that_disappears_is_a_communication_error_and_close_is_quick() ->
     typed CommunicationError naming the port (never an OSError or termios.error from
     inside the SDK), and close() returns at once: there is no bus to send torque-off on."""
     with EmulatorProcess(baud=1_000_000, seed=2) as emu:
-        driver = DynamixelArm(
-            tolerant_config(), port=emu.port, baud=emu.baud, read_budget_s=TOLERANT_READ_BUDGET_S
-        )
+        driver = DynamixelArm(tolerant_config(), port=emu.port, baud=emu.baud)
         driver.open()
         driver.enable_torque()
         driver.read()
