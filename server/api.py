@@ -278,18 +278,44 @@ def delete_setpoint(console: Controlling) -> Accepted:
     return Accepted(command="clear setpoint")
 
 
-@router.post("/stop", status_code=status.HTTP_202_ACCEPTED)
-def stop(console: Authorized, body: StopRequest | None = None) -> Accepted:
-    """Protective stop: hold (latched). Needs the token, not the lease: anyone may stop."""
-    console.loop.submit(ProtectiveStop(reason=f"stop: {(body or StopRequest()).reason}"))
+#: The optional body of a stop, documented; never validated into a refusal.
+_STOP_BODY = {
+    "requestBody": {
+        "required": False,
+        "content": {"application/json": {"schema": StopRequest.model_json_schema()}},
+    }
+}
+
+
+async def _stop_reason(request: Request) -> str:
+    """The stop's reason if the body gives a readable one, else ``operator``: a stop is
+    never refused for its body (a malformed one, NaN, a wrong type)."""
+    try:
+        raw = await request.body()
+        data = json.loads(raw) if raw else {}
+        reason = data.get("reason") if isinstance(data, dict) else None
+        if isinstance(reason, str) and reason.isprintable():
+            reason.encode("utf-8")  # a lone surrogate raises: the default reason then
+            return StopRequest(reason=reason).reason
+    except Exception:  # whatever the body, the stop goes through
+        pass
+    return StopRequest().reason
+
+
+@router.post("/stop", status_code=status.HTTP_202_ACCEPTED, openapi_extra=_STOP_BODY)
+async def stop(console: Authorized, request: Request) -> Accepted:
+    """Protective stop: hold (latched). Needs the token, not the lease: anyone may stop.
+    The body (``{"reason": ...}``) is optional and never makes the stop fail."""
+    console.loop.submit(ProtectiveStop(reason=f"stop: {await _stop_reason(request)}"))
     return Accepted(command="stop")
 
 
-@router.post("/estop", status_code=status.HTTP_202_ACCEPTED)
-def estop(console: Authorized, body: StopRequest | None = None) -> Accepted:
+@router.post("/estop", status_code=status.HTTP_202_ACCEPTED, openapi_extra=_STOP_BODY)
+async def estop(console: Authorized, request: Request) -> Accepted:
     """Software emergency stop: hold now, park slowly, torque off (latched). It supplements
-    the hardwired emergency stop; it is not one."""
-    console.loop.submit(EmergencyStop(reason=f"e-stop: {(body or StopRequest()).reason}"))
+    the hardwired emergency stop; it is not one. Needs the token, not the lease; the body
+    is optional and never makes the stop fail."""
+    console.loop.submit(EmergencyStop(reason=f"e-stop: {await _stop_reason(request)}"))
     return Accepted(command="estop")
 
 

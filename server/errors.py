@@ -205,6 +205,10 @@ async def _validation_failed(_: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=422, content={"detail": sanitize_errors(errors)})
 
 
+#: Stops are never refused for their body (the routes read it leniently).
+STOP_PATHS = frozenset({"/api/stop", "/api/estop"})
+
+
 class StrictJsonBody:
     """ASGI middleware: a request body sent as JSON must be strict JSON (422 if not).
 
@@ -221,7 +225,7 @@ class StrictJsonBody:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not _sent_as_json(scope):
+        if scope["type"] != "http" or not _sent_as_json(scope) or scope["path"] in STOP_PATHS:
             await self.app(scope, receive, send)
             return
         messages: list[Message] = []

@@ -728,6 +728,11 @@ class ControlLoop:
                 while self._state is LoopState.ESTOP_PARKING and self.clock.now() < deadline:
                     t = self.clock.now()
                     self._tick(t)
+                    if self._consecutive_comm >= self._comm_failure_limit:
+                        # No bus, no park: the servos keep their last Goal Torque and
+                        # nothing can reach them; waiting out the deadline helps no one.
+                        log.error("parking at shutdown abandoned: the bus does not answer")
+                        break
                     self.clock.sleep_until(t + self.period_s)
         except Exception:
             log.exception("parking at shutdown failed")
@@ -1101,7 +1106,10 @@ class ControlLoop:
         elif isinstance(command, RecoverServo):
             self._recover(t, command.servo)
         elif isinstance(command, InjectFault):
-            self._inject(command)
+            try:
+                self._inject(command)
+            except ValueError as exc:  # out of the simulator's physical range
+                self._reject("inject", str(exc))
 
     def _protective_stop(self, reason: str) -> None:
         if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED, LoopState.STOPPED):

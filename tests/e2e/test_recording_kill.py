@@ -183,11 +183,6 @@ def test_a_console_that_cannot_listen_leaves_no_recording_and_never_starts_the_l
     assert elapsed_s < 60
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs server/loop.py (_shutdown): give up the shutdown park once the bus has "
-    "failed comm_failure_limit reads in a row, instead of ticking until its 10 s deadline",
-)
 def test_with_its_bus_gone_the_console_stops_within_3_s_of_sigterm(tmp_path: Path) -> None:
     """The Dynamixel backend on the emulated bus; the bus disappears (the emulator and its
     pty go, as an unplugged USB adapter); SIGTERM must stop the console within 3 s. The

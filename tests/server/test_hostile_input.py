@@ -22,6 +22,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
+from server.errors import STOP_PATHS
 from server.settings import Settings
 
 TOKEN = "hostile-token-0123456789"
@@ -140,7 +141,9 @@ def _operations() -> list[tuple[str, str, dict[str, Any]]]:
 
 
 SPEC = create_app(Settings(token=TOKEN, record=False, scene=False)).openapi()
-OPERATIONS = _operations()
+ALL_OPERATIONS = _operations()
+#: The stops are never refused for their body: they have their own test below.
+OPERATIONS = [op for op in ALL_OPERATIONS if op[1] not in STOP_PATHS]
 
 
 def _field_cases() -> list[Any]:
@@ -187,7 +190,8 @@ def _assert_clear_422(response: Any) -> list[dict[str, Any]]:
 
 def test_the_enumeration_covers_every_route_and_every_body_field() -> None:
     """The generator is not vacuous: all routes, and the fields we know, are in the cases."""
-    routes = {(m, u) for m, u, _ in OPERATIONS}
+    routes = {(m, u) for m, u, _ in ALL_OPERATIONS}
+    assert {("POST", p) for p in STOP_PATHS} <= routes
     assert {("POST", "/api/setpoint"), ("PUT", "/api/gains"), ("POST", "/api/sim/fault")} <= routes
     assert len(routes) >= 20
     ids = " ".join(str(c.id) for c in FIELD_CASES)
@@ -330,3 +334,22 @@ def _wait_state(client: TestClient, predicate: Any, timeout_s: float = 10.0) -> 
                 return state
         time.sleep(0.05)
     raise AssertionError(f"condition not met in {timeout_s} s; last {state.get('loop')}")
+
+
+@pytest.mark.parametrize("path", sorted(STOP_PATHS))
+def test_a_stop_is_never_refused_for_its_body(tmp_path: Path, path: str) -> None:
+    """Whatever the body (none of the hostile ones, a wrong type, a lone surrogate), the
+    stop goes through with the default reason, and the frame stays strict UTF-8 JSON."""
+    settings = Settings(
+        data_dir=tmp_path, token=TOKEN, record=False, scene=False, allowed_hosts=["testserver"]
+    )
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        _wait_state(client, lambda s: s["q_rad"] is not None)
+        for body in (*WHOLE_BODIES, b'{"reason": 7}', b'{"reason": "' + b"x" * 300 + b'"}'):
+            for extra in (JSON, {}):
+                r = client.post(path, content=body, headers={**AUTH, **extra})
+                assert r.status_code == 202, (body[:30], r.text[:200])
+        state = _wait_state(client, lambda s: s["loop"]["state"] != "running")
+        assert state["loop"]["state"] in ("protective_stop", "estop_parking", "estopped")
+        alarms = _strict_json(client.get("/api/alarms"))["history"]
+        assert any("stop: operator" in a["message"] for a in alarms), alarms
