@@ -19,6 +19,10 @@ from controller.model import NQ, ArmModel
 
 FloatArray = npt.NDArray[np.float64]
 
+#: The rest pose an e-stop parks in: upper arm up, forearm folded down beside it [rad]
+#: (also where the simulated arm starts).
+PARK_Q_RAD: tuple[float, ...] = (0.0, 1.35, -2.45, 0.0, 1.0, 0.0)
+
 
 @dataclass(frozen=True, kw_only=True)
 class ParkGains:

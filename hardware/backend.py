@@ -7,8 +7,9 @@ bus order (see :data:`hardware.servos.SERVOS`: joint 2 has a master and a slave)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -140,4 +141,47 @@ class ArmBackend(Protocol):
 
     def restore_torque_limit(self, servo: int | None = None) -> None:
         """Rewrite Torque Limit after a shutdown (one servo by bus index, or all)."""
+        ...
+
+
+class Contact(Protocol):
+    """A link touching an obstacle, as a simulator sees it (a real arm has no sensor)."""
+
+    @property
+    def link(self) -> str:
+        """Link name (``link2`` … ``link5``, ``ee``)."""
+        ...
+
+    @property
+    def obstacle(self) -> str:
+        """Obstacle name (``rail``, a pipe's or a wall's, ``robot_body``)."""
+        ...
+
+    @property
+    def depth_m(self) -> float:
+        """Penetration depth [m]."""
+        ...
+
+
+@runtime_checkable
+class SimControls(Protocol):
+    """What only a simulated arm offers beside :class:`ArmBackend`: ground-truth contacts
+    and fault injection. The loop asks ``isinstance(backend, SimControls)`` once, instead
+    of probing attributes; a real arm is never one."""
+
+    @property
+    def collisions(self) -> Sequence[Contact]:
+        """Link contacts at the last check."""
+        ...
+
+    def force_overload(self, servo: int) -> None:
+        """Trip an overload shutdown on one servo (bus index)."""
+        ...
+
+    def set_temperature(self, servo: int, temperature_c: float) -> None:
+        """Force one servo's temperature [°C]."""
+        ...
+
+    def set_supply_voltage(self, voltage_v: float) -> None:
+        """Change the supply voltage [V]."""
         ...

@@ -45,6 +45,7 @@ import pinocchio as pin
 
 from controller.avoidance import ARM_CAPSULES
 from controller.model import NQ, ArmModel
+from controller.park import PARK_Q_RAD
 from hardware import _sim_kernels as kernels
 from hardware.backend import N_TORQUE_JOINTS, JointCommand, JointReading
 from hardware.clock import Clock
@@ -65,8 +66,6 @@ if TYPE_CHECKING:
 
 FloatArray = npt.NDArray[np.float64]
 
-#: A folded, parked pose (upper arm up, forearm folded down beside it) [rad].
-PARK_Q_RAD: tuple[float, ...] = (0.0, 1.35, -2.45, 0.0, 1.0, 0.0)
 
 _SJ = np.array(SERVO_JOINT)
 _MX106 = np.array([s.spec.torque_mode for s in SERVOS])

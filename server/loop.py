@@ -29,7 +29,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -49,22 +48,85 @@ from controller.impedance import (
     step,
 )
 from controller.model import ArmModel
-from controller.park import ParkGains, ParkMemory, park_step, start_park
+from controller.park import PARK_Q_RAD, ParkGains, ParkMemory, park_step, start_park
 from controller.stall import StallConfig, StallMemory, StallVerdict, integral_clamped, stall_step
 from controller.target import Target
-from hardware.backend import ArmBackend, JointCommand, JointReading
+from hardware.backend import ArmBackend, JointCommand, JointReading, SimControls
 from hardware.clock import Clock
 from hardware.errors import CommunicationError
 from hardware.realtime import promote_current_thread
 from hardware.servos import SERVOS, ServoError
-from hardware.sim import PARK_Q_RAD
 from server.alarms import AlarmBook, AlarmKind, Severity
+from server.commands import (
+    AckAlarm,
+    AckAllAlarms,
+    ClearTarget,
+    Command,
+    EmergencyStop,
+    ExternalAlarm,
+    InjectFault,
+    ProtectiveStop,
+    RecoverServo,
+    ReleaseLatch,
+    Resume,
+    SetGains,
+    SetTarget,
+)
 from server.guards import (
     ServoBlocker,
     cause_present,
     recover_group,
     servo_blockers,
 )
+from server.safety import (
+    Action,
+    Announce,
+    CaptureJointHold,
+    ClearStopAlarms,
+    Closed,
+    ControllerFailed,
+    DropSetpoint,
+    EstopAsked,
+    Event,
+    HandoverDone,
+    Hold,
+    LawStops,
+    LoopState,
+    Opened,
+    Parked,
+    ParkOverdue,
+    RaiseAlarm,
+    Reject,
+    ReseedHold,
+    ResumeAsked,
+    Safety,
+    StartHandover,
+    StartPark,
+    StopAsked,
+    TorqueOff,
+    TorqueOn,
+    transition,
+)
+
+__all__ = [  # the commands and the state are importable from here, as before
+    "AckAlarm",
+    "AckAllAlarms",
+    "ClearTarget",
+    "Command",
+    "ControlLoop",
+    "EmergencyStop",
+    "ExternalAlarm",
+    "InjectFault",
+    "LoopState",
+    "ProtectiveStop",
+    "RecoverServo",
+    "ReleaseLatch",
+    "Resume",
+    "SetGains",
+    "SetTarget",
+    "Snapshot",
+    "Timing",
+]
 
 log = logging.getLogger(__name__)
 #: An e-stop park that has not arrived this long after its travel at park speed is
@@ -80,124 +142,6 @@ ESTOP_FEEDFORWARD_FADE_S = 3.0
 #: The same tick error is logged with its traceback once, then summarised this often [s].
 ERROR_LOG_PERIOD_S = 10.0
 FloatArray = npt.NDArray[np.float64]
-
-
-class LoopState(StrEnum):
-    """What the loop is doing with the arm."""
-
-    STARTING = "starting"
-    RUNNING = "running"
-    PROTECTIVE_STOP = "protective_stop"
-    ESTOP_PARKING = "estop_parking"
-    ESTOPPED = "estopped"
-    FAULTED = "faulted"
-    STOPPED = "stopped"
-
-
-# --- commands (immutable, sent through the queue) ----------------------------------------------
-
-
-@dataclass(frozen=True)
-class SetTarget:
-    """Pursue a validated wall setpoint."""
-
-    target: Target
-    setpoint_id: str
-
-
-@dataclass(frozen=True)
-class ClearTarget:
-    """Drop the setpoint and hold the pose."""
-
-
-@dataclass(frozen=True)
-class ProtectiveStop:
-    """Hold (latched) until resume."""
-
-    reason: str
-
-
-@dataclass(frozen=True)
-class EmergencyStop:
-    """Hold now, park slowly, then torque off (latched)."""
-
-    reason: str
-
-
-@dataclass(frozen=True)
-class Resume:
-    """Leave a stop: re-seed from the measured pose and hold; never moves by itself."""
-
-
-@dataclass(frozen=True)
-class ReleaseLatch:
-    """Release of the magnet latch; ``by`` says who (``operator``, ``mission``)."""
-
-    by: str = "operator"
-
-
-@dataclass(frozen=True)
-class SetGains:
-    """New controller gains, applied between ticks."""
-
-    gains: Gains
-
-
-@dataclass(frozen=True)
-class AckAlarm:
-    """Acknowledge a latched alarm."""
-
-    alarm_id: int
-
-
-@dataclass(frozen=True)
-class RecoverServo:
-    """Rewrite a shut-down servo's Torque Limit (only once its cause has cleared); a J2
-    servo recovers the J2 pair (:func:`server.guards.recover_group`)."""
-
-    servo: int
-
-
-@dataclass(frozen=True)
-class InjectFault:
-    """Simulator only: force ``overload``/``overheat`` on a servo or set the supply voltage."""
-
-    kind: str
-    servo: int = 0
-    value: float = 0.0
-
-
-@dataclass(frozen=True)
-class ExternalAlarm:
-    """Raise (``active``) or clear an alarm found by another thread (the recorder, say);
-    the loop thread owns the alarm book, so others report through the queue."""
-
-    kind: AlarmKind
-    source: str
-    message: str = ""
-    severity: Severity = Severity.WARNING
-    active: bool = True
-
-
-@dataclass(frozen=True)
-class AckAllAlarms:
-    """Acknowledge every latched alarm."""
-
-
-Command = (
-    SetTarget
-    | ClearTarget
-    | ProtectiveStop
-    | EmergencyStop
-    | Resume
-    | ReleaseLatch
-    | SetGains
-    | AckAlarm
-    | RecoverServo
-    | InjectFault
-    | ExternalAlarm
-    | AckAllAlarms
-)
 
 
 # --- the snapshot --------------------------------------------------------------------------------
@@ -427,6 +371,56 @@ def _round(a: npt.ArrayLike, digits: int = 5) -> list[float]:
     return [round(float(x), digits) for x in np.asarray(a).ravel()]
 
 
+@dataclass(frozen=True)
+class _JointHold:
+    """A joint-space hold (spring + gravity, no law) of ``q_rad``, captured at the first
+    reading after it was asked for (``None`` until then)."""
+
+    q_rad: FloatArray | None = None
+    memory: ParkMemory | None = None
+
+
+@dataclass(frozen=True)
+class _Handover:
+    """Latched e-stop: the torque fades from the law's last command to a joint hold of
+    the pose, the magnet on, over :data:`ESTOP_LATCHED_HANDOVER_S`.
+
+    Attributes:
+        t0_s: When it began [s].
+        tau_from_nm: The law's last command [N·m].
+        feedforward_nm: The law's frozen integral, carried into the walk [N·m].
+        hold: The joint hold it fades into.
+    """
+
+    t0_s: float
+    tau_from_nm: FloatArray
+    feedforward_nm: FloatArray
+    hold: _JointHold = _JointHold()
+
+
+@dataclass(frozen=True)
+class _Walk:
+    """The e-stop's slow park to the rest pose.
+
+    Attributes:
+        memory: The park's moving reference (``None`` until the first reading).
+        deadline_s: Overdue after this [s].
+        travel_rad: The largest joint distance at the start [rad].
+        feedforward_nm: A latched arm's frozen integral, fading over the first seconds.
+        fade_from_s: When that fade began [s].
+    """
+
+    memory: ParkMemory | None = None
+    deadline_s: float = math.inf
+    travel_rad: float = 0.0
+    feedforward_nm: FloatArray | None = None
+    fade_from_s: float = math.nan
+
+
+#: What holds the arm outside the law: one plan at a time.
+_Plan = _JointHold | _Handover | _Walk
+
+
 @dataclass
 class _Shared:
     """The only mutable state shared across threads: the snapshot reference (swapped
@@ -482,6 +476,8 @@ class ControlLoop:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("period_s must be positive")
         self.backend = backend
+        #: The simulator's extras (contacts, fault injection), or None on a real arm.
+        self._sim: SimControls | None = backend if isinstance(backend, SimControls) else None
         self.arm = arm
         self.clock = clock
         self.period_s = period_s
@@ -496,8 +492,6 @@ class ControlLoop:
         self._park_q = np.asarray(park_q_rad, dtype=np.float64)
         self._park_gains = ParkGains()
         self._park_on_shutdown = park_on_shutdown
-        self._park_deadline_s = math.inf
-        self._blocked_hold: tuple[npt.NDArray[np.float64], ParkMemory] | None = None
         self.alarms = alarms or AlarmBook()
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._sinks: list[Callable[[Snapshot], None]] = []
@@ -511,11 +505,9 @@ class ControlLoop:
         self.realtime = "not started"
         # Loop-thread state (never touched by other threads).
         self._data = arm.create_data()
-        self._state = LoopState.STARTING
-        self._reason = ""
+        self._safety = Safety()
+        self._plan: _Plan | None = None
         self._memory: Memory | None = None
-        self._park: ParkMemory | None = None
-        self._fault_hold: tuple[FloatArray, ParkMemory] | None = None
         self._target: Target | None = None
         self._setpoint_id: str | None = None
         self._magnet = False
@@ -524,11 +516,6 @@ class ControlLoop:
         self._blockers: tuple[ServoBlocker, ...] = ()
         self._last_reading: JointReading | None = None
         self._bus_error = ""
-        # E-stop: (start time, torque at the stop) while a latched arm hands over.
-        self._handover: tuple[float, FloatArray] | None = None
-        # Feed-forward of a park from a latch: (torque [N·m], when its fade starts [s]).
-        self._park_ff: tuple[FloatArray, float] | None = None
-        self._park_travel_rad = 0.0
         self._park_info: dict[str, Any] | None = None
         # Repeated tick errors: (text, first time, count since the last log line).
         self._error_log: tuple[str, float, int] | None = None
@@ -574,6 +561,14 @@ class ControlLoop:
             if self._thread.is_alive():
                 log.error("control loop did not stop within %.1f s", timeout_s)
             self._thread = None
+
+    @property
+    def _state(self) -> LoopState:
+        return self._safety.state
+
+    @property
+    def _reason(self) -> str:
+        return self._safety.reason
 
     @property
     def obstacles(self) -> Obstacles | None:
@@ -664,8 +659,7 @@ class ControlLoop:
         except BaseException:
             self.backend.close()
             raise
-        self._state = LoopState.RUNNING
-        self._reason = "holding the pose; waiting for a setpoint"
+        self._dispatch(self.clock.now(), Opened())
 
     def _run(self) -> None:
         self.realtime = promote_current_thread(
@@ -677,7 +671,7 @@ class ControlLoop:
             self._open()
         except BaseException as exc:
             self._start_error = exc
-            self._state = LoopState.STOPPED
+            self._dispatch(self.clock.now(), Closed())
             self._ready.set()
             return
         self._ready.set()
@@ -724,7 +718,7 @@ class ControlLoop:
                 LoopState.STOPPED,
             ):
                 deadline = self.clock.now() + 10.0
-                self._enter_estop("console shutting down: parking before torque off")
+                self._estop("console shutting down: parking before torque off")
                 while self._state is LoopState.ESTOP_PARKING and self.clock.now() < deadline:
                     t = self.clock.now()
                     self._tick(t)
@@ -741,7 +735,7 @@ class ControlLoop:
                 self.backend.close()
             except Exception:
                 log.exception("closing the backend")
-            self._state = LoopState.STOPPED
+            self._dispatch(self.clock.now(), Closed())
             self._torque_on = False
             self._publish(self.clock.now(), None, None)
 
@@ -805,63 +799,20 @@ class ControlLoop:
 
     def _control(self, t: float, reading: JointReading) -> Diagnostics | None:
         state = _state(reading)
-        if self._state is LoopState.ESTOPPED:
-            if self._blocked_hold is not None:
-                # The park was blocked: hold where it stopped, torque on (a brakeless arm
-                # with its torque off would fall onto whatever blocked it).
-                self._blocked_hold = self._hold(state, self._blocked_hold)
+        hold = self._safety.hold
+        if hold is Hold.TORQUE_OFF:
             return None
-        if self._state is LoopState.ESTOP_PARKING:
-            if self._handover is not None:
-                self._estop_handover(t, state)
-                return None
-            if self._park is None:
-                self._park = start_park(state)
-                travel = float(np.abs(self._park_q - np.asarray(state.q_rad)).max())
-                self._park_travel_rad = travel
-                self._park_deadline_s = (
-                    t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S
-                )
-            elif t > self._park_deadline_s:
-                self._park_blocked(t, state)
-                return None
-            if self._park_ff is not None and not math.isfinite(self._park_ff[1]):
-                self._park_ff = (self._park_ff[0], t)  # the walk begins: start the fade
-            command, self._park, parked = park_step(
-                self.arm,
-                self._data,
-                state,
-                self._park_q,
-                self._park_gains,
-                self._park,
-                self._gains.torque_limit_nm,
-                self._park_feedforward(t),
-            )
-            self._send(command)
-            off = np.abs(self._park_q - np.asarray(state.q_rad))
-            worst = int(np.argmax(off))
-            remaining = float(off[worst])
-            travel = max(self._park_travel_rad, 1e-9)
-            self._park_info = {
-                "phase": "walking",
-                "progress": round(min(max(1.0 - remaining / travel, 0.0), 1.0), 3),
-                "remaining_rad": round(remaining, 4),
-                "worst_joint": f"J{worst + 1}",
-            }
-            if parked:
-                self.backend.disable_torque()
-                self._torque_on = False
-                self._park_info = None
-                self._state = LoopState.ESTOPPED
-                self._reason = "parked and torque off (emergency stop); resume to re-enable"
-                self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+        if hold is Hold.JOINT_HOLD:
+            # A fault, or a park that did not arrive: hold where the arm is with a joint
+            # spring and gravity, torque on (a brakeless arm with its torque off falls).
+            assert isinstance(self._plan, _JointHold)
+            self._plan = self._joint_hold(state, self._plan)
             return None
-        if self._state is LoopState.FAULTED:
-            # Hold where the fault happened with a joint-space spring and gravity compensation
-            # (the park move toward the pose it is in), without the controller that failed.
-            if self._fault_hold is None:
-                self._fault_hold = (np.array(state.q_rad), start_park(state))
-            self._fault_hold = self._hold(state, self._fault_hold)
+        if hold is Hold.HANDOVER:
+            self._handover_tick(t, state)
+            return None
+        if hold is Hold.PARK:
+            self._walk_tick(t, state)
             return None
         assert self._memory is not None
         if (
@@ -946,10 +897,9 @@ class ControlLoop:
 
     def _collision_alarms(self, t: float) -> None:
         """Collisions the simulator reports (a real arm has no such sensor)."""
-        backend: Any = self.backend
-        if not hasattr(backend, "collisions"):
+        if self._sim is None:
             return
-        now = {f"{c.link}/{c.obstacle}": c for c in backend.collisions}
+        now = {f"{c.link}/{c.obstacle}": c for c in self._sim.collisions}
         for source, c in now.items():
             if source not in self._colliding:
                 self._alarm(
@@ -962,55 +912,169 @@ class ControlLoop:
             self.alarms.clear(AlarmKind.COLLISION, source, t)
         self._colliding = set(now)
 
-    def _estop_handover(self, t: float, state: ArmState) -> None:
-        """E-stop while latched: the magnet stays on while the torque fades from the
-        controller's last command to a joint hold of the measured pose; then the magnet
-        lets go and the park walks from where the arm is."""
-        assert self._handover is not None
-        t0, tau_from = self._handover
-        if self._fault_hold is None:
-            self._fault_hold = (np.array(state.q_rad), start_park(state))
-        q_hold, memory = self._fault_hold
-        hold, memory, _ = park_step(
+    def _joint_hold(self, state: ArmState, plan: _JointHold) -> _JointHold:
+        """One tick of a joint hold (the park move toward the pose it is already at)."""
+        if plan.q_rad is None or plan.memory is None:
+            plan = _JointHold(q_rad=np.array(state.q_rad), memory=start_park(state))
+        assert plan.q_rad is not None and plan.memory is not None
+        command, memory, _ = park_step(
             self.arm,
             self._data,
             state,
-            q_hold,
+            plan.q_rad,
             self._park_gains,
-            memory,
+            plan.memory,
             self._gains.torque_limit_nm,
-            self._park_feedforward(t),
         )
-        self._fault_hold = (q_hold, memory)
-        k = min(max((t - t0) / ESTOP_LATCHED_HANDOVER_S, 0.0), 1.0)
+        self._send(command)
+        return replace(plan, memory=memory)
+
+    def _handover_tick(self, t: float, state: ArmState) -> None:
+        """E-stop while latched: the magnet stays on while the torque fades from the
+        law's last command to a joint hold of the measured pose; then the magnet lets go
+        and the park walks from where the arm is."""
+        plan = self._plan
+        assert isinstance(plan, _Handover)
+        hold = plan.hold
+        if hold.q_rad is None or hold.memory is None:
+            hold = _JointHold(q_rad=np.array(state.q_rad), memory=start_park(state))
+        assert hold.q_rad is not None and hold.memory is not None
+        command, memory, _ = park_step(
+            self.arm,
+            self._data,
+            state,
+            hold.q_rad,
+            self._park_gains,
+            hold.memory,
+            self._gains.torque_limit_nm,
+            plan.feedforward_nm,
+        )
+        self._plan = replace(plan, hold=replace(hold, memory=memory))
+        k = min(max((t - plan.t0_s) / ESTOP_LATCHED_HANDOVER_S, 0.0), 1.0)
         done = k >= 1.0
         self._send(
             ControlCommand(
-                torque_nm=(1.0 - k) * tau_from + k * hold.torque_nm,
-                q6_goal_rad=hold.q6_goal_rad,
+                torque_nm=(1.0 - k) * plan.tau_from_nm + k * command.torque_nm,
+                q6_goal_rad=command.q6_goal_rad,
                 magnet_on=not done,
             )
         )
-        self._park_info = {
-            "phase": "handover",
-            "progress": 0.0,
-            "remaining_rad": round(float(np.abs(self._park_q - state.q_rad).max()), 4),
-            "worst_joint": f"J{int(np.argmax(np.abs(self._park_q - state.q_rad))) + 1}",
-        }
+        self._park_info = _park_info("handover", self._park_q, state.q_rad, travel_rad=0.0)
         if done:
-            self._handover = None
-            self._fault_hold = None
-            self._park = None  # the walk starts from the pose at the next tick
+            self._dispatch(t, HandoverDone())
 
-    def _park_feedforward(self, t: float) -> FloatArray | None:
-        if self._park_ff is None:
-            return None
-        tau, t_fade = self._park_ff
-        k = 1.0 if not math.isfinite(t_fade) else 1.0 - (t - t_fade) / ESTOP_FEEDFORWARD_FADE_S
-        if k <= 0.0:
-            self._park_ff = None
-            return None
-        return np.asarray(tau * k)
+    def _walk_tick(self, t: float, state: ArmState) -> None:
+        """One tick of the e-stop's park: walk, and tell the state machine when it arrived
+        or is overdue."""
+        plan = self._plan
+        assert isinstance(plan, _Walk)
+        if plan.memory is None:
+            travel = float(np.abs(self._park_q - np.asarray(state.q_rad)).max())
+            plan = replace(
+                plan,
+                memory=start_park(state),
+                travel_rad=travel,
+                deadline_s=t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S,
+                fade_from_s=t,
+            )
+        elif t > plan.deadline_s:
+            off = np.abs(np.asarray(state.q_rad) - self._park_q)
+            worst = int(np.argmax(off))
+            self._dispatch(t, ParkOverdue(joint=f"J{worst + 1}", short_deg=np.degrees(off[worst])))
+            return
+        assert plan.memory is not None
+        feedforward = None
+        if plan.feedforward_nm is not None:
+            k = 1.0 - (t - plan.fade_from_s) / ESTOP_FEEDFORWARD_FADE_S
+            feedforward = plan.feedforward_nm * k if k > 0.0 else None
+        command, memory, parked = park_step(
+            self.arm,
+            self._data,
+            state,
+            self._park_q,
+            self._park_gains,
+            plan.memory,
+            self._gains.torque_limit_nm,
+            feedforward,
+        )
+        self._plan = replace(plan, memory=memory)
+        self._send(command)
+        self._park_info = _park_info("walking", self._park_q, state.q_rad, plan.travel_rad)
+        if parked:
+            self._dispatch(t, Parked())
+
+    # --- the safety state machine (server/safety.py) decides; this carries it out ------------
+
+    def _dispatch(self, t: float, event: Event, reading: JointReading | None = None) -> None:
+        """Feed one event to :func:`server.safety.transition` and carry out its actions."""
+        self._safety, actions = transition(self._safety, event)
+        if self._safety.hold is Hold.LAW or self._safety.hold is Hold.TORQUE_OFF:
+            self._plan = None
+        if self._safety.state is not LoopState.ESTOP_PARKING:
+            self._park_info = None
+        for action in actions:
+            self._act(t, action, reading)
+
+    def _act(self, t: float, action: Action, reading: JointReading | None) -> None:
+        if isinstance(action, RaiseAlarm):
+            self._alarm(action.kind, action.source, action.message, action.severity)
+        elif isinstance(action, ClearStopAlarms):
+            for kind, source in (
+                (AlarmKind.PROTECTIVE_STOP, "loop"),
+                (AlarmKind.ESTOP, "operator"),
+                (AlarmKind.ESTOP, "park"),
+                (AlarmKind.CONTROLLER_FAULT, "loop"),
+            ):
+                self.alarms.clear(kind, source, t)
+        elif isinstance(action, DropSetpoint):
+            self._target, self._setpoint_id = None, None
+            self._clear_verdict(t)
+        elif isinstance(action, ReseedHold):
+            assert reading is not None, "a re-seed needs the measured pose"
+            self._memory = initial_memory(self.arm, self._data, _state(reading))
+            self._magnet = bool(reading.magnet_on)
+            self._stage_change(t, Stage.HOLD, self._safety.reason)
+        elif isinstance(action, LawStops):
+            if self._memory is not None and self._memory.stage is not Stage.HOLD:
+                self._memory = replace(self._memory, stage=Stage.HOLD, target=None, t_stage_s=t)
+                self._stage_change(t, Stage.HOLD, action.reason)
+        elif isinstance(action, StartHandover):
+            assert self._last_command is not None and self._memory is not None
+            self._plan = _Handover(
+                t0_s=t,
+                tau_from_nm=np.array(self._last_command.torque_nm),
+                feedforward_nm=np.array(self._memory.constant_nm),
+            )
+        elif isinstance(action, StartPark):
+            carried = self._plan.feedforward_nm if isinstance(self._plan, _Handover) else None
+            self._plan = _Walk(feedforward_nm=carried)
+        elif isinstance(action, CaptureJointHold):
+            self._plan = _JointHold()
+        elif isinstance(action, TorqueOff):
+            self.backend.disable_torque()
+            self._torque_on = False
+        elif isinstance(action, TorqueOn):
+            self.backend.enable_torque()
+            self._torque_on = True
+        elif isinstance(action, Reject):
+            self._reject(action.command, action.reason)
+        elif isinstance(action, Announce):
+            self._event(
+                {"type": "loop", "state": self._safety.state.value, "reason": self._safety.reason}
+            )
+
+    def _stage_change(self, t: float, stage: Stage, reason: str) -> None:
+        self._transitions.append(Transition(stage=stage, t_s=t, reason=reason))
+        self._event({"type": "stage", "stage": stage.value, "t_s": t, "reason": reason})
+
+    def _latched(self) -> bool:
+        """The magnet holds the tool on the wall in the compliant stage."""
+        return (
+            self._magnet
+            and self._memory is not None
+            and self._memory.stage is Stage.COMPLIANT
+            and self._last_command is not None
+        )
 
     def _send(self, command: ControlCommand) -> None:
         self._last_command = command
@@ -1068,7 +1132,7 @@ class ControlLoop:
         elif isinstance(command, ProtectiveStop):
             self._protective_stop(command.reason)
         elif isinstance(command, EmergencyStop):
-            self._enter_estop(command.reason)
+            self._estop(command.reason)
         elif isinstance(command, Resume):
             self._resume(t)
         elif isinstance(command, ReleaseLatch):
@@ -1112,135 +1176,27 @@ class ControlLoop:
                 self._reject("inject", str(exc))
 
     def _protective_stop(self, reason: str) -> None:
-        if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED, LoopState.STOPPED):
-            return
         latched = self._memory is not None and self._memory.stage is Stage.COMPLIANT
-        if not latched:
-            self._target, self._setpoint_id = None, None  # hold where it is
-        self._clear_verdict(self.clock.now())
-        self._state = LoopState.PROTECTIVE_STOP
-        self._reason = reason + (
-            "; staying latched on the wall" if latched else "; holding the pose"
-        )
-        self._alarm(AlarmKind.PROTECTIVE_STOP, "loop", self._reason, Severity.WARNING)
+        self._dispatch(self.clock.now(), StopAsked(reason=reason, latched=latched))
 
-    def _hold(
-        self, state: ArmState, hold: tuple[npt.NDArray[np.float64], ParkMemory]
-    ) -> tuple[npt.NDArray[np.float64], ParkMemory]:
-        """One tick of a joint-space hold of ``hold``'s pose (spring + gravity, no
-        controller): the park move toward the pose it is already at."""
-        q_hold, memory = hold
-        command, memory, _ = park_step(
-            self.arm,
-            self._data,
-            state,
-            q_hold,
-            self._park_gains,
-            memory,
-            self._gains.torque_limit_nm,
-        )
-        self._send(command)
-        return q_hold, memory
-
-    def _park_blocked(self, t: float, state: ArmState) -> None:
-        """The park did not arrive in time (a link against the rail, say): stop walking,
-        hold the pose reached with torque on, and say so; resume leaves as usual."""
-        q = np.array(state.q_rad, dtype=np.float64)
-        off = np.abs(q - self._park_q)
-        worst = int(np.argmax(off))
-        self._blocked_hold = (q, start_park(state))
-        self._state = LoopState.ESTOPPED
-        self._reason = (
-            f"emergency stop: the park did not arrive (J{worst + 1} {np.degrees(off[worst]):.0f}° "
-            "short, blocked?); holding here with torque on, since a brakeless arm would fall; "
-            "clear the obstruction, then resume"
-        )
-        self._alarm(AlarmKind.ESTOP, "park", self._reason, Severity.CRITICAL)
-        self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
-
-    def _enter_estop(self, reason: str) -> None:
-        if self._state in (LoopState.ESTOP_PARKING, LoopState.ESTOPPED):
-            return
-        latched = (
-            self._magnet
-            and self._memory is not None
-            and self._memory.stage is Stage.COMPLIANT
-            and self._last_command is not None
-        )
-        self._target, self._setpoint_id = None, None
-        self._clear_verdict(self.clock.now())
-        self._park = None  # started from the measured pose at the next reading
-        self._blocked_hold = None
-        self._fault_hold = None
-        self._park_travel_rad = 0.0
-        self._handover = None
-        self._park_ff = None
-        if latched:
-            assert self._last_command is not None
-            assert self._memory is not None
-            self._handover = (self.clock.now(), np.array(self._last_command.torque_nm))
-            self._park_ff = (np.array(self._memory.constant_nm), math.inf)
-        if self._memory is not None and self._memory.stage is not Stage.HOLD:
-            # The law stops here: the stage says so (the park is not one of its stages).
-            t = self.clock.now()
-            self._memory = replace(self._memory, stage=Stage.HOLD, target=None, t_stage_s=t)
-            why = "e-stop: the controller stops; the park holds, walks, then torque off"
-            self._transitions.append(Transition(stage=Stage.HOLD, t_s=t, reason=why))
-            self._event({"type": "stage", "stage": Stage.HOLD.value, "t_s": t, "reason": why})
-        self._state = LoopState.ESTOP_PARKING
-        self._reason = f"{reason}: holding, parking slowly, then torque off" + (
-            " (latched: the magnet lets go once the hold has taken over)" if latched else ""
-        )
-        self._alarm(AlarmKind.ESTOP, "operator", self._reason, Severity.CRITICAL)
+    def _estop(self, reason: str) -> None:
+        self._dispatch(self.clock.now(), EstopAsked(reason=reason, latched=self._latched()))
 
     def _resume(self, t: float) -> None:
-        if self._state is LoopState.RUNNING:
+        if self._state in (LoopState.RUNNING, LoopState.STOPPED, LoopState.STARTING):
+            self._dispatch(t, ResumeAsked(blockers=(), latched=False))
             return
-        if self._state in (LoopState.STOPPED, LoopState.STARTING):
-            self._reject("resume", f"the loop is {self._state.value}: nothing to resume")
-            return
-        self._handover = None  # a resume during the e-stop park holds where the arm is
-        self._park_ff = None
         reading = self.backend.read()
         _check_finite(reading)
-        blockers = servo_blockers(reading)
-        if blockers:
-            self._blockers = blockers
-            self._reject("resume", _blocked_text(blockers))
-            return
-        if self._state is LoopState.ESTOPPED and self._blocked_hold is None:
-            self.backend.enable_torque()
-            self._torque_on = True
-        self._blocked_hold = None
-        self._fault_hold = None
-        was = self._state
+        self._blockers = servo_blockers(reading)
         latched = (
-            was is LoopState.PROTECTIVE_STOP
-            and self._memory is not None
+            self._memory is not None
             and self._memory.stage is Stage.COMPLIANT
             and self._target is not None
             and bool(reading.magnet_on)
         )
-        if latched:
-            # The stop kept the latch (the magnet holds the arm on the wall): resume
-            # keeps it too, with the setpoint and the compliant stage.
-            self._reason = "resumed: staying latched on the wall; release to move on"
-        else:
-            self._memory = initial_memory(self.arm, self._data, _state(reading))
-            self._target, self._setpoint_id = None, None
-            self._magnet = bool(reading.magnet_on)
-            self._reason = "resumed: holding the measured pose; send a setpoint to move"
-            transition = Transition(stage=Stage.HOLD, t_s=t, reason=self._reason)
-            self._transitions.append(transition)
-            self._event(
-                {"type": "stage", "stage": Stage.HOLD.value, "t_s": t, "reason": self._reason}
-            )
-        self._state = LoopState.RUNNING
-        self.alarms.clear(AlarmKind.PROTECTIVE_STOP, "loop", t)
-        self.alarms.clear(AlarmKind.ESTOP, "operator", t)
-        self.alarms.clear(AlarmKind.ESTOP, "park", t)
-        self.alarms.clear(AlarmKind.CONTROLLER_FAULT, "loop", t)
-        self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+        blockers = tuple(b.sentence for b in self._blockers)
+        self._dispatch(t, ResumeAsked(blockers=blockers, latched=latched), reading)
 
     def _reject(self, command: str, reason: str, **extra: Any) -> None:
         self._event({"type": "rejected", "command": command, "reason": reason, **extra})
@@ -1287,8 +1243,8 @@ class ControlLoop:
             self._memory = initial_memory(self.arm, self._data, _state(after))
             self._target, self._setpoint_id = None, None
         self._blockers = servo_blockers(after)
-        if self._state is LoopState.FAULTED:
-            self._fault_hold = None  # hold where the arm is now
+        if isinstance(self._plan, _JointHold):
+            self._plan = _JointHold()  # hold where the arm is now
         left = _blocked_text(self._blockers)
         self._event(
             {
@@ -1302,22 +1258,16 @@ class ControlLoop:
         )
 
     def _inject(self, command: InjectFault) -> None:
-        backend: Any = self.backend
-        if not hasattr(backend, "force_overload"):
-            self._event(
-                {
-                    "type": "rejected",
-                    "command": "inject",
-                    "reason": "fault injection exists on the simulator only",
-                }
-            )
+        sim = self._sim
+        if sim is None:
+            self._reject("inject", "fault injection exists on the simulator only")
             return
         if command.kind == "overload":
-            backend.force_overload(command.servo)
+            sim.force_overload(command.servo)
         elif command.kind == "overheat":
-            backend.set_temperature(command.servo, command.value or 85.0)
+            sim.set_temperature(command.servo, command.value or 85.0)
         elif command.kind == "voltage":
-            backend.set_supply_voltage(command.value)
+            sim.set_supply_voltage(command.value)
 
     # --- failures ------------------------------------------------------------------------------
 
@@ -1339,12 +1289,8 @@ class ControlLoop:
         self._publish(t, None, None)
 
     def _fault(self, t: float, exc: BaseException) -> None:
-        if self._state is not LoopState.FAULTED:
-            self._fault_hold = None  # hold the pose of this moment
-        self._state = LoopState.FAULTED
-        self._reason = f"controller fault: {type(exc).__name__}: {exc}; holding the joints"
         try:
-            self._alarm(AlarmKind.CONTROLLER_FAULT, "loop", self._reason, Severity.CRITICAL)
+            self._dispatch(t, ControllerFailed(text=f"{type(exc).__name__}: {exc}"))
             self._publish(t, None, None)
         except Exception:
             log.exception("publishing the fault")
@@ -1376,11 +1322,10 @@ class ControlLoop:
     def _publish(self, t: float, reading: JointReading | None, diag: Diagnostics | None) -> None:
         self._seq += 1
         collisions: tuple[dict[str, Any], ...] = ()
-        backend: Any = self.backend
-        if hasattr(backend, "collisions"):
+        if self._sim is not None:
             collisions = tuple(
                 {"link": c.link, "obstacle": c.obstacle, "depth_m": round(c.depth_m, 4)}
-                for c in backend.collisions
+                for c in self._sim.collisions
             )
         snapshot = Snapshot(
             seq=self._seq,
@@ -1413,7 +1358,7 @@ class ControlLoop:
             options=self._options(),
             resume_blockers=self._blockers,
             torque_on=self._torque_on,
-            park=self._park_info if self._state is LoopState.ESTOP_PARKING else None,
+            park=self._park_info,
             stalled=self._stalled,
         )
         self._shared.snapshot = snapshot
@@ -1430,6 +1375,22 @@ def _options_of(gains: Gains, has_obstacles: bool) -> dict[str, bool]:
         "avoidance_requested": gains.avoidance_enabled,
         "redundancy": gains.redundancy_enabled,
         "load_sharing": gains.load_sharing_enabled,
+    }
+
+
+def _park_info(
+    phase: str, q_park_rad: FloatArray, q_rad: npt.ArrayLike, travel_rad: float
+) -> dict[str, Any]:
+    """The frame's ``park``: the phase, the progress over the travel, the farthest joint."""
+    off = np.abs(q_park_rad - np.asarray(q_rad))
+    worst = int(np.argmax(off))
+    remaining = float(off[worst])
+    progress = 0.0 if travel_rad <= 0.0 else min(max(1.0 - remaining / travel_rad, 0.0), 1.0)
+    return {
+        "phase": phase,
+        "progress": round(progress, 3),
+        "remaining_rad": round(remaining, 4),
+        "worst_joint": f"J{worst + 1}",
     }
 
 

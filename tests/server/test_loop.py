@@ -159,3 +159,15 @@ def test_protective_stop_while_latched_stays_on_the_wall() -> None:
     loop.run_lockstep(1.0)
     assert sim.truth().latched
     loop.close_lockstep()
+
+
+def test_only_the_simulator_offers_sim_controls() -> None:
+    """The loop asks ``isinstance(backend, SimControls)`` once; a real arm is never one."""
+    from hardware.backend import SimControls
+    from hardware.config import load_hardware_config
+    from hardware.dynamixel.driver import DynamixelArm
+
+    loop, sim, _ = make_loop()
+    assert isinstance(sim, SimControls)
+    assert not isinstance(DynamixelArm(load_hardware_config(), port="/dev/null"), SimControls)
+    loop.close_lockstep()
