@@ -9,76 +9,42 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import queue
 import threading
 import time
 from collections.abc import AsyncIterator
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from controller.avoidance import Obstacles
-from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
+from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Stage
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
 from hardware.clock import Clock, RealTimeClock
-from hardware.errors import BackendStateError, CommunicationError
 from hardware.sim import SimConfig, SimulatedArm
+from server.console import Console
 from server.loop import ClearTarget, ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 from server.missions import MissionStore, PointResult, PointState
 from server.recorder import Recorder
 from server.scene import SceneView
-from server.security import AuthError, Gatekeeper, LeaseError
+from server.security import Gatekeeper
 from server.settings import Settings
 
 log = logging.getLogger(__name__)
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 #: Longest a mission waits for one point to latch [s].
 POINT_TIMEOUT_S = 60.0
-
-
-@dataclass
-class Console:
-    """What the routes need; built by the lifespan, one per app."""
-
-    settings: Settings
-    tank: Tank
-    arm: ArmModel
-    loop: ControlLoop
-    gate: Gatekeeper
-    store: MissionStore
-    recorder: Recorder | None
-    obstacles: Obstacles | None = None
-    scene: SceneView | None = None
-    started_at: float = field(default_factory=time.monotonic)
-    mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
-    cancelled: set[str] = field(default_factory=set)
-    setpoint_counter: int = 0
-    _frame: tuple[int, str] = (-1, "")
-
-    def frame(self, snapshot: Snapshot) -> str:
-        """The JSON text of a snapshot, serialised once for all WebSocket clients."""
-        seq, text = self._frame
-        if seq != snapshot.seq:
-            text = json.dumps(snapshot.to_dict())
-            self._frame = (snapshot.seq, text)
-        return text
-
-    def next_setpoint_id(self) -> str:
-        self.setpoint_counter += 1
-        return f"sp-{self.setpoint_counter}"
 
 
 class _RecorderFeed:
@@ -251,6 +217,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 recorder=recorder,
                 obstacles=obstacles,
                 scene=scene,
+                aio_loop=asyncio.get_running_loop(),
             )
             app.state.console = console
             runner = asyncio.create_task(_mission_runner(console))
@@ -277,10 +244,10 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         hosts.append(settings.host)
     # Also covers the WebSocket handshake (CORS does not); a rebinding page gets 400.
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=hosts)
-    from server.api import router, ws_router
+    from server.routes import router
 
     app.include_router(router)
-    app.include_router(ws_router)
+    _problem_media_types(app)
     if (WEB_DIR / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
 
@@ -298,40 +265,34 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
 
 
 def _install_errors(app: FastAPI) -> None:
-    """The one place where errors become HTTP statuses."""
-    from server.errors import install_validation_errors
+    """Every error as RFC 9457 problem details; the mapping of typed errors to statuses is
+    in one place, :func:`server.errors.install_problem_handlers`."""
+    from server.errors import install_problem_handlers
 
-    # Strict JSON bodies (no NaN, Infinity, 1e999, lone surrogates) and 422s that never
-    # echo what cannot be serialised.
-    install_validation_errors(app)
+    install_problem_handlers(app)
 
-    def problem(status: int, detail: str, field_name: str = "", **extra: Any) -> JSONResponse:
-        return JSONResponse(
-            status_code=status, content={"detail": detail, "field": field_name, "extra": extra}
-        )
 
-    @app.exception_handler(InvalidTargetError)
-    async def _invalid(_: Any, exc: InvalidTargetError) -> JSONResponse:
-        return problem(422, exc.reason, exc.field)
+def _problem_media_types(app: FastAPI) -> None:
+    """The OpenAPI document says what is sent: error answers (4xx, 5xx) are
+    ``application/problem+json`` (FastAPI files a ``responses=`` model under the route's
+    JSON media type)."""
+    from server.errors import PROBLEM_MEDIA_TYPE
 
-    @app.exception_handler(UnreachableTargetError)
-    async def _unreachable(_: Any, exc: UnreachableTargetError) -> JSONResponse:
-        extra = {"residual_m": exc.residual_m, "residual_deg": math.degrees(exc.residual_rad)}
-        return problem(422, exc.reason, "target", **extra)
+    generate = app.openapi
 
-    # Errors whose message is the whole story: the class decides the status.
-    for kind, status_code in (
-        (AuthError, 401),
-        (LeaseError, 409),
-        (BackendStateError, 409),
-        (CommunicationError, 503),
-        (RoboshipError, 400),
-    ):
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = generate()
+            for operations in schema.get("paths", {}).values():
+                for operation in operations.values():
+                    for code, answer in operation.get("responses", {}).items():
+                        content = answer.get("content", {})
+                        if code[:1] in ("4", "5") and "application/json" in content:
+                            content[PROBLEM_MEDIA_TYPE] = content.pop("application/json")
+            app.openapi_schema = schema
+        return app.openapi_schema
 
-        async def _plain(_: Any, exc: Exception, status_code: int = status_code) -> JSONResponse:
-            return problem(status_code, str(exc))
-
-        app.add_exception_handler(kind, _plain)
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) -> dict[str, Any]:

@@ -1,4 +1,12 @@
-"""Request bodies that are not plain JSON, and 422s that can always be sent.
+"""Every error as RFC 9457 problem details; request bodies that are not plain JSON; 422s
+that can always be sent.
+
+Every error answer of the console is ``application/problem+json``:
+``{"type", "title", "status", "detail", "instance"}`` with ``detail`` one sentence for
+the operator, and the extension members ``field`` (the request field at fault, ``""``),
+``extra`` (further facts) and, for a 422 of validation, ``errors`` (the list of
+``{type, loc, msg, input?, ctx?}``). :func:`install_problem_handlers` is the one place
+where typed errors become HTTP statuses.
 
 Python's ``json`` module, which FastAPI uses to decode bodies, accepts more than
 JSON (RFC 8259): the literals ``NaN``, ``Infinity`` and ``-Infinity``, numbers
@@ -15,24 +23,29 @@ the input, which cannot be serialised either: a 500 either way.
   strictly first and answers **422** with the field's location and what to send
   instead, before any route, dependency or command sees it. Other bodies pass
   untouched.
-* A ``RequestValidationError`` handler keeps FastAPI's 422 shape
-  (``{"detail": [{"type", "loc", "msg", "input"?, "ctx"?}]}``, which the page
-  flattens) but echoes an ``input`` only if it is plain, finite, encodable JSON,
-  and turns ``ctx`` values into text.
+* A ``RequestValidationError`` handler lists FastAPI's problems in ``errors``
+  (``[{"type", "loc", "msg", "input"?, "ctx"?}]``, which the page flattens into
+  words) but echoes an ``input`` only if it is plain, finite, encodable JSON, and
+  turns ``ctx`` values into text.
 """
 
 from __future__ import annotations
 
 import email.message
 import json
+import logging
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from http import HTTPStatus
 from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
+from fastapi.exceptions import HTTPException, RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+log = logging.getLogger(__name__)
 
 #: Most problems listed in one 422 (a hostile body may have thousands).
 MAX_PROBLEMS = 20
@@ -200,9 +213,168 @@ def sanitize_errors(errors: Any) -> list[dict[str, Any]]:
     return out
 
 
-async def _validation_failed(_: Request, exc: Exception) -> JSONResponse:
+# --- problem details (RFC 9457) ----------------------------------------------------------------
+
+#: The media type of every error answer.
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+#: Problem types of this console: ``tag:`` URIs (RFC 9457 §3.1.1: identifiers that are
+#: not meant to be dereferenced), each with its title. HTTP errors with nothing more to
+#: say are ``about:blank`` with the status phrase as title.
+_TYPE_PREFIX = "tag:roboship.console,2025:"
+PROBLEM_TITLES: dict[str, str] = {
+    "invalid-request": "The request is not valid",
+    "invalid-json": "The body is not strict JSON",
+    "invalid-target": "The setpoint is not a valid target",
+    "unreachable-target": "The arm cannot reach the setpoint",
+    "unauthorized": "The console token is missing or wrong",
+    "lease": "The control lease is missing, someone else's or expired",
+    "backend-state": "The arm is not in a state to do that",
+    "communication": "The servo bus did not answer",
+    "refused": "The console refused the command",
+    "loop-not-running": "The loop is stopped",
+    "servo-blocked": "A servo cannot hold the arm",
+    "stale-proposal": "The proposal is no longer the one confirmed",
+    "not-ready": "The console is not ready yet",
+    "internal": "The console failed while answering",
+}
+
+
+def problem_type(kind: str) -> str:
+    """The ``type`` URI of a problem kind of :data:`PROBLEM_TITLES` (``about:blank`` for
+    ``about:blank``)."""
+    return kind if kind == "about:blank" else _TYPE_PREFIX + kind
+
+
+class ProblemResponse(JSONResponse):
+    """A JSON answer sent as ``application/problem+json``."""
+
+    media_type = PROBLEM_MEDIA_TYPE
+
+
+class ApiProblem(HTTPException):
+    """An HTTP error a route raises, with a problem kind and extension members.
+
+    Args:
+        status_code: The HTTP status.
+        detail: The sentence for the operator (what is wrong and what to do).
+        kind: A key of :data:`PROBLEM_TITLES`, or ``about:blank``.
+        field: The request field at fault (``""`` if none).
+        extra: Further facts (JSON-able).
+        headers: Extra response headers.
+    """
+
+    def __init__(
+        self,
+        status_code: int,
+        detail: str,
+        *,
+        kind: str = "about:blank",
+        field: str = "",
+        extra: dict[str, Any] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(status_code, detail, headers)
+        self.kind = kind
+        self.field = field
+        self.extra = dict(extra or {})
+
+
+def problem(
+    status: int,
+    detail: str,
+    *,
+    kind: str = "about:blank",
+    instance: str | None = None,
+    field: str = "",
+    extra: dict[str, Any] | None = None,
+    errors: list[dict[str, Any]] | None = None,
+    headers: Mapping[str, str] | None = None,
+) -> ProblemResponse:
+    """The problem-details answer (RFC 9457) every error of the console is sent as.
+
+    ``{"type", "title", "status", "detail", "instance"}`` and the extension members the
+    clients read: ``field`` (the request field at fault, ``""`` if none), ``extra``
+    (further facts, e.g. the residual of an unreachable target) and, for a 422 of
+    validation, ``errors`` (``[{type, loc, msg, input?, ctx?}]``, one per problem;
+    ``detail`` says them in one sentence). Text and numbers are made strict JSON.
+    """
+    if kind == "about:blank":
+        try:
+            title = HTTPStatus(status).phrase
+        except ValueError:
+            title = "Error"
+    else:
+        title = PROBLEM_TITLES.get(kind, "Error")
+    body: dict[str, Any] = {
+        "type": problem_type(kind),
+        "title": title,
+        "status": status,
+        "detail": _safe_text(detail),
+    }
+    if instance is not None:
+        body["instance"] = _safe_text(instance)
+    body["field"] = _safe_text(field)
+    body["extra"] = _json_clean(extra or {})
+    if errors is not None:
+        body["errors"] = errors
+    return ProblemResponse(
+        status_code=status, content=body, headers=None if headers is None else dict(headers)
+    )
+
+
+def errors_sentence(errors: list[dict[str, Any]]) -> str:
+    """Validation problems in one sentence: ``"u_m: Input should be a finite number;
+    a wall setpoint needs u_m and v_m"`` (at most :data:`MAX_PROBLEMS` named)."""
+    parts = []
+    for error in errors[:MAX_PROBLEMS]:
+        loc = [str(p) for p in error.get("loc", ()) if p not in ("body",)]
+        msg = str(error.get("msg", "")).removeprefix("Value error, ")
+        parts.append(f"{'.'.join(loc)}: {msg}" if loc else msg)
+    if len(errors) > MAX_PROBLEMS:
+        parts.append(f"and {len(errors) - MAX_PROBLEMS} more")
+    return "; ".join(parts) or "the request is not valid"
+
+
+def _first_field(errors: list[dict[str, Any]]) -> str:
+    """The field of the first problem, as a dotted path without ``body`` (``""``)."""
+    for error in errors:
+        loc = [str(p) for p in error.get("loc", ()) if p != "body"]
+        if loc:
+            return ".".join(loc)
+    return ""
+
+
+def validation_problem(errors: list[dict[str, Any]], instance: str, kind: str) -> ProblemResponse:
+    """The 422 for a request that failed validation (``kind`` ``invalid-request``) or is
+    not strict JSON (``invalid-json``)."""
+    return problem(
+        422,
+        errors_sentence(errors),
+        kind=kind,
+        instance=instance,
+        field=_first_field(errors),
+        errors=errors,
+    )
+
+
+def _json_clean(value: Any) -> Any:
+    """``value`` with non-finite floats as ``None`` and text made encodable."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, str):
+        return _safe_text(value)
+    if isinstance(value, dict):
+        return {_safe_text(str(k)): _json_clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_clean(v) for v in value]
+    if value is None or isinstance(value, bool | int):
+        return value
+    return _safe_text(str(value))
+
+
+async def _validation_failed(request: Request, exc: Exception) -> ProblemResponse:
     errors = exc.errors() if isinstance(exc, RequestValidationError) else [str(exc)]
-    return JSONResponse(status_code=422, content={"detail": sanitize_errors(errors)})
+    return validation_problem(sanitize_errors(errors), request.url.path, "invalid-request")
 
 
 #: Stops are never refused for their body (the routes read it leniently).
@@ -240,7 +412,7 @@ class StrictJsonBody:
                 break
         problems = json_body_problems(bytes(body)) if body else []
         if problems:
-            response = JSONResponse(status_code=422, content={"detail": problems})
+            response = validation_problem(problems, scope["path"], "invalid-json")
             await response(scope, receive, send)
             return
         await self.app(scope, _replay(messages, receive), send)
@@ -276,3 +448,88 @@ def install_validation_errors(app: FastAPI) -> None:
     handler: Callable[[Request, Exception], Any] = _validation_failed
     app.add_exception_handler(RequestValidationError, handler)
     app.add_middleware(StrictJsonBody)
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    """Every error of ``app`` as problem details: strict JSON and validation (422), HTTP
+    errors of the routes and of routing (404, 405), the console's typed errors (the one
+    place where they become statuses), and anything unexpected (500, logged)."""
+    # Imported here: the layers below know nothing of HTTP, this is where they meet it.
+    from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
+    from hardware.errors import BackendStateError, CommunicationError
+    from server.security import AuthError, LeaseError
+
+    install_validation_errors(app)
+
+    async def _http(request: Request, exc: Exception) -> ProblemResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+        if isinstance(exc, ApiProblem):
+            return problem(
+                exc.status_code,
+                detail,
+                kind=exc.kind,
+                instance=request.url.path,
+                field=exc.field,
+                extra=exc.extra,
+                headers=exc.headers,
+            )
+        return problem(exc.status_code, detail, instance=request.url.path, headers=exc.headers)
+
+    async def _invalid(request: Request, exc: Exception) -> ProblemResponse:
+        assert isinstance(exc, InvalidTargetError)
+        return problem(
+            422, exc.reason, kind="invalid-target", instance=request.url.path, field=exc.field
+        )
+
+    async def _unreachable(request: Request, exc: Exception) -> ProblemResponse:
+        assert isinstance(exc, UnreachableTargetError)
+        extra = {"residual_m": exc.residual_m, "residual_deg": math.degrees(exc.residual_rad)}
+        return problem(
+            422,
+            exc.reason,
+            kind="unreachable-target",
+            instance=request.url.path,
+            field="target",
+            extra=extra,
+        )
+
+    async def _unauthorized(request: Request, exc: Exception) -> ProblemResponse:
+        challenge = getattr(exc, "challenge", 'Bearer realm="roboship"')
+        return problem(
+            401,
+            str(exc),
+            kind="unauthorized",
+            instance=request.url.path,
+            headers={"WWW-Authenticate": challenge},
+        )
+
+    async def _unexpected(request: Request, exc: Exception) -> ProblemResponse:
+        log.error("unhandled error answering %s", request.url.path, exc_info=exc)
+        return problem(
+            500,
+            "the console failed while answering (the log has the traceback); the arm is "
+            "not affected by this request",
+            kind="internal",
+            instance=request.url.path,
+        )
+
+    app.add_exception_handler(StarletteHTTPException, _http)
+    app.add_exception_handler(InvalidTargetError, _invalid)
+    app.add_exception_handler(UnreachableTargetError, _unreachable)
+    app.add_exception_handler(AuthError, _unauthorized)
+    # Errors whose message is the whole story: the class decides the status.
+    for kind, status_code, name in (
+        (LeaseError, 409, "lease"),
+        (BackendStateError, 409, "backend-state"),
+        (CommunicationError, 503, "communication"),
+        (RoboshipError, 400, "refused"),
+    ):
+
+        async def _plain(
+            request: Request, exc: Exception, status_code: int = status_code, name: str = name
+        ) -> ProblemResponse:
+            return problem(status_code, str(exc), kind=name, instance=request.url.path)
+
+        app.add_exception_handler(kind, _plain)
+    app.add_exception_handler(Exception, _unexpected)

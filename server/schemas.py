@@ -65,12 +65,35 @@ class SetpointAccepted(BaseModel):
     normal_world: list[float]
 
 
-class Problem(BaseModel):
-    """An error: what is wrong and how to fix it."""
+class ValidationProblem(BaseModel):
+    """One problem of a request that failed validation (FastAPI's record, made safe)."""
 
-    detail: str
-    field: str = ""
-    extra: dict[str, Any] = Field(default_factory=dict)
+    type: str = Field(description="e.g. ``json_invalid``, ``finite_number``, ``missing``")
+    loc: list[str | int] = Field(description='where: ``["body", "u_m"]``, ``["path", "servo"]``')
+    msg: str
+    input: Any = Field(default=None, description="the value, only when it is finite JSON")
+    ctx: dict[str, Any] | None = None
+
+
+class Problem(BaseModel):
+    """An error (RFC 9457 problem details, ``application/problem+json``): what is wrong
+    and how to fix it. Extension members: ``field``, ``extra``, ``errors``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(
+        default="about:blank",
+        description="a URI naming the kind of problem (``tag:roboship.console,2025:…``)",
+    )
+    title: str = Field(description="the kind of problem in words")
+    status: int = Field(description="the HTTP status")
+    detail: str = Field(description="what is wrong here and what to do, in one sentence")
+    instance: str | None = Field(default=None, description="the path that answered")
+    field: str = Field(default="", description="the request field at fault, if one")
+    extra: dict[str, Any] = Field(default_factory=dict, description="further facts")
+    errors: list[ValidationProblem] | None = Field(
+        default=None, description="422 of validation only: each problem with its location"
+    )
 
 
 class StopRequest(_Strict):
@@ -205,6 +228,166 @@ class ProposalModel(BaseModel):
     normal_world: list[float]
     reachable: bool | None = Field(description="null while the check runs")
     detail: str
+
+
+class HealthRecorder(BaseModel):
+    """The recorder in ``GET /api/health`` (``state`` ``off`` when recording is off)."""
+
+    state: str = Field(description="recording, failed, stopped, not started or off")
+    file: str | None = None
+    error: str | None = None
+    failed_for_s: float | None = None
+    restarts: int = 0
+    written: int = 0
+    dropped: int = 0
+
+
+class Health(BaseModel):
+    """``GET /api/health``."""
+
+    status: Literal["ok", "degraded"]
+    loop_state: str
+    recorder: HealthRecorder
+    backend: str
+    cycles: int
+    loop_realtime: str = Field(description="what the OS granted the loop thread")
+    uptime_s: float
+
+
+class StateFrame(BaseModel):
+    """``GET /api/state``: the latest snapshot, the same JSON as a ``/ws/state`` frame.
+
+    TODO(lead): a permissive stand-in (any members) until ``server/wire.py``'s
+    ``StateFrame`` lands: then use that model as the route's ``response_model`` and
+    delete this class.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+
+class WallOpening(BaseModel):
+    """An opening (manhole, lightening hole) in a wall, in the wall's (u, v) [m]."""
+
+    name: str
+    u_m: list[float]
+    v_m: list[float]
+
+
+class WallInfo(BaseModel):
+    """A wall with its (u, v) frame in the tank frame and its extent [m]."""
+
+    name: str
+    origin_m: list[float]
+    u_axis: list[float]
+    v_axis: list[float]
+    normal: list[float]
+    size_m: list[float]
+    openings: list[WallOpening]
+
+
+class RailInfo(BaseModel):
+    """The rail the carriage runs on [m]."""
+
+    start_m: list[float]
+    end_m: list[float]
+    radius_m: float
+
+
+class PipeInfo(BaseModel):
+    """A pipe run through the compartment [m]."""
+
+    name: str
+    start_m: list[float]
+    end_m: list[float]
+    radius_m: float
+
+
+class BodyInfo(BaseModel):
+    """The robot body on the carriage, as a box [m]."""
+
+    center_m: list[float]
+    half_extents_m: list[float]
+
+
+class ArmBaseInfo(BaseModel):
+    """The arm base's placement in the tank frame."""
+
+    position_m: list[float]
+    rotation: list[list[float]]
+
+
+class TankInfo(BaseModel):
+    """``GET /api/tank``: what a planner needs to address wall points."""
+
+    name: str
+    frame: str
+    walls: list[WallInfo]
+    rail: RailInfo
+    pipes: list[PipeInfo]
+    robot_body: BodyInfo
+    arm_base: ArmBaseInfo
+    carriage_m: float | None = Field(
+        description="the carriage on the rail [m]; null: the tank file's"
+    )
+
+
+class AlarmRecord(BaseModel):
+    """An alarm (latched) or an alarm event (history: ``type`` ``alarm`` and its time)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: int
+    kind: str
+    severity: str
+    source: str
+    message: str
+    active: bool
+    acknowledged: bool
+
+
+class AlarmsInfo(BaseModel):
+    """``GET /api/alarms``: latched alarms and the recent history, newest first."""
+
+    latched: list[AlarmRecord]
+    history: list[AlarmRecord]
+
+
+class MissionPointInfo(BaseModel):
+    """One point of a stored mission."""
+
+    wall: str
+    u_m: float
+    v_m: float
+    dwell_s: float
+
+
+class PointResultInfo(BaseModel):
+    """What happened at one point (times ISO 8601, UTC)."""
+
+    state: str
+    reached: bool
+    time_to_margin_s: float | None
+    residual_m: float | None
+    orientation_error_deg: float | None
+    latch_offset_m: float | None
+    within_small_stroke: bool | None
+    alarms: list[Any]
+    started_at: str | None
+    finished_at: str | None
+    detail: str
+
+
+class MissionInfo(BaseModel):
+    """A mission as stored, with one result per point."""
+
+    id: str
+    name: str
+    state: str
+    created_at: str
+    updated_at: str
+    current_index: int
+    points: list[MissionPointInfo]
+    results: list[PointResultInfo]
 
 
 class SceneInfo(BaseModel):

@@ -15,7 +15,16 @@ from dataclasses import dataclass
 
 
 class AuthError(Exception):
-    """Missing or wrong token (HTTP 401)."""
+    """Missing or wrong token (HTTP 401, with a ``WWW-Authenticate: Bearer`` challenge).
+
+    Attributes:
+        challenge: The ``WWW-Authenticate`` value (RFC 6750: ``error="invalid_token"``
+            when a token came and was wrong).
+    """
+
+    def __init__(self, message: str, *, wrong: bool = False) -> None:
+        super().__init__(message)
+        self.challenge = 'Bearer realm="roboship"' + (', error="invalid_token"' if wrong else "")
 
 
 class LeaseError(Exception):
@@ -55,9 +64,17 @@ class Gatekeeper:
     def check_token(self, authorization: str | None) -> None:
         """Raise :class:`AuthError` unless ``Authorization: Bearer <token>`` is right."""
         if not authorization or not authorization.startswith("Bearer "):
+            self.check_bearer(None)
+        else:
+            self.check_bearer(authorization[7:].strip())
+
+    def check_bearer(self, token: str | None) -> None:
+        """Raise :class:`AuthError` unless ``token`` (the bearer credentials, ``None`` if
+        the request sent none) is this console's token."""
+        if not token:
             raise AuthError("this command needs the console token: 'Authorization: Bearer …'")
-        if not secrets.compare_digest(authorization[7:].strip(), self._token):
-            raise AuthError("wrong token")
+        if not secrets.compare_digest(token.encode("utf-8", "surrogatepass"), self._token.encode()):
+            raise AuthError("wrong token", wrong=True)
 
     def token_ok(self, token: str | None) -> bool:
         """Whether a token (e.g. a WebSocket query parameter) is right."""

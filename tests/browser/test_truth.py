@@ -696,10 +696,15 @@ def test_a_field_error_names_the_field_in_words(page: Page, console: Console) ->
     words = page.evaluate(
         """async () => {
             const { formatDetail } = await import('/static/js/api.js');
-            return formatDetail({detail: [
-                {loc: ['body', 'u_m'], msg: 'Input should be a finite number'},
-                {loc: ['body'], msg: 'Value error, a wall setpoint needs u_m and v_m'},
-            ]}, 422);
+            return formatDetail({
+                type: 'tag:roboship.console,2025:invalid-request', status: 422,
+                title: 'The request is not valid', field: 'u_m', extra: {},
+                detail: 'u_m: Input should be a finite number; a wall setpoint needs u_m and v_m',
+                errors: [
+                    {loc: ['body', 'u_m'], msg: 'Input should be a finite number'},
+                    {loc: ['body'], msg: 'Value error, a wall setpoint needs u_m and v_m'},
+                ],
+            }, 422);
         }"""
     )
     assert words == "u: should be a finite number; a wall setpoint needs u and v", words

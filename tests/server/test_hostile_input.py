@@ -176,13 +176,18 @@ def _strict_json(response: Any) -> Any:
 
 
 def _assert_clear_422(response: Any) -> list[dict[str, Any]]:
+    """A 422 problem (RFC 9457): a sentence in ``detail``, each problem in ``errors``."""
     assert response.status_code == 422, (response.status_code, response.text[:300])
-    detail = _strict_json(response)["detail"]
-    assert isinstance(detail, list) and detail
-    for problem in detail:
+    assert response.headers["content-type"] == "application/problem+json"
+    body = _strict_json(response)
+    assert body["status"] == 422 and body["title"] and body["type"]
+    assert isinstance(body["detail"], str) and len(body["detail"]) > 10
+    errors = body["errors"]
+    assert isinstance(errors, list) and errors
+    for problem in errors:
         assert isinstance(problem["msg"], str) and len(problem["msg"]) > 10
         assert problem["loc"][0] == "body"
-    return detail
+    return errors
 
 
 # --- the tests --------------------------------------------------------------------------------
@@ -210,9 +215,10 @@ def test_a_non_finite_number_or_a_lone_surrogate_in_any_field_is_a_clear_422(
     path: list[str | int],
 ) -> None:
     r = app_client.request(method, url, content=body, headers={**headers, **JSON})
-    detail = _assert_clear_422(r)
-    assert detail[0]["loc"] == ["body", *path], detail
-    assert any(word in detail[0]["msg"] for word in ("finite number", "surrogate"))
+    errors = _assert_clear_422(r)
+    assert errors[0]["loc"] == ["body", *path], errors
+    assert any(word in errors[0]["msg"] for word in ("finite number", "surrogate"))
+    assert r.json()["field"] == ".".join(map(str, path))
 
 
 @pytest.mark.parametrize("body", WHOLE_BODIES, ids=lambda b: repr(b[:24]))
@@ -238,8 +244,8 @@ def test_a_body_of_another_content_type_is_a_422_that_echoes_no_raw_bytes(
     r = app_client.post(
         "/api/setpoint", content=body, headers={**headers, "content-type": content_type}
     )
-    detail = _assert_clear_422(r)
-    assert all("input" not in problem for problem in detail)
+    errors = _assert_clear_422(r)
+    assert all("input" not in problem for problem in errors)
 
 
 @pytest.mark.parametrize(
@@ -265,11 +271,11 @@ def test_fault_values_outside_their_physical_range_are_refused_and_reach_no_serv
     app_client: TestClient, headers: dict[str, str], body: dict[str, Any]
 ) -> None:
     r = app_client.post("/api/sim/fault", json=body, headers=headers)
-    detail = _assert_clear_422(r)
-    field = detail[0]["loc"][-1]
-    assert field in ("servo", "value"), detail
+    errors = _assert_clear_422(r)
+    field = errors[0]["loc"][-1]
+    assert field in ("servo", "value"), errors
     if field == "value" and body["kind"] != "overload":
-        assert re.search(r"\[(0, 25\.5\] V|-20, 120\] °C)", detail[0]["msg"]), detail
+        assert re.search(r"\[(0, 25\.5\] V|-20, 120\] °C)", errors[0]["msg"]), errors
 
 
 def test_fault_values_in_range_are_accepted_and_act(tmp_path: Path) -> None:

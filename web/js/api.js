@@ -1,8 +1,10 @@
 // REST client: the bearer token, the X-Lease header, and readable errors.
 //
-// Every failed call throws an ApiError whose message is the server's `detail`
-// (a string for the console's own errors, a list for pydantic's 422 validation
-// errors, which is flattened into "field: reason; ...").
+// Every failed call throws an ApiError whose message is the server's error in words.
+// Errors are RFC 9457 problem details (application/problem+json): `detail` is a
+// sentence; a 422 of validation also lists its problems in `errors`
+// ([{loc, msg, type}]), which is flattened into "field: reason; ..." with the field
+// names in words. `field` and `extra` stay on the ApiError's `body`.
 
 const TOKEN_KEY = "roboship.token";
 
@@ -58,20 +60,26 @@ export function inWords(text) {
     .replace(/\b(u_m|v_m|p_world_m|proposal_id|dwell_s|torque_limit_nm)\b/g, (name) => FIELD_WORDS[name]);
 }
 
-/** The operator-readable text of an error body. */
+/** A list of validation problems ([{loc, msg}]) in words: "u: should be a finite number". */
+function problemsInWords(list) {
+  return list
+    .map((e) => {
+      const loc = Array.isArray(e.loc) ? fieldWords(e.loc) : "";
+      const msg = inWords(e.msg || JSON.stringify(e)).replace(/^Input should be /, "should be ");
+      return loc ? `${loc}: ${msg}` : msg;
+    })
+    .join("; ");
+}
+
+/** The operator-readable text of an error body (a problem: `errors` if listed, else `detail`). */
 export function formatDetail(body, status, statusText = "") {
+  if (body && typeof body === "object" && Array.isArray(body.errors) && body.errors.length) {
+    return problemsInWords(body.errors);
+  }
   if (body && typeof body === "object" && "detail" in body) {
     const d = body.detail;
     if (typeof d === "string") return inWords(d);
-    if (Array.isArray(d)) {
-      return d
-        .map((e) => {
-          const loc = Array.isArray(e.loc) ? fieldWords(e.loc) : "";
-          const msg = inWords(e.msg || JSON.stringify(e)).replace(/^Input should be /, "should be ");
-          return loc ? `${loc}: ${msg}` : msg;
-        })
-        .join("; ");
-    }
+    if (Array.isArray(d)) return problemsInWords(d); // an older console's 422
     return JSON.stringify(d);
   }
   if (typeof body === "string" && body) return body;

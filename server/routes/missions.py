@@ -1,0 +1,78 @@
+"""Missions: create and cancel (token and lease), list and read (open)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from controller.target import wall_target
+from server.console import ConsoleDep, Controlling
+from server.errors import ApiProblem
+from server.loop import ClearTarget
+from server.missions import MissionNotFoundError, MissionPoint
+from server.routes._common import LEASE, OPEN, problems
+from server.schemas import MissionInfo, MissionRequest
+
+router = APIRouter(tags=["missions"])
+
+
+@router.post(
+    "/missions", status_code=status.HTTP_201_CREATED, response_model=MissionInfo, responses=LEASE
+)
+def create_mission(body: MissionRequest, console: Controlling) -> MissionInfo:
+    """Create a mission and queue it: each point is reached, latched, dwelt on, released.
+    Every point is validated first (a bad one rejects the whole mission, naming it)."""
+    data = console.arm.create_data()
+    for i, p in enumerate(body.points):
+        try:
+            wall_target(
+                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=console.obstacles
+            )
+        except Exception as exc:
+            raise ApiProblem(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"point {i} ({p.wall}, {p.u_m}, {p.v_m}): {exc}",
+                kind="invalid-target",
+                field=f"points.{i}",
+            ) from None
+    mission = console.store.create(
+        body.name,
+        [MissionPoint(wall=p.wall, u_m=p.u_m, v_m=p.v_m, dwell_s=p.dwell_s) for p in body.points],
+    )
+    # This route runs on a pool thread: the queue is the event loop's (thread-safe hand-off).
+    console.enqueue_mission(mission.id)
+    return MissionInfo.model_validate(mission.to_dict())
+
+
+@router.get("/missions", response_model=list[MissionInfo], responses=OPEN)
+def list_missions(console: ConsoleDep) -> list[MissionInfo]:
+    """Missions, newest first."""
+    return [MissionInfo.model_validate(m.to_dict()) for m in console.store.list()]
+
+
+@router.get(
+    "/missions/{mission_id}", response_model=MissionInfo, responses={**OPEN, **problems(404)}
+)
+def get_mission(mission_id: str, console: ConsoleDep) -> MissionInfo:
+    """One mission with its per-point results."""
+    mission = console.store.get(mission_id)
+    if mission is None:
+        raise ApiProblem(status.HTTP_404_NOT_FOUND, f"no mission {mission_id}")
+    return MissionInfo.model_validate(mission.to_dict())
+
+
+@router.post(
+    "/missions/{mission_id}/cancel",
+    response_model=MissionInfo,
+    responses={**LEASE, **problems(404)},
+)
+def cancel_mission(mission_id: str, console: Controlling) -> MissionInfo:
+    """Cancel a pending or running mission (the arm holds where it is)."""
+    try:
+        mission = console.store.cancel(mission_id)
+    except MissionNotFoundError:
+        raise ApiProblem(status.HTTP_404_NOT_FOUND, f"no mission {mission_id}") from None
+    except ValueError as exc:
+        raise ApiProblem(status.HTTP_409_CONFLICT, str(exc)) from None
+    console.cancelled.add(mission_id)
+    console.loop.submit(ClearTarget())
+    return MissionInfo.model_validate(mission.to_dict())

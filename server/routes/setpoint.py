@@ -1,0 +1,110 @@
+"""Setpoints: send one (validated, reachable) to the loop, or drop it. Token and lease."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from controller.target import point_target, wall_target
+from server.console import Console, Controlling
+from server.errors import ApiProblem
+from server.loop import ClearTarget, LoopState, SetTarget
+from server.routes._common import LEASE, as_list, refuse_if_blocked
+from server.schemas import Accepted, SetpointAccepted, SetpointRequest
+
+router = APIRouter(tags=["setpoint"])
+
+
+@router.post(
+    "/setpoint",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=SetpointAccepted,
+    responses=LEASE,
+)
+def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccepted:
+    """Validate (on a wall, in the tank, reachable) and send a setpoint to the loop.
+
+    422 with ``field`` naming what is wrong (``u_m``, ``wall``, ``target`` for out of
+    reach, with the residual in ``extra``); 409 while the loop is stopped, a servo cannot
+    hold the arm, or a confirmed proposal is no longer the latest."""
+    snap = console.loop.latest()
+    if snap is not None and snap.state is not LoopState.RUNNING:
+        raise ApiProblem(
+            status.HTTP_409_CONFLICT,
+            f"the loop is {snap.state.value} ({snap.reason}); resume first",
+            kind="loop-not-running",
+        )
+    refuse_if_blocked(console, "no setpoint")
+    if body.proposal_id is not None:
+        _check_proposal(console, body)
+    data = console.arm.create_data()
+    if body.wall is not None:
+        assert body.u_m is not None and body.v_m is not None
+        target = wall_target(
+            console.tank,
+            console.arm,
+            data,
+            body.wall,
+            body.u_m,
+            body.v_m,
+            standoff_m=body.standoff_m,
+            obstacles=console.obstacles,
+        )
+    else:
+        assert body.p_world_m is not None
+        target = point_target(
+            console.tank,
+            console.arm,
+            data,
+            body.p_world_m,
+            body.normal,
+            standoff_m=body.standoff_m,
+            obstacles=console.obstacles,
+        )
+    sp = console.next_setpoint_id()
+    console.loop.submit(SetTarget(target=target, setpoint_id=sp))
+    return SetpointAccepted(
+        id=sp,
+        wall=target.wall,
+        u_m=target.u_m,
+        v_m=target.v_m,
+        p_world_m=as_list(target.p_wall_world_m),
+        normal_world=as_list(target.normal_world),
+    )
+
+
+def _check_proposal(console: Console, body: SetpointRequest) -> None:
+    """A confirmation is for the proposal the operator saw: still the latest, same point."""
+    latest = console.scene.proposals.latest() if console.scene is not None else None
+    if latest is None or latest.id != body.proposal_id:
+        now = "none" if latest is None else f"#{latest.id}"
+        raise ApiProblem(
+            status.HTTP_409_CONFLICT,
+            f"proposal #{body.proposal_id} is no longer the latest (now {now}); check the "
+            "new one and confirm again",
+            kind="stale-proposal",
+            field="proposal_id",
+        )
+    same = (
+        body.wall == latest.wall
+        and body.u_m is not None
+        and body.v_m is not None
+        and abs(body.u_m - latest.u_m) < 1e-3  # GET /api/scene gives them to 0.1 mm
+        and abs(body.v_m - latest.v_m) < 1e-3
+    )
+    if not same:
+        raise ApiProblem(
+            status.HTTP_409_CONFLICT,
+            f"this setpoint is not the point of proposal #{latest.id} "
+            f"({latest.wall}, {latest.u_m:.3f}, {latest.v_m:.3f})",
+            kind="stale-proposal",
+            field="proposal_id",
+        )
+
+
+@router.delete(
+    "/setpoint", status_code=status.HTTP_202_ACCEPTED, response_model=Accepted, responses=LEASE
+)
+def delete_setpoint(console: Controlling) -> Accepted:
+    """Drop the setpoint and hold the pose."""
+    console.loop.submit(ClearTarget())
+    return Accepted(command="clear setpoint")
