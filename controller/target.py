@@ -32,6 +32,8 @@ FloatArray = npt.NDArray[np.float64]
 MARGIN_POSITION_M = 0.02
 #: Rotational margin of error of the report [rad].
 MARGIN_ORIENTATION_RAD = math.radians(10.0)
+#: How far from the tool's latch point the small stroke can measure [m] (report, sec. 1).
+SMALL_STROKE_REACH_M = 0.10
 #: Default distance of the desired tool point in front of the wall [m].
 DEFAULT_STANDOFF_M = 0.01
 #: Poses tried for a collision-free goal before a setpoint is rejected (with obstacles).

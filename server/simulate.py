@@ -21,15 +21,13 @@ from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Gains, Stage, Transition, gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
-from controller.target import Target, point_target, wall_target
-from hardware.backend import ArmBackend
+from controller.target import SMALL_STROKE_REACH_M, Target, point_target, wall_target
 from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
-from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
-
-#: Reach of the small stroke around the latch point (report, section 1) [m].
-SMALL_STROKE_REACH_M = 0.10
+from server.backends import build_backend
+from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
+from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -190,27 +188,21 @@ def run_scenario(
     """Run one setpoint to the end and summarise it (the ``simulate --json`` object)."""
     tank, arm, target = prepared if prepared is not None else build(scenario)
     gains = gains or scenario.gains()
-    sim: SimulatedArm | None = None
-    backend: ArmBackend
-    clock: Clock
-    if scenario.backend == "dynamixel":
-        from hardware.config import load_hardware_config
-        from hardware.dynamixel.driver import DynamixelArm
-
-        clock = RealTimeClock()
-        backend = DynamixelArm(
-            load_hardware_config(scenario.hardware_path),
-            port=scenario.port,
-            baud=scenario.baud,
-            clock=clock,
-        )
-    elif scenario.backend == "sim":
-        clock = LockstepClock()
-        config = SimConfig(**{**scenario.sim.__dict__, "seed": scenario.seed})
-        sim = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
-        backend = sim
-    else:
+    if scenario.backend not in ("sim", "dynamixel"):
         raise InvalidTargetError("must be 'sim' or 'dynamixel'", field="backend")
+    # The simulator runs in lock-step, as fast as the CPU allows; a real bus in real time.
+    clock: Clock = LockstepClock() if scenario.backend == "sim" else RealTimeClock()
+    backend = build_backend(
+        scenario.backend,
+        clock=clock,
+        tank=tank,
+        arm=arm,
+        sim=replace(scenario.sim, seed=scenario.seed),
+        hardware_file=scenario.hardware_path,
+        port=scenario.port,
+        baud=scenario.baud,
+    )
+    sim = backend if isinstance(backend, SimulatedArm) else None
     loop = ControlLoop(
         backend,
         arm,
@@ -578,16 +570,12 @@ def compare_options(
 
 
 @dataclass
-class _Point:
-    index: int
-    target: Target
-    t_start: float
-    t_latched: float | None = None
-    t_margin: float | None = None
-    stalled: dict[str, Any] | None = None
-    refused: str | None = None
+class _PointFigures:
+    """What ``simulate`` measures per point beside the verdict (ground truth)."""
+
     collisions: set[tuple[str, str]] = field(default_factory=set)
     dwell_torque: list[float] = field(default_factory=list)
+    t_latched_truth: float | None = None
 
 
 def run_mission(
@@ -603,21 +591,23 @@ def run_mission(
     sim: SimConfig | None = None,
     carriage_m: float | None = None,
 ) -> dict[str, Any]:
-    """Visit ``targets`` in order in one lock-step run, as the console's mission runner
-    does: send the setpoint, wait for the latch (at most ``point_timeout_s``), stay
-    latched ``dwell_s``, release, next. The servos' heat carries over.
+    """Visit ``targets`` in order in one lock-step run with the console's own mission
+    runner (:class:`server.mission_run.MissionRun`): send the setpoint, wait for the latch
+    (at most ``point_timeout_s``), stay latched ``dwell_s``, release, next. The servos'
+    heat carries over.
 
-    The mission stops early if the loop leaves ``running`` (a servo shut down: an
-    overheat or an overload puts it in a protective stop).
+    The mission ends early if the loop refuses a point (a servo at its limit) or stops
+    (a servo shut down: an overheat or an overload puts it in a protective stop).
 
     Returns:
-        The summary: per point (reached, latched, time to latch, collisions, joint 2's
-        mean |torque| while latched) and for the mission (faults, J2 overheat, peak
-        temperatures, collisions, simulated time).
+        The summary: per point (reached, latched, stalled, refused, time to latch,
+        collisions, joint 2's mean |torque| while latched) and for the mission (faults,
+        J2 overheat, peak temperatures, collisions, simulated time).
     """
     clock = LockstepClock()
-    config = SimConfig(**{**(sim or SimConfig()).__dict__, "seed": seed})
-    backend = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
+    config = replace(sim or SimConfig(), seed=seed)
+    backend = build_backend("sim", clock=clock, tank=tank, arm=arm, sim=config)
+    assert isinstance(backend, SimulatedArm)
     loop = ControlLoop(
         backend,
         arm,
@@ -627,99 +617,89 @@ def run_mission(
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, carriage_m),
     )
+    planned = [
+        PlannedPoint(wall=t.wall, u_m=t.u_m, v_m=t.v_m, dwell_s=dwell_s, target=t) for t in targets
+    ]
+    run = MissionRun(planned, point_timeout_s=point_timeout_s)
     watch = _Watch()
-    points: list[_Point] = []
-    stopped: str | None = None
+    figures = [_PointFigures() for _ in targets]
+    outcomes: dict[int, PointOutcome] = {}
+    mark = 0
+    budget_s = len(targets) * (point_timeout_s + dwell_s + run.settle_s + 1.0)
     loop.open_lockstep()
     try:
-        for k, target in enumerate(targets):
-            point = _Point(index=k, target=target, t_start=clock.now())
-            points.append(point)
-            mark = loop.events_since(0)[0]
-            loop.submit(SetTarget(target=target, setpoint_id=f"mission-{k}"))
-            loop.tick_once()
-            refused = [
-                e["reason"]
-                for e in loop.events_since(mark)[1]
-                if e["type"] == "rejected" and e.get("setpoint_id") == f"mission-{k}"
-            ]
-            if refused:
-                # The loop would not move the arm (a servo at its limit, say): stop here.
-                point.refused = refused[0]
-                stopped = f"point {k} refused: {refused[0]}"
+        t0 = clock.now()
+        for k in range(math.ceil(budget_s / period_s)):
+            snap = loop.tick_once()
+            watch.observe(snap)
+            mark, events = loop.events_since(mark)
+            index = run.current_index
+            if index is not None:
+                fig = figures[index]
+                fig.collisions |= {(c["link"], c["obstacle"]) for c in snap.collisions}
+                if run.latched and snap.diagnostics is not None:
+                    fig.dwell_torque.append(abs(float(snap.diagnostics.tau_total_nm[1])))
+                    if fig.t_latched_truth is None and backend.truth().latched:
+                        fig.t_latched_truth = snap.t_s
+            for command in run.step(snap, events):
+                loop.submit(command)
+            for outcome in run.take_results():
+                outcomes[outcome.index] = outcome
+            if run.done:
+                loop.tick_once()  # the last command (clear the setpoint)
                 break
-
-            def reach(rec: Snapshot, point: _Point = point) -> bool:
-                watch.observe(rec)
-                point.collisions |= {(c["link"], c["obstacle"]) for c in rec.collisions}
-                d = rec.diagnostics
-                if rec.state is not LoopState.RUNNING:
-                    return True
-                if d is not None and d.within_margin and point.t_margin is None:
-                    point.t_margin = rec.t_s
-                if rec.stalled is not None:
-                    point.stalled = rec.stalled  # the verdict; on to the next point
-                    return True
-                latched = d is not None and d.stage is Stage.COMPLIANT and backend.truth().latched
-                if latched:
-                    point.t_latched = rec.t_s
-                return latched
-
-            def dwell(rec: Snapshot, point: _Point = point) -> bool:
-                watch.observe(rec)
-                point.collisions |= {(c["link"], c["obstacle"]) for c in rec.collisions}
-                if rec.diagnostics is not None:
-                    point.dwell_torque.append(abs(float(rec.diagnostics.tau_total_nm[1])))
-                return rec.state is not LoopState.RUNNING
-
-            loop.run_lockstep(point_timeout_s, on_tick=reach)
-            if point.t_latched is not None:
-                loop.run_lockstep(dwell_s, on_tick=dwell)
-                loop.submit(ReleaseLatch(by="mission"))
-                loop.run_lockstep(0.5, on_tick=dwell)
-            snap = loop.latest()
-            if snap is not None and snap.state is not LoopState.RUNNING:
-                stopped = f"{snap.state.value}: {snap.reason}"
-                break
+            clock.sleep_until(t0 + (k + 1) * period_s)
     finally:
         loop.close_lockstep()
     faults = watch.faults
+    visited = [outcomes[i] for i in sorted(outcomes)]
+    stopped = run.stopped
+    if not run.done:
+        stopped = f"the mission did not end within {budget_s:.0f} s"
     return {
         "mode": gains.mode,
         **options_of(gains),
         "dwell_s": dwell_s,
         "points_total": len(targets),
-        "points_visited": len(points),
-        "reached_fraction": round(sum(p.t_margin is not None for p in points) / len(targets), 3),
-        "latched_fraction": round(sum(p.t_latched is not None for p in points) / len(targets), 3),
-        "stalled": sum(p.stalled is not None for p in points),
+        "points_visited": len(visited),
+        "reached_fraction": round(
+            sum(p.time_to_margin_s is not None for p in visited) / len(targets), 3
+        ),
+        "latched_fraction": round(
+            sum(p.time_to_latch_s is not None for p in visited) / len(targets), 3
+        ),
+        "stalled": sum(p.outcome is Outcome.STALLED for p in visited),
         "stopped": stopped,
         "faults": faults,
         "j2_overheat": _j2_overheated(faults),
         "runs_with_overheat": int(any("OVERHEATING" in f["errors"] for f in faults)),
         "runs_with_overload": int(any("OVERLOAD" in f["errors"] for f in faults)),
-        "runs_with_collision": sum(bool(p.collisions) for p in points),
+        "runs_with_collision": sum(bool(figures[p.index].collisions) for p in visited),
         "j2_mean_abs_torque_nm": round(float(watch.abs_torque_sum[1] / max(watch.ticks, 1)), 3),
         "j2_max_temperature_c": max(watch.max_temperature_c[1:3].tolist()),
         "simulated_s": round(clock.now(), 3),
         **watch.figures(),
-        "points": [
-            {
-                "target": {"wall": p.target.wall, "u_m": p.target.u_m, "v_m": p.target.v_m},
-                "reached": p.t_margin is not None,
-                "latched": p.t_latched is not None,
-                "stalled": None
-                if p.stalled is None
-                else {k: p.stalled[k] for k in ("t_s", "cause", "detail")},
-                "refused": p.refused,
-                "time_to_latch_s": None
-                if p.t_latched is None
-                else round(p.t_latched - p.t_start, 3),
-                "collisions": sorted(f"{a}/{b}" for a, b in p.collisions),
-                "j2_mean_abs_torque_latched_nm": None
-                if not p.dwell_torque
-                else round(float(np.mean(p.dwell_torque)), 3),
-            }
-            for p in points
-        ],
+        "points": [_point_summary(p, planned[p.index], figures[p.index]) for p in visited],
+    }
+
+
+def _point_summary(p: PointOutcome, point: PlannedPoint, fig: _PointFigures) -> dict[str, Any]:
+    refused = p.detail.removeprefix("refused: ") if p.detail.startswith("refused: ") else None
+    return {
+        "target": {"wall": point.wall, "u_m": point.u_m, "v_m": point.v_m},
+        "outcome": p.outcome.value,
+        "reached": p.time_to_margin_s is not None,
+        "latched": p.time_to_latch_s is not None,
+        "stalled": None
+        if p.stalled is None
+        else {k: p.stalled[k] for k in ("t_s", "cause", "detail")},
+        "refused": refused,
+        "detail": p.detail,
+        "time_to_latch_s": None if p.time_to_latch_s is None else round(p.time_to_latch_s, 3),
+        "residual_at_latch_m": None if p.residual_m is None else round(p.residual_m, 4),
+        "latch_offset_m": None if p.latch_offset_m is None else round(p.latch_offset_m, 4),
+        "collisions": sorted(f"{a}/{b}" for a, b in fig.collisions),
+        "j2_mean_abs_torque_latched_nm": None
+        if not fig.dwell_torque
+        else round(float(np.mean(fig.dwell_torque)), 3),
     }

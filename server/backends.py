@@ -1,0 +1,49 @@
+"""One place that builds an arm backend from a configuration: the simulator or the
+Dynamixel bus (never one in place of the other: ARCHITECTURE.md, rule 5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.model import ArmModel
+from controller.tank import Tank
+from hardware.backend import ArmBackend
+from hardware.clock import Clock
+from hardware.sim import SimConfig, SimulatedArm
+
+
+def build_backend(
+    kind: str,
+    *,
+    clock: Clock,
+    tank: Tank,
+    arm: ArmModel,
+    sim: SimConfig | None = None,
+    hardware_file: str | Path | None = None,
+    port: str | None = None,
+    baud: int | None = None,
+) -> ArmBackend:
+    """The backend ``kind`` (``sim`` or ``dynamixel``), not yet opened.
+
+    Args:
+        kind: ``sim`` (the simulated arm in ``tank``, on ``clock``) or ``dynamixel``.
+        clock: The clock the backend and the loop share.
+        tank: The compartment (the simulator's walls and obstacles).
+        arm: The nominal model, mounted where the arm is (the simulator's true arm
+            differs from it as a real arm does).
+        sim: The simulated arm's configuration (seed, friction, temperatures).
+        hardware_file: The bus configuration (``hardware/models/arm.toml`` if None).
+        port: The serial device of the bus.
+        baud: The bus rate (the configuration's if None).
+
+    Raises:
+        ValueError: ``kind`` is neither.
+    """
+    if kind == "sim":
+        return SimulatedArm(clock, tank=tank, nominal=arm, config=sim or SimConfig())
+    if kind == "dynamixel":
+        from hardware.config import load_hardware_config
+        from hardware.dynamixel.driver import DynamixelArm
+
+        return DynamixelArm(load_hardware_config(hardware_file), port=port, baud=baud, clock=clock)
+    raise ValueError(f"backend must be 'sim' or 'dynamixel', not {kind!r}")

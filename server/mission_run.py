@@ -1,0 +1,308 @@
+"""One mission runner, for the console and for ``simulate``: a mission is a sequence of
+wall points, each reached, latched, dwelt on and released, with a verdict per point.
+
+:class:`MissionRun` is a state machine driven from outside: each call of
+:meth:`MissionRun.step` gets the loop's latest snapshot and the events since the last
+call, and returns the commands to send. The console drives it from an asyncio task at
+20 Hz (``server/app.py``); ``simulate`` drives it from the lock-step loop's ``on_tick``
+(``server/simulate.py``). Time is the loop's clock (``snapshot.t_s``), so both read the
+same way. It never calls the backend and never blocks: the points' targets are
+resolved (IK, obstacle check) before it starts.
+
+Per point: *send* the setpoint → *wait* until it is latched on the wall (compliant,
+magnet on), or the loop refuses it (a ``rejected`` event: a servo cannot hold the arm),
+or gives up on it (a stall verdict), or stops (protective stop, e-stop, fault), or the
+point's timeout passes → *dwell* latched → *release* (``mission``) → *settle* → next.
+A refused or stopped point ends the mission (``failed``: the arm cannot go on); a stall
+or a timeout fails that point only and the mission goes on from where the arm holds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from controller.impedance import Stage
+from controller.target import SMALL_STROKE_REACH_M, Target
+from server.commands import ClearTarget, Command, ReleaseLatch, SetTarget
+from server.loop import Snapshot
+from server.safety import LoopState
+
+#: Longest a point may take to latch, by default [s].
+POINT_TIMEOUT_S = 60.0
+#: After a release, the arm is given this long before the next setpoint [s].
+SETTLE_S = 0.5
+
+
+class Outcome(StrEnum):
+    """The verdict on one point."""
+
+    REACHED = "reached"  #: latched on the wall within the margin, dwelt, released
+    STALLED = "stalled"  #: the loop gave up on it (the cause in ``detail``)
+    FAILED = "failed"  #: not latched in time, refused, stopped, or not resolvable
+
+
+class _Phase(StrEnum):
+    SEND = "send"
+    WAIT = "wait"
+    DWELL = "dwell"
+    SETTLE = "settle"
+    DONE = "done"
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannedPoint:
+    """A point of the mission, resolved before the run.
+
+    Attributes:
+        wall: Wall name.
+        u_m: First wall coordinate [m].
+        v_m: Second wall coordinate [m].
+        dwell_s: Time latched at the point [s].
+        target: The validated setpoint, or ``None`` when it could not be resolved.
+        error: Why it could not (the target error's words), else ``""``.
+    """
+
+    wall: str
+    u_m: float
+    v_m: float
+    dwell_s: float
+    target: Target | None
+    error: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PointOutcome:
+    """What happened at one point (the loop clock's times).
+
+    Attributes:
+        index: The point's index.
+        outcome: The verdict.
+        detail: Why, for a point that was not reached.
+        t_start_s: When the point's setpoint was sent [s].
+        t_end_s: When its verdict was given [s].
+        time_to_margin_s: From the start to inside the 2 cm / 10° margin [s], or None.
+        time_to_latch_s: From the start to the latch [s], or None.
+        residual_m: Position error when the magnet latched [m] (inside the margin).
+        orientation_error_deg: Orientation error then [deg].
+        latch_offset_m: Tool distance from the wall point after the dwell [m] (the
+            magnet pulls it onto the wall: larger than the residual).
+        within_small_stroke: The latch point is within the small stroke's reach.
+        alarms: Messages of the alarms raised or changed during the point.
+        stalled: The stall verdict (the frame's ``stalled``), if any.
+    """
+
+    index: int
+    outcome: Outcome
+    detail: str = ""
+    t_start_s: float = 0.0
+    t_end_s: float = 0.0
+    time_to_margin_s: float | None = None
+    time_to_latch_s: float | None = None
+    residual_m: float | None = None
+    orientation_error_deg: float | None = None
+    latch_offset_m: float | None = None
+    within_small_stroke: bool | None = None
+    alarms: tuple[str, ...] = ()
+    stalled: dict[str, Any] | None = None
+
+
+@dataclass
+class _Current:
+    index: int
+    setpoint_id: str
+    t_start_s: float
+    t_margin_s: float | None = None
+    t_latch_s: float | None = None
+    residual_m: float | None = None
+    orientation_deg: float | None = None
+    t_phase_s: float = 0.0
+
+
+@dataclass
+class MissionRun:
+    """A mission's progress; drive it with :meth:`step` (see the module docstring).
+
+    Args:
+        points: The resolved points, in order.
+        setpoint_prefix: Setpoint ids are ``{prefix}-{index}``.
+        point_timeout_s: Longest a point may take to latch [s].
+        settle_s: Time after a release before the next setpoint [s].
+    """
+
+    points: Sequence[PlannedPoint]
+    setpoint_prefix: str = "mission"
+    point_timeout_s: float = POINT_TIMEOUT_S
+    settle_s: float = SETTLE_S
+    #: ``running`` until done; then ``done``, ``failed`` or ``cancelled``.
+    final: str = "running"
+    #: Why the mission ended early, if it did.
+    stopped: str | None = None
+    _phase: _Phase = _Phase.SEND
+    _next: int = 0
+    _current: _Current | None = None
+    _started: list[int] = field(default_factory=list)
+    _results: list[PointOutcome] = field(default_factory=list)
+    _cancel: bool = False
+
+    @property
+    def done(self) -> bool:
+        """The mission has ended (every point has a verdict, or it stopped)."""
+        return self._phase is _Phase.DONE
+
+    @property
+    def current_index(self) -> int | None:
+        """The point being worked on, or ``None``."""
+        return None if self._current is None else self._current.index
+
+    @property
+    def latched(self) -> bool:
+        """The current point is latched and dwelling."""
+        return self._phase is _Phase.DWELL
+
+    def cancel(self) -> None:
+        """End at the next step: the arm holds where it is, the rest is not visited."""
+        self._cancel = True
+
+    def take_started(self) -> list[int]:
+        """Indices of the points started since the last call."""
+        out, self._started = self._started, []
+        return out
+
+    def take_results(self) -> list[PointOutcome]:
+        """Verdicts given since the last call."""
+        out, self._results = self._results, []
+        return out
+
+    def step(self, snapshot: Snapshot | None, events: Sequence[dict[str, Any]]) -> list[Command]:
+        """Advance with the latest snapshot and the events since the last call; returns the
+        commands to send the loop, in order."""
+        if self._phase is _Phase.DONE or snapshot is None:
+            return []
+        t = snapshot.t_s
+        if self._cancel:
+            return self._finish(snapshot, "cancelled", None)
+        if self._phase is _Phase.SEND:
+            return self._send(snapshot)
+        cur = self._current
+        assert cur is not None
+        if self._phase is _Phase.WAIT:
+            return self._wait(snapshot, events, cur)
+        if self._phase is _Phase.DWELL:
+            if snapshot.state is not LoopState.RUNNING:
+                # A stop while latched ends the mission; the stop keeps the latch.
+                self._verdict(
+                    snapshot, cur, Outcome.FAILED, f"stopped while latched: {snapshot.reason}"
+                )
+                return self._finish(snapshot, "failed", snapshot.reason)
+            if t - cur.t_phase_s >= self.points[cur.index].dwell_s:
+                self._verdict(snapshot, cur, Outcome.REACHED)
+                self._phase, cur.t_phase_s = _Phase.SETTLE, t
+                return [ReleaseLatch(by="mission")]
+            return []
+        if self._phase is _Phase.SETTLE and t - cur.t_phase_s >= self.settle_s:
+            return self._send(snapshot)
+        return []
+
+    # --- phases ----------------------------------------------------------------------------
+
+    def _send(self, snapshot: Snapshot) -> list[Command]:
+        if self._next >= len(self.points):
+            return self._finish(snapshot, "done", None)
+        index = self._next
+        self._next += 1
+        point = self.points[index]
+        cur = _Current(
+            index=index, setpoint_id=f"{self.setpoint_prefix}-{index}", t_start_s=snapshot.t_s
+        )
+        self._current = cur
+        self._started.append(index)
+        if point.target is None:
+            self._verdict(snapshot, cur, Outcome.FAILED, point.error or "not resolvable")
+            return self._send(snapshot)
+        self._phase, cur.t_phase_s = _Phase.WAIT, snapshot.t_s
+        return [SetTarget(target=point.target, setpoint_id=cur.setpoint_id)]
+
+    def _wait(
+        self, snapshot: Snapshot, events: Sequence[dict[str, Any]], cur: _Current
+    ) -> list[Command]:
+        for event in events:
+            if event.get("type") == "rejected" and event.get("setpoint_id") == cur.setpoint_id:
+                reason = str(event.get("reason", ""))
+                self._verdict(snapshot, cur, Outcome.FAILED, f"refused: {reason}")
+                return self._finish(snapshot, "failed", f"point {cur.index} refused: {reason}")
+        stalled = snapshot.stalled
+        if stalled is not None and stalled.get("setpoint_id") == cur.setpoint_id:
+            detail = f"stalled ({stalled['cause']}): {stalled['detail']}"
+            self._verdict(snapshot, cur, Outcome.STALLED, detail, stalled=stalled)
+            return self._send(snapshot)  # the loop holds; on to the next point
+        if snapshot.state is not LoopState.RUNNING and snapshot.setpoint_id != cur.setpoint_id:
+            detail = f"loop {snapshot.state.value}: {snapshot.reason}"
+            self._verdict(snapshot, cur, Outcome.FAILED, detail)
+            return self._finish(snapshot, "failed", detail)
+        d = snapshot.diagnostics
+        if snapshot.setpoint_id == cur.setpoint_id and d is not None:
+            if d.within_margin and cur.t_margin_s is None:
+                cur.t_margin_s = snapshot.t_s
+            if snapshot.stage is Stage.COMPLIANT and snapshot.magnet_on:
+                cur.t_latch_s = snapshot.t_s
+                cur.residual_m = d.position_error_m
+                cur.orientation_deg = math.degrees(d.orientation_error_rad)
+                self._phase, cur.t_phase_s = _Phase.DWELL, snapshot.t_s
+                return []
+        if snapshot.t_s - cur.t_start_s >= self.point_timeout_s:
+            self._verdict(
+                snapshot, cur, Outcome.FAILED, f"not latched within {self.point_timeout_s:.0f} s"
+            )
+            return [ClearTarget(), *self._send(snapshot)]
+        return []
+
+    def _verdict(
+        self,
+        snapshot: Snapshot,
+        cur: _Current,
+        outcome: Outcome,
+        detail: str = "",
+        *,
+        stalled: dict[str, Any] | None = None,
+    ) -> None:
+        offset: float | None = None
+        target = self.points[cur.index].target
+        d = snapshot.diagnostics
+        if outcome is Outcome.REACHED and d is not None and target is not None:
+            offset = float(np.linalg.norm(d.p_ee_world_m - target.p_wall_world_m))
+        self._results.append(
+            PointOutcome(
+                index=cur.index,
+                outcome=outcome,
+                detail=detail,
+                t_start_s=cur.t_start_s,
+                t_end_s=snapshot.t_s,
+                time_to_margin_s=None if cur.t_margin_s is None else cur.t_margin_s - cur.t_start_s,
+                time_to_latch_s=None if cur.t_latch_s is None else cur.t_latch_s - cur.t_start_s,
+                residual_m=cur.residual_m,
+                orientation_error_deg=cur.orientation_deg,
+                latch_offset_m=offset,
+                within_small_stroke=None if offset is None else offset <= SMALL_STROKE_REACH_M,
+                alarms=_alarms_since(snapshot, cur.t_start_s),
+                stalled=stalled,
+            )
+        )
+
+    def _finish(self, snapshot: Snapshot, final: str, stopped: str | None) -> list[Command]:
+        self._phase, self.final, self.stopped = _Phase.DONE, final, stopped
+        self._current = None
+        # Done with the wall: hold with no setpoint it would creep toward but never latch
+        # on again (a stall verdict, which holds already, stays shown).
+        return [ClearTarget()] if snapshot.setpoint_id is not None else []
+
+
+def _alarms_since(snapshot: Snapshot, t_s: float) -> tuple[str, ...]:
+    """Messages of the latched alarms raised or changed since ``t_s`` (loop clock): what
+    happened during one point, not what was already listed before it."""
+    return tuple(a["message"] for a in snapshot.alarms if (a.get("updated_at_s") or 0.0) >= t_s)
