@@ -6,6 +6,7 @@
 // reason with data-blocked="why". applyPermissions() sets disabled + title.
 
 import { Api, Session } from "./api.js";
+import * as F from "./frame.js";
 import { notify, notifyError } from "./messages.js";
 
 export const session = new Session();
@@ -89,8 +90,8 @@ let clockOffsetS = null; // wall_time âˆ’ t_s of the latest frame: loop clock â†
 
 /** Remember how the loop's clock maps to wall-clock time (every frame carries both). */
 export function noteFrameClock(frame) {
-  if (frame && Number.isFinite(frame.wall_time) && Number.isFinite(frame.t_s)) {
-    clockOffsetS = frame.wall_time - frame.t_s;
+  if (frame && Number.isFinite(F.wallTime(frame)) && Number.isFinite(F.loopTime(frame))) {
+    clockOffsetS = F.wallTime(frame) - F.loopTime(frame);
   }
 }
 

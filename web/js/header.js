@@ -6,6 +6,7 @@
 import { applyPermission, command, el, num, setAttr, setBlocked, setText, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { groupKey, groupOf, indexOfServo, recoverButton, showOutcome } from "./recovery.js";
+import * as F from "./frame.js";
 import { derive, isLatched } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
@@ -77,7 +78,7 @@ function renderBanner(s) {
 export function updateHeader(frame) {
   lastFrame = frame;
   const s = derive(frame);
-  const loop = frame.loop || {};
+  const loop = F.loopOf(frame);
   const loopNode = $("loop-state");
   setAttr(loopNode, "data-state", s.pill.state);
   setAttr(loopNode, "data-torque", s.torque === null ? "unknown" : String(s.torque));
@@ -85,7 +86,7 @@ export function updateHeader(frame) {
   loopNode.title = loop.reason || "";
   // While the stop banner is up it states the facts; the line below the header is for running.
   setText($("loop-reason"), s.banner ? "" : s.activity);
-  setText($("backend"), frame.backend || "—");
+  setText($("backend"), F.backend(frame) || "—");
 
   const stage = $("stage");
   setAttr(stage, "data-stage", s.stage);
@@ -107,7 +108,7 @@ export function updateHeader(frame) {
   setAttr($("topbar"), "data-alert", s.pill.tone);
   renderBanner(s);
   // Draw the eye to Resume when the loop waits for it — unless a servo blocks it.
-  const blockers = Array.isArray(frame.resume_blockers) ? frame.resume_blockers : [];
+  const blockers = F.resumeBlockers(frame);
   const resume = $("resume");
   const blockedBy = blockers.length ? `Refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered (see the banner)` : "";
   if ((resume.dataset.blocked || "") !== blockedBy) setBlocked(resume, blockedBy);
@@ -122,7 +123,7 @@ export function updateHeader(frame) {
   setText($("loop-overruns"), `${loop.overruns ?? "—"} of ${loop.cycles ?? "—"} ticks`);
   setText($("loop-comm"), String(loop.comm_failures ?? "—"));
   // Live contacts only (the simulator's): latched collision alarms are in the alarm list.
-  const coll = frame.collisions || [];
+  const coll = F.collisions(frame);
   setText(
     $("loop-collisions"),
     coll.length
@@ -134,7 +135,7 @@ export function updateHeader(frame) {
 /** After a resume: say what it kept, from the frames (a dropped latch is said loudly). */
 function checkResume(frame) {
   if (!resumeCheck) return;
-  const state = (frame.loop || {}).state;
+  const state = F.loopState(frame);
   if (state !== "running") {
     if (performance.now() - resumeCheck.at > 5000) resumeCheck = null;
     return;

@@ -13,6 +13,7 @@ import { updateServos } from "./servos.js";
 import { initSetpoint, updateSetpointFrame } from "./setpoint.js";
 import { StateSocket } from "./socket.js";
 import { updateTimeline } from "./timeline.js";
+import * as F from "./frame.js";
 
 // Frames come at the WebSocket rate (30 Hz): every one feeds the plots, but the DOM is
 // refreshed from the latest frame at most every RENDER_MS (timers, not animation
@@ -24,37 +25,24 @@ let lastRender = 0;
 let lastSeq = -1;
 
 /** Loop events (recover verdicts, rejections, alarms, stage changes), however the server
- * sends them: as WebSocket messages of their own ({type: "event", event} or the event's
- * own type), or as a list in the state frame (`events`, each with an increasing `seq` or
- * `index`). Each goes out once on the bus as "event". */
+ * sends them: as WebSocket messages of their own ({type: "event", event}, or the event's
+ * own type from an older server). Each goes out once on the bus as "event". */
 const EVENT_TYPES = new Set(["recover", "recovered", "rejected", "alarm", "stage", "loop"]);
-let lastEventKey = -Infinity;
 
 function emitEvent(e) {
   if (!e || typeof e !== "object") return;
   bus.dispatchEvent(new CustomEvent("event", { detail: e }));
 }
 
-function onFrame(frame) {
-  if (!frame) return;
-  if (frame.type === "event") return emitEvent(frame.event || frame);
-  if (EVENT_TYPES.has(frame.type)) return emitEvent(frame);
-  if (frame.type !== "state") return;
+function onFrame(msg) {
+  if (!msg) return;
+  if (msg.type === "event") return emitEvent(msg.event || msg);
+  if (EVENT_TYPES.has(msg.type)) return emitEvent(msg);
+  if (!F.isStateFrame(msg)) return;
+  const frame = msg;
   noteFrameClock(frame);
-  if (Array.isArray(frame.events)) {
-    for (const e of frame.events) {
-      const k = e && (Number.isFinite(e.seq) ? e.seq : Number.isFinite(e.index) ? e.index : null);
-      if (k === null || k > lastEventKey) {
-        if (k !== null) lastEventKey = k;
-        emitEvent(e);
-      }
-    }
-  }
-  if (frame.seq < lastSeq) {
-    resetAlarms(); // a restarted console counts from 0 again
-    lastEventKey = -Infinity;
-  }
-  lastSeq = frame.seq;
+  if (F.seq(frame) < lastSeq) resetAlarms(); // a restarted console counts from 0 again
+  lastSeq = F.seq(frame);
   try {
     pushFrame(frame);
   } catch (err) {
@@ -71,7 +59,7 @@ function render() {
   renderTimer = null;
   lastRender = performance.now();
   const frame = latest;
-  document.getElementById("conn").dataset.seq = String(frame.seq);
+  document.getElementById("conn").dataset.seq = String(F.seq(frame));
   // Each panel is isolated: one failing must not freeze the others (or the e-stop state).
   for (const update of [updateHeader, updateTimeline, updateSetpointFrame]) {
     try {
@@ -81,13 +69,13 @@ function render() {
     }
   }
   try {
-    updateAlarms(frame.alarms || []);
+    updateAlarms(F.alarms(frame));
   } catch (err) {
     console.warn("alarm update failed", err);
   }
   try {
     updateRecovery(frame);
-    updateServos(frame.servos, frame);
+    updateServos(F.servos(frame), frame);
   } catch (err) {
     console.warn("servo update failed", err);
   }
@@ -98,8 +86,8 @@ function render() {
 /** Why the error plots have no new points (the e-stop park moves in joint space). */
 function plotsNote(frame) {
   const note = document.getElementById("plots-note");
-  const state = (frame.loop || {}).state;
-  const p = frame.park;
+  const state = F.loopState(frame);
+  const p = F.park(frame);
   let text = "";
   if (state === "estop_parking") {
     text = p && Number.isFinite(p.progress)

@@ -1,6 +1,7 @@
 // The live plots fed by /ws/state frames.
 
 import { setAttr, setText } from "./app.js";
+import * as F from "./frame.js";
 import { StripChart } from "./stripchart.js";
 
 const $ = (id) => document.getElementById(id);
@@ -99,15 +100,15 @@ export function initPlots() {
 
 export function pushFrame(frame) {
   if (!charts) return;
-  const t = frame.t_s;
-  const pos = frame.position_error_m;
+  const t = F.loopTime(frame);
+  const pos = F.positionError(frame);
   charts.position.push(t, [pos === null || pos === undefined ? null : pos * 100]);
-  const e = frame.e_p_world_m;
+  const e = F.errorVector(frame);
   charts.xyz.push(t, e ? e.map((v) => v * 100) : [null, null, null]);
-  const ori = frame.orientation_error_rad;
+  const ori = F.orientationError(frame);
   charts.orientation.push(t, [ori === null || ori === undefined ? null : ori * RAD2DEG]);
 
-  const tq = frame.torques_nm;
+  const tq = F.torques(frame);
   if (torqueJoint === "total") {
     charts.torques.push(t, tq ? tq.total : [null, null, null, null, null, null]);
   } else {
@@ -115,7 +116,7 @@ export function pushFrame(frame) {
     charts.torques.push(t, TERMS.map((term) => (tq && tq[term.key] ? tq[term.key][j] : null)));
   }
 
-  const servos = frame.servos;
+  const servos = F.servos(frame);
   if (servos) {
     const names = servos.map((s) => s.name);
     if (names.join("|") !== servoNames.join("|")) {
@@ -123,7 +124,7 @@ export function pushFrame(frame) {
       charts.temps.setSeries(names.map((n, i) => ({ label: n, color: JOINT_COLORS[i % JOINT_COLORS.length] })));
     }
     charts.temps.push(t, servos.map((s) => s.temperature_c));
-    updateTempWarning(servos, frame.alarms || []);
+    updateTempWarning(servos, F.alarms(frame));
   } else {
     charts.temps.push(t, servoNames.map(() => null));
   }

@@ -10,6 +10,7 @@
 // reason or the servo's own readings).
 
 import { applyPermission, bus, command, el, fmtClock, setText, withBusy } from "./app.js";
+import * as F from "./frame.js";
 import { notify } from "./messages.js";
 
 /** Servos recovered together (bus indices). */
@@ -31,7 +32,7 @@ export function groupKey(indices) {
 }
 
 function servoNames(indices) {
-  const servos = (lastFrame && lastFrame.servos) || [];
+  const servos = (lastFrame && F.servos(lastFrame)) || [];
   return indices.map((i) => (servos[i] ? servos[i].name : `servo ${i}`));
 }
 
@@ -47,7 +48,7 @@ function buttonText(indices) {
 
 /** Index of a servo by name in the latest frame (blockers name servos). */
 export function indexOfServo(name, fallback) {
-  const servos = (lastFrame && lastFrame.servos) || [];
+  const servos = (lastFrame && F.servos(lastFrame)) || [];
   const i = servos.findIndex((s) => s.name === name);
   return i >= 0 ? i : fallback;
 }
@@ -74,13 +75,13 @@ function setOutcome(key, text, tone) {
 }
 
 function limits(indices) {
-  const servos = (lastFrame && lastFrame.servos) || [];
+  const servos = (lastFrame && F.servos(lastFrame)) || [];
   return indices.map((i) => (servos[i] ? servos[i].torque_limit : null));
 }
 
 function whyStillDown(indices) {
-  const servos = (lastFrame && lastFrame.servos) || [];
-  const blockers = (lastFrame && lastFrame.resume_blockers) || [];
+  const servos = (lastFrame && F.servos(lastFrame)) || [];
+  const blockers = lastFrame ? F.resumeBlockers(lastFrame) : [];
   const parts = [];
   for (const i of indices) {
     const s = servos[i];

@@ -4,6 +4,7 @@
 // button to press (J2 master and slave as a pair), with the last recover's outcome.
 
 import { el, setText } from "./app.js";
+import * as F from "./frame.js";
 import { groupKey, groupLabel, groupOf, indexOfServo, latestOutcome, recoverButton, showOutcome } from "./recovery.js";
 import { TEMP_LIMIT_C, TEMP_WARN_C } from "./plots.js";
 
@@ -138,5 +139,5 @@ export function updateServos(servos, frame = {}) {
     setText(cells.errors, errs.length ? errs.join(", ").toLowerCase() : "—");
     mark(cells.errors, errs.length ? "crit" : "");
   });
-  renderGuide(servos, Array.isArray(frame.resume_blockers) ? frame.resume_blockers : []);
+  renderGuide(servos, F.resumeBlockers(frame));
 }

@@ -4,6 +4,7 @@
 // which go through the authenticated API with the lease.
 
 import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
+import * as F from "./frame.js";
 import { notify } from "./messages.js";
 
 const $ = (id) => document.getElementById(id);
@@ -174,8 +175,9 @@ function drawMap() {
   ctx.fillText("0", X(0) - 9, oy + 10);
 
   // the end effector, projected on this wall when it is near it
-  if (lastFrame && lastFrame.p_ee_world_m) {
-    const p = project(w, lastFrame.p_ee_world_m);
+  const tool = lastFrame && F.toolPoint(lastFrame);
+  if (tool) {
+    const p = project(w, tool);
     if (p.n > -0.05 && p.n < 0.6) {
       ctx.fillStyle = "#f0f4f8";
       ctx.beginPath();
@@ -184,7 +186,7 @@ function drawMap() {
     }
   }
   // the setpoint being pursued
-  const sp = lastFrame && lastFrame.setpoint;
+  const sp = lastFrame && F.setpoint(lastFrame);
   if (sp && sp.wall === w.name) {
     ctx.strokeStyle = "#3fb950";
     ctx.lineWidth = 2;
@@ -312,7 +314,7 @@ function toggleViser() {
 
 function showViser(url) {
   viserUrl = url;
-  const frame = $("viser");
+  const iframe = $("viser");
   const note = $("viser-note");
   const wanted = viserWanted();
   const open = $("viser-open");
@@ -322,27 +324,27 @@ function showViser(url) {
   $("viser-toggle").hidden = !url;
   $("viser").parentElement.dataset.off = String(!(url && wanted));
   if (url && !wanted) {
-    frame.hidden = true;
-    if (frame.dataset.src) {
-      delete frame.dataset.src;
-      frame.removeAttribute("src");
+    iframe.hidden = true;
+    if (iframe.dataset.src) {
+      delete iframe.dataset.src;
+      iframe.removeAttribute("src");
     }
     note.textContent = "3D view hidden in this browser (press show to load it).";
     note.hidden = false;
     return;
   }
   if (url) {
-    if (frame.dataset.src !== url) {
-      frame.dataset.src = url;
-      frame.src = url;
+    if (iframe.dataset.src !== url) {
+      iframe.dataset.src = url;
+      iframe.src = url;
     }
-    frame.hidden = false;
+    iframe.hidden = false;
     note.hidden = true;
   } else {
-    frame.hidden = true;
-    if (frame.dataset.src) {
-      delete frame.dataset.src;
-      frame.removeAttribute("src");
+    iframe.hidden = true;
+    if (iframe.dataset.src) {
+      delete iframe.dataset.src;
+      iframe.removeAttribute("src");
     }
     if (!note.dataset.custom) note.textContent = "The 3D view is not running on this server.";
     note.hidden = false;
@@ -386,7 +388,7 @@ async function pollScene() {
 
 export function updateSetpointFrame(frame) {
   lastFrame = frame;
-  const sp = frame.setpoint;
+  const sp = F.setpoint(frame);
   setText(
     $("current-setpoint"),
     sp ? `${sp.id}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "none (holding)",

@@ -20,6 +20,7 @@
 // stated fallback below, never a guess presented as a fact.
 
 import { loopClock, num } from "./app.js";
+import * as F from "./frame.js";
 
 export const STAGES = ["hold", "approach", "integrate", "compliant", "stalled"];
 
@@ -27,9 +28,10 @@ const STOPPED_STATES = new Set(["protective_stop", "estop_parking", "estopped", 
 
 /** Torque on, off, or unknown (null) from the frame. */
 export function torqueOn(frame) {
-  if (typeof frame.torque_on === "boolean") return frame.torque_on;
-  const state = (frame.loop || {}).state;
-  const reason = (frame.loop || {}).reason || "";
+  const field = F.torqueOnField(frame);
+  if (typeof field === "boolean") return field;
+  const state = F.loopState(frame);
+  const reason = F.loopReason(frame) || "";
   // Before servers sent torque_on: only the states that say it in words.
   if (state === "estopped") {
     if (/torque on/i.test(reason)) return true;
@@ -44,7 +46,7 @@ export function torqueOn(frame) {
 }
 
 export function isLatched(frame) {
-  return frame.stage === "compliant" && Boolean(frame.magnet_on);
+  return F.stage(frame) === "compliant" && F.magnetOn(frame);
 }
 
 function setpointText(sp) {
@@ -53,7 +55,7 @@ function setpointText(sp) {
 
 /** The loop pill: {state, label, tone}. */
 function loopPill(frame, torque, latched) {
-  const state = (frame.loop || {}).state || "starting";
+  const state = F.loopState(frame) || "starting";
   let label;
   switch (state) {
     case "running":
@@ -88,28 +90,29 @@ export function stopCause(reason) {
 }
 
 function lastTransition(frame) {
-  const ts = frame.transitions || [];
+  const ts = F.transitions(frame);
   return ts.length ? ts[ts.length - 1] : null;
 }
 
 /** The stage line: the stage now, since when and why — the why only when it belongs to it. */
 function stageLine(frame, latched) {
-  const stage = frame.stage || "";
+  const stage = F.stage(frame);
   if (!stage) return "stage: —";
   const last = lastTransition(frame);
+  const sp = F.setpoint(frame);
   let line;
-  if (stage === "stalled" && frame.stalled) {
-    const s = frame.stalled;
+  if (stage === "stalled" && F.stalled(frame)) {
+    const s = F.stalled(frame);
     line = `stalled since ${loopClock(s.t_s)}: ${[s.cause, s.detail].filter(Boolean).join(": ") || "the setpoint could not be reached"}`;
   } else if (last && last.stage === stage) {
     line = `${stage} since ${loopClock(last.t_s)}: ${last.reason || "no reason given"}`;
-    if (/magnet on/i.test(last.reason || "") && !frame.magnet_on) line += " (the magnet is off now)";
+    if (/magnet on/i.test(last.reason || "") && !F.magnetOn(frame)) line += " (the magnet is off now)";
   } else if (stage === "hold") {
-    line = frame.setpoint ? "hold" : "hold: no setpoint, holding the pose";
+    line = sp ? "hold" : "hold: no setpoint, holding the pose";
   } else {
     line = stage;
   }
-  if ((stage === "approach" || stage === "integrate") && frame.within_margin === true && frame.setpoint) {
+  if ((stage === "approach" || stage === "integrate") && F.withinMargin(frame) && sp) {
     // A released point is not latched again until a new setpoint: say so when the live
     // error is inside the margin, or the stage line would contradict the readout.
     line += " · within the margin now, not latching (after a release only a new setpoint latches)";
@@ -120,20 +123,20 @@ function stageLine(frame, latched) {
 
 /** What the arm does now, in one line, from the live facts (not the last reason text). */
 function activityLine(frame, pill, torque, latched) {
-  const sp = frame.setpoint;
+  const sp = F.setpoint(frame);
   const where = sp ? `${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
   switch (pill.state) {
     case "running":
-      if (frame.stage === "stalled") return `gave up on ${sp ? sp.id : "the setpoint"}: holding; send a new setpoint`;
+      if (F.stage(frame) === "stalled") return `gave up on ${sp ? sp.id : "the setpoint"}: holding; send a new setpoint`;
       if (latched) return `latched on ${where || "the wall"} (magnet on); Release lets go`;
-      if (sp && (frame.stage === "approach" || frame.stage === "integrate")) return `moving to ${sp.id} on ${where}`;
+      if (sp && (F.stage(frame) === "approach" || F.stage(frame) === "integrate")) return `moving to ${sp.id} on ${where}`;
       if (sp) return `setpoint ${sp.id} on ${where}`;
       return "holding the pose; no setpoint";
     case "starting":
       return "starting";
     default: {
       const facts = [];
-      facts.push(latched ? "latched on the wall (magnet on)" : frame.magnet_on ? "magnet on" : "magnet off");
+      facts.push(latched ? "latched on the wall (magnet on)" : F.magnetOn(frame) ? "magnet on" : "magnet off");
       if (torque !== null) facts.push(torque ? "torque on" : "torque off");
       facts.push(sp ? `setpoint ${sp.id} kept` : "no setpoint");
       return `now: ${facts.join(" · ")}`;
@@ -144,7 +147,7 @@ function activityLine(frame, pill, torque, latched) {
 /** The error readout: the live error, or the park's progress, or what stands instead. */
 function readout(frame, pill, torque) {
   if (pill.state === "estop_parking") {
-    const p = frame.park;
+    const p = F.park(frame);
     if (p && Number.isFinite(p.progress)) {
       const pct = Math.round(Math.min(Math.max(p.progress, 0), 1) * 100);
       const rest = Number.isFinite(p.remaining_rad) ? ` · ${num((p.remaining_rad * 180) / Math.PI, 0)}° to go` : "";
@@ -155,23 +158,23 @@ function readout(frame, pill, torque) {
   if (pill.state === "estopped") {
     return { kind: "none", text: torque === false ? "torque off" : "holding (joint space)", progress: null };
   }
-  const pos = frame.position_error_m;
-  const ori = frame.orientation_error_rad;
+  const pos = F.positionError(frame);
+  const ori = F.orientationError(frame);
   if (pos === null || pos === undefined || !Number.isFinite(pos)) {
     return { kind: "none", text: pill.state === "faulted" ? "— (controller faulted)" : "—", progress: null };
   }
-  const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${frame.within_margin ? " ✓" : ""}`;
-  return { kind: "error", text, progress: null, toHold: !(frame.setpoint || isLatched(frame)) };
+  const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${F.withinMargin(frame) ? " ✓" : ""}`;
+  return { kind: "error", text, progress: null, toHold: !(F.setpoint(frame) || isLatched(frame)) };
 }
 
 /** The stop banner, or null while running without blockers or a stall. */
 function banner(frame, pill, torque, latched) {
-  const blockers = Array.isArray(frame.resume_blockers) ? frame.resume_blockers : [];
-  const stalled = frame.stage === "stalled" && frame.stalled ? frame.stalled : null;
+  const blockers = F.resumeBlockers(frame);
+  const stalled = F.stage(frame) === "stalled" ? F.stalled(frame) : null;
   if (pill.state === "running" || pill.state === "starting") {
     if (!blockers.length && !stalled) return null;
   }
-  const loop = frame.loop || {};
+  const loop = F.loopOf(frame);
   const lines = [];
   let title = pill.label;
   let next = "";
@@ -198,7 +201,7 @@ function banner(frame, pill, torque, latched) {
   if (blockers.length) {
     next = `Resume and setpoints are refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered.`;
   }
-  return { tone: pill.tone || "stop", title, lines, blockers, next, parkProgress: frame.park || null };
+  return { tone: pill.tone || "stop", title, lines, blockers, next, parkProgress: F.park(frame) };
 }
 
 /** Everything the page says about the arm's state, from one frame. */
@@ -210,13 +213,13 @@ export function derive(frame) {
     pill,
     torque,
     latched,
-    magnet: Boolean(frame.magnet_on),
-    stage: frame.stage || "",
+    magnet: F.magnetOn(frame),
+    stage: F.stage(frame),
     stageLine: stageLine(frame, latched),
     activity: activityLine(frame, pill, torque, latched),
     readout: readout(frame, pill, torque),
     banner: banner(frame, pill, torque, latched),
-    setpoint: setpointText(frame.setpoint),
-    title: `RoboShip · ${frame.stage || "?"} · ${pill.label}`,
+    setpoint: setpointText(F.setpoint(frame)),
+    title: `RoboShip · ${F.stage(frame) || "?"} · ${pill.label}`,
   };
 }

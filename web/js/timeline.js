@@ -2,6 +2,7 @@
 // and a ribbon of the stages over the last two minutes.
 
 import { el, loopClock } from "./app.js";
+import * as F from "./frame.js";
 
 const $ = (id) => document.getElementById(id);
 const RIBBON_S = 120;
@@ -10,7 +11,7 @@ let signature = "";
 let lastRibbonAt = 0;
 
 export function updateTimeline(frame) {
-  const transitions = frame.transitions || [];
+  const transitions = F.transitions(frame);
   const last = transitions[transitions.length - 1];
   const sig = `${transitions.length}:${last ? `${last.t_s}:${last.stage}` : ""}`;
   if (sig !== signature) {
@@ -37,7 +38,7 @@ export function updateTimeline(frame) {
   const now = performance.now();
   if (now - lastRibbonAt > 1000) {
     lastRibbonAt = now;
-    drawRibbon(transitions, frame.t_s, frame.stage);
+    drawRibbon(transitions, F.loopTime(frame), F.stage(frame));
   }
 }
 
