@@ -43,6 +43,12 @@ class ServoError(IntFlag):
     INSTRUCTION = 0x40
 
 
+#: A servo shut down by an overheat is given its Torque Limit back only this far below
+#: its Temperature Limit [°C]: an MX-106 at its 80 °C limit sheds heat slowly, and one
+#: recovered at 79 °C shuts down again at once. The one home of this margin (the alarm
+#: book, the resume guards and the driver read it here).
+RECOVER_MARGIN_C = 5.0
+
 #: Factory Shutdown mask (address 18): overheat and overload drop Torque Limit to 0.
 DEFAULT_SHUTDOWN_MASK = ServoError.OVERHEATING | ServoError.OVERLOAD
 

@@ -38,7 +38,7 @@ from types import MappingProxyType
 from typing import Any
 
 from hardware.backend import JointReading
-from hardware.servos import SERVOS, ServoError
+from hardware.servos import MX_106, RECOVER_MARGIN_C, SERVOS, ServoError
 
 
 class AlarmKind(StrEnum):
@@ -277,13 +277,13 @@ class AlarmBook:
         self,
         *,
         warn_temperature_c: float = 70.0,
-        limit_temperature_c: float = 80.0,
+        limit_temperature_c: float = MX_106.temperature_limit_c,
         horizon_s: float = 120.0,
         slope_window_s: float = 30.0,
         history_size: int = 1000,
         hysteresis_c: float = 3.0,
         clear_delay_s: float = 0.5,
-        recover_margin_c: float = 5.0,
+        recover_margin_c: float = RECOVER_MARGIN_C,
         sample_period_s: float | None = None,
     ) -> None:
         if not warn_temperature_c < limit_temperature_c:

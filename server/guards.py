@@ -25,12 +25,8 @@ import math
 from dataclasses import dataclass
 
 from hardware.backend import JointReading
-from hardware.servos import SERVOS, ServoError
+from hardware.servos import RECOVER_MARGIN_C, SERVOS, ServoError
 
-#: A shut-down servo may be recovered (and the arm resumed) this far below its
-#: temperature limit [°C]: the alarm book's recovery margin (an MX-106 at its 80 °C
-#: limit sheds heat slowly, so a servo recovered at 79 °C shuts down again at once).
-RECOVER_MARGIN_C = 5.0
 #: Error bits that mean the servo's health is at fault (not a rejected packet).
 HEALTH_BITS = ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE | ServoError.OVERLOAD
 #: Bits whose cause must be gone before a recovery (an overload clears by recovering).

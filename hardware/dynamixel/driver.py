@@ -73,6 +73,8 @@ from hardware.servos import (
     COUNTS_PER_REV,
     MAGNITUDE_MAX,
     RAD_PER_COUNT,
+    RECOVER_MARGIN_C,
+    SERVOS,
     ServoError,
     counts_to_rad,
     decode_sign_magnitude,
@@ -452,11 +454,13 @@ class DynamixelArm:
     # --- recovery helpers (non-blocking; the server decides when) -----------------------------
 
     @staticmethod
-    def cause_cleared(reading: JointReading, servo: int, *, margin_c: float = 5.0) -> bool:
+    def cause_cleared(
+        reading: JointReading, servo: int, *, margin_c: float = RECOVER_MARGIN_C
+    ) -> bool:
         """Whether a shut-down servo may get its Torque Limit back: no error bit left
-        and, after an overheat, cooled ``margin_c`` below the 80 °C limit."""
+        and, after an overheat, cooled ``margin_c`` below its Temperature Limit."""
         errors = ServoError(int(reading.errors[servo]))
-        hot = reading.temperature_c[servo] > 80.0 - margin_c
+        hot = reading.temperature_c[servo] > SERVOS[servo].spec.temperature_limit_c - margin_c
         return not (errors & (ServoError.OVERHEATING | ServoError.INPUT_VOLTAGE)) and not hot
 
     # --- bus primitives ------------------------------------------------------------------------
