@@ -31,6 +31,16 @@ and redundancy"):
 * load sharing: once latched, the wall carries part of the arm's weight through the
   magnet's holding force and friction (:class:`LoadSharing`), relieving joint 2.
 
+Structure: :func:`step` is a composition of named terms, each a pure function. Here, the
+ones that read the memory or the gains: :func:`_new_setpoint` (restart without a torque
+jump, C.4 waypoints), :func:`_aim` (virtual setpoint and the error to the target),
+:func:`_steady_since` and :func:`_next_stage` (the stage machine, a
+:class:`StageUpdate`), :func:`_avoidance_term`, :func:`_null_space_term`,
+:func:`_load_share_term`, :func:`_integral_term` and :func:`_total_torque`. The arithmetic
+terms (ramp, errors, spring, damping, integral, fade, saturation, J6) are in
+:mod:`controller.terms`. ``tests/controller/test_step_golden.py`` holds the torques bit
+for bit against ticks recorded before this split.
+
 Frames: the geometric Jacobian is ``LOCAL_WORLD_ALIGNED`` (``[v; ω]`` of the tool
 origin in tank-frame axes); the spring wrench of eq. 2.5 is computed in the tool
 frame ψ_e and rotated to tank axes before ``τ = Jᵀ W``; the integral error
@@ -57,15 +67,26 @@ from controller.avoidance import (
 )
 from controller.model import NQ, ArmModel
 from controller.redundancy import RedundancyParams, redundancy_torque
-from controller.spatial import (
-    SpringStiffness,
-    cross,
-    orientation_error,
-    relative_placement,
-    spring_wrench,
-    swing_toward,
-)
+from controller.spatial import SpringStiffness, swing_toward
 from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, Target
+from controller.terms import (
+    PoseError,
+    VirtualSetpoint,
+    damping_torque,
+    error_to_hold,
+    error_to_target,
+    fade_torque,
+    integral_error,
+    integral_parts,
+    integral_rate,
+    integral_torque,
+    integrate_clamped,
+    j6_goal,
+    opposes,
+    ramp_virtual_setpoint,
+    saturate,
+    spring_torque,
+)
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -657,41 +678,6 @@ def release(memory: Memory, t_s: float, by: str = "operator") -> tuple[Memory, T
     return new, Transition(stage=Stage.APPROACH, t_s=t_s, reason=f"{by} released the latch")
 
 
-def _fade_torque(memory: Memory, t_s: float, handover_s: float = 0.5) -> FloatArray:
-    k = max(0.0, 1.0 - (t_s - memory.fade_start_s) / handover_s)
-    return memory.fade_nm * k
-
-
-def _rotate_toward(y: FloatArray, target: FloatArray, max_angle: float) -> FloatArray:
-    if float(y @ target) >= 1.0 - 1e-12:
-        return target
-    axis = cross(y, target)
-    s = math.sqrt(float(axis @ axis))
-    angle = math.atan2(s, max(-1.0, min(1.0, float(y @ target))))
-    if angle <= max_angle or s < 1e-12:
-        return target.copy() if angle <= max_angle else y.copy()
-    return np.asarray(pin.exp3(axis / s * max_angle)) @ y
-
-
-def _integral_torque(
-    gains: Gains, stage_gains: StageGains, J: FloatArray, integral: FloatArray
-) -> FloatArray:
-    if gains.integral_space == "task":
-        return np.asarray(J.T @ (stage_gains.integral * integral))
-    return np.asarray(stage_gains.integral * integral)
-
-
-def _task_error_rate(gains: Gains, J: FloatArray, y_ee: FloatArray, e: FloatArray) -> FloatArray:
-    """What the integral integrates: ``e`` (task) or ``J⁺ e`` (joint, 5-DOF task rows)."""
-    if gains.integral_space == "task":
-        return e
-    # 5-DOF task: drop the orientation component about the tool axis.
-    P = np.eye(3) - np.outer(y_ee, y_ee)
-    Jt = np.vstack([J[:3], P @ J[3:]])
-    et = np.concatenate([e[:3], P @ e[3:]])
-    return np.asarray(Jt.T @ np.linalg.solve(Jt @ Jt.T + 1e-4 * np.eye(6), et))
-
-
 def _load_share_force(
     params: LoadSharing, J: FloatArray, g: FloatArray, n: FloatArray
 ) -> FloatArray:
@@ -730,15 +716,6 @@ def _load_share_force(
     return np.asarray(F * scale, dtype=np.float64)
 
 
-def _inertia(arm: ArmModel, data: pin.Data, q: FloatArray) -> FloatArray:
-    """M(q) [kg·m²]. Recent pinocchio fills both triangles in ``crba``; older ones only
-    the upper one (then it is mirrored here)."""
-    M = np.asarray(pin.crba(arm.model, data, q), dtype=np.float64)
-    if M[1, 0] == 0.0 and M[0, 1] != 0.0:
-        M = np.asarray(np.triu(M) + np.triu(M, 1).T, dtype=np.float64)
-    return M
-
-
 def _tangent_basis(n: FloatArray) -> list[float]:
     """Two orthonormal vectors ⟂ the unit vector ``n``, one flat list (Duff et al. 2017)."""
     x0, x1, x2 = (float(v) for v in n)
@@ -746,6 +723,440 @@ def _tangent_basis(n: FloatArray) -> list[float]:
     a = -1.0 / (sgn + x2)
     b = x0 * x1 * a
     return [1.0 + sgn * x0 * x0 * a, sgn * b, -sgn * x0, b, sgn + x1 * x1 * a, -x1]
+
+
+# --- the terms that need the controller's records ---------------------------------------------
+#
+# The arithmetic terms (ramp, errors, spring, damping, integral, fade, saturation, J6) are
+# in controller/terms.py; these read the memory or the gains.
+
+
+def _new_setpoint(
+    arm: ArmModel,
+    data: pin.Data,
+    q: FloatArray,
+    oMee: pin.SE3,
+    target: Target | None,
+    gains: Gains,
+    memory: Memory,
+    obstacles: Obstacles | None,
+    t: float,
+) -> tuple[Memory, Transition]:
+    """A new setpoint (``target``), or none: restart from the measured pose.
+
+    No torque jump: the virtual setpoint starts at the tool pose (spring torque zero),
+    the integral and the constant restart at zero and the previous setpoint's task torque
+    fades out over the handover. With avoidance (``obstacles`` given), the C.4 waypoints
+    of the straight approach are planned once here (this overwrites ``data``).
+    """
+    p_ee, y_ee = oMee.translation, oMee.rotation[:, 1]
+    stage = Stage.APPROACH if target is not None else Stage.HOLD
+    waypoints: tuple[FloatArray, ...] = ()
+    if target is not None and obstacles is not None:
+        waypoints = tuple(
+            plan_waypoints(arm, data, q, p_ee, target.p_desired_world_m, obstacles, gains.avoidance)
+        )
+    reason = (
+        f"new setpoint on {target.wall} at ({target.u_m:.3f}, {target.v_m:.3f}) m"
+        if target is not None
+        else "setpoint cleared: holding the pose"
+    )
+    if waypoints:
+        reason += f"; the straight path is blocked: via {len(waypoints)} intermediate points"
+    restarted = replace(
+        memory,
+        stage=stage,
+        target=target,
+        t_stage_s=t,
+        integral=np.zeros(NQ),
+        constant_nm=np.zeros(NQ),
+        fade_nm=memory.task_torque_nm,
+        fade_start_s=t,
+        steady_since_s=None,
+        p_virtual_m=p_ee.copy(),
+        y_virtual=y_ee.copy(),
+        hold_pose=oMee,
+        latch_allowed=True,
+        waypoints=waypoints,
+        waypoint_index=0,
+        waypoint_since_s=None,
+        t_leg_s=t,
+        share_anchor_m=None,
+        share_force_n=None,
+        share_lost=False,
+        avoid_q_rad=None,
+    )
+    return restarted, Transition(stage=stage, t_s=t, reason=reason)
+
+
+def _aim(
+    gains: Gains, memory: Memory, oMee: pin.SE3, t: float, dt: float, leashed: bool
+) -> tuple[VirtualSetpoint, PoseError, pin.SE3]:
+    """Where the spring pulls (the virtual setpoint, its desired frame ``oMd``) and the
+    error to the target — or, with no setpoint, the held pose and the error to it."""
+    R_ee, p_ee = oMee.rotation, oMee.translation
+    y_ee = R_ee[:, 1]
+    target = memory.target
+    if target is None:
+        held = VirtualSetpoint(
+            p_virtual_m=memory.p_virtual_m,
+            y_virtual=memory.y_virtual,
+            p_goal_m=None,
+            ramp_done=True,
+            waypoint_index=memory.waypoint_index,
+            waypoint_since_s=memory.waypoint_since_s,
+            t_leg_s=memory.t_leg_s,
+        )
+        return held, error_to_hold(memory.hold_pose, p_ee, y_ee), memory.hold_pose
+    sp = ramp_virtual_setpoint(
+        p_virtual_m=memory.p_virtual_m,
+        y_virtual=memory.y_virtual,
+        p_target_m=target.p_desired_world_m,
+        y_target=target.y_desired_world,
+        waypoints=memory.waypoints,
+        waypoint_index=memory.waypoint_index,
+        waypoint_since_s=memory.waypoint_since_s,
+        t_leg_s=memory.t_leg_s,
+        p_ee_m=p_ee,
+        t_s=t,
+        dt_s=dt,
+        speed_m_s=gains.ramp_speed_m_s,
+        rate_rad_s=gains.ramp_rate_rad_s,
+        max_lead_m=gains.avoidance.max_lead_m if leashed else None,
+        pass_radius_m=gains.avoidance.waypoint_pass_radius_m,
+        pass_timeout_s=gains.avoidance.waypoint_timeout_s,
+    )
+    error = error_to_target(target.p_desired_world_m, target.y_desired_world, p_ee, y_ee)
+    return sp, error, pin.SE3(swing_toward(R_ee, sp.y_virtual), sp.p_virtual_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageUpdate:
+    """What the stage machine decided this tick.
+
+    Attributes:
+        stage: Stage after this tick.
+        transition: Its change this tick, or ``None``.
+        constant_nm: Frozen torque of stage 3 (eq. 2.8) [N·m].
+        integral: The integral state to go on from (zero once latched).
+        steady_since_s: Since when the arm has looked settled [s], or ``None``.
+    """
+
+    stage: Stage
+    transition: Transition | None
+    constant_nm: FloatArray
+    integral: FloatArray
+    steady_since_s: float | None
+
+
+def _steady_since(
+    steady: SteadyState,
+    memory: Memory,
+    t: float,
+    dt: float,
+    error: PoseError,
+    ramp_done: bool,
+    dq: FloatArray,
+) -> float | None:
+    """The steady-state detector (stage 1 → 2): since when every joint is slower than
+    ``speed_rad_s`` and the errors change slower than their rates [m/s, rad/s], with the
+    ramp done; ``None`` while not."""
+    rate_p = abs(error.position_m - memory.last_errors[0]) / dt if dt > 0 else 0.0
+    rate_o = abs(error.orientation_rad - memory.last_errors[1]) / dt if dt > 0 else 0.0
+    calm = (
+        ramp_done
+        and float(np.max(np.abs(dq))) < steady.speed_rad_s
+        and rate_p < steady.error_rate_m_s
+        and rate_o < steady.error_rate_rad_s
+    )
+    if not calm:
+        return None
+    return memory.steady_since_s if memory.steady_since_s is not None else t
+
+
+def _next_stage(
+    gains: Gains,
+    memory: Memory,
+    J: FloatArray,
+    t: float,
+    error: PoseError,
+    within: bool,
+    sp: VirtualSetpoint,
+    steady_since: float | None,
+) -> StageUpdate:
+    """Stage 1/2 → 3 within the margins (the integral output frozen into the constant,
+    eq. 2.8); stage 1 → 2 when settled (or stalled for ``timeout_s`` since the last leg
+    began) outside them. Nothing happens on the way through waypoints (``ramp_done`` is
+    false), in ``hold`` or ``compliant``, or inside the margin after a release."""
+    stage, constant, integral = memory.stage, memory.constant_nm, memory.integral
+    pursuing = stage in (Stage.APPROACH, Stage.INTEGRATE)
+    if pursuing and within and sp.ramp_done and memory.latch_allowed:
+        frozen = (
+            integral_torque(gains.integral_space, gains.free.integral, J, integral)
+            if stage is Stage.INTEGRATE
+            else np.zeros(NQ)
+        )
+        reason = (
+            f"within margin: {error.position_m * 100:.1f} cm ≤ "
+            f"{gains.margin_position_m * 100:.0f} cm, "
+            f"{math.degrees(error.orientation_rad):.1f}° ≤ "
+            f"{math.degrees(gains.margin_orientation_rad):.0f}°"
+            "; integral frozen, springs softened, magnet on"
+        )
+        return StageUpdate(
+            stage=Stage.COMPLIANT,
+            transition=Transition(stage=Stage.COMPLIANT, t_s=t, reason=reason),
+            constant_nm=constant + frozen,
+            integral=np.zeros(NQ),
+            steady_since_s=steady_since,
+        )
+    if stage is Stage.APPROACH and gains.integral_enabled and sp.ramp_done and not within:
+        # (Inside the margin after a release, no latch is allowed and no integral is
+        # needed: it stays in approach instead of "integrating outside the margin".)
+        settled = steady_since is not None and t - steady_since >= gains.steady.dwell_s
+        # The stall timer runs from the start of the last leg (after the waypoints).
+        stalled = t - max(memory.t_stage_s, sp.t_leg_s) >= gains.steady.timeout_s
+        if settled or stalled:
+            why = (
+                f"steady for {gains.steady.dwell_s:.2f} s"
+                if settled
+                else f"still outside after {gains.steady.timeout_s:.0f} s"
+            )
+            reason = (
+                f"{why} at {error.position_m * 100:.1f} cm, "
+                f"{math.degrees(error.orientation_rad):.1f}° outside the margin: "
+                "integral action on"
+            )
+            return StageUpdate(
+                stage=Stage.INTEGRATE,
+                transition=Transition(stage=Stage.INTEGRATE, t_s=t, reason=reason),
+                constant_nm=constant,
+                integral=integral,
+                steady_since_s=steady_since,
+            )
+    return StageUpdate(
+        stage=stage,
+        transition=None,
+        constant_nm=constant,
+        integral=integral,
+        steady_since_s=steady_since,
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class AvoidanceTerm:
+    """The repulsion of one tick (appendix C) and the broad phase's bookkeeping.
+
+    Attributes:
+        tau_nm: Repulsive torque [N·m]; the read-only zeros when not evaluated.
+        evaluated: A full evaluation ran this tick (else the field is exactly zero:
+            avoidance off, or the broad phase proved no pair active).
+        active_pairs: Pairs of table C.1 inside the critical distance.
+        q_rad: Joint angles of the last full evaluation [rad], or ``None``.
+        slack_m: Its slack [m].
+        min_clearance_m: Its smallest clearance [m], or ``None``.
+    """
+
+    tau_nm: FloatArray
+    evaluated: bool
+    active_pairs: tuple[str, ...]
+    q_rad: FloatArray | None
+    slack_m: float
+    min_clearance_m: float | None
+
+
+def _avoidance_term(
+    arm: ArmModel,
+    data: pin.Data,
+    q: FloatArray,
+    p_ee: FloatArray,
+    gains: Gains,
+    memory: Memory,
+    obstacles: Obstacles | None,
+) -> AvoidanceTerm:
+    """Repulsion at the links' closest points (C.1–C.3), the setpoint wall released
+    around the setpoint (C.2), the tool links' field faded near the goal.
+
+    Broad phase: while no link point can have moved by the last slack since the last full
+    evaluation, for the same setpoint (a new one clears ``avoid_q_rad``) and the very
+    same parameters and obstacles objects (they are built once and passed every tick, so
+    identity is the cheap and exact cache key), no pair is active and the field is zero.
+    """
+    last = AvoidanceTerm(
+        tau_nm=_ZERO,
+        evaluated=False,
+        active_pairs=(),
+        q_rad=memory.avoid_q_rad,
+        slack_m=memory.avoid_slack_m,
+        min_clearance_m=memory.avoid_min_clearance_m,
+    )
+    if obstacles is None:
+        return last
+    key = memory.avoid_key
+    if (
+        memory.avoid_q_rad is not None
+        and key is not None
+        and key[0] is gains.avoidance
+        and key[1] is obstacles
+        and memory.avoid_slack_m > motion_bound_m(arm, data, obstacles, q - memory.avoid_q_rad)
+    ):
+        return last
+    target = memory.target
+    goal_scale = 1.0
+    if target is not None:
+        to_goal = target.p_desired_world_m - p_ee
+        goal_scale = min(
+            math.sqrt(float(to_goal @ to_goal)) / gains.avoidance.goal_fade_radius_m, 1.0
+        )
+    rep = repulsion_torque(
+        arm,
+        data,
+        q,
+        obstacles,
+        gains.avoidance,
+        target_wall=None if target is None else target.wall,
+        target_point=None if target is None else target.p_wall_world_m,
+        released_scale=goal_scale,
+    )
+    return AvoidanceTerm(
+        tau_nm=rep.tau_nm,
+        evaluated=True,
+        active_pairs=tuple(a.clearance.name for a in rep.active),
+        q_rad=q.copy(),
+        slack_m=rep.slack_m,
+        min_clearance_m=rep.min_clearance_m,
+    )
+
+
+def _null_space_term(
+    arm: ArmModel,
+    data: pin.Data,
+    state: ArmState,
+    J: FloatArray,
+    y_ee: FloatArray,
+    gains: Gains,
+    pursuing: bool,
+) -> tuple[FloatArray, float]:
+    """The null-space torque [N·m] (joint limits, joint 2's load; dynamically consistent
+    through ``ArmModel.mass_matrix``) while a setpoint is pursued, and ``G₂`` [N·m] as it
+    saw it; zeros and 0 otherwise."""
+    if not (gains.redundancy_enabled and pursuing):
+        return _ZERO, 0.0
+    q = state.q_rad
+    M = arm.mass_matrix(data, q)
+    red = redundancy_torque(arm, data, q, state.dq_rad_s, J, y_ee, gains.redundancy, M)
+    return red.tau_nm, red.joint2_load_nm
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoadShareTerm:
+    """Load sharing of one tick (``LoadSharing``).
+
+    Attributes:
+        tau_nm: ``−J_vᵀ F`` [N·m]; the read-only zeros when not sharing.
+        force_n: ``F``, ramped, tank frame [N].
+        anchor_m: Tool point where sharing began [m], or ``None``.
+        full_force_n: The full ``F`` chosen then [N], or ``None``.
+        lost: The tool slipped: no sharing until a new setpoint.
+    """
+
+    tau_nm: FloatArray
+    force_n: FloatArray
+    anchor_m: FloatArray | None
+    full_force_n: FloatArray | None
+    lost: bool
+
+
+def _load_share_term(
+    gains: Gains,
+    memory: Memory,
+    stage: Stage,
+    latched_before: bool,
+    t: float,
+    p_ee: FloatArray,
+    J: FloatArray,
+    tau_gravity: FloatArray,
+) -> LoadShareTerm:
+    """Latched (and not on the latching tick itself, ``latched_before``), the wall
+    carries part of the weight: ``F`` is solved once when sharing starts (``delay_s``
+    after the latch), ramps in over ``ramp_s``, and is dropped for good once the tool
+    slips more than ``slip_limit_m`` from where it began. Out of stage 3 the anchor is
+    forgotten."""
+    none = LoadShareTerm(
+        tau_nm=_ZERO,
+        force_n=_ZERO3,
+        anchor_m=memory.share_anchor_m,
+        full_force_n=memory.share_force_n,
+        lost=memory.share_lost,
+    )
+    if stage is not Stage.COMPLIANT:
+        return replace(none, anchor_m=None, full_force_n=None)
+    if not (
+        gains.load_sharing_enabled
+        and latched_before
+        and memory.target is not None
+        and not memory.share_lost
+        and gains.gravity_compensation  # nothing to relieve without it
+    ):
+        return none
+    ls = gains.load_sharing
+    k = min(max((t - memory.t_stage_s - ls.delay_s) / ls.ramp_s, 0.0), 1.0)
+    if k <= 0.0:
+        return none
+    anchor, full = memory.share_anchor_m, memory.share_force_n
+    if anchor is None or full is None:
+        anchor = p_ee.copy()
+        full = _load_share_force(ls, J, tau_gravity, memory.target.normal_world)
+    slip = p_ee - anchor
+    if math.sqrt(float(slip @ slip)) > ls.slip_limit_m:
+        # The wall is not carrying it: take the weight back now (the arm sags).
+        return replace(none, anchor_m=anchor, full_force_n=full, lost=True)
+    force = k * full
+    return LoadShareTerm(
+        tau_nm=-(force @ J[:3]), force_n=force, anchor_m=anchor, full_force_n=full, lost=False
+    )
+
+
+def _integral_term(
+    gains: Gains,
+    stage: Stage,
+    pursuing: bool,
+    integral: FloatArray,
+    J: FloatArray,
+    oMee: pin.SE3,
+    p_virtual_m: FloatArray,
+    R_world_d: FloatArray,
+    dt: float,
+    avoidance: AvoidanceTerm,
+) -> tuple[FloatArray, FloatArray]:
+    """Stage 2 only: the integral after this tick's growth (clamped, eq. 2.7) and its
+    torque [N·m]; zero torque and the integral unchanged otherwise. Conditional
+    integration: no growth this tick in a direction that opposes the repulsion."""
+    if stage is not Stage.INTEGRATE or not pursuing:
+        return integral, np.zeros(NQ)
+    space, gain = gains.integral_space, gains.free.integral
+    e = integral_error(p_virtual_m, oMee.translation, oMee.rotation, R_world_d)
+    rate = integral_rate(space, J, oMee.rotation[:, 1], e)
+    if avoidance.evaluated and opposes(integral_torque(space, gain, J, rate), avoidance.tau_nm):
+        rate = np.zeros(NQ)
+    integral = integrate_clamped(integral, rate, dt, gains.integral_limit, gain)
+    return integral, integral_torque(space, gain, J, integral)
+
+
+def _total_torque(
+    spring: FloatArray,
+    damping: FloatArray,
+    gravity: FloatArray,
+    integral: FloatArray,
+    constant: FloatArray,
+    state_terms: FloatArray | None,
+) -> FloatArray:
+    """The commanded torque before saturation [N·m], summed in this order. The terms
+    that follow the state (repulsion, null space, shared load: ``state_terms``, ``None``
+    with all three off) are not added at all when off: the report's law stays the same
+    floating-point sum."""
+    tau = spring + damping + gravity + integral + constant
+    return tau if state_terms is None else tau + state_terms
 
 
 def step(
@@ -758,6 +1169,10 @@ def step(
     obstacles: Obstacles | None = None,
 ) -> tuple[ControlCommand, Memory, Diagnostics]:
     """One tick of the controller.
+
+    A new ``target`` *object* is a new setpoint: the loop keeps passing the same
+    :class:`~controller.target.Target` while it pursues it (``target is not
+    memory.target`` restarts the approach; an equal but distinct object restarts too).
 
     Args:
         arm: The nominal arm model.
@@ -776,327 +1191,110 @@ def step(
     q, dq, t = state.q_rad, state.dq_rad_s, state.t_s
     oMee = arm.forward(data, q)
     R_ee, p_ee = oMee.rotation, oMee.translation
-    y_ee = R_ee[:, 1]
-    transition: Transition | None = None
-    mem = memory
     avoid = obstacles if gains.avoidance_enabled else None
-
-    # A new setpoint (or none) restarts from the measured pose without a torque jump.
-    if target is not mem.target:
-        fade = mem.task_torque_nm
-        stage = Stage.APPROACH if target is not None else Stage.HOLD
-        waypoints: tuple[FloatArray, ...] = ()
-        if target is not None and avoid is not None:
-            waypoints = tuple(
-                plan_waypoints(arm, data, q, p_ee, target.p_desired_world_m, avoid, gains.avoidance)
-            )
-        reason = (
-            f"new setpoint on {target.wall} at ({target.u_m:.3f}, {target.v_m:.3f}) m"
-            if target is not None
-            else "setpoint cleared: holding the pose"
-        )
-        if waypoints:
-            reason += f"; the straight path is blocked: via {len(waypoints)} intermediate points"
-        mem = replace(
-            mem,
-            stage=stage,
-            target=target,
-            t_stage_s=t,
-            integral=np.zeros(NQ),
-            constant_nm=np.zeros(NQ),
-            fade_nm=fade,
-            fade_start_s=t,
-            steady_since_s=None,
-            p_virtual_m=p_ee.copy(),
-            y_virtual=y_ee.copy(),
-            hold_pose=oMee,
-            latch_allowed=True,
-            waypoints=waypoints,
-            waypoint_index=0,
-            waypoint_since_s=None,
-            t_leg_s=t,
-            share_anchor_m=None,
-            share_force_n=None,
-            share_lost=False,
-            avoid_q_rad=None,
-        )
-        transition = Transition(stage=stage, t_s=t, reason=reason)
-
-    # Obstacle avoidance (appendix C): repulsion at the links' closest points.
-    tau_avoid = _ZERO
-    min_clearance: float | None = None
-    active_pairs: tuple[str, ...] = ()
-    avoid_q, avoid_slack = mem.avoid_q_rad, mem.avoid_slack_m
-    avoid_min = mem.avoid_min_clearance_m
-    if avoid is not None:
-        # Broad phase: while no link point can have moved by the last slack since the
-        # last full evaluation (same setpoint, same parameters), no pair is active and
-        # the field is exactly zero.
-        skip = (
-            avoid_q is not None
-            and mem.avoid_key is not None
-            and mem.avoid_key[0] is gains.avoidance
-            and mem.avoid_key[1] is avoid
-            and avoid_slack > motion_bound_m(arm, data, avoid, q - avoid_q)
-        )
-        if not skip:
-            tgt0 = mem.target
-            goal_scale = 1.0
-            if tgt0 is not None:
-                to_goal = tgt0.p_desired_world_m - p_ee
-                goal_scale = min(
-                    math.sqrt(float(to_goal @ to_goal)) / gains.avoidance.goal_fade_radius_m, 1.0
-                )
-            rep = repulsion_torque(
-                arm,
-                data,
-                q,
-                avoid,
-                gains.avoidance,
-                target_wall=None if tgt0 is None else tgt0.wall,
-                target_point=None if tgt0 is None else tgt0.p_wall_world_m,
-                released_scale=goal_scale,
-            )
-            tau_avoid = rep.tau_nm
-            active_pairs = tuple(a.clearance.name for a in rep.active)
-            avoid_q, avoid_slack, avoid_min = q.copy(), rep.slack_m, rep.min_clearance_m
-        min_clearance = avoid_min
+    mem, restart = memory, None
+    if target is not memory.target:
+        mem, restart = _new_setpoint(arm, data, q, oMee, target, gains, memory, avoid, t)
+    repulsion = _avoidance_term(arm, data, q, p_ee, gains, mem, avoid)
     J = arm.jacobian(data, q)
-
     dt = max(t - mem.last_t_s, 0.0)
 
-    # The virtual setpoint walks from where the arm was toward the target, through the
-    # intermediate setpoints if any (passed through: no stage logic on the way).
-    waypoint_index = mem.waypoint_index
-    waypoint_since = mem.waypoint_since_s
-    t_leg = mem.t_leg_s
-    p_goal: FloatArray | None = None
-    if mem.target is not None:
-        tgt = mem.target
-        via = waypoint_index < len(mem.waypoints)
-        p_goal = mem.waypoints[waypoint_index] if via else tgt.p_desired_world_m
-        step_p = p_goal - mem.p_virtual_m
-        dist = math.sqrt(float(step_p @ step_p))
-        max_step = gains.ramp_speed_m_s * dt
-        at_goal = dist <= max_step
-        p_virtual = p_goal.copy() if at_goal else mem.p_virtual_m + step_p * (max_step / dist)
-        leashed = False
-        if avoid is not None:
-            # Saturated attraction: the virtual setpoint stays on a leash ahead of the tool.
-            lead = p_virtual - p_ee
-            lead_m = math.sqrt(float(lead @ lead))
-            if lead_m > gains.avoidance.max_lead_m:
-                p_virtual = p_ee + lead * (gains.avoidance.max_lead_m / lead_m)
-                at_goal = False
-                leashed = True
-        y_virtual = _rotate_toward(mem.y_virtual, tgt.y_desired_world, gains.ramp_rate_rad_s * dt)
-        ramp_done = not via and at_goal and float(y_virtual @ tgt.y_desired_world) >= 1.0 - 1e-12
-        if via and (at_goal or leashed):
-            # Waiting for the tool (on the waypoint, or held back on the leash).
-            waypoint_since = t if waypoint_since is None else waypoint_since
-            off = p_ee - p_goal
-            if (
-                math.sqrt(float(off @ off)) <= gains.avoidance.waypoint_pass_radius_m
-                or t - waypoint_since >= gains.avoidance.waypoint_timeout_s
-            ):
-                waypoint_index += 1
-                waypoint_since = None
-                t_leg = t
-        elif via:
-            waypoint_since = None
-        e_target = tgt.p_desired_world_m - p_ee
-        pos_err = math.sqrt(float(e_target @ e_target))
-        ori_err = math.acos(max(-1.0, min(1.0, float(y_ee @ tgt.y_desired_world))))
-        oMd = pin.SE3(swing_toward(R_ee, y_virtual), p_virtual)
-    else:
-        p_virtual, y_virtual, ramp_done = mem.p_virtual_m, mem.y_virtual, True
-        e_target = mem.hold_pose.translation - p_ee
-        pos_err = float(np.linalg.norm(e_target))
-        ori_err = math.acos(float(np.clip(y_ee @ mem.hold_pose.rotation[:, 1], -1.0, 1.0)))
-        oMd = mem.hold_pose
-    within = pos_err <= gains.margin_position_m and ori_err <= gains.margin_orientation_rad
-
-    # Steady-state detector (stage 1 → 2).
-    rate_p = abs(pos_err - mem.last_errors[0]) / dt if dt > 0 else 0.0
-    rate_o = abs(ori_err - mem.last_errors[1]) / dt if dt > 0 else 0.0
-    calm = (
-        ramp_done
-        and float(np.max(np.abs(dq))) < gains.steady.speed_rad_s
-        and rate_p < gains.steady.error_rate_m_s
-        and rate_o < gains.steady.error_rate_rad_s
-    )
-    steady_since = (mem.steady_since_s if mem.steady_since_s is not None else t) if calm else None
-    stage = mem.stage
-    constant = mem.constant_nm
-    integral = mem.integral
-    J_task_integral = _integral_torque(gains, gains.free, J, integral)
-    if transition is None or stage is not Stage.HOLD:
-        if (
-            stage in (Stage.APPROACH, Stage.INTEGRATE)
-            and within
-            and ramp_done
-            and (mem.latch_allowed)
-        ):
-            frozen = J_task_integral if stage is Stage.INTEGRATE else np.zeros(NQ)
-            constant = constant + frozen
-            integral = np.zeros(NQ)
-            reason = (
-                f"within margin: {pos_err * 100:.1f} cm ≤ {gains.margin_position_m * 100:.0f} cm, "
-                f"{math.degrees(ori_err):.1f}° ≤ {math.degrees(gains.margin_orientation_rad):.0f}°"
-                "; integral frozen, springs softened, magnet on"
-            )
-            stage = Stage.COMPLIANT
-            transition = Transition(stage=stage, t_s=t, reason=reason)
-        elif stage is Stage.APPROACH and gains.integral_enabled and ramp_done and not within:
-            # (Inside the margin after a release, no latch is allowed and no integral is
-            # needed: it stays in approach instead of "integrating outside the margin".)
-            settled = steady_since is not None and t - steady_since >= gains.steady.dwell_s
-            # The stall timer runs from the start of the last leg (after the waypoints).
-            stalled = t - max(mem.t_stage_s, t_leg) >= gains.steady.timeout_s
-            if settled or stalled:
-                why = (
-                    f"steady for {gains.steady.dwell_s:.2f} s"
-                    if settled
-                    else f"still outside after {gains.steady.timeout_s:.0f} s"
-                )
-                reason = (
-                    f"{why} at {pos_err * 100:.1f} cm, {math.degrees(ori_err):.1f}° "
-                    "outside the margin: integral action on"
-                )
-                stage = Stage.INTEGRATE
-                transition = Transition(stage=stage, t_s=t, reason=reason)
+    sp, error, oMd = _aim(gains, mem, oMee, t, dt, leashed=avoid is not None)
+    within = error.within(gains.margin_position_m, gains.margin_orientation_rad)
+    steady_since = _steady_since(gains.steady, mem, t, dt, error, sp.ramp_done, dq)
+    staged = _next_stage(gains, mem, J, t, error, within, sp, steady_since)
+    stage = staged.stage
+    transition = staged.transition if staged.transition is not None else restart
     stage_gains = gains.compliant if stage is Stage.COMPLIANT else gains.free
 
-    # Spatial spring (eq. 2.5) → tank axes → joint torques (eq. 2.3).
-    m_e, f_e = spring_wrench(relative_placement(oMee, oMd), stage_gains.spring)
-    wrench_world = np.concatenate([R_ee @ f_e, R_ee @ m_e])
-    tau_spring = J.T @ wrench_world
-    tau_damping = -stage_gains.damping_nm_s_rad * dq
+    tau_spring = spring_torque(oMee, oMd, stage_gains.spring, J)
+    tau_damping = damping_torque(stage_gains.damping_nm_s_rad, dq)
     tau_gravity = arm.gravity(data, q) if gains.gravity_compensation else np.zeros(NQ)
+    pursuing = mem.target is not None
+    tau_red, g2_null_space = _null_space_term(arm, data, state, J, R_ee[:, 1], gains, pursuing)
+    g2 = float(tau_gravity[1]) if gains.gravity_compensation else g2_null_space
+    share = _load_share_term(gains, mem, stage, transition is None, t, p_ee, J, tau_gravity)
+    optional = gains.avoidance_enabled or gains.redundancy_enabled or gains.load_sharing_enabled
+    tau_state = repulsion.tau_nm + tau_red + share.tau_nm if optional else None
 
-    # Null-space task (joint limits, joint 2's load) while a 5-DOF setpoint is pursued.
-    tau_red = _ZERO
-    g2 = 0.0
-    if gains.redundancy_enabled and mem.target is not None:
-        red = redundancy_torque(arm, data, q, dq, J, y_ee, gains.redundancy, _inertia(arm, data, q))
-        tau_red = red.tau_nm
-        g2 = red.joint2_load_nm
-
-    # Load sharing: latched on the wall, the wall carries part of the weight.
-    tau_share = _ZERO
-    share_force = _ZERO3
-    share_anchor = mem.share_anchor_m
-    share_full = mem.share_force_n
-    share_lost = mem.share_lost
-    if (
-        gains.load_sharing_enabled
-        and stage is Stage.COMPLIANT
-        and transition is None
-        and mem.target is not None
-        and not share_lost
-        and gains.gravity_compensation  # nothing to relieve without it
-    ):
-        ls = gains.load_sharing
-        k = min(max((t - mem.t_stage_s - ls.delay_s) / ls.ramp_s, 0.0), 1.0)
-        if k > 0.0:
-            if share_anchor is None or share_full is None:
-                share_anchor = p_ee.copy()
-                share_full = _load_share_force(ls, J, tau_gravity, mem.target.normal_world)
-            slip = p_ee - share_anchor
-            if math.sqrt(float(slip @ slip)) > ls.slip_limit_m:
-                # The wall is not carrying it: take the weight back now (the arm sags).
-                share_lost = True
-            else:
-                share_force = k * share_full
-                tau_share = -(share_force @ J[:3])
-    elif stage is not Stage.COMPLIANT:
-        share_anchor = share_full = None
-    if gains.gravity_compensation:
-        g2 = float(tau_gravity[1])
-    extra = gains.avoidance_enabled or gains.redundancy_enabled or gains.load_sharing_enabled
-    tau_extra = tau_avoid + tau_red + tau_share if extra else _ZERO
-
-    # Integral (eq. 2.7) in stage 2 only, with anti-windup.
-    tau_integral = np.zeros(NQ)
-    if stage is Stage.INTEGRATE and mem.target is not None:
-        e = np.concatenate([p_virtual - p_ee, orientation_error(R_ee, oMd.rotation)])
-        rate = _task_error_rate(gains, J, y_ee, e)
-        if avoid is not None and tau_avoid is not _ZERO:
-            # Conditional integration: the integral is for friction and model error, it
-            # must not wind up against the repulsion and push a link into an obstacle.
-            push = _integral_torque(gains, gains.free, J, rate)
-            if float(push @ tau_avoid) < 0.0:
-                rate = np.zeros(NQ)
-        candidate = integral + rate * dt
-        limit = gains.integral_limit / np.maximum(gains.free.integral, 1e-12)
-        candidate = np.clip(candidate, -limit, limit)
-        integral = candidate
-        tau_integral = _integral_torque(gains, gains.free, J, integral)
-    tau_constant = constant + _fade_torque(mem, t, gains.handover_s)
-    if stage is Stage.INTEGRATE and gains.integral_space == "task":
-        weighted = gains.free.integral * integral
-        tau_i_pos = J[:3].T @ weighted[:3]
-        tau_i_ori = J[3:].T @ weighted[3:]
-    else:
-        tau_i_pos = tau_i_ori = np.zeros(NQ)
-
-    tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
-    if extra:
-        tau = tau + tau_extra
+    integral, tau_integral = _integral_term(
+        gains,
+        stage,
+        pursuing,
+        staged.integral,
+        J,
+        oMee,
+        sp.p_virtual_m,
+        oMd.rotation,
+        dt,
+        repulsion,
+    )
+    # (Split from the integral before the anti-windup below may take this tick's growth back.)
+    tau_i_pos, tau_i_ori = (
+        integral_parts(gains.integral_space, gains.free.integral, J, integral)
+        if stage is Stage.INTEGRATE
+        else (np.zeros(NQ), np.zeros(NQ))
+    )
+    tau_constant = staged.constant_nm + fade_torque(
+        mem.fade_nm, mem.fade_start_s, t, gains.handover_s
+    )
+    terms = (tau_spring, tau_damping, tau_gravity)
+    tau = _total_torque(*terms, tau_integral, tau_constant, tau_state)
     saturated = np.abs(tau) > gains.torque_limit_nm
     if saturated.any() and stage is Stage.INTEGRATE:
-        # Anti-windup: do not grow the integral while the output saturates.
+        # Anti-windup: the integral does not grow while the output saturates (it keeps
+        # the tick's growth on the tick integration starts).
         integral = mem.integral if transition is None else integral
-        tau_integral = _integral_torque(gains, gains.free, J, integral)
-        tau = tau_spring + tau_damping + tau_gravity + tau_integral + tau_constant
-        if extra:
-            tau = tau + tau_extra
-    tau = np.minimum(np.maximum(tau, -gains.torque_limit_nm), gains.torque_limit_nm)
+        tau_integral = integral_torque(gains.integral_space, gains.free.integral, J, integral)
+        tau = _total_torque(*terms, tau_integral, tau_constant, tau_state)
+    tau = saturate(tau, gains.torque_limit_nm)
 
-    q6_goal = float(q[5] + gains.alpha_rad_per_nm * tau[5])  # eq. 2.1
-    task_torque = tau - tau_damping - tau_gravity
-    if extra:
-        # Repulsion and null-space torque follow the state, not the setpoint: they must
-        # not fade out into the next setpoint. Nor does the shared load: the magnet lets
-        # go at once, so the wall stops carrying it at once, and the joints take the
-        # weight back in that same tick (a torque step that matches a load step).
-        task_torque = task_torque - tau_avoid - tau_red - tau_share
+    # What fades into the next setpoint: the task torque. Repulsion and null-space torque
+    # follow the state, not the setpoint, so they are not in it; nor is the shared load:
+    # the magnet lets go at once, so the joints take the weight back in that same tick (a
+    # torque step that matches a load step). (Subtracting the read-only zeros of a term
+    # that is off is exact.)
+    task_torque = tau - tau_damping - tau_gravity - repulsion.tau_nm - tau_red - share.tau_nm
     # Built field by field: dataclasses.replace costs more than the rest of the bookkeeping.
     new_memory = Memory(
         stage=stage,
         target=mem.target,
         t_stage_s=t if transition is not None else mem.t_stage_s,
         integral=integral,
-        constant_nm=constant,
+        constant_nm=staged.constant_nm,
         fade_nm=mem.fade_nm,
         fade_start_s=mem.fade_start_s,
-        steady_since_s=steady_since if stage is Stage.APPROACH else None,
+        steady_since_s=staged.steady_since_s if stage is Stage.APPROACH else None,
         last_t_s=t,
-        last_errors=(pos_err, ori_err),
-        p_virtual_m=p_virtual,
-        y_virtual=y_virtual,
+        last_errors=(error.position_m, error.orientation_rad),
+        p_virtual_m=sp.p_virtual_m,
+        y_virtual=sp.y_virtual,
         hold_pose=mem.hold_pose,
         latch_allowed=mem.latch_allowed,
         task_torque_nm=task_torque,
         waypoints=mem.waypoints,
-        waypoint_index=waypoint_index,
-        waypoint_since_s=waypoint_since,
-        t_leg_s=t_leg,
-        share_anchor_m=share_anchor,
-        share_force_n=share_full,
-        share_lost=share_lost,
-        avoid_q_rad=avoid_q,
-        avoid_slack_m=avoid_slack,
+        waypoint_index=sp.waypoint_index,
+        waypoint_since_s=sp.waypoint_since_s,
+        t_leg_s=sp.t_leg_s,
+        share_anchor_m=share.anchor_m,
+        share_force_n=share.full_force_n,
+        share_lost=share.lost,
+        avoid_q_rad=repulsion.q_rad,
+        avoid_slack_m=repulsion.slack_m,
         avoid_key=(gains.avoidance, avoid) if avoid is not None else None,
-        avoid_min_clearance_m=avoid_min,
+        avoid_min_clearance_m=repulsion.min_clearance_m,
     )
-    command = ControlCommand(torque_nm=tau, q6_goal_rad=q6_goal, magnet_on=new_memory.magnet_on)
+    command = ControlCommand(
+        torque_nm=tau,
+        q6_goal_rad=j6_goal(q[5], tau[5], gains.alpha_rad_per_nm),
+        magnet_on=new_memory.magnet_on,
+    )
     diagnostics = Diagnostics(
         stage=stage,
         transition=transition,
-        position_error_m=pos_err,
-        orientation_error_rad=ori_err,
-        e_p_world_m=e_target,
+        position_error_m=error.position_m,
+        orientation_error_rad=error.orientation_rad,
+        e_p_world_m=error.e_p_world_m,
         tau_spring_nm=tau_spring,
         tau_damping_nm=tau_damping,
         tau_gravity_nm=tau_gravity,
@@ -1107,18 +1305,18 @@ def step(
         tau_total_nm=tau,
         saturated=saturated,
         within_margin=within,
-        ramp_done=ramp_done,
+        ramp_done=sp.ramp_done,
         p_ee_world_m=p_ee.copy(),
         R_world_ee=R_ee.copy(),
-        tau_avoidance_nm=tau_avoid,
+        tau_avoidance_nm=repulsion.tau_nm,
         tau_redundancy_nm=tau_red,
-        tau_load_share_nm=tau_share,
-        min_clearance_m=min_clearance,
-        active_pairs=active_pairs,
-        waypoint_index=waypoint_index,
+        tau_load_share_nm=share.tau_nm,
+        min_clearance_m=repulsion.min_clearance_m if avoid is not None else None,
+        active_pairs=repulsion.active_pairs,
+        waypoint_index=sp.waypoint_index,
         waypoint_count=len(mem.waypoints),
-        p_goal_world_m=p_goal,
+        p_goal_world_m=sp.p_goal_m,
         joint2_gravity_nm=g2,
-        load_share_force_n=share_force,
+        load_share_force_n=share.force_n,
     )
     return command, new_memory, diagnostics
