@@ -362,3 +362,47 @@ def test_state_frame_is_built_from_the_snapshot_not_a_dict() -> None:
     frame = state_frame(lockstep_run().snapshots["compliant"])
     assert frame.setpoint is not None and frame.torques_nm is not None
     assert frame.magnet_on and frame.stage.value == "compliant"
+
+
+# --- frames are built by their consumers, never by the loop --------------------------------------
+
+
+def test_the_loop_never_builds_a_frame(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop thread only swaps in a Snapshot; the WebSocket (once per tick seen, for
+    all clients) and the recorder's feed thread build frames from it."""
+    import server.wire as wire
+    from controller.impedance import gains_for
+    from controller.model import ArmModel
+    from controller.tank import load_tank
+    from controller.target import wall_target
+    from hardware.clock import LockstepClock
+    from hardware.sim import SimConfig, SimulatedArm
+    from server.loop import ControlLoop, LoopState, SetTarget
+
+    calls: list[str] = []
+
+    def counted(name: str) -> Any:
+        real = getattr(wire, name)
+
+        def spy(*args: Any, **kwargs: Any) -> Any:
+            calls.append(name)
+            return real(*args, **kwargs)
+
+        return spy
+
+    for name in ("state_frame", "frame_dict", "frame_json"):
+        monkeypatch.setattr(wire, name, counted(name))
+    tank = load_tank()
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    clock = LockstepClock()
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
+    loop = ControlLoop(sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False)
+    loop.open_lockstep()
+    target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+    loop.submit(SetTarget(target=target, setpoint_id="a"))
+    last = loop.run_lockstep(1.0)
+    loop.close_lockstep()
+    assert last is not None and last.state is LoopState.RUNNING
+    assert calls == []
+    wire.frame_json(last)  # the spies are live
+    assert calls
