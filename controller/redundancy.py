@@ -132,7 +132,7 @@ def null_space_projector(
     ``damping`` is not used (nothing is inverted that can become singular).
 
     Without ``M`` (damped pseudo-inverse ``J⁺ = Jᵀ(J Jᵀ + λI)⁻¹``, ``λ = damping``,
-    the regulariser of :func:`controller.impedance._task_error_rate`):
+    the regulariser of :func:`controller.terms.integral_rate`):
     ``Nᵀ = I − Jᵀ(J⁺)ᵀ = I − Jᵀ(J Jᵀ + λI)⁻¹J``, symmetric, equal to
     ``V diag(λ / (σᵢ² + λ)) Vᵀ`` in the SVD of ``J`` (``σ = 0`` on the null space).
     What holds: ``Nᵀ z = z`` for ``z ∈ ker J``; ``J Nᵀ τ₀ = λ(J Jᵀ + λI)⁻¹ J τ₀``
