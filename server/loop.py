@@ -55,7 +55,7 @@ from hardware.backend import ArmBackend, JointCommand, JointReading, SimControls
 from hardware.clock import Clock
 from hardware.errors import CommunicationError
 from hardware.realtime import promote_current_thread
-from hardware.servos import SERVOS, ServoError
+from hardware.servos import SERVOS
 from server.alarms import AlarmBook, AlarmKind, Severity
 from server.commands import (
     AckAlarm,
@@ -237,128 +237,10 @@ class Snapshot:
     stalled: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON form sent to clients and recorded (see server/schemas.py)."""
-        r, d = self.reading, self.diagnostics
-        tgt = self.target
-        out: dict[str, Any] = {
-            "type": "state",
-            "seq": self.seq,
-            "t_s": round(self.t_s, 4),
-            "wall_time": self.wall_time,
-            "backend": self.backend,
-            "loop": {
-                "state": self.state.value,
-                "reason": self.reason,
-                "period_s": self.timing.period_s,
-                "last_period_s": self.timing.last_period_s,
-                "last_work_s": self.timing.last_work_s,
-                "cycles": self.timing.cycles,
-                "overruns": self.timing.overruns,
-                "comm_failures": self.timing.comm_failures,
-                "period_p50_s": self.timing.period_p50_s,
-                "period_p99_s": self.timing.period_p99_s,
-                "period_max_s": self.timing.period_max_s,
-            },
-            "stage": self.stage.value,
-            "stage_reason": self.transitions[-1].reason if self.transitions else "",
-            "transitions": [
-                {"stage": t.stage.value, "t_s": round(t.t_s, 3), "reason": t.reason}
-                for t in self.transitions
-            ],
-            "setpoint": None
-            if tgt is None
-            else {
-                "id": self.setpoint_id,
-                "wall": tgt.wall,
-                "u_m": tgt.u_m,
-                "v_m": tgt.v_m,
-                "p_world_m": _round(tgt.p_wall_world_m),
-                "normal_world": _round(tgt.normal_world),
-                "p_desired_world_m": _round(tgt.p_desired_world_m),
-            },
-            "magnet_on": self.magnet_on,
-            "torque_on": self.torque_on,
-            "resume_blockers": [b.to_dict() for b in self.resume_blockers],
-            "park": self.park,
-            "stalled": self.stalled,
-            "alarms": list(self.alarms),
-            "collisions": list(self.collisions),
-            "q_rad": None if r is None else _round(r.q_rad),
-            "dq_rad_s": None if r is None else _round(r.dq_rad_s),
-            "servos": None
-            if r is None
-            else [
-                {
-                    "name": s.name,
-                    "temperature_c": float(r.temperature_c[i]),
-                    "load": float(r.load[i]),
-                    "voltage_v": float(r.voltage_v[i]),
-                    "torque_limit": float(r.torque_limit[i]),
-                    "errors": [e.name for e in ServoError if e and e & int(r.errors[i])],
-                }
-                for i, s in enumerate(SERVOS)
-            ],
-        }
-        if d is not None:
-            out.update(
-                {
-                    "p_ee_world_m": _round(d.p_ee_world_m),
-                    "y_ee_world": _round(d.R_world_ee[:, 1]),
-                    "position_error_m": round(d.position_error_m, 5),
-                    "orientation_error_rad": round(d.orientation_error_rad, 5),
-                    "e_p_world_m": _round(d.e_p_world_m),
-                    "within_margin": d.within_margin,
-                    "saturated": [bool(x) for x in d.saturated],
-                    "torques_nm": {
-                        "spring": _round(d.tau_spring_nm),
-                        "damping": _round(d.tau_damping_nm),
-                        "gravity": _round(d.tau_gravity_nm),
-                        "integral": _round(d.tau_integral_nm),
-                        "integral_position": _round(d.tau_integral_position_nm),
-                        "integral_orientation": _round(d.tau_integral_orientation_nm),
-                        "constant": _round(d.tau_constant_nm),
-                        "avoidance": _round(d.tau_avoidance_nm),
-                        "redundancy": _round(d.tau_redundancy_nm),
-                        "load_share": _round(d.tau_load_share_nm),
-                        "total": _round(d.tau_total_nm),
-                    },
-                    "avoidance": {
-                        **self._avoidance_flags(),
-                        "min_distance_m": None
-                        if d.min_clearance_m is None
-                        else round(d.min_clearance_m, 4),
-                        "pair": d.active_pairs[0] if d.active_pairs else None,
-                        "pairs": list(d.active_pairs),
-                        "waypoint": d.waypoint_index,
-                        "waypoints": d.waypoint_count,
-                        "p_goal_world_m": None
-                        if d.p_goal_world_m is None
-                        else _round(d.p_goal_world_m),
-                    },
-                    "redundancy": {
-                        "enabled": self.options.get("redundancy", False),
-                        "load_sharing": self.options.get("load_sharing", False),
-                        "joint2_gravity_nm": round(d.joint2_gravity_nm, 4),
-                        "load_share_force_n": _round(d.load_share_force_n),
-                    },
-                }
-            )
-        else:
-            out.update(
-                {
-                    "p_ee_world_m": None,
-                    "y_ee_world": None,
-                    "position_error_m": None,
-                    "orientation_error_rad": None,
-                    "e_p_world_m": None,
-                    "within_margin": False,
-                    "saturated": None,
-                    "torques_nm": None,
-                    "avoidance": None,
-                    "redundancy": None,
-                }
-            )
-        return out
+        """The JSON form sent to clients and recorded: :func:`server.wire.frame_dict`."""
+        from server.wire import frame_dict  # the wire module imports this one
+
+        return frame_dict(self)
 
     def _avoidance_flags(self) -> dict[str, bool]:
         return {
