@@ -242,16 +242,6 @@ class Snapshot:
 
         return frame_dict(self)
 
-    def _avoidance_flags(self) -> dict[str, bool]:
-        return {
-            "enabled": self.options.get("avoidance", False),
-            "requested": self.options.get("avoidance_requested", False),
-        }
-
-
-def _round(a: npt.ArrayLike, digits: int = 5) -> list[float]:
-    return [round(float(x), digits) for x in np.asarray(a).ravel()]
-
 
 @dataclass(frozen=True)
 class _JointHold:
@@ -983,7 +973,7 @@ class ControlLoop:
                 self._event(
                     {
                         "type": "rejected",
-                        "command": type(command).__name__,
+                        "command": _VERBS.get(type(command), type(command).__name__.lower()),
                         "reason": f"the bus did not answer ({exc}); check it and try again",
                     }
                 )
@@ -1197,6 +1187,12 @@ class ControlLoop:
 
     def _event(self, record: dict[str, Any]) -> None:
         event = {"t_s": round(self.clock.now(), 3), **record}
+        if __debug__:
+            # Every event is one of the wire's models (server/wire.py): a made-up dict
+            # fails here, where it is made, not in a client. (Rare: a few per second.)
+            from server.wire import validate_event
+
+            validate_event(event)
         with self._shared.events_lock:
             self._shared.events.append(event)
             self._shared.events_total += 1
@@ -1258,6 +1254,17 @@ def _options_of(gains: Gains, has_obstacles: bool) -> dict[str, bool]:
         "redundancy": gains.redundancy_enabled,
         "load_sharing": gains.load_sharing_enabled,
     }
+
+
+#: The verb a ``rejected`` event names a command by (as the other refusals do).
+_VERBS: dict[type, str] = {
+    SetTarget: "setpoint",
+    Resume: "resume",
+    RecoverServo: "recover",
+    InjectFault: "inject",
+    AckAlarm: "ack",
+    ReleaseLatch: "release",
+}
 
 
 def _park_info(

@@ -32,7 +32,7 @@ from controller.impedance import Stage
 from controller.stall import StallCause
 from hardware.servos import SERVOS, ServoError
 from server.alarms import AlarmKind, Severity
-from server.loop import LoopState
+from server.safety import LoopState
 
 if TYPE_CHECKING:
     from server.loop import Snapshot

@@ -221,7 +221,9 @@ def test_every_event_of_a_real_run_is_a_wire_event_and_every_type_is_seen() -> N
 def test_the_run_covers_the_commands_and_outcomes_the_page_reacts_to() -> None:
     events = lockstep_run().events
     rejected = {e["command"] for e in events if e["type"] == "rejected"}
-    assert {"setpoint", "resume", "recover", "inject", "ack", "Resume"} <= rejected
+    assert {"setpoint", "resume", "recover", "inject", "ack"} <= rejected
+    # A command that found no bus is named by its verb too (the page matches on it).
+    assert all(c == c.lower() for c in rejected), rejected
     assert {e["outcome"] for e in events if e["type"] == "recover"} == {"refused", "done"}
     stages = {e["stage"] for e in events if e["type"] == "stage"}
     assert {"approach", "integrate", "stalled", "compliant", "hold"} <= stages
