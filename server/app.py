@@ -22,7 +22,6 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
-from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
@@ -34,6 +33,7 @@ from hardware.backend import ArmBackend
 from hardware.clock import Clock, RealTimeClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.console import Console
+from server.errors import TrustedHosts
 from server.loop import ClearTarget, ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 from server.missions import MissionStore, PointResult, PointState
 from server.recorder import Recorder
@@ -243,7 +243,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
     ):
         hosts.append(settings.host)
     # Also covers the WebSocket handshake (CORS does not); a rebinding page gets 400.
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=hosts)
+    app.add_middleware(TrustedHosts, allowed_hosts=hosts)
     from server.routes import router
 
     app.include_router(router)

@@ -9,7 +9,6 @@ imports either, so there is no cycle (``tests/server/test_imports.py``).
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
+from server.wire import frame_json
 
 
 @dataclass
@@ -61,7 +61,7 @@ class Console:
         """The JSON text of a snapshot, serialised once for all WebSocket clients."""
         seq, text = self._frame
         if seq != snapshot.seq:
-            text = json.dumps(snapshot.to_dict())
+            text = frame_json(snapshot)
             self._frame = (snapshot.seq, text)
         return text
 

@@ -43,6 +43,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import HTTPException, RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger(__name__)
@@ -533,3 +534,35 @@ def install_problem_handlers(app: FastAPI) -> None:
 
         app.add_exception_handler(kind, _plain)
     app.add_exception_handler(Exception, _unexpected)
+
+
+class TrustedHosts(TrustedHostMiddleware):
+    """Starlette's Host check (DNS rebinding: a page on another name gets 400), with its
+    refusal as problem details like every other error (Starlette sends plain text)."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await super().__call__(scope, receive, send)
+            return
+        refused = False
+
+        async def send_problem(message: Message) -> None:
+            nonlocal refused
+            if message["type"] == "http.response.start" and message["status"] == 400:
+                types = [v for k, v in message.get("headers", []) if k == b"content-type"]
+                if types and types[0].startswith(b"text/plain"):
+                    refused = True  # the check's own answer: sent as a problem below
+                    return
+            if not refused:
+                await send(message)
+            elif not message.get("more_body", False):
+                host = dict(scope.get("headers") or ()).get(b"host", b"").decode("latin-1")
+                answer = problem(
+                    400,
+                    f"this console does not answer to the host {host!r}: open it by one of "
+                    "its own names (settings: allowed_hosts)",
+                    instance=scope["path"],
+                )
+                await answer(scope, receive, send)
+
+        await super().__call__(scope, receive, send_problem)

@@ -254,17 +254,6 @@ class Health(BaseModel):
     uptime_s: float
 
 
-class StateFrame(BaseModel):
-    """``GET /api/state``: the latest snapshot, the same JSON as a ``/ws/state`` frame.
-
-    TODO(lead): a permissive stand-in (any members) until ``server/wire.py``'s
-    ``StateFrame`` lands: then use that model as the route's ``response_model`` and
-    delete this class.
-    """
-
-    model_config = ConfigDict(extra="allow")
-
-
 class WallOpening(BaseModel):
     """An opening (manhole, lightening hole) in a wall, in the wall's (u, v) [m]."""
 

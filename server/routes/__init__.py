@@ -10,6 +10,7 @@
 ``lease``      ``/api/lease`` (GET, POST, DELETE), ``/take``, ``/heartbeat``
 ``missions``   ``/api/missions``, ``/api/missions/{id}``, ``/{id}/cancel``
 ``sim``        ``/api/sim/fault``
+``schema``     ``/api/schema/state``, ``/api/schema/events`` (the wire's JSON Schemas)
 ``ws``         ``/ws/state`` (``?events=true``)
 =============  ==========================================================
 
@@ -22,7 +23,19 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from server.routes import alarms, gains, lease, missions, servos, setpoint, sim, state, stops, ws
+from server.routes import (
+    alarms,
+    gains,
+    lease,
+    missions,
+    schema,
+    servos,
+    setpoint,
+    sim,
+    state,
+    stops,
+    ws,
+)
 
 api = APIRouter(prefix="/api")
 for _module in (state, setpoint, stops, alarms, servos, gains, sim, lease, missions):
@@ -32,6 +45,7 @@ for _module in (state, setpoint, stops, alarms, servos, gains, sim, lease, missi
 #: state WebSocket.
 router = APIRouter()
 router.include_router(api)
+router.include_router(schema.router)  # its own /api prefix
 router.include_router(ws.router)
 
 __all__ = ["router"]

@@ -6,7 +6,6 @@ Open to observers (no token).
 from __future__ import annotations
 
 import time
-from typing import Any
 
 from fastapi import APIRouter, Request, status
 
@@ -22,11 +21,11 @@ from server.schemas import (
     ProposalModel,
     RailInfo,
     SceneInfo,
-    StateFrame,
     TankInfo,
     WallInfo,
     WallOpening,
 )
+from server.wire import StateFrame, state_frame
 
 router = APIRouter(tags=["state"])
 
@@ -58,17 +57,16 @@ def health(console: ConsoleDep) -> Health:
     )
 
 
-# TODO(lead): response_model=server.wire.StateFrame once it lands (schemas.StateFrame is
-# a permissive stand-in that accepts any members).
 @router.get("/state", response_model=StateFrame, responses={**OPEN, **problems(503)})
-def state(console: ConsoleDep) -> dict[str, Any]:
-    """The latest snapshot (the same JSON as ``/ws/state`` frames)."""
+def state(console: ConsoleDep) -> StateFrame:
+    """The latest snapshot (the same frame as ``/ws/state`` sends; its JSON Schema is
+    ``GET /api/schema/state``)."""
     snap = console.loop.latest()
     if snap is None:
         raise ApiProblem(
             status.HTTP_503_SERVICE_UNAVAILABLE, "the loop has not ticked yet", kind="not-ready"
         )
-    return snap.to_dict()
+    return state_frame(snap)
 
 
 @router.get("/tank", response_model=TankInfo, responses=OPEN)

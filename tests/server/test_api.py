@@ -115,6 +115,44 @@ def test_commands_need_the_token_and_the_lease(client: TestClient) -> None:
     assert client.post("/api/stop", headers=AUTH).status_code == 202
 
 
+def test_every_error_is_a_problem_document(client: TestClient) -> None:
+    """RFC 9457: ``application/problem+json`` with type, title, status, detail, instance,
+    and the members the page reads (``field``, ``extra``; ``errors`` for validation)."""
+    problem_keys = {"type", "title", "status", "detail", "instance", "field", "extra"}
+    sp = {"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75}
+    r = client.post("/api/setpoint", json=sp)
+    assert r.status_code == 401
+    assert r.headers["www-authenticate"].startswith("Bearer")
+    wrong = client.post("/api/setpoint", json=sp, headers={"Authorization": "Bearer nope"})
+    assert 'error="invalid_token"' in wrong.headers["www-authenticate"]
+    headers = lease(client)
+    answers = {
+        "unauthorized": r,
+        "wrong token": wrong,
+        "lease": client.post("/api/setpoint", json=sp, headers=AUTH),
+        "invalid target": client.post("/api/setpoint", json={**sp, "u_m": 9.0}, headers=headers),
+        "validation": client.post("/api/setpoint", json={**sp, "speed": 3}, headers=headers),
+        "not found": client.get("/api/missions/nope"),
+        "no route": client.get("/api/nothing-here"),
+        "method": client.put("/api/health"),
+    }
+    for name, answer in answers.items():
+        assert answer.headers["content-type"] == "application/problem+json", name
+        body = answer.json()
+        assert problem_keys <= set(body), (name, body)
+        assert body["status"] == answer.status_code, name
+        assert isinstance(body["detail"], str) and body["detail"], name
+        assert body["instance"].startswith("/api/"), name
+    assert [a.status_code for a in answers.values()] == [401, 401, 409, 422, 422, 404, 404, 405]
+    unreachable = client.post(
+        "/api/setpoint", json={"wall": "ceiling", "u_m": 0.1, "v_m": 2.9}, headers=headers
+    ).json()
+    assert unreachable["field"] == "target" and unreachable["extra"]["residual_m"] > 0
+    validation = answers["validation"].json()
+    assert validation["errors"][0]["loc"] == ["body", "speed"]
+    assert validation["field"] == "speed" and "speed" in validation["detail"]
+
+
 def test_a_setpoint_drives_the_stages_to_compliant_and_latched(client: TestClient) -> None:
     headers = lease(client)
     r = client.post(
@@ -286,7 +324,10 @@ def test_root_leads_somewhere_useful(client: TestClient) -> None:
 
 def test_a_foreign_host_header_is_refused(client: TestClient) -> None:
     """DNS rebinding: a page on evil.example resolving to 127.0.0.1 sends its own Host."""
-    assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 400
+    r = client.get("/api/health", headers={"Host": "evil.example"})
+    assert r.status_code == 400
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "evil.example" in r.json()["detail"]
 
 
 def test_confirming_a_proposal_needs_it_to_be_the_latest(tmp_path: Path) -> None:

@@ -63,10 +63,20 @@ def app_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]
 
 
 @pytest.fixture(scope="module")
-def headers(app_client: TestClient) -> dict[str, str]:
+def lease_id(app_client: TestClient) -> str:
     r = app_client.post("/api/lease", json={"holder": "hostile-test"}, headers=AUTH)
     assert r.status_code == 201, r.text
-    return {**AUTH, "X-Lease": r.json()["lease_id"]}
+    return str(r.json()["lease_id"])
+
+
+@pytest.fixture
+def headers(app_client: TestClient, lease_id: str) -> dict[str, str]:
+    """The token and the module's lease, kept fresh (the cases outlast its 10 s TTL on a
+    busy machine)."""
+    h = {**AUTH, "X-Lease": lease_id}
+    r = app_client.post("/api/lease/heartbeat", headers=h)
+    assert r.status_code == 200, r.text
+    return h
 
 
 # --- the routes and their bodies, from the OpenAPI --------------------------------------------

@@ -1,4 +1,6 @@
-"""Schemathesis against the console's own OpenAPI: no input makes the server fail (5xx).
+"""Schemathesis against the console's own OpenAPI: no input makes the server fail (5xx),
+and every answer is one the document declares — its status, its media type
+(``application/problem+json`` for errors), its schema and its headers.
 
 Runs with the token and a fresh lease, so generated commands reach the loop too.
 """
@@ -15,6 +17,12 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
 
 from server.app import create_app
 from server.settings import Settings
@@ -42,4 +50,41 @@ def test_no_input_breaks_the_server(case: schemathesis.Case, live: dict[str, str
     if case.path == "/api/lease" and case.method in ("DELETE",):
         pytest.skip("releasing the fuzzer's own lease only makes the rest 409")
     response = case.call(headers=live)
-    case.validate_response(response, checks=[not_a_server_error])
+    case.validate_response(response, checks=CHECKS)
+
+
+#: The server never fails, and the OpenAPI document is true of every answer.
+CHECKS = [
+    not_a_server_error,
+    status_code_conformance,
+    content_type_conformance,
+    response_schema_conformance,
+    response_headers_conformance,
+]
+
+
+def test_every_operation_declares_its_errors_as_problem_details() -> None:
+    """Each route's error statuses are in the document, as ``application/problem+json``
+    with the Problem schema; commands declare 401 and the bearer scheme."""
+    spec = _app.openapi()
+    assert spec["components"]["securitySchemes"]["ConsoleToken"] == {
+        "type": "http",
+        "scheme": "bearer",
+        "description": spec["components"]["securitySchemes"]["ConsoleToken"]["description"],
+    }
+    for path, operations in spec["paths"].items():
+        for method, op in operations.items():
+            name = f"{method.upper()} {path}"
+            ok = [c for c in op["responses"] if c.startswith("2")]
+            assert ok, name
+            for code in ok:
+                assert op["responses"][code]["content"]["application/json"]["schema"], name
+            errors = {c: r for c, r in op["responses"].items() if c[0] in "45"}
+            if not path.startswith("/api/schema/"):
+                assert errors, name
+            for code, answer in errors.items():
+                assert list(answer["content"]) == ["application/problem+json"], (name, code)
+                ref = answer["content"]["application/problem+json"]["schema"]["$ref"]
+                assert ref.endswith("/Problem"), (name, code)
+            if op.get("security"):
+                assert "401" in errors, name
