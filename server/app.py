@@ -10,11 +10,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import queue
 import threading
-import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -25,17 +23,18 @@ from fastapi.staticfiles import StaticFiles
 
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
-from controller.impedance import Stage
 from controller.model import ArmModel
-from controller.tank import Tank, load_tank
+from controller.tank import load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
 from hardware.clock import Clock, RealTimeClock
-from hardware.sim import SimConfig, SimulatedArm
+from hardware.sim import SimConfig
+from server.backends import build_backend
 from server.console import Console
 from server.errors import TrustedHosts
-from server.loop import ClearTarget, ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
-from server.missions import MissionStore, PointResult, PointState
+from server.loop import ControlLoop, Snapshot
+from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
+from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
@@ -123,20 +122,6 @@ class _RecorderFeed:
                 self._recorder.dump_alarm(event)
 
 
-def _build_backend(settings: Settings, tank: Tank, arm: ArmModel, clock: Clock) -> ArmBackend:
-    if settings.backend == "sim":
-        return SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=settings.seed))
-    from hardware.config import load_hardware_config
-    from hardware.dynamixel.driver import DynamixelArm
-
-    return DynamixelArm(
-        load_hardware_config(settings.hardware_file),
-        port=settings.port,
-        baud=settings.baud,
-        clock=clock,
-    )
-
-
 def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI:
     """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one)."""
 
@@ -145,7 +130,16 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
         clock = RealTimeClock()
-        arm_backend = backend or _build_backend(settings, tank, arm, clock)
+        arm_backend = backend or build_backend(
+            settings.backend,
+            clock=clock,
+            tank=tank,
+            arm=arm,
+            sim=SimConfig(seed=settings.seed),
+            hardware_file=settings.hardware_file,
+            port=settings.port,
+            baud=settings.baud,
+        )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         # One obstacle model for the law (avoidance), setpoint checks and the 3D view.
         obstacles = Obstacles.from_tank(tank, settings.carriage_m)
@@ -295,153 +289,80 @@ def _problem_media_types(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-async def _wait_latched(console: Console, setpoint_id: str, timeout_s: float) -> dict[str, Any]:
-    """Poll snapshots until the setpoint is latched on the wall, or a verdict against it
-    (a stop, a stall), or a timeout. ``ok`` comes with the errors at the latch."""
-    t0 = time.monotonic()
-    reached_at: float | None = None
-    mark = 0
-    while time.monotonic() - t0 < timeout_s:
-        mark, events = console.loop.events_since(mark)
-        for event in events:
-            if event.get("type") == "rejected" and event.get("setpoint_id") == setpoint_id:
-                # The loop refused it (a servo cannot hold the arm, a stop came first).
-                return {"ok": False, "refused": True, "detail": f"refused: {event['reason']}"}
-        snap = console.loop.latest()
-        if snap is not None:
-            if snap.state is not LoopState.RUNNING and snap.setpoint_id is None:
-                return {"ok": False, "detail": f"loop {snap.state.value}: {snap.reason}"}
-            stalled = getattr(snap, "stalled", None)
-            if stalled is not None and stalled.get("setpoint_id") == setpoint_id:
-                return {
-                    "ok": False,
-                    "stalled": True,
-                    "detail": f"stalled ({stalled['cause']}): {stalled['detail']}",
-                }
-            if snap.setpoint_id == setpoint_id:
-                d = snap.diagnostics
-                if d is not None and d.within_margin and reached_at is None:
-                    reached_at = time.monotonic() - t0
-                if snap.stage is Stage.COMPLIANT and snap.magnet_on and d is not None:
-                    return {
-                        "ok": True,
-                        "reached_s": reached_at or time.monotonic() - t0,
-                        "residual_m": d.position_error_m,
-                        "orientation_deg": math.degrees(d.orientation_error_rad),
-                    }
-        await asyncio.sleep(0.05)
-    return {"ok": False, "detail": f"not latched within {timeout_s:.0f} s"}
-
-
-def _alarms_since(snap: Snapshot | None, t_s: float) -> list[str]:
-    """Messages of the latched alarms raised or changed since ``t_s`` (loop clock): what
-    happened during one point, not what was already listed before it."""
-    if snap is None:
-        return []
-    return [a["message"] for a in snap.alarms if (a.get("updated_at_s") or 0.0) >= t_s]
-
-
 async def _mission_runner(console: Console) -> None:
-    """Missions, one at a time: for each point reach, latch, dwell, release, next."""
+    """Missions, one at a time, each run by :class:`server.mission_run.MissionRun` (the
+    same runner ``simulate`` uses), driven here at 20 Hz from the loop's snapshots and
+    events; the store records each point's start and verdict as they come."""
     while True:
         mission_id = await console.mission_queue.get()
         mission = await asyncio.to_thread(console.store.get, mission_id)
         if mission is None or mission_id in console.cancelled:
             continue
         await asyncio.to_thread(console.store.start, mission_id)
-        final = "done"
-        for idx, point in enumerate(mission.points):
+        # IK and the obstacle check for every point, once, off the event loop.
+        planned = await asyncio.to_thread(_plan_points, console, mission.points)
+        run = MissionRun(planned, setpoint_prefix=f"{mission_id}-{console.next_setpoint_id()}")
+        mark = console.loop.events_since(0)[0]
+        wall_clock: dict[int, datetime] = {}
+        while not run.done:
             if mission_id in console.cancelled:
-                final = "cancelled"
-                break
-            started = datetime.now(UTC)
-            await asyncio.to_thread(console.store.point_started, mission_id, idx)
-            try:
-                target = await asyncio.to_thread(
-                    wall_target,
-                    console.tank,
-                    console.arm,
-                    console.arm.create_data(),
-                    point.wall,
-                    point.u_m,
-                    point.v_m,
-                    obstacles=console.obstacles,
-                )
-            except (InvalidTargetError, UnreachableTargetError) as exc:
+                run.cancel()
+            mark, events = console.loop.events_since(mark)
+            for command in run.step(console.loop.latest(), events):
+                console.loop.submit(command)
+            for idx in run.take_started():
+                wall_clock[idx] = datetime.now(UTC)
+                await asyncio.to_thread(console.store.point_started, mission_id, idx)
+            for outcome in run.take_results():
+                result = _point_result(outcome, wall_clock.get(outcome.index))
                 await asyncio.to_thread(
-                    console.store.record_result,
-                    mission_id,
-                    idx,
-                    PointResult(
-                        state=PointState.FAILED,
-                        reached=False,
-                        detail=str(exc),
-                        started_at=started,
-                        finished_at=datetime.now(UTC),
-                    ),
+                    console.store.record_result, mission_id, outcome.index, result
                 )
-                continue
-            sp = console.next_setpoint_id()
-            before = console.loop.latest()
-            point_t0 = before.t_s if before is not None else 0.0
-            console.loop.submit(SetTarget(target=target, setpoint_id=sp))
-            outcome = await _wait_latched(console, sp, POINT_TIMEOUT_S)
-            snap = console.loop.latest()
-            alarms = _alarms_since(snap, point_t0)
-            if not outcome["ok"]:
-                await asyncio.to_thread(
-                    console.store.record_result,
-                    mission_id,
-                    idx,
-                    PointResult(
-                        state=PointState.STALLED if outcome.get("stalled") else PointState.FAILED,
-                        reached=False,
-                        detail=outcome["detail"],
-                        alarms=tuple(alarms),
-                        started_at=started,
-                        finished_at=datetime.now(UTC),
-                    ),
-                )
-                if outcome.get("refused") or (
-                    snap is not None and snap.state is not LoopState.RUNNING
-                ):
-                    final = "failed"  # the arm cannot go on to the next point
-                    console.loop.submit(ClearTarget())
-                    break
-                if not outcome.get("stalled"):  # a stalled point already holds
-                    console.loop.submit(ClearTarget())
-                continue
-            await asyncio.sleep(point.dwell_s)
-            snap = console.loop.latest()
-            offset = None
-            if snap is not None and snap.diagnostics is not None:
-                d = snap.diagnostics
-                offset = float(((d.p_ee_world_m - target.p_wall_world_m) ** 2).sum() ** 0.5)
-            alarms = _alarms_since(snap, point_t0)
-            console.loop.submit(ReleaseLatch(by="mission"))
-            await asyncio.to_thread(
-                console.store.record_result,
-                mission_id,
-                idx,
-                PointResult(
-                    state=PointState.REACHED,
-                    reached=True,
-                    time_to_margin_s=outcome["reached_s"],
-                    # The errors when the magnet latched, inside the margin; after the
-                    # dwell the magnet has pulled the tool onto the wall (latch_offset_m).
-                    residual_m=outcome["residual_m"],
-                    orientation_error_deg=outcome["orientation_deg"],
-                    latch_offset_m=offset,
-                    within_small_stroke=None if offset is None else offset <= 0.10,
-                    alarms=tuple(alarms),
-                    started_at=started,
-                    finished_at=datetime.now(UTC),
-                ),
+            if not run.done:
+                await asyncio.sleep(0.05)
+        if run.final != "cancelled":  # a cancel is recorded by the route
+            await asyncio.to_thread(console.store.finish, mission_id, run.final)
+
+
+def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[PlannedPoint]:
+    data = console.arm.create_data()
+    planned = []
+    for p in points:
+        target, error = None, ""
+        try:
+            target = wall_target(
+                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=console.obstacles
             )
-            await asyncio.sleep(0.5)
-        # Done with the wall: hold where the last release left the arm, with no setpoint
-        # that it would creep toward but never latch on again (a verdict stays shown).
-        last = console.loop.latest()
-        if last is not None and last.setpoint_id is not None:
-            console.loop.submit(ClearTarget())
-        await asyncio.to_thread(console.store.finish, mission_id, final)
+        except (InvalidTargetError, UnreachableTargetError) as exc:
+            error = str(exc)
+        planned.append(
+            PlannedPoint(
+                wall=p.wall, u_m=p.u_m, v_m=p.v_m, dwell_s=p.dwell_s, target=target, error=error
+            )
+        )
+    return planned
+
+
+_POINT_STATE = {
+    Outcome.REACHED: PointState.REACHED,
+    Outcome.STALLED: PointState.STALLED,
+    Outcome.FAILED: PointState.FAILED,
+}
+
+
+def _point_result(outcome: PointOutcome, started: datetime | None) -> PointResult:
+    return PointResult(
+        state=_POINT_STATE[outcome.outcome],
+        reached=outcome.outcome is Outcome.REACHED,
+        time_to_margin_s=outcome.time_to_margin_s,
+        # The errors when the magnet latched, inside the margin; after the dwell the
+        # magnet has pulled the tool onto the wall (latch_offset_m).
+        residual_m=outcome.residual_m,
+        orientation_error_deg=outcome.orientation_error_deg,
+        latch_offset_m=outcome.latch_offset_m,
+        within_small_stroke=outcome.within_small_stroke,
+        alarms=outcome.alarms,
+        started_at=started,
+        finished_at=datetime.now(UTC),
+        detail=outcome.detail,
+    )
