@@ -16,6 +16,13 @@ from server.wire import event_schema, state_schema
 
 router = APIRouter(prefix="/api", tags=["schema"])
 
+
+class SchemaResponse(JSONResponse):
+    """A JSON Schema document, sent with its own media type (as the OpenAPI says)."""
+
+    media_type = "application/schema+json"
+
+
 _SCHEMA_DOC: dict[int | str, dict[str, Any]] = {
     200: {
         "description": "A JSON Schema (draft 2020-12)",
@@ -24,14 +31,14 @@ _SCHEMA_DOC: dict[int | str, dict[str, Any]] = {
 }
 
 
-@router.get("/schema/state", response_class=JSONResponse, responses=_SCHEMA_DOC)
+@router.get("/schema/state", response_class=SchemaResponse, responses=_SCHEMA_DOC)
 def schema_state() -> dict[str, Any]:
     """The JSON Schema of a state frame (``/ws/state``, ``GET /api/state``, the
     recording's ``/state``)."""
     return state_schema()
 
 
-@router.get("/schema/events", response_class=JSONResponse, responses=_SCHEMA_DOC)
+@router.get("/schema/events", response_class=SchemaResponse, responses=_SCHEMA_DOC)
 def schema_events() -> dict[str, Any]:
     """The JSON Schema of a loop event (``/ws/state?events=true`` inside
     ``{"type": "event", "event": ...}``, the recording's ``/events``): a union
