@@ -21,6 +21,15 @@ What is drawn (all in the tank frame, z up, metres):
 * the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
 * after latching, the small stroke's 10 cm reach circle on the wall;
 * the latest proposal: green reachable, red not, grey still being checked.
+
+Readability (issue 14): each wall's name sits on that wall outside the arm's working
+sphere and off its image in the initial view (:func:`wall_label_points`), small, clear
+of the other names, and hidden while the tool or its label is near it; the tool's label
+stands above the tool, the proposal's below its point (beside or above it when the
+tool's label is there: :func:`proposal_label_placement`). viser's own panel is
+docked to the right edge and collapsed to a thin rail beside the canvas (the legend is
+on the console page), and viser's "software WebGL" notice, which covered the top left
+of the scene on a console PC without a GPU, is dismissed for every client.
 """
 
 from __future__ import annotations
@@ -55,10 +64,29 @@ FloatArray = npt.NDArray[np.float64]
 SCENE_RATE_HZ = 20.0
 #: Radius of the small stroke's reach around the latch point [m].
 SMALL_STROKE_REACH_M = 0.10
-#: Clicks closer together than this are ignored [s].
+#: Clicks closer together than this from one browser are ignored [s].
 MIN_CLICK_INTERVAL_S = 0.2
 #: Length of the drawn orientation cone [m].
 CONE_LENGTH_M = 0.12
+#: Vertical field of view of the initial camera [deg] (viser's default, made explicit:
+#: the label placement and its tests project through it).
+VIEW_FOV_DEG = 75.0
+#: Wall names: screen scale, and the distance to the tool under which one is hidden [m].
+WALL_LABEL_SCALE = 0.55
+WALL_LABEL_CLEARANCE_M = 0.3
+#: The tool's label stands this far above the tool, the proposal's this far below its
+#: point [m] (bottom- and top-anchored: they never overlap, even on the same spot).
+TOOL_LABEL_RISE_M = 0.05
+PROPOSAL_LABEL_DROP_M = 0.04
+#: Label sizes (screen scale) and viser's glyph size at scale 1, for the overlap checks;
+#: the smallest canvas the console shows (1400×900: the 3D view is about 865×280 px).
+TOOL_LABEL_SCALE = 0.8
+PROPOSAL_LABEL_SCALE = 0.8
+LABEL_CHAR_PX = 5.6
+LABEL_LINE_PX = 15.0
+VIEW_SIZE_PX = (860.0, 280.0)
+#: The id of viser's "software WebGL rendering detected" notification (BrowserWarning.tsx).
+VISER_SOFTWARE_GL_NOTICE = "webgl-software-rendering"
 
 STAGE_COLOURS: dict[Stage, tuple[int, int, int]] = {
     Stage.HOLD: (150, 150, 160),
@@ -154,6 +182,225 @@ def circle_segments(
         for a in np.linspace(0.0, 2.0 * math.pi, n + 1)
     ]
     return np.array([[pts[i], pts[i + 1]] for i in range(n)], dtype=np.float64)
+
+
+def initial_camera(tank: Tank, arm: ArmModel) -> tuple[FloatArray, FloatArray]:
+    """The initial camera's position and look-at point: outside the shell, looking at
+    the inner hull over the arm (the near walls are culled; a click at the centre of
+    the view lands on the inner hull)."""
+    size = np.max([w.corners_m().max(axis=0) for w in tank.walls], axis=0)
+    base = np.asarray(arm.T_world_base.translation, dtype=np.float64)
+    position = np.array([base[0], -0.6 * size[1], 1.1 * size[2]], dtype=np.float64)
+    look_at = np.array([base[0], size[1], base[2]], dtype=np.float64)
+    return position, look_at
+
+
+def project(
+    points_m: npt.ArrayLike,
+    camera_m: FloatArray,
+    look_at_m: FloatArray,
+    fov_deg: float = VIEW_FOV_DEG,
+) -> FloatArray:
+    """Points (n, 3) through a z-up pinhole camera: (n, 3) of (x, y) in units of the
+    half image height (y up; the image spans |y| <= 1 and |x| <= aspect) and the depth
+    (negative behind the camera)."""
+    pts = np.atleast_2d(np.asarray(points_m, dtype=np.float64))
+    forward = look_at_m - camera_m
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = pts - camera_m
+    depth = rel @ forward
+    f = 1.0 / math.tan(0.5 * math.radians(fov_deg))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = f * (rel @ right) / depth
+        y = f * (rel @ up) / depth
+    return np.column_stack([x, y, depth])
+
+
+def working_radius_m(arm: ArmModel, samples: int = 400, seed: int = 0) -> float:
+    """How far the tool gets from the arm's base over the joint ranges [m] (sampled):
+    the sphere where setpoints, the tool and proposals are drawn."""
+    rng = np.random.default_rng(seed)
+    model = arm.model
+    data = arm.create_data()
+    lo = np.maximum(model.lowerPositionLimit, -math.pi)
+    hi = np.minimum(model.upperPositionLimit, math.pi)
+    base = np.asarray(arm.T_world_base.translation)
+    best = 0.0
+    for _ in range(samples):
+        q = lo + (hi - lo) * rng.random(model.nq)
+        pin.framesForwardKinematics(model, data, q)
+        M = data.oMf[arm.ee_frame_id]
+        best = max(best, float(np.linalg.norm(np.asarray(M.translation) - base)))
+    return best
+
+
+Box = tuple[float, float, float, float]
+
+
+def label_box(at_px: npt.ArrayLike, text: str, scale: float, anchor: str) -> Box:
+    """The screen box (x0, y0, x1, y1; pixels, y down) a viser label of ``text`` at
+    ``scale`` covers when its ``anchor`` is at ``at_px`` (a one-line estimate from
+    viser's glyph size, a little generous)."""
+    w = LABEL_CHAR_PX * scale * max(1, len(text)) + 6.0
+    h = LABEL_LINE_PX * scale + 4.0
+    x, y = (float(c) for c in np.asarray(at_px, dtype=np.float64)[:2])
+    vertical, horizontal = anchor.split("-")
+    x0 = {"left": x, "center": x - 0.5 * w, "right": x - w}[horizontal]
+    y0 = {"top": y, "center": y - 0.5 * h, "bottom": y - h}[vertical]
+    return (x0, y0, x0 + w, y0 + h)
+
+
+def boxes_overlap(a: Box, b: Box, gap_px: float = 2.0) -> bool:
+    return not (
+        a[2] + gap_px <= b[0]
+        or b[2] + gap_px <= a[0]
+        or a[3] + gap_px <= b[1]
+        or b[3] + gap_px <= a[1]
+    )
+
+
+def to_px(
+    points_m: npt.ArrayLike,
+    camera_m: FloatArray,
+    look_at_m: FloatArray,
+    size_px: tuple[float, float] = VIEW_SIZE_PX,
+) -> FloatArray:
+    """Points through the initial camera onto a canvas of ``size_px`` (width, height):
+    (n, 3) of pixel x, pixel y (down) and depth."""
+    w, h = size_px
+    proj = project(points_m, camera_m, look_at_m)
+    return np.column_stack(
+        [0.5 * w + 0.5 * h * proj[:, 0], 0.5 * h - 0.5 * h * proj[:, 1], proj[:, 2]]
+    )
+
+
+def wall_label_points(
+    tank: Tank,
+    base_m: FloatArray,
+    keep_out_m: float,
+    camera_m: FloatArray,
+    look_at_m: FloatArray,
+    *,
+    size_px: tuple[float, float] = VIEW_SIZE_PX,
+) -> dict[str, FloatArray]:
+    """Where each wall's name goes: a solid point of that wall outside the arm's
+    working sphere (``keep_out_m`` about ``base_m``) and, in the initial view on a
+    canvas of ``size_px``, with its box inside the view, off the sphere's image (the
+    disc where the tool, its label, setpoints and proposals are drawn) and clear of
+    the names already placed, as near the wall's centre as that allows. Falls back, in
+    that order, to dropping the clearance, the disc, the view and the sphere."""
+    grid = np.linspace(0.06, 0.94, 23)
+    placed: dict[str, FloatArray] = {}
+    boxes: list[Box] = []
+    w_px, h_px = size_px
+    base_px = to_px(base_m, camera_m, look_at_m, size_px)[0]
+    f = 1.0 / math.tan(0.5 * math.radians(VIEW_FOV_DEG))
+    disc_px = 0.5 * h_px * f * keep_out_m / max(float(base_px[2]), 1e-6)
+
+    def off_disc(b: Box) -> bool:
+        nx = min(max(float(base_px[0]), b[0]), b[2])
+        ny = min(max(float(base_px[1]), b[1]), b[3])
+        return math.hypot(nx - base_px[0], ny - base_px[1]) > disc_px
+
+    for wall in tank.walls:
+        text = wall.name.replace("_", " ")
+        pts_l: list[FloatArray] = []
+        centre_l: list[float] = []
+        for fu in grid:
+            for fv in grid:
+                u, v = fu * wall.size_u_m, fv * wall.size_v_m
+                if wall.opening_at(u, v) is None:
+                    pts_l.append(wall.point(u, v))
+                    centre_l.append(math.hypot(fu - 0.5, fv - 0.5))
+        pts, centre_d = np.array(pts_l), np.array(centre_l)
+        px = to_px(pts, camera_m, look_at_m, size_px)
+        cand_boxes = [label_box(q, text, WALL_LABEL_SCALE, "center-center") for q in px]
+        outside = np.linalg.norm(pts - base_m, axis=1) > keep_out_m
+        in_view = np.array(
+            [
+                q[2] > 0.05 and b[0] > 4 and b[1] > 4 and b[2] < w_px - 4 and b[3] < h_px - 4
+                for q, b in zip(px, cand_boxes, strict=True)
+            ]
+        )
+        clear = np.array([not any(boxes_overlap(b, o) for o in boxes) for b in cand_boxes])
+        away = np.array([off_disc(b) for b in cand_boxes])
+        i = 0
+        masks = (
+            outside & in_view & away & clear,
+            outside & in_view & clear,
+            outside & in_view,
+            outside,
+            np.ones_like(outside),
+        )
+        for mask in masks:
+            if mask.any():
+                i = int(np.argmin(np.where(mask, centre_d, np.inf)))
+                break
+        placed[wall.name] = pts[i]
+        if px[i, 2] > 0:
+            boxes.append(cand_boxes[i])
+    return placed
+
+
+def wall_label_layout(tank: Tank, arm: ArmModel) -> dict[str, FloatArray]:
+    """The view's wall names: :func:`wall_label_points` for the initial camera, kept
+    out of the arm's working sphere with a 15 % margin."""
+    camera, look_at = initial_camera(tank, arm)
+    base = np.asarray(arm.T_world_base.translation, dtype=np.float64)
+    return wall_label_points(tank, base, 1.15 * working_radius_m(arm), camera, look_at)
+
+
+def _camera_axes(camera_m: FloatArray, look_at_m: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The world directions of the screen's right and up for a z-up camera."""
+    forward = look_at_m - camera_m
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    return right, np.cross(right, forward)
+
+
+def tool_label_box(
+    p_ee_m: FloatArray,
+    text: str,
+    camera_m: FloatArray,
+    look_at_m: FloatArray,
+    size_px: tuple[float, float] = VIEW_SIZE_PX,
+) -> Box:
+    """The tool label's box in the initial view (above the tool, bottom-anchored)."""
+    rise = np.array([0.0, 0.0, TOOL_LABEL_RISE_M])
+    at = to_px(p_ee_m + rise, camera_m, look_at_m, size_px)[0]
+    return label_box(at, text, TOOL_LABEL_SCALE, "bottom-center")
+
+
+def proposal_label_placement(
+    p_m: FloatArray,
+    text: str,
+    avoid: list[Box],
+    camera_m: FloatArray,
+    look_at_m: FloatArray,
+    offset_m: float = PROPOSAL_LABEL_DROP_M,
+    size_px: tuple[float, float] = VIEW_SIZE_PX,
+) -> tuple[FloatArray, str]:
+    """Where the proposal's label goes relative to its point (a world offset) and its
+    anchor: below the point, else right of it, left of it, above it, whichever first
+    keeps its box, in the initial view, off the boxes in ``avoid`` (the tool's label);
+    else below, twice as far."""
+    right, up = _camera_axes(camera_m, look_at_m)
+    options = [
+        (-up, "top-center"),
+        (right, "center-left"),
+        (-right, "center-right"),
+        (up, "bottom-center"),
+    ]
+    for direction, anchor in options:
+        at = to_px(p_m + offset_m * direction, camera_m, look_at_m, size_px)[0]
+        box = label_box(at, text, PROPOSAL_LABEL_SCALE, anchor)
+        if not any(boxes_overlap(box, b) for b in avoid):
+            return offset_m * direction, anchor
+    return -2.0 * offset_m * up, "top-center"
 
 
 # ------------------------------------------------------------------ proposals
@@ -329,7 +576,10 @@ class SceneView:
         self._latch_point: FloatArray | None = None
         self._cone_for: str | None = None  # the setpoint the margin cone was drawn for
         self._proposal_dirty = threading.Event()
-        self._last_click_s = -math.inf
+        self._last_click_s: dict[int, float] = {}  # per browser (viser client id)
+        self._wall_labels: list[tuple[Any, FloatArray, Box]] = []  # handle, where, box
+        self._camera = initial_camera(tank, arm)
+        self._tool_box: Box | None = None  # the tool label's box in the initial view
         self.redraws = 0
 
     # -------------------------------------------------------------- lifecycle
@@ -359,18 +609,38 @@ class SceneView:
         log.info("3D view on %s", self.url)
 
     def _build(self) -> None:
-        self._server.scene.set_up_direction("+z")
+        server = self._server
+        # Clicks first: viser streams each message to the browsers already connected (a
+        # page left open across a restart reconnects at once), so a wall drawn before
+        # this registration would be a wall whose click the browser drops (viser's
+        # client engages a scene click only once ScenePointerEnableMessage is in).
+        server.scene.on_click()(self._on_click)
+        server.scene.set_up_direction("+z")
         # No share button: it would open a tunnel to the internet.
-        self._server.gui.configure_theme(
-            control_layout="floating", dark_mode=True, show_logo=False, show_share_button=False
-        )
-        self._server.gui.add_markdown(
+        server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False)
+        # The panel docked to the right edge and collapsed: a thin rail beside the
+        # canvas instead of a box over the scene's top right (the legend is on the page).
+        server.gui.main_panel.dock_right()
+        server.gui.main_panel.minimize()
+        server.gui.add_markdown(
             "**Click a wall** to propose a setpoint; confirm it on the console page. "
             "Tool colour: grey hold, blue approach, orange integrate, green compliant."
         )
+        server.on_client_connect(self._on_connect)
         self._build_static()
-        self._server.scene.on_click()(self._on_click)
         self.proposals.on_change(lambda _: self._proposal_dirty.set())
+
+    @staticmethod
+    def _on_connect(client: Any) -> None:
+        """Dismiss viser's "software WebGL rendering detected" notice in this browser: it
+        never closes by itself and covers the scene's top left (where a first click on
+        the aft bulkhead or the ceiling then lands on the notice, not on the wall). A
+        console PC without a GPU renders in software by design."""
+        from viser import _messages  # the message viser's own NotificationHandle.remove sends
+
+        client._websock_connection.queue_message(
+            _messages.RemoveNotificationMessage(VISER_SOFTWARE_GL_NOTICE)
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -394,11 +664,12 @@ class SceneView:
         tank = self.tank
         # The camera outside the shell, looking at the inner hull over the arm: the near
         # walls are culled, a click at the centre lands on the inner hull.
-        size = np.max([w.corners_m().max(axis=0) for w in tank.walls], axis=0)
-        base = np.asarray(self.arm.T_world_base.translation)
+        position, look_at = self._camera
         cam = self._server.initial_camera
-        cam.position = (float(base[0]), float(-0.6 * size[1]), float(1.1 * size[2]))
-        cam.look_at = (float(base[0]), float(size[1]), float(base[2]))
+        cam.fov = math.radians(VIEW_FOV_DEG)
+        cam.position = tuple(float(x) for x in position)
+        cam.look_at = tuple(float(x) for x in look_at)
+        label_at = wall_label_layout(tank, self.arm)
         scene.add_light_ambient("/light/ambient", intensity=0.6)
         scene.add_light_directional(
             "/light/sun", intensity=1.2, wxyz=_wxyz(_frame_z_along(np.array([0.3, -0.4, 1.0])))
@@ -414,12 +685,21 @@ class SceneView:
                 flat_shading=True,
                 receive_shadow=0.3,
             )
-            scene.add_label(
+            at = label_at[wall.name]
+            handle = scene.add_label(
                 f"/tank/labels/{wall.name}",
                 wall.name.replace("_", " "),
-                position=tuple(wall.point(0.5 * wall.size_u_m, 0.5 * wall.size_v_m)),
-                font_screen_scale=0.7,
+                position=tuple(float(x) for x in at),
+                font_screen_scale=WALL_LABEL_SCALE,
+                anchor="center-center",
             )
+            box = label_box(
+                to_px(at, *self._camera)[0],
+                wall.name.replace("_", " "),
+                WALL_LABEL_SCALE,
+                "center-center",
+            )
+            self._wall_labels.append((handle, np.asarray(at, dtype=np.float64), box))
         for capsule in (tank.rail, *tank.pipes):
             axis = capsule.end_m - capsule.start_m
             colour = RAIL_COLOUR if capsule.name.startswith("rail") else PIPE_COLOUR
@@ -463,7 +743,10 @@ class SceneView:
             self._links.append((i, handle, link))
         h = self._handles
         h["ee"] = scene.add_icosphere("/ee/marker", radius=0.025, color=STAGE_COLOURS[Stage.HOLD])
-        h["ee_label"] = scene.add_label("/ee/label", "hold", font_screen_scale=0.9)
+        # Above the tool: anchored at its bottom centre, a little over the marker.
+        h["ee_label"] = scene.add_label(
+            "/ee/label", "hold", font_screen_scale=TOOL_LABEL_SCALE, anchor="bottom-center"
+        )
         h["sp_frame"] = scene.add_frame(
             "/setpoint/frame", axes_length=0.08, axes_radius=0.004, visible=False
         )
@@ -485,10 +768,16 @@ class SceneView:
     # -------------------------------------------------------------- updating
 
     def _on_click(self, event: Any) -> None:
+        # Per browser: a flood from the (unauthenticated) view port costs nothing, and
+        # one browser's click never swallows another's.
         now = time.monotonic()
-        if now - self._last_click_s < MIN_CLICK_INTERVAL_S:
-            return  # a click flood from the (unauthenticated) view port costs nothing
-        self._last_click_s = now
+        client = int(getattr(event, "client_id", 0) or 0)
+        if now - self._last_click_s.get(client, -math.inf) < MIN_CLICK_INTERVAL_S:
+            log.debug("3D view click within %.1f s of the last one ignored", MIN_CLICK_INTERVAL_S)
+            return
+        if len(self._last_click_s) > 64:
+            self._last_click_s.clear()
+        self._last_click_s[client] = now
         try:
             self.proposals.propose_ray(event.ray_origin, event.ray_direction)
         except InvalidTargetError as exc:
@@ -548,7 +837,18 @@ class SceneView:
             if snap.magnet_on:
                 text += "  magnet ON"
             h["ee_label"].text = text
-            h["ee_label"].position = tuple(p_ee + np.array([0.0, 0.0, 0.05]))
+            h["ee_label"].position = tuple(p_ee + np.array([0.0, 0.0, TOOL_LABEL_RISE_M]))
+            # A wall's name near the tool, or under the tool's label in the initial view,
+            # would sit on the tool's label: hide it there.
+            tool_box = tool_label_box(p_ee, text, *self._camera)
+            self._tool_box = tool_box
+            for handle, at, box in self._wall_labels:
+                visible = bool(
+                    np.linalg.norm(at - p_ee) > WALL_LABEL_CLEARANCE_M
+                    and not boxes_overlap(box, tool_box)
+                )
+                if handle.visible != visible:
+                    handle.visible = visible
             self._draw_setpoint(snap, p_ee)
         self.redraws += 1
 
@@ -655,11 +955,24 @@ class SceneView:
             if proposal.reachable
             else "NOT reachable"
         )
+        # Below the point, top-anchored (the tool's label stands above the tool, so the
+        # two stay apart once the tool is there), unless the tool's label is just below:
+        # then beside or above it. The offset is in the node's frame.
+        text = (
+            f"proposal {proposal.id}: {proposal.wall} ({proposal.u_m:.2f}, {proposal.v_m:.2f}) "
+            f"{verdict}"
+        )
+        avoid = [box for handle, _, box in self._wall_labels if handle.visible]
+        if self._tool_box is not None:
+            avoid.append(self._tool_box)
+        offset, anchor = proposal_label_placement(p, text, avoid, *self._camera)
+        R = _frame_z_along(n)
         scene.add_label(
             "/proposal/label",
-            f"proposal {proposal.id}: {proposal.wall} ({proposal.u_m:.2f}, {proposal.v_m:.2f}) "
-            f"{verdict}",
-            position=(0.0, 0.0, 0.05),
+            text,
+            position=tuple(float(x) for x in R.T @ offset),
+            font_screen_scale=PROPOSAL_LABEL_SCALE,
+            anchor=anchor,
         )
         h["proposal"] = node
 
