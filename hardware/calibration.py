@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sysconfig
 from collections.abc import Iterable
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
@@ -1062,9 +1063,13 @@ def write_offsets(
         The configuration that was written.
 
     Raises:
-        ValueError: The result is not identifiable and ``force`` is false, or the
-            servo directions in ``config`` differ from the ones the fit used.
+        ValueError: The result is not identifiable and ``force`` is false, the servo
+            directions in ``config`` differ from the ones the fit used, or ``path`` is
+            inside an installed package (site-packages: replaced by the next install,
+            often read-only); ``roboship calibrate --write`` writes to the data
+            directory instead.
     """
+    _refuse_installed_location(Path(path))
     if not result.identifiable and not force:
         bad = [j.name for j in result.joints if not j.identifiable]
         bad += [p.name for p in result.parameters if not p.identifiable and "offset" not in p.name]
@@ -1087,6 +1092,20 @@ def write_offsets(
     )
     save_hardware_config(new, path)
     return new
+
+
+def _refuse_installed_location(path: Path) -> None:
+    target = path.expanduser().absolute().resolve()
+    installed = {Path(sysconfig.get_path(key)).resolve() for key in ("purelib", "platlib")}
+    if any(target.is_relative_to(root) for root in installed) or {
+        "site-packages",
+        "dist-packages",
+    } & set(target.parts):
+        raise ValueError(
+            f"refusing to write {path}: it is inside an installed package (site-packages); "
+            "write a copy outside it (--hardware FILE) or leave --hardware out to write "
+            "arm.toml in the data directory"
+        )
 
 
 # --- synthetic logs --------------------------------------------------------------------

@@ -35,13 +35,14 @@ from server.errors import TrustedHosts
 from server.loop import ControlLoop, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
+from server.paths import web_dir
 from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
 
 log = logging.getLogger(__name__)
-WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+WEB_DIR = web_dir()  # server/web in a wheel, the top-level web/ in a checkout
 #: Longest a mission waits for one point to latch [s].
 POINT_TIMEOUT_S = 60.0
 

@@ -9,25 +9,100 @@ Subcommands:
     report       PNG figures (the report's kinds) from an MCAP recording
     recording    ``recording repair FILE``: a recording left unfinished (kill -9, power
                  cut) rewritten with its summary and index
+
+Global options (before the command): ``--log-level`` (default ``info``, or
+``ROBOSHIP_LOG_LEVEL``) and ``--version``. Exit codes: 0 done, 2 bad input (one line on
+stderr naming the field), 130 interrupted (Ctrl-C); ``simulate`` 3 stalled,
+``calibrate`` 1 not identifiable.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import os
+import signal
 import socket
 import sys
+import threading
 from collections.abc import Sequence
+from importlib import metadata
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
-from controller.errors import InvalidTargetError, ModelFileError, UnreachableTargetError
-from hardware.errors import BackendError
+from controller.errors import RoboshipError
+from server.paths import calibrated_hardware_file, resolve_data_dir
 
 EXIT_BAD_INPUT = 2
 #: ``simulate``: the loop gave up on the setpoint (a stall verdict, with its cause).
 EXIT_STALLED = 3
+#: Interrupted by SIGINT (Ctrl-C): 128 + 2, as a shell reports it.
+EXIT_INTERRUPTED = 130
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+#: Loggers that follow ``--log-level``; everything else (numba, matplotlib, asyncio,
+#: websockets, ...) logs warnings and above only.
+OWN_LOGGERS = ("controller", "hardware", "server", "uvicorn")
+
+log = logging.getLogger("server.cli")
+
+
+def configure_logging(level: str) -> None:
+    """Configure logging for the process: the one place that does (libraries only
+    call ``logging.getLogger(__name__)``). Called by :func:`main` alone.
+
+    Args:
+        level: One of :data:`LOG_LEVELS`: the level of the project's loggers and
+            uvicorn's; third-party loggers stay at warning; uvicorn's per-request
+            access log shows at ``debug`` only.
+    """
+    numeric = logging.getLevelNamesMapping()[level.upper()]
+    handler = logging.StreamHandler()  # stderr
+    handler.setFormatter(
+        logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S")
+    )
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(max(numeric, logging.WARNING))
+    for name in OWN_LOGGERS:
+        logging.getLogger(name).setLevel(numeric)
+    access = numeric if numeric <= logging.DEBUG else max(numeric, logging.WARNING)
+    logging.getLogger("uvicorn.access").setLevel(access)
+
+
+def _version() -> str:
+    try:
+        return metadata.version("roboship")
+    except metadata.PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed)"
+
+
+def _log_level_option(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument(
+        "--log-level",
+        type=str.lower,
+        choices=LOG_LEVELS,
+        default=default,
+        help="log level of the console's messages on stderr (default: info, or ROBOSHIP_LOG_LEVEL)",
+    )
+
+
+def _global_parser() -> argparse.ArgumentParser:
+    """The options that come before the command (``roboship --log-level debug serve``)."""
+    p = argparse.ArgumentParser(add_help=False)
+    _log_level_option(p, os.environ.get("ROBOSHIP_LOG_LEVEL", "info").lower())
+    p.add_argument("--version", action="version", version=f"roboship {_version()}")
+    return p
+
+
+def _split_global(raw: list[str]) -> tuple[list[str], list[str]]:
+    """``raw`` as (the global options, the command and its arguments)."""
+    i = 0
+    while i < len(raw) and raw[i].startswith("-"):
+        i += 2 if raw[i] == "--log-level" else 1
+    return raw[:i], raw[i:]
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -97,12 +172,20 @@ def _option_kwargs(args: argparse.Namespace) -> dict[str, bool | None]:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="roboship", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="roboship",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        parents=[_global_parser()],
     )
+    # Also accepted after an argparse-parsed command (``roboship serve --log-level debug``);
+    # SUPPRESS keeps the global value when it is not given there.
+    after = argparse.ArgumentParser(add_help=False)
+    _log_level_option(after, argparse.SUPPRESS)
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser(
         "simulate",
+        parents=[after],
         help="one wall setpoint on the simulator, headless",
         description="Run one wall setpoint to its verdict. Exit codes: 0 the run ended "
         "(see 'reached'/'latched'), 2 the setpoint was refused, 3 the loop gave up on it "
@@ -125,10 +208,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--port", default=None, help="serial device for --backend dynamixel")
     sim.add_argument("--baud", type=int, default=None, help="baud rate for --backend dynamixel")
-    sim.add_argument("--hardware", default=None, help="hardware file (IDs, offsets)")
+    sim.add_argument(
+        "--hardware",
+        default=None,
+        help="hardware file for --backend dynamixel (default: the data directory's "
+        "calibrated arm.toml if there is one, else the packaged one)",
+    )
+    sim.add_argument("--data-dir", default=None, help="where to look for the calibrated arm.toml")
     _add_controller_options(sim)
 
-    serve = sub.add_parser("serve", help="the console: control loop, REST/WebSocket API, page")
+    serve = sub.add_parser(
+        "serve", parents=[after], help="the console: control loop, REST/WebSocket API, page"
+    )
     serve.add_argument(
         "--backend",
         choices=("sim", "dynamixel"),
@@ -142,7 +233,10 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--viser-port", type=int, default=None, help="3D view port (8080)")
     serve.add_argument("--config", default=None, help="settings TOML file")
     serve.add_argument(
-        "--data-dir", default=None, help="missions database and recordings (roboship-data)"
+        "--data-dir",
+        default=None,
+        help="missions database, recordings, calibrated arm.toml (default: "
+        "$XDG_DATA_HOME/roboship or ~/.local/share/roboship; or ROBOSHIP_DATA_DIR)",
     )
     serve.add_argument("--mode", choices=("seed", "improved"), default=None)
     _add_option_flags(serve)
@@ -159,6 +253,7 @@ def _parser() -> argparse.ArgumentParser:
     rec_sub = rec.add_subparsers(dest="recording_command", required=True)
     repair = rec_sub.add_parser(
         "repair",
+        parents=[after],
         help="rewrite an unfinished recording with its summary and index",
         description="A recording cut by kill -9 or a power cut has no summary, index or "
         "footer: indexed readers (mcap's make_reader, Foxglove) refuse it. This reads "
@@ -177,7 +272,9 @@ def _parser() -> argparse.ArgumentParser:
     repair.add_argument(
         "--force", action="store_true", help="even if a running console still records to it"
     )
-    cal = sub.add_parser("calibrate", help="actuator offsets from a motion-capture log (app. B)")
+    cal = sub.add_parser(
+        "calibrate", parents=[after], help="actuator offsets from a motion-capture log (app. B)"
+    )
     cal.add_argument("log", help="CSV: t_s, j1_counts..j6_counts, pivot_x_m..pivot_z_m[, m1..m4]")
     cal.add_argument(
         "--pivot",
@@ -187,12 +284,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     cal.add_argument("--estimate-pivot", action="store_true", help="also fit the pivot")
     cal.add_argument("--estimate-base", action="store_true", help="also fit the base pose")
-    cal.add_argument("--hardware", default=None, help="hardware file (default: packaged)")
-    cal.add_argument("--write", action="store_true", help="write the offsets into it")
+    cal.add_argument(
+        "--hardware",
+        default=None,
+        help="hardware file to calibrate against and, with --write, to write (default: "
+        "the data directory's arm.toml if there is one, else the packaged one)",
+    )
+    cal.add_argument(
+        "--write",
+        action="store_true",
+        help="write the offsets: into --hardware FILE if given, else into arm.toml in the "
+        "data directory (never into the installed package)",
+    )
+    cal.add_argument("--data-dir", default=None, help="data directory (see 'serve --data-dir')")
     cal.add_argument("--force", action="store_true", help="write even if not identifiable")
     cal.add_argument("--json", action="store_true", help="print one JSON object")
 
-    camp = sub.add_parser("campaign", help="many reachable wall setpoints, aggregate figures")
+    camp = sub.add_parser(
+        "campaign", parents=[after], help="many reachable wall setpoints, aggregate figures"
+    )
     camp.add_argument("--n", type=int, default=20, help="number of setpoints")
     camp.add_argument("--seed", type=int, default=0, help="seed of the draw and the arms")
     camp.add_argument(
@@ -252,6 +362,15 @@ def _print_summary(summary: dict[str, Any]) -> None:
     )
 
 
+def _hardware_file(given: str | None, data_dir: str | None) -> str | None:
+    """``--hardware`` if given, else the data directory's calibrated file if there is
+    one, else ``None`` (the packaged file)."""
+    if given is not None:
+        return given
+    calibrated = calibrated_hardware_file(resolve_data_dir(data_dir))
+    return str(calibrated) if calibrated.is_file() else None
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from server.simulate import Scenario, run_scenario
 
@@ -275,6 +394,10 @@ def _simulate(args: argparse.Namespace) -> int:
         avoidance=args.avoidance,
         redundancy=args.redundancy,
         load_sharing=args.load_sharing,
+        backend=args.backend,
+        port=args.port,
+        baud=args.baud,
+        hardware_path=_hardware_file(args.hardware, args.data_dir),
     )
     if args.trace:
         with open(args.trace, "w", newline="") as trace:
@@ -371,7 +494,14 @@ def _calibrate(args: argparse.Namespace) -> int:
     )
     from hardware.config import DEFAULT_HARDWARE_PATH, load_hardware_config
 
-    config_path = args.hardware or DEFAULT_HARDWARE_PATH
+    # Read the file the driver would use; write the one given, else the data
+    # directory's (the packaged file may sit read-only in site-packages).
+    target = (
+        Path(args.hardware)
+        if args.hardware
+        else calibrated_hardware_file(resolve_data_dir(args.data_dir))
+    )
+    config_path = target if args.hardware or target.is_file() else DEFAULT_HARDWARE_PATH
     config = load_hardware_config(config_path)
     log = load_mocap_log(args.log)
     result = calibrate(
@@ -389,11 +519,13 @@ def _calibrate(args: argparse.Namespace) -> int:
         print(format_report(result, area))
     if args.write:
         try:
-            write_offsets(result, config, config_path, force=args.force)
-        except ValueError as exc:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_offsets(result, config, target, force=args.force)
+        except (ValueError, OSError) as exc:
             print(f"roboship calibrate: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-        print(f"offsets written to {config_path}", file=sys.stderr)
+        note = "" if args.hardware else " (read by 'serve' and 'simulate' from there)"
+        print(f"offsets written to {target.absolute()}{note}", file=sys.stderr)
     return 0 if result.identifiable else 1
 
 
@@ -419,16 +551,30 @@ def _serve(args: argparse.Namespace) -> int:
         if v is not None
     }
     settings = Settings.load(args.config, **overrides)
-    if settings.backend == "dynamixel" and not settings.port:
-        from hardware.config import load_hardware_config
+    # The files the lifespan reads, checked here: a bad one is one line and exit 2, not
+    # a traceback from inside uvicorn's startup.
+    from controller.tank import load_tank
+    from hardware.config import load_hardware_config
 
-        if not load_hardware_config(settings.hardware_file).bus.port:
+    load_tank(settings.tank_file)
+    if settings.backend == "dynamixel":
+        hardware = load_hardware_config(settings.hardware_file)
+        if not settings.port and not hardware.bus.port:
             print(
                 "roboship serve: --backend dynamixel needs --port DEVICE (or bus.port in the "
                 "hardware file); it never falls back to the simulator",
                 file=sys.stderr,
             )
             return EXIT_BAD_INPUT
+    try:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(
+            f"roboship serve: data directory {settings.data_dir}: {exc.strerror or exc} "
+            "(choose another with --data-dir or ROBOSHIP_DATA_DIR)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
     # Hand the GIL over every 0.5 ms instead of 5 ms: the control-loop thread waits
     # less behind the web server's and the recorder's Python work.
     sys.setswitchinterval(0.0005)
@@ -436,6 +582,9 @@ def _serve(args: argparse.Namespace) -> int:
     url = f"http://{'localhost' if host in ('127.0.0.1', '0.0.0.0') else host}:{settings.http_port}"
     print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")
     print(f"  API docs {url}/docs ; commands need 'Authorization: Bearer {settings.token}'")
+    print(f"  data in {settings.data_dir}")
+    if settings.backend == "dynamixel":
+        print(f"  hardware file {settings.hardware_file or 'packaged'}")
     # Bind the HTTP port before anything starts: uvicorn would bind only after the
     # lifespan (loop started, torque on, recording file created), then give up.
     try:
@@ -452,7 +601,8 @@ def _serve(args: argparse.Namespace) -> int:
             create_app(settings),
             host=host,
             port=settings.http_port,
-            log_level="warning",
+            # Logging is configure_logging's: uvicorn's loggers propagate to its handler.
+            log_config=None,
             ws_max_size=65536,
         )
         uvicorn.Server(config).run(sockets=[sock])
@@ -491,20 +641,95 @@ def _recording(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Interrupt:
+    """SIGINT → :class:`KeyboardInterrupt`, as Python's default does, and remembered:
+    a command that catches it (the bus emulator; uvicorn, which shuts down and raises
+    the signal again) still exits with :data:`EXIT_INTERRUPTED`."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._previous: Any = None
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.seen = True
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> _Interrupt:
+        # As Python itself: a SIGINT the parent ignores (``nohup``, ``cmd &`` in a
+        # script) stays ignored; off the main thread signals are not ours to set.
+        if (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+        ):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``roboship`` console script."""
+    """Entry point of the ``roboship`` console script.
+
+    Returns:
+        The exit code; :data:`EXIT_INTERRUPTED` after Ctrl-C, without a traceback.
+    """
     raw = list(sys.argv[1:] if argv is None else argv)
-    if raw[:1] == ["report"]:
-        from server import report
+    with _Interrupt() as interrupt:
+        try:
+            code = _run(raw)
+        except KeyboardInterrupt:
+            code = EXIT_INTERRUPTED
+    if not interrupt.seen and code != EXIT_INTERRUPTED:
+        return code
+    print("roboship: interrupted", file=sys.stderr)
+    if interrupt.seen:
+        # The command has cleaned up (its finally blocks ran). Leave now: a
+        # KeyboardInterrupt that crossed an ``exec`` of source text (dataclasses and
+        # namedtuples build methods so, at import time) makes CPython kill the process
+        # with SIGINT at exit even though it was caught, so the status would be -2, not
+        # 130, depending on when Ctrl-C came.
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED)
+    return EXIT_INTERRUPTED
 
-        return int(report.main(raw[1:]))
-    if raw[:1] == ["emulate-bus"]:
-        # Its options are the emulator's own; hand them over untouched.
-        from hardware.dynamixel import emulator
 
-        return int(emulator.main(raw[1:]))
-    args = _parser().parse_args(raw)
+def _run(raw: list[str]) -> int:
+    head, tail = _split_global(raw)
+    passthrough = tail[:1] in (["report"], ["emulate-bus"]) and not {
+        "-h",
+        "--help",
+        "--version",
+    } & set(head)
+    if passthrough:
+        # Their options are their own; hand them over untouched.
+        args = _global_parser().parse_args(head)
+        args.command = tail[0]
+    else:
+        args = _parser().parse_args(raw)
+    if args.log_level not in LOG_LEVELS:  # argparse does not check a default
+        print(
+            f"roboship: ROBOSHIP_LOG_LEVEL={os.environ.get('ROBOSHIP_LOG_LEVEL')!r}: must be "
+            f"one of {', '.join(LOG_LEVELS)}",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    configure_logging(args.log_level)
+    log.debug(
+        "roboship %s %s (pid %d, version %s)", args.command, tail[1:], os.getpid(), _version()
+    )
     try:
+        if args.command == "report":
+            from server import report
+
+            return int(report.main(tail[1:]))
+        if args.command == "emulate-bus":
+            from hardware.dynamixel import emulator
+
+            return int(emulator.main(tail[1:]))
         if args.command == "simulate":
             return _simulate(args)
         if args.command == "campaign":
@@ -515,7 +740,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _calibrate(args)
         if args.command == "recording":
             return _recording(args)
-    except (InvalidTargetError, UnreachableTargetError, ModelFileError, BackendError) as exc:
+    except RoboshipError as exc:
+        # Raised on purpose, with a message naming the field (a bad setting, model
+        # file or setpoint, a bus that does not answer).
         print(f"roboship {args.command}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     raise AssertionError(f"unhandled command {args.command}")

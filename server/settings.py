@@ -1,24 +1,68 @@
 """Console settings: defaults < a TOML file < ``ROBOSHIP_*`` environment < command line.
 
 Built by the caller (``roboship serve`` or a test); nothing is read at import time.
+:meth:`Settings.load` reports every problem (a bad ``ROBOSHIP_*`` value, a bad or
+missing TOML file, a bad override) as one :class:`InvalidSettingsError` naming the
+field and where its value came from.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import re
 import secrets
+import tomllib
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
+    SettingsError,
     TomlConfigSettingsSource,
 )
 
+from controller.errors import RoboshipError
+from server.paths import calibrated_hardware_file, default_data_dir
+
 if TYPE_CHECKING:
     from controller.impedance import Gains
+
+log = logging.getLogger(__name__)
+
+ENV_PREFIX = "ROBOSHIP_"
+#: ``ROBOSHIP_*`` variables that are not settings: read by the CLI (the log level) or
+#: by the tests (the browser binary).
+OTHER_ENV_VARS = frozenset({"ROBOSHIP_LOG_LEVEL", "ROBOSHIP_CHROMIUM"})
+
+
+class InvalidSettingsError(RoboshipError, ValueError):
+    """A setting that cannot be used.
+
+    Attributes:
+        field: The setting, e.g. ``http_port`` or ``allowed_origins[0]``; empty when
+            the whole file is the problem.
+        source: Where the value came from: ``ROBOSHIP_HTTP_PORT='abc'``, the TOML
+            file's path, ``command line``.
+        reason: What is wrong.
+    """
+
+    def __init__(self, problems: list[tuple[str, str, str]]) -> None:
+        self.problems = problems
+        self.source, self.field, self.reason = problems[0]
+        super().__init__("; ".join(_describe(*problem) for problem in problems))
+
+
+def _describe(source: str, field: str, reason: str) -> str:
+    # ``ROBOSHIP_HTTP_PORT='abc'`` already names the field.
+    named = [part for part in (source, field) if part]
+    if len(named) == 2 and source.upper().startswith(f"{ENV_PREFIX}{field}".upper()):
+        named = [source]
+    return ": ".join([*named, reason])
 
 
 class Settings(BaseSettings):
@@ -28,7 +72,9 @@ class Settings(BaseSettings):
         backend: ``sim`` (the embedded default) or ``dynamixel``.
         port: Serial device for ``dynamixel``.
         baud: Baud rate for ``dynamixel`` (``None``: the hardware file's).
-        hardware_file: Hardware file (IDs, offsets); ``None``: the packaged one.
+        hardware_file: Hardware file (IDs, offsets); ``None``: ``arm.toml`` in
+            ``data_dir`` if ``roboship calibrate --write`` put one there, else the
+            packaged one.
         tank_file: Tank compartment; ``None``: the packaged one.
         carriage_m: Carriage position along the rail [m]; ``None``: the tank's default.
         mode: Controller gains, ``improved`` or ``seed``.
@@ -48,7 +94,11 @@ class Settings(BaseSettings):
         allowed_origins: Extra WebSocket origins allowed besides this server's own.
         allowed_hosts: ``Host`` headers accepted (DNS-rebinding defence); the bind
             address is added when it is not a loopback one.
-        data_dir: Missions database and recordings.
+        data_dir: Missions database, recordings and the calibrated hardware file
+            (``arm.toml``, written by ``roboship calibrate --write``); default
+            ``$XDG_DATA_HOME/roboship`` or ``~/.local/share/roboship``
+            (:func:`server.paths.default_data_dir`), never the working directory.
+            ``~`` is expanded and a relative path made absolute when loaded.
         record: Record every run to MCAP.
         overrun_limit: Consecutive overruns that trigger a protective stop.
         comm_failure_limit: Consecutive failed bus reads that trigger a protective stop.
@@ -61,7 +111,7 @@ class Settings(BaseSettings):
             scheduling (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO grant).
     """
 
-    model_config = SettingsConfigDict(env_prefix="ROBOSHIP_", extra="forbid")
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
 
     backend: Literal["sim", "dynamixel"] = "sim"
     port: str | None = None
@@ -81,7 +131,7 @@ class Settings(BaseSettings):
     ws_rate_hz: float = Field(default=30.0, gt=0.0, le=100.0)
     allowed_origins: list[str] = Field(default_factory=list)
     allowed_hosts: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1", "::1"])
-    data_dir: Path = Path("roboship-data")
+    data_dir: Path = Field(default_factory=default_data_dir)
     record: bool = True
     overrun_limit: int = Field(default=5, ge=1)
     comm_failure_limit: int = Field(default=5, ge=1)
@@ -96,6 +146,21 @@ class Settings(BaseSettings):
         if value is not None and not value.strip():
             raise ValueError("port must not be blank")
         return value
+
+    @field_validator("data_dir", "hardware_file", "tank_file")
+    @classmethod
+    def _absolute(cls, value: Path | None) -> Path | None:
+        # Resolved once, against the directory the console was started from, so that
+        # what it prints and uses does not depend on later chdirs.
+        return value.expanduser().absolute() if value is not None else None
+
+    @model_validator(mode="after")
+    def _calibrated_hardware_file(self) -> Settings:
+        if self.hardware_file is None:
+            calibrated = calibrated_hardware_file(self.data_dir)
+            if calibrated.is_file():
+                self.hardware_file = calibrated
+        return self
 
     @classmethod
     def settings_customise_sources(
@@ -121,16 +186,76 @@ class Settings(BaseSettings):
 
     @classmethod
     def load(cls, file: str | Path | None = None, **overrides: object) -> Settings:
-        """Settings from an optional TOML file, the environment and explicit overrides."""
-        if file is None:
-            return cls(**overrides)  # type: ignore[arg-type]
+        """Settings from an optional TOML file, the environment and explicit overrides.
 
-        class _FromFile(cls):  # type: ignore[valid-type, misc]
-            model_config = SettingsConfigDict(
-                env_prefix="ROBOSHIP_", extra="forbid", toml_file=str(file)
-            )
+        Raises:
+            InvalidSettingsError: A value (from the file, a ``ROBOSHIP_*`` variable or
+                an override) is invalid or unknown, or the file is missing or not TOML;
+                names the field and the source.
+        """
+        for name in sorted(os.environ):
+            upper = name.upper()
+            known = upper in OTHER_ENV_VARS or upper[len(ENV_PREFIX) :].lower() in cls.model_fields
+            if upper.startswith(ENV_PREFIX) and not known:
+                log.warning("%s is not a setting; ignored", name)
+        try:
+            if file is None:
+                return cls(**overrides)  # type: ignore[arg-type]
 
-        if not Path(file).is_file():
-            raise FileNotFoundError(f"settings file {file} not found")
-        loaded = _FromFile(**overrides)
-        return cls.model_validate(loaded.model_dump())
+            class _FromFile(cls):  # type: ignore[valid-type, misc]
+                model_config = SettingsConfigDict(
+                    env_prefix=ENV_PREFIX, extra="forbid", toml_file=str(file)
+                )
+
+            if not Path(file).is_file():
+                raise InvalidSettingsError([(str(file), "", "settings file not found")])
+            loaded = _FromFile(**overrides)
+            return cls.model_validate(loaded.model_dump())
+        except ValidationError as exc:
+            raise InvalidSettingsError(
+                [_problem(error, file, overrides) for error in exc.errors()]
+            ) from None
+        except SettingsError as exc:  # a ROBOSHIP_* value that is not valid JSON
+            field = _quoted_field(str(exc))
+            source = _env_source(field) or "environment"
+            raise InvalidSettingsError(
+                [(source, field, 'cannot parse it: lists are JSON, e.g. ["a", "b"]')]
+            ) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InvalidSettingsError([(str(file), "", f"not valid TOML: {exc}")]) from None
+        except OSError as exc:
+            raise InvalidSettingsError(
+                [(str(file), "", f"cannot read it: {exc.strerror or exc}")]
+            ) from None
+
+
+def _env_source(field: str) -> str | None:
+    """``ROBOSHIP_FIELD='value'`` if that variable is set (any case), else ``None``."""
+    wanted = f"{ENV_PREFIX}{field}".upper()
+    for name, value in os.environ.items():
+        if name.upper() == wanted:
+            return f"{name}={value!r}"
+    return None
+
+
+def _quoted_field(message: str) -> str:
+    match = re.search(r'field "([^"]+)"', message)
+    return match.group(1) if match else ""
+
+
+def _problem(
+    error: Mapping[str, Any], file: str | Path | None, overrides: Mapping[str, object]
+) -> tuple[str, str, str]:
+    """(source, field, reason) of one pydantic error."""
+    loc = [str(part) for part in error.get("loc", ())]
+    name = loc[0] if loc else ""
+    field = name + "".join(f"[{part}]" for part in loc[1:])
+    reason = "not a setting" if error.get("type") == "extra_forbidden" else str(error["msg"])
+    if name in overrides:
+        return ("command line", field, f"{reason} (got {overrides[name]!r})")
+    env = _env_source(name)
+    if env is not None:
+        return (env, field, reason)
+    if file is not None:
+        return (str(file), field, f"{reason} (got {error.get('input')!r})")
+    return ("", field, reason)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -82,3 +83,64 @@ def test_a_malformed_log_names_the_line(tmp_path: Path) -> None:
     out = _cli(str(csv), "--pivot", "0.06,0.02,0")
     assert out.returncode == 2
     assert "line 3" in out.stderr and "j2_counts" in out.stderr
+
+
+def _good_log(tmp_path: Path) -> Path:
+    log = synthesize_log(
+        ArmModel.load(),
+        load_hardware_config(),
+        TRUE,
+        n=800,
+        seed=2,
+        pivot_in_j6_m=[0.06, 0.02, 0.0],
+        noise_m=0.001,
+        gap_fraction=0.1,
+    )
+    csv = tmp_path / "log.csv"
+    save_mocap_log(log, csv)
+    return csv
+
+
+def test_write_without_a_file_goes_to_the_data_dir_never_the_package(tmp_path: Path) -> None:
+    csv = _good_log(tmp_path)
+    packaged = DEFAULT_HARDWARE_PATH.read_text()
+    env = {**os.environ, "XDG_DATA_HOME": str(tmp_path / "xdg")}
+    env.pop("ROBOSHIP_DATA_DIR", None)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "calibrate",
+            str(csv),
+            "--pivot",
+            "0.06,0.02,0",
+            "--write",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    written = tmp_path / "xdg" / "roboship" / "arm.toml"
+    assert f"offsets written to {written}" in out.stderr
+    got = [load_hardware_config(written).joint_servo(j).offset_counts for j in range(6)]
+    np.testing.assert_allclose(got, TRUE, atol=1.0)
+    assert DEFAULT_HARDWARE_PATH.read_text() == packaged
+    # The console then drives the arm with it.
+    from server.settings import Settings
+
+    assert Settings.load(data_dir=tmp_path / "xdg" / "roboship").hardware_file == written
+
+
+def test_write_into_site_packages_is_refused(tmp_path: Path) -> None:
+    csv = _good_log(tmp_path)
+    inside = tmp_path / "venv" / "lib" / "site-packages" / "hardware" / "models" / "arm.toml"
+    inside.parent.mkdir(parents=True)
+    shutil.copy(DEFAULT_HARDWARE_PATH, inside)
+    before = inside.read_text()
+    out = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(inside), "--write")
+    assert out.returncode == 2
+    assert "site-packages" in out.stderr and "Traceback" not in out.stderr
+    assert inside.read_text() == before

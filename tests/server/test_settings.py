@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from pydantic import ValidationError
 
-from server.settings import Settings
+from server.paths import default_data_dir
+from server.settings import InvalidSettingsError, Settings
 
 
 def test_precedence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -26,16 +26,43 @@ def test_precedence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 def test_bad_values_name_the_field(tmp_path: Path) -> None:
     file = tmp_path / "console.toml"
     file.write_text('mode = "turbo"\n')
-    with pytest.raises(ValidationError, match="mode"):
+    # One error type for every source (the CLI prints it as one line, exit 2).
+    with pytest.raises(InvalidSettingsError, match=r"console\.toml: mode: .*'turbo'"):
         Settings.load(file)
     file.write_text("period_s = 0.0\n")
-    with pytest.raises(ValidationError, match="period_s"):
+    with pytest.raises(InvalidSettingsError, match="period_s"):
         Settings.load(file)
     file.write_text("colour = 3\n")
-    with pytest.raises(ValidationError, match="colour"):
+    with pytest.raises(InvalidSettingsError, match="colour: not a setting"):
         Settings.load(file)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(InvalidSettingsError, match=r"none\.toml: settings file not found"):
         Settings.load(tmp_path / "none.toml")
+
+
+def test_the_data_dir_is_the_xdg_one_not_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("ROBOSHIP_DATA_DIR", raising=False)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert Settings.load().data_dir == tmp_path / "xdg" / "roboship"
+    monkeypatch.setenv("XDG_DATA_HOME", "relative/ignored")  # the XDG spec: ignore it
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_data_dir() == tmp_path / "home" / ".local" / "share" / "roboship"
+    monkeypatch.delenv("XDG_DATA_HOME")
+    assert Settings.load().data_dir == tmp_path / "home" / ".local" / "share" / "roboship"
+    monkeypatch.setenv("ROBOSHIP_DATA_DIR", "~/boat")
+    assert Settings.load().data_dir == tmp_path / "home" / "boat"
+    assert Settings.load(data_dir="here").data_dir == tmp_path / "here"  # absolute at load
+    assert not list(tmp_path.glob("roboship-data*"))
+
+
+def test_a_calibrated_hardware_file_in_the_data_dir_is_used(tmp_path: Path) -> None:
+    assert Settings.load(data_dir=tmp_path).hardware_file is None  # the packaged one
+    (tmp_path / "arm.toml").write_text("")
+    assert Settings.load(data_dir=tmp_path).hardware_file == tmp_path / "arm.toml"
+    other = tmp_path / "other.toml"
+    assert Settings.load(data_dir=tmp_path, hardware_file=other).hardware_file == other
 
 
 def test_dynamixel_without_a_port_is_refused_not_simulated() -> None:
