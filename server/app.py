@@ -33,7 +33,7 @@ from server.backends import build_backend
 from server.console import Console
 from server.errors import TrustedHosts
 from server.loop import ControlLoop, Snapshot
-from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
+from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.paths import web_dir
 from server.recorder import Recorder
@@ -311,14 +311,15 @@ async def _mission_runner(console: Console) -> None:
             mark, events = console.loop.events_since(mark)
             for command in run.step(console.loop.latest(), events):
                 console.loop.submit(command)
-            for idx in run.take_started():
-                wall_clock[idx] = datetime.now(UTC)
-                await asyncio.to_thread(console.store.point_started, mission_id, idx)
-            for outcome in run.take_results():
-                result = _point_result(outcome, wall_clock.get(outcome.index))
-                await asyncio.to_thread(
-                    console.store.record_result, mission_id, outcome.index, result
-                )
+            for progress in run.take_progress():  # in order: a start before its verdict
+                if isinstance(progress, PointStarted):
+                    wall_clock[progress.index] = datetime.now(UTC)
+                    await asyncio.to_thread(console.store.point_started, mission_id, progress.index)
+                else:
+                    result = _point_result(progress, wall_clock.get(progress.index))
+                    await asyncio.to_thread(
+                        console.store.record_result, mission_id, progress.index, result
+                    )
             if not run.done:
                 await asyncio.sleep(0.05)
         if run.final != "cancelled":  # a cancel is recorded by the route

@@ -112,6 +112,14 @@ class PointOutcome:
     stalled: dict[str, Any] | None = None
 
 
+@dataclass(frozen=True)
+class PointStarted:
+    """A point's setpoint is about to be sent (loop clock [s])."""
+
+    index: int
+    t_s: float
+
+
 @dataclass
 class _Current:
     index: int
@@ -146,8 +154,7 @@ class MissionRun:
     _phase: _Phase = _Phase.SEND
     _next: int = 0
     _current: _Current | None = None
-    _started: list[int] = field(default_factory=list)
-    _results: list[PointOutcome] = field(default_factory=list)
+    _progress: list[PointStarted | PointOutcome] = field(default_factory=list)
     _cancel: bool = False
 
     @property
@@ -169,15 +176,16 @@ class MissionRun:
         """End at the next step: the arm holds where it is, the rest is not visited."""
         self._cancel = True
 
-    def take_started(self) -> list[int]:
-        """Indices of the points started since the last call."""
-        out, self._started = self._started, []
+    def take_progress(self) -> list[PointStarted | PointOutcome]:
+        """What happened since the last call, in order: points started and verdicts (a
+        point's start always comes before its verdict; one step can hold a verdict and
+        the next point's start)."""
+        out, self._progress = self._progress, []
         return out
 
     def take_results(self) -> list[PointOutcome]:
-        """Verdicts given since the last call."""
-        out, self._results = self._results, []
-        return out
+        """Only the verdicts since the last call (drops the starts)."""
+        return [p for p in self.take_progress() if isinstance(p, PointOutcome)]
 
     def step(self, snapshot: Snapshot | None, events: Sequence[dict[str, Any]]) -> list[Command]:
         """Advance with the latest snapshot and the events since the last call; returns the
@@ -221,7 +229,7 @@ class MissionRun:
             index=index, setpoint_id=f"{self.setpoint_prefix}-{index}", t_start_s=snapshot.t_s
         )
         self._current = cur
-        self._started.append(index)
+        self._progress.append(PointStarted(index=index, t_s=snapshot.t_s))
         if point.target is None:
             self._verdict(snapshot, cur, Outcome.FAILED, point.error or "not resolvable")
             return self._send(snapshot)
@@ -276,7 +284,7 @@ class MissionRun:
         d = snapshot.diagnostics
         if outcome is Outcome.REACHED and d is not None and target is not None:
             offset = float(np.linalg.norm(d.p_ee_world_m - target.p_wall_world_m))
-        self._results.append(
+        self._progress.append(
             PointOutcome(
                 index=cur.index,
                 outcome=outcome,

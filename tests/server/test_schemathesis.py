@@ -78,7 +78,13 @@ def test_every_operation_declares_its_errors_as_problem_details() -> None:
             ok = [c for c in op["responses"] if c.startswith("2")]
             assert ok, name
             for code in ok:
-                assert op["responses"][code]["content"]["application/json"]["schema"], name
+                content = op["responses"][code]["content"]
+                media = (
+                    "application/schema+json"
+                    if path.startswith("/api/schema/")
+                    else ("application/json")
+                )
+                assert content[media]["schema"], name
             errors = {c: r for c, r in op["responses"].items() if c[0] in "45"}
             if not path.startswith("/api/schema/"):
                 assert errors, name
