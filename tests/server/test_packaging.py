@@ -28,15 +28,25 @@ from tests.net import free_port
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _tracked_and_new_files() -> list[str]:
-    out = subprocess.run(
-        ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return [line for line in out.stdout.splitlines() if (REPO / line).is_file()]
+def _copy_tree(dest: Path) -> None:
+    """The source tree as git sees it (tracked and new files), else (an unpacked
+    archive) everything but the venv and the build leftovers."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        ignore = shutil.ignore_patterns(".*", "build", "*.egg-info", "__pycache__", "artifacts")
+        shutil.copytree(REPO, dest, ignore=ignore)
+        return
+    for name in out.stdout.splitlines():
+        if (REPO / name).is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, dest / name)
 
 
 def _run(*args: str | Path, cwd: Path, env: dict[str, str]) -> str:
@@ -53,9 +63,7 @@ def test_a_wheel_install_serves_the_page_and_keeps_data_in_the_xdg_dir(tmp_path:
     env["PIP_NO_INDEX"] = "1"  # nothing to fetch: fail rather than download
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
     src = tmp_path / "src"
-    for name in _tracked_and_new_files():
-        (src / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(REPO / name, src / name)
+    _copy_tree(src)
     dist = tmp_path / "dist"
     _run(
         *(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation"),
