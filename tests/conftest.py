@@ -1,8 +1,18 @@
-"""Test options: ``--run-hardware`` enables the tests that need the real arm."""
+"""Test options: ``--run-hardware`` enables the tests that need the real arm; every test
+session keeps its data (missions, recordings) out of the user's data directory."""
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
+
+# A console built without an explicit data_dir writes to $XDG_DATA_HOME/roboship: in
+# tests that is a throwaway directory, never the developer's own (set before any test
+# module builds settings; subprocesses inherit it).
+os.environ["XDG_DATA_HOME"] = tempfile.mkdtemp(prefix="roboship-tests-xdg-")
+os.environ.pop("ROBOSHIP_DATA_DIR", None)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
