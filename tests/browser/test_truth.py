@@ -461,8 +461,20 @@ def test_a_stall_is_shown_on_the_timeline_and_the_stage_line(page: Page, fake: F
         "detail": "link 3 against the rail, 6.1 cm short",
     }
     trs = [{"stage": "stalled", "t_s": t - 5, "reason": "gave up on sp-4: blocked by the rail"}]
-    fake.show(fake.frame(stage="stalled", stalled=stalled, transitions=trs, setpoint=None))
+    fake.show(
+        fake.frame(
+            stage="stalled",
+            stalled=stalled,
+            transitions=trs,
+            setpoint=None,
+            position_error_m=0.015,  # to the pose held since the verdict
+            within_margin=True,
+        )
+    )
     expect(page.locator("#stage")).to_have_text("stalled")
+    # The readout is the error to the hold, not a margin tick beside "6.1 cm short".
+    expect(page.locator("#err-readout")).to_contain_text("(hold)")
+    expect(page.locator("#err-readout")).not_to_contain_text("✓")
     expect(page.locator("#stage-reason")).to_contain_text("blocked by the rail")
     expect(page.locator("#stage-reason")).to_contain_text("6.1 cm short")
     expect(page.locator("#timeline li.transition[data-stage='stalled']")).to_be_visible()

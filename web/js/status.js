@@ -163,8 +163,12 @@ function readout(frame, pill, torque) {
   if (pos === null || pos === undefined || !Number.isFinite(pos)) {
     return { kind: "none", text: pill.state === "faulted" ? "— (controller faulted)" : "—", progress: null };
   }
-  const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${F.withinMargin(frame) ? " ✓" : ""}`;
-  return { kind: "error", text, progress: null, toHold: !(F.setpoint(frame) || isLatched(frame)) };
+  // With no setpoint the error is to the pose held, not to a wall point: no margin tick
+  // (after a stall verdict a "✓" beside "17.8 cm short" would contradict the banner).
+  const toHold = !(F.setpoint(frame) || isLatched(frame));
+  const mark = toHold ? " (hold)" : F.withinMargin(frame) ? " ✓" : "";
+  const text = `${num(pos * 100, 1)} cm · ${num((ori * 180) / Math.PI, 1)}°${mark}`;
+  return { kind: "error", text, progress: null, toHold };
 }
 
 /** The stop banner, or null while running without blockers or a stall. */
