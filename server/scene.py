@@ -53,7 +53,12 @@ from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Stage
 from controller.model import ArmModel
 from controller.tank import Tank, Wall
-from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, wall_target
+from controller.target import (
+    MARGIN_ORIENTATION_RAD,
+    MARGIN_POSITION_M,
+    SMALL_STROKE_REACH_M,
+    wall_target,
+)
 from server.loop import LoopState, Snapshot
 
 log = logging.getLogger(__name__)
@@ -62,8 +67,6 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Redraws per second at most.
 SCENE_RATE_HZ = 20.0
-#: Radius of the small stroke's reach around the latch point [m].
-SMALL_STROKE_REACH_M = 0.10
 #: Clicks closer together than this from one browser are ignored [s].
 MIN_CLICK_INTERVAL_S = 0.2
 #: Length of the drawn orientation cone [m].
