@@ -108,6 +108,11 @@ from server.safety import (
     transition,
 )
 
+# Imported here, at import time in the importing thread: the wire's pydantic models and
+# adapters must not be first built in the loop thread while another thread builds
+# schemas (pydantic's first build is not thread-safe: a collection-time race was seen).
+from server.wire import frame_dict, validate_event
+
 __all__ = [  # the commands and the state are importable from here, as before
     "AckAlarm",
     "AckAllAlarms",
@@ -238,7 +243,6 @@ class Snapshot:
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form sent to clients and recorded: :func:`server.wire.frame_dict`."""
-        from server.wire import frame_dict  # the wire module imports this one
 
         return frame_dict(self)
 
@@ -1190,8 +1194,6 @@ class ControlLoop:
         if __debug__:
             # Every event is one of the wire's models (server/wire.py): a made-up dict
             # fails here, where it is made, not in a client. (Rare: a few per second.)
-            from server.wire import validate_event
-
             validate_event(event)
         with self._shared.events_lock:
             self._shared.events.append(event)
