@@ -69,6 +69,10 @@ class Console:
 
     def start(self) -> Console:
         env = {**os.environ, "ROBOSHIP_TOKEN": self.token, "ROBOSHIP_DATA_DIR": str(self.data_dir)}
+        # The page's tests are not about the loop's watchdog: beside Chromium's software
+        # WebGL on a 2-core VM, 5 overruns in a row (the default) stopped the arm mid-test
+        # now and then (a setpoint dropped to hold). 50 in a row is half a second late.
+        env["ROBOSHIP_OVERRUN_LIMIT"] = "50"
         cmd = [sys.executable, "-m", "server.cli", "serve", "--http-port", str(self.port)]
         cmd += ["--viser-port", str(self.viser_port)]
         with self.log.open("wb") as log:
