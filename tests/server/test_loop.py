@@ -171,3 +171,47 @@ def test_only_the_simulator_offers_sim_controls() -> None:
     assert isinstance(sim, SimControls)
     assert not isinstance(DynamixelArm(load_hardware_config(), port="/dev/null"), SimControls)
     loop.close_lockstep()
+
+
+def test_the_watchdog_stops_the_arm_after_k_overruns_in_a_row() -> None:
+    """The loop's own thread on the real-time clock: a backend whose read takes longer
+    than the period makes every tick overrun; after ``overrun_limit`` in a row the loop
+    raises the watchdog alarm and stops protectively."""
+    import time
+
+    from hardware.clock import RealTimeClock
+
+    tank = load_tank()
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    clock = RealTimeClock()
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
+    slow = [False]
+    real_read = sim.read
+
+    def read() -> JointReading:
+        if slow[0]:
+            time.sleep(0.015)  # longer than the 10 ms period
+        return real_read()
+
+    sim.read = read  # type: ignore[method-assign]
+    loop = ControlLoop(
+        sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False, overrun_limit=5
+    )
+    loop.start()
+    try:
+        time.sleep(0.3)
+        snap = loop.latest()
+        assert snap is not None and snap.state is LoopState.RUNNING
+        slow[0] = True
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 5.0:
+            snap = loop.latest()
+            if snap is not None and snap.state is LoopState.PROTECTIVE_STOP:
+                break
+            time.sleep(0.01)
+        assert snap is not None and snap.state is LoopState.PROTECTIVE_STOP
+        assert "watchdog" in snap.reason
+        assert any(a["kind"] == "watchdog" for a in snap.alarms)
+    finally:
+        slow[0] = False
+        loop.stop()
