@@ -40,6 +40,7 @@ from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
+from server.wire import frame_dict
 
 log = logging.getLogger(__name__)
 WEB_DIR = web_dir()  # server/web in a wheel, the top-level web/ in a checkout
@@ -110,7 +111,7 @@ class _RecorderFeed:
                     log.exception("recorder feed failed (%d times)", failures)
 
     def _feed(self, snapshot: Snapshot) -> None:
-        self._recorder.submit(snapshot.to_dict())
+        self._recorder.submit(frame_dict(snapshot))
         self._events, events = self._loop.events_since(self._events)
         for event in events:
             self._recorder.event(event)

@@ -111,7 +111,8 @@ from server.safety import (
 # Imported here, at import time in the importing thread: the wire's pydantic models and
 # adapters must not be first built in the loop thread while another thread builds
 # schemas (pydantic's first build is not thread-safe: a collection-time race was seen).
-from server.wire import frame_dict, validate_event
+from server.snapshot import Snapshot, Timing
+from server.wire import validate_event
 
 __all__ = [  # the commands and the state are importable from here, as before
     "AckAlarm",
@@ -150,101 +151,6 @@ FloatArray = npt.NDArray[np.float64]
 
 
 # --- the snapshot --------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, kw_only=True)
-class Timing:
-    """Loop timing.
-
-    Attributes:
-        period_s: Nominal period [s].
-        last_period_s: Measured period of the last tick [s].
-        last_work_s: Time the last tick's work took [s].
-        cycles: Ticks so far.
-        overruns: Ticks whose work exceeded the period.
-        consecutive_overruns: Overruns in a row now.
-        comm_failures: Failed backend reads so far.
-        period_p50_s: Median measured period over the last minute [s].
-        period_p99_s: 99th percentile of the measured period over the last minute [s].
-        period_max_s: Longest measured period over the last minute [s].
-    """
-
-    period_s: float
-    last_period_s: float
-    last_work_s: float
-    cycles: int
-    overruns: int
-    consecutive_overruns: int
-    comm_failures: int
-    period_p50_s: float = 0.0
-    period_p99_s: float = 0.0
-    period_max_s: float = 0.0
-
-
-@dataclass(frozen=True, kw_only=True)
-class Snapshot:
-    """Everything the world may know after one tick. Immutable; replaced every tick.
-
-    Attributes:
-        seq: Tick number.
-        t_s: Loop clock time [s].
-        wall_time: Unix time of the tick [s] (for clients' latency figures).
-        state: Loop state and ``reason`` for it.
-        reason: Why the loop is in that state.
-        reading: The backend reading of this tick (``None`` if the read failed).
-        diagnostics: The controller's diagnostics (``None`` when parking or torque off).
-        stage: Controller stage.
-        transitions: The last stage changes, newest last.
-        setpoint_id: Id of the setpoint being pursued.
-        target: The setpoint being pursued.
-        magnet_on: Magnet commanded on.
-        alarms: Latched alarms (JSON-able dicts).
-        collisions: Simulator collisions now (JSON-able dicts; empty on a real arm).
-        timing: Loop timing.
-        backend: ``sim`` or ``dynamixel``.
-        options: The controller's optional terms and whether each acts: ``avoidance``
-            (enabled in the gains *and* an obstacle model given to the loop),
-            ``avoidance_requested`` (enabled in the gains), ``redundancy``,
-            ``load_sharing``.
-        resume_blockers: Servo conditions that refuse resume and setpoints now
-            (:func:`server.guards.servo_blockers`); empty when every servo is fit.
-        torque_on: Whether the servos have torque (the last reading's; false after a
-            completed e-stop park and once stopped).
-        park: During ``estop_parking``: ``progress`` (0..1 of the travel), ``remaining_rad``
-            (the largest joint distance to the rest pose), ``worst_joint``, ``phase``
-            (``handover`` while a latched arm hands over to the hold, then ``walking``).
-        stalled: The verdict on the last setpoint when the loop gave up on it
-            (:class:`controller.stall.StallVerdict` as a dict, with ``setpoint_id`` and
-            ``wall``/``u_m``/``v_m``); the arm then holds and ``stage`` is ``stalled``,
-            until a new setpoint, a clear or a stop.
-    """
-
-    seq: int
-    t_s: float
-    wall_time: float
-    state: LoopState
-    reason: str
-    reading: JointReading | None
-    diagnostics: Diagnostics | None
-    stage: Stage
-    transitions: tuple[Transition, ...]
-    setpoint_id: str | None
-    target: Target | None
-    magnet_on: bool
-    alarms: tuple[dict[str, Any], ...]
-    collisions: tuple[dict[str, Any], ...]
-    timing: Timing
-    backend: str
-    options: dict[str, bool] = field(default_factory=dict)
-    resume_blockers: tuple[ServoBlocker, ...] = ()
-    torque_on: bool = True
-    park: dict[str, Any] | None = None
-    stalled: dict[str, Any] | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON form sent to clients and recorded: :func:`server.wire.frame_dict`."""
-
-        return frame_dict(self)
 
 
 @dataclass(frozen=True)

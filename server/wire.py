@@ -35,7 +35,7 @@ from server.alarms import AlarmKind, Severity
 from server.safety import LoopState
 
 if TYPE_CHECKING:
-    from server.loop import Snapshot
+    from server.snapshot import Snapshot
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -406,7 +406,7 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
 
 
 def frame_dict(snapshot: Snapshot) -> dict[str, Any]:
-    """The JSON-able dict of the frame (``Snapshot.to_dict``; the recorder, ``/api/state``)."""
+    """The JSON-able dict of the frame (the recorder, ``/api/state``)."""
     return state_frame(snapshot).model_dump(mode="json")
 
 

@@ -22,6 +22,7 @@ from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.loop import ControlLoop, LoopState, ReleaseLatch, SetTarget, Snapshot
 from server.simulate import run_mission
+from server.wire import frame_dict
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +134,7 @@ def test_snapshots_publish_the_avoidance_figures(avoiding: dict[str, Any]) -> No
     snap = next(
         s for s in avoiding["leg"] if s.diagnostics is not None and s.diagnostics.active_pairs
     )
-    out = snap.to_dict()
+    out = frame_dict(snap)
     assert set(out["torques_nm"]) >= {"avoidance", "redundancy", "load_share", "total"}
     assert out["torques_nm"]["avoidance"] != [0.0] * 6
     av = out["avoidance"]
@@ -165,7 +166,7 @@ def test_loop_without_obstacles_says_avoidance_is_not_acting(
         "redundancy": False,
         "load_sharing": True,
     }
-    av = snap.to_dict()["avoidance"]
+    av = frame_dict(snap)["avoidance"]
     assert av["enabled"] is False and av["requested"] is True and av["min_distance_m"] is None
 
 

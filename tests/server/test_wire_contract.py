@@ -189,8 +189,7 @@ def test_frame_json_is_the_frame_of_today(label: str) -> None:
     text = frame_json(snapshot)
     assert json.loads(text) == before
     assert list(json.loads(text)) == list(before)  # the same key order, too
-    assert snapshot.to_dict() == before  # what the recorder and GET /api/state send
-    assert frame_dict(snapshot) == before
+    assert frame_dict(snapshot) == before  # what the recorder and GET /api/state send
     StateFrame.model_validate_json(text)  # and it reads back as a frame
 
 
