@@ -257,6 +257,13 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         def index_docs() -> RedirectResponse:
             return RedirectResponse("/docs")
 
+    # FastAPI builds each route's parameter fields lazily, on the first request or OpenAPI
+    # call, inside ``warnings.catch_warnings()``, which is process-global and not
+    # thread-safe: built on a request thread while the loop, the 3D view or the recorder
+    # enter and leave their own, a warning FastAPI meant to silence escapes (seen as a
+    # collection error in a clean-clone CI run). Build them here, on the constructing
+    # thread, before any of those threads exist; this also proves the document generates.
+    app.openapi()
     return app
 
 
