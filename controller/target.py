@@ -24,6 +24,7 @@ from controller.avoidance import Obstacles, clearances
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.ik import IKResult, solve_tool_pose
 from controller.model import ArmModel
+from controller.path import Plan
 from controller.tank import Tank
 
 FloatArray = npt.NDArray[np.float64]
@@ -54,6 +55,12 @@ class Target:
         y_desired_world: Desired tool y-axis (= −normal: into the wall).
         standoff_m: Distance of the desired tool point from the wall [m].
         q_ik_rad: A joint configuration that reaches it (reachability evidence) [rad].
+        plan: The planned way there (:class:`controller.path.Plan`), or ``None``. With a
+            plan, :func:`controller.impedance.step` makes the virtual setpoint follow
+            ``plan.transit`` to the pre-pose, then the straight last leg along the wall
+            normal; without, the law ramps straight to the setpoint (C.4 waypoints with
+            avoidance). The server attaches it: ``dataclasses.replace(target, plan=...)``
+            (a new object, hence a new setpoint for the law).
     """
 
     wall: str
@@ -65,6 +72,7 @@ class Target:
     y_desired_world: FloatArray
     standoff_m: float
     q_ik_rad: FloatArray
+    plan: Plan | None = None
 
     def desired_frame(self, R_world_ee: FloatArray) -> pin.SE3:
         """The desired frame for the 5-DOF task given the present tool orientation
