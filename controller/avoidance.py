@@ -55,15 +55,17 @@ from __future__ import annotations
 
 import itertools
 import math
+import xml.etree.ElementTree as ET
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from controller.errors import InvalidTargetError
-from controller.model import ArmModel
+from controller.errors import InvalidTargetError, ModelFileError
+from controller.model import DEFAULT_URDF_PATH, ArmModel
 from controller.tank import Box, Capsule, Tank, Wall
 
 FloatArray = npt.NDArray[np.float64]
@@ -138,24 +140,150 @@ class LinkCapsule:
         object.__setattr__(self, "hit_by", frozenset(self.hit_by))
 
 
-_ALL = frozenset({RAIL, ROBOT, WALL, PIPING})
+#: Table C.1 as data: ``(link, what it can hit)``, the one list of pairs that the
+#: repulsive field here and the planner's collision model (:mod:`controller.collision`)
+#: check. ``what`` is an obstacle class (:data:`RAIL`, :data:`ROBOT`, :data:`WALL`,
+#: :data:`PIPING`) or the name of another link of the arm (self-collision: the turret
+#: ``link1`` is hit by link5 and the end-effector).
+TABLE_C1: tuple[tuple[str, str], ...] = (
+    ("link2", RAIL),
+    ("link2", ROBOT),
+    *(
+        (link, cls)
+        for link in ("link3", "link4", "link5", "ee")
+        for cls in (RAIL, ROBOT, WALL, PIPING)
+    ),
+    ("link5", "link1"),
+    ("ee", "link1"),
+)
 
-#: The moving links of table C.1 (radii as in ``hardware/sim.py``).
-ARM_CAPSULES: tuple[LinkCapsule, ...] = (
-    LinkCapsule(
-        name="link2", start_joint=2, end_joint=3, radius_m=0.035, can_hit=frozenset({RAIL, ROBOT})
-    ),
-    LinkCapsule(name="link3", start_joint=3, end_joint=4, radius_m=0.035, can_hit=_ALL),
-    LinkCapsule(name="link4", start_joint=4, end_joint=5, radius_m=0.030, can_hit=_ALL),
-    LinkCapsule(name="link5", start_joint=5, end_joint=6, radius_m=0.030, can_hit=_ALL),
-    LinkCapsule(
-        name="ee", start_joint=6, end_joint=None, radius_m=0.040, end_trim_m=0.06, can_hit=_ALL
-    ),
+#: URDF link carrying each capsule, and the capsule's name (the simulator's collision
+#: log and table C.1 call the tool body ``"ee"``).
+URDF_CAPSULE_LINKS: tuple[tuple[str, str], ...] = (
+    ("link1", "link1"),
+    ("link2", "link2"),
+    ("link3", "link3"),
+    ("link4", "link4"),
+    ("link5", "link5"),
+    ("link6", "ee"),
 )
+#: Tolerance on the collision cylinders lying on the joint-origin segments [m].
+_URDF_AXIS_TOL_M = 1e-6
+
+
+def _xyz(path: Path, elem: ET.Element | None, attr: str, where: str) -> FloatArray:
+    raw = "0 0 0" if elem is None else (elem.get(attr) or "0 0 0")
+    try:
+        out = np.array([float(x) for x in raw.split()], dtype=np.float64)
+    except ValueError:
+        raise ModelFileError(path, f"{where}@{attr}", f"not three numbers: {raw!r}") from None
+    if out.shape != (3,) or not np.all(np.isfinite(out)):
+        raise ModelFileError(path, f"{where}@{attr}", f"not three finite numbers: {raw!r}")
+    return out
+
+
+def link_capsules_from_urdf(path: str | Path) -> tuple[tuple[LinkCapsule, ...], LinkCapsule]:
+    """The arm's collision capsules as the URDF describes them: ``(links, turret)``.
+
+    Each link of :data:`URDF_CAPSULE_LINKS` carries one ``<collision>`` cylinder (urdfdom
+    in pinocchio 4.1 rejects ``<capsule>`` and silently drops it, so the file says
+    ``cylinder`` and every reader takes it as the capsule of that radius around the
+    cylinder's axis segment). The axis must run from the link's joint origin toward the
+    next frame's origin (the child joint, or the tool frame for link6), ending on or
+    short of it: the distance short is the capsule's ``end_trim_m``. Which obstacles
+    each capsule can hit comes from :data:`TABLE_C1`.
+
+    Raises:
+        ModelFileError: A capsule link or its cylinder is missing, or the cylinder does
+            not lie on the segment between its joint origin and the next frame.
+    """
+    path = Path(path)
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as exc:
+        raise ModelFileError(path, "", f"cannot read the URDF: {exc}") from None
+    links = {lk.get("name"): lk for lk in root.findall("link")}
+    joints = root.findall("joint")
+    child_joint = {j.find("child").get("link"): j for j in joints if j.find("child") is not None}  # type: ignore[union-attr]
+    parent_joints: dict[str | None, list[ET.Element]] = {}
+    for j in joints:
+        parent = j.find("parent")
+        parent_joints.setdefault(None if parent is None else parent.get("link"), []).append(j)
+    revolute = [j.get("name") for j in joints if j.get("type") == "revolute"]
+    capsules: list[LinkCapsule] = []
+    for urdf_link, name in URDF_CAPSULE_LINKS:
+        where = f"link[{urdf_link}]/collision"
+        link = links.get(urdf_link)
+        cylinder = None if link is None else link.find("collision/geometry/cylinder")
+        if link is None or cylinder is None:
+            raise ModelFileError(
+                path, where, "missing: each arm link needs one <collision> <cylinder> (the capsule)"
+            )
+        origin = link.find("collision/origin")
+        xyz = _xyz(path, origin, "xyz", f"{where}/origin")
+        rpy = _xyz(path, origin, "rpy", f"{where}/origin")
+        try:
+            radius = float(cylinder.get("radius", "nan"))
+            length = float(cylinder.get("length", "nan"))
+        except ValueError:
+            raise ModelFileError(
+                path, f"{where}/geometry/cylinder", "radius and length must be numbers"
+            ) from None
+        if not (radius > 0.0 and length > 0.0 and math.isfinite(radius + length)):
+            raise ModelFileError(
+                path, f"{where}/geometry/cylinder", "radius and length must be > 0"
+            )
+        axis = pin.rpy.rpyToMatrix(*rpy)[:, 2]
+        start, end = xyz - 0.5 * length * axis, xyz + 0.5 * length * axis
+        if np.linalg.norm(start) > _URDF_AXIS_TOL_M:
+            start, end = end, start
+        nxt = [
+            j for j in parent_joints.get(urdf_link, []) if j.get("type") in ("revolute", "fixed")
+        ]
+        if len(nxt) != 1:
+            raise ModelFileError(path, f"link[{urdf_link}]", "needs exactly one child joint")
+        p_next = _xyz(path, nxt[0].find("origin"), "xyz", f"joint[{nxt[0].get('name')}]/origin")
+        reach = float(np.linalg.norm(p_next))
+        along = float(end @ p_next) / reach if reach > 0.0 else 0.0
+        off_axis = float(np.linalg.norm(end - along * p_next / max(reach, 1e-300)))
+        if (
+            np.linalg.norm(start) > _URDF_AXIS_TOL_M
+            or off_axis > _URDF_AXIS_TOL_M
+            or not 0.0 < along <= reach + _URDF_AXIS_TOL_M
+        ):
+            raise ModelFileError(
+                path,
+                f"{where}/origin",
+                f"the cylinder must run from the joint origin toward {nxt[0].get('name')}'s "
+                "origin along the line between them (the capsule is that segment)",
+            )
+        own = child_joint.get(urdf_link)
+        own_name = None if own is None else own.get("name")
+        if own_name not in revolute:
+            raise ModelFileError(
+                path, f"link[{urdf_link}]", "must be the child of a revolute joint"
+            )
+        next_name = nxt[0].get("name")
+        capsules.append(
+            LinkCapsule(
+                name=name,
+                start_joint=revolute.index(own_name) + 1,
+                end_joint=revolute.index(next_name) + 1 if next_name in revolute else None,
+                radius_m=radius,
+                end_trim_m=max(reach - along, 0.0),
+                can_hit=frozenset(c for lk, c in TABLE_C1 if lk == name and c in _CLASSES),
+                hit_by=frozenset(lk for lk, c in TABLE_C1 if c == name),
+            )
+        )
+    return tuple(capsules[1:]), capsules[0]
+
+
+_LINKS_FROM_URDF, _TURRET_FROM_URDF = link_capsules_from_urdf(DEFAULT_URDF_PATH)
+#: The moving links of table C.1, from the packaged URDF's collision cylinders (the
+#: simulator reads the same radii).
+ARM_CAPSULES: tuple[LinkCapsule, ...] = _LINKS_FROM_URDF
 #: The turret (rotating base, link1 of table C.1): hit by the end-effector and link5.
-TURRET_CAPSULE = LinkCapsule(
-    name="link1", start_joint=1, end_joint=2, radius_m=0.05, hit_by=frozenset({"link5", "ee"})
-)
+TURRET_CAPSULE: LinkCapsule = _TURRET_FROM_URDF
 #: Links for which the setpoint wall is released near the setpoint (C.2).
 RELEASED_LINKS: frozenset[str] = frozenset({"link5", "ee"})
 

@@ -43,6 +43,11 @@
       <origin xyz="0 0 0.05"/>
       <geometry><box size="0.07 0.10 0.10"/></geometry>
     </visual>
+    <!-- Collision capsule (turret, J1 to J2; hit by link5 and the tool): a cylinder here, turned into a coal capsule of the same radius and length at load (urdfdom drops capsule). -->
+    <collision>
+      <origin xyz="0 0 0.05"/>
+      <geometry><cylinder radius="0.05" length="0.10"/></geometry>
+    </collision>
   </link>
 
   <!-- J2: shoulder pitch, two MX-106 as master and slave. Positive lifts the arm. -->
@@ -64,6 +69,11 @@
       <origin xyz="0.17 0 0"/>
       <geometry><box size="0.34 0.05 0.04"/></geometry>
     </visual>
+    <!-- Collision capsule J2 to J3. -->
+    <collision>
+      <origin xyz="0.17 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="0.035" length="0.34"/></geometry>
+    </collision>
   </link>
 
   <!-- J3: elbow pitch. -->
@@ -85,6 +95,11 @@
       <origin xyz="0.06 0 0"/>
       <geometry><box size="0.12 0.05 0.05"/></geometry>
     </visual>
+    <!-- Collision capsule J3 to J4. -->
+    <collision>
+      <origin xyz="0.06 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="0.035" length="0.12"/></geometry>
+    </collision>
   </link>
 
   <!-- J4: forearm roll. -->
@@ -107,6 +122,11 @@
       <origin xyz="0.09 0 0" rpy="0 1.5707963267948966 0"/>
       <geometry><cylinder radius="0.02" length="0.18"/></geometry>
     </visual>
+    <!-- Collision capsule J4 to J5. -->
+    <collision>
+      <origin xyz="0.09 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="0.03" length="0.18"/></geometry>
+    </collision>
   </link>
 
   <!-- J5: wrist pitch. -->
@@ -128,6 +148,11 @@
       <origin xyz="0.035 0 0"/>
       <geometry><box size="0.07 0.04 0.04"/></geometry>
     </visual>
+    <!-- Collision capsule J5 to J6. -->
+    <collision>
+      <origin xyz="0.035 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="0.03" length="0.07"/></geometry>
+    </collision>
   </link>
 
   <!-- J6: wrist yaw, the MX-28 (position servo), perpendicular to J5. -->
@@ -149,6 +174,11 @@
       <origin xyz="0.065 0 0" rpy="0 1.5707963267948966 0"/>
       <geometry><cylinder radius="0.045" length="0.13"/></geometry>
     </visual>
+    <!-- Collision capsule of the tool ("ee"): J6 toward the tool frame, ending 6 cm short of the magnet face (0.13 m), which touches the setpoint wall by design. -->
+    <collision>
+      <origin xyz="0.035 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="0.04" length="0.07"/></geometry>
+    </collision>
   </link>
 
   <!-- Tool frame at the magnet face: y is the tool axis, pointing into the wall. -->
