@@ -66,12 +66,15 @@ from controller.avoidance import (
     repulsion_torque,
 )
 from controller.model import NQ, ArmModel
-from controller.redundancy import RedundancyParams, redundancy_torque
+from controller.path import Plan
+from controller.redundancy import RedundancyParams, posture_torque, redundancy_torque
 from controller.spatial import SpringStiffness, swing_toward
 from controller.target import MARGIN_ORIENTATION_RAD, MARGIN_POSITION_M, Target
 from controller.terms import (
     PoseError,
     VirtualSetpoint,
+    blend_time_s,
+    blended_reference,
     damping_torque,
     error_to_hold,
     error_to_target,
@@ -83,6 +86,7 @@ from controller.terms import (
     integrate_clamped,
     j6_goal,
     opposes,
+    path_rate,
     ramp_virtual_setpoint,
     saturate,
     spring_torque,
@@ -221,6 +225,89 @@ class LoadSharing:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PathParams:
+    """How the law follows a planned path (a :class:`~controller.target.Target` with a
+    :class:`~controller.path.Plan`); unused without one.
+
+    The virtual setpoint is the forward kinematics of ``q_ref(τ)``, the plan's transit at
+    the path's own clock ``τ``. The clock runs with time while the tool keeps up and
+    slows to a stop when it falls behind (:func:`controller.terms.path_rate`): the tool
+    more than ``slow_lead_m`` from the virtual setpoint (or its axis more than
+    ``slow_lead_rad`` off) slows it, ``max_lead_m`` (``max_lead_rad``) stops it — the
+    leash of the planned path; a path held for long is a stall
+    (:mod:`controller.stall`).
+
+    Attributes:
+        slow_lead_m: Tool lag behind the virtual setpoint where the path clock starts to
+            slow [m].
+        max_lead_m: ... and where it stops [m] (the spring then pulls with at most
+            ``K_t · max_lead_m``, 20 N in ``improved``, as the leash of the straight
+            approach).
+        slow_lead_rad: Tool axis lag where the clock starts to slow [rad].
+        max_lead_rad: ... and where it stops [rad].
+        blend_s: Path time over which the offset between the measured pose and the
+            path's first sample fades out [s] (the path starts where the arm is, to the
+            planner's resolution: a few mrad).
+        blend_rate_rad_s: ... longer for a larger offset, so the fade moves no joint
+            faster than this [rad/s].
+        posture_stiffness_nm_rad: Joint-space spring toward ``q_ref(τ)``, projected into
+            the null space of the 5-DOF task (it moves only the redundant degree of
+            freedom: the arm stays on the planned branch), per joint [N·m/rad].
+        posture_damping_nm_s_rad: Its damping on ``q̇_ref − q̇`` (projected too), per
+            joint [N·m·s/rad].
+        posture_max_nm: Per-joint cap of the posture torque [N·m] (uniform scaling).
+        posture_fade_s: After the transit the posture pulls toward the pre-pose, fading
+            out linearly over this time [s].
+        leg_sample_rad: On the straight last leg, a joint configuration is recorded
+            whenever a joint has moved this far from the last one recorded [rad]: the
+            retreat of an e-stop goes back along them (:func:`controller.park.escape_route`).
+        leg_samples_max: Most configurations kept (then every other one is dropped).
+    """
+
+    slow_lead_m: float = 0.025
+    max_lead_m: float = 0.05
+    slow_lead_rad: float = 0.15
+    max_lead_rad: float = 0.3
+    blend_s: float = 0.5
+    blend_rate_rad_s: float = 0.2
+    posture_stiffness_nm_rad: FloatArray = field(
+        default_factory=lambda: np.array([6.0, 12.0, 6.0, 3.0, 3.0, 1.0])
+    )
+    posture_damping_nm_s_rad: FloatArray = field(
+        default_factory=lambda: np.array([0.6, 1.2, 0.6, 0.3, 0.3, 0.1])
+    )
+    posture_max_nm: float = 1.5
+    posture_fade_s: float = 1.0
+    leg_sample_rad: float = 0.02
+    leg_samples_max: int = 64
+
+    def __post_init__(self) -> None:
+        for name in (
+            "slow_lead_m",
+            "max_lead_m",
+            "slow_lead_rad",
+            "max_lead_rad",
+            "blend_s",
+            "blend_rate_rad_s",
+            "posture_max_nm",
+            "posture_fade_s",
+            "leg_sample_rad",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+                raise ValueError(f"PathParams.{name} must be finite and > 0, got {value!r}")
+        if not self.slow_lead_m < self.max_lead_m or not self.slow_lead_rad < self.max_lead_rad:
+            raise ValueError("PathParams: the slow leads must be below the max leads")
+        for name in ("posture_stiffness_nm_rad", "posture_damping_nm_s_rad"):
+            value = _vec(getattr(self, name), NQ, name)
+            if np.any(value < 0.0):
+                raise ValueError(f"PathParams.{name} must be >= 0")
+            object.__setattr__(self, name, value)
+        if self.leg_samples_max < 2:
+            raise ValueError("PathParams.leg_samples_max must be at least 2")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Gains:
     """Everything that tunes the controller.
 
@@ -252,6 +339,7 @@ class Gains:
         redundancy: Tuning of the null-space task.
         load_sharing_enabled: Let the wall carry part of the weight once latched.
         load_sharing: Budget and timing of the load sharing.
+        path: How a planned path is followed (only used for a target with a plan).
     """
 
     mode: Literal["seed", "improved"]
@@ -279,6 +367,7 @@ class Gains:
     redundancy: RedundancyParams = field(default_factory=RedundancyParams)
     load_sharing_enabled: bool = False
     load_sharing: LoadSharing = field(default_factory=LoadSharing)
+    path: PathParams = field(default_factory=PathParams)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "integral_limit", _vec(self.integral_limit, NQ, "integral_limit"))
@@ -374,6 +463,19 @@ class Memory:
         avoid_slack_m: Its :attr:`~controller.avoidance.Repulsion.slack_m` [m].
         avoid_key: The avoidance parameters and obstacles it was evaluated with.
         avoid_min_clearance_m: Its smallest clearance [m].
+        transit: The virtual setpoint follows the target's planned transit
+            (``target.plan.transit``); ``False`` without a plan and from the end of the
+            transit on (the straight last leg and the three stages).
+        path_t_s: The path's own clock ``τ`` [s]: time along ``plan.transit`` reached by
+            the virtual setpoint (it runs only while the tool keeps up, see
+            :class:`PathParams`).
+        path_offset_rad: Measured pose minus the path's first sample when the transit
+            began [rad] (fades out over the blend), or ``None``.
+        t_transit_end_s: When the transit ended [s] (the posture term fades out from
+            there), or ``None``.
+        leg_q_rad: Joint configurations recorded along the straight last leg of a plan,
+            the first at the end of the transit (≈ the pre-pose) [rad]; the retreat of an
+            e-stop goes back along them.
     """
 
     stage: Stage
@@ -402,6 +504,16 @@ class Memory:
     avoid_slack_m: float = -math.inf
     avoid_key: tuple[AvoidanceParams, Obstacles] | None = None
     avoid_min_clearance_m: float | None = None
+    transit: bool = False
+    path_t_s: float = 0.0
+    path_offset_rad: FloatArray | None = None
+    t_transit_end_s: float | None = None
+    leg_q_rad: tuple[FloatArray, ...] = ()
+
+    @property
+    def plan(self) -> Plan | None:
+        """The pursued target's plan, or ``None``."""
+        return None if self.target is None else self.target.plan
 
     @property
     def heading_for_waypoint(self) -> bool:
@@ -454,6 +566,16 @@ class Diagnostics:
         joint2_gravity_nm: ``G₂(q)``, the nominal gravity load of joint 2 [N·m].
         load_share_force_n: ``F``, the force the wall is asked to carry, tank frame [N]
             (already scaled by the ramp).
+        transit: The virtual setpoint follows the planned transit this tick (stage
+            ``approach``; the integral and the latch wait for the last leg).
+        path_progress: ``τ / T`` of the transit, 0..1 (1 from its end on); ``None``
+            without a plan.
+        path_time_s: The path's clock ``τ`` [s]; ``None`` without a plan.
+        path_rate: ``dτ/dt`` this tick, 0..1 (0: the path waits for the tool); ``None``
+            outside the transit.
+        tau_path_nm: What following the plan adds [N·m]: the joint damping's
+            feed-forward of the reference speed ``G_d q̇_ref`` and the null-space
+            posture pull toward ``q_ref``; zero without a plan.
     """
 
     stage: Stage
@@ -484,6 +606,11 @@ class Diagnostics:
     p_goal_world_m: FloatArray | None = None
     joint2_gravity_nm: float = 0.0
     load_share_force_n: FloatArray = field(default_factory=lambda: _ZERO3)
+    transit: bool = False
+    path_progress: float | None = None
+    path_time_s: float | None = None
+    path_rate: float | None = None
+    tau_path_nm: FloatArray = field(default_factory=lambda: _ZERO)
 
 
 # --- the two modes ---------------------------------------------------------------------------
@@ -747,12 +874,15 @@ def _new_setpoint(
     No torque jump: the virtual setpoint starts at the tool pose (spring torque zero),
     the integral and the constant restart at zero and the previous setpoint's task torque
     fades out over the handover. With avoidance (``obstacles`` given), the C.4 waypoints
-    of the straight approach are planned once here (this overwrites ``data``).
+    of the straight approach are planned once here (this overwrites ``data``) — unless
+    the target has a plan, which replaces them: the transit starts at its clock's zero,
+    the offset between the measured pose and the path's first sample to be blended out.
     """
     p_ee, y_ee = oMee.translation, oMee.rotation[:, 1]
     stage = Stage.APPROACH if target is not None else Stage.HOLD
+    plan = None if target is None else target.plan
     waypoints: tuple[FloatArray, ...] = ()
-    if target is not None and obstacles is not None:
+    if target is not None and plan is None and obstacles is not None:
         waypoints = tuple(
             plan_waypoints(arm, data, q, p_ee, target.p_desired_world_m, obstacles, gains.avoidance)
         )
@@ -763,6 +893,13 @@ def _new_setpoint(
     )
     if waypoints:
         reason += f"; the straight path is blocked: via {len(waypoints)} intermediate points"
+    offset = None
+    if plan is not None:
+        offset = np.asarray(q - plan.transit.q_start_rad, dtype=np.float64)
+        reason += (
+            f"; following the planned path ({plan.planner}, {plan.transit.duration_s:.1f} s, "
+            f"then {plan.pre_distance_m * 100:.0f} cm along the wall normal)"
+        )
     restarted = replace(
         memory,
         stage=stage,
@@ -785,18 +922,196 @@ def _new_setpoint(
         share_force_n=None,
         share_lost=False,
         avoid_q_rad=None,
+        transit=plan is not None,
+        path_t_s=0.0,
+        path_offset_rad=offset,
+        t_transit_end_s=None,
+        leg_q_rad=(),
     )
     return restarted, Transition(stage=stage, t_s=t, reason=reason)
 
 
+@dataclass(frozen=True, kw_only=True)
+class PathTerm:
+    """Following the target's plan this tick (:class:`PathParams`).
+
+    Attributes:
+        transit: The virtual setpoint follows the planned transit this tick.
+        ended: ... and the transit ended this tick (the straight last leg follows).
+        path_t_s: The path's clock ``τ`` after this tick [s].
+        progress: ``τ / T``, 0..1.
+        rate: ``dτ/dt`` this tick (``None`` after the transit).
+        q_ref_rad: Joint reference of the posture term [rad] (``q_ref(τ)`` in transit,
+            the pre-pose after), or ``None`` when the posture has faded out.
+        dq_ref_rad_s: Its speed [rad/s] (zero after the transit).
+        posture_scale: 1 in transit, fading to 0 over ``posture_fade_s`` after.
+        p_virtual_m: ``FK(q_ref)`` tool point in transit, tank frame [m], else ``None``.
+        y_virtual: ``FK(q_ref)`` tool axis in transit, else ``None``.
+        t_transit_end_s: When the transit ended [s], or ``None``.
+        leg_q_rad: The configurations recorded along the last leg after this tick [rad].
+    """
+
+    transit: bool
+    ended: bool
+    path_t_s: float
+    progress: float
+    rate: float | None
+    q_ref_rad: FloatArray | None
+    dq_ref_rad_s: FloatArray
+    posture_scale: float
+    p_virtual_m: FloatArray | None
+    y_virtual: FloatArray | None
+    t_transit_end_s: float | None
+    leg_q_rad: tuple[FloatArray, ...]
+
+
+def _follow_plan(
+    arm: ArmModel,
+    data: pin.Data,
+    params: PathParams,
+    memory: Memory,
+    plan: Plan,
+    q: FloatArray,
+    p_ee: FloatArray,
+    y_ee: FloatArray,
+    t: float,
+    dt: float,
+) -> PathTerm:
+    """The plan's part of this tick: the path clock, the reference and its tool frame
+    (this overwrites ``data``) in transit; the posture's fade and the last leg's record
+    after it.
+
+    The clock advances by ``rate · dt``, ``rate`` from the lead of the tool behind the
+    *previous* virtual setpoint (:func:`controller.terms.path_rate`): a tool held back
+    stops the path, and the virtual setpoint waits where it is. It runs to the path's end,
+    or to the end of the start blend if that is later (a short path from a pose a little
+    off its first sample)."""
+    path = plan.transit
+    duration = path.duration_s
+    leg = memory.leg_q_rad
+    if memory.transit:
+        lead = memory.p_virtual_m - p_ee
+        lead_m = math.sqrt(float(lead @ lead))
+        lead_rad = math.acos(max(-1.0, min(1.0, float(memory.y_virtual @ y_ee))))
+        rate = path_rate(
+            lead_m,
+            lead_rad,
+            slow_lead_m=params.slow_lead_m,
+            max_lead_m=params.max_lead_m,
+            slow_lead_rad=params.slow_lead_rad,
+            max_lead_rad=params.max_lead_rad,
+        )
+        offset = memory.path_offset_rad
+        blend = (
+            blend_time_s(offset, params.blend_s, params.blend_rate_rad_s)
+            if offset is not None
+            else 0.0
+        )
+        end = max(duration, blend)
+        tau = min(memory.path_t_s + rate * dt, end)
+        q_path, dq_path = path.sample(tau)
+        q_ref, dq_ref = blended_reference(q_path, dq_path, offset, tau, blend, rate)
+        oMref = arm.forward(data, q_ref)
+        ended = tau >= end
+        return PathTerm(
+            transit=True,
+            ended=ended,
+            path_t_s=tau,
+            progress=min(tau / duration, 1.0) if duration > 0.0 else 1.0,
+            rate=rate,
+            q_ref_rad=q_ref,
+            dq_ref_rad_s=dq_ref,
+            posture_scale=1.0,
+            p_virtual_m=oMref.translation.copy(),
+            y_virtual=oMref.rotation[:, 1].copy(),
+            t_transit_end_s=t if ended else None,
+            # The last leg's record starts where the transit left the arm.
+            leg_q_rad=(q.copy(),) if ended else (),
+        )
+    t_end = memory.t_transit_end_s
+    scale = 0.0 if t_end is None else 1.0 - (t - t_end) / params.posture_fade_s
+    if leg and float(np.max(np.abs(q - leg[-1]))) >= params.leg_sample_rad:
+        leg = (*leg, q.copy())
+        if len(leg) > params.leg_samples_max:
+            leg = leg[:-1:2] + leg[-1:]  # every other one, the newest kept
+    return PathTerm(
+        transit=False,
+        ended=False,
+        path_t_s=memory.path_t_s,
+        progress=1.0,
+        rate=None,
+        q_ref_rad=plan.q_pre_rad if scale > 0.0 else None,
+        dq_ref_rad_s=_ZERO,
+        posture_scale=max(scale, 0.0),
+        p_virtual_m=None,
+        y_virtual=None,
+        t_transit_end_s=t_end,
+        leg_q_rad=leg,
+    )
+
+
+def _path_torque(
+    arm: ArmModel,
+    data: pin.Data,
+    params: PathParams,
+    follow: PathTerm,
+    state: ArmState,
+    J: FloatArray,
+    y_ee: FloatArray,
+    damping_nm_s_rad: FloatArray,
+) -> FloatArray:
+    """What following the plan adds to the law [N·m]: the joint damping's feed-forward
+    ``G_d q̇_ref`` (the damping acts on ``q̇ − q̇_ref``: no lag to make up for the
+    path's own speed) and the null-space posture pull toward ``q_ref`` (faded)."""
+    tau = damping_nm_s_rad * follow.dq_ref_rad_s
+    if follow.q_ref_rad is None or follow.posture_scale <= 0.0:
+        return np.asarray(tau)
+    posture = posture_torque(
+        J,
+        y_ee,
+        state.q_rad,
+        state.dq_rad_s,
+        follow.q_ref_rad,
+        follow.dq_ref_rad_s,
+        params.posture_stiffness_nm_rad,
+        params.posture_damping_nm_s_rad,
+        params.posture_max_nm,
+        arm.mass_matrix(data, state.q_rad),
+    )
+    return np.asarray(tau + follow.posture_scale * posture)
+
+
 def _aim(
-    gains: Gains, memory: Memory, oMee: pin.SE3, t: float, dt: float, leashed: bool
+    gains: Gains,
+    memory: Memory,
+    oMee: pin.SE3,
+    t: float,
+    dt: float,
+    leashed: bool,
+    follow: PathTerm | None = None,
 ) -> tuple[VirtualSetpoint, PoseError, pin.SE3]:
     """Where the spring pulls (the virtual setpoint, its desired frame ``oMd``) and the
-    error to the target — or, with no setpoint, the held pose and the error to it."""
+    error to the target — or, with no setpoint, the held pose and the error to it.
+    In a planned transit (``follow``) the virtual setpoint is the path's reference
+    ``FK(q_ref(τ))``; the ramp (straight, from wherever the transit left it) takes over
+    on the tick after the transit ends."""
     R_ee, p_ee = oMee.rotation, oMee.translation
     y_ee = R_ee[:, 1]
     target = memory.target
+    if target is not None and follow is not None and follow.transit:
+        assert follow.p_virtual_m is not None and follow.y_virtual is not None
+        on_path = VirtualSetpoint(
+            p_virtual_m=follow.p_virtual_m,
+            y_virtual=follow.y_virtual,
+            p_goal_m=target.p_desired_world_m,
+            ramp_done=False,
+            waypoint_index=memory.waypoint_index,
+            waypoint_since_s=None,
+            # The last leg (and the stage-1 timeout) starts when the transit ends.
+            t_leg_s=t if follow.ended else memory.t_leg_s,
+        )
+        error = error_to_target(target.p_desired_world_m, target.y_desired_world, p_ee, y_ee)
+        return on_path, error, pin.SE3(swing_toward(R_ee, on_path.y_virtual), on_path.p_virtual_m)
     if target is None:
         held = VirtualSetpoint(
             p_virtual_m=memory.p_virtual_m,
@@ -1195,11 +1510,17 @@ def step(
     mem, restart = memory, None
     if target is not memory.target:
         mem, restart = _new_setpoint(arm, data, q, oMee, target, gains, memory, avoid, t)
+    dt = max(t - mem.last_t_s, 0.0)
+    plan = mem.plan
+    follow = (
+        None
+        if plan is None
+        else _follow_plan(arm, data, gains.path, mem, plan, q, p_ee, R_ee[:, 1], t, dt)
+    )
     repulsion = _avoidance_term(arm, data, q, p_ee, gains, mem, avoid)
     J = arm.jacobian(data, q)
-    dt = max(t - mem.last_t_s, 0.0)
 
-    sp, error, oMd = _aim(gains, mem, oMee, t, dt, leashed=avoid is not None)
+    sp, error, oMd = _aim(gains, mem, oMee, t, dt, leashed=avoid is not None, follow=follow)
     within = error.within(gains.margin_position_m, gains.margin_orientation_rad)
     steady_since = _steady_since(gains.steady, mem, t, dt, error, sp.ramp_done, dq)
     staged = _next_stage(gains, mem, J, t, error, within, sp, steady_since)
@@ -1216,6 +1537,13 @@ def step(
     share = _load_share_term(gains, mem, stage, transition is None, t, p_ee, J, tau_gravity)
     optional = gains.avoidance_enabled or gains.redundancy_enabled or gains.load_sharing_enabled
     tau_state = repulsion.tau_nm + tau_red + share.tau_nm if optional else None
+    tau_path = _ZERO
+    if follow is not None:
+        # Part of the task torque (it fades out on the next setpoint), not subtracted below.
+        tau_path = _path_torque(
+            arm, data, gains.path, follow, state, J, R_ee[:, 1], stage_gains.damping_nm_s_rad
+        )
+        tau_state = tau_path if tau_state is None else tau_state + tau_path
 
     integral, tau_integral = _integral_term(
         gains,
@@ -1283,6 +1611,11 @@ def step(
         avoid_slack_m=repulsion.slack_m,
         avoid_key=(gains.avoidance, avoid) if avoid is not None else None,
         avoid_min_clearance_m=repulsion.min_clearance_m,
+        transit=mem.transit if follow is None else follow.transit and not follow.ended,
+        path_t_s=mem.path_t_s if follow is None else follow.path_t_s,
+        path_offset_rad=mem.path_offset_rad,
+        t_transit_end_s=mem.t_transit_end_s if follow is None else follow.t_transit_end_s,
+        leg_q_rad=mem.leg_q_rad if follow is None else follow.leg_q_rad,
     )
     command = ControlCommand(
         torque_nm=tau,
@@ -1318,5 +1651,10 @@ def step(
         p_goal_world_m=sp.p_goal_m,
         joint2_gravity_nm=g2,
         load_share_force_n=share.force_n,
+        transit=follow is not None and follow.transit,
+        path_progress=None if follow is None else follow.progress,
+        path_time_s=None if follow is None else follow.path_t_s,
+        path_rate=None if follow is None else follow.rate,
+        tau_path_nm=tau_path,
     )
     return command, new_memory, diagnostics

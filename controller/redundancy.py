@@ -342,3 +342,49 @@ def redundancy_torque(
         limit_cost=limit_cost,
         scale=scale,
     )
+
+
+def posture_torque(
+    J: FloatArray,
+    y_tool: FloatArray,
+    q: FloatArray,
+    dq: FloatArray,
+    q_ref: FloatArray,
+    dq_ref: FloatArray,
+    stiffness_nm_rad: FloatArray,
+    damping_nm_s_rad: FloatArray,
+    max_torque_nm: float,
+    M: FloatArray,
+) -> FloatArray:
+    """A joint-space spring toward a reference, projected into the 5-DOF task's null space.
+
+    ``Nᵀ (K (q_ref − q) + D (q̇_ref − q̇))`` with the dynamically consistent projector of
+    :func:`null_space_projector` (``Nᵀ = M z zᵀ / (zᵀ M z)``, ``z`` the unit null vector of
+    :func:`task_jacobian`): it moves only the arm's one redundant degree of freedom (the
+    rotation of the arm about the tool point and axis), not the tool, so it keeps the arm
+    on the planned branch without fighting the task spring. Capped by uniform scaling to
+    ``max_torque_nm`` per joint (direction kept).
+
+    Args:
+        J: ``arm.jacobian(data, q)`` (6×6, ``LOCAL_WORLD_ALIGNED``).
+        y_tool: Tool axis in tank axes.
+        q: Joint angles [rad].
+        dq: Joint speeds [rad/s].
+        q_ref: Reference joint angles [rad].
+        dq_ref: Reference joint speeds [rad/s].
+        stiffness_nm_rad: ``K``, per joint [N·m/rad].
+        damping_nm_s_rad: ``D``, per joint [N·m·s/rad].
+        max_torque_nm: Per-joint cap [N·m].
+        M: Joint-space inertia ``M(q)`` [kg·m²].
+
+    Returns:
+        The torque to add [N·m], shape (6,); zeros at a task singularity (no null space
+        there to use safely).
+    """
+    tau0 = stiffness_nm_rad * (q_ref - q) + damping_nm_s_rad * (dq_ref - dq)
+    z = _null_vector(_task_rows(J, *_unit(y_tool)))
+    if z is None:
+        return np.zeros(NQ)
+    Mz = M @ z
+    tau = Mz * (float(z @ tau0) / float(z @ Mz))
+    return _cap(np.asarray(tau), max_torque_nm)[0]

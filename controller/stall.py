@@ -9,8 +9,17 @@ What counts as a stall
 ----------------------
 The detector judges only while a setpoint is pursued on its final leg: stage ``approach``
 or ``integrate``, outside the 2 cm / 10° margin, not heading for an intermediate setpoint
-(C.4; the waypoints have their own timeout). Anything else (``hold``, ``compliant``, inside
-the margin, on the way to a waypoint) ends the current stall period.
+(C.4; the waypoints have their own timeout), not in a planned transit. Anything else
+(``hold``, ``compliant``, inside the margin, on the way to a waypoint) ends the current
+stall period.
+
+**A planned transit** (``Diagnostics.transit``: the virtual setpoint follows the target's
+plan, :class:`controller.impedance.PathParams`) is judged by the path's own progress, not
+by the error to the target (which may well grow on the way round an obstacle): the path's
+clock ``τ`` (``Diagnostics.path_time_s``) stops when the tool cannot keep up, so a transit
+whose clock has not advanced by ``transit_min_progress_s`` for ``transit_window_s`` is
+stuck — a stall with ``phase == "transit"``, its cause named from the same evidence
+(what held the tool back). The end of the transit starts a new period, judged as above.
 
 * **Improvement** is a ratchet on the best errors since the stall period began: the
   position error improves when it drops below its best by more than
@@ -99,6 +108,10 @@ class StallConfig:
         balance_fraction: Share of the spring torque the repulsion must cancel to balance
             it [-].
         evidence_fraction: Share of the stall period a cause must be seen for [-].
+        transit_window_s: Time a planned transit's clock may stand still (advance by less
+            than ``transit_min_progress_s``) before it is a stall [s].
+        transit_min_progress_s: Advance of the path's clock that counts as progress [s of
+            path time].
     """
 
     window_s: float = 4.0
@@ -111,6 +124,8 @@ class StallConfig:
     limit_push_nm: float = 0.05
     balance_fraction: float = 0.25
     evidence_fraction: float = 0.5
+    transit_window_s: float = 4.0
+    transit_min_progress_s: float = 0.1
 
     def __post_init__(self) -> None:
         for name in (
@@ -120,6 +135,8 @@ class StallConfig:
             "min_integral_change_nm",
             "limit_tolerance_rad",
             "balance_fraction",
+            "transit_window_s",
+            "transit_min_progress_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
@@ -160,6 +177,10 @@ class StallVerdict:
         tau_spring_nm: Mean ‖τ_spring‖ over the stall [N·m].
         integral_components: Integral components at their clamp (``integral_clamp``), e.g.
             ``("J2",)`` or ``("x", "rz")``; empty when unknown or not clamped.
+        phase: ``"approach"`` (the error to the setpoint stopped improving) or
+            ``"transit"`` (the planned path's clock stood still). Not in :meth:`to_dict`
+            (the wire's ``StalledVerdict`` has no such field yet); the detail says it.
+        path_progress: Fraction of the transit done at a transit stall, 0..1, else ``None``.
     """
 
     t_s: float
@@ -177,6 +198,8 @@ class StallVerdict:
     tau_avoidance_nm: float = 0.0
     tau_spring_nm: float = 0.0
     integral_components: tuple[str, ...] = ()
+    phase: str = "approach"
+    path_progress: float | None = None
 
     def to_dict(self) -> dict[str, object]:
         """JSON-able form (``{t_s, cause, detail, ...}``)."""
@@ -223,6 +246,8 @@ class StallMemory:
         clamp_known: The caller has told whether the integral is at its clamp.
         avoidance_sum: ∫‖τ_avoid‖ dt over the period [N·m·s].
         spring_sum: ∫‖τ_spring‖ dt over the period [N·m·s].
+        transit: The period judges a planned transit (by its path clock).
+        best_path_s: Farthest the path's clock has got in the period [s].
         verdict: The verdict, once given (kept until the next reset).
     """
 
@@ -245,6 +270,8 @@ class StallMemory:
     clamp_known: bool = False
     avoidance_sum: float = 0.0
     spring_sum: float = 0.0
+    transit: bool = False
+    best_path_s: float = -math.inf
     verdict: StallVerdict | None = field(default=None)
 
 
@@ -287,6 +314,8 @@ def _start(memory: StallMemory, t: float, d: Diagnostics) -> StallMemory:
         t_improved_s=t,
         integral_mark_nm=tuple(float(x) for x in d.tau_integral_nm),
         t_integral_s=t,
+        transit=d.transit,
+        best_path_s=-math.inf if d.path_time_s is None else d.path_time_s,
         verdict=memory.verdict,
     )
 
@@ -330,23 +359,32 @@ def stall_step(
     t = float(t_s)
     if d.transition is not None and d.transition.stage is Stage.APPROACH:
         memory = StallMemory()  # a new setpoint (or a release): judge afresh
-    judged = (
+    transit = d.transit
+    judged = transit or (
         d.stage in (Stage.APPROACH, Stage.INTEGRATE)
         and not d.within_margin
         and d.waypoint_index >= d.waypoint_count
     )
     if memory.verdict is not None or not judged:
         return _idle(memory), None
-    if not memory.active:
+    if not memory.active or memory.transit != transit:
         return _start(memory, t, d), None
 
-    pe, oe = d.position_error_m, d.orientation_error_rad
-    need_p = max(config.min_improvement_m, config.min_improvement_fraction * memory.best_position_m)
-    need_o = max(
-        config.min_improvement_rad, config.min_improvement_fraction * memory.best_orientation_rad
-    )
-    if pe < memory.best_position_m - need_p or oe < memory.best_orientation_rad - need_o:
-        return _start(memory, t, d), None
+    if transit:
+        tau = -math.inf if d.path_time_s is None else d.path_time_s
+        if tau >= memory.best_path_s + config.transit_min_progress_s:
+            return _start(memory, t, d), None
+    else:
+        pe, oe = d.position_error_m, d.orientation_error_rad
+        need_p = max(
+            config.min_improvement_m, config.min_improvement_fraction * memory.best_position_m
+        )
+        need_o = max(
+            config.min_improvement_rad,
+            config.min_improvement_fraction * memory.best_orientation_rad,
+        )
+        if pe < memory.best_position_m - need_p or oe < memory.best_orientation_rad - need_o:
+            return _start(memory, t, d), None
 
     dt = max(t - memory.last_t_s, 0.0)
     integrating = d.stage is Stage.INTEGRATE
@@ -397,14 +435,20 @@ def stall_step(
         clamp_known=memory.clamp_known or integral_clamped is not None,
         avoidance_sum=memory.avoidance_sum + avoid * dt,
         spring_sum=memory.spring_sum + spring * dt,
+        transit=transit,
+        best_path_s=memory.best_path_s,
     )
 
     stalled_for = t - new.t_improved_s
-    integral_working = integrating and t - t_integral < config.window_s
-    if stalled_for < config.window_s or (
-        integral_working and stalled_for < config.window_s + config.integral_patience_s
-    ):
-        return new, None
+    if transit:
+        if stalled_for < config.transit_window_s:
+            return new, None
+    else:
+        integral_working = integrating and t - t_integral < config.window_s
+        if stalled_for < config.window_s or (
+            integral_working and stalled_for < config.window_s + config.integral_patience_s
+        ):
+            return new, None
     verdict = _verdict(config, new, t, d, q, q_min_rad, q_max_rad, torque_limit_nm)
     return replace(new, verdict=verdict), verdict
 
@@ -413,6 +457,12 @@ def _errors(d: Diagnostics, stalled_for: float) -> str:
     cm = d.position_error_m * 100
     # Near the 2 cm margin a tenth of a millimetre matters ("2.08 cm", not "2.1 cm").
     position = f"{cm:.1f}" if cm >= 10.0 else f"{cm:.2f}"
+    if d.transit:
+        done = 0.0 if d.path_progress is None else d.path_progress
+        return (
+            f"the planned transit is stuck at {done * 100:.0f} % of its path, not advancing "
+            f"for {stalled_for:.0f} s ({position} cm from the setpoint)"
+        )
     return (
         f"error {position} cm / {math.degrees(d.orientation_error_rad):.1f}° "
         f"not improving for {stalled_for:.0f} s"
@@ -448,6 +498,8 @@ def _verdict(
         pairs=pairs,
         tau_avoidance_nm=m.avoidance_sum / period,
         tau_spring_nm=m.spring_sum / period,
+        phase="transit" if m.transit else "approach",
+        path_progress=d.path_progress if m.transit else None,
     )
 
     limit_s = np.maximum(np.asarray(m.at_upper_s), np.asarray(m.at_lower_s))

@@ -144,6 +144,55 @@ def ramp_virtual_setpoint(
     )
 
 
+# --- following a planned path (controller.path.Plan) ----------------------------------------
+
+
+def path_rate(
+    lead_m: float,
+    lead_rad: float,
+    *,
+    slow_lead_m: float,
+    max_lead_m: float,
+    slow_lead_rad: float,
+    max_lead_rad: float,
+) -> float:
+    """How fast the path's own clock runs this tick, ``dτ/dt`` in ``[0, 1]``.
+
+    The leash of a planned transit: 1 while the tool is within ``slow_lead_m`` [m] of
+    the virtual setpoint and its axis within ``slow_lead_rad`` [rad] of the virtual axis;
+    falling linearly to 0 at ``max_lead_m`` / ``max_lead_rad`` (the clock stops: the
+    virtual setpoint waits for the tool). Continuous in the leads, so the reference speed
+    ``dτ/dt · q̇_path`` never steps.
+    """
+    k_p = (max_lead_m - lead_m) / (max_lead_m - slow_lead_m)
+    k_o = (max_lead_rad - lead_rad) / (max_lead_rad - slow_lead_rad)
+    return max(0.0, min(1.0, k_p, k_o))
+
+
+def blend_time_s(offset_rad: FloatArray, blend_s: float, blend_rate_rad_s: float) -> float:
+    """Path time [s] over which the start offset ``offset_rad`` [rad] (measured pose −
+    the path's first sample) fades out: ``blend_s``, longer for a large offset so that
+    the fade itself moves no joint faster than ``blend_rate_rad_s`` [rad/s]."""
+    return max(blend_s, float(np.max(np.abs(offset_rad))) / blend_rate_rad_s)
+
+
+def blended_reference(
+    q_path_rad: FloatArray,
+    dq_path_rad_s: FloatArray,
+    offset_rad: FloatArray | None,
+    path_t_s: float,
+    blend_s: float,
+    rate: float,
+) -> tuple[FloatArray, FloatArray]:
+    """The joint reference ``(q_ref [rad], q̇_ref [rad/s])`` of a path at its time
+    ``path_t_s`` [s]: the path's sample plus the start offset fading linearly over
+    ``blend_s`` [s] of path time, the speed scaled by the clock's ``rate`` (dτ/dt)."""
+    if offset_rad is None or path_t_s >= blend_s:
+        return q_path_rad, dq_path_rad_s * rate
+    beta = 1.0 - path_t_s / blend_s
+    return q_path_rad + beta * offset_rad, (dq_path_rad_s - offset_rad / blend_s) * rate
+
+
 # --- errors and margins (section 4) ---------------------------------------------------------
 
 

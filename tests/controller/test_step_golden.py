@@ -144,6 +144,24 @@ COMMAND_SPEC: dict[str, Any] = {
     "magnet_on": "b",
 }
 STATE_SPEC: dict[str, Any] = {"t_s": "f", "q_rad": ("v", 6), "dq_rad_s": ("v", 6)}
+#: Fields added after the recording, for a planned path (``Target.plan``): no recorded
+#: target has a plan, so each must hold exactly its no-plan value, in and out.
+UNRECORDED: dict[str, dict[str, Callable[[Any], bool]]] = {
+    "Memory": {
+        "transit": lambda v: v is False,
+        "path_t_s": lambda v: v == 0.0,
+        "path_offset_rad": lambda v: v is None,
+        "t_transit_end_s": lambda v: v is None,
+        "leg_q_rad": lambda v: v == (),
+    },
+    "Diagnostics": {
+        "transit": lambda v: v is False,
+        "path_progress": lambda v: v is None,
+        "path_time_s": lambda v: v is None,
+        "path_rate": lambda v: v is None,
+        "tau_path_nm": lambda v: np.array_equal(v, np.zeros(6)),
+    },
+}
 
 
 @dataclass
@@ -215,9 +233,13 @@ def _encode_value(kind: Any, value: Any, ctx: Context) -> dict[str, Any]:
 
 
 def encode(prefix: str, spec: dict[str, Any], obj: Any, ctx: Context) -> dict[str, Any]:
-    """Every field of ``obj`` (a dataclass whose fields are exactly ``spec``'s)."""
+    """Every field of ``obj`` (a dataclass whose fields are exactly ``spec``'s, then the
+    :data:`UNRECORDED` ones, which must hold their no-plan values)."""
     names = [f.name for f in fields(obj)]
-    assert names == list(spec), f"{type(obj).__name__} fields changed: {names}"
+    later = UNRECORDED.get(type(obj).__name__, {})
+    assert names == list(spec) + list(later), f"{type(obj).__name__} fields changed: {names}"
+    for name, is_default in later.items():
+        assert is_default(getattr(obj, name)), f"{prefix}.{name} = {getattr(obj, name)!r}"
     out: dict[str, Any] = {}
     for name, kind in spec.items():
         for suffix, v in _encode_value(kind, getattr(obj, name), ctx).items():
