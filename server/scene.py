@@ -20,7 +20,15 @@ What is drawn (all in the tank frame, z up, metres):
   stage 3), the live error vector from the tool to the desired point;
 * the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
 * after latching, the small stroke's 10 cm reach circle on the wall;
-* the latest proposal: green reachable, red not, grey still being checked.
+* the latest proposal: green reachable, red not, grey still being checked;
+* with the global planner (issue 16): the proposal's plan, computed on the verdict
+  worker from the measured pose, as a preview — the planned tool path (cyan) and the
+  goal configuration as a ghost arm (a semi-transparent copy of the link meshes placed
+  by forward kinematics of ``plan.goal.q_rad``), the pre-pose's tool point as a small
+  sphere; the label gives the branch, the smallest clearance and the estimated time, or
+  the refusal. While the arm follows a plan (``snapshot.target.plan``), the path drawn
+  done (grey) and to go (violet) with the goal's ghost, until the setpoint is reached
+  (compliant), given up (stalled) or dropped.
 
 Readability (issue 14): each wall's name sits on that wall outside the arm's working
 sphere and off its image in the initial view (:func:`wall_label_points`), small, clear
@@ -41,8 +49,8 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -57,9 +65,14 @@ from controller.target import (
     MARGIN_ORIENTATION_RAD,
     MARGIN_POSITION_M,
     SMALL_STROKE_REACH_M,
+    Target,
     wall_target,
 )
 from server.loop import LoopState, Snapshot
+
+if TYPE_CHECKING:
+    from controller.path import Plan
+    from server.planning import Planner
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +118,17 @@ WALL_COLOUR = (120, 135, 150)
 PIPE_COLOUR = (170, 120, 70)
 RAIL_COLOUR = (90, 90, 100)
 BODY_COLOUR = (60, 80, 110)
+#: The proposal's plan (preview): path, ghost arm and pre-pose.
+PREVIEW_COLOUR = (90, 200, 255)
+PREVIEW_GHOST_OPACITY = 0.3
+#: The plan the arm follows: the path to go, the path done, the goal's ghost.
+PLAN_COLOUR = (170, 130, 255)
+PLAN_DONE_COLOUR = (110, 110, 125)
+PLAN_GHOST_OPACITY = 0.22
+#: Points of a drawn path at most (the plan's tool path is resampled to this).
+PATH_DRAW_POINTS = 128
+#: A refusal's reason in the 3D label is cut at this many characters (the page has it all).
+LABEL_REASON_CHARS = 60
 
 
 def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
@@ -414,7 +438,9 @@ class Proposal:
     """A wall point picked in the 3D view, waiting for the operator's confirmation.
 
     ``reachable`` is ``None`` while the check runs, then the verdict; ``detail`` says
-    why not (or the residual of the reachability check when it is reachable).
+    why not (or, with the planner, the plan's figures: :func:`plan_figures`). ``plan`` is
+    the global plan from the measured pose at the time of the click (with the planner
+    only; the confirmed setpoint is planned again from where the arm is then).
     """
 
     id: int
@@ -425,6 +451,7 @@ class Proposal:
     normal_world: tuple[float, float, float]
     reachable: bool | None
     detail: str
+    plan: Plan | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -439,13 +466,64 @@ class Proposal:
         }
 
 
-class ProposalDesk:
-    """Turns a click ray into a proposal and checks it on its own worker thread."""
+def plan_figures(plan: Plan) -> str:
+    """A plan's figures for an operator, in one line: branch, smallest clearance, the
+    estimated time and what planned it."""
+    return (
+        f"planned: branch {plan.goal.branch}, clearance {100.0 * plan.min_clearance_m:.1f} cm, "
+        f"about {plan.estimated_time_s:.1f} s ({plan.planner})"
+    )
 
-    def __init__(self, tank: Tank, arm: ArmModel, obstacles: Obstacles | None = None) -> None:
+
+def polyline_segments(points_m: npt.ArrayLike, max_points: int = PATH_DRAW_POINTS) -> FloatArray:
+    """A polyline (n, 3) as viser line segments (k, 2, 3), resampled to at most
+    ``max_points`` points (the first and the last kept); (0, 2, 3) for fewer than 2."""
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(pts) > max_points:
+        idx = np.unique(np.linspace(0, len(pts) - 1, max_points).round().astype(int))
+        pts = pts[idx]
+    if len(pts) < 2:
+        return np.zeros((0, 2, 3))
+    return np.stack([pts[:-1], pts[1:]], axis=1)
+
+
+def split_at_nearest(points_m: npt.ArrayLike, p_m: npt.ArrayLike) -> int:
+    """The index of the point of a polyline nearest ``p_m`` (how far along it the tool
+    is): the path before it is done, the rest to go."""
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if not len(pts):
+        return 0
+    return int(np.argmin(np.linalg.norm(pts - np.asarray(p_m, dtype=np.float64), axis=1)))
+
+
+class ProposalDesk:
+    """Turns a click ray into a proposal and checks it on its own worker thread.
+
+    Args:
+        tank: The compartment.
+        arm: The arm model.
+        obstacles: The obstacle model the reachability check uses without a planner.
+        planner: The console's global planner: each proposal is planned from the
+            measured pose (``q_measured``) on this desk's worker, which waits for the
+            planner's thread; its verdict is the plan's (a goal branch and a
+            collision-free path), as ``POST /api/setpoint`` decides.
+        q_measured: The measured joint angles [rad], or ``None`` before the first read.
+    """
+
+    def __init__(
+        self,
+        tank: Tank,
+        arm: ArmModel,
+        obstacles: Obstacles | None = None,
+        *,
+        planner: Planner | None = None,
+        q_measured: Callable[[], npt.ArrayLike | None] | None = None,
+    ) -> None:
         self._tank = tank
         self._arm = arm
         self._obstacles = obstacles
+        self._planner = planner
+        self._q_measured = q_measured
         self._lock = threading.Lock()
         self._latest: Proposal | None = None
         self._count = 0
@@ -480,28 +558,52 @@ class ProposalDesk:
                 p_world_m=(float(p[0]), float(p[1]), float(p[2])),
                 normal_world=(float(normal[0]), float(normal[1]), float(normal[2])),
                 reachable=None,
-                detail="checking reachability",
+                detail="checking reachability"
+                if self._planner is None
+                else "planning a path from the measured pose",
             )
             self._latest = proposal
         self._notify(proposal)
         self._executor.submit(self._check, proposal)
         return proposal
 
-    def _check(self, proposal: Proposal) -> None:
+    def _superseded(self, proposal: Proposal) -> bool:
         with self._lock:
-            if self._latest is None or self._latest.id != proposal.id:
-                return  # superseded before its turn: a click flood costs one check
+            return self._latest is None or self._latest.id != proposal.id
+
+    def _check(self, proposal: Proposal) -> None:
+        if self._superseded(proposal):
+            return  # superseded before its turn: a click flood costs one check
         data = self._arm.create_data()
+        planner = self._planner
         try:
-            wall_target(
+            # With the planner the goal branches and the path decide what is
+            # collision-free (as POST /api/setpoint does); without it, the target check.
+            target = wall_target(
                 self._tank,
                 self._arm,
                 data,
                 proposal.wall,
                 proposal.u_m,
                 proposal.v_m,
-                obstacles=self._obstacles,
+                obstacles=self._obstacles if planner is None else None,
             )
+            if planner is not None:
+                if self._superseded(proposal):
+                    return  # a newer click came during the check: plan that one instead
+                q = None if self._q_measured is None else self._q_measured()
+                if q is None:
+                    verdict = replace(
+                        proposal,
+                        reachable=False,
+                        detail="no joint reading yet to plan from; click the wall again",
+                    )
+                else:
+                    plan = planner.plan_waiting(target, q).plan
+                    assert plan is not None
+                    verdict = replace(
+                        proposal, reachable=True, detail=plan_figures(plan), plan=plan
+                    )
         except UnreachableTargetError as exc:
             verdict = replace(proposal, reachable=False, detail=exc.reason)
         except InvalidTargetError as exc:
@@ -510,7 +612,8 @@ class ProposalDesk:
             log.exception("reachability check failed")
             verdict = replace(proposal, reachable=False, detail=f"check failed: {exc}")
         else:
-            verdict = replace(proposal, reachable=True, detail="reachable")
+            if planner is None:
+                verdict = replace(proposal, reachable=True, detail="reachable")
         with self._lock:
             if self._latest is None or self._latest.id != proposal.id:
                 return  # a newer click superseded it
@@ -544,6 +647,9 @@ class SceneView:
         carriage_m: Carriage position along the rail, for the robot body.
         obstacles: The obstacle model the click verdicts check poses against (a point
             reachable only through a collision is not reachable).
+        planner: The console's global planner (``None``: planning off). With it a
+            proposal is planned from the measured pose on the verdict worker and its
+            plan previewed (path, ghost arm); the plan the arm follows is drawn too.
     """
 
     def __init__(
@@ -557,12 +663,16 @@ class SceneView:
         rate_hz: float = SCENE_RATE_HZ,
         carriage_m: float | None = None,
         obstacles: Obstacles | None = None,
+        planner: Planner | None = None,
     ) -> None:
         if not rate_hz > 0.0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.arm = arm
         self.tank = tank
-        self.proposals = ProposalDesk(tank, arm, obstacles)
+        self.planner = planner
+        self.proposals = ProposalDesk(
+            tank, arm, obstacles, planner=planner, q_measured=self._measured_q
+        )
         self._latest = latest
         self._host = host
         self._port = port
@@ -583,7 +693,24 @@ class SceneView:
         self._wall_labels: list[tuple[Any, FloatArray, Box]] = []  # handle, where, box
         self._camera = initial_camera(tank, arm)
         self._tool_box: Box | None = None  # the tool label's box in the initial view
+        # Ghost arms (scene thread only): their own pin.Data and geometry placements.
+        self._ghost_data = arm.create_data()
+        self._ghost_geom_data = pin.GeometryData(self._geom_model)
+        self._ghosts: dict[str, list[tuple[int, Any]]] = {"preview": [], "plan": []}
+        self._preview_for: int | None = None  # the proposal whose plan is drawn
+        self._preview_consumed: int | None = None  # a proposal now pursued as the setpoint
+        self._plan_drawn: Plan | None = None  # the plan the arm follows, as drawn
+        self._plan_done = False  # that plan's setpoint reached or given up: cleared
+        self._plan_points: FloatArray = np.zeros((0, 3))
+        self._plan_split = -1
         self.redraws = 0
+
+    def _measured_q(self) -> FloatArray | None:
+        """The latest snapshot's measured joints [rad] (the verdict worker plans from it)."""
+        snap = self._latest()
+        if snap is None or snap.reading is None:
+            return None
+        return np.array(snap.reading.q_rad, dtype=np.float64)
 
     # -------------------------------------------------------------- lifecycle
 
@@ -722,28 +849,19 @@ class SceneView:
             position=tuple(body.center_m),
         )
         # The arm: one node per visual geometry of the URDF.
-        for i, g in enumerate(self._geom_model.geometryObjects):
+        for i, handle in self._add_arm_nodes("/arm", LINK_COLOUR):
+            g = self._geom_model.geometryObjects[i]
             link = self.arm.model.names[g.parentJoint] if g.parentJoint > 0 else "base"
-            shape = g.geometry
-            name = f"/arm/{g.name}"
-            kind = type(shape).__name__
-            if kind == "Box":
-                handle = scene.add_box(
-                    name, color=LINK_COLOUR, dimensions=tuple(2.0 * np.asarray(shape.halfSide))
-                )
-            elif kind == "Cylinder":
-                handle = scene.add_cylinder(
-                    name,
-                    radius=float(shape.radius),
-                    height=2.0 * float(shape.halfLength),
-                    color=LINK_COLOUR,
-                )
-            elif kind == "Sphere":
-                handle = scene.add_icosphere(name, radius=float(shape.radius), color=LINK_COLOUR)
-            else:
-                log.warning("3D view: %s has a %s visual, not drawn", g.name, kind)
-                continue
             self._links.append((i, handle, link))
+        # The ghosts: the proposal's goal configuration, and the goal of the plan the arm
+        # follows. Hidden until there is one (created once: a redraw only moves them).
+        if self.planner is not None:
+            self._ghosts["preview"] = self._add_arm_nodes(
+                "/preview/ghost", PREVIEW_COLOUR, opacity=PREVIEW_GHOST_OPACITY, visible=False
+            )
+            self._ghosts["plan"] = self._add_arm_nodes(
+                "/plan/ghost", PLAN_COLOUR, opacity=PLAN_GHOST_OPACITY, visible=False
+            )
         h = self._handles
         h["ee"] = scene.add_icosphere("/ee/marker", radius=0.025, color=STAGE_COLOURS[Stage.HOLD])
         # Above the tool: anchored at its bottom centre, a little over the marker.
@@ -767,6 +885,93 @@ class SceneView:
         h["cone"] = None
         h["reach"] = None
         h["proposal"] = None
+        h["preview_path"] = None
+        h["preview_pre"] = None
+        h["plan_todo"] = None
+        h["plan_done"] = None
+
+    def _add_arm_nodes(
+        self,
+        prefix: str,
+        colour: tuple[int, int, int],
+        *,
+        opacity: float | None = None,
+        visible: bool = True,
+    ) -> list[tuple[int, Any]]:
+        """One node per visual geometry of the URDF under ``prefix``: (index, handle)."""
+        scene = self._server.scene
+        ghost = opacity is not None
+        style: dict[str, Any] = {"color": colour, "opacity": opacity, "visible": visible}
+        if ghost:  # a ghost neither casts nor takes shadows: it is not there
+            style |= {"cast_shadow": False, "receive_shadow": False}
+        out: list[tuple[int, Any]] = []
+        for i, g in enumerate(self._geom_model.geometryObjects):
+            shape = g.geometry
+            name = f"{prefix}/{g.name}"
+            kind = type(shape).__name__
+            if kind == "Box":
+                handle = scene.add_box(
+                    name, dimensions=tuple(2.0 * np.asarray(shape.halfSide)), **style
+                )
+            elif kind == "Cylinder":
+                handle = scene.add_cylinder(
+                    name, radius=float(shape.radius), height=2.0 * float(shape.halfLength), **style
+                )
+            elif kind == "Sphere":
+                handle = scene.add_icosphere(name, radius=float(shape.radius), **style)
+            else:
+                if not ghost:
+                    log.warning("3D view: %s has a %s visual, not drawn", g.name, kind)
+                continue
+            out.append((i, handle))
+        return out
+
+    def _place_ghost(self, key: str, q_rad: npt.ArrayLike | None) -> None:
+        """Put ghost ``key`` at the configuration ``q_rad`` (forward kinematics of the
+        URDF's visuals), or hide it (``None``)."""
+        nodes = self._ghosts[key]
+        if q_rad is None:
+            for _, handle in nodes:
+                if handle.visible:
+                    handle.visible = False
+            return
+        q = np.asarray(q_rad, dtype=np.float64)
+        model, data, gd = self.arm.model, self._ghost_data, self._ghost_geom_data
+        pin.forwardKinematics(model, data, q)
+        pin.updateGeometryPlacements(model, data, self._geom_model, gd)
+        for i, handle in nodes:
+            M = gd.oMg[i]
+            handle.position = tuple(M.translation)
+            handle.wxyz = _wxyz(M.rotation)
+            if not handle.visible:
+                handle.visible = True
+
+    def _tool_point(self, q_rad: npt.ArrayLike) -> FloatArray:
+        """The tool point at ``q_rad``, tank frame [m] (the ghosts' pin.Data)."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        pin.framesForwardKinematics(self.arm.model, self._ghost_data, q)
+        return np.array(self._ghost_data.oMf[self.arm.ee_frame_id].translation)
+
+    def _set_path(
+        self, key: str, points_m: npt.ArrayLike | None, colour: tuple[int, int, int]
+    ) -> None:
+        """(Re)draw the polyline ``key`` through ``points_m``, or remove it (``None``)."""
+        h = self._handles
+        if h[key] is not None:
+            h[key].remove()
+            h[key] = None
+        if points_m is None:
+            return
+        segments = polyline_segments(points_m)
+        if not len(segments):
+            return
+        h[key] = self._server.scene.add_line_segments(
+            f"/{key.replace('_', '/', 1)}",
+            points=segments,
+            colors=colour,
+            thickness=3.0,
+            thickness_units="screen",
+        )
 
     # -------------------------------------------------------------- updating
 
@@ -839,6 +1044,7 @@ class SceneView:
                 text += f"  {100.0 * float(snap.stalled['position_error_m']):.1f} cm short"
             if snap.magnet_on:
                 text += "  magnet ON"
+            text += _plan_note(snap)
             h["ee_label"].text = text
             h["ee_label"].position = tuple(p_ee + np.array([0.0, 0.0, TOOL_LABEL_RISE_M]))
             # A wall's name near the tool, or under the tool's label in the initial view,
@@ -853,7 +1059,77 @@ class SceneView:
                 if handle.visible != visible:
                     handle.visible = visible
             self._draw_setpoint(snap, p_ee)
+            if self.planner is not None:
+                self._draw_plan(snap, p_ee)
         self.redraws += 1
+
+    def _draw_plan(self, snap: Snapshot, p_ee: FloatArray) -> None:
+        """The plan the arm follows: the tool path split at the tool (done / to go) and
+        the goal's ghost; cleared when the setpoint is reached (compliant), given up
+        (stalled) or dropped (no target, or another plan)."""
+        target = snap.target
+        plan = None if target is None else target.plan
+        if plan is not self._plan_drawn:
+            self._plan_drawn = plan
+            self._plan_done = False
+            self._plan_split = -1
+            if plan is None:
+                self._clear_plan()
+                return
+            self._plan_points = np.asarray(plan.tool_path_world_m, dtype=np.float64).reshape(-1, 3)
+            self._place_ghost("plan", plan.goal.q_rad)
+            # The proposal confirmed as this setpoint: its preview gives way to the plan.
+            latest = self.proposals.latest()
+            if latest is not None and target is not None and _same_point(latest, target):
+                self._preview_consumed = latest.id
+                self._draw_preview(None)
+        if plan is None or self._plan_done:
+            return
+        if snap.stage in (Stage.COMPLIANT, Stage.STALLED):
+            self._plan_done = True
+            self._clear_plan()
+            return
+        k = split_at_nearest(self._plan_points, p_ee)
+        if k != self._plan_split:
+            self._plan_split = k
+            pts = self._plan_points
+            self._set_path("plan_done", pts[: k + 1] if k > 0 else None, PLAN_DONE_COLOUR)
+            self._set_path("plan_todo", pts[k:], PLAN_COLOUR)
+
+    def _clear_plan(self) -> None:
+        self._set_path("plan_done", None, PLAN_DONE_COLOUR)
+        self._set_path("plan_todo", None, PLAN_COLOUR)
+        self._place_ghost("plan", None)
+
+    def _draw_preview(self, proposal: Proposal | None) -> None:
+        """The proposal's plan: its tool path, the goal's ghost and the pre-pose's tool
+        point; removed for ``None`` (no plan, or the proposal is now the setpoint)."""
+        plan = None if proposal is None else proposal.plan
+        if plan is None or (proposal is not None and proposal.id == self._preview_consumed):
+            self._preview_for = None
+            self._set_path("preview_path", None, PREVIEW_COLOUR)
+            self._place_ghost("preview", None)
+            if self._handles["preview_pre"] is not None:
+                self._handles["preview_pre"].remove()
+                self._handles["preview_pre"] = None
+            return
+        assert proposal is not None
+        if self._preview_for == proposal.id:
+            return
+        self._preview_for = proposal.id
+        self._set_path("preview_path", plan.tool_path_world_m, PREVIEW_COLOUR)
+        self._place_ghost("preview", plan.goal.q_rad)
+        h = self._handles
+        if h["preview_pre"] is not None:
+            h["preview_pre"].remove()
+        h["preview_pre"] = self._server.scene.add_icosphere(
+            "/preview/pre_pose",
+            radius=0.012,
+            color=PREVIEW_COLOUR,
+            position=tuple(self._tool_point(plan.q_pre_rad)),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
 
     def _draw_setpoint(self, snap: Snapshot, p_ee: FloatArray) -> None:
         scene = self._server.scene
@@ -925,6 +1201,8 @@ class SceneView:
     def _draw_proposal(self, proposal: Proposal | None) -> None:
         scene = self._server.scene
         h = self._handles
+        if self.planner is not None:
+            self._draw_preview(proposal)
         if h["proposal"] is not None:
             h["proposal"].remove()
             h["proposal"] = None
@@ -951,13 +1229,7 @@ class SceneView:
             head_radius=0.012,
             head_length=0.025,
         )
-        verdict = (
-            "checking…"
-            if proposal.reachable is None
-            else "reachable"
-            if proposal.reachable
-            else "NOT reachable"
-        )
+        verdict = _proposal_verdict(proposal, planning=self.planner is not None)
         # Below the point, top-anchored (the tool's label stands above the tool, so the
         # two stay apart once the tool is there), unless the tool's label is just below:
         # then beside or above it. The offset is in the node's frame.
@@ -978,6 +1250,50 @@ class SceneView:
             anchor=anchor,
         )
         h["proposal"] = node
+
+
+def _proposal_verdict(proposal: Proposal, *, planning: bool) -> str:
+    """The proposal label's verdict: checking, reachable (with the plan's branch,
+    clearance and time), or not and why (cut short: the page has the whole reason)."""
+    if proposal.reachable is None:
+        return "planning…" if planning else "checking…"
+    if proposal.reachable:
+        plan = proposal.plan
+        if plan is None:
+            return "reachable"
+        return (
+            f"reachable: {plan.goal.branch}, {100.0 * plan.min_clearance_m:.1f} cm clear, "
+            f"~{plan.estimated_time_s:.1f} s"
+        )
+    if not planning:
+        return "NOT reachable"
+    reason = proposal.detail
+    if len(reason) > LABEL_REASON_CHARS:
+        reason = reason[: LABEL_REASON_CHARS - 1].rstrip() + "…"
+    return f"NOT reachable: {reason}"
+
+
+def _plan_note(snap: Snapshot) -> str:
+    """The tool label's planning part: the planner at work (the arm holds), or how far
+    along its plan's transit the arm is."""
+    if snap.planning is not None:
+        purpose = " (replan)" if snap.planning.get("purpose") == "replan" else ""
+        return f"  planning{purpose}…"
+    d = snap.diagnostics
+    if snap.target is None or snap.target.plan is None or d is None:
+        return ""
+    if d.transit and d.path_progress is not None:
+        return f"  path {100.0 * d.path_progress:.0f} %"
+    return ""
+
+
+def _same_point(proposal: Proposal, target: Target) -> bool:
+    """The target is at the proposal's wall point (``GET /api/scene`` gives 0.1 mm)."""
+    return bool(
+        target.wall == proposal.wall
+        and abs(float(target.u_m) - proposal.u_m) < 1e-3
+        and abs(float(target.v_m) - proposal.v_m) < 1e-3
+    )
 
 
 def _capsule_name(urdf_joint: str) -> str:

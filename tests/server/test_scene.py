@@ -7,25 +7,31 @@ import math
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from controller.avoidance import ARM_CAPSULES, Obstacles
+from controller.errors import UnreachableTargetError
 from controller.impedance import Stage, gains_for
 from controller.model import ArmModel
+from controller.path import GoalConfiguration, JointPath, Plan
 from controller.tank import Tank, load_tank
-from controller.target import MARGIN_ORIENTATION_RAD, wall_target
+from controller.target import MARGIN_ORIENTATION_RAD, Target, wall_target
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
-from server.loop import ControlLoop, SetTarget, Snapshot
+from server.loop import ClearTarget, ControlLoop, SetTarget, Snapshot
 from server.scene import (
     ProposalDesk,
     SceneView,
     _capsule_name,
     circle_segments,
     cone_mesh,
+    plan_figures,
+    polyline_segments,
+    split_at_nearest,
     wall_mesh,
     wall_pieces,
 )
@@ -244,3 +250,219 @@ def test_a_click_reachable_only_through_a_collision_is_not_reachable(
     finally:
         desk.close()
         plain.close()
+
+
+# ------------------------------------------------------------------ the plan's preview
+
+
+class _StubPlanner:
+    """Stands in for :class:`server.planning.Planner` (its ``plan_waiting``): a straight
+    joint move from the start to the target's IK configuration, or a refusal for points
+    whose u is in ``refuse_u``. Records the starts it was asked to plan from."""
+
+    def __init__(self, arm: ArmModel, refuse_u: tuple[float, ...] = ()) -> None:
+        self.arm = arm
+        self.refuse_u = refuse_u
+        self.starts: list[np.ndarray] = []
+        self.threads: list[str] = []
+
+    def plan_waiting(self, target: Target, q_start_rad: object) -> Target:
+        q0 = np.array(q_start_rad, dtype=np.float64)
+        self.starts.append(q0)
+        self.threads.append(threading.current_thread().name)
+        if any(abs(target.u_m - u) < 1e-9 for u in self.refuse_u):
+            raise UnreachableTargetError(
+                "no collision-free path from the measured pose (stub)",
+                residual_m=0.0,
+                residual_rad=0.0,
+            )
+        q1 = np.asarray(target.q_ik_rad, dtype=np.float64)
+        s = np.linspace(0.0, 1.0, 21)
+        q = q0 + s[:, None] * (q1 - q0)
+        data = self.arm.create_data()
+        tool = []
+        for qi in q:
+            pin.framesForwardKinematics(self.arm.model, data, qi)
+            tool.append(np.array(data.oMf[self.arm.ee_frame_id].translation))
+        goal = GoalConfiguration(
+            q_rad=q1,
+            branch="J1+ elbow-up",
+            cost=0.0,
+            clearance_m=0.043,
+            limit_margin_rad=0.3,
+            j2_gravity_nm=4.0,
+            travel_rad=float(np.max(np.abs(q1 - q0))),
+        )
+        plan = Plan(
+            goal=goal,
+            q_pre_rad=q[-3],
+            pre_distance_m=0.05,
+            transit=JointPath(t_s=4.0 * s, q_rad=q, dq_rad_s=np.zeros_like(q)),
+            park=None,
+            min_clearance_m=0.031,
+            plan_time_s=0.01,
+            estimated_time_s=5.25,
+            tool_path_world_m=np.array(tool),
+            planner="stub",
+        )
+        return replace(target, plan=plan)
+
+
+def _q_rest(arm: ArmModel) -> np.ndarray:
+    return np.clip(
+        np.zeros(arm.model.nq), arm.model.lowerPositionLimit, arm.model.upperPositionLimit
+    )
+
+
+def test_with_a_planner_a_proposal_is_planned_from_the_measured_pose(
+    tank: Tank, arm: ArmModel
+) -> None:
+    planner = _StubPlanner(arm, refuse_u=(1.1,))
+    q_now = _q_rest(arm) + 0.01
+    desk = ProposalDesk(tank, arm, planner=planner, q_measured=lambda: q_now)  # type: ignore[arg-type]
+    try:
+        pending = desk.propose("inner_hull", 0.9, 0.75)
+        assert pending.reachable is None and "planning" in pending.detail
+        _wait(lambda: _verdict_in(desk))
+        verdict = desk.latest()
+        assert verdict is not None and verdict.reachable is True and verdict.plan is not None
+        # The figures an operator confirms by: branch, clearance, time, planner.
+        assert verdict.detail == plan_figures(verdict.plan)
+        assert "J1+ elbow-up" in verdict.detail and "3.1 cm" in verdict.detail
+        assert "5.2 s" in verdict.detail or "5.3 s" in verdict.detail
+        # Planned from the measured pose, on the desk's worker (never a caller's thread).
+        assert np.allclose(planner.starts[-1], q_now)
+        assert planner.threads[-1].startswith("scene-verdict")
+        # The planner's refusal is the verdict, with its reason.
+        desk.propose("inner_hull", 1.1, 0.6)
+        _wait(lambda: _verdict_in(desk))
+        refused = desk.latest()
+        assert refused is not None and refused.reachable is False and refused.plan is None
+        assert "no collision-free path" in refused.detail
+    finally:
+        desk.close()
+
+
+def test_without_a_joint_reading_nothing_is_planned(tank: Tank, arm: ArmModel) -> None:
+    planner = _StubPlanner(arm)
+    desk = ProposalDesk(tank, arm, planner=planner, q_measured=lambda: None)  # type: ignore[arg-type]
+    try:
+        desk.propose("inner_hull", 0.9, 0.75)
+        _wait(lambda: _verdict_in(desk))
+        verdict = desk.latest()
+        assert verdict is not None and verdict.reachable is False
+        assert "joint reading" in verdict.detail and not planner.starts
+    finally:
+        desk.close()
+
+
+def test_polylines_are_resampled_and_split_at_the_tool() -> None:
+    pts = np.column_stack([np.linspace(0.0, 1.0, 500), np.zeros(500), np.zeros(500)])
+    seg = polyline_segments(pts, max_points=50)
+    assert seg.shape == (49, 2, 3)
+    assert np.allclose(seg[0, 0], pts[0]) and np.allclose(seg[-1, 1], pts[-1])
+    assert np.allclose(seg[1:, 0], seg[:-1, 1])  # one connected line
+    assert polyline_segments(pts[:1]).shape == (0, 2, 3)
+    assert split_at_nearest(pts, [0.5, 0.1, 0.0]) in (249, 250)
+
+
+def _ghost_visible(view: SceneView, key: str) -> bool:
+    nodes = view._ghosts[key]
+    return bool(nodes) and all(handle.visible for _, handle in nodes)
+
+
+def _ghost_at(view: SceneView, key: str, arm: ArmModel, q: np.ndarray) -> bool:
+    data = arm.create_data()
+    gd = pin.GeometryData(view._geom_model)
+    pin.forwardKinematics(arm.model, data, q)
+    pin.updateGeometryPlacements(arm.model, data, view._geom_model, gd)
+    return all(
+        np.allclose(handle.position, gd.oMg[i].translation, atol=1e-6)
+        for i, handle in view._ghosts[key]
+    )
+
+
+def test_the_view_previews_a_proposals_plan_and_draws_the_plan_followed(
+    tank: Tank, arm: ArmModel, lockstep: ControlLoop
+) -> None:
+    """Headless: the scene nodes of the preview (path, ghost arm at the goal, pre-pose)
+    appear with a planned proposal and go for a refused one; the plan the arm follows is
+    drawn (path to go, goal ghost) and cleared once the setpoint is reached."""
+    latest: list[Snapshot | None] = [lockstep.tick_once()]
+    planner = _StubPlanner(arm, refuse_u=(1.2,))
+    view = SceneView(
+        arm,
+        tank,
+        lambda: latest[0],
+        port=free_port(),
+        rate_hz=50.0,
+        planner=planner,  # type: ignore[arg-type]
+    )
+    view.start()
+    try:
+        h = view._handles
+        assert view._ghosts["preview"] and view._ghosts["plan"]
+        assert len(view._ghosts["preview"]) == len(view._links)
+        assert not _ghost_visible(view, "preview") and not _ghost_visible(view, "plan")
+        # A planned proposal: its path, the goal's ghost and the pre-pose appear.
+        wall = tank.wall("inner_hull")
+        p = wall.point(0.9, 0.75)
+        view._on_click(_Click(tuple(p + wall.normal), tuple(-wall.normal)))
+        _wait(lambda: h["preview_path"] is not None and _ghost_visible(view, "preview"))
+        proposal = view.proposals.latest()
+        assert proposal is not None and proposal.plan is not None
+        assert _ghost_at(view, "preview", arm, proposal.plan.goal.q_rad)
+        _wait(lambda: h["preview_pre"] is not None and h["proposal"] is not None)
+        # A refused one: the preview goes, the proposal (red) stays.
+        time.sleep(0.25)  # past the per-browser click interval
+        p2 = wall.point(1.2, 0.6)
+        view._on_click(_Click(tuple(p2 + wall.normal), tuple(-wall.normal)))
+        _wait(lambda: _verdict_in(view.proposals) and view.proposals.latest().id != proposal.id)  # type: ignore[union-attr]
+        _wait(lambda: h["preview_path"] is None and not _ghost_visible(view, "preview"))
+        _wait(lambda: h["proposal"] is not None)  # redrawn red
+        assert h["preview_pre"] is None
+        # The first point confirmed: the loop follows its plan; drawn with the goal ghost.
+        snap0 = latest[0]
+        assert snap0 is not None and snap0.reading is not None
+        target = planner.plan_waiting(
+            wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75),
+            snap0.reading.q_rad,
+        )
+        assert target.plan is not None
+        lockstep.submit(SetTarget(target=target, setpoint_id="sp-plan"))
+        snap = lockstep.run_lockstep(2.0, on_tick=lambda s: s.target is not None)
+        latest[0] = snap
+        _wait(lambda: h["plan_todo"] is not None and _ghost_visible(view, "plan"))
+        assert _ghost_at(view, "plan", arm, target.plan.goal.q_rad)
+        # Dropped (the operator clears it): cleared; sent again: drawn again.
+        lockstep.submit(ClearTarget())
+        latest[0] = lockstep.run_lockstep(0.5, on_tick=lambda s: s.target is None)
+        _wait(lambda: h["plan_todo"] is None and not _ghost_visible(view, "plan"))
+        lockstep.submit(SetTarget(target=target, setpoint_id="sp-plan-2"))
+        latest[0] = lockstep.run_lockstep(2.0, on_tick=lambda s: s.target is not None)
+        _wait(lambda: h["plan_todo"] is not None and _ghost_visible(view, "plan"))
+        # Reached (or, the stub's plan being a crude one, given up): path and ghost cleared.
+        done = (Stage.COMPLIANT, Stage.STALLED)
+        snap = lockstep.run_lockstep(30.0, on_tick=lambda s: s.stage in done)
+        assert snap is not None and snap.stage in done
+        latest[0] = snap
+        _wait(lambda: h["plan_todo"] is None and not _ghost_visible(view, "plan"))
+        assert h["plan_done"] is None
+    finally:
+        view.stop()
+
+
+def test_without_a_planner_the_view_has_no_ghosts(
+    tank: Tank, arm: ArmModel, lockstep: ControlLoop
+) -> None:
+    latest: list[Snapshot | None] = [lockstep.tick_once()]
+    view = SceneView(arm, tank, lambda: latest[0], port=free_port(), rate_hz=50.0)
+    view.start()
+    try:
+        assert view.planner is None
+        assert not view._ghosts["preview"] and not view._ghosts["plan"]
+        view.proposals.propose("inner_hull", 0.9, 0.75)
+        _wait(lambda: view._handles["proposal"] is not None and _verdict_in(view.proposals))
+        assert view._handles["preview_path"] is None
+    finally:
+        view.stop()
