@@ -1,0 +1,540 @@
+"""Goal configurations of a wall setpoint: the IK branches of the 5-DOF task, checked and ranked.
+
+The task puts the tool point at ``target.p_desired_world_m`` with the tool y-axis along
+``target.y_desired_world``; the rotation about the tool axis is free, so the 6-joint arm
+keeps a one-dimensional family of solutions in each branch. Branches are found by
+solving from a fixed set of initial guesses (:func:`seed_configurations`: J1 toward the
+point and turned by π, shoulder low/middle/high, elbow up/down, wrist up/down, wrist
+rolled, and a few seeded random ones) with :func:`controller.ik.solve_tool_pose`,
+each guess on its own (no restarts), so the set of goals depends on the point only,
+never on the pose the arm happens to be in. That is the cure of a known bug: the
+reachability check of :func:`controller.target.wall_target` starts its IK from the
+present pose (``q_hint_rad``) and restarts from random guesses only if that first
+guess fails, so the same point could be judged reachable from one pose and out of
+reach (or "reachable only through a collision") from another; here the start pose only
+enters the ranking (travel).
+
+A goal is kept if it converged, lies :attr:`GoalParams.limit_margin_rad` inside the
+joint limits, and has clearance (surface distance minus the class margin of
+:class:`~controller.avoidance.AvoidanceParams`) at least :attr:`GoalParams.goal_margin_m`
+with the setpoint wall released around the setpoint (C.2). Each kept goal also needs a
+pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal, reached by
+following the straight line out from the goal in 1 cm steps (IK seeded from the previous
+step, so the pre-pose is on the goal's branch), every step and the joint-space segment
+between steps clear (wall released), and the pre-pose itself clear of everything with
+the setpoint wall *not* released by :attr:`GoalParams.pre_margin_m` (the transit arrives
+there). Goals are ranked by :func:`goal_cost`, best first; duplicates (same branch name,
+or within :attr:`GoalParams.duplicate_rad` of a better goal) are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from controller.collision import CollisionData, CollisionModel, PairClearance, Release
+from controller.errors import UnreachableTargetError
+from controller.ik import IKResult, solve_tool_pose
+from controller.model import NQ, ArmModel
+from controller.path import GoalConfiguration
+from controller.target import Target
+
+FloatArray = npt.NDArray[np.float64]
+
+#: The joint whose servos (two MX-106) hold the arm against gravity and overheat.
+J2 = 1
+#: IK tolerances for goals and the last leg [m], [rad] (tighter than the report's 2 cm /
+#: 10° margins: a goal is where the law will be pulled).
+IK_TOLERANCE_M = 1e-3
+IK_TOLERANCE_RAD = math.radians(0.5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GoalParams:
+    """How goals are searched, checked and ranked. Validated at construction.
+
+    Attributes:
+        goal_margin_m: Clearance kept at the goal and along the last leg, beyond the
+            class margins, the setpoint wall released [m], >= 0.
+        pre_margin_m: Clearance kept at the pre-pose, beyond the class margins, nothing
+            released (the transit's margin) [m], >= 0.
+        limit_margin_rad: Distance kept from the joint limits [rad], >= 0.
+        pre_distance_m: Length of the straight last leg along the wall normal [m], > 0.
+            0.08 m: at the pre-pose the tool body (capsule end 6 cm behind the face, 4 cm
+            radius) is 11 cm from the setpoint wall with the 1 cm standoff, beyond the
+            repulsion's 8 cm critical distance plus its 1 cm margin, so the law starts its
+            last leg with no force from that wall; and the leg stays short (it is flown
+            by the law's straight ramp, unplanned) and within the small stroke's 10 cm.
+        pre_distances_m: Fallback lengths tried, in order, if ``pre_distance_m`` fails
+            (a setpoint in a corner may not have room for the full leg) [m].
+        leg_step_m: Step of the last leg's IK continuation [m], > 0.
+        leg_branch_rad: Largest joint step between two continuation steps (max-norm);
+            larger means the IK jumped to another branch [rad], > 0.
+        resolution_rad: Finest step of the segment checks (:meth:`CollisionModel.segment_clear`)
+            [rad], > 0.
+        random_seeds: Seeded random initial guesses beside the structured ones.
+        seed: Seed of those.
+        duplicate_rad: Two goals closer than this (max-norm) are one [rad].
+        iterations: IK iterations per initial guess in the first round (most guesses
+            that converge at all do so within 30).
+        refine_iterations: Further iterations for the guesses that ended within
+            ``refine_within_m`` of the point.
+        refine_within_m: See ``refine_iterations`` [m].
+        j2_torque_ref_nm: J2 gravity torque that costs 1 [N·m]: a third of the MX-106
+            pair's stall torque, about what the pair holds for a dwell of minutes without
+            reaching its 80 °C limit.
+        clearance_ref_m: Clearance below which a goal pays, linearly up to 1 at 0 [m].
+        limit_ref_rad: Joint-limit margin below which a goal pays, linearly up to 1 [rad].
+        travel_weight: Cost of π rad of travel (max-norm) from the start.
+    """
+
+    goal_margin_m: float = 0.005
+    pre_margin_m: float = 0.02
+    limit_margin_rad: float = 0.05
+    pre_distance_m: float = 0.08
+    pre_distances_m: tuple[float, ...] = (0.10, 0.06)
+    leg_step_m: float = 0.01
+    leg_branch_rad: float = 0.25
+    resolution_rad: float = 0.002
+    random_seeds: int = 8
+    seed: int = 0
+    duplicate_rad: float = 0.3
+    iterations: int = 30
+    refine_iterations: int = 120
+    refine_within_m: float = 0.05
+    j2_torque_ref_nm: float = 5.0
+    clearance_ref_m: float = 0.05
+    limit_ref_rad: float = 0.3
+    travel_weight: float = 0.5
+    _weights: tuple[float, float, float] = field(default=(1.0, 1.0, 0.5), repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("goal_margin_m", "pre_margin_m", "limit_margin_rad", "travel_weight"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        for name in (
+            "pre_distance_m",
+            "leg_step_m",
+            "leg_branch_rad",
+            "resolution_rad",
+            "duplicate_rad",
+            "j2_torque_ref_nm",
+            "clearance_ref_m",
+            "limit_ref_rad",
+        ):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
+        if any(not (math.isfinite(d) and d > 0.0) for d in self.pre_distances_m):
+            raise ValueError(f"pre_distances_m must be finite and > 0, got {self.pre_distances_m}")
+        if self.random_seeds < 0 or self.iterations < 1 or self.refine_iterations < 0:
+            raise ValueError("random_seeds and refine_iterations must be >= 0, iterations >= 1")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GoalCandidate:
+    """A goal with its pre-pose and the last leg between them.
+
+    Attributes:
+        goal: The goal configuration (tool at the setpoint).
+        q_pre_rad: The pre-pose [rad], shape (6,).
+        pre_distance_m: The tool's distance out along the normal at the pre-pose [m].
+        leg_q_rad: Configurations along the straight last leg, pre-pose first, goal
+            last [rad], shape (K, 6); consecutive ones joined by checked segments.
+        leg_clearance_m: Smallest clearance along the leg (wall released) [m].
+    """
+
+    goal: GoalConfiguration
+    q_pre_rad: FloatArray
+    pre_distance_m: float
+    leg_q_rad: FloatArray
+    leg_clearance_m: float
+
+
+def goal_cost(
+    *,
+    clearance_m: float,
+    limit_margin_rad: float,
+    j2_gravity_nm: float,
+    travel_rad: float,
+    params: GoalParams | None = None,
+) -> float:
+    """The ranking cost of a goal (lower is better), a sum of four dimensionless terms:
+
+    * ``|τ_J2| / j2_torque_ref_nm``: the gravity torque J2's two servos hold for the
+      whole dwell at the wall (they are the ones that overheat, report sec. 7);
+    * ``max(0, 1 − clearance / clearance_ref_m)``: a goal that leaves the links less
+      than 5 cm from anything pays, up to 1 at the margin (the law's repulsion acts
+      within 8 cm; the nearer, the more it fights the spring at the wall);
+    * ``0.5 · max(0, 1 − limit_margin / limit_ref_rad)``: a joint within 0.3 rad of a
+      limit pays, up to 0.5 at the limit margin (joint-limit avoidance works against the
+      wall task there);
+    * ``travel_weight · travel / π``: joint-space distance (max-norm) from the start,
+      0.5 per π rad (a shorter path, less to go wrong).
+    """
+    p = GoalParams() if params is None else params
+    w_j2, w_clear, w_limit = p._weights
+    return float(
+        w_j2 * abs(j2_gravity_nm) / p.j2_torque_ref_nm
+        + w_clear * max(0.0, 1.0 - clearance_m / p.clearance_ref_m)
+        + w_limit * max(0.0, 1.0 - limit_margin_rad / p.limit_ref_rad)
+        + p.travel_weight * travel_rad / math.pi
+    )
+
+
+def branch_name(arm: ArmModel, q_rad: FloatArray, p_target_world_m: FloatArray) -> str:
+    """The branch of a goal: J1 ``front`` (the arm turned toward the point, within π/2)
+    or ``back`` (turned away by about π, reaching over the shoulder), ``elbow-up`` /
+    ``elbow-down`` (sign of J3; positive lifts), ``wrist-up`` / ``wrist-down`` (sign of
+    J5), and ``rolled`` when the forearm roll J4 is beyond ±π/2."""
+    p_base = arm.T_world_base.actInv(np.asarray(p_target_world_m, dtype=np.float64))
+    heading = math.atan2(float(p_base[1]), float(p_base[0]))
+    d1 = math.remainder(float(q_rad[0]) - heading, 2.0 * math.pi)
+    parts = [
+        "front" if abs(d1) <= math.pi / 2 else "back",
+        "elbow-up" if q_rad[2] >= 0.0 else "elbow-down",
+        "wrist-up" if q_rad[4] >= 0.0 else "wrist-down",
+    ]
+    if abs(float(q_rad[3])) > math.pi / 2:
+        parts.append("rolled")
+    return " ".join(parts)
+
+
+def seed_configurations(
+    arm: ArmModel, p_target_world_m: npt.ArrayLike, *, random_seeds: int, seed: int
+) -> FloatArray:
+    """The initial guesses of the branch search, shape (N, 6): J1 toward the point and
+    turned by π; J2 low, middle and high; J3 up and down; J5 up and down; J4 at 0, and a
+    rolled pair (J4 = π/2) at a middle shoulder; then ``random_seeds`` uniform guesses
+    from ``seed``. All within the limits. Depends on the point only."""
+    p_base = arm.T_world_base.actInv(np.asarray(p_target_world_m, dtype=np.float64))
+    heading = math.atan2(float(p_base[1]), float(p_base[0]))
+    lo, hi = arm.q_min_rad, arm.q_max_rad
+    guesses: list[FloatArray] = []
+    for j1 in (heading, math.remainder(heading + math.pi, 2.0 * math.pi)):
+        for j2 in (0.0, 1.1):
+            for j3 in (-1.4, 1.4):
+                for j5 in (-1.0, 1.0):
+                    guesses.append(np.array([j1, j2, j3, 0.0, j5, 0.0]))
+        for j3 in (-1.4, 1.4):
+            guesses.append(np.array([j1, 0.5, j3, math.pi / 2, 1.0, 0.0]))
+    rng = np.random.default_rng(seed)
+    guesses += [rng.uniform(lo, hi) for _ in range(random_seeds)]
+    return np.clip(np.array(guesses), lo, hi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GoalSearch:
+    """What the branch search found, kept and refused (for the reason of a refusal).
+
+    Attributes:
+        candidates: The kept goals with their pre-poses, best first.
+        converged: Configurations that solved the task (within the limits), any clearance.
+        best_miss_m: Position residual of the best unconverged solution [m].
+        best_miss_rad: Its axis residual [rad].
+        colliding: For each converged goal dropped for a collision, its nearest pair.
+        leg_blocked: For each clear goal dropped for its last leg, the nearest pair on it.
+    """
+
+    candidates: tuple[GoalCandidate, ...]
+    converged: int
+    best_miss_m: float
+    best_miss_rad: float
+    colliding: tuple[PairClearance, ...]
+    leg_blocked: tuple[PairClearance, ...]
+
+    def refusal(self, target: Target) -> UnreachableTargetError:
+        """Why there is no goal, as an error the user can act on."""
+        where = f"{target.wall} at u={target.u_m:.3f} m, v={target.v_m:.3f} m"
+        if not self.converged:
+            return UnreachableTargetError(
+                f"{where}: no IK branch within the joint limits reaches it (the best misses "
+                f"by {self.best_miss_m * 100:.1f} cm and {math.degrees(self.best_miss_rad):.1f}°); "
+                "move the carriage along the rail or pick a point nearer the arm",
+                residual_m=self.best_miss_m,
+                residual_rad=self.best_miss_rad,
+            )
+        if not self.leg_blocked:
+            worst = max(self.colliding, key=lambda p: p.clearance_m)
+            return UnreachableTargetError(
+                f"{where}: every branch collides ({self.converged} IK solutions): nearest pair "
+                f"{worst.name} is {_inside(worst)} in the best of them; move the carriage "
+                "along the rail or pick a point farther from it",
+                residual_m=0.0,
+                residual_rad=0.0,
+            )
+        worst = max(self.leg_blocked, key=lambda p: p.clearance_m)
+        return UnreachableTargetError(
+            f"{where}: the goal poses are clear but no straight approach along the wall "
+            f"normal is: nearest pair {worst.name} is {_inside(worst)} on the best approach; "
+            "pick a point farther from the corner or the obstacle",
+            residual_m=0.0,
+            residual_rad=0.0,
+        )
+
+
+def _inside(p: PairClearance) -> str:
+    if p.distance_m < 0.0:
+        return f"{-p.distance_m * 100:.1f} cm inside"
+    margin_cm = (p.distance_m - p.clearance_m) * 100
+    return f"{p.distance_m * 100:.1f} cm from contact, inside its {margin_cm:.0f} cm margin"
+
+
+def find_goals(
+    arm: ArmModel,
+    collision: CollisionModel,
+    target: Target,
+    q_start_rad: npt.ArrayLike,
+    *,
+    data: pin.Data | None = None,
+    collision_data: CollisionData | None = None,
+    params: GoalParams | None = None,
+) -> GoalSearch:
+    """Every collision-free goal branch of ``target`` with its pre-pose, best first.
+
+    Deterministic: the same point gives the same goals whatever ``q_start_rad`` (which
+    only enters the ranking, as the travel term).
+
+    Args:
+        arm: The arm model (mounted where ``collision`` expects it).
+        collision: The compartment's collision model.
+        target: The validated wall setpoint.
+        q_start_rad: Where the arm starts [rad], shape (6,).
+        data: The caller's ``pin.Data`` for IK (a fresh one if None).
+        collision_data: The caller's collision data (a fresh one if None).
+        params: Search, checks and ranking.
+    """
+    p = GoalParams() if params is None else params
+    data = arm.create_data() if data is None else data
+    cdata = collision.create_data() if collision_data is None else collision_data
+    q_start = np.asarray(q_start_rad, dtype=np.float64).reshape(NQ)
+    release = collision.release_for(target.wall, target.p_wall_world_m)
+    lo = arm.q_min_rad + p.limit_margin_rad
+    hi = arm.q_max_rad - p.limit_margin_rad
+    solutions: list[FloatArray] = []
+    best_miss = (math.inf, math.inf)
+    reach_miss = _reach_miss_m(arm, data, target)
+    guesses = seed_configurations(
+        arm, target.p_desired_world_m, random_seeds=p.random_seeds, seed=p.seed
+    )
+    if reach_miss > 0.0:
+        guesses = guesses[:0]  # beyond the arm's reach: no IK to try
+        best_miss = (reach_miss, math.nan)
+
+    def solve(q_init: FloatArray, iterations: int) -> IKResult:
+        return solve_tool_pose(
+            arm,
+            data,
+            target.p_desired_world_m,
+            target.y_desired_world,
+            q_init_rad=q_init,
+            restarts=0,
+            iterations=iterations,
+            tolerance_m=IK_TOLERANCE_M,
+            tolerance_rad=IK_TOLERANCE_RAD,
+            margin_rad=p.limit_margin_rad,
+        )
+
+    for guess in guesses:
+        ik = solve(guess, p.iterations)
+        if not ik.converged and ik.position_error_m < p.refine_within_m:
+            ik = solve(ik.q_rad, p.refine_iterations)
+        if not ik.converged:
+            miss = (ik.position_error_m, ik.axis_error_rad)
+            if miss[0] + 0.1 * miss[1] < best_miss[0] + 0.1 * best_miss[1]:
+                best_miss = miss
+            continue
+        q = np.clip(ik.q_rad, lo, hi)
+        if any(float(np.max(np.abs(q - s))) < 1e-3 for s in solutions):
+            continue
+        solutions.append(q)
+    scored: list[GoalConfiguration] = []
+    colliding: list[PairClearance] = []
+    for q in solutions:
+        clearance = collision.clearance(cdata, q, release=release)
+        if clearance < p.goal_margin_m:
+            colliding.append(collision.nearest(cdata, q, release=release))
+            continue
+        limit_margin = float(np.min(np.minimum(q - arm.q_min_rad, arm.q_max_rad - q)))
+        j2 = float(arm.gravity(data, q)[J2])
+        travel = float(np.max(np.abs(q - q_start)))
+        cost = goal_cost(
+            clearance_m=clearance,
+            limit_margin_rad=limit_margin,
+            j2_gravity_nm=j2,
+            travel_rad=travel,
+            params=p,
+        )
+        scored.append(
+            GoalConfiguration(
+                q_rad=_readonly(q),
+                branch=branch_name(arm, q, target.p_desired_world_m),
+                cost=cost,
+                clearance_m=clearance,
+                limit_margin_rad=limit_margin,
+                j2_gravity_nm=j2,
+                travel_rad=travel,
+            )
+        )
+    scored.sort(key=lambda g: (g.cost, g.q_rad.tolist()))
+    candidates: list[GoalCandidate] = []
+    leg_blocked: list[PairClearance] = []
+    names: set[str] = set()
+    for goal in scored:
+        if goal.branch in names:
+            continue
+        if any(
+            float(np.max(np.abs(goal.q_rad - c.goal.q_rad))) < p.duplicate_rad for c in candidates
+        ):
+            continue
+        leg = _last_leg(arm, collision, data, cdata, target, goal.q_rad, release, p)
+        if isinstance(leg, PairClearance):
+            leg_blocked.append(leg)
+            continue
+        names.add(goal.branch)
+        leg_q, pre_distance, leg_clearance = leg
+        candidates.append(
+            GoalCandidate(
+                goal=goal,
+                q_pre_rad=_readonly(leg_q[0]),
+                pre_distance_m=pre_distance,
+                leg_q_rad=_readonly(leg_q),
+                leg_clearance_m=leg_clearance,
+            )
+        )
+    return GoalSearch(
+        candidates=tuple(candidates),
+        converged=len(solutions),
+        best_miss_m=best_miss[0] if not solutions else 0.0,
+        best_miss_rad=best_miss[1] if not solutions else 0.0,
+        colliding=tuple(colliding),
+        leg_blocked=tuple(leg_blocked),
+    )
+
+
+def goal_configurations(
+    arm: ArmModel,
+    collision: CollisionModel,
+    target: Target,
+    q_start_rad: npt.ArrayLike,
+    *,
+    data: pin.Data | None = None,
+    collision_data: CollisionData | None = None,
+    params: GoalParams | None = None,
+) -> tuple[GoalConfiguration, ...]:
+    """The collision-free goal branches of ``target``, best first (see :func:`find_goals`).
+
+    Raises:
+        UnreachableTargetError: No branch: none within the joint limits, every one
+            collides (naming the nearest pair), or none has a clear straight approach.
+    """
+    search = find_goals(
+        arm, collision, target, q_start_rad, data=data, collision_data=collision_data, params=params
+    )
+    if not search.candidates:
+        raise search.refusal(target)
+    return tuple(c.goal for c in search.candidates)
+
+
+def _last_leg(
+    arm: ArmModel,
+    collision: CollisionModel,
+    data: pin.Data,
+    cdata: CollisionData,
+    target: Target,
+    q_goal: FloatArray,
+    release: Release,
+    p: GoalParams,
+) -> tuple[FloatArray, float, float] | PairClearance:
+    """The straight last leg out of ``q_goal`` along the wall normal: its configurations
+    (pre-pose first), its length and its smallest clearance; or the nearest pair of the
+    first failing check of the best attempt."""
+    worst: PairClearance | None = None
+    n = np.asarray(target.normal_world, dtype=np.float64)
+    for distance in (p.pre_distance_m, *p.pre_distances_m):
+        steps = max(1, math.ceil(distance / p.leg_step_m - 1e-9))
+        qs = [q_goal]
+        clearance = collision.clearance(cdata, q_goal, release=release)
+        failed: PairClearance | None = None
+        for k in range(1, steps + 1):
+            point = target.p_desired_world_m + (distance * k / steps) * n
+            ik = solve_tool_pose(
+                arm,
+                data,
+                point,
+                target.y_desired_world,
+                q_init_rad=qs[-1],
+                restarts=0,
+                iterations=60,
+                tolerance_m=IK_TOLERANCE_M,
+                tolerance_rad=IK_TOLERANCE_RAD,
+                margin_rad=p.limit_margin_rad,
+            )
+            q = ik.q_rad
+            if not ik.converged or float(np.max(np.abs(q - qs[-1]))) > p.leg_branch_rad:
+                failed = collision.nearest(cdata, qs[-1], release=release)
+                break
+            if not collision.segment_clear(
+                cdata, qs[-1], q, p.goal_margin_m, p.resolution_rad, release=release
+            ):
+                failed = min(
+                    (collision.nearest(cdata, x, release=release) for x in (qs[-1], q)),
+                    key=lambda c: c.clearance_m,
+                )
+                break
+            clearance = min(clearance, collision.clearance(cdata, q, release=release))
+            qs.append(q)
+        if failed is None:
+            pre_clear = collision.clearance(cdata, qs[-1])
+            slack = collision.resolution_slack_m(p.resolution_rad)
+            if pre_clear >= p.pre_margin_m + slack:
+                return np.array(qs[::-1]), float(distance), float(clearance)
+            failed = collision.nearest(cdata, qs[-1])
+        if worst is None or failed.clearance_m > worst.clearance_m:
+            worst = failed
+    assert worst is not None
+    return worst
+
+
+def _reach_miss_m(arm: ArmModel, data: pin.Data, target: Target) -> float:
+    """How far the wrist would have to reach beyond the arm's chain [m] (0 if it may
+    reach; a quick refusal before any IK).
+
+    With the tool axis given, the J6 origin must sit at the tool point minus the J6→tool
+    offset along the tool axis (for this arm: 0.13 m straight back along the tool y-axis),
+    and it is at most the chain length J2→J6 from the J2 origin, which the turret keeps
+    on the J1 axis. For an arm of another shape (offsets not along those axes) the
+    check is skipped (returns 0)."""
+    q = arm.neutral()
+    oMee = arm.forward(data, q)
+    j2 = np.array(data.oMi[2].translation)
+    offset_tool = oMee.actInv(np.array(data.oMi[6].translation))  # J6 origin, tool frame
+    along = float(offset_tool[1])
+    q[0] = 1.0
+    arm.forward(data, q)
+    j2_turned = np.array(data.oMi[2].translation)
+    if (
+        abs(float(offset_tool[0])) > 1e-9
+        or abs(float(offset_tool[2])) > 1e-9
+        or float(np.max(np.abs(j2_turned - j2))) > 1e-9
+    ):
+        return 0.0
+    arm.forward(data, arm.neutral())
+    chain = sum(
+        float(np.linalg.norm(data.oMi[j + 1].translation - data.oMi[j].translation))
+        for j in range(2, 6)
+    )
+    y = np.asarray(target.y_desired_world, dtype=np.float64)
+    j6 = np.asarray(target.p_desired_world_m, dtype=np.float64) + along * y / np.linalg.norm(y)
+    return max(0.0, float(np.linalg.norm(j6 - j2)) - chain - IK_TOLERANCE_M)
+
+
+def _readonly(a: npt.ArrayLike) -> FloatArray:
+    out = np.array(a, dtype=np.float64)
+    out.flags.writeable = False
+    return out
