@@ -50,6 +50,24 @@ export const FRAME_FIELDS = [
   "stalled.t_s",
   "stalled.cause",
   "stalled.detail",
+  "planning",
+  "planning.setpoint_id",
+  "planning.purpose",
+  "planning.wall",
+  "planning.u_m",
+  "planning.v_m",
+  "planning.since_s",
+  "plan",
+  "plan.planner",
+  "plan.branch",
+  "plan.min_clearance_m",
+  "plan.estimated_time_s",
+  "plan.transit_duration_s",
+  "plan.alternatives",
+  "plan.park_path",
+  "plan.in_transit",
+  "plan.progress",
+  "plan.tool_path_world_m",
   "alarms",
   "alarms[].id",
   "alarms[].kind",
@@ -96,6 +114,19 @@ export const EVENT_FIELDS = [
   "rejected.type",
   "rejected.command",
   "rejected.reason",
+  "rejected.t_s",
+  "rejected.setpoint_id",
+  "rejected.kind",
+  "plan.type",
+  "plan.t_s",
+  "plan.outcome",
+  "plan.purpose",
+  "plan.setpoint_id",
+  "plan.wall",
+  "plan.u_m",
+  "plan.v_m",
+  "plan.reason",
+  "plan.plan",
 ];
 
 /** A state frame (not an event, nor a message of another kind). */
@@ -134,6 +165,10 @@ export const resumeBlockers = (f) => (Array.isArray(f.resume_blockers) ? f.resum
 export const park = (f) => f.park || null;
 /** The stall verdict, or null. */
 export const stalled = (f) => f.stalled || null;
+/** The planner at work for the loop (the arm holds), or null (also from an older server). */
+export const planning = (f) => f.planning || null;
+/** The global plan of the setpoint pursued (summary, progress, tool path), or null. */
+export const plan = (f) => f.plan || null;
 export const alarms = (f) => f.alarms || [];
 export const collisions = (f) => f.collisions || [];
 /** Servo health in bus order, or null when the tick's bus read failed. */

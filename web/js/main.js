@@ -7,6 +7,7 @@ import { initGains } from "./gains.js";
 import { initHeader, setConnection, updateHeader } from "./header.js";
 import { initMessages } from "./messages.js";
 import { initMissions } from "./missions.js";
+import { initPlan, updatePlanFrame } from "./plan.js";
 import { initPlots, pushFrame } from "./plots.js";
 import { initRecovery, updateRecovery } from "./recovery.js";
 import { updateServos } from "./servos.js";
@@ -27,7 +28,7 @@ let lastSeq = -1;
 /** Loop events (recover verdicts, rejections, alarms, stage changes), however the server
  * sends them: as WebSocket messages of their own ({type: "event", event}, or the event's
  * own type from an older server). Each goes out once on the bus as "event". */
-const EVENT_TYPES = new Set(["recover", "recovered", "rejected", "alarm", "stage", "loop"]);
+const EVENT_TYPES = new Set(["recover", "recovered", "rejected", "alarm", "stage", "loop", "verdict", "plan"]);
 
 function emitEvent(e) {
   if (!e || typeof e !== "object") return;
@@ -61,7 +62,7 @@ function render() {
   const frame = latest;
   document.getElementById("conn").dataset.seq = String(F.seq(frame));
   // Each panel is isolated: one failing must not freeze the others (or the e-stop state).
-  for (const update of [updateHeader, updateTimeline, updateSetpointFrame]) {
+  for (const update of [updateHeader, updateTimeline, updateSetpointFrame, updatePlanFrame]) {
     try {
       update(frame);
     } catch (err) {
@@ -108,6 +109,7 @@ function start() {
   initAlarms();
   initRecovery();
   initSetpoint();
+  initPlan();
   initGains();
   initMissions();
 

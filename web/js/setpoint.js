@@ -1,4 +1,5 @@
-// Setpoint entry (wall + u, v), the wall map, the 3D view's proposal and the viser iframe.
+// Setpoint entry (wall + u, v), the wall map, the 3D view's proposal and the viser iframe;
+// "Preview path" (GET /api/plan: the global plan's figures, its tool path on the map).
 //
 // Nothing here moves the arm except the "Send setpoint" and "Confirm and send" buttons,
 // which go through the authenticated API with the lease.
@@ -6,6 +7,7 @@
 import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
 import * as F from "./frame.js";
 import { notify } from "./messages.js";
+import { fetchPlan, isNoPlan, markPlanStale, noPlanText, planFigures, showPlan } from "./plan.js";
 
 const $ = (id) => document.getElementById(id);
 const SCENE_POLL_MS = 500;
@@ -21,6 +23,8 @@ let sentProposal = null;
 /** A new proposal cannot be confirmed for this long after it appears [ms]. */
 const PROPOSAL_SETTLE_MS = 1500;
 let mapDirty = true;
+/** The last preview's tool path: {wall, u_m, v_m, points (tank frame [m])}, or null. */
+let previewPath = null;
 
 // --- tank and form ---------------------------------------------------------------------
 
@@ -88,25 +92,64 @@ function checkNumbers(p) {
 }
 
 /** The outcome of the panel's last command, on a line of its own whose height is reserved
- * (the form never moves), and in the header's message line. */
-function result(node, kind, text) {
+ * (the form never moves), and in the header's message line. `refusal` is "no_plan" when
+ * the planner found no collision-free path. */
+function result(node, kind, text, refusal = "") {
   node.dataset.kind = kind;
+  if (refusal) node.dataset.refusal = refusal;
+  else delete node.dataset.refusal;
   setText(node, text);
   node.title = text;
 }
 
+const pointWords = (p) => `${p.wall} (${num(p.u_m)}, ${num(p.v_m)}) m`;
+
 async function sendSetpoint(point, label, node) {
-  result(node, "info", `${label}: sending…`);
+  result(node, "info", `${label}: ${point.wall ? "planning and sending…" : "sending…"}`);
   const r = await command(label, "POST", "/api/setpoint", { json: point, lease: true });
   if (r.ok) {
     const b = r.body;
-    const text = `${label} accepted as ${b.id}: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`;
+    let text = `${label} accepted as ${b.id}: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`;
+    if (b.plan) text += ` Planned: ${planFigures(b.plan)}.`;
     notify("ok", text, { key: "setpoint" });
     result(node, "ok", text);
+    if (b.plan) showPlan(b.plan, "accepted", `${b.id}: ${pointWords(b)}`);
+    previewPath = null; // the path followed is drawn from the frames now
+    mapDirty = true;
+  } else if (isNoPlan(r.error)) {
+    const why = noPlanText(r.error.detail);
+    result(node, "error", `${label} refused: ${why}. Nothing moves; the arm holds.`, "no_plan");
+    if (point.wall) showPlan(null, "refused", pointWords(point), r.error.detail);
   } else {
     result(node, "error", `${label} refused: ${r.error.detail}`);
   }
   return r;
+}
+
+async function previewPlan(point) {
+  const node = $("sp-result");
+  result(node, "info", `Preview: planning a path to ${pointWords(point)} from the arm's pose (nothing moves)…`);
+  const r = await fetchPlan(point);
+  if (r.ok) {
+    const b = r.body;
+    previewPath = { wall: b.wall, u_m: b.u_m, v_m: b.v_m, points: b.tool_path_world_m || [] };
+    showPlan(b.plan, "preview", pointWords(b));
+    result(node, "ok", `Preview ${pointWords(b)}: ${planFigures(b.plan)}. Nothing was sent.`);
+  } else {
+    previewPath = null;
+    const err = r.error;
+    if (isNoPlan(err)) {
+      showPlan(null, "refused", pointWords(point), err.detail);
+      result(node, "error", `Preview: ${noPlanText(err.detail)}.`, "no_plan");
+    } else {
+      showPlan(null, "refused", pointWords(point), err.detail);
+      result(node, "error", `Preview refused: ${err.detail}`);
+      // Not a path problem (an invalid point, or no planner): said as the server says it.
+      setText($("sp-plan-reason"), err.detail);
+      $("sp-plan-title").textContent = err.status === 409 ? "No planner" : "Not a valid point";
+    }
+  }
+  mapDirty = true;
 }
 
 // --- wall map --------------------------------------------------------------------------
@@ -185,8 +228,12 @@ function drawMap() {
       ctx.fill();
     }
   }
-  // the setpoint being pursued
+  // the planned tool paths, projected on this wall: the one followed, the preview
   const sp = lastFrame && F.setpoint(lastFrame);
+  const followed = lastFrame && F.plan(lastFrame);
+  if (followed && sp && sp.wall === w.name) drawPath(ctx, w, followed.tool_path_world_m, X, Y, "#aa82ff", []);
+  if (previewPath && previewPath.wall === w.name) drawPath(ctx, w, previewPath.points, X, Y, "#5ac8ff", [5, 3]);
+  // the setpoint being pursued
   if (sp && sp.wall === w.name) {
     ctx.strokeStyle = "#3fb950";
     ctx.lineWidth = 2;
@@ -225,6 +272,29 @@ function drawMap() {
   }
 }
 
+/** A tool path (tank frame) projected on wall `w`'s (u, v), as a polyline. */
+function drawPath(ctx, w, points, X, Y, colour, dash) {
+  if (!Array.isArray(points) || points.length < 2) return;
+  ctx.save();
+  ctx.strokeStyle = colour;
+  ctx.lineWidth = 2;
+  ctx.setLineDash(dash);
+  ctx.beginPath();
+  points.forEach((pt, i) => {
+    const p = project(w, pt);
+    if (i === 0) ctx.moveTo(X(p.u), Y(p.v));
+    else ctx.lineTo(X(p.u), Y(p.v));
+  });
+  ctx.stroke();
+  // where it starts: a small open circle
+  const p0 = project(w, points[0]);
+  ctx.setLineDash([]);
+  ctx.beginPath();
+  ctx.arc(X(p0.u), Y(p0.v), 3, 0, 2 * Math.PI);
+  ctx.stroke();
+  ctx.restore();
+}
+
 function mapClick(ev) {
   const canvas = $("sp-map");
   const m = canvas._map;
@@ -235,7 +305,20 @@ function mapClick(ev) {
   if (u < 0 || v < 0 || u > m.su || v > m.sv) return;
   $("sp-u").value = u.toFixed(2);
   $("sp-v").value = v.toFixed(2);
+  formChanged();
+}
+
+/** The form shows another point: the preview describes the old one. */
+function formChanged() {
   mapDirty = true;
+  if (previewPath) {
+    const f = formPoint();
+    const same = previewPath.wall === f.wall && Math.abs(previewPath.u_m - f.u_m) < 1e-3 && Math.abs(previewPath.v_m - f.v_m) < 1e-3;
+    if (!same) {
+      previewPath = null;
+      markPlanStale();
+    }
+  }
 }
 
 // --- proposal and viser ----------------------------------------------------------------
@@ -399,14 +482,24 @@ export function initSetpoint() {
   const send = $("sp-send");
   const clear = $("sp-clear");
   const confirm = $("proposal-confirm");
+  const preview = $("sp-preview");
   send.dataset.needs = "lease";
   clear.dataset.needs = "lease";
   confirm.dataset.needs = "lease";
-  [send, clear, confirm].forEach(applyPermission);
+  preview.dataset.needs = "token"; // a GET: nothing moves, no lease
+  [send, clear, confirm, preview].forEach(applyPermission);
 
-  $("sp-wall").addEventListener("change", showExtent);
-  $("sp-u").addEventListener("input", () => (mapDirty = true));
-  $("sp-v").addEventListener("input", () => (mapDirty = true));
+  $("sp-wall").addEventListener("change", () => {
+    showExtent();
+    formChanged();
+  });
+  $("sp-u").addEventListener("input", formChanged);
+  $("sp-v").addEventListener("input", formChanged);
+  preview.addEventListener("click", () => {
+    const point = formPoint();
+    if (preview.disabled || !checkNumbers(point)) return;
+    withBusy(preview, () => previewPlan(point));
+  });
   $("sp-map").addEventListener("click", mapClick);
   $("setpoint-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
@@ -442,7 +535,7 @@ export function initSetpoint() {
     showExtent();
     $("sp-u").value = proposal.u_m.toFixed(3);
     $("sp-v").value = proposal.v_m.toFixed(3);
-    mapDirty = true;
+    formChanged();
   });
   $("viser-toggle").addEventListener("click", toggleViser);
   renderProposal();

@@ -15,9 +15,11 @@
 //   park progress ......... frame.park
 //   stall ................. frame.stalled
 //   resume blockers ....... frame.resume_blockers
+//   planning .............. frame.planning (the planner works, the arm holds)
+//   plan followed ......... frame.plan (its figures and progress along the transit)
 //
-// Older servers may lack torque_on / park / stalled / resume_blockers: each has a
-// stated fallback below, never a guess presented as a fact.
+// Older servers may lack torque_on / park / stalled / resume_blockers / planning / plan:
+// each has a stated fallback below, never a guess presented as a fact.
 
 import { loopClock, num } from "./app.js";
 import * as F from "./frame.js";
@@ -121,14 +123,59 @@ function stageLine(frame, latched) {
   return `stage: ${line}`;
 }
 
+/** Where a planning request or a setpoint is: "inner_hull (0.90, 0.75) m". */
+function pointText(p) {
+  return p ? `${p.wall} (${num(p.u_m)}, ${num(p.v_m)}) m` : "";
+}
+
+/**
+ * The global planner's part, from frame.planning and frame.plan:
+ * {state: "none" | "planning" | "transit" | "leg" | "wall", text, progress (0..1 or null),
+ *  purpose ("setpoint" | "replan" | null)}.
+ */
+export function planStatus(frame) {
+  const pl = F.planning(frame);
+  if (pl) {
+    const replan = pl.purpose === "replan";
+    return {
+      state: "planning",
+      text: `planning path to ${pointText(pl)}${replan ? " (replan)" : ""} · the arm holds`,
+      progress: null,
+      purpose: pl.purpose || null,
+    };
+  }
+  const plan = F.plan(frame);
+  const sp = F.setpoint(frame);
+  if (!plan || !sp) return { state: "none", text: "", progress: null, purpose: null };
+  const stage = F.stage(frame);
+  const p = Number.isFinite(plan.progress) ? Math.min(Math.max(plan.progress, 0), 1) : null;
+  if (stage === "integrate" || stage === "compliant") {
+    return { state: "wall", text: `path done: at the wall (${stage})`, progress: 1, purpose: null };
+  }
+  if (stage === "stalled") {
+    return { state: "none", text: "", progress: p, purpose: null };
+  }
+  if (p === null) {
+    return { state: "transit", text: `planned path to ${sp.id}: starting`, progress: 0, purpose: null };
+  }
+  if (p < 1 || plan.in_transit) {
+    return { state: "transit", text: `following the planned path to ${sp.id}: ${Math.round(p * 100)} %`, progress: p, purpose: null };
+  }
+  return { state: "leg", text: `path done: straight last leg to the wall`, progress: 1, purpose: null };
+}
+
 /** What the arm does now, in one line, from the live facts (not the last reason text). */
 function activityLine(frame, pill, torque, latched) {
   const sp = F.setpoint(frame);
   const where = sp ? `${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
+  const plan = planStatus(frame);
   switch (pill.state) {
     case "running":
+      if (plan.state === "planning") return plan.text;
       if (F.stage(frame) === "stalled") return `gave up on ${sp ? sp.id : "the setpoint"}: holding; send a new setpoint`;
       if (latched) return `latched on ${where || "the wall"} (magnet on); Release lets go`;
+      if (sp && plan.state === "transit") return `moving to ${sp.id} on ${where} along the planned path (${Math.round(plan.progress * 100)} %)`;
+      if (sp && plan.state === "leg") return `moving to ${sp.id} on ${where}: the straight last leg`;
       if (sp && (F.stage(frame) === "approach" || F.stage(frame) === "integrate")) return `moving to ${sp.id} on ${where}`;
       if (sp) return `setpoint ${sp.id} on ${where}`;
       return "holding the pose; no setpoint";
@@ -224,6 +271,7 @@ export function derive(frame) {
     readout: readout(frame, pill, torque),
     banner: banner(frame, pill, torque, latched),
     setpoint: setpointText(F.setpoint(frame)),
+    plan: planStatus(frame),
     title: `RoboShip · ${F.stage(frame) || "?"} · ${pill.label}`,
   };
 }

@@ -1,28 +1,50 @@
-// Stage timeline: each transition with its reason (frame.transitions, newest last),
-// and a ribbon of the stages over the last two minutes.
+// Stage timeline: each transition with its reason (frame.transitions, newest last), the
+// global planner's events and the loop's setpoint refusals among them (addTimelineEvent,
+// from plan.js), and a ribbon of the stages over the last two minutes.
 
 import { el, loopClock } from "./app.js";
 import * as F from "./frame.js";
 
 const $ = (id) => document.getElementById(id);
 const RIBBON_S = 120;
+/** Planner events and refusals kept in the list (the newest). */
+const MAX_EVENTS = 30;
 
 let signature = "";
 let lastRibbonAt = 0;
+let lastTransitions = [];
+/** {t_s, type, outcome, label, text} — newest last. */
+const events = [];
+let eventsChanged = false;
 
-export function updateTimeline(frame) {
-  const transitions = F.transitions(frame);
-  const last = transitions[transitions.length - 1];
-  const sig = `${transitions.length}:${last ? `${last.t_s}:${last.stage}` : ""}`;
-  if (sig !== signature) {
-    signature = sig;
-    const list = $("timeline");
-    list.textContent = "";
-    if (!transitions.length) {
-      list.append(el("li", { class: "empty", text: "No stage change yet: the arm holds its pose." }));
-    }
-    for (let i = transitions.length - 1; i >= 0; i--) {
-      const t = transitions[i];
+/**
+ * Put a loop event in the list, in loop-time order with the transitions.
+ * @param {{t_s: number, type: string, outcome: string, label: string, text: string}} entry
+ */
+export function addTimelineEvent(entry) {
+  events.push(entry);
+  if (events.length > MAX_EVENTS) events.splice(0, events.length - MAX_EVENTS);
+  eventsChanged = true;
+  render();
+}
+
+function render() {
+  eventsChanged = false;
+  const list = $("timeline");
+  if (!list) return;
+  const rows = [
+    ...lastTransitions.map((t) => ({ t_s: t.t_s, transition: t })),
+    ...events.map((e) => ({ t_s: e.t_s, event: e })),
+  ];
+  // Newest first; a transition and an event at the same time keep their arrival order.
+  rows.sort((a, b) => (b.t_s ?? 0) - (a.t_s ?? 0));
+  list.textContent = "";
+  if (!rows.length) {
+    list.append(el("li", { class: "empty", text: "No stage change yet: the arm holds its pose." }));
+  }
+  for (const row of rows) {
+    if (row.transition) {
+      const t = row.transition;
       list.append(
         el(
           "li",
@@ -32,7 +54,29 @@ export function updateTimeline(frame) {
           el("span", { class: "why", text: t.reason }),
         ),
       );
+    } else {
+      const e = row.event;
+      list.append(
+        el(
+          "li",
+          { class: "event", "data-type": e.type, "data-outcome": e.outcome },
+          el("span", { class: "t", text: loopClock(e.t_s) }),
+          el("span", { class: "st", text: e.label }),
+          el("span", { class: "why", text: e.text }),
+        ),
+      );
     }
+  }
+}
+
+export function updateTimeline(frame) {
+  const transitions = F.transitions(frame);
+  const last = transitions[transitions.length - 1];
+  const sig = `${transitions.length}:${last ? `${last.t_s}:${last.stage}` : ""}`;
+  if (sig !== signature || eventsChanged) {
+    signature = sig;
+    lastTransitions = transitions;
+    render();
     lastRibbonAt = 0;
   }
   const now = performance.now();
