@@ -1,0 +1,306 @@
+"""The global planner: collision-free timed paths (checked densely, finer than the
+motion-check resolution), the issue's scenario points, refusals with reasons,
+determinism, the escape from a start inside the margin, and the timing."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from controller.collision import CollisionData, CollisionModel, Release
+from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.model import ArmModel
+from controller.park import PARK_Q_RAD
+from controller.path import JointPath, Plan
+from controller.planner import PlannerLimits, plan_to_target, time_parametrise
+from controller.tank import Tank, load_tank
+from controller.target import Target, wall_target
+
+Q_PARK = np.array(PARK_Q_RAD)
+LIMITS = PlannerLimits()
+
+
+@pytest.fixture(scope="module")
+def tank() -> Tank:
+    return load_tank()
+
+
+@pytest.fixture(scope="module")
+def arm(tank: Tank) -> ArmModel:
+    return ArmModel.load(T_world_base=tank.T_world_base())
+
+
+@pytest.fixture(scope="module")
+def cm(arm: ArmModel, tank: Tank) -> CollisionModel:
+    return CollisionModel.build(arm, tank)
+
+
+def _target(tank: Tank, wall: str, u: float, v: float) -> Target:
+    p, n = tank.point_on_wall(wall, u, v)
+    return Target(
+        wall=wall,
+        u_m=u,
+        v_m=v,
+        p_wall_world_m=p,
+        normal_world=n,
+        p_desired_world_m=p + 0.01 * n,
+        y_desired_world=-n,
+        standoff_m=0.01,
+        q_ik_rad=np.zeros(6),
+    )
+
+
+def _dense(qa: np.ndarray, qb: np.ndarray, step_rad: float) -> np.ndarray:
+    n = max(2, math.ceil(float(np.max(np.abs(qb - qa))) / step_rad) + 1)
+    return qa + np.linspace(0.0, 1.0, n)[:, None] * (qb - qa)
+
+
+def _min_clearance_along(
+    cm: CollisionModel,
+    data: CollisionData,
+    qs: np.ndarray,
+    step_rad: float,
+    release: Release | None = None,
+) -> float:
+    """Clearance over the polyline through ``qs``, sampled every ``step_rad`` (max-norm)."""
+    best = math.inf
+    for a, b in itertools.pairwise(qs):
+        for q in _dense(a, b, step_rad):
+            best = min(best, cm.clearance(data, q, release=release))
+    return best
+
+
+def _check_plan(
+    plan: Plan, cm: CollisionModel, arm: ArmModel, target: Target, q_start: np.ndarray
+) -> None:
+    """Every property a plan must have, checked finer than the motion resolution."""
+    data = cm.create_data()
+    step = 0.5 * LIMITS.resolution_rad
+    transit = plan.transit
+    np.testing.assert_allclose(transit.q_start_rad, q_start, atol=1e-12)
+    np.testing.assert_allclose(transit.q_end_rad, plan.q_pre_rad, atol=1e-12)
+    assert _min_clearance_along(cm, data, transit.q_rad, step) >= LIMITS.clearance_margin_m - 1e-9
+    release = cm.release_for(target.wall, target.p_wall_world_m)
+    leg = _min_clearance_along(cm, data, np.array([plan.q_pre_rad, plan.goal.q_rad]), 1.0)
+    assert math.isfinite(leg)
+    assert cm.clearance(data, plan.goal.q_rad, release=release) >= LIMITS.goal_margin_m
+    assert plan.min_clearance_m >= LIMITS.goal_margin_m - 1e-9
+    # Joint limits and the timing limits.
+    assert np.all(transit.q_rad >= arm.q_min_rad - 1e-9)
+    assert np.all(transit.q_rad <= arm.q_max_rad + 1e-9)
+    assert np.all(np.abs(transit.dq_rad_s) <= LIMITS.velocity_rad_s + 1e-6)
+    assert np.all(np.diff(transit.t_s) <= LIMITS.sample_period_s + 1e-9)
+    assert transit.dq_rad_s[0] == pytest.approx(np.zeros(6))
+    assert transit.dq_rad_s[-1] == pytest.approx(np.zeros(6))
+    # The preview: the tool path ends at the setpoint.
+    pd = arm.create_data()
+    np.testing.assert_allclose(
+        plan.tool_path_world_m[0], arm.forward(pd, q_start).translation, atol=1e-9
+    )
+    assert np.linalg.norm(plan.tool_path_world_m[-1] - target.p_desired_world_m) < 1e-3
+    assert plan.estimated_time_s == pytest.approx(
+        transit.duration_s + plan.pre_distance_m / LIMITS.approach_speed_m_s
+    )
+    assert plan.goal.branch not in [a.branch for a in plan.alternatives]
+    if plan.park is not None:
+        np.testing.assert_allclose(plan.park.q_start_rad, plan.q_pre_rad, atol=1e-12)
+        np.testing.assert_allclose(plan.park.q_end_rad, Q_PARK, atol=1e-12)
+        assert _min_clearance_along(cm, data, plan.park.q_rad, step) >= (
+            LIMITS.clearance_margin_m - 1e-9
+        )
+
+
+SCENARIOS = [
+    ("ceiling", 0.6, 0.9),  # the ceiling above the rail (the law: 17.6 cm / 30.8° off)
+    ("ceiling", 0.15, 0.9),  # the ceiling near the shell
+    ("shell", 2.05, 0.3),  # below the rail, the report's C.4 example
+    ("inner_hull", 0.95, 0.3),  # below the rail on the other side
+]
+
+
+@pytest.mark.parametrize(("wall", "u", "v"), SCENARIOS)
+def test_scenario_points_get_a_clear_plan(
+    arm: ArmModel, cm: CollisionModel, tank: Tank, wall: str, u: float, v: float
+) -> None:
+    target = _target(tank, wall, u, v)
+    plan = plan_to_target(arm, cm, target, Q_PARK)
+    _check_plan(plan, cm, arm, target, Q_PARK)
+    assert plan.planner in ("direct", "ompl:RRTConnect")
+    assert plan.park is not None
+    summary = plan.summary()
+    assert summary["planned"] is True
+    assert summary["branch"] == plan.goal.branch
+
+
+def test_the_ceiling_above_the_rail_needs_the_search(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """From the park pose the straight joint-space move to (0.6, 0.9) on the ceiling
+    collides (the law's local minimum): the plan goes around."""
+    plan = plan_to_target(arm, cm, _target(tank, "ceiling", 0.6, 0.9), Q_PARK)
+    assert plan.planner == "ompl:RRTConnect"
+    assert len(plan.transit.q_rad) > 2
+
+
+def test_the_floor_beside_the_body_is_refused_naming_the_pair(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    with pytest.raises(UnreachableTargetError, match=r"every branch collides.*link2/robot_body"):
+        plan_to_target(arm, cm, _target(tank, "floor", 0.95, 0.35), Q_PARK)
+
+
+def test_plans_are_deterministic_for_a_seed(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
+    target = _target(tank, "ceiling", 0.6, 0.9)
+    a = plan_to_target(arm, cm, target, Q_PARK, seed=3)
+    b = plan_to_target(arm, cm, target, Q_PARK, seed=3)
+    np.testing.assert_array_equal(a.transit.q_rad, b.transit.q_rad)
+    np.testing.assert_array_equal(a.transit.t_s, b.transit.t_s)
+    assert a.goal.branch == b.goal.branch
+
+
+def test_bad_input_is_refused(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
+    target = _target(tank, "ceiling", 0.6, 0.9)
+    with pytest.raises(InvalidTargetError, match="finite"):
+        plan_to_target(arm, cm, target, [math.nan, 0, 0, 0, 0, 0])
+    with pytest.raises(InvalidTargetError):
+        plan_to_target(arm, cm, target, [0, 0, 0])
+    data = arm.create_data()
+    with pytest.raises(InvalidTargetError):
+        wall_target(tank, arm, data, "ceiling", math.nan, 0.9)
+    with pytest.raises(InvalidTargetError, match="outside wall"):
+        wall_target(tank, arm, data, "ceiling", 0.6, 3.5)
+    with pytest.raises(UnreachableTargetError, match="no IK branch within the joint limits"):
+        plan_to_target(arm, cm, _target(tank, "fore_bulkhead", 0.6, 0.9), Q_PARK)
+
+
+def test_a_stalled_branch_can_be_excluded(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
+    target = _target(tank, "ceiling", 0.6, 0.9)
+    first = plan_to_target(arm, cm, target, Q_PARK)
+    assert first.alternatives
+    again = plan_to_target(arm, cm, target, Q_PARK, exclude_branches=(first.goal.branch,))
+    assert again.goal.branch != first.goal.branch
+    _check_plan(again, cm, arm, target, Q_PARK)
+    every = (first.goal.branch, *(a.branch for a in first.alternatives))
+    with pytest.raises(UnreachableTargetError, match="no goal branch left"):
+        plan_to_target(arm, cm, target, Q_PARK, exclude_branches=every)
+
+
+def test_a_start_inside_the_margin_escapes(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
+    """From the pose latched at one wall point (inside the transit margin of that wall),
+    the next plan leaves without going deeper, and beyond the escape radius keeps the
+    full margin."""
+    from controller.ik import solve_tool_pose
+
+    first_target = _target(tank, "shell", 2.05, 0.7)
+    goal = plan_to_target(arm, cm, first_target, Q_PARK).goal.q_rad
+    # Latched: the magnet face on the wall (no standoff).
+    ik = solve_tool_pose(
+        arm,
+        arm.create_data(),
+        first_target.p_wall_world_m,
+        first_target.y_desired_world,
+        q_init_rad=goal,
+        restarts=0,
+    )
+    assert ik.converged
+    latched = ik.q_rad
+    data = cm.create_data()
+    c0 = cm.clearance(data, latched)
+    assert c0 < LIMITS.clearance_margin_m
+    target = _target(tank, "ceiling", 0.6, 0.9)
+    plan = plan_to_target(arm, cm, target, latched)
+    step = 0.5 * LIMITS.resolution_rad
+    for a, b in itertools.pairwise(plan.transit.q_rad):
+        for q in _dense(a, b, step):
+            c = cm.clearance(data, q)
+            if float(np.max(np.abs(q - latched))) > LIMITS.escape_radius_rad:
+                assert c >= LIMITS.clearance_margin_m - 1e-9
+            else:
+                assert c >= c0 - 2.0 * cm.resolution_slack_m(LIMITS.resolution_rad) - 1e-9
+
+
+def test_time_parametrisation_follows_the_segments_exactly() -> None:
+    vertices = [np.zeros(6), np.array([1.0, -0.5, 0.2, 0, 0, 0.3]), np.array([1.2, 0, 0, 0, 0, 0])]
+    path = time_parametrise(vertices, LIMITS)
+    assert isinstance(path, JointPath)
+    assert path.t_s[0] == 0.0
+    np.testing.assert_allclose(path.q_end_rad, vertices[-1])
+    # Every sample lies on one of the two segments.
+    for q in path.q_rad:
+        on = False
+        for a, b in itertools.pairwise(vertices):
+            d = b - a
+            t = float(np.clip((q - a) @ d / (d @ d), 0.0, 1.0))
+            on = on or float(np.max(np.abs(a + t * d - q))) < 1e-9
+        assert on
+    assert np.max(np.abs(path.dq_rad_s)) <= LIMITS.velocity_rad_s + 1e-6
+    acc = np.diff(path.dq_rad_s, axis=0) / np.diff(path.t_s)[:, None]
+    assert np.max(np.abs(acc)) <= LIMITS.acceleration_rad_s2 * 1.05
+    # It stops at the corner (rest to rest per segment).
+    corner = int(np.argmin(np.max(np.abs(path.q_rad - vertices[1]), axis=1)))
+    assert np.max(np.abs(path.dq_rad_s[corner])) < 1e-9
+
+
+def test_limits_are_validated() -> None:
+    with pytest.raises(ValueError, match="velocity_rad_s"):
+        PlannerLimits(velocity_rad_s=0.0)
+    with pytest.raises(ValueError, match="clearance_margin_m"):
+        PlannerLimits(clearance_margin_m=-0.01)
+
+
+@settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(
+    wall_index=st.integers(0, 5),
+    fu=st.floats(0.0, 1.0),
+    fv=st.floats(0.0, 1.0),
+    near=st.booleans(),
+)
+def test_no_planned_path_comes_closer_than_the_margin(
+    arm: ArmModel,
+    cm: CollisionModel,
+    tank: Tank,
+    wall_index: int,
+    fu: float,
+    fv: float,
+    near: bool,
+) -> None:
+    """Property: for points drawn on every wall, a plan (where there is one) keeps the
+    transit margin at every configuration sampled finer than the motion resolution, and
+    the goal margin at the goal, wall released. Points the arm cannot reach are refused
+    with a reason (checked here: it says which). Half the draws are uniform over the
+    wall, half within 0.8 m (in u and v) of the shoulder's projection on it, where the
+    arm reaches."""
+    wall = tank.walls[wall_index]
+    if near:
+        data = arm.create_data()
+        arm.forward(data, np.zeros(6))
+        u0, v0, _ = wall.to_uv(data.oMi[2].translation)
+        u = float(np.clip(u0 + (2.0 * fu - 1.0) * 0.8, 0.0, wall.size_u_m))
+        v = float(np.clip(v0 + (2.0 * fv - 1.0) * 0.8, 0.0, wall.size_v_m))
+    else:
+        u, v = fu * wall.size_u_m, fv * wall.size_v_m
+    assume(wall.contains(u, v))
+    target = _target(tank, wall.name, u, v)
+    try:
+        plan = plan_to_target(arm, cm, target, Q_PARK)
+    except UnreachableTargetError as exc:
+        assert any(
+            reason in exc.reason
+            for reason in (
+                "no IK branch within the joint limits",
+                "every branch collides",
+                "no straight approach",
+                "no collision-free path found",
+            )
+        ), exc.reason
+        return
+    _check_plan(plan, cm, arm, target, Q_PARK)
