@@ -470,7 +470,7 @@ class Memory:
             the virtual setpoint (it runs only while the tool keeps up, see
             :class:`PathParams`).
         path_offset_rad: Measured pose minus the path's first sample when the transit
-            began [rad] (fades out over the blend), or ``None``.
+            began [rad] (fades out over the blend), or ``None`` (no plan, or no offset).
         t_transit_end_s: When the transit ended [s] (the posture term fades out from
             there), or ``None``.
         leg_q_rad: Joint configurations recorded along the straight last leg of a plan,
@@ -896,6 +896,8 @@ def _new_setpoint(
     offset = None
     if plan is not None:
         offset = np.asarray(q - plan.transit.q_start_rad, dtype=np.float64)
+        if not np.any(offset):
+            offset = None  # (no blend to wait for)
         reason += (
             f"; following the planned path ({plan.planner}, {plan.transit.duration_s:.1f} s, "
             f"then {plan.pre_distance_m * 100:.0f} cm along the wall normal)"

@@ -184,6 +184,8 @@ def start_route(state: ArmState, route: JointPath, gains: ParkGains) -> ParkMemo
     q = np.array(state.q_rad, dtype=np.float64)
     offset = q - route.q_start_rad
     scale = route_time_scale(route, gains.speed_rad_s, gains.accel_rad_s2)
+    if not np.any(offset):
+        return ParkMemory(q_ref_rad=q, t_s=state.t_s, route=route, route_scale=scale)
     return ParkMemory(
         q_ref_rad=q,
         t_s=state.t_s,
@@ -373,19 +375,31 @@ def timed_path(
         ds = np.where(up, accel_rad_s2 * t, np.where(down, accel_rad_s2 * (total - t), top))
         return np.clip(s, 0.0, length), np.clip(ds, 0.0, None)
 
+    # The vertices' own times (the profile inverted), so that the path passes through
+    # every configuration exactly (they are samples, snapped onto the vertex).
+    s_acc = 0.5 * accel_rad_s2 * t_acc * t_acc
+    t_vertex = np.where(
+        s_vertex < s_acc,
+        np.sqrt(2.0 * s_vertex / accel_rad_s2),
+        np.where(
+            s_vertex > length - s_acc,
+            total - np.sqrt(np.maximum(2.0 * (length - s_vertex) / accel_rad_s2, 0.0)),
+            t_acc + (s_vertex - s_acc) / top,
+        ),
+    )
+    t_vertex[0], t_vertex[-1] = 0.0, total
     t_grid = np.linspace(0.0, total, max(math.ceil(total / dt_s), 1) + 1)
-    s_grid, _ = profile(t_grid)
-    # The vertices' own times (the inverse of the profile), so the path passes through
-    # every recorded configuration exactly.
-    t_vertex = np.interp(s_vertex, s_grid, t_grid)
-    t = np.unique(np.concatenate([t_grid, t_vertex[1:-1]]))
+    # Grid times within 1 ms of a vertex are dropped (no near-duplicate samples).
+    gap = np.min(np.abs(t_grid[:, None] - t_vertex[None, :]), axis=1)
+    t = np.union1d(t_grid[gap > 1e-3], t_vertex)
     s, ds = profile(t)
-    s[-1], ds[-1] = length, 0.0
     piece = np.clip(np.searchsorted(s_vertex, s, side="right") - 1, 0, len(seg) - 1)
     w = (s - s_vertex[piece]) / seg[piece]
     direction = (q[piece + 1] - q[piece]) / seg[piece][:, None]
     q_t = q[piece] + w[:, None] * (q[piece + 1] - q[piece])
-    q_t[-1] = q[-1]
+    at_vertex = np.searchsorted(t, t_vertex)
+    q_t[at_vertex] = q
+    ds[-1] = 0.0
     return JointPath(t_s=t, q_rad=q_t, dq_rad_s=direction * ds[:, None])
 
 

@@ -99,7 +99,9 @@ def trapezoid(
     )
     s[-1], ds[-1] = length, 0.0
     u = delta / length
-    return JointPath(t_s=t, q_rad=q0 + np.outer(s, u), dq_rad_s=np.outer(ds, u))
+    q = q0 + np.outer(s, u)
+    q[-1] = np.asarray(q_to, dtype=np.float64)  # exactly the end (paths join on it)
+    return JointPath(t_s=t, q_rad=q, dq_rad_s=np.outer(ds, u))
 
 
 def make_plan(
@@ -178,17 +180,26 @@ def path_clearance_m(world_: World, path: JointPath, n: int = 80) -> float:
     )
 
 
-@pytest.fixture(scope="module")
-def world() -> World:
+def build_world(park: bool = False) -> World:
+    """The inner-hull point (0.9, 0.75) and its hand-made plan (with ``park``: a park path
+    from the pre-pose, the straight joint line to the parked pose)."""
     tank = load_tank()
     arm = ArmModel.load(T_world_base=tank.T_world_base())
     obstacles = Obstacles.from_tank(tank)
     target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75, obstacles=obstacles)
     q_pre = pre_pose(arm, target)
-    plan = make_plan(target, trapezoid(PARKED, q_pre), q_pre)
+    park_path = trapezoid(q_pre, PARKED) if park else None
+    plan = make_plan(target, trapezoid(PARKED, q_pre), q_pre, park_path)
     out = World(tank, arm, obstacles, target, q_pre, plan)
     assert path_clearance_m(out, plan.transit) > 0.05  # the hand-made path is clear
+    if park_path is not None:
+        assert path_clearance_m(out, park_path) > 0.05
     return out
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return build_world()
 
 
 # --- lock-step against the simulator ----------------------------------------------------------
@@ -208,6 +219,7 @@ class Tick:
 class Run:
     ticks: list[Tick] = field(default_factory=list)
     sim: SimulatedArm | None = None
+    clock: LockstepClock | None = None
 
     def first(self, pred: Callable[[Tick], bool]) -> Tick | None:
         return next((k for k in self.ticks if pred(k)), None)
@@ -243,7 +255,7 @@ def run(
     memory = initial_memory(
         world_.arm, data, ArmState(t_s=r.t_s, q_rad=np.asarray(r.q_rad), dq_rad_s=r.dq_rad_s)
     )
-    out = Run(sim=sim)
+    out = Run(sim=sim, clock=clock)
     magnet = False
     while clock.now() < duration_s:
         r = sim.read()
