@@ -510,36 +510,36 @@ class CollisionModel:
         the last ``computeDistances``)."""
         ob = self.obstacles
         w = rel.wall
-        cols = np.flatnonzero(ob.piece_wall == w)
-        bounds = ob.piece_bounds_m[cols]  # (P, 4): u0, u1, v0, v1
+        bounds = ob.piece_bounds_m[ob.piece_wall == w]  # (P, 4): u0, u1, v0, v1
         s = np.linspace(-1.0, 1.0, RELEASE_SAMPLES)
-        out: dict[str, float] = {}
-        margin = self.params.margin_for(WALL)
+        pts = []
+        radii = []
         for gid, radius in self._released_geoms:
             oMg = data.geom_data.oMg[gid]
             half = float(self.geom_model.geometryObjects[gid].geometry.halfLength)
-            pts = np.asarray(oMg.translation)[None, :] + np.outer(
-                half * s, np.asarray(oMg.rotation)[:, 2]
-            )
-            rp = pts - ob.wall_origin_m[w]
-            u = (rp @ ob.wall_u_axis[w])[:, None]
-            v = (rp @ ob.wall_v_axis[w])[:, None]
-            h = (rp @ ob.wall_normal[w])[:, None]
-            uc = np.clip(u, bounds[:, 0], bounds[:, 1])
-            vc = np.clip(v, bounds[:, 2], bounds[:, 3])
-            du, dv = uc - rel.hole_uv_m[0], vc - rel.hole_uv_m[1]
-            rho = np.hypot(du, dv)
-            inside = rho < rel.radius_m
-            if inside.any():
-                fac = np.where(inside, rel.radius_m / np.maximum(rho, 1e-300), 1.0)
-                uc = np.where(inside, rel.hole_uv_m[0] + du * fac, uc)
-                vc = np.where(inside, rel.hole_uv_m[1] + dv * fac, vc)
-            d = np.sqrt((u - uc) ** 2 + (v - vc) ** 2 + h**2)
-            behind = (h < 0.0) & (uc == u) & (vc == v)
-            d = np.where(behind, h, d)
-            name = self.geom_model.geometryObjects[gid].name
-            out[name] = float(d.min()) - radius - margin
-        return out
+            axis = np.asarray(oMg.rotation)[:, 2]
+            pts.append(np.asarray(oMg.translation) + np.outer(half * s, axis))
+            radii.append(radius)
+        axes = np.stack((ob.wall_u_axis[w], ob.wall_v_axis[w], ob.wall_normal[w]), axis=1)
+        uvh = (np.concatenate(pts) - ob.wall_origin_m[w]) @ axes  # (N, 3)
+        u, v, h = uvh[:, :1], uvh[:, 1:2], uvh[:, 2:]
+        uc = np.minimum(np.maximum(u, bounds[:, 0]), bounds[:, 1])  # (N, P)
+        vc = np.minimum(np.maximum(v, bounds[:, 2]), bounds[:, 3])
+        du, dv = uc - rel.hole_uv_m[0], vc - rel.hole_uv_m[1]
+        rho2 = du * du + dv * dv
+        inside = rho2 < rel.radius_m * rel.radius_m
+        if inside.any():
+            fac = rel.radius_m / np.sqrt(np.maximum(rho2[inside], 1e-300))
+            uc[inside] = rel.hole_uv_m[0] + du[inside] * fac
+            vc[inside] = rel.hole_uv_m[1] + dv[inside] * fac
+        d = np.sqrt((u - uc) ** 2 + (v - vc) ** 2 + h * h)
+        behind = (h < 0.0) & (uc == u) & (vc == v)
+        d = np.where(behind, h, d).min(axis=1).reshape(len(radii), RELEASE_SAMPLES).min(axis=1)
+        margin = self.params.margin_for(WALL)
+        return {
+            self.geom_model.geometryObjects[gid].name: float(dk) - r - margin
+            for (gid, r), dk in zip(self._released_geoms, d, strict=True)
+        }
 
     def _released_clearance(self, data: CollisionData, rel: _ReleaseGeometry) -> float:
         return min(self._released_by_link(data, rel).values())

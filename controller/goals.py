@@ -19,7 +19,7 @@ joint limits, and has clearance (surface distance minus the class margin of
 :class:`~controller.avoidance.AvoidanceParams`) at least :attr:`GoalParams.goal_margin_m`
 with the setpoint wall released around the setpoint (C.2). Each kept goal also needs a
 pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal, reached by
-following the straight line out from the goal in 1 cm steps (IK seeded from the previous
+following the straight line out from the goal in 2 cm steps (IK seeded from the previous
 step, so the pre-pose is on the goal's branch), every step and the joint-space segment
 between steps clear (wall released), and the pre-pose itself clear of everything with
 the setpoint wall *not* released by :attr:`GoalParams.pre_margin_m` (the transit arrives
@@ -71,7 +71,10 @@ class GoalParams:
             by the law's straight ramp, unplanned) and within the small stroke's 10 cm.
         pre_distances_m: Fallback lengths tried, in order, if ``pre_distance_m`` fails
             (a setpoint in a corner may not have room for the full leg) [m].
-        leg_step_m: Step of the last leg's IK continuation [m], > 0.
+        leg_step_m: Step of the last leg's IK continuation [m], > 0 (each step's joint
+            segment is checked in full; the step only has to keep the IK on its branch).
+        max_goals: Goal branches kept at most (the best by cost; the planner tries them in
+            order, a replan takes the next), >= 1.
         leg_branch_rad: Largest joint step between two continuation steps (max-norm);
             larger means the IK jumped to another branch [rad], > 0.
         resolution_rad: Finest step of the segment checks (:meth:`CollisionModel.segment_clear`)
@@ -97,10 +100,11 @@ class GoalParams:
     limit_margin_rad: float = 0.05
     pre_distance_m: float = 0.08
     pre_distances_m: tuple[float, ...] = (0.10, 0.06)
-    leg_step_m: float = 0.01
+    leg_step_m: float = 0.02
     leg_branch_rad: float = 0.25
     resolution_rad: float = 0.002
     random_seeds: int = 8
+    max_goals: int = 5
     seed: int = 0
     duplicate_rad: float = 0.3
     iterations: int = 30
@@ -132,6 +136,8 @@ class GoalParams:
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
         if any(not (math.isfinite(d) and d > 0.0) for d in self.pre_distances_m):
             raise ValueError(f"pre_distances_m must be finite and > 0, got {self.pre_distances_m}")
+        if self.max_goals < 1:
+            raise ValueError(f"max_goals must be >= 1, got {self.max_goals}")
         if self.random_seeds < 0 or self.iterations < 1 or self.refine_iterations < 0:
             raise ValueError("random_seeds and refine_iterations must be >= 0, iterations >= 1")
 
@@ -386,6 +392,8 @@ def find_goals(
     leg_blocked: list[PairClearance] = []
     names: set[str] = set()
     for goal in scored:
+        if len(candidates) >= p.max_goals:
+            break
         if goal.branch in names:
             continue
         if any(
