@@ -31,6 +31,13 @@ and redundancy"):
 * load sharing: once latched, the wall carries part of the arm's weight through the
   magnet's holding force and friction (:class:`LoadSharing`), relieving joint 2.
 
+A planned path (a :class:`~controller.target.Target` with a :class:`~controller.path.Plan`;
+without one nothing changes): the virtual setpoint follows ``FK(q_ref(τ))`` of the plan's
+transit, ``τ`` the path's own clock, which waits for the tool (:class:`PathParams`), with a
+null-space posture term toward ``q_ref``; then the straight ramp from the pre-pose along
+the wall normal and the three stages as above (docs/controller.md, "Following a planned
+path").
+
 Structure: :func:`step` is a composition of named terms, each a pure function. Here, the
 ones that read the memory or the gains: :func:`_new_setpoint` (restart without a torque
 jump, C.4 waypoints), :func:`_aim` (virtual setpoint and the error to the target),
