@@ -36,6 +36,7 @@ from server.loop import ControlLoop, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.paths import web_dir
+from server.planning import Planner
 from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
@@ -143,6 +144,11 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             baud=settings.baud,
         )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
+        planner = (
+            Planner(arm, tank, settings.carriage_m, seed=settings.seed)
+            if settings.planner_enabled()
+            else None
+        )
         # One obstacle model for the law (avoidance), setpoint checks and the 3D view.
         obstacles = Obstacles.from_tank(tank, settings.carriage_m)
         loop = ControlLoop(
@@ -157,6 +163,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             park_on_shutdown=settings.backend == "dynamixel",
             obstacles=obstacles,
             realtime_priority=settings.realtime_priority,
+            planner=planner,
         )
         # Everything opened is closed whatever fails later, newest first: the loop (park,
         # torque off) before the 3D view, the recorder and the database.
@@ -164,6 +171,8 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             settings.data_dir.mkdir(parents=True, exist_ok=True)
             store = MissionStore(settings.data_dir / "missions.sqlite")
             stack.callback(store.close)
+            if planner is not None:
+                stack.push_async_callback(asyncio.to_thread, planner.close)
             interrupted = store.recover_after_restart()
             if interrupted:
                 log.warning("missions interrupted by a restart (not resumed): %s", interrupted)
@@ -213,6 +222,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 recorder=recorder,
                 obstacles=obstacles,
                 scene=scene,
+                planner=planner,
                 aio_loop=asyncio.get_running_loop(),
             )
             app.state.console = console
@@ -340,8 +350,11 @@ def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[Plann
     for p in points:
         target, error = None, ""
         try:
+            # With the planner the loop plans each point from where the arm is when the
+            # point's turn comes (its goal branches decide what is collision-free).
+            obstacles = console.obstacles if console.planner is None else None
             target = wall_target(
-                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=console.obstacles
+                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
             )
         except (InvalidTargetError, UnreachableTargetError) as exc:
             error = str(exc)

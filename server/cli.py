@@ -3,6 +3,7 @@
 Subcommands:
     serve        the console: control loop, REST/WebSocket API, operator page
     simulate     one wall setpoint, headless, with a summary (simulator or Dynamixel bus)
+    plan         the way to one wall point: goal configuration, path, clearance, time
     campaign     many reachable wall setpoints, aggregate figures
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
     calibrate    actuator offsets from a motion-capture log (appendix B)
@@ -31,7 +32,7 @@ from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from controller.errors import RoboshipError
 from server.paths import calibrated_hardware_file, resolve_data_dir
@@ -89,9 +90,21 @@ def _log_level_option(p: argparse.ArgumentParser, default: str) -> None:
     )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error that says it is one (exit 2 is also a refused
+    setpoint's code: the message tells them apart)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(
+            EXIT_BAD_INPUT,
+            f"{self.prog}: usage error (the command line, not a verdict on the point): {message}\n",
+        )
+
+
 def _global_parser() -> argparse.ArgumentParser:
     """The options that come before the command (``roboship --log-level debug serve``)."""
-    p = argparse.ArgumentParser(add_help=False)
+    p = _Parser(add_help=False)
     _log_level_option(p, os.environ.get("ROBOSHIP_LOG_LEVEL", "info").lower())
     p.add_argument("--version", action="version", version=f"roboship {_version()}")
     return p
@@ -160,6 +173,14 @@ def _add_option_flags(p: argparse.ArgumentParser) -> None:
         default=None,
         help="the wall carries part of the weight once latched (default: on in improved)",
     )
+    p.add_argument(
+        "--planner",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="global planning: a collision-free joint-space path to every setpoint, and "
+        "only setpoints with one accepted (default: on in improved, off in seed; "
+        "--no-planner is the report's direct approach, for comparison)",
+    )
 
 
 def _option_kwargs(args: argparse.Namespace) -> dict[str, bool | None]:
@@ -167,11 +188,12 @@ def _option_kwargs(args: argparse.Namespace) -> dict[str, bool | None]:
         "avoidance": args.avoidance,
         "redundancy": args.redundancy,
         "load_sharing": args.load_sharing,
+        "planner": args.planner,
     }
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="roboship",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -179,7 +201,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     # Also accepted after an argparse-parsed command (``roboship serve --log-level debug``);
     # SUPPRESS keeps the global value when it is not given there.
-    after = argparse.ArgumentParser(add_help=False)
+    after = _Parser(add_help=False)
     _log_level_option(after, argparse.SUPPRESS)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -216,6 +238,30 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--data-dir", default=None, help="where to look for the calibrated arm.toml")
     _add_controller_options(sim)
+
+    plan = sub.add_parser(
+        "plan",
+        parents=[after],
+        help="plan the way to one wall point (goal configuration, path), nothing moves",
+        description="Plan the path to one wall point from the arm's park pose (or --from-q): "
+        "the goal configuration (IK branch), the path, its smallest clearance and the "
+        "estimated time. Nothing moves. Exit codes: 0 planned, 2 refused (the reason on "
+        "stderr: off the wall, in a manhole, out of reach, no collision-free path) — or "
+        "a usage error, which argparse reports as 'usage error' with the usage line.",
+    )
+    plan.add_argument("--wall", required=True, help="wall name (see the tank file)")
+    plan.add_argument("--at", type=_uv, required=True, help="U,V [m] on the wall")
+    plan.add_argument("--carriage", type=float, default=None, help="carriage position [m]")
+    plan.add_argument(
+        "--from-q",
+        type=lambda text: _floats(text, 6, "six joint angles Q1,...,Q6 [rad]"),
+        default=None,
+        help="start pose Q1,...,Q6 [rad] (default: the park pose, where the arm starts)",
+    )
+    plan.add_argument("--seed", type=int, default=0, help="seed of the planner")
+    plan.add_argument("--budget", type=float, default=1.0, help="planning time budget [s]")
+    plan.add_argument("--tank", default=None, help="tank TOML (default: the packaged one)")
+    plan.add_argument("--json", action="store_true", help="print one JSON object")
 
     serve = sub.add_parser(
         "serve", parents=[after], help="the console: control loop, REST/WebSocket API, page"
@@ -321,6 +367,13 @@ def _parser() -> argparse.ArgumentParser:
     camp.add_argument(
         "--initial-temperature", type=float, default=None, help="servo temperature at start [°C]"
     )
+    camp.add_argument(
+        "--draw",
+        choices=("reachable", "uniform"),
+        default="reachable",
+        help="reachable: only IK-reachable points (default); uniform: over all walls, "
+        "unfiltered (the console refuses what it cannot do, with the reason)",
+    )
     _add_controller_options(camp)
     return parser
 
@@ -394,6 +447,7 @@ def _simulate(args: argparse.Namespace) -> int:
         avoidance=args.avoidance,
         redundancy=args.redundancy,
         load_sharing=args.load_sharing,
+        planner=args.planner,
         backend=args.backend,
         port=args.port,
         baud=args.baud,
@@ -409,6 +463,67 @@ def _simulate(args: argparse.Namespace) -> int:
     else:
         _print_summary(summary)
     return EXIT_STALLED if summary["stalled"] is not None else 0
+
+
+def _plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from controller.model import ArmModel
+    from controller.park import PARK_Q_RAD
+    from controller.tank import load_tank
+    from controller.target import wall_target
+    from server.planning import Planner
+
+    if not (math.isfinite(args.budget) and args.budget > 0.0):
+        print("roboship plan: refused: --budget must be a time > 0 s", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    tank = load_tank(args.tank)
+    arm = ArmModel.load(T_world_base=tank.T_world_base(args.carriage))
+    q_start = np.array(PARK_Q_RAD if args.from_q is None else args.from_q, dtype=np.float64)
+    if np.any(q_start < arm.q_min_rad) or np.any(q_start > arm.q_max_rad):
+        print(
+            "roboship plan: refused: --from-q is outside the joint limits "
+            f"{np.round(arm.q_min_rad, 3).tolist()} .. {np.round(arm.q_max_rad, 3).tolist()}",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    target = wall_target(tank, arm, arm.create_data(), args.wall, args.at[0], args.at[1])
+    planner = Planner(arm, tank, args.carriage, time_budget_s=args.budget, seed=args.seed)
+    try:
+        planned = planner.plan(target, q_start)
+    finally:
+        planner.close()
+    plan = planned.plan
+    assert plan is not None
+    out = {
+        "target": {
+            "wall": planned.wall,
+            "u_m": planned.u_m,
+            "v_m": planned.v_m,
+            "p_world_m": [round(float(x), 4) for x in planned.p_wall_world_m],
+        },
+        "carriage_m": args.carriage,
+        "q_start_rad": [round(float(x), 6) for x in q_start],
+        **plan.summary(),
+        "tool_path_world_m": [[round(float(x), 4) for x in p] for p in plan.tool_path_world_m],
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    t = out["target"]
+    print(
+        f"planned {t['wall']} ({t['u_m']:.3f}, {t['v_m']:.3f}) m with {plan.planner}: "
+        f"branch {plan.goal.branch}, smallest clearance {plan.min_clearance_m * 100:.1f} cm, "
+        f"transit {plan.transit.duration_s:.1f} s, estimated {plan.estimated_time_s:.1f} s "
+        f"(planned in {plan.plan_time_s:.2f} s)"
+    )
+    print(f"  goal q [rad] {np.round(plan.goal.q_rad, 3).tolist()}")
+    print(f"  pre-pose q [rad] {np.round(plan.q_pre_rad, 3).tolist()}")
+    if plan.alternatives:
+        print(f"  other branches: {', '.join(a.branch for a in plan.alternatives)}")
+    if plan.park is None:
+        print("  no collision-free park path from the pre-pose: an e-stop there holds")
+    return 0
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -430,6 +545,8 @@ def _campaign(args: argparse.Namespace) -> int:
         "mission": args.mission,
         "initial_temperature_c": args.initial_temperature,
         "ambient_c": args.ambient,
+        "planner": args.planner,
+        "draw": args.draw,
     }
     if args.compare:
         compared = compare_options(args.n, args.seed, **common)
@@ -732,6 +849,8 @@ def _run(raw: list[str]) -> int:
             return int(emulator.main(tail[1:]))
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "plan":
+            return _plan(args)
         if args.command == "campaign":
             return _campaign(args)
         if args.command == "serve":
@@ -743,7 +862,8 @@ def _run(raw: list[str]) -> int:
     except RoboshipError as exc:
         # Raised on purpose, with a message naming the field (a bad setting, model
         # file or setpoint, a bus that does not answer).
-        print(f"roboship {args.command}: {exc}", file=sys.stderr)
+        verdict = "refused: " if args.command == "plan" else ""
+        print(f"roboship {args.command}: {verdict}{exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     raise AssertionError(f"unhandled command {args.command}")
 

@@ -22,6 +22,7 @@ from controller.model import ArmModel
 from controller.tank import Tank
 from server.loop import ControlLoop, Snapshot
 from server.missions import MissionStore
+from server.planning import Planner
 from server.recorder import Recorder
 from server.scene import SceneView
 from server.security import Gatekeeper
@@ -47,6 +48,8 @@ class Console:
     recorder: Recorder | None
     obstacles: Obstacles | None = None
     scene: SceneView | None = None
+    #: The global planner (``None``: the console approaches setpoints directly).
+    planner: Planner | None = None
     #: The app's event loop (the lifespan's): pool threads hand missions to it.
     aio_loop: asyncio.AbstractEventLoop | None = None
     started_at: float = field(default_factory=time.monotonic)

@@ -21,6 +21,7 @@ Safety for a brakeless arm (zero torque means it falls):
 
 from __future__ import annotations
 
+import concurrent.futures
 import logging
 import math
 import queue
@@ -28,6 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -35,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.avoidance import Obstacles
+from controller.errors import UnreachableTargetError
 from controller.impedance import (
     ArmState,
     ControlCommand,
@@ -48,8 +51,24 @@ from controller.impedance import (
     step,
 )
 from controller.model import ArmModel
-from controller.park import PARK_Q_RAD, ParkGains, ParkMemory, park_step, start_park
-from controller.stall import StallConfig, StallMemory, StallVerdict, integral_clamped, stall_step
+from controller.park import (
+    PARK_Q_RAD,
+    ParkGains,
+    ParkMemory,
+    escape_route,
+    park_step,
+    start_park,
+    start_route,
+)
+from controller.path import Plan
+from controller.stall import (
+    StallCause,
+    StallConfig,
+    StallMemory,
+    StallVerdict,
+    integral_clamped,
+    stall_step,
+)
 from controller.target import Target
 from hardware.backend import ArmBackend, JointCommand, JointReading, SimControls
 from hardware.clock import Clock
@@ -78,6 +97,7 @@ from server.guards import (
     recover_group,
     servo_blockers,
 )
+from server.planning import Planner, plan_starts_near
 from server.safety import (
     Action,
     Announce,
@@ -94,6 +114,7 @@ from server.safety import (
     LoopState,
     Opened,
     Parked,
+    ParkHeld,
     ParkOverdue,
     RaiseAlarm,
     Reject,
@@ -182,10 +203,14 @@ class _Handover:
 
 @dataclass(frozen=True)
 class _Walk:
-    """The e-stop's slow park to the rest pose.
+    """The e-stop's slow park: to the rest pose, or along an escape route.
 
     Attributes:
         memory: The park's moving reference (``None`` until the first reading).
+        goal_q_rad: Where the walk ends: the rest pose, or the escape route's end.
+        route_kind: ``""`` (the direct walk) or the escape route's kind
+            (:class:`controller.park.EscapeRoute`).
+        route_parks: The walk ends at the rest pose (torque off then); else it holds there.
         deadline_s: Overdue after this [s].
         travel_rad: The largest joint distance at the start [rad].
         feedforward_nm: A latched arm's frozen integral, fading over the first seconds.
@@ -197,6 +222,9 @@ class _Walk:
     travel_rad: float = 0.0
     feedforward_nm: FloatArray | None = None
     fade_from_s: float = math.nan
+    goal_q_rad: FloatArray | None = None
+    route_kind: str = ""
+    route_parks: bool = True
 
 
 #: What holds the arm outside the law: one plan at a time.
@@ -214,6 +242,21 @@ class _Shared:
     #: Guards ``events`` and ``events_total`` together: copying a deque while another
     #: thread appends raises "deque mutated during iteration" (the recorder died of it).
     events_lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+@dataclass
+class _PendingPlan:
+    """A planning request the loop waits for (on the planner's thread, never this one).
+
+    ``purpose`` is ``setpoint`` (a new setpoint, planned from the measured pose) or
+    ``replan`` (after a stall verdict, once, from where the arm stopped)."""
+
+    future: Future[Target]
+    target: Target
+    setpoint_id: str
+    purpose: str
+    t_s: float
+    verdict: StallVerdict | None = None
 
 
 class ControlLoop:
@@ -236,6 +279,12 @@ class ControlLoop:
             ``Obstacles.from_tank(tank, carriage_m)``, matching ``arm``'s mounting).
             Without it, gains that enable avoidance run without it, and the snapshots
             say so (``options``, ``avoidance.enabled`` false, ``requested`` true).
+        planner: The console's global planner (:class:`server.planning.Planner`). With
+            it every setpoint is pursued along a collision-free planned path: one that
+            comes without a plan, or whose plan starts away from the arm, is planned from
+            the measured pose first (the arm holds meanwhile, the request runs on the
+            planner's thread); a stall verdict is followed by one replan before the loop
+            gives up. Without it, the law pursues the setpoint directly (as the report).
     """
 
     def __init__(
@@ -254,6 +303,7 @@ class ControlLoop:
         alarms: AlarmBook | None = None,
         obstacles: Obstacles | None = None,
         realtime_priority: int = 0,
+        planner: Planner | None = None,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("period_s must be positive")
@@ -308,6 +358,13 @@ class ControlLoop:
         self._stalled: dict[str, Any] | None = None
         self._stall_hold = False  # the hold after a verdict is shown as ``stalled``
         self._colliding: set[str] = set()
+        # Global planning: the request under way, and whether this setpoint was replanned.
+        self.planner = planner
+        self._pending: _PendingPlan | None = None
+        self._replanned = False
+        # The plan of the setpoint last pursued and the law's memory on it: where an e-stop
+        # may retreat along checked ground (None: no plan; the park walks straight).
+        self._escape: tuple[Plan, Memory] | None = None
         self._seq = 0
         self._overruns = 0
         self._consecutive_overruns = 0
@@ -405,7 +462,12 @@ class ControlLoop:
         return self.tick_once()
 
     def tick_once(self) -> Snapshot:
-        """One tick now; returns its snapshot."""
+        """One tick now; returns its snapshot. A planning request under way is waited for
+        first: in lock-step the simulated clock stands still while the planner works (its
+        wall-clock time is in the plan's ``plan_time_s``)."""
+        pending = self._pending
+        if pending is not None:
+            concurrent.futures.wait([pending.future])
         self._tick(self.clock.now())
         snapshot = self._shared.snapshot
         assert snapshot is not None
@@ -524,6 +586,7 @@ class ControlLoop:
     def _tick(self, t: float) -> None:
         try:
             self._drain_commands(t)
+            self._take_plan(t)
             try:
                 reading = self.backend.read()
                 _check_finite(reading)
@@ -607,6 +670,11 @@ class ControlLoop:
         command, self._memory, diag = step(
             self.arm, self._data, state, self._target, self._gains, self._memory, self.obstacles
         )
+        if self._target is not None:
+            plan = self._target.plan
+            self._escape = None if plan is None else (plan, self._memory)
+        # Holding after a planned setpoint (cleared, stalled, released), the arm is still on
+        # that plan's ground: its escape route and the law's memory on it are kept.
         if self._stall_hold and diag.transition is not None:
             # The hold that follows a stall verdict: the timeline already says why.
             diag = replace(diag, transition=None)
@@ -642,11 +710,45 @@ class ControlLoop:
         )
         if verdict is None:
             return
-        self._give_up(t, verdict)
-
-    def _give_up(self, t: float, verdict: StallVerdict) -> None:
         target = self._target
-        assert target is not None
+        reading = self._last_reading
+        if self.planner is not None and not self._replanned and reading is not None:
+            # Plan once more from where the arm stopped (on another goal branch when the
+            # cause is the branch's: a joint limit or an obstacle), then give up.
+            self._replanned = True
+            other_branch = target.plan is not None and verdict.cause in (
+                StallCause.JOINT_LIMIT,
+                StallCause.OBSTACLE_REPULSION,
+            )
+            exclude = (target.plan.goal.branch,) if other_branch and target.plan else ()
+            self._target = None  # the law holds while the planner works
+            self._stage_change(
+                t,
+                Stage.HOLD,
+                f"stalled ({verdict.cause.value}): {verdict.detail}; planning again from here"
+                + (f", avoiding branch {exclude[0]}" if exclude else ""),
+            )
+            assert self._setpoint_id is not None
+            self._request_plan(
+                t,
+                target,
+                self._setpoint_id,
+                "replan",
+                reading.q_rad,
+                exclude_branches=exclude,
+                verdict=verdict,
+            )
+            return
+        self._give_up(t, verdict, target)
+
+    def _give_up(
+        self, t: float, verdict: StallVerdict, target: Target, replan_failed: str | None = None
+    ) -> None:
+        """The stall verdict: hold here, say why, raise the stall alarm."""
+        detail = verdict.detail
+        if replan_failed is not None:
+            detail += f"; replanning from there found no path ({replan_failed})"
+            verdict = replace(verdict, detail=detail)
         self._stalled = {
             "setpoint_id": self._setpoint_id,
             "wall": target.wall,
@@ -654,7 +756,7 @@ class ControlLoop:
             "v_m": target.v_m,
             **verdict.to_dict(),
         }
-        reason = f"stalled ({verdict.cause.value}): {verdict.detail}; holding here"
+        reason = f"stalled ({verdict.cause.value}): {detail}; holding here"
         self._target = None  # the law fades its task torque into a hold of this pose
         self._stall_hold = True
         self._transitions.append(Transition(stage=Stage.STALLED, t_s=t, reason=reason))
@@ -664,7 +766,7 @@ class ControlLoop:
             AlarmKind.STALL,
             "setpoint",
             f"setpoint {self._setpoint_id} ({target.wall} {target.u_m:.2f}, {target.v_m:.2f}) "
-            f"not reachable from here: {verdict.detail}. The arm holds; send another point",
+            f"not reachable from here: {detail}. The arm holds; send another point",
             Severity.WARNING,
         )
 
@@ -751,16 +853,13 @@ class ControlLoop:
         plan = self._plan
         assert isinstance(plan, _Walk)
         if plan.memory is None:
-            travel = float(np.abs(self._park_q - np.asarray(state.q_rad)).max())
-            plan = replace(
-                plan,
-                memory=start_park(state),
-                travel_rad=travel,
-                deadline_s=t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S,
-                fade_from_s=t,
-            )
+            started = self._start_walk(t, state, plan)
+            if started is None:
+                return
+            plan = started
         elif t > plan.deadline_s:
-            off = np.abs(np.asarray(state.q_rad) - self._park_q)
+            assert plan.goal_q_rad is not None
+            off = np.abs(np.asarray(state.q_rad) - plan.goal_q_rad)
             worst = int(np.argmax(off))
             self._dispatch(t, ParkOverdue(joint=f"J{worst + 1}", short_deg=np.degrees(off[worst])))
             return
@@ -781,9 +880,65 @@ class ControlLoop:
         )
         self._plan = replace(plan, memory=memory)
         self._send(command)
-        self._park_info = _park_info("walking", self._park_q, state.q_rad, plan.travel_rad)
-        if parked:
+        assert plan.goal_q_rad is not None
+        self._park_info = _park_info("walking", plan.goal_q_rad, state.q_rad, plan.travel_rad)
+        if parked and plan.route_parks:
             self._dispatch(t, Parked())
+        elif parked:
+            where = (
+                "the start of the planned path"
+                if plan.route_kind == "transit_back"
+                else "the pre-pose in front of the wall"
+            )
+            self._dispatch(
+                t,
+                ParkHeld(
+                    reason=f"retreated along the planned path to {where}; the plan has no "
+                    "collision-free path from there to the rest pose"
+                ),
+            )
+
+    def _start_walk(self, t: float, state: ArmState, plan: _Walk) -> _Walk | None:
+        """The walk's first tick: along the escape route of the last planned setpoint if
+        there was one (the e-stop never waits for a planner: that route was planned with
+        the setpoint), else straight to the rest pose; ``None`` (and a hold) when a plan
+        was followed but the arm is on none of its checked ground."""
+        q = np.asarray(state.q_rad, dtype=np.float64)
+        if self._escape is None:
+            travel = float(np.abs(self._park_q - q).max())
+            return replace(
+                plan,
+                memory=start_park(state),
+                travel_rad=travel,
+                deadline_s=t + travel / self._park_gains.speed_rad_s + PARK_SETTLE_MARGIN_S,
+                fade_from_s=t,
+                goal_q_rad=self._park_q,
+            )
+        followed, memory = self._escape
+        route = escape_route(q, followed, memory, gains=self._park_gains, q_park_rad=self._park_q)
+        if route is None:
+            self._dispatch(
+                t,
+                ParkHeld(
+                    reason="the arm is on none of the planned setpoint's checked paths, so "
+                    "no collision-free park route is known from here"
+                ),
+            )
+            return None
+        park_memory = start_route(state, route.path, self._park_gains)
+        goal = np.array(route.path.q_end_rad)
+        duration = route.path.duration_s / max(park_memory.route_scale, 1e-9)
+        log.info("e-stop park along the %s route (%.1f s)", route.kind, duration)
+        return replace(
+            plan,
+            memory=park_memory,
+            travel_rad=float(np.abs(goal - q).max()),
+            deadline_s=t + duration + PARK_SETTLE_MARGIN_S,
+            fade_from_s=t,
+            goal_q_rad=goal,
+            route_kind=route.kind,
+            route_parks=route.parks,
+        )
 
     # --- the safety state machine (server/safety.py) decides; this carries it out ------------
 
@@ -811,6 +966,7 @@ class ControlLoop:
         elif isinstance(action, DropSetpoint):
             self._target, self._setpoint_id = None, None
             self._clear_verdict(t)
+            self._drop_pending(f"the loop stopped: {self._safety.reason}")
         elif isinstance(action, ReseedHold):
             assert reading is not None, "a re-seed needs the measured pose"
             self._memory = initial_memory(self.arm, self._data, _state(reading))
@@ -907,9 +1063,12 @@ class ControlLoop:
                 )
                 return
             self._clear_verdict(t)
-            self._target, self._setpoint_id = command.target, command.setpoint_id
+            self._drop_pending("a new setpoint came")
+            self._replanned = False
+            self._pursue(t, command.target, command.setpoint_id)
         elif isinstance(command, ClearTarget):
             self._clear_verdict(t)
+            self._drop_pending("the setpoint was cleared")
             self._target, self._setpoint_id = None, None
         elif isinstance(command, ProtectiveStop):
             self._protective_stop(command.reason)
@@ -956,6 +1115,154 @@ class ControlLoop:
                 self._inject(command)
             except ValueError as exc:  # out of the simulator's physical range
                 self._reject("inject", str(exc))
+
+    # --- global planning ----------------------------------------------------------------------
+
+    def _pursue(self, t: float, target: Target, setpoint_id: str) -> None:
+        """Pursue ``target``: at once if there is no planner or its plan starts where the
+        arm is; otherwise hold and plan from the measured pose first."""
+        reading = self._last_reading
+        if self.planner is None or (
+            reading is not None and plan_starts_near(target, reading.q_rad)
+        ):
+            self._target, self._setpoint_id = target, setpoint_id
+            return
+        if reading is None:
+            self._reject(
+                "setpoint",
+                "no joint reading to plan from yet; send it again",
+                setpoint_id=setpoint_id,
+            )
+            return
+        self._target, self._setpoint_id = None, setpoint_id  # the law holds meanwhile
+        self._request_plan(t, target, setpoint_id, "setpoint", reading.q_rad)
+
+    def _request_plan(
+        self,
+        t: float,
+        target: Target,
+        setpoint_id: str,
+        purpose: str,
+        q_rad: npt.ArrayLike,
+        *,
+        exclude_branches: tuple[str, ...] = (),
+        verdict: StallVerdict | None = None,
+    ) -> None:
+        assert self.planner is not None
+        bare = replace(target, plan=None)
+        try:
+            future = self.planner.submit(bare, q_rad, exclude_branches=exclude_branches)
+        except RuntimeError as exc:  # the planner is closed: the console is shutting down
+            self._reject("setpoint", f"no planner: {exc}", setpoint_id=setpoint_id)
+            return
+        self._pending = _PendingPlan(
+            future=future,
+            target=bare,
+            setpoint_id=setpoint_id,
+            purpose=purpose,
+            t_s=t,
+            verdict=verdict,
+        )
+        self._event(
+            {
+                "type": "plan",
+                "outcome": "planning",
+                "purpose": purpose,
+                "setpoint_id": setpoint_id,
+                "wall": target.wall,
+                "u_m": target.u_m,
+                "v_m": target.v_m,
+                "reason": "planning a collision-free path from the measured pose",
+            }
+        )
+
+    def _drop_pending(self, why: str) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        pending.future.cancel()  # if it has not started; else its answer is dropped
+        self._event(
+            {
+                "type": "plan",
+                "outcome": "dropped",
+                "purpose": pending.purpose,
+                "setpoint_id": pending.setpoint_id,
+                "wall": pending.target.wall,
+                "u_m": pending.target.u_m,
+                "v_m": pending.target.v_m,
+                "reason": why,
+            }
+        )
+
+    def _take_plan(self, t: float) -> None:
+        """Start the planned setpoint once its plan is ready (polled every tick; never
+        waits), or give the verdict when there is none."""
+        pending = self._pending
+        if pending is None or not pending.future.done():
+            return
+        self._pending = None
+        where = {
+            "purpose": pending.purpose,
+            "setpoint_id": pending.setpoint_id,
+            "wall": pending.target.wall,
+            "u_m": pending.target.u_m,
+            "v_m": pending.target.v_m,
+        }
+        try:
+            planned = pending.future.result()
+        except UnreachableTargetError as exc:
+            self._event({"type": "plan", "outcome": "failed", **where, "reason": str(exc)})
+            if pending.purpose == "replan":
+                assert pending.verdict is not None
+                self._give_up(t, pending.verdict, pending.target, replan_failed=str(exc))
+            else:
+                self._setpoint_id = None
+                self._reject(
+                    "setpoint",
+                    f"no collision-free path: {exc}",
+                    setpoint_id=pending.setpoint_id,
+                    kind="no_plan",
+                )
+            return
+        except Exception as exc:  # a planner bug: refuse the setpoint, keep the loop
+            log.exception("planning failed")
+            self._event({"type": "plan", "outcome": "failed", **where, "reason": repr(exc)})
+            self._setpoint_id = None
+            self._reject(
+                "setpoint",
+                f"the planner failed ({exc!r}); the arm holds",
+                setpoint_id=pending.setpoint_id,
+                kind="no_plan",
+            )
+            return
+        reading = self._last_reading
+        if self._state is not LoopState.RUNNING:
+            return  # a stop came meanwhile (it dropped the request already)
+        if reading is not None and not plan_starts_near(planned, reading.q_rad):
+            # The arm moved while the planner worked (a hold settling): plan again from here.
+            self._request_plan(
+                t,
+                pending.target,
+                pending.setpoint_id,
+                pending.purpose,
+                reading.q_rad,
+                verdict=pending.verdict,
+            )
+            return
+        assert planned.plan is not None
+        self._event(
+            {
+                "type": "plan",
+                "outcome": "planned",
+                **where,
+                "reason": f"{planned.plan.planner}, branch {planned.plan.goal.branch}",
+                "plan": planned.plan.summary(),
+            }
+        )
+        if pending.purpose == "replan":
+            self._stall = StallMemory()
+            self._stall_hold = False
+        self._target, self._setpoint_id = planned, pending.setpoint_id
 
     def _protective_stop(self, reason: str) -> None:
         latched = self._memory is not None and self._memory.stage is Stage.COMPLIANT
@@ -1146,6 +1453,16 @@ class ControlLoop:
             torque_on=self._torque_on,
             park=self._park_info,
             stalled=self._stalled,
+            planning=None
+            if self._pending is None
+            else {
+                "setpoint_id": self._pending.setpoint_id,
+                "purpose": self._pending.purpose,
+                "wall": self._pending.target.wall,
+                "u_m": self._pending.target.u_m,
+                "v_m": self._pending.target.v_m,
+                "since_s": round(self._pending.t_s, 3),
+            },
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:

@@ -242,6 +242,11 @@ class MissionRun:
         for event in events:
             if event.get("type") == "rejected" and event.get("setpoint_id") == cur.setpoint_id:
                 reason = str(event.get("reason", ""))
+                if event.get("kind") == "no_plan":
+                    # A valid point the planner found no path to from here: this point
+                    # fails, the mission goes on (the arm held where it was).
+                    self._verdict(snapshot, cur, Outcome.FAILED, reason)
+                    return self._send(snapshot)
                 self._verdict(snapshot, cur, Outcome.FAILED, f"refused: {reason}")
                 return self._finish(snapshot, "failed", f"point {cur.index} refused: {reason}")
         stalled = snapshot.stalled

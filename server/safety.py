@@ -116,6 +116,14 @@ class ParkOverdue:
 
 
 @dataclass(frozen=True)
+class ParkHeld:
+    """The park stops short of the rest pose: there is no collision-free route (further)
+    from where the arm is; ``reason`` says where it holds and why."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
 class ControllerFailed:
     """A tick raised (the law, the park, the backend's write): ``text`` says what."""
 
@@ -147,6 +155,7 @@ Event = (
     | HandoverDone
     | Parked
     | ParkOverdue
+    | ParkHeld
     | ControllerFailed
     | ResumeAsked
     | Closed
@@ -313,6 +322,18 @@ def transition(safety: Safety, event: Event) -> tuple[Safety, Actions]:
             f"emergency stop: the park did not arrive ({event.joint} {event.short_deg:.0f}° "
             "short, blocked?); holding here with torque on, since a brakeless arm would "
             "fall; clear the obstruction, then resume"
+        )
+        return Safety(state=LoopState.ESTOPPED, reason=reason, hold=Hold.JOINT_HOLD), (
+            CaptureJointHold(),
+            RaiseAlarm(AlarmKind.ESTOP, "park", reason, Severity.CRITICAL),
+            Announce(),
+        )
+    if isinstance(event, ParkHeld):
+        if s is not LoopState.ESTOP_PARKING:
+            return safety, ()
+        reason = (
+            f"emergency stop: {event.reason}; holding here with torque on (a brakeless arm "
+            "would fall); move the arm clear with a setpoint after resume"
         )
         return Safety(state=LoopState.ESTOPPED, reason=reason, hold=Hold.JOINT_HOLD), (
             CaptureJointHold(),

@@ -17,6 +17,7 @@ from pydantic import (
 
 from hardware.servos import N_SERVOS
 from hardware.sim import FAULT_TEMPERATURE_RANGE_C, FAULT_VOLTAGE_RANGE_V
+from server.wire import PlanSummary
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
@@ -63,6 +64,24 @@ class SetpointAccepted(BaseModel):
     v_m: float
     p_world_m: list[float]
     normal_world: list[float]
+    plan: PlanSummary | None = Field(
+        default=None, description="The global plan it will follow (null: planner off)"
+    )
+
+
+class PlanAnswer(BaseModel):
+    """``GET /api/plan``: how the arm would reach a wall point from where it is now."""
+
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: list[float] = Field(description="The wall point, tank frame [m]")
+    normal_world: list[float] = Field(description="Inward wall normal, tank frame")
+    q_start_rad: list[float] = Field(description="The measured pose planned from [rad]")
+    plan: PlanSummary
+    tool_path_world_m: list[list[float]] = Field(
+        description="The tool point along the transit and the last leg, tank frame [m]"
+    )
 
 
 class ValidationProblem(BaseModel):

@@ -109,6 +109,10 @@ class Settings(BaseSettings):
             ``None``: the mode's default.
         realtime_priority: SCHED_FIFO priority of the control-loop thread; 0: normal
             scheduling (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO grant).
+        planner: Global planning (:mod:`server.planning`): every setpoint is reached along
+            a collision-free joint-space path, and only setpoints with one are accepted;
+            ``None``: on in ``improved`` mode, off in ``seed`` mode (the report's direct
+            approach).
     """
 
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
@@ -139,6 +143,7 @@ class Settings(BaseSettings):
     redundancy: bool | None = None
     load_sharing: bool | None = None
     realtime_priority: int = Field(default=0, ge=0, le=99)
+    planner: bool | None = None
 
     @field_validator("port")
     @classmethod
@@ -183,6 +188,12 @@ class Settings(BaseSettings):
             redundancy=self.redundancy,
             load_sharing=self.load_sharing,
         )
+
+    def planner_enabled(self) -> bool:
+        """Whether the console plans (the setting, or the mode's default)."""
+        from server.planning import default_enabled
+
+        return default_enabled(self.mode) if self.planner is None else self.planner
 
     @classmethod
     def load(cls, file: str | Path | None = None, **overrides: object) -> Settings:

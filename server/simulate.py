@@ -28,6 +28,7 @@ from hardware.sim import SimConfig, SimulatedArm
 from server.backends import build_backend
 from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
+from server.planning import Planner, default_enabled
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,6 +60,10 @@ class Scenario:
         redundancy: Null-space task on/off; ``None``: the mode's default.
         load_sharing: Load sharing with the wall once latched; ``None``: the mode's
             default.
+        planner: Global planning (:mod:`server.planning`): the setpoint is planned from
+            the arm's start pose before the run (a refusal if there is no collision-free
+            path) and followed; a stall gets one replan. ``None``: on in ``improved``
+            mode, off in ``seed`` mode.
     """
 
     wall: str | None = None
@@ -83,6 +88,11 @@ class Scenario:
     avoidance: bool | None = None
     redundancy: bool | None = None
     load_sharing: bool | None = None
+    planner: bool | None = None
+
+    def planner_enabled(self) -> bool:
+        """Whether this run plans (the option, or the mode's default)."""
+        return default_enabled(self.mode) if self.planner is None else self.planner
 
     def gains(self) -> Gains:
         """The controller gains this scenario asks for."""
@@ -156,13 +166,14 @@ def build(
     scenario: Scenario,
 ) -> tuple[Tank, ArmModel, Target]:
     """Load the world and validate the setpoint (raises the typed target errors; with
-    avoidance on, a setpoint reachable only through a collision is unreachable)."""
+    avoidance on and no planner, a setpoint reachable only through a collision in the poses
+    tried is unreachable; with the planner, its goal branches decide, in the run)."""
     tank = load_tank(scenario.tank_path)
     arm = ArmModel.load(T_world_base=tank.T_world_base(scenario.carriage_m))
     data = arm.create_data()
     obstacles = (
         Obstacles.from_tank(tank, scenario.carriage_m)
-        if scenario.gains().avoidance_enabled
+        if scenario.gains().avoidance_enabled and not scenario.planner_enabled()
         else None
     )
     if scenario.wall is not None:
@@ -203,6 +214,11 @@ def run_scenario(
         baud=scenario.baud,
     )
     sim = backend if isinstance(backend, SimulatedArm) else None
+    planner = (
+        Planner(arm, tank, scenario.carriage_m, seed=scenario.seed)
+        if scenario.planner_enabled()
+        else None
+    )
     loop = ControlLoop(
         backend,
         arm,
@@ -212,12 +228,21 @@ def run_scenario(
         backend_name=scenario.backend,
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, scenario.carriage_m),
+        planner=planner,
     )
-    loop.open_lockstep()
     try:
-        return _run(scenario, loop, sim, target, trace)
+        first = loop.open_lockstep()
+        try:
+            if planner is not None:
+                # Proved feasible before anything moves, from the pose the arm is in.
+                assert first.reading is not None
+                target = planner.plan(target, first.reading.q_rad)
+            return _run(scenario, loop, sim, target, trace)
+        finally:
+            loop.close_lockstep()
     finally:
-        loop.close_lockstep()
+        if planner is not None:
+            planner.close()
 
 
 def _run(
@@ -276,6 +301,7 @@ def _run(
         return False
 
     loop.run_lockstep(scenario.duration_s, on_tick=on_tick)
+    plan_events = [e for e in loop.events_since(0)[1] if e.get("type") == "plan"]
     last = watch.last
     assert last is not None and last.diagnostics is not None and last.reading is not None
     d = last.diagnostics
@@ -338,6 +364,17 @@ def _run(
             }
             for c in collisions
         ],
+        "planned": target.plan is not None,
+        "plan": None if target.plan is None else target.plan.summary(),
+        "plan_time_s": None if target.plan is None else round(target.plan.plan_time_s, 4),
+        "planned_min_clearance_m": None
+        if target.plan is None
+        else round(target.plan.min_clearance_m, 4),
+        "replans": [
+            {k: e.get(k) for k in ("t_s", "outcome", "reason")}
+            for e in plan_events
+            if e.get("purpose") == "replan" and e.get("outcome") != "planning"
+        ],
         "backend": scenario.backend,
         "ground_truth": sim is not None,
         "final_temperature_c": [float(x) for x in last.reading.temperature_c],
@@ -394,6 +431,25 @@ def _j2_overheated(faults: list[dict[str, Any]]) -> bool:
     return any(f["servo"].startswith("J2") and "OVERHEATING" in f["errors"] for f in faults)
 
 
+def draw_uniform_points(n: int, seed: int, *, tank: Tank) -> list[tuple[str, float, float]]:
+    """``n`` wall points drawn uniformly over the walls' areas, not filtered at all (some
+    are in a manhole, out of reach or reachable only through a collision)."""
+    rng = np.random.default_rng(seed)
+    areas = np.array([w.size_u_m * w.size_v_m for w in tank.walls])
+    out = []
+    for _ in range(n):
+        wall = tank.walls[int(rng.choice(len(tank.walls), p=areas / areas.sum()))]
+        out.append(
+            (wall.name, float(rng.uniform(0, wall.size_u_m)), float(rng.uniform(0, wall.size_v_m)))
+        )
+    return out
+
+
+#: How ``campaign`` draws its points: ``reachable`` keeps only IK-reachable ones (as it
+#: always did), ``uniform`` draws over all walls and lets the console refuse.
+DRAWS = ("reachable", "uniform")
+
+
 def run_campaign(
     n: int,
     seed: int,
@@ -410,8 +466,10 @@ def run_campaign(
     mission: bool = False,
     initial_temperature_c: float | None = None,
     ambient_c: float | None = None,
+    planner: bool | None = None,
+    draw: str = "reachable",
 ) -> dict[str, Any]:
-    """``n`` reachable wall points; aggregate figures.
+    """``n`` wall points; aggregate figures.
 
     Each point is run from the parked pose with cold servos (``settle_s`` = ``dwell_s``
     or 3 s after the latch), or, with ``mission``, all points in one run, one after the
@@ -419,10 +477,17 @@ def run_campaign(
     carries over from point to point as on a real inspection. ``ambient_c`` and
     ``initial_temperature_c`` set the tank air and the servos' starting temperature
     (a hot tank, an arm that has been working).
+
+    ``draw`` (:data:`DRAWS`): ``reachable`` (only IK-reachable points) or ``uniform``
+    (over all walls; the console refuses what it cannot do, with the reason, and the
+    fractions ``*_of_accepted`` count the points it accepted). ``planner``: global planning
+    (``None``: on in ``improved`` mode); without it, with avoidance on, a point reachable
+    only through a collision in the poses tried is refused.
     """
+    if draw not in DRAWS:
+        raise InvalidTargetError(f"must be one of {', '.join(DRAWS)}", field="draw")
     tank = load_tank(tank_path)
     arm = ArmModel.load(T_world_base=tank.T_world_base())
-    targets = draw_reachable_points(n, seed, tank=tank, arm=arm)
     gains = gains_for(
         mode,
         integral=integral,
@@ -431,52 +496,52 @@ def run_campaign(
         redundancy=redundancy,
         load_sharing=load_sharing,
     )
+    planning = default_enabled(mode) if planner is None else planner
     sim = SimConfig(initial_temperature_c=initial_temperature_c)
     if ambient_c is not None:
         sim = replace(sim, ambient_c=ambient_c)
     rejected: list[dict[str, Any]] = []
-    indexed = list(enumerate(targets))  # the index seeds the simulated arm of each point
-    if gains.avoidance_enabled:
-        # The avoiding console refuses setpoints reachable only through a collision.
-        obstacles = Obstacles.from_tank(tank)
-        data = arm.create_data()
-        kept = []
-        for k, target in indexed:
-            try:
-                kept.append(
-                    (
-                        k,
-                        wall_target(
-                            tank,
-                            arm,
-                            data,
-                            target.wall,
-                            target.u_m,
-                            target.v_m,
-                            obstacles=obstacles,
-                        ),
-                    )
-                )
-            except UnreachableTargetError as exc:
-                rejected.append(
-                    {
-                        "target": {"wall": target.wall, "u_m": target.u_m, "v_m": target.v_m},
-                        "reason": str(exc),
-                    }
-                )
-        indexed = kept
+    data = arm.create_data()
+    # Without the planner the avoiding console refuses setpoints reachable only through a
+    # collision in the poses it tries; with it, the goal branches and the path decide.
+    obstacles = Obstacles.from_tank(tank) if gains.avoidance_enabled and not planning else None
+    drawn: list[tuple[str, float, float]]
+    if draw == "uniform":
+        drawn = draw_uniform_points(n, seed, tank=tank)
+    else:
+        drawn = [(t.wall, t.u_m, t.v_m) for t in draw_reachable_points(n, seed, tank=tank, arm=arm)]
+    indexed: list[tuple[int, Target]] = []  # the index seeds the simulated arm of each point
+    for k, (wall, u, v) in enumerate(drawn):
+        try:
+            indexed.append((k, wall_target(tank, arm, data, wall, u, v, obstacles=obstacles)))
+        except (InvalidTargetError, UnreachableTargetError) as exc:
+            rejected.append({"target": {"wall": wall, "u_m": u, "v_m": v}, "reason": str(exc)})
     if mission:
-        result = run_mission(
-            [t for _, t in indexed],
-            gains=gains,
-            tank=tank,
-            arm=arm,
-            dwell_s=30.0 if dwell_s is None else dwell_s,
-            point_timeout_s=duration_s,
-            seed=seed,
-            sim=sim,
-        )
-        return {"n": n, "seed": seed, "rejected": len(rejected), **result}
+        mission_planner = Planner(arm, tank, seed=seed) if planning else None
+        try:
+            result = run_mission(
+                [t for _, t in indexed],
+                gains=gains,
+                tank=tank,
+                arm=arm,
+                dwell_s=30.0 if dwell_s is None else dwell_s,
+                point_timeout_s=duration_s,
+                seed=seed,
+                sim=sim,
+                planner=mission_planner,
+            )
+        finally:
+            if mission_planner is not None:
+                mission_planner.close()
+        return {
+            "n": n,
+            "seed": seed,
+            "draw": draw,
+            "planner": planning,
+            "rejected": len(rejected),
+            "rejected_targets": rejected,
+            **result,
+        }
     runs = []
     for k, target in indexed:
         scenario = Scenario(
@@ -488,9 +553,20 @@ def run_campaign(
             settle_s=3.0 if dwell_s is None else dwell_s,
             seed=seed * 1000 + k,
             sim=sim,
+            planner=planning,
         )
-        runs.append(run_scenario(scenario, gains=gains, prepared=(tank, arm, target)))
+        try:
+            runs.append(run_scenario(scenario, gains=gains, prepared=(tank, arm, target)))
+        except UnreachableTargetError as exc:  # no collision-free plan: refused
+            rejected.append(
+                {
+                    "target": {"wall": target.wall, "u_m": target.u_m, "v_m": target.v_m},
+                    "reason": str(exc),
+                }
+            )
+    accepted = len(runs)
     times = [r["time_to_margin_s"] for r in runs if r["time_to_margin_s"] is not None]
+    plan_times = [r["plan_time_s"] for r in runs if r["plan_time_s"] is not None]
     overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
     overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
     clearances = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
@@ -498,25 +574,43 @@ def run_campaign(
     for r in runs:
         if r["stalled"] is not None:
             stalls[r["stalled"]["cause"]] = stalls.get(r["stalled"]["cause"], 0) + 1
+    refusals: dict[str, int] = {}
+    for rej in rejected:
+        key = _refusal_kind(rej["reason"])
+        refusals[key] = refusals.get(key, 0) + 1
+    within = sum(bool(r["latch_within_small_stroke"]) for r in runs)
     return {
         "mode": mode,
         "n": n,
         "seed": seed,
+        "draw": draw,
+        "planner": planning,
         "integral": integral,
         "gravity_compensation": gravity,
         **options_of(gains),
+        "accepted": accepted,
         "reached_fraction": round(sum(r["reached"] for r in runs) / n, 3),
         "latched_fraction": round(sum(r["latched"] for r in runs) / n, 3),
         "clean_fraction": round(sum(r["reached"] and not r["collisions"] for r in runs) / n, 3),
+        "reached_of_accepted": None
+        if not accepted
+        else round(sum(r["reached"] for r in runs) / accepted, 3),
+        "latched_within_small_stroke_of_accepted": None
+        if not accepted
+        else round(within / accepted, 3),
         "rejected": len(rejected),
+        "refusals_by_reason": dict(sorted(refusals.items())),
         "stalled": sum(stalls.values()),
         "stalls_by_cause": dict(sorted(stalls.items())),
         "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
-        "worst_time_to_margin_s": None if len(times) < n else round(max(times), 3),
+        "worst_time_to_margin_s": None if len(times) < accepted else round(max(times), 3),
+        "median_plan_time_s": None if not plan_times else round(float(np.median(plan_times)), 4),
+        "max_plan_time_s": None if not plan_times else round(max(plan_times), 4),
         "runs_with_overload": overloads,
         "runs_with_overheat": overheats,
         "runs_with_j2_overheat": sum(_j2_overheated(r["faults"]) for r in runs),
         "runs_with_collision": sum(bool(r["collisions"]) for r in runs),
+        "runs_replanned": sum(bool(r["replans"]) for r in runs),
         "j2_mean_abs_torque_nm": round(
             float(np.mean([r["mean_abs_torque_nm"][1] for r in runs])) if runs else 0.0, 3
         ),
@@ -534,18 +628,37 @@ def run_campaign(
                     "time_to_margin_s",
                     "stalled",
                     "latched",
+                    "latch_within_small_stroke",
                     "final_position_error_m",
                     "faults",
                     "collisions",
                     "waypoints",
                     "min_clearance_m",
                     "mean_abs_torque_nm",
+                    "planned",
+                    "plan_time_s",
+                    "planned_min_clearance_m",
+                    "replans",
                 )
             }
             for r in runs
         ],
         "rejected_targets": rejected,
     }
+
+
+def _refusal_kind(reason: str) -> str:
+    """A short key for a refusal's reason (``campaign``'s ``refusals_by_reason``)."""
+    text = reason.lower()
+    for key, words in (
+        ("opening", ("opening", "manhole")),
+        ("no_path", ("no collision-free path", "no path")),
+        ("collision", ("collision", "collides")),
+        ("out_of_reach", ("out of reach", "no ik branch", "within the joint limits")),
+    ):
+        if any(w in text for w in words):
+            return key
+    return "other"
 
 
 def compare_options(
@@ -590,6 +703,7 @@ def run_mission(
     seed: int = 0,
     sim: SimConfig | None = None,
     carriage_m: float | None = None,
+    planner: Planner | None = None,
 ) -> dict[str, Any]:
     """Visit ``targets`` in order in one lock-step run with the console's own mission
     runner (:class:`server.mission_run.MissionRun`): send the setpoint, wait for the latch
@@ -616,6 +730,7 @@ def run_mission(
         period_s,
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, carriage_m),
+        planner=planner,  # each point planned from where the arm is when its turn comes
     )
     planned = [
         PlannedPoint(wall=t.wall, u_m=t.u_m, v_m=t.v_m, dwell_s=dwell_s, target=t) for t in targets

@@ -79,6 +79,10 @@ class Snapshot:
             (:class:`controller.stall.StallVerdict` as a dict, with ``setpoint_id`` and
             ``wall``/``u_m``/``v_m``); the arm then holds and ``stage`` is ``stalled``,
             until a new setpoint, a clear or a stop.
+        planning: While the planner works for the loop: ``setpoint_id``, ``purpose``
+            (``setpoint`` or ``replan``), ``wall``, ``u_m``, ``v_m``, ``since_s`` (loop
+            clock); the arm holds meanwhile. The plan itself, once there, is
+            ``target.plan``.
     """
 
     seq: int
@@ -102,3 +106,4 @@ class Snapshot:
     torque_on: bool = True
     park: dict[str, Any] | None = None
     stalled: dict[str, Any] | None = None
+    planning: dict[str, Any] | None = None

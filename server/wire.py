@@ -35,6 +35,8 @@ from server.alarms import AlarmKind, Severity
 from server.safety import LoopState
 
 if TYPE_CHECKING:
+    from controller.impedance import Diagnostics
+    from controller.path import Plan
     from server.snapshot import Snapshot
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
@@ -234,6 +236,49 @@ class Redundancy(_Wire):
     load_share_force_n: Vec3 = Field(description="Force the wall is asked to carry [N]")
 
 
+class PlanSummary(_Wire):
+    """The figures of a global plan (:meth:`controller.path.Plan.summary`)."""
+
+    planned: bool = Field(description="Always true for a plan")
+    planner: str = Field(description="``direct`` (a straight joint move) or ``ompl:...``")
+    branch: str = Field(description="The IK branch of the goal configuration")
+    goal_q_rad: JointVector = Field(description="Goal configuration, tool at the setpoint")
+    pre_q_rad: JointVector = Field(description="Pre-pose: tool out along the wall normal")
+    pre_distance_m: float = Field(description="Length of the straight last leg [m]")
+    min_clearance_m: float = Field(description="Smallest clearance along the path [m]")
+    plan_time_s: float = Field(description="Planning time [s, wall clock]")
+    estimated_time_s: float = Field(description="Transit plus the last leg [s]")
+    transit_duration_s: float = Field(description="Time-parametrised transit [s]")
+    path_length_rad: float = Field(description="Joint-space length of the transit [rad]")
+    park_path: bool = Field(description="A collision-free park path from the pre-pose exists")
+    alternatives: list[str] = Field(description="Other collision-free goal branches")
+
+
+class Planning(_Wire):
+    """``planning``: a planning request the loop waits for."""
+
+    setpoint_id: str = Field(description="The setpoint planned for")
+    purpose: Literal["setpoint", "replan"] = Field(description="New setpoint, or a replan")
+    wall: str = Field(description="Its wall")
+    u_m: float = Field(description="Its u [m]")
+    v_m: float = Field(description="Its v [m]")
+    since_s: float = Field(description="When it was asked [s, loop clock]")
+
+
+class PlanProgress(PlanSummary):
+    """``plan``: the plan of the setpoint pursued, and how far along it the arm is."""
+
+    in_transit: bool = Field(description="The virtual setpoint follows the planned path")
+    progress: float | None = Field(
+        description="Fraction of the transit done (its own clock), 0..1; null before the "
+        "first tick on it"
+    )
+    tool_path_world_m: list[Vec3] = Field(
+        description="The tool point along the transit and the last leg, tank frame [m] "
+        "(at most 64 points)"
+    )
+
+
 class StateFrame(_Wire):
     """One state frame: everything a client may know after one tick.
 
@@ -258,6 +303,12 @@ class StateFrame(_Wire):
     resume_blockers: list[ResumeBlocker] = Field(description="Empty when every servo is fit")
     park: Park | None = Field(description="During ``estop_parking`` only, else null")
     stalled: StalledVerdict | None = Field(description="While ``stage`` is ``stalled``")
+    planning: Planning | None = Field(
+        description="While the planner works for the loop (the arm holds), else null"
+    )
+    plan: PlanProgress | None = Field(
+        description="The global plan of the setpoint pursued, or null (no planner, none)"
+    )
     alarms: list[Alarm] = Field(description="Latched alarms")
     collisions: list[Collision] = Field(description="Simulator contacts now")
     q_rad: JointVector | None = Field(description="Measured joint angles J1..J6 [rad]")
@@ -396,12 +447,30 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
         resume_blockers=[ResumeBlocker(**b.to_dict()) for b in s.resume_blockers],  # type: ignore[arg-type]
         park=None if s.park is None else Park(**s.park),
         stalled=None if s.stalled is None else StalledVerdict(**s.stalled),
+        planning=None if s.planning is None else Planning(**s.planning),
+        plan=None if tgt is None or tgt.plan is None else _plan_progress(tgt.plan, d),
         alarms=[Alarm(**a) for a in s.alarms],
         collisions=[Collision(**c) for c in s.collisions],
         q_rad=None if r is None else _round(r.q_rad),
         dq_rad_s=None if r is None else _round(r.dq_rad_s),
         servos=servos,
         **controller,
+    )
+
+
+def _plan_progress(plan: Plan, d: Diagnostics | None) -> PlanProgress:
+    path = plan.tool_path_world_m
+    step = max(1, -(-len(path) // 64))
+    points = [_round(p, 4) for p in path[::step]]
+    if len(path) and (len(path) - 1) % step:
+        points.append(_round(path[-1], 4))
+    in_transit = bool(d is not None and getattr(d, "in_transit", False))
+    progress = None if d is None else getattr(d, "path_progress", None)
+    return PlanProgress(
+        **plan.summary(),  # type: ignore[arg-type]
+        in_transit=in_transit,
+        progress=None if progress is None else round(float(progress), 4),
+        tool_path_world_m=points,
     )
 
 
@@ -457,6 +526,31 @@ class RejectedEvent(_EventBase):
     setpoint_id: str | None = Field(
         default=None, description="The refused setpoint (``command`` ``setpoint`` only)"
     )
+    kind: Literal["no_plan"] | None = Field(
+        default=None,
+        description="``no_plan``: the planner found no collision-free path (the setpoint "
+        "itself was valid; a mission goes on to its next point)",
+    )
+
+
+class PlanEvent(_EventBase):
+    """Global planning for a setpoint: asked, planned, failed, or dropped."""
+
+    type: Literal["plan"]
+    outcome: Literal["planning", "planned", "failed", "dropped"] = Field(
+        description="``planning`` (the arm holds), ``planned`` (it moves along the plan), "
+        "``failed`` (no path: the setpoint is refused, or after a stall the verdict "
+        "follows), ``dropped`` (a newer command or a stop came first)"
+    )
+    purpose: Literal["setpoint", "replan"] = Field(
+        description="A new setpoint, or the one replan after a stall verdict"
+    )
+    setpoint_id: str = Field(description="The setpoint planned for")
+    wall: str = Field(description="Its wall")
+    u_m: float = Field(description="Its u [m]")
+    v_m: float = Field(description="Its v [m]")
+    reason: str = Field(description="What happened, for an operator")
+    plan: PlanSummary | None = Field(default=None, description="With ``planned``")
 
 
 class RecoverEvent(_EventBase):
@@ -476,11 +570,19 @@ class VerdictEvent(StalledVerdict):
 
 
 Event = Annotated[
-    StageEvent | AlarmEvent | LoopEvent | RejectedEvent | RecoverEvent | VerdictEvent,
+    StageEvent | AlarmEvent | LoopEvent | RejectedEvent | RecoverEvent | VerdictEvent | PlanEvent,
     Field(discriminator="type"),
 ]
 #: Every ``type`` an :data:`Event` may have.
-EVENT_TYPES: tuple[str, ...] = ("stage", "alarm", "loop", "rejected", "recover", "verdict")
+EVENT_TYPES: tuple[str, ...] = (
+    "stage",
+    "alarm",
+    "loop",
+    "rejected",
+    "recover",
+    "verdict",
+    "plan",
+)
 
 _EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
 

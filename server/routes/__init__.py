@@ -3,6 +3,7 @@
 =============  ==========================================================
 ``state``      ``/api/health``, ``/api/state``, ``/api/tank``, ``/api/scene``
 ``setpoint``   ``/api/setpoint`` (POST, DELETE)
+``plan``       ``/api/plan`` (GET: preview a global plan; nothing moves)
 ``stops``      ``/api/stop``, ``/api/estop``, ``/api/resume``, ``/api/release``
 ``alarms``     ``/api/alarms``, ``/api/alarms/ack``, ``/api/alarms/{id}/ack``
 ``servos``     ``/api/servos/{servo}/recover``
@@ -28,6 +29,7 @@ from server.routes import (
     gains,
     lease,
     missions,
+    plan,
     schema,
     servos,
     setpoint,
@@ -38,7 +40,7 @@ from server.routes import (
 )
 
 api = APIRouter(prefix="/api")
-for _module in (state, setpoint, stops, alarms, servos, gains, sim, lease, missions):
+for _module in (state, setpoint, plan, stops, alarms, servos, gains, sim, lease, missions):
     api.include_router(_module.router)
 
 #: Everything the app serves besides the page: the REST API under ``/api`` and the

@@ -55,3 +55,16 @@ def refuse_if_blocked(console: Console, what: str) -> None:
         kind="servo-blocked",
         extra={"servos": [b.servo for b in snap.resume_blockers]},
     )
+
+
+def measured_q(console: Console) -> np.ndarray:
+    """The joint angles of the latest tick's reading, to plan from; 503 before the loop
+    has read the arm (or while the bus does not answer)."""
+    snap = console.loop.latest()
+    if snap is None or snap.reading is None:
+        raise ApiProblem(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            "no joint reading yet to plan from (the loop has not read the arm); try again",
+            kind="not-ready",
+        )
+    return np.array(snap.reading.q_rad, dtype=np.float64)

@@ -8,8 +8,9 @@ from controller.target import point_target, wall_target
 from server.console import Console, Controlling
 from server.errors import ApiProblem
 from server.loop import ClearTarget, LoopState, SetTarget
-from server.routes._common import LEASE, as_list, refuse_if_blocked
+from server.routes._common import LEASE, as_list, measured_q, refuse_if_blocked
 from server.schemas import Accepted, SetpointAccepted, SetpointRequest
+from server.wire import PlanSummary
 
 router = APIRouter(tags=["setpoint"])
 
@@ -21,11 +22,14 @@ router = APIRouter(tags=["setpoint"])
     responses=LEASE,
 )
 def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccepted:
-    """Validate (on a wall, in the tank, reachable) and send a setpoint to the loop.
+    """Validate (on a wall, in the tank, reachable), plan (with the planner on: a goal
+    branch and a collision-free path from the measured pose) and send a setpoint to the
+    loop.
 
     422 with ``field`` naming what is wrong (``u_m``, ``wall``, ``target`` for out of
-    reach, with the residual in ``extra``); 409 while the loop is stopped, a servo cannot
-    hold the arm, or a confirmed proposal is no longer the latest."""
+    reach or no collision-free path, with the residual in ``extra``); 409 while the loop
+    is stopped, a servo cannot hold the arm, or a confirmed proposal is no longer the
+    latest."""
     snap = console.loop.latest()
     if snap is not None and snap.state is not LoopState.RUNNING:
         raise ApiProblem(
@@ -37,6 +41,9 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
     if body.proposal_id is not None:
         _check_proposal(console, body)
     data = console.arm.create_data()
+    # With the planner, the goal branches and the path decide what is collision-free (every
+    # IK branch, not the few poses the target check tries); without it, the target check.
+    obstacles = console.obstacles if console.planner is None else None
     if body.wall is not None:
         assert body.u_m is not None and body.v_m is not None
         target = wall_target(
@@ -47,7 +54,7 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
             body.u_m,
             body.v_m,
             standoff_m=body.standoff_m,
-            obstacles=console.obstacles,
+            obstacles=obstacles,
         )
     else:
         assert body.p_world_m is not None
@@ -58,8 +65,12 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
             body.p_world_m,
             body.normal,
             standoff_m=body.standoff_m,
-            obstacles=console.obstacles,
+            obstacles=obstacles,
         )
+    if console.planner is not None:
+        # Proved feasible before anything moves: a goal branch and a collision-free path
+        # from the measured pose, or 422 with the reason. (Planned on the planner's thread.)
+        target = console.planner.plan_waiting(target, measured_q(console))
     sp = console.next_setpoint_id()
     console.loop.submit(SetTarget(target=target, setpoint_id=sp))
     return SetpointAccepted(
@@ -69,6 +80,7 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
         v_m=target.v_m,
         p_world_m=as_list(target.p_wall_world_m),
         normal_world=as_list(target.normal_world),
+        plan=None if target.plan is None else PlanSummary(**target.plan.summary()),  # type: ignore[arg-type]
     )
 
 

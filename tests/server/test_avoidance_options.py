@@ -42,7 +42,12 @@ def test_simulate_refuses_a_setpoint_reachable_only_through_a_collision(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     argv = ["simulate", "--wall", "floor", "--at", "1.13,0.38", "--duration", "1"]
+    # The planner tries every IK branch of the point and names the pair of the best one.
     assert main([*argv, "--avoidance"]) == 2
+    err = capsys.readouterr().err
+    assert "every branch collides" in err and "robot_body" in err
+    # Without it, the poses the target check tries.
+    assert main([*argv, "--avoidance", "--no-planner"]) == 2
     assert "only through a collision" in capsys.readouterr().err
 
 
