@@ -203,6 +203,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                     port=settings.viser_port,
                     carriage_m=settings.carriage_m,
                     obstacles=obstacles,
+                    planner=planner,
                 )
                 await asyncio.to_thread(scene.start)
                 stack.push_async_callback(asyncio.to_thread, scene.stop)
