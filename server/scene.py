@@ -45,6 +45,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -120,7 +121,7 @@ RAIL_COLOUR = (90, 90, 100)
 BODY_COLOUR = (60, 80, 110)
 #: The proposal's plan (preview): path, ghost arm and pre-pose.
 PREVIEW_COLOUR = (90, 200, 255)
-PREVIEW_GHOST_OPACITY = 0.3
+PREVIEW_GHOST_OPACITY = 0.4
 #: The plan the arm follows: the path to go, the path done, the goal's ghost.
 PLAN_COLOUR = (170, 130, 255)
 PLAN_DONE_COLOUR = (110, 110, 125)
@@ -1267,7 +1268,8 @@ def _proposal_verdict(proposal: Proposal, *, planning: bool) -> str:
         )
     if not planning:
         return "NOT reachable"
-    reason = proposal.detail
+    # The label already names the point: the reason without its "<wall> at u=.., v=..".
+    reason = re.sub(r"^\S+ at u=[-\d.]+ m, v=[-\d.]+ m(?:: | is )", "", proposal.detail)
     if len(reason) > LABEL_REASON_CHARS:
         reason = reason[: LABEL_REASON_CHARS - 1].rstrip() + "…"
     return f"NOT reachable: {reason}"

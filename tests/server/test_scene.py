@@ -24,9 +24,12 @@ from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.loop import ClearTarget, ControlLoop, SetTarget, Snapshot
 from server.scene import (
+    LABEL_REASON_CHARS,
+    Proposal,
     ProposalDesk,
     SceneView,
     _capsule_name,
+    _proposal_verdict,
     circle_segments,
     cone_mesh,
     plan_figures,
@@ -466,3 +469,62 @@ def test_without_a_planner_the_view_has_no_ghosts(
         assert view._handles["preview_path"] is None
     finally:
         view.stop()
+
+
+def test_the_proposal_label_says_the_plan_or_the_refusal_briefly() -> None:
+    base = Proposal(
+        id=3,
+        wall="floor",
+        u_m=1.13,
+        v_m=0.38,
+        p_world_m=(1.13, 0.38, 0.0),
+        normal_world=(0.0, 0.0, 1.0),
+        reachable=None,
+        detail="planning a path from the measured pose",
+    )
+    assert _proposal_verdict(base, planning=True) == "planning…"
+    assert _proposal_verdict(base, planning=False) == "checking…"
+    reason = (
+        "floor at u=1.130 m, v=0.380 m: every branch collides (8 IK solutions): nearest pair "
+        "link2/robot_body is 9.1 cm inside in the best of them; move the carriage"
+    )
+    refused = replace(base, reachable=False, detail=reason)
+    text = _proposal_verdict(refused, planning=True)
+    # The point is in the label already: the reason starts at what is wrong, cut short.
+    assert text.startswith("NOT reachable: every branch collides (8 IK solutions)")
+    assert text.endswith("…") and len(text) <= len("NOT reachable: ") + LABEL_REASON_CHARS
+    assert _proposal_verdict(refused, planning=False) == "NOT reachable"
+
+
+def test_with_the_real_planner_a_click_is_planned_or_refused_with_its_reason(
+    tank: Tank, arm: ArmModel
+) -> None:
+    """The console's planner (OMPL, coal on the URDF's shapes) behind the desk: a point in
+    front of the arm gets a plan whose goal puts the tool on the point; a floor point
+    beside the robot body, which inverse kinematics reaches only through the carriage, is
+    refused with the planner's reason."""
+    from server.planning import Planner
+
+    planner = Planner(arm, tank)
+    q_park = np.array([0.0, 1.35, -2.45, 0.0, 1.0, 0.0])
+    desk = ProposalDesk(tank, arm, planner=planner, q_measured=lambda: q_park)
+    try:
+        desk.propose("inner_hull", 0.9, 0.75)
+        _wait(lambda: _verdict_in(desk), 30.0)
+        ok = desk.latest()
+        assert ok is not None and ok.reachable is True and ok.plan is not None, ok
+        assert ok.detail == plan_figures(ok.plan)
+        data = arm.create_data()
+        pin.framesForwardKinematics(arm.model, data, ok.plan.goal.q_rad)
+        tool = np.array(data.oMf[arm.ee_frame_id].translation)
+        target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.9, 0.75)
+        assert np.linalg.norm(tool - target.p_desired_world_m) < 0.005
+        assert np.allclose(ok.plan.transit.q_start_rad, q_park, atol=1e-6)
+        desk.propose("floor", 1.13, 0.38)
+        _wait(lambda: _verdict_in(desk), 30.0)
+        refused = desk.latest()
+        assert refused is not None and refused.reachable is False and refused.plan is None
+        assert "collides" in refused.detail or "collision" in refused.detail, refused.detail
+    finally:
+        desk.close()
+        planner.close()
