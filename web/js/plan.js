@@ -7,7 +7,7 @@
 
 import { api, bus, num, setAttr, setText } from "./app.js";
 import { notify } from "./messages.js";
-import { planStatus } from "./status.js";
+import { planStatus, shortId } from "./status.js";
 import { addTimelineEvent } from "./timeline.js";
 
 const $ = (id) => document.getElementById(id);
@@ -119,28 +119,29 @@ export function updatePlanFrame(frame) {
 
 // --- loop events ---------------------------------------------------------------------------
 
-const OUTCOME_WORDS = { planning: "planning", planned: "planned", failed: "no path", dropped: "dropped" };
+const OUTCOME_WORDS = { planning: "planning", planned: "planned", failed: "no path", dropped: "plan dropped" };
 
 function onEvent(ev) {
   const e = ev.detail;
   if (!e || typeof e !== "object") return;
   if (e.type === "plan") {
-    const where = `${e.setpoint_id} on ${e.wall} (${num(e.u_m)}, ${num(e.v_m)}) m`;
+    const where = `${shortId(e.setpoint_id)} on ${e.wall} (${num(e.u_m)}, ${num(e.v_m)}) m`;
     const replan = e.purpose === "replan" ? " (replan)" : "";
     let text = `${where}${replan}: ${e.reason || ""}`;
     if (e.outcome === "planned" && e.plan) text = `${where}${replan}: ${planFigures(e.plan)}`;
     if (e.outcome === "failed") text = `${where}${replan}: ${noPlanText(e.reason)}`;
-    addTimelineEvent({ t_s: e.t_s, type: "plan", outcome: e.outcome, label: `plan ${OUTCOME_WORDS[e.outcome] || e.outcome}`, text });
+    addTimelineEvent({ t_s: e.t_s, type: "plan", outcome: e.outcome, label: OUTCOME_WORDS[e.outcome] || e.outcome, text });
     if (e.outcome === "failed" && e.purpose === "replan") {
-      notify("warn", `Replan for ${e.setpoint_id} found no path: ${e.reason || ""}`, { key: "plan" });
+      notify("warn", `Replan for ${shortId(e.setpoint_id)} found no path: ${e.reason || ""}`, { key: "plan" });
     }
     return;
   }
   if (e.type === "rejected" && e.command === "setpoint") {
     const noPlan = e.kind === "no_plan";
     const text = noPlan ? noPlanText(e.reason) : e.reason || "refused";
-    addTimelineEvent({ t_s: e.t_s, type: "rejected", outcome: noPlan ? "no_plan" : "refused", label: "refused", text: `${e.setpoint_id || "setpoint"}: ${text}` });
-    notify("error", `Setpoint ${e.setpoint_id || ""} refused: ${text}. Nothing moves; the arm holds.`.replace("  ", " "), { key: "plan" });
+    const id = e.setpoint_id ? shortId(e.setpoint_id) : "setpoint";
+    addTimelineEvent({ t_s: e.t_s, type: "rejected", outcome: noPlan ? "no_plan" : "refused", label: "refused", text: `${id}: ${text}` });
+    notify("error", `Setpoint ${id} refused: ${text}. Nothing moves for it; the arm holds.`, { key: "plan" });
   }
 }
 

@@ -123,6 +123,13 @@ function stageLine(frame, latched) {
   return `stage: ${line}`;
 }
 
+/** A setpoint id short enough for a line: a mission's "<uuid>-sp-2-1" as "…sp-2-1". */
+export function shortId(id) {
+  const s = String(id ?? "");
+  const m = /^[0-9a-f]{8}-[0-9a-f-]{27,}-(sp-[\w-]+)$/i.exec(s);
+  return m ? `…${m[1]}` : s;
+}
+
 /** Where a planning request or a setpoint is: "inner_hull (0.90, 0.75) m". */
 function pointText(p) {
   return p ? `${p.wall} (${num(p.u_m)}, ${num(p.v_m)}) m` : "";
@@ -156,10 +163,10 @@ export function planStatus(frame) {
     return { state: "none", text: "", progress: p, purpose: null };
   }
   if (p === null) {
-    return { state: "transit", text: `planned path to ${sp.id}: starting`, progress: 0, purpose: null };
+    return { state: "transit", text: `planned path to ${shortId(sp.id)}: starting`, progress: 0, purpose: null };
   }
   if (p < 1 || plan.in_transit) {
-    return { state: "transit", text: `following the planned path to ${sp.id}: ${Math.round(p * 100)} %`, progress: p, purpose: null };
+    return { state: "transit", text: `following the planned path to ${shortId(sp.id)}: ${Math.round(p * 100)} %`, progress: p, purpose: null };
   }
   return { state: "leg", text: `path done: straight last leg to the wall`, progress: 1, purpose: null };
 }
