@@ -31,6 +31,10 @@ class ModelFileError(RoboshipError):
         where = f"{self.path}: {field}" if field else str(self.path)
         super().__init__(f"{where}: {reason}")
 
+    def __reduce__(self) -> tuple[type, tuple[Path, str, str]]:
+        # Keyword-built errors cross a process boundary intact (the planner's worker).
+        return (type(self), (self.path, self.field, self.reason))
+
 
 class InvalidTargetError(RoboshipError):
     """A setpoint that is malformed or not on a wall (NaN, off the wall, outside the tank).
@@ -44,6 +48,9 @@ class InvalidTargetError(RoboshipError):
         self.reason = reason
         self.field = field
         super().__init__(f"{field}: {reason}" if field else reason)
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return (_rebuild, (type(self), (self.reason,), {"field": self.field}))
 
 
 class UnreachableTargetError(RoboshipError):
@@ -60,3 +67,14 @@ class UnreachableTargetError(RoboshipError):
         self.residual_m = residual_m
         self.residual_rad = residual_rad
         super().__init__(reason)
+
+    def __reduce__(self) -> tuple[object, ...]:
+        kwargs = {"residual_m": self.residual_m, "residual_rad": self.residual_rad}
+        return (_rebuild, (type(self), (self.reason,), kwargs))
+
+
+def _rebuild(
+    cls: type[Exception], args: tuple[object, ...], kwargs: dict[str, object]
+) -> Exception:
+    """Unpickle an error built with keyword arguments (``pickle`` passes only ``args``)."""
+    return cls(*args, **kwargs)

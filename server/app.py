@@ -145,7 +145,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         planner = (
-            Planner(arm, tank, settings.carriage_m, seed=settings.seed)
+            Planner(arm, tank, settings.carriage_m, seed=settings.seed, process=True)
             if settings.planner_enabled()
             else None
         )

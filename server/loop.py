@@ -927,7 +927,7 @@ class ControlLoop:
             return None
         park_memory = start_route(state, route.path, self._park_gains)
         goal = np.array(route.path.q_end_rad)
-        duration = route.path.duration_s / max(park_memory.route_scale, 1e-9)
+        duration = park_memory.route_remaining_s  # the start blend and the slow-down included
         log.info("e-stop park along the %s route (%.1f s)", route.kind, duration)
         return replace(
             plan,

@@ -1,9 +1,10 @@
 """The console's one planner: global paths for wall setpoints, off the loop thread.
 
-:class:`Planner` owns one worker thread, its own ``pin.Data`` and collision data, and
-plans with :func:`controller.planner.plan_to_target` (IK branches, OMPL in joint space,
-time parametrisation). Everything that needs a path goes through it, one request at a
-time, so two planners never fight for the two cores the console has:
+:class:`Planner` owns one worker — a thread, or in the console a process of its own —
+with its own ``pin.Data`` and collision data, and plans with
+:func:`controller.planner.plan_to_target` (IK branches, OMPL in joint space, time
+parametrisation). Everything that needs a path goes through it, one request at a time,
+so two planners never fight for the two cores the console has:
 
 * ``POST /api/setpoint`` and ``GET /api/plan`` wait for the answer on a route thread (a
   refusal is a 422 before anything moves);
@@ -11,14 +12,24 @@ time, so two planners never fight for the two cores the console has:
   left, a replan after a stall) and polls its future once per tick; it never waits for it
   on its own thread (in lock-step it waits between ticks, simulated time stopped);
 * ``roboship plan``, ``simulate`` and ``campaign`` call :meth:`Planner.plan` directly.
+
+Why a process in the console (``process=True``): planning is up to a second of Python
+(the OMPL validity callbacks, the IK), and a thread of the console's process shares the
+GIL with the control loop. Measured on the 2-core VM with the loop in real time (100 Hz)
+and a planner thread planning back to back for 8 s: 71 overruns against 3 without
+planning, tick period p99 46 ms against 13 ms. In a process the loop does not wait for
+the planner's GIL at all (the figures with it are in the README's benchmarks). Plans,
+targets and the planner's errors pickle (``controller/errors.py`` rebuilds keyword-built
+errors).
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import threading
 from collections.abc import Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
@@ -51,8 +62,39 @@ def default_enabled(mode: str) -> bool:
     return mode == "improved"
 
 
+# --- the worker process's side -------------------------------------------------------------------
+
+_WORKER: Planner | None = None
+
+
+def _start_worker(
+    tank: Tank,
+    urdf_path: str,
+    T_world_base: FloatArray,
+    carriage_m: float | None,
+    time_budget_s: float,
+    seed: int,
+    limits: PlannerLimits | None,
+) -> None:
+    """The worker process's planner: the same arm, tank and carriage as the console's."""
+    global _WORKER
+    arm = ArmModel.load(urdf_path, T_world_base=pin.SE3(T_world_base))
+    _WORKER = Planner(arm, tank, carriage_m, time_budget_s=time_budget_s, seed=seed, limits=limits)
+
+
+def _plan_in_worker(
+    target: Target, q_start_rad: FloatArray, exclude_branches: tuple[str, ...]
+) -> Target:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.plan(target, q_start_rad, exclude_branches=exclude_branches)
+
+
+def _ready() -> bool:
+    return _WORKER is not None
+
+
 class Planner:
-    """Plans for one arm in one tank at one carriage position, on its own thread.
+    """Plans for one arm in one tank at one carriage position, on its own worker.
 
     Args:
         arm: The arm model (shared, never modified).
@@ -60,6 +102,11 @@ class Planner:
         carriage_m: Carriage position on the rail [m] (``None``: the tank's default).
         time_budget_s: Planning budget of one request [s].
         seed: Seed of the planner (plans are deterministic for a seed, start and point).
+        limits: Planner limits (``None``: :class:`controller.planner.PlannerLimits`).
+        process: Plan in a worker process of its own (the console: the loop thread then
+            never waits for the planner's GIL) instead of a thread. Its start (imports,
+            the collision model) runs in the background from construction on; the first
+            request waits for it.
     """
 
     def __init__(
@@ -71,17 +118,38 @@ class Planner:
         time_budget_s: float = PLAN_BUDGET_S,
         seed: int = 0,
         limits: PlannerLimits | None = None,
+        process: bool = False,
     ) -> None:
         self.arm = arm
         self.tank = tank
         self.time_budget_s = time_budget_s
         self.seed = seed
         self.limits = limits
+        self.process = process
         # Imported here: OMPL loads only in a console that plans.
         from controller.collision import CollisionModel
 
         self.collision = CollisionModel.build(arm, tank, carriage_m)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+        self._executor: Executor
+        if process:
+            self._executor = ProcessPoolExecutor(
+                max_workers=1,
+                # spawn: the console's threads (loop, uvicorn) must not be forked.
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_start_worker,
+                initargs=(
+                    tank,
+                    str(arm.urdf_path),
+                    np.array(arm.T_world_base.homogeneous),
+                    carriage_m,
+                    time_budget_s,
+                    seed,
+                    limits,
+                ),
+            )
+            self._executor.submit(_ready)  # start the process now, not at the first click
+        else:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
         self._local = threading.local()
         self._closed = False
 
@@ -136,6 +204,8 @@ class Planner:
         if self._closed:
             raise RuntimeError("the planner is closed")
         q = np.array(q_start_rad, dtype=np.float64)
+        if self.process:
+            return self._executor.submit(_plan_in_worker, target, q, tuple(exclude_branches))
         return self._executor.submit(self.plan, target, q, exclude_branches=exclude_branches)
 
     def plan_waiting(

@@ -603,7 +603,9 @@ def run_campaign(
         "stalled": sum(stalls.values()),
         "stalls_by_cause": dict(sorted(stalls.items())),
         "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
-        "worst_time_to_margin_s": None if len(times) < accepted else round(max(times), 3),
+        "worst_time_to_margin_s": None
+        if not times or len(times) < accepted
+        else round(max(times), 3),
         "median_plan_time_s": None if not plan_times else round(float(np.median(plan_times)), 4),
         "max_plan_time_s": None if not plan_times else round(max(plan_times), 4),
         "runs_with_overload": overloads,

@@ -211,6 +211,10 @@ class Torques(_Wire):
     avoidance: JointVector = Field(description="Obstacle repulsion [N·m]")
     redundancy: JointVector = Field(description="Null-space torque [N·m]")
     load_share: JointVector = Field(description="Gravity load given to the wall [N·m]")
+    path: JointVector = Field(
+        description="Following a planned path: the damping's feed-forward of the reference "
+        "speed and the null-space posture pull [N·m] (zero without a plan)"
+    )
     total: JointVector = Field(description="Sum, after saturation [N·m]")
 
 
@@ -374,6 +378,7 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
                 avoidance=_round(d.tau_avoidance_nm),
                 redundancy=_round(d.tau_redundancy_nm),
                 load_share=_round(d.tau_load_share_nm),
+                path=_round(d.tau_path_nm),
                 total=_round(d.tau_total_nm),
             ),
             "avoidance": Avoidance(
@@ -464,8 +469,8 @@ def _plan_progress(plan: Plan, d: Diagnostics | None) -> PlanProgress:
     points = [_round(p, 4) for p in path[::step]]
     if len(path) and (len(path) - 1) % step:
         points.append(_round(path[-1], 4))
-    in_transit = bool(d is not None and getattr(d, "in_transit", False))
-    progress = None if d is None else getattr(d, "path_progress", None)
+    in_transit = bool(d is not None and d.transit)
+    progress = None if d is None else d.path_progress
     return PlanProgress(
         **plan.summary(),  # type: ignore[arg-type]
         in_transit=in_transit,

@@ -9,9 +9,8 @@ into the rail. The simulator's link contact is the judge of collisions.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np

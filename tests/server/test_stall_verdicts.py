@@ -1,6 +1,10 @@
 """A verdict for every setpoint (issue 13), through the paths a user takes: the loop gives
 up on a setpoint it stopped approaching, holds, and says why — in ``simulate`` (its JSON,
-its exit code), in a lock-step mission, and in a mission run by the server."""
+its exit code), in a lock-step mission, and in a mission run by the server.
+
+These are the report's direct approach (``planner`` off): the points that stall here are
+the ones the global planner reaches (``tests/server/test_planning_loop.py``,
+``tests/controller/test_planner.py``), so the verdicts are tested where they still come."""
 
 from __future__ import annotations
 
@@ -23,10 +27,14 @@ from tests.server.test_api import TOKEN, lease, wait_for
 
 #: The verdict comes within this time of the last improvement (issue 13).
 VERDICT_WITHIN_S = 10.0
-CEILING_STALL = Scenario(wall="ceiling", u_m=0.6, v_m=0.9)
+CEILING_STALL = Scenario(wall="ceiling", u_m=0.6, v_m=0.9, planner=False)
 #: Campaign seed 40931, point 2: stalls 2.08 cm short, against the shell's repulsion.
 NEAR_SHELL = Scenario(
-    wall="ceiling", u_m=0.07457518008274486, v_m=0.9189095180904492, seed=40931 * 1000 + 2
+    wall="ceiling",
+    u_m=0.07457518008274486,
+    v_m=0.9189095180904492,
+    seed=40931 * 1000 + 2,
+    planner=False,
 )
 
 
@@ -63,7 +71,10 @@ def test_a_stalling_setpoint_gets_a_verdict_with_its_cause_and_the_run_ends_ther
 
 def test_simulate_prints_the_verdict_and_exits_3() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "server.cli", "simulate", "--wall", "ceiling", "--at", "0.6,0.9"],
+        [
+            *(sys.executable, "-m", "server.cli", "simulate"),
+            *("--wall", "ceiling", "--at", "0.6,0.9", "--no-planner"),
+        ],
         capture_output=True,
         text=True,
         timeout=120,
@@ -122,7 +133,12 @@ def test_a_mission_records_the_stalled_point_and_completes_the_rest() -> None:
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
     settings = Settings(
-        data_dir=tmp_path, token=TOKEN, record=False, scene=False, allowed_hosts=["testserver"]
+        data_dir=tmp_path,
+        token=TOKEN,
+        record=False,
+        scene=False,
+        allowed_hosts=["testserver"],
+        planner=False,
     )
     with TestClient(create_app(settings)) as c:
         yield c

@@ -88,6 +88,9 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
         "resume_blockers": [b.to_dict() for b in s.resume_blockers],
         "park": s.park,
         "stalled": s.stalled,
+        # Since issue 16 (the global planner):
+        "planning": s.planning,
+        "plan": None if tgt is None or tgt.plan is None else _legacy_plan(s),
         "alarms": list(s.alarms),
         "collisions": list(s.collisions),
         "q_rad": None if r is None else _round(r.q_rad),
@@ -127,6 +130,7 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
                     "avoidance": _round(d.tau_avoidance_nm),
                     "redundancy": _round(d.tau_redundancy_nm),
                     "load_share": _round(d.tau_load_share_nm),
+                    "path": _round(d.tau_path_nm),  # since issue 16
                     "total": _round(d.tau_total_nm),
                 },
                 "avoidance": {
@@ -166,6 +170,22 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
             }
         )
     return out
+
+
+def _legacy_plan(s: Snapshot) -> dict[str, Any]:
+    assert s.target is not None and s.target.plan is not None
+    plan, d = s.target.plan, s.diagnostics
+    path = [_round(p, 4) for p in plan.tool_path_world_m]
+    step = max(1, -(-len(path) // 64))
+    points = path[::step] + ([path[-1]] if (len(path) - 1) % step else [])
+    return {
+        **plan.summary(),
+        "in_transit": bool(d is not None and d.transit),
+        "progress": None
+        if d is None or d.path_progress is None
+        else round(float(d.path_progress), 4),
+        "tool_path_world_m": points,
+    }
 
 
 def _legacy_avoidance_flags(s: Snapshot) -> dict[str, bool]:

@@ -29,6 +29,7 @@ from server.alarms import AlarmKind, Severity
 from server.loop import (
     AckAlarm,
     AckAllAlarms,
+    ClearTarget,
     ControlLoop,
     EmergencyStop,
     ExternalAlarm,
@@ -41,6 +42,7 @@ from server.loop import (
     SetTarget,
     Snapshot,
 )
+from server.planning import Planner
 from server.wire import EVENT_TYPES, validate_event
 
 #: The snapshots the contract test compares, by what they show.
@@ -57,6 +59,8 @@ SNAPSHOT_LABELS = (
     "estopped",
     "read_failure",
     "bus_fault_stop",
+    "planning",
+    "transit",
 )
 
 
@@ -92,6 +96,10 @@ def _classify(s: Snapshot) -> list[str]:
         labels.append("estopped")
     if s.reading is None and s.state is not LoopState.STOPPED:
         labels.append("read_failure")
+    if s.planning is not None:
+        labels.append("planning")
+    if s.diagnostics is not None and s.diagnostics.transit and s.target is not None:
+        labels.append("transit")
     return labels
 
 
@@ -202,6 +210,20 @@ def lockstep_run() -> Run:
     run(0.5)
     loop.submit(Resume())
     run(0.5)
+    # With the global planner: planning (the arm holds), planned and followed (transit), and
+    # a request a clear drops before its answer is taken.
+    planner = Planner(arm, tank)
+    loop.planner = planner
+    try:
+        loop.submit(SetTarget(target=ceiling, setpoint_id="planned"))
+        run(3.0)
+        loop.submit(SetTarget(target=inner, setpoint_id="dropped"))
+        tick()
+        loop.submit(ClearTarget())
+        run(0.5)
+    finally:
+        loop.planner = None
+        planner.close()
     loop.close_lockstep()
     _, events = loop.events_since(0)
     return Run(snapshots=seen, events=events)
