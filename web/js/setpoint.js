@@ -8,6 +8,7 @@ import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, v
 import * as F from "./frame.js";
 import { notify } from "./messages.js";
 import { fetchPlan, isNoPlan, markPlanStale, noPlanText, planFigures, showPlan } from "./plan.js";
+import { shortId } from "./status.js";
 
 const $ = (id) => document.getElementById(id);
 const SCENE_POLL_MS = 500;
@@ -472,10 +473,9 @@ async function pollScene() {
 export function updateSetpointFrame(frame) {
   lastFrame = frame;
   const sp = F.setpoint(frame);
-  setText(
-    $("current-setpoint"),
-    sp ? `${sp.id}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "none (holding)",
-  );
+  const now = $("current-setpoint");
+  setText(now, sp ? `${shortId(sp.id)}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "none (holding)");
+  now.title = sp ? sp.id : "";
 }
 
 export function initSetpoint() {

@@ -52,7 +52,7 @@ export function isLatched(frame) {
 }
 
 function setpointText(sp) {
-  return sp ? `${sp.id}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
+  return sp ? `${shortId(sp.id)}: ${sp.wall} (${num(sp.u_m)}, ${num(sp.v_m)}) m` : "";
 }
 
 /** The loop pill: {state, label, tone}. */
@@ -179,12 +179,12 @@ function activityLine(frame, pill, torque, latched) {
   switch (pill.state) {
     case "running":
       if (plan.state === "planning") return plan.text;
-      if (F.stage(frame) === "stalled") return `gave up on ${sp ? sp.id : "the setpoint"}: holding; send a new setpoint`;
+      if (F.stage(frame) === "stalled") return `gave up on ${sp ? shortId(sp.id) : "the setpoint"}: holding; send a new setpoint`;
       if (latched) return `latched on ${where || "the wall"} (magnet on); Release lets go`;
-      if (sp && plan.state === "transit") return `moving to ${sp.id} on ${where} along the planned path (${Math.round(plan.progress * 100)} %)`;
-      if (sp && plan.state === "leg") return `moving to ${sp.id} on ${where}: the straight last leg`;
-      if (sp && (F.stage(frame) === "approach" || F.stage(frame) === "integrate")) return `moving to ${sp.id} on ${where}`;
-      if (sp) return `setpoint ${sp.id} on ${where}`;
+      if (sp && plan.state === "transit") return `moving to ${shortId(sp.id)} on ${where} along the planned path (${Math.round(plan.progress * 100)} %)`;
+      if (sp && plan.state === "leg") return `moving to ${shortId(sp.id)} on ${where}: the straight last leg`;
+      if (sp && (F.stage(frame) === "approach" || F.stage(frame) === "integrate")) return `moving to ${shortId(sp.id)} on ${where}`;
+      if (sp) return `setpoint ${shortId(sp.id)} on ${where}`;
       return "holding the pose; no setpoint";
     case "starting":
       return "starting";
@@ -192,7 +192,7 @@ function activityLine(frame, pill, torque, latched) {
       const facts = [];
       facts.push(latched ? "latched on the wall (magnet on)" : F.magnetOn(frame) ? "magnet on" : "magnet off");
       if (torque !== null) facts.push(torque ? "torque on" : "torque off");
-      facts.push(sp ? `setpoint ${sp.id} kept` : "no setpoint");
+      facts.push(sp ? `setpoint ${shortId(sp.id)} kept` : "no setpoint");
       return `now: ${facts.join(" · ")}`;
     }
   }
