@@ -12,6 +12,7 @@ console errors, no request off the console's hosts.
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from typing import Any
 from urllib.parse import urlsplit
@@ -113,6 +114,22 @@ def joints(console: Console) -> np.ndarray:
     return np.array(console.state()["q_rad"], dtype=np.float64)
 
 
+def still_joints(console: Console, timeout_s: float = 20.0) -> np.ndarray:
+    """The joints once the arm is still (under 5 mrad in 0.5 s): after a release or a
+    cleared setpoint it settles into its hold first, which is not a refused point moving."""
+    box: list[np.ndarray] = [joints(console)]
+
+    def still() -> bool:
+        time.sleep(0.3)
+        q = joints(console)
+        moved = float(np.max(np.abs(q - box[0])))
+        box[0] = q
+        return moved < 0.005
+
+    wait_for(still, timeout_s, "the arm to be still")
+    return box[0]
+
+
 def test_the_console_under_test_plans(console: Console) -> None:
     """The other tests need the planner on (improved mode's default)."""
     r = console.api("GET", "/api/plan?wall=inner_hull&u_m=0.9&v_m=0.75")
@@ -123,7 +140,7 @@ def test_preview_a_reachable_point_shows_the_plans_figures(watched: Page, consol
     page = watched
     ensure_idle(console)
     open_console(page, console)  # the token is enough: a preview moves nothing
-    q0 = joints(console)
+    q0 = still_joints(console)
     fill_point(page, REACHABLE)
     page.click("#sp-preview")
     box = page.locator("#sp-plan")
@@ -199,7 +216,7 @@ def test_a_point_without_a_path_is_refused_with_the_reason(watched: Page, consol
     ensure_idle(console)
     open_console(page, console)
     take_control(page)
-    q0 = joints(console)
+    q0 = still_joints(console)
     ref = console.api("GET", f"/api/plan?wall={NO_PATH['wall']}&u_m=1.13&v_m=0.38")
     assert ref.status_code == 422, ref.text
     reason = ref.json()["detail"]
@@ -240,7 +257,7 @@ def test_a_missions_points_are_planned_by_the_loop_and_shown(
     page = watched
     ensure_idle(console)
     open_console(page, console)
-    q0 = joints(console)
+    q0 = still_joints(console)
     points = [{**NO_PLAN_IN_MISSION, "dwell_s": 0.5}, {**REACHABLE, "dwell_s": 0.5}]
     body = {"name": "plan view", "points": points}
     r = console.api("POST", "/api/missions", json=body, lease=True)
