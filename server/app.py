@@ -207,6 +207,9 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 )
                 await asyncio.to_thread(scene.start)
                 stack.push_async_callback(asyncio.to_thread, scene.stop)
+            if planner is not None:
+                # Its process's start (imports, collision model) before the loop's real time.
+                await asyncio.to_thread(planner.wait_ready)
             await asyncio.to_thread(loop.start)
             stack.push_async_callback(asyncio.to_thread, loop.stop)
             if recorder is not None:

@@ -25,8 +25,10 @@ errors).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
+import os
 import threading
 from collections.abc import Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -43,6 +45,7 @@ from controller.target import Target
 
 if TYPE_CHECKING:
     from controller.collision import CollisionData
+    from controller.path import GoalConfiguration
     from controller.planner import PlannerLimits
 
 log = logging.getLogger(__name__)
@@ -51,6 +54,8 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Planning time budget of one request [s] (the issue's goal: p95 ≤ 1 s).
 PLAN_BUDGET_S = 1.0
+#: ``nice`` increment of the planner's process (the loop's process keeps 0).
+PLANNER_NICE = 10
 #: A plan is used as it is if the arm is this close to its start (max over joints) [rad];
 #: farther, the loop plans again from the measured pose.
 START_TOLERANCE_RAD = 0.05
@@ -76,8 +81,12 @@ def _start_worker(
     seed: int,
     limits: PlannerLimits | None,
 ) -> None:
-    """The worker process's planner: the same arm, tank and carriage as the console's."""
+    """The worker process's planner: the same arm, tank and carriage as the console's,
+    at a lower CPU priority than the console (on a 2-core PC the control loop comes
+    first; a plan may take a little longer)."""
     global _WORKER
+    with contextlib.suppress(OSError):
+        os.nice(PLANNER_NICE)
     arm = ArmModel.load(urdf_path, T_world_base=pin.SE3(T_world_base))
     _WORKER = Planner(arm, tank, carriage_m, time_budget_s=time_budget_s, seed=seed, limits=limits)
 
@@ -87,6 +96,11 @@ def _plan_in_worker(
 ) -> Target:
     assert _WORKER is not None, "the planner process was not initialised"
     return _WORKER.plan(target, q_start_rad, exclude_branches=exclude_branches)
+
+
+def _goals_in_worker(target: Target) -> tuple[GoalConfiguration, ...]:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.goals(target)
 
 
 def _ready() -> bool:
@@ -147,11 +161,20 @@ class Planner:
                     limits,
                 ),
             )
-            self._executor.submit(_ready)  # start the process now, not at the first click
+            # Start the process now, not at the first click (see :meth:`wait_ready`).
+            self._started: Future[bool] | None = self._executor.submit(_ready)
         else:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+            self._started = None
         self._local = threading.local()
         self._closed = False
+
+    def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """Wait until the worker process has started (its imports and collision model: a
+        few seconds of CPU the console's lifespan spends before the loop runs in real
+        time, not beside it). Raises whatever the start raised."""
+        if self._started is not None:
+            self._started.result(timeout=timeout_s)
 
     def _datas(self) -> tuple[pin.Data, CollisionData]:
         """This thread's ``pin.Data`` and collision data (each thread owns its own)."""
@@ -191,6 +214,29 @@ class Planner:
             limits=self.limits,
         )
         return replace(target, plan=plan)
+
+    def goals(self, target: Target) -> tuple[GoalConfiguration, ...]:
+        """The collision-free goal branches of ``target`` (each with a clear straight last
+        leg), best first, on the calling thread: what a point needs whatever the start.
+
+        Raises:
+            UnreachableTargetError: None; the message says why.
+        """
+        from controller.goals import goal_configurations
+        from controller.park import PARK_Q_RAD
+
+        data, cdata = self._datas()
+        return goal_configurations(
+            self.arm, self.collision, target, PARK_Q_RAD, data=data, collision_data=cdata
+        )
+
+    def goals_waiting(self, target: Target) -> tuple[GoalConfiguration, ...]:
+        """:meth:`goals` on the planner's worker, waited for (a route thread)."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        if self.process:
+            return self._executor.submit(_goals_in_worker, target).result()
+        return self._executor.submit(self.goals, target).result()
 
     def submit(
         self,

@@ -20,13 +20,19 @@ router = APIRouter(tags=["missions"])
 )
 def create_mission(body: MissionRequest, console: Controlling) -> MissionInfo:
     """Create a mission and queue it: each point is reached, latched, dwelt on, released.
-    Every point is validated first (a bad one rejects the whole mission, naming it)."""
+    Every point is validated first (a bad one rejects the whole mission, naming it): on a
+    wall, reachable, and with the planner a collision-free goal branch with a clear last
+    leg (the path to it depends on the point before, so it is planned when its turn
+    comes; a point with no path then fails alone and the mission goes on)."""
     data = console.arm.create_data()
+    obstacles = console.obstacles if console.planner is None else None
     for i, p in enumerate(body.points):
         try:
-            wall_target(
-                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=console.obstacles
+            target = wall_target(
+                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
             )
+            if console.planner is not None:
+                console.planner.goals_waiting(target)
         except Exception as exc:
             raise ApiProblem(
                 status.HTTP_422_UNPROCESSABLE_CONTENT,

@@ -37,10 +37,9 @@ from tests.browser.test_page import (
 #: --wall floor --at 1.13,0.38``: "every branch collides (8 IK solutions): nearest pair
 #: link2/robot_body is 9.1 cm inside in the best of them").
 NO_PATH = {"wall": "floor", "u_m": 1.13, "v_m": 0.38}
-#: Accepted by a mission's check (a collision-free pose exists for the obstacle model of
-#: the law's avoidance) but not by the planner, whose clearance margin is larger: every
-#: goal branch has the tool inside the longitudinal pipe's margin (``roboship plan --wall
-#: inner_hull --at 0.85,1.15``; the mission's check passes within ±1 mm of it).
+#: Reachable by inverse kinematics, but every goal branch has the tool inside the
+#: longitudinal pipe's margin (``roboship plan --wall inner_hull --at 0.85,1.15``): a
+#: mission with it is refused at once, naming the point.
 NO_PLAN_IN_MISSION = {"wall": "inner_hull", "u_m": 0.85, "v_m": 1.15}
 #: In the aft bulkhead's manhole (u 0.3-0.9, v 0.3-0.7): not a valid point at all (422
 #: before any planning).
@@ -251,34 +250,31 @@ def test_a_point_without_a_path_is_refused_with_the_reason(watched: Page, consol
 def test_a_missions_points_are_planned_by_the_loop_and_shown(
     watched: Page, console: Console
 ) -> None:
-    """A mission's points are planned by the loop when their turn comes: the header says
-    "planning…", the timeline lists the plan events, a point without a path is refused
-    as "no collision-free path: <reason>" and the mission goes on without moving for it."""
+    """A mission's points are checked for a goal branch when it is created (a point without
+    one refuses the mission, naming it, and nothing moves), and planned by the loop when
+    their turn comes: the header says "planning…", the timeline lists the plan events."""
     page = watched
     ensure_idle(console)
     open_console(page, console)
     q0 = still_joints(console)
+    # A point with no collision-free goal branch is refused with the mission, naming it,
+    # before anything moves (the path itself is planned when the point's turn comes).
     points = [{**NO_PLAN_IN_MISSION, "dwell_s": 0.5}, {**REACHABLE, "dwell_s": 0.5}]
-    body = {"name": "plan view", "points": points}
+    r = console.api("POST", "/api/missions", json={"name": "x", "points": points}, lease=True)
+    assert r.status_code == 422, r.text
+    assert "point 0" in r.json()["detail"] and "every branch collides" in r.json()["detail"]
+    assert np.max(np.abs(joints(console) - q0)) < 0.02
+    body = {"name": "plan view", "points": [{**REACHABLE, "dwell_s": 0.5}]}
     r = console.api("POST", "/api/missions", json=body, lease=True)
     assert r.status_code == 201, r.text
     mission_id = r.json()["id"]
     try:
-        # The first point: planned by the loop, refused for want of a path; nothing moves.
-        failed = page.locator("#timeline li.event[data-type='plan'][data-outcome='failed']")
-        expect(failed.first).to_be_visible(timeout=30_000)
-        refused = page.locator("#timeline li.event[data-type='rejected'][data-outcome='no_plan']")
-        expect(refused.first).to_be_visible(timeout=5_000)
-        expect(refused.first).to_contain_text("no collision-free path: ")
-        expect(refused.first).to_contain_text("every branch collides")
-        expect(page.locator("#messages")).to_contain_text("no collision-free path")
-        assert np.max(np.abs(joints(console) - q0)) < 0.02
-        # The second: planned, then followed.
+        # Its point: planned by the loop from where the arm is, then followed.
         planned = page.locator("#timeline li.event[data-type='plan'][data-outcome='planned']")
         expect(planned.first).to_be_visible(timeout=30_000)
         expect(planned.first).to_contain_text("branch")
         asked = page.locator("#timeline li.event[data-type='plan'][data-outcome='planning']")
-        expect(asked).to_have_count(2)
+        expect(asked).to_have_count(1)
         states = page.evaluate("window.__planStates")
         assert "planning" in states, states
         expect(page.locator("#planning")).to_have_attribute(

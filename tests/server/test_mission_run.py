@@ -1,5 +1,6 @@
 """The one mission runner, driven in lock-step: the order of what it reports, and what
-it does with a point it cannot resolve, a refused point and a cancel."""
+it does with a point it cannot resolve, a refused point, a point with no path and a
+cancel."""
 
 from __future__ import annotations
 
@@ -79,3 +80,39 @@ def test_a_refused_point_ends_the_mission_and_a_cancel_stops_it() -> None:
     assert run.done and run.final == "cancelled"
     assert not [p for p in log if isinstance(p, PointStarted)]
     loop.close_lockstep()
+
+
+def test_a_point_the_planner_finds_no_path_to_fails_alone_and_the_mission_goes_on() -> None:
+    """With the planner the loop plans each point when its turn comes; a point it finds no
+    collision-free way to is refused (``kind: no_plan``) and fails, the arm holds where it
+    was, and the next point is planned and reached."""
+    from controller.target import wall_target
+    from server.planning import Planner
+
+    tank, arm, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
+    clock = LockstepClock()
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
+    planner = Planner(arm, tank)
+    loop = ControlLoop(
+        sim, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False, planner=planner
+    )
+    loop.open_lockstep()
+    # Reachable by IK, every goal branch inside the longitudinal pipe's margin.
+    pinned = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.85, 1.15)
+    points = [
+        PlannedPoint(wall="inner_hull", u_m=0.85, v_m=1.15, dwell_s=0.0, target=pinned),
+        PlannedPoint(wall="inner_hull", u_m=0.9, v_m=0.75, dwell_s=0.2, target=target),
+    ]
+    run = MissionRun(points)
+    try:
+        log = _drive(loop, run, 40.0)
+    finally:
+        loop.close_lockstep()
+        planner.close()
+    first, second = (p for p in log if isinstance(p, PointOutcome))
+    assert first.outcome is Outcome.FAILED and "no collision-free path" in first.detail
+    assert first.t_end_s - first.t_start_s < 0.5  # refused at once, not timed out
+    assert second.outcome is Outcome.REACHED
+    assert run.done and run.final == "done"
+    refusals = [e for e in loop.events_since(0)[1] if e["type"] == "rejected"]
+    assert [e["kind"] for e in refusals] == ["no_plan"]
