@@ -18,19 +18,38 @@ A goal is kept if it converged, lies :attr:`GoalParams.limit_margin_rad` inside 
 joint limits, and has clearance (surface distance minus the class margin of
 :class:`~controller.avoidance.AvoidanceParams`) at least :attr:`GoalParams.goal_margin_m`
 with the setpoint wall released around the setpoint (C.2). Each kept goal also needs a
-pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal, reached by
-following the straight line out from the goal in 2 cm steps (IK seeded from the previous
-step, so the pre-pose is on the goal's branch), every step and the joint-space segment
-between steps clear (wall released), and the pre-pose itself clear of everything with
-the setpoint wall *not* released by :attr:`GoalParams.pre_margin_m` (the transit arrives
-there). Goals are ranked by :func:`goal_cost`, best first; duplicates (same branch name,
-or within :attr:`GoalParams.duplicate_rad` of a better goal) are dropped.
+pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal (else one
+of :attr:`GoalParams.pre_distances_m`), reached by following the straight line out from
+the goal in steps of at most 2 cm (IK seeded from the previous step, so the pre-pose is
+on the goal's branch; a step whose IK does not converge or turns a joint more than
+:attr:`GoalParams.leg_branch_rad` is halved down to :attr:`GoalParams.leg_min_step_m`,
+since near a wrist singularity the joints turn fast along a straight line without
+leaving the branch), every step and the joint-space segment between steps clear (wall
+released), and the pre-pose itself clear of everything with the setpoint wall *not*
+released by :attr:`GoalParams.pre_margin_m` (the transit arrives there). Goals are ranked
+by :func:`goal_cost`, best first; duplicates (same branch name, or within
+:attr:`GoalParams.duplicate_rad` of a better goal) are dropped.
+
+A refusal (:meth:`GoalSearch.refusal`) names the check that failed with its own numbers:
+no IK branch (the best residual), every goal inside a clearance (the pair, its distance
+from contact against the distance the check needed), or no last leg, where each goal's
+nearest attempt is a :class:`LegFailure` (``"ik"``: reach or a joint limit on the way
+out, with the residual; ``"branch"``: the joint and its step; ``"segment"`` /
+``"pre_pose"``: the pair against what that check needed).
+
+No fallback shorter than 6 cm is tried: at 6 cm the tool body (capsule end 6 cm behind
+the face, 4 cm radius) is 9 cm from the setpoint wall, just the repulsion's 8 cm critical
+distance plus its 1 cm margin (the argument of ``pre_distance_m``, at its limit); and on
+points drawn within 0.5 m of the shoulder on every wall (800, seed 2) a
+4 cm or 3 cm fallback accepted none more (the two legs still refused there have their
+pre-pose too near a pipe, which a shorter leg only brings nearer the wall).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -73,6 +92,15 @@ class GoalParams:
             (a setpoint in a corner may not have room for the full leg) [m].
         leg_step_m: Step of the last leg's IK continuation [m], > 0 (each step's joint
             segment is checked in full; the step only has to keep the IK on its branch).
+        leg_min_step_m: Finest step of that continuation [m], in (0, ``leg_step_m``]. A
+            step whose IK does not converge or turns a joint by more than
+            ``leg_branch_rad`` is halved down to this before the leg is refused: near a
+            wrist singularity the joints turn fast along a straight tool line (J5 turns
+            about 0.5 rad over the first 2 cm out of shell (1.924, 1.315), under 0.08 rad
+            per 2 mm step: one branch followed continuously, which the fixed 2 cm step
+            took for a jump).
+            2.5 mm: a joint still turning more than 0.25 rad there (100 rad/m) has left
+            its branch.
         max_goals: Goal branches kept at most (the best by cost; the planner tries them in
             order, a replan takes the next), >= 1.
         leg_branch_rad: Largest joint step between two continuation steps (max-norm);
@@ -101,6 +129,7 @@ class GoalParams:
     pre_distance_m: float = 0.08
     pre_distances_m: tuple[float, ...] = (0.10, 0.06)
     leg_step_m: float = 0.02
+    leg_min_step_m: float = 0.0025
     leg_branch_rad: float = 0.25
     resolution_rad: float = 0.002
     random_seeds: int = 8
@@ -124,6 +153,7 @@ class GoalParams:
         for name in (
             "pre_distance_m",
             "leg_step_m",
+            "leg_min_step_m",
             "leg_branch_rad",
             "resolution_rad",
             "duplicate_rad",
@@ -136,6 +166,11 @@ class GoalParams:
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
         if any(not (math.isfinite(d) and d > 0.0) for d in self.pre_distances_m):
             raise ValueError(f"pre_distances_m must be finite and > 0, got {self.pre_distances_m}")
+        if self.leg_min_step_m > self.leg_step_m:
+            raise ValueError(
+                f"leg_min_step_m must be <= leg_step_m, got {self.leg_min_step_m} > "
+                f"{self.leg_step_m}"
+            )
         if self.max_goals < 1:
             raise ValueError(f"max_goals must be >= 1, got {self.max_goals}")
         if self.random_seeds < 0 or self.iterations < 1 or self.refine_iterations < 0:
@@ -234,6 +269,134 @@ def seed_configurations(
     return np.clip(np.array(guesses), lo, hi)
 
 
+#: Which check of a last leg failed (see :class:`LegFailure`).
+LegFailureKind = Literal["ik", "branch", "segment", "pre_pose"]
+#: The kinds of :class:`LegFailure`, in the order the checks of a leg run.
+LEG_FAILURE_KINDS: tuple[LegFailureKind, ...] = ("ik", "branch", "segment", "pre_pose")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class LegFailure:
+    """Why one attempt at the straight last leg failed: the first check that did.
+
+    Attributes:
+        kind: Which check: ``"ik"`` (the IK continuation out along the normal did not
+            converge: beyond the arm's reach, a joint at its limit, or no solution near
+            the previous step), ``"branch"`` (it converged only with a joint step larger
+            than ``leg_branch_rad`` even at ``leg_min_step_m``: another branch),
+            ``"segment"`` (the joint segment between two steps comes within the goal
+            margin, wall released) or ``"pre_pose"`` (the pre-pose is not clear of
+            everything, wall not released, by the transit's margin plus the slack).
+        leg_m: Length of the leg tried [m].
+        out_m: How far out along the normal the leg got: the last good step [m] (the
+            failing step ends ``step_m`` farther; for ``"pre_pose"`` it is ``leg_m``).
+        step_m: Length of the failing step [m] (0 for ``"pre_pose"``).
+        q_rad: The configuration at ``out_m``: the last good step, the pre-pose for
+            ``"pre_pose"`` [rad], shape (6,), read-only.
+        residual_m: ``"ik"``: position residual at the failing step's point [m].
+        residual_rad: ``"ik"``: tool-axis residual there [rad].
+        reach_m: ``"ik"``: how far that point lies beyond the arm's chain [m] (0 within).
+        joints_at_limit: ``"ik"``, ``"branch"``: joints (0-based) the IK left on their
+            limit (``limit_margin_rad`` inside the range).
+        joint: ``"branch"``: the joint that turned most (0-based), else -1.
+        joint_step_rad: ``"branch"``: how far it turned in the failing step [rad].
+        pair: ``"segment"``, ``"pre_pose"``: the pair with the smallest clearance where
+            the check refused (the segment's sample below the margin; the pre-pose).
+        needed_m: ``"segment"``, ``"pre_pose"``: the clearance the check needs beyond
+            the pair's margin [m] (``goal_margin_m`` or ``pre_margin_m``, plus the slack).
+        slack_m: Of ``needed_m``, the slack of the check's resolution [m]
+            (:meth:`CollisionModel.resolution_slack_m`).
+    """
+
+    kind: LegFailureKind
+    leg_m: float
+    out_m: float
+    step_m: float = 0.0
+    q_rad: FloatArray
+    residual_m: float = 0.0
+    residual_rad: float = 0.0
+    reach_m: float = 0.0
+    joints_at_limit: tuple[int, ...] = ()
+    joint: int = -1
+    joint_step_rad: float = 0.0
+    pair: PairClearance | None = None
+    needed_m: float = 0.0
+    slack_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in LEG_FAILURE_KINDS:
+            raise ValueError(f"kind must be one of {LEG_FAILURE_KINDS}, got {self.kind!r}")
+        if self.kind in ("segment", "pre_pose") and self.pair is None:
+            raise ValueError(f"a {self.kind!r} failure needs its pair")
+        if self.kind == "branch" and self.joint < 0:
+            raise ValueError("a 'branch' failure needs its joint")
+
+    def progress(self) -> tuple[bool, float, int, float]:
+        """Sort key: how near this attempt came to a leg (larger is nearer). A pre-pose
+        failure (the whole leg was fine) beats any other; then how far out the leg got,
+        the later check, and the smaller shortfall (clearance, residual, joint step)."""
+        if self.pair is not None:
+            short = self.needed_m - self.pair.clearance_m
+        else:
+            short = self.residual_m + self.reach_m + self.joint_step_rad
+        done = self.kind == "pre_pose"
+        return (done, 0.0 if done else self.out_m, LEG_FAILURE_KINDS.index(self.kind), -short)
+
+    def describe(self, leg_branch_rad: float) -> str:
+        """The cause in words, with the numbers of the check that failed."""
+        if self.kind == "pre_pose":
+            assert self.pair is not None
+            return (
+                f"at the pre-pose {self.leg_m * 100:.1f} cm out, where the transit arrives "
+                "with the setpoint wall not released, "
+                f"{_pair_text(self.pair, self.needed_m, self.slack_m)}"
+            )
+        start = f"{self.out_m * 100:.1f} cm out" if self.out_m > 0.0 else "the goal"
+        end = f"{(self.out_m + self.step_m) * 100:.1f} cm out"
+        if self.kind == "segment":
+            assert self.pair is not None
+            return (
+                f"between {start} and {end} along the wall normal (wall released), "
+                f"{_pair_text(self.pair, self.needed_m, self.slack_m)}"
+            )
+        limits = _joint_list(self.joints_at_limit)
+        its = "its" if len(self.joints_at_limit) == 1 else "their"
+        if self.kind == "branch":
+            turned, most = _pair_of_numbers(
+                self.joint_step_rad, leg_branch_rad, scale=1.0, decimals=2
+            )
+            return (
+                f"the IK backing the tool out along the wall normal leaves its branch: the "
+                f"{self.step_m * 1000:.1f} mm step from {start} to {end} turns "
+                f"J{self.joint + 1} by {turned} rad (at most {most} rad per step)"
+                + (f", {limits} at {its} limit" if limits else "")
+            )
+        miss = (
+            f"misses it by {self.residual_m * 100:.1f} cm and "
+            f"{math.degrees(self.residual_rad):.1f}°"
+        )
+        if self.reach_m > 0.0:
+            why = f"that point is {self.reach_m * 100:.1f} cm beyond the arm's reach"
+        elif limits:
+            why = f"with {limits} at {its} limit the IK {miss}"
+        else:
+            why = f"the IK from the previous step {miss}"
+        return f"the tool cannot back out along the wall normal beyond {start}: at {end} {why}"
+
+    def advice(self) -> str:
+        """What the operator can do about it."""
+        if self.pair is not None:
+            return (
+                f"pick a point farther from the {self.pair.obstacle.replace('_', ' ')} or "
+                "move the carriage along the rail"
+            )
+        if self.kind == "ik" and self.reach_m > 0.0:
+            return (
+                "move the carriage along the rail toward the point or pick a point nearer the arm"
+            )
+        return "move the carriage along the rail or pick a point a few cm away"
+
+
 @dataclass(frozen=True, kw_only=True)
 class GoalSearch:
     """What the branch search found, kept and refused (for the reason of a refusal).
@@ -244,7 +407,10 @@ class GoalSearch:
         best_miss_m: Position residual of the best unconverged solution [m].
         best_miss_rad: Its axis residual [rad].
         colliding: For each converged goal dropped for a collision, its nearest pair.
-        leg_blocked: For each clear goal dropped for its last leg, the nearest pair on it.
+        goal_margin_m: The clearance a goal needed beyond the pairs' margins [m].
+        leg_blocked: For each clear goal dropped for its last leg, the failure of its
+            attempt that came nearest (:meth:`LegFailure.progress`).
+        leg_branch_rad: The continuation's largest joint step (for the reason) [rad].
     """
 
     candidates: tuple[GoalCandidate, ...]
@@ -252,7 +418,9 @@ class GoalSearch:
     best_miss_m: float
     best_miss_rad: float
     colliding: tuple[PairClearance, ...]
-    leg_blocked: tuple[PairClearance, ...]
+    goal_margin_m: float
+    leg_blocked: tuple[LegFailure, ...]
+    leg_branch_rad: float
 
     def refusal(self, target: Target) -> UnreachableTargetError:
         """Why there is no goal, as an error the user can act on."""
@@ -268,27 +436,64 @@ class GoalSearch:
         if not self.leg_blocked:
             worst = max(self.colliding, key=lambda p: p.clearance_m)
             return UnreachableTargetError(
-                f"{where}: every branch collides ({self.converged} IK solutions): nearest pair "
-                f"{worst.name} is {_inside(worst)} in the best of them; move the carriage "
-                "along the rail or pick a point farther from it",
+                f"{where}: every branch collides ({self.converged} IK solutions): in the best "
+                f"of them {_pair_text(worst, self.goal_margin_m)}; move the carriage along the "
+                f"rail or pick a point farther from the {worst.obstacle.replace('_', ' ')}",
                 residual_m=0.0,
                 residual_rad=0.0,
             )
-        worst = max(self.leg_blocked, key=lambda p: p.clearance_m)
+        best = max(self.leg_blocked, key=LegFailure.progress)
+        counts = [
+            (kind, sum(f.kind == kind for f in self.leg_blocked)) for kind in LEG_FAILURE_KINDS
+        ]
+        tally = ", ".join(f"{n} {_KIND_WORDS[kind][n != 1]}" for kind, n in counts if n)
         return UnreachableTargetError(
-            f"{where}: the goal poses are clear but no straight approach along the wall "
-            f"normal is: nearest pair {worst.name} is {_inside(worst)} on the best approach; "
-            "pick a point farther from the corner or the obstacle",
+            f"{where}: the goal poses are clear but there is no straight approach along the "
+            f"wall normal ({len(self.leg_blocked)} goal poses tried: {tally}); the nearest: "
+            f"{best.describe(self.leg_branch_rad)}; {best.advice()}",
             residual_m=0.0,
             residual_rad=0.0,
         )
 
 
-def _inside(p: PairClearance) -> str:
+#: How the refusal counts the failures of each kind.
+_KIND_WORDS = {
+    "ik": ("IK failure", "IK failures"),
+    "branch": ("IK branch jump", "IK branch jumps"),
+    "segment": ("leg too close", "legs too close"),
+    "pre_pose": ("pre-pose too close", "pre-poses too close"),
+}
+
+
+def _pair_text(p: PairClearance, needed_m: float, slack_m: float = 0.0) -> str:
+    """``"<pair> is X cm from contact, needs Y cm from contact (its M cm margin + N cm)"``:
+    the surface distance against the distance the check needed, printed fine enough
+    that X < Y shows whenever it holds (the check failed). ``needed_m`` is beyond the
+    pair's margin and includes ``slack_m``, the check's resolution slack, named apart."""
+    margin_m = p.distance_m - p.clearance_m
+    distance, need = _pair_of_numbers(p.distance_m, margin_m + needed_m, scale=100.0)
+    parts = f"its {margin_m * 100:.1f} cm margin + {(needed_m - slack_m) * 100:.1f} cm"
+    if slack_m > 0.0:
+        parts += f" + {slack_m * 100:.1f} cm for the check's resolution"
+    needs = f"needs {need} cm from contact ({parts})"
     if p.distance_m < 0.0:
-        return f"{-p.distance_m * 100:.1f} cm inside"
-    margin_cm = (p.distance_m - p.clearance_m) * 100
-    return f"{p.distance_m * 100:.1f} cm from contact, inside its {margin_cm:.0f} cm margin"
+        return f"{p.name} overlaps by {-p.distance_m * 100:.1f} cm, {needs}"
+    return f"{p.name} is {distance} cm from contact, {needs}"
+
+
+def _pair_of_numbers(a: float, b: float, *, scale: float, decimals: int = 1) -> tuple[str, str]:
+    """``a·scale`` and ``b·scale`` with ``decimals`` or up to 3 more: the fewest that keep
+    ``a < b`` (or ``a > b``) visible after rounding, so a sentence never says "0.25 rad,
+    more than 0.25"."""
+    for d in range(decimals, decimals + 4):
+        sa, sb = f"{a * scale:.{d}f}", f"{b * scale:.{d}f}"
+        if (float(sa) < float(sb)) == (a < b) and (float(sa) > float(sb)) == (a > b):
+            break
+    return sa, sb
+
+
+def _joint_list(joints: tuple[int, ...]) -> str:
+    return " and ".join(f"J{j + 1}" for j in joints)
 
 
 def find_goals(
@@ -324,7 +529,7 @@ def find_goals(
     hi = arm.q_max_rad - p.limit_margin_rad
     solutions: list[FloatArray] = []
     best_miss = (math.inf, math.inf)
-    reach_miss = _reach_miss_m(arm, data, target)
+    reach_miss = _reach_miss_m(arm, data, target.p_desired_world_m, target.y_desired_world)
     guesses = seed_configurations(
         arm, target.p_desired_world_m, random_seeds=p.random_seeds, seed=p.seed
     )
@@ -389,7 +594,7 @@ def find_goals(
         )
     scored.sort(key=lambda g: (g.cost, g.q_rad.tolist()))
     candidates: list[GoalCandidate] = []
-    leg_blocked: list[PairClearance] = []
+    leg_blocked: list[LegFailure] = []
     names: set[str] = set()
     for goal in scored:
         if len(candidates) >= p.max_goals:
@@ -401,7 +606,7 @@ def find_goals(
         ):
             continue
         leg = _last_leg(arm, collision, data, cdata, target, goal.q_rad, release, p)
-        if isinstance(leg, PairClearance):
+        if isinstance(leg, LegFailure):
             leg_blocked.append(leg)
             continue
         names.add(goal.branch)
@@ -421,7 +626,9 @@ def find_goals(
         best_miss_m=best_miss[0] if not solutions else 0.0,
         best_miss_rad=best_miss[1] if not solutions else 0.0,
         colliding=tuple(colliding),
+        goal_margin_m=p.goal_margin_m,
         leg_blocked=tuple(leg_blocked),
+        leg_branch_rad=p.leg_branch_rad,
     )
 
 
@@ -458,59 +665,169 @@ def _last_leg(
     q_goal: FloatArray,
     release: Release,
     p: GoalParams,
-) -> tuple[FloatArray, float, float] | PairClearance:
+) -> tuple[FloatArray, float, float] | LegFailure:
     """The straight last leg out of ``q_goal`` along the wall normal: its configurations
-    (pre-pose first), its length and its smallest clearance; or the nearest pair of the
-    first failing check of the best attempt."""
-    worst: PairClearance | None = None
-    n = np.asarray(target.normal_world, dtype=np.float64)
+    (pre-pose first), its length and its smallest clearance; or, if no length of
+    ``pre_distance_m`` and ``pre_distances_m`` has one, the failure of the attempt that
+    came nearest (:meth:`LegFailure.progress`)."""
+    best: LegFailure | None = None
     for distance in (p.pre_distance_m, *p.pre_distances_m):
-        steps = max(1, math.ceil(distance / p.leg_step_m - 1e-9))
-        qs = [q_goal]
-        clearance = collision.clearance(cdata, q_goal, release=release)
-        failed: PairClearance | None = None
-        for k in range(1, steps + 1):
-            point = target.p_desired_world_m + (distance * k / steps) * n
-            ik = solve_tool_pose(
-                arm,
-                data,
-                point,
-                target.y_desired_world,
-                q_init_rad=qs[-1],
-                restarts=0,
-                iterations=60,
-                tolerance_m=IK_TOLERANCE_M,
-                tolerance_rad=IK_TOLERANCE_RAD,
-                margin_rad=p.limit_margin_rad,
-            )
-            q = ik.q_rad
-            if not ik.converged or float(np.max(np.abs(q - qs[-1]))) > p.leg_branch_rad:
-                failed = collision.nearest(cdata, qs[-1], release=release)
-                break
-            if not collision.segment_clear(
-                cdata, qs[-1], q, p.goal_margin_m, p.resolution_rad, release=release
-            ):
-                failed = min(
-                    (collision.nearest(cdata, x, release=release) for x in (qs[-1], q)),
-                    key=lambda c: c.clearance_m,
+        leg = _leg_attempt(arm, collision, data, cdata, target, q_goal, release, p, distance)
+        if not isinstance(leg, LegFailure):
+            return leg
+        if best is None or leg.progress() > best.progress():
+            best = leg
+    assert best is not None
+    return best
+
+
+def _leg_attempt(
+    arm: ArmModel,
+    collision: CollisionModel,
+    data: pin.Data,
+    cdata: CollisionData,
+    target: Target,
+    q_goal: FloatArray,
+    release: Release,
+    p: GoalParams,
+    distance: float,
+) -> tuple[FloatArray, float, float] | LegFailure:
+    """One attempt at a last leg of ``distance`` [m]: the IK continuation out along the
+    normal (steps of at most ``leg_step_m``, halved down to ``leg_min_step_m`` where
+    the IK does not converge or a joint turns more than ``leg_branch_rad``), each joint
+    segment clear by ``goal_margin_m`` (wall released), then the pre-pose clear by
+    ``pre_margin_m`` plus the resolution slack (nothing released). Returns what
+    :func:`_last_leg` does, or the first check that failed."""
+    n = np.asarray(target.normal_world, dtype=np.float64)
+    lo = arm.q_min_rad + p.limit_margin_rad
+    hi = arm.q_max_rad - p.limit_margin_rad
+    nominal = distance / max(1, math.ceil(distance / p.leg_step_m - 1e-9))
+    qs = [q_goal]
+    clearance = collision.clearance(cdata, q_goal, release=release)
+    out, step = 0.0, nominal
+    while out < distance:
+        end = out + step if distance - (out + step) > 1e-9 else distance
+        point = target.p_desired_world_m + end * n
+        ik = solve_tool_pose(
+            arm,
+            data,
+            point,
+            target.y_desired_world,
+            q_init_rad=qs[-1],
+            restarts=0,
+            iterations=60,
+            tolerance_m=IK_TOLERANCE_M,
+            tolerance_rad=IK_TOLERANCE_RAD,
+            margin_rad=p.limit_margin_rad,
+        )
+        q = ik.q_rad
+        dq = np.abs(q - qs[-1])
+        if not ik.converged or float(np.max(dq)) > p.leg_branch_rad:
+            if end - out > p.leg_min_step_m * (1.0 + 1e-9):
+                step = max(0.5 * (end - out), p.leg_min_step_m)
+                continue
+            at_limit = tuple(j for j in range(NQ) if q[j] <= lo[j] + 1e-9 or q[j] >= hi[j] - 1e-9)
+            if not ik.converged:
+                return LegFailure(
+                    kind="ik",
+                    leg_m=distance,
+                    out_m=out,
+                    q_rad=_readonly(qs[-1]),
+                    step_m=end - out,
+                    residual_m=ik.position_error_m,
+                    residual_rad=ik.axis_error_rad,
+                    reach_m=_reach_miss_m(arm, data, point, target.y_desired_world),
+                    joints_at_limit=at_limit,
                 )
-                break
-            clearance = min(clearance, collision.clearance(cdata, q, release=release))
-            qs.append(q)
-        if failed is None:
-            pre_clear = collision.clearance(cdata, qs[-1])
-            slack = collision.resolution_slack_m(p.resolution_rad)
-            if pre_clear >= p.pre_margin_m + slack:
-                return np.array(qs[::-1]), float(distance), float(clearance)
-            failed = collision.nearest(cdata, qs[-1])
-        if worst is None or failed.clearance_m > worst.clearance_m:
-            worst = failed
-    assert worst is not None
-    return worst
+            joint = int(np.argmax(dq))
+            return LegFailure(
+                kind="branch",
+                leg_m=distance,
+                out_m=out,
+                q_rad=_readonly(qs[-1]),
+                step_m=end - out,
+                joints_at_limit=at_limit,
+                joint=joint,
+                joint_step_rad=float(dq[joint]),
+            )
+        if not collision.segment_clear(
+            cdata, qs[-1], q, p.goal_margin_m, p.resolution_rad, release=release
+        ):
+            q_near, slack = _segment_witness(
+                collision, cdata, qs[-1], q, p.goal_margin_m, p.resolution_rad, release
+            )
+            return LegFailure(
+                kind="segment",
+                leg_m=distance,
+                out_m=out,
+                q_rad=_readonly(qs[-1]),
+                step_m=end - out,
+                pair=collision.nearest(cdata, q_near, release=release),
+                needed_m=p.goal_margin_m + slack,
+                slack_m=slack,
+            )
+        clearance = min(clearance, collision.clearance(cdata, q, release=release))
+        qs.append(q)
+        step = min(2.0 * (end - out), nominal)  # back up to the full step after a halving
+        out = end
+    slack = collision.resolution_slack_m(p.resolution_rad)
+    if collision.clearance(cdata, qs[-1]) < p.pre_margin_m + slack:
+        return LegFailure(
+            kind="pre_pose",
+            leg_m=distance,
+            out_m=distance,
+            q_rad=_readonly(qs[-1]),
+            pair=collision.nearest(cdata, qs[-1]),
+            needed_m=p.pre_margin_m + slack,
+            slack_m=slack,
+        )
+    return np.array(qs[::-1]), float(distance), float(clearance)
 
 
-def _reach_miss_m(arm: ArmModel, data: pin.Data, target: Target) -> float:
-    """How far the wrist would have to reach beyond the arm's chain [m] (0 if it may
+def _segment_witness(
+    collision: CollisionModel,
+    cdata: CollisionData,
+    q_a: FloatArray,
+    q_b: FloatArray,
+    margin_m: float,
+    resolution_rad: float,
+    release: Release,
+) -> tuple[FloatArray, float]:
+    """Where :meth:`CollisionModel.segment_clear` refused the segment: the sample whose
+    clearance was below ``margin_m`` plus its slack, and that slack [m]. The same
+    conservative advancement (deterministic, so the same samples), returning the
+    sample instead of a bool: the refusal's numbers are then the check's own."""
+    dq = q_b - q_a
+    span = float(np.max(np.abs(dq)))
+    bound = collision.motion_bound_m(dq)
+    if span == 0.0 or bound == 0.0:
+        return q_a, 0.0
+    min_dt = min(1.0, resolution_rad / span)
+    slack = 0.5 * bound * min_dt
+    lo, hi = 0.0, 1.0
+    c_lo = collision.clearance(cdata, q_a, release=release)
+    c_hi = collision.clearance(cdata, q_b, release=release)
+    while True:
+        if c_lo < margin_m + slack or c_hi < margin_m + slack:
+            return (q_a + lo * dq if c_lo <= c_hi else q_a + hi * dq), slack
+        step_lo = max((c_lo - margin_m) / bound, min_dt)
+        step_hi = max((c_hi - margin_m) / bound, min_dt)
+        if lo + step_lo >= hi - step_hi or hi - lo <= min_dt:
+            # segment_clear accepts here; not reached after it refused. The nearer end.
+            return (q_a + lo * dq if c_lo <= c_hi else q_a + hi * dq), slack
+        if step_lo <= step_hi:
+            lo += step_lo
+            c_lo = collision.clearance(cdata, q_a + lo * dq, release=release)
+        else:
+            hi -= step_hi
+            c_hi = collision.clearance(cdata, q_a + hi * dq, release=release)
+
+
+def _reach_miss_m(
+    arm: ArmModel, data: pin.Data, p_tool_world_m: npt.ArrayLike, y_tool_world: npt.ArrayLike
+) -> float:
+    """How far the wrist would have to reach beyond the arm's chain [m] to put the tool
+    point at ``p_tool_world_m`` with its y-axis along ``y_tool_world`` (0 if it may
     reach; a quick refusal before any IK).
 
     With the tool axis given, the J6 origin must sit at the tool point minus the J6→tool
@@ -537,8 +854,8 @@ def _reach_miss_m(arm: ArmModel, data: pin.Data, target: Target) -> float:
         float(np.linalg.norm(data.oMi[j + 1].translation - data.oMi[j].translation))
         for j in range(2, 6)
     )
-    y = np.asarray(target.y_desired_world, dtype=np.float64)
-    j6 = np.asarray(target.p_desired_world_m, dtype=np.float64) + along * y / np.linalg.norm(y)
+    y = np.asarray(y_tool_world, dtype=np.float64)
+    j6 = np.asarray(p_tool_world_m, dtype=np.float64) + along * y / np.linalg.norm(y)
     return max(0.0, float(np.linalg.norm(j6 - j2)) - chain - IK_TOLERANCE_M)
 
 

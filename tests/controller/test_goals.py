@@ -5,19 +5,28 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
 
-from controller.collision import CollisionModel
+from controller.collision import CollisionModel, PairClearance
 from controller.errors import UnreachableTargetError
 from controller.goals import (
+    IK_TOLERANCE_M,
+    IK_TOLERANCE_RAD,
     GoalParams,
+    GoalSearch,
+    LegFailure,
     find_goals,
     goal_configurations,
     goal_cost,
     seed_configurations,
 )
+from controller.ik import solve_tool_pose
 from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
 from controller.tank import Tank, load_tank
@@ -63,7 +72,13 @@ POINTS = [
     ("ceiling", 0.15, 0.9),  # the ceiling near the shell
     ("shell", 2.05, 0.3),  # below the rail
     ("inner_hull", 0.95, 0.9),
+    # Near the shell's top edge (issue 16's refused point): the wrist is near its
+    # singularity there and turns fast along the last leg, on one branch.
+    ("shell", 1.9235127718950844, 1.3147498747936122),
 ]
+#: The point of issue 16's false refusal ("ee/ceiling is 4.6 cm from contact, inside its
+#: 1 cm margin"), refused then with a fixed 2 cm continuation step.
+CORNER = ("shell", 1.9235127718950844, 1.3147498747936122)
 
 
 @pytest.mark.parametrize(("wall", "u", "v"), POINTS)
@@ -183,3 +198,253 @@ def test_params_are_validated() -> None:
         GoalParams(pre_distance_m=0.0)
     with pytest.raises(ValueError, match="goal_margin_m"):
         GoalParams(goal_margin_m=math.nan)
+    with pytest.raises(ValueError, match="leg_min_step_m"):
+        GoalParams(leg_min_step_m=0.0)
+    with pytest.raises(ValueError, match="leg_min_step_m"):
+        GoalParams(leg_step_m=0.02, leg_min_step_m=0.03)
+
+
+# ---------------------------------------------------------------- refusal reasons
+
+_CM = r"(-?\d+\.\d+) cm"
+
+
+def _claims(reason: str) -> list[tuple[str, str, float, float]]:
+    """Every "<pair> is X cm from contact" / "<pair> overlaps by X cm" claim of a reason
+    with the "needs Y cm from contact" that follows it: (pair, how, X, Y) [cm]."""
+    pattern = rf"(\S+/\S+) (is|overlaps by) {_CM}(?: from contact)?, needs {_CM} from contact"
+    return [(m[1], m[2], float(m[3]), float(m[4])) for m in re.finditer(pattern, reason)]
+
+
+def _assert_pair_claim(reason: str, pair: PairClearance, needed_m: float) -> None:
+    """The reason names ``pair`` with its true distance and the distance the check
+    needed, and the two are in the order a failed check implies."""
+    claims = [c for c in _claims(reason) if c[0] == pair.name]
+    assert len(claims) == 1, reason
+    _, how, x_cm, y_cm = claims[0]
+    margin_m = pair.distance_m - pair.clearance_m
+    assert y_cm == pytest.approx((margin_m + needed_m) * 100, abs=0.051)
+    if pair.distance_m < 0.0:
+        assert how == "overlaps by"
+        assert x_cm == pytest.approx(-pair.distance_m * 100, abs=0.051)
+    else:
+        assert how == "is"
+        assert x_cm == pytest.approx(pair.distance_m * 100, abs=0.051)
+        assert x_cm < y_cm  # a check that failed: nearer than it needed
+    assert "inside its" not in reason  # issue 16's "4.6 cm ..., inside its 1 cm margin"
+
+
+def _at_out(arm: ArmModel, target: Target, q: np.ndarray, out_m: float) -> None:
+    """``q`` puts the tool ``out_m`` out along the wall normal, on the setpoint's axis."""
+    oMee = arm.forward(arm.create_data(), q)
+    expected = target.p_desired_world_m + out_m * target.normal_world
+    assert np.linalg.norm(oMee.translation - expected) < IK_TOLERANCE_M
+    assert float(oMee.rotation[:, 1] @ target.y_desired_world) > math.cos(IK_TOLERANCE_RAD)
+
+
+def _nearest_failure(search: GoalSearch) -> LegFailure:
+    assert not search.candidates and search.leg_blocked, search
+    return max(search.leg_blocked, key=LegFailure.progress)
+
+
+def test_the_corner_point_has_a_leg_and_its_old_refusal_was_a_branch_jump(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """Issue 16: shell (1.924, 1.315) was refused as "nearest pair ee/ceiling is 4.6 cm
+    from contact, inside its 1 cm margin". The pair was not the cause: no check of a
+    pair failed. With the continuation's fixed 2 cm step (``leg_min_step_m`` = the
+    step), the refusal now names what did fail, a joint step larger than
+    ``leg_branch_rad``, with the step the IK really takes; with the halving steps of
+    today the wrist follows the line on its branch and the point has goals (their legs
+    are checked in full in the test above)."""
+    target = _target(tank, *CORNER)
+    fixed = GoalParams(leg_min_step_m=GoalParams().leg_step_m)
+    search = find_goals(arm, cm, target, Q_PARK, params=fixed)
+    best = _nearest_failure(search)
+    assert all(f.kind == "branch" for f in search.leg_blocked)
+    reason = search.refusal(target).reason
+    assert "no straight approach" in reason  # the planner's (and the bench's) category
+    assert "from contact" not in reason and "margin" not in reason  # no pair is the cause
+    assert f"{len(search.leg_blocked)} IK branch jumps" in reason
+    # The numbers are the IK's: from the last good configuration, the failing step.
+    _at_out(arm, target, best.q_rad, best.out_m)
+    ik = solve_tool_pose(
+        arm,
+        arm.create_data(),
+        target.p_desired_world_m + (best.out_m + best.step_m) * target.normal_world,
+        target.y_desired_world,
+        q_init_rad=best.q_rad,
+        restarts=0,
+        iterations=60,
+        tolerance_m=IK_TOLERANCE_M,
+        tolerance_rad=IK_TOLERANCE_RAD,
+        margin_rad=fixed.limit_margin_rad,
+    )
+    assert ik.converged
+    dq = np.abs(ik.q_rad - best.q_rad)
+    assert best.joint == int(np.argmax(dq))
+    assert best.joint_step_rad == pytest.approx(float(dq[best.joint]))
+    assert best.joint_step_rad > fixed.leg_branch_rad
+    m = re.search(r"turns J(\d) by (\d+\.\d+) rad \(at most (\d+\.\d+) rad per step\)", reason)
+    assert m is not None, reason
+    assert int(m[1]) == best.joint + 1
+    assert float(m[2]) == pytest.approx(best.joint_step_rad, abs=5e-4)
+    assert float(m[2]) > float(m[3])
+    assert float(m[3]) == pytest.approx(fixed.leg_branch_rad)
+    # Today's search keeps goals there.
+    assert find_goals(arm, cm, target, Q_PARK).candidates
+
+
+def test_a_leg_beyond_the_joint_limits_is_refused_with_the_ik_residual(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """A leg longer than some goal poses can back out (30 cm from the corner point; two
+    branches can, the others stop on a joint limit): refused with those alone, the
+    reason says how far out the tool got, where the IK fails, by how much and which
+    joint is on its limit, and names no pair."""
+    target = _target(tank, *CORNER)
+    params = GoalParams(pre_distance_m=0.3, pre_distances_m=())
+    search = replace(find_goals(arm, cm, target, Q_PARK, params=params), candidates=())
+    best = _nearest_failure(search)
+    assert best.kind == "ik"
+    reason = search.refusal(target).reason
+    assert "no straight approach" in reason and "from contact" not in reason
+    assert 0.0 < best.out_m < params.pre_distance_m
+    assert params.leg_min_step_m - 1e-12 <= best.step_m <= params.leg_step_m + 1e-12
+    _at_out(arm, target, best.q_rad, best.out_m)
+    assert f"beyond {best.out_m * 100:.1f} cm out" in reason
+    assert f"at {(best.out_m + best.step_m) * 100:.1f} cm out" in reason
+    # Its cause, re-solved: the IK from there does not converge, with the named joints
+    # on their limits (within the limit margin) and the residual the reason states.
+    ik = solve_tool_pose(
+        arm,
+        arm.create_data(),
+        target.p_desired_world_m + (best.out_m + best.step_m) * target.normal_world,
+        target.y_desired_world,
+        q_init_rad=best.q_rad,
+        restarts=0,
+        iterations=60,
+        tolerance_m=IK_TOLERANCE_M,
+        tolerance_rad=IK_TOLERANCE_RAD,
+        margin_rad=params.limit_margin_rad,
+    )
+    assert not ik.converged
+    assert best.residual_m == pytest.approx(ik.position_error_m)
+    if best.reach_m > 0.0:
+        assert f"{best.reach_m * 100:.1f} cm beyond the arm's reach" in reason
+    else:
+        assert f"misses it by {best.residual_m * 100:.1f} cm" in reason
+        lo = arm.q_min_rad + params.limit_margin_rad
+        hi = arm.q_max_rad - params.limit_margin_rad
+        on_limit = [j for j in range(6) if min(ik.q_rad[j] - lo[j], hi[j] - ik.q_rad[j]) < 1e-9]
+        assert list(best.joints_at_limit) == on_limit
+        for j in on_limit:
+            assert f"J{j + 1}" in reason
+
+
+@pytest.mark.parametrize(
+    ("point", "params", "kind"),
+    [
+        # A pre-pose beside the longitudinal pipe (found on a draw near the shoulder).
+        (("inner_hull", 0.9359756048024168, 1.141538470310416), GoalParams(), "pre_pose"),
+        # A long leg out of a point below the rail runs into the robot body on the way.
+        (("shell", 2.05, 0.3), GoalParams(pre_distance_m=0.5, pre_distances_m=()), "segment"),
+    ],
+)
+def test_a_leg_refused_for_a_pair_names_it_with_its_true_clearance(
+    arm: ArmModel,
+    cm: CollisionModel,
+    tank: Tank,
+    point: tuple[str, float, float],
+    params: GoalParams,
+    kind: str,
+) -> None:
+    target = _target(tank, *point)
+    search = find_goals(arm, cm, target, Q_PARK, params=params)
+    best = _nearest_failure(search)
+    assert best.kind == kind
+    assert best.pair is not None
+    assert best.pair.clearance_m < best.needed_m  # why the check failed
+    reason = search.refusal(target).reason
+    assert "no straight approach" in reason
+    _assert_pair_claim(reason, best.pair, best.needed_m)
+    assert f"farther from the {best.pair.obstacle.replace('_', ' ')}" in reason
+    _at_out(arm, target, best.q_rad, best.out_m)
+    cdata = cm.create_data()
+    slack = cm.resolution_slack_m(params.resolution_rad)
+    if kind == "pre_pose":
+        assert best.out_m == best.leg_m
+        assert best.needed_m == pytest.approx(params.pre_margin_m + slack)
+        assert cm.nearest(cdata, best.q_rad) == best.pair  # nothing released there
+    else:
+        assert params.goal_margin_m < best.needed_m <= params.goal_margin_m + slack + 1e-12
+
+
+def test_every_branch_colliding_names_the_pair_with_its_true_distance(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    target = _target(tank, "floor", 0.95, 0.35)
+    params = GoalParams()
+    search = find_goals(arm, cm, target, Q_PARK, params=params)
+    assert search.converged and not search.candidates and not search.leg_blocked
+    assert all(p.clearance_m < params.goal_margin_m for p in search.colliding)
+    worst = max(search.colliding, key=lambda p: p.clearance_m)
+    reason = search.refusal(target).reason
+    assert f"every branch collides ({search.converged} IK solutions)" in reason
+    _assert_pair_claim(reason, worst, params.goal_margin_m)
+    margin = cm.params.margin_for(worst.obstacle_class)
+    assert worst.distance_m - worst.clearance_m == pytest.approx(margin)
+
+
+@given(
+    distance_m=st.floats(-0.05, 0.1),
+    margin_m=st.sampled_from([0.0, 0.01, 0.02]),
+    needed_m=st.floats(0.0, 0.04),
+    slack_m=st.floats(0.0, 0.004),
+)
+def test_a_pair_claim_never_contradicts_itself(
+    distance_m: float, margin_m: float, needed_m: float, slack_m: float
+) -> None:
+    """Property: whatever the numbers, a refusal for a pair states its distance and the
+    distance the check needed truthfully (a clearance between the class margin and the
+    goal margin is "x cm from contact", not "inside its margin"), and the printed
+    numbers keep their order."""
+    threshold_m = margin_m + needed_m + slack_m
+    assume(abs(distance_m - threshold_m) > 1e-5)
+    pair = PairClearance(
+        name="ee/ceiling",
+        link="ee",
+        obstacle="ceiling",
+        obstacle_class="wall",
+        distance_m=distance_m,
+        clearance_m=distance_m - margin_m,
+    )
+    search = GoalSearch(
+        candidates=(),
+        converged=1,
+        best_miss_m=0.0,
+        best_miss_rad=0.0,
+        colliding=(),
+        goal_margin_m=0.005,
+        leg_blocked=(
+            LegFailure(
+                kind="pre_pose",
+                leg_m=0.08,
+                out_m=0.08,
+                q_rad=np.zeros(6),
+                pair=pair,
+                needed_m=needed_m + slack_m,
+                slack_m=slack_m,
+            ),
+        ),
+        leg_branch_rad=0.25,
+    )
+    reason = search.refusal(_target(load_tank(), "shell", 1.9, 1.3)).reason
+    (claim,) = _claims(reason)
+    _, how, x_cm, y_cm = claim
+    assert how == ("overlaps by" if distance_m < 0.0 else "is")
+    assert y_cm == pytest.approx(threshold_m * 100, abs=0.051)
+    assert x_cm == pytest.approx(abs(distance_m) * 100, abs=0.051)
+    if distance_m >= 0.0:
+        assert (x_cm < y_cm) == (distance_m < threshold_m)
+    assert "inside" not in reason
