@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from controller.avoidance import ARM_CAPSULES
+from controller.avoidance import ARM_CAPSULES, TURRET_CAPSULE
 from controller.model import NQ, ArmModel
 from controller.park import PARK_Q_RAD
 from hardware import _sim_kernels as kernels
@@ -327,6 +327,9 @@ def _build_true_model(nominal: ArmModel, config: SimConfig, truth: TrueArm) -> p
 _LINKS: tuple[tuple[str, float], ...] = tuple((c.name, c.radius_m) for c in ARM_CAPSULES)
 #: The tool capsule stops this short of the magnet face [m].
 _EE_TRIM_M = ARM_CAPSULES[-1].end_trim_m
+#: The turret's capsule radius (J1→J2), an obstacle for link5 and the tool [m]; like the
+#: links', from the URDF's collision cylinders.
+_TURRET_RADIUS_M = TURRET_CAPSULE.radius_m
 
 
 _N_SAMPLES = 4
@@ -919,11 +922,11 @@ class SimulatedArm:
                 radii.append(_LINKS[k][1] + cap.radius_m)
                 labels.append((name, cap.name))
                 turret.append(False)
-            if name in ("link5", "ee"):
+            if name in TURRET_CAPSULE.hit_by:
                 link_idx.append(k)
                 q0.append(np.zeros(3))
                 q1.append(np.zeros(3))
-                radii.append(_LINKS[k][1] + 0.05)
+                radii.append(_LINKS[k][1] + _TURRET_RADIUS_M)
                 labels.append((name, "link1"))
                 turret.append(True)
         self._pair_link = np.array(link_idx, dtype=np.intp)
