@@ -76,14 +76,17 @@ class PlannerLimits:
     field).
 
     Attributes:
-        velocity_rad_s: Joint speed limit of the timed path [rad/s], > 0. 0.5 rad/s: the
-            tool then moves at most ``Σ ρ_j · 0.5`` ≈ 1.5 m/s in the worst joint
-            combination and typically 0.2–0.4 m/s, about the law's own ramp speed
-            (0.25 m/s), so the spring keeps up within its 5 cm lead; a tenth of the
-            MX-106's no-load speed.
-        acceleration_rad_s2: Joint acceleration limit [rad/s²], > 0. 1 rad/s²: the top
+        velocity_rad_s: Joint speed limit of the timed path [rad/s], > 0. 1.5 rad/s, a
+            third of the MX-106's 4.7 rad/s no-load speed: the law tracks it within
+            0.8 cm (measured up to 2 rad/s with its path clock never slowing,
+            docs/controller.md), and it meets the issue's median time to the margin
+            (≤ 1.5 × the direct approach's 3 s): ``campaign --n 20 --seed 1`` gave a
+            median of 7.7 s at 0.5 rad/s, 5.1 s at 1.0 and 4.5 s at 1.5, every accepted
+            point reached, no collision, no overload. The path keeps 3 cm from every
+            surface, and the transit stops at each corner of it.
+        acceleration_rad_s2: Joint acceleration limit [rad/s²], > 0. 3 rad/s²: the top
             speed in 0.5 s; the arm's inertia at J2 (≈ 0.5 kg·m² stretched out) then
-            asks ≈ 0.5 N·m beyond gravity, a small part of the pair's torque.
+            asks ≈ 1.5 N·m beyond gravity, a tenth of the pair's torque.
         jerk_rad_s3: Joint jerk limit [rad/s³], > 0 (5: the acceleration in 0.2 s, no
             torque steps for the law to chase).
         clearance_margin_m: Clearance kept along the transit beyond the class margins of
@@ -109,8 +112,8 @@ class PlannerLimits:
         limit_margin_rad: Distance of the search bounds from the joint limits [rad].
     """
 
-    velocity_rad_s: float = 0.5
-    acceleration_rad_s2: float = 1.0
+    velocity_rad_s: float = 1.5
+    acceleration_rad_s2: float = 3.0
     jerk_rad_s3: float = 5.0
     clearance_margin_m: float = 0.02
     goal_margin_m: float = 0.005
