@@ -26,7 +26,12 @@ on the goal's branch; a step whose IK does not converge or turns a joint more th
 since near a wrist singularity the joints turn fast along a straight line without
 leaving the branch), every step and the joint-space segment between steps clear (wall
 released), and the pre-pose itself clear of everything with the setpoint wall *not*
-released by :attr:`GoalParams.pre_margin_m` (the transit arrives there). Goals are ranked
+released (the transit arrives there): by :attr:`GoalParams.pre_margin_m`, the transit's
+margin, if a leg of some length has such a pre-pose; else by at least
+:attr:`GoalParams.goal_margin_m`, the margin of the goal and the leg (near a wall with a
+pipe the arm must come that close to reach the wall at all; the planner then relaxes
+the transit's margin around that pre-pose, as around a start inside it, see
+:mod:`controller.planner`). Goals are ranked
 by :func:`goal_cost`, best first; duplicates (same branch name, or within
 :attr:`GoalParams.duplicate_rad` of a better goal) are dropped.
 
@@ -79,8 +84,10 @@ class GoalParams:
     Attributes:
         goal_margin_m: Clearance kept at the goal and along the last leg, beyond the
             class margins, the setpoint wall released [m], >= 0.
-        pre_margin_m: Clearance kept at the pre-pose, beyond the class margins, nothing
-            released (the transit's margin) [m], >= 0.
+        pre_margin_m: Clearance wanted at the pre-pose, beyond the class margins, nothing
+            released (the transit's margin) [m], >= 0. A pre-pose below it but at least
+            ``goal_margin_m`` (plus the slack) is accepted when no leg length has one
+            that keeps it (:attr:`GoalCandidate.pre_clearance_m` tells).
         limit_margin_rad: Distance kept from the joint limits [rad], >= 0.
         pre_distance_m: Length of the straight last leg along the wall normal [m], > 0.
             0.08 m: at the pre-pose the tool body (capsule end 6 cm behind the face, 4 cm
@@ -188,6 +195,10 @@ class GoalCandidate:
         leg_q_rad: Configurations along the straight last leg, pre-pose first, goal
             last [rad], shape (K, 6); consecutive ones joined by checked segments.
         leg_clearance_m: Smallest clearance along the leg (wall released) [m].
+        pre_clearance_m: Clearance of the pre-pose, nothing released [m]: at least
+            ``pre_margin_m`` plus the slack where a leg length allowed it, else at least
+            ``goal_margin_m`` plus the slack (the planner relaxes the transit's margin
+            around it).
     """
 
     goal: GoalConfiguration
@@ -195,6 +206,7 @@ class GoalCandidate:
     pre_distance_m: float
     leg_q_rad: FloatArray
     leg_clearance_m: float
+    pre_clearance_m: float
 
 
 def goal_cost(
@@ -286,7 +298,8 @@ class LegFailure:
             than ``leg_branch_rad`` even at ``leg_min_step_m``: another branch),
             ``"segment"`` (the joint segment between two steps comes within the goal
             margin, wall released) or ``"pre_pose"`` (the pre-pose is not clear of
-            everything, wall not released, by the transit's margin plus the slack).
+            everything, wall not released, by the goal margin plus the slack: the least a
+            pre-pose may keep).
         leg_m: Length of the leg tried [m].
         out_m: How far out along the normal the leg got: the last good step [m] (the
             failing step ends ``step_m`` farther; for ``"pre_pose"`` it is ``leg_m``).
@@ -303,7 +316,7 @@ class LegFailure:
         pair: ``"segment"``, ``"pre_pose"``: the pair with the smallest clearance where
             the check refused (the segment's sample below the margin; the pre-pose).
         needed_m: ``"segment"``, ``"pre_pose"``: the clearance the check needs beyond
-            the pair's margin [m] (``goal_margin_m`` or ``pre_margin_m``, plus the slack).
+            the pair's margin [m] (``goal_margin_m`` plus the slack).
         slack_m: Of ``needed_m``, the slack of the check's resolution [m]
             (:meth:`CollisionModel.resolution_slack_m`).
     """
@@ -610,7 +623,7 @@ def find_goals(
             leg_blocked.append(leg)
             continue
         names.add(goal.branch)
-        leg_q, pre_distance, leg_clearance = leg
+        leg_q, pre_distance, leg_clearance, pre_clearance = leg
         candidates.append(
             GoalCandidate(
                 goal=goal,
@@ -618,6 +631,7 @@ def find_goals(
                 pre_distance_m=pre_distance,
                 leg_q_rad=_readonly(leg_q),
                 leg_clearance_m=leg_clearance,
+                pre_clearance_m=pre_clearance,
             )
         )
     return GoalSearch(
@@ -665,18 +679,30 @@ def _last_leg(
     q_goal: FloatArray,
     release: Release,
     p: GoalParams,
-) -> tuple[FloatArray, float, float] | LegFailure:
+) -> tuple[FloatArray, float, float, float] | LegFailure:
     """The straight last leg out of ``q_goal`` along the wall normal: its configurations
-    (pre-pose first), its length and its smallest clearance; or, if no length of
-    ``pre_distance_m`` and ``pre_distances_m`` has one, the failure of the attempt that
-    came nearest (:meth:`LegFailure.progress`)."""
+    (pre-pose first), its length, its smallest clearance and its pre-pose's clearance
+    (nothing released); or, if no length of ``pre_distance_m`` and ``pre_distances_m``
+    has one, the failure of the attempt that came nearest (:meth:`LegFailure.progress`).
+
+    The lengths are tried in order and the first whose pre-pose keeps ``pre_margin_m``
+    (the transit's margin) is taken; if none does, the leg whose pre-pose has the most
+    clearance (at least ``goal_margin_m``; the first length on a tie)."""
     best: LegFailure | None = None
+    relaxed: tuple[FloatArray, float, float, float] | None = None
+    slack = collision.resolution_slack_m(p.resolution_rad)
     for distance in (p.pre_distance_m, *p.pre_distances_m):
         leg = _leg_attempt(arm, collision, data, cdata, target, q_goal, release, p, distance)
         if not isinstance(leg, LegFailure):
-            return leg
+            if leg[3] >= p.pre_margin_m + slack:
+                return leg
+            if relaxed is None or leg[3] > relaxed[3]:
+                relaxed = leg
+            continue
         if best is None or leg.progress() > best.progress():
             best = leg
+    if relaxed is not None:
+        return relaxed
     assert best is not None
     return best
 
@@ -691,12 +717,13 @@ def _leg_attempt(
     release: Release,
     p: GoalParams,
     distance: float,
-) -> tuple[FloatArray, float, float] | LegFailure:
+) -> tuple[FloatArray, float, float, float] | LegFailure:
     """One attempt at a last leg of ``distance`` [m]: the IK continuation out along the
     normal (steps of at most ``leg_step_m``, halved down to ``leg_min_step_m`` where
     the IK does not converge or a joint turns more than ``leg_branch_rad``), each joint
     segment clear by ``goal_margin_m`` (wall released), then the pre-pose clear by
-    ``pre_margin_m`` plus the resolution slack (nothing released). Returns what
+    ``goal_margin_m`` plus the resolution slack (nothing released; whether it keeps
+    ``pre_margin_m`` is :func:`_last_leg`'s choice). Returns what
     :func:`_last_leg` does, or the first check that failed."""
     n = np.asarray(target.normal_world, dtype=np.float64)
     lo = arm.q_min_rad + p.limit_margin_rad
@@ -771,17 +798,18 @@ def _leg_attempt(
         step = min(2.0 * (end - out), nominal)  # back up to the full step after a halving
         out = end
     slack = collision.resolution_slack_m(p.resolution_rad)
-    if collision.clearance(cdata, qs[-1]) < p.pre_margin_m + slack:
+    pre_clearance = collision.clearance(cdata, qs[-1])
+    if pre_clearance < p.goal_margin_m + slack:
         return LegFailure(
             kind="pre_pose",
             leg_m=distance,
             out_m=distance,
             q_rad=_readonly(qs[-1]),
             pair=collision.nearest(cdata, qs[-1]),
-            needed_m=p.pre_margin_m + slack,
+            needed_m=p.goal_margin_m + slack,
             slack_m=slack,
         )
-    return np.array(qs[::-1]), float(distance), float(clearance)
+    return np.array(qs[::-1]), float(distance), float(clearance), float(pre_clearance)
 
 
 def _segment_witness(

@@ -27,6 +27,13 @@ minima; "a path planner could be considered as an appropriate solution"):
 A start inside the margin (the arm measured at a wall it just latched on, say) may
 leave: within ``escape_radius_rad`` (max-norm) of the start the states only need the
 start's own clearance (so a path never goes deeper into the margin than it began).
+The goal end is symmetric: a pre-pose inside the transit margin (near a wall with a
+pipe, where the arm must come close to things to reach the wall at all; the goals
+accept one down to the goal margin, :class:`~controller.goals.GoalParams`) is arrived
+at with the states within ``escape_radius_rad`` of it needing only
+``min(margin, its clearance)``, never less than ``goal_margin_m`` (what the goal and
+the last leg keep). Where both balls cover a state, the lower threshold applies;
+outside both, the full margin. The park path leaves that pre-pose the same way.
 
 Deterministic for a (seed, start, point): OMPL's random numbers are reseeded (under a
 module lock) before each search, the searches end on their first solution or on a cap
@@ -104,7 +111,8 @@ class PlannerLimits:
         sample_period_s: Sampling of the timed path [s], > 0.
         approach_speed_m_s: Speed of the law's straight last leg, for the estimate [m/s].
         escape_radius_rad: Around a start inside the margin, the states only need the
-            start's clearance within this distance (max-norm) [rad], >= 0.
+            start's clearance within this distance (max-norm) [rad], >= 0; around a
+            pre-pose inside it, that pre-pose's (never less than ``goal_margin_m``).
         park_budget_s: Search budget of the park path [s], > 0.
         shortcut_attempts: Random shortcuts tried after the greedy pass, >= 0.
         max_state_checks: State checks per OMPL search at most (the deterministic end of
@@ -155,10 +163,40 @@ class PlannerLimits:
 # --------------------------------------------------------------------------- validity
 
 
+@dataclass(frozen=True)
+class _Ball:
+    """Within ``radius`` (max-norm) of ``center`` the states need only ``relaxed``."""
+
+    center: FloatArray
+    radius: float
+    relaxed: float
+
+    def contains(self, q: FloatArray) -> bool:
+        return float(np.max(np.abs(q - self.center))) <= self.radius
+
+    def interval(self, qa: FloatArray, d: FloatArray) -> tuple[float, float]:
+        """The part ``[t0, t1]`` of ``qa + t d``, t in [0, 1], inside the ball (per
+        joint, ``|qa + t d − center| <= R`` is an interval; so is their intersection);
+        empty if ``t0 >= t1``."""
+        t0, t1 = 0.0, 1.0
+        for j in range(NQ):
+            lo = self.center[j] - self.radius - qa[j]
+            hi = self.center[j] + self.radius - qa[j]
+            if abs(d[j]) < 1e-15:
+                if lo > 0.0 or hi < 0.0:
+                    return 1.0, 0.0
+                continue
+            a, b = sorted((lo / d[j], hi / d[j]))
+            t0, t1 = max(t0, a), min(t1, b)
+        return t0, t1
+
+
 class _Validity:
     """State and motion validity for one search: clearance ``>= margin`` (plus the
-    resolution slack at sampled states), relaxed to the start's own clearance within
-    the escape radius of a start that is inside the margin."""
+    resolution slack at sampled states), relaxed within the escape radius of a start
+    that is inside the margin (to the start's own clearance, or ``start_floor_m`` if
+    that is higher) and of an end (the pre-pose) inside it (to the end's clearance, never
+    below ``end_floor_m``). Where both balls apply, the lower threshold."""
 
     def __init__(
         self,
@@ -168,6 +206,10 @@ class _Validity:
         limits: PlannerLimits,
         margin_m: float,
         release: Release | None = None,
+        *,
+        start_floor_m: float = -math.inf,
+        q_end: FloatArray | None = None,
+        end_floor_m: float = 0.0,
     ) -> None:
         self.collision = collision
         self.data = data
@@ -176,18 +218,34 @@ class _Validity:
         self.slack = collision.resolution_slack_m(limits.resolution_rad)
         self.margin = margin_m
         self.release = release
+        needed = margin_m + self.slack
+        radius = limits.escape_radius_rad
+        self.balls: list[_Ball] = []
         c0 = collision.clearance(data, q_start, release=release)
         self.start_clearance = c0
-        needed = margin_m + self.slack
-        self.escape = limits.escape_radius_rad if c0 < needed else 0.0
+        self.escape = radius if c0 < needed else 0.0
         # Inside the ball: no deeper than the start (2 slacks: the start itself passes).
-        self.relaxed = min(margin_m, c0 - 2.0 * self.slack)
+        self.relaxed = min(margin_m, max(start_floor_m, c0 - 2.0 * self.slack))
+        if self.escape > 0.0:
+            self.balls.append(_Ball(q_start, radius, self.relaxed))
+        self.end_clearance = math.inf
+        self.end_relaxed = margin_m
+        if q_end is not None:
+            ce = collision.clearance(data, q_end, release=release)
+            self.end_clearance = ce
+            if ce < needed and radius > 0.0:
+                self.end_relaxed = min(margin_m, max(end_floor_m, ce - 2.0 * self.slack))
+                self.balls.append(
+                    _Ball(np.array(q_end, dtype=np.float64), radius, self.end_relaxed)
+                )
         self.checks = 0
 
     def threshold(self, q: FloatArray) -> float:
-        if self.escape > 0.0 and float(np.max(np.abs(q - self.q_start))) <= self.escape:
-            return self.relaxed
-        return self.margin
+        out = self.margin
+        for ball in self.balls:
+            if ball.contains(q):
+                out = min(out, ball.relaxed)
+        return out
 
     def state(self, q: FloatArray) -> bool:
         self.checks += 1
@@ -198,26 +256,26 @@ class _Validity:
 
     def motion(self, qa: FloatArray, qb: FloatArray) -> bool:
         self.checks += 1
-        if self.escape == 0.0:
+        if not self.balls:
             return self._clear(qa, qb, self.margin)
-        # The part of the segment within the escape ball (an interval: per joint,
-        # |qa + t d − q_start| <= R is one) gets the relaxed threshold.
+        # Split the segment where it enters or leaves a ball; each piece between two
+        # cuts lies inside the same balls throughout (each ball's part is an interval),
+        # so its threshold is the one at its middle.
         d = qb - qa
-        t0, t1 = 0.0, 1.0
-        for j in range(NQ):
-            lo = self.q_start[j] - self.escape - qa[j]
-            hi = self.q_start[j] + self.escape - qa[j]
-            if abs(d[j]) < 1e-15:
-                if lo > 0.0 or hi < 0.0:
-                    t0, t1 = 1.0, 0.0
-                    break
+        cuts = {0.0, 1.0}
+        for ball in self.balls:
+            t0, t1 = ball.interval(qa, d)
+            if t0 < t1:
+                cuts.update((t0, t1))
+        ts = sorted(cuts)
+        for s, e in itertools.pairwise(ts):
+            if e - s <= 1e-12:
                 continue
-            a, b = sorted((lo / d[j], hi / d[j]))
-            t0, t1 = max(t0, a), min(t1, b)
-        if t0 >= t1:
-            return self._clear(qa, qb, self.margin)
-        pieces = [(0.0, t0, self.margin), (t0, t1, self.relaxed), (t1, 1.0, self.margin)]
-        return all(self._clear(qa + s * d, qa + e * d, m) for s, e, m in pieces if e - s > 1e-12)
+            inside = [b.relaxed for b in self.balls if _in_interval(b.interval(qa, d), s, e)]
+            m = min([self.margin, *inside])
+            if not self._clear(qa + s * d, qa + e * d, m):
+                return False
+        return True
 
     def _clear(self, qa: FloatArray, qb: FloatArray, margin: float) -> bool:
         return self.collision.segment_clear(
@@ -226,6 +284,12 @@ class _Validity:
 
     def path(self, qs: Sequence[FloatArray]) -> bool:
         return all(self.motion(a, b) for a, b in itertools.pairwise(qs))
+
+
+def _in_interval(interval: tuple[float, float], s: float, e: float) -> bool:
+    """Whether the piece ``[s, e]`` (between two cuts) lies in ``interval``."""
+    t0, t1 = interval
+    return t0 < t1 and t0 <= 0.5 * (s + e) <= t1
 
 
 # --------------------------------------------------------------------------- search
@@ -526,7 +590,18 @@ def plan_to_target(
         )
     validity = _Validity(collision, cdata, q_start, lim, lim.clearance_margin_m)
     chosen: tuple[GoalCandidate, list[FloatArray], str] | None = None
+    # Never below what the goal and the last leg keep (nor the planner's own goal margin).
+    floor = max(gp.goal_margin_m, lim.goal_margin_m)
     for rank, cand in enumerate(candidates):
+        validity = _Validity(
+            collision,
+            cdata,
+            q_start,
+            lim,
+            lim.clearance_margin_m,
+            q_end=cand.q_pre_rad,
+            end_floor_m=floor,
+        )
         remaining = time_budget_s - (clock() - t_begin) - lim.park_budget_s
         share = remaining if rank == len(candidates) - 1 else max(0.6 * remaining, 0.1)
         found = _transit(arm, validity, q_start, cand.q_pre_rad, lim, share, seed + 7919 * rank)
@@ -552,7 +627,9 @@ def plan_to_target(
     cand, vertices, planner_name = chosen
     transit = time_parametrise(vertices, lim, arm=arm)
     # The park path from the pre-pose, clear by the same margin; None if not found.
-    park_validity = _Validity(collision, cdata, cand.q_pre_rad, lim, lim.clearance_margin_m)
+    park_validity = _Validity(
+        collision, cdata, cand.q_pre_rad, lim, lim.clearance_margin_m, start_floor_m=floor
+    )
     q_park = np.array(PARK_Q_RAD, dtype=np.float64)
     park_budget = max(min(lim.park_budget_s, time_budget_s - (clock() - t_begin)), 0.05)
     park_found = _transit(arm, park_validity, cand.q_pre_rad, q_park, lim, park_budget, seed + 1)

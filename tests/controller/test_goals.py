@@ -10,7 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from controller.collision import CollisionModel, PairClearance
@@ -118,7 +118,11 @@ def test_every_goal_is_a_converged_clear_pose_within_the_limits(
         oMpre = arm.forward(data, cand.q_pre_rad)
         expected = target.p_desired_world_m + cand.pre_distance_m * target.normal_world
         assert np.linalg.norm(oMpre.translation - expected) < 1e-3
-        assert cm.clearance(cdata, cand.q_pre_rad) >= params.pre_margin_m
+        # Its clearance (nothing released): the transit's margin where a leg length
+        # allows, and never below the goal margin (plus the check's slack).
+        slack = cm.resolution_slack_m(params.resolution_rad)
+        assert cand.pre_clearance_m == pytest.approx(cm.clearance(cdata, cand.q_pre_rad), abs=1e-6)
+        assert cand.pre_clearance_m >= params.goal_margin_m + slack
         # The last leg: from the pre-pose to the goal, each step clear, wall released.
         leg = cand.leg_q_rad
         np.testing.assert_array_equal(leg[0], cand.q_pre_rad)
@@ -345,8 +349,11 @@ def test_a_leg_beyond_the_joint_limits_is_refused_with_the_ik_residual(
 @pytest.mark.parametrize(
     ("point", "params", "kind"),
     [
-        # A pre-pose beside the longitudinal pipe (found on a draw near the shoulder).
-        (("inner_hull", 0.9359756048024168, 1.141538470310416), GoalParams(), "pre_pose"),
+        # A goal whose pre-poses (every length) come within the goal margin (found on
+        # 400 draws near the shoulder, the only one since a pre-pose may keep just the
+        # goal margin; the point's other goals have a leg, so this is the sentence a
+        # refusal would give had they not).
+        (("inner_hull", 0.45448428357381077, 0.7924347202942572), GoalParams(), "pre_pose"),
         # A long leg out of a point below the rail runs into the robot body on the way.
         (("shell", 2.05, 0.3), GoalParams(pre_distance_m=0.5, pre_distances_m=()), "segment"),
     ],
@@ -361,7 +368,10 @@ def test_a_leg_refused_for_a_pair_names_it_with_its_true_clearance(
 ) -> None:
     target = _target(tank, *point)
     search = find_goals(arm, cm, target, Q_PARK, params=params)
-    best = _nearest_failure(search)
+    if kind == "pre_pose":
+        best = max(search.leg_blocked, key=LegFailure.progress)
+    else:
+        best = _nearest_failure(search)
     assert best.kind == kind
     assert best.pair is not None
     assert best.pair.clearance_m < best.needed_m  # why the check failed
@@ -374,7 +384,7 @@ def test_a_leg_refused_for_a_pair_names_it_with_its_true_clearance(
     slack = cm.resolution_slack_m(params.resolution_rad)
     if kind == "pre_pose":
         assert best.out_m == best.leg_m
-        assert best.needed_m == pytest.approx(params.pre_margin_m + slack)
+        assert best.needed_m == pytest.approx(params.goal_margin_m + slack)
         assert cm.nearest(cdata, best.q_rad) == best.pair  # nothing released there
     else:
         assert params.goal_margin_m < best.needed_m <= params.goal_margin_m + slack + 1e-12
@@ -396,6 +406,7 @@ def test_every_branch_colliding_names_the_pair_with_its_true_distance(
     assert worst.distance_m - worst.clearance_m == pytest.approx(margin)
 
 
+@settings(deadline=None)  # load_tank() per example: slow on a loaded machine
 @given(
     distance_m=st.floats(-0.05, 0.1),
     margin_m=st.sampled_from([0.0, 0.01, 0.02]),
@@ -448,3 +459,37 @@ def test_a_pair_claim_never_contradicts_itself(
     if distance_m >= 0.0:
         assert (x_cm < y_cm) == (distance_m < threshold_m)
     assert "inside" not in reason
+
+
+@pytest.mark.parametrize("point", [("ceiling", 0.939, 0.754), ("ceiling", 0.934, 0.834)])
+def test_a_pre_pose_inside_the_transit_margin_is_kept_down_to_the_goal_margin(
+    arm: ArmModel, cm: CollisionModel, tank: Tank, point: tuple[str, float, float]
+) -> None:
+    """Two ceiling points of ``campaign --n 20 --seed 1`` beside the longitudinal pipe,
+    once refused ("7 pre-poses too close"): no leg length gives a pre-pose that keeps
+    the transit's margin, so the goals keep the pre-pose with the most clearance, at
+    least the goal margin (the planner relaxes the transit around it)."""
+    params = GoalParams()
+    target = _target(tank, *point)
+    search = find_goals(arm, cm, target, Q_PARK, params=params)
+    assert search.candidates, search.refusal(target).reason
+    cdata = cm.create_data()
+    slack = cm.resolution_slack_m(params.resolution_rad)
+    relaxed = [c for c in search.candidates if c.pre_clearance_m < params.pre_margin_m + slack]
+    assert relaxed
+    for cand in relaxed:
+        assert cand.pre_clearance_m >= params.goal_margin_m + slack
+        assert cand.pre_clearance_m == pytest.approx(cm.clearance(cdata, cand.q_pre_rad), abs=1e-6)
+        assert cand.leg_clearance_m >= params.goal_margin_m
+
+
+def test_a_pre_pose_keeping_the_transit_margin_is_preferred(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """Where a leg length gives a pre-pose with the transit's full margin, it is the one
+    taken (the relaxation only where nothing else reaches the wall)."""
+    params = GoalParams()
+    search = find_goals(arm, cm, _target(tank, "ceiling", 0.6, 0.9), Q_PARK, params=params)
+    slack = cm.resolution_slack_m(params.resolution_rad)
+    assert search.candidates
+    assert all(c.pre_clearance_m >= params.pre_margin_m + slack for c in search.candidates)

@@ -1,6 +1,7 @@
 """The global planner: collision-free timed paths (checked densely, finer than the
 motion-check resolution), the issue's scenario points, refusals with reasons,
-determinism, the escape from a start inside the margin, and the timing."""
+determinism, the escape from a start inside the margin, the arrival at a pre-pose
+inside it, and the timing."""
 
 from __future__ import annotations
 
@@ -75,16 +76,75 @@ def _min_clearance_along(
     return best
 
 
+def _required(q: np.ndarray, balls: list[tuple[np.ndarray, float]]) -> float:
+    """The clearance a planned state must keep: the full transit margin outside the
+    balls, the lowest relaxed threshold of the balls (max-norm radius
+    ``escape_radius_rad``) that hold ``q``."""
+    out = LIMITS.clearance_margin_m
+    for center, relaxed in balls:
+        if float(np.max(np.abs(q - center))) <= LIMITS.escape_radius_rad:
+            out = min(out, relaxed)
+    return out
+
+
+def _balls(
+    cm: CollisionModel,
+    data: CollisionData,
+    q_start: np.ndarray,
+    q_pre: np.ndarray,
+    *,
+    start_floor_m: float = -math.inf,
+) -> list[tuple[np.ndarray, float]]:
+    """The relaxed balls of a path from ``q_start`` to ``q_pre``, each (centre, relaxed
+    threshold): around a start inside the margin its own clearance less two slacks (or
+    ``start_floor_m``); around a pre-pose inside it, the same but never below the goal
+    margin. Neither above the full margin."""
+    slack = cm.resolution_slack_m(LIMITS.resolution_rad)
+    needed = LIMITS.clearance_margin_m + slack
+    balls = []
+    c0 = cm.clearance(data, q_start)
+    if c0 < needed:
+        balls.append(
+            (q_start, min(LIMITS.clearance_margin_m, max(start_floor_m, c0 - 2.0 * slack)))
+        )
+    ce = cm.clearance(data, q_pre)
+    if ce < needed:
+        relaxed = min(LIMITS.clearance_margin_m, max(LIMITS.goal_margin_m, ce - 2.0 * slack))
+        assert relaxed >= LIMITS.goal_margin_m  # never below the goal's and the leg's
+        balls.append((q_pre, relaxed))
+    return balls
+
+
+def _check_relaxed_rule(
+    cm: CollisionModel,
+    data: CollisionData,
+    qs: np.ndarray,
+    balls: list[tuple[np.ndarray, float]],
+) -> tuple[int, int]:
+    """Every state on the polyline through ``qs`` (sampled finer than the motion
+    resolution) keeps the full margin outside the balls and the relaxed threshold
+    inside; returns how many samples were outside and inside."""
+    outside = inside = 0
+    for a, b in itertools.pairwise(qs):
+        for q in _dense(a, b, 0.5 * LIMITS.resolution_rad):
+            need = _required(q, balls)
+            if need < LIMITS.clearance_margin_m:
+                inside += 1
+            else:
+                outside += 1
+            assert cm.clearance(data, q) >= need - 1e-9, (q.tolist(), need)
+    return outside, inside
+
+
 def _check_plan(
     plan: Plan, cm: CollisionModel, arm: ArmModel, target: Target, q_start: np.ndarray
 ) -> None:
     """Every property a plan must have, checked finer than the motion resolution."""
     data = cm.create_data()
-    step = 0.5 * LIMITS.resolution_rad
     transit = plan.transit
     np.testing.assert_allclose(transit.q_start_rad, q_start, atol=1e-12)
     np.testing.assert_allclose(transit.q_end_rad, plan.q_pre_rad, atol=1e-12)
-    assert _min_clearance_along(cm, data, transit.q_rad, step) >= LIMITS.clearance_margin_m - 1e-9
+    _check_relaxed_rule(cm, data, transit.q_rad, _balls(cm, data, q_start, plan.q_pre_rad))
     release = cm.release_for(target.wall, target.p_wall_world_m)
     leg = _min_clearance_along(cm, data, np.array([plan.q_pre_rad, plan.goal.q_rad]), 1.0)
     assert math.isfinite(leg)
@@ -110,9 +170,8 @@ def _check_plan(
     if plan.park is not None:
         np.testing.assert_allclose(plan.park.q_start_rad, plan.q_pre_rad, atol=1e-12)
         np.testing.assert_allclose(plan.park.q_end_rad, Q_PARK, atol=1e-12)
-        assert _min_clearance_along(cm, data, plan.park.q_rad, step) >= (
-            LIMITS.clearance_margin_m - 1e-9
-        )
+        park_balls = _balls(cm, data, plan.q_pre_rad, Q_PARK, start_floor_m=LIMITS.goal_margin_m)
+        _check_relaxed_rule(cm, data, plan.park.q_rad, park_balls)
 
 
 SCENARIOS = [
@@ -214,14 +273,39 @@ def test_a_start_inside_the_margin_escapes(arm: ArmModel, cm: CollisionModel, ta
     assert c0 < LIMITS.clearance_margin_m
     target = _target(tank, "ceiling", 0.6, 0.9)
     plan = plan_to_target(arm, cm, target, latched)
-    step = 0.5 * LIMITS.resolution_rad
-    for a, b in itertools.pairwise(plan.transit.q_rad):
-        for q in _dense(a, b, step):
-            c = cm.clearance(data, q)
-            if float(np.max(np.abs(q - latched))) > LIMITS.escape_radius_rad:
-                assert c >= LIMITS.clearance_margin_m - 1e-9
-            else:
-                assert c >= c0 - 2.0 * cm.resolution_slack_m(LIMITS.resolution_rad) - 1e-9
+    balls = _balls(cm, data, latched, plan.q_pre_rad)
+    assert balls[0][1] == pytest.approx(c0 - 2.0 * cm.resolution_slack_m(LIMITS.resolution_rad))
+    outside, inside = _check_relaxed_rule(cm, data, plan.transit.q_rad, balls)
+    assert outside > 0 and inside > 0
+
+
+@pytest.mark.parametrize(("u", "v"), [(0.939, 0.754)])
+def test_a_ceiling_point_beside_the_pipe_arrives_at_a_pre_pose_inside_the_margin(
+    arm: ArmModel, cm: CollisionModel, tank: Tank, u: float, v: float
+) -> None:
+    """A ceiling point of ``campaign --n 20 --seed 1`` that the direct approach reaches,
+    once refused for its pre-poses (all inside the transit margin by the longitudinal
+    pipe), is planned: the pre-pose keeps at least the goal margin, and along the
+    transit every state outside the two balls keeps the full margin, every one inside
+    the relaxed threshold (the pre-pose's clearance, never below the goal margin)."""
+    target = _target(tank, "ceiling", u, v)
+    plan = plan_to_target(arm, cm, target, Q_PARK)
+    _check_plan(plan, cm, arm, target, Q_PARK)
+    data = cm.create_data()
+    slack = cm.resolution_slack_m(LIMITS.resolution_rad)
+    c_pre = cm.clearance(data, plan.q_pre_rad)
+    assert LIMITS.goal_margin_m + slack <= c_pre < LIMITS.clearance_margin_m + slack
+    assert cm.nearest(data, plan.q_pre_rad).obstacle == "longitudinal_pipe"
+    balls = _balls(cm, data, Q_PARK, plan.q_pre_rad)
+    assert len(balls) == 1  # the park pose is clear: only the pre-pose's ball
+    relaxed = balls[0][1]
+    assert LIMITS.goal_margin_m <= relaxed < LIMITS.clearance_margin_m
+    outside, inside = _check_relaxed_rule(cm, data, plan.transit.q_rad, balls)
+    assert outside > 0 and inside > 0
+    # Outside the ball the full margin, and no state of the transit below the relaxed one.
+    assert _min_clearance_along(cm, data, plan.transit.q_rad, 0.5 * LIMITS.resolution_rad) >= (
+        relaxed - 1e-9
+    )
 
 
 def test_time_parametrisation_follows_the_segments_exactly() -> None:
