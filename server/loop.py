@@ -882,6 +882,10 @@ class ControlLoop:
         self._send(command)
         assert plan.goal_q_rad is not None
         self._park_info = _park_info("walking", plan.goal_q_rad, state.q_rad, plan.travel_rad)
+        if memory.route is not None:
+            # Along a route the distance to its end is not monotonic (it goes round things):
+            # the progress is the route's own clock.
+            self._park_info["progress"] = round(memory.route_progress, 3)
         if parked and plan.route_parks:
             self._dispatch(t, Parked())
         elif parked:
