@@ -257,6 +257,12 @@ class _PendingPlan:
     purpose: str
     t_s: float
     verdict: StallVerdict | None = None
+    attempts: int = 1
+
+
+#: Plans from the measured pose a setpoint gets when the arm keeps moving away from each
+#: plan's start while it is made (a hold still settling); then it is refused.
+MAX_PLAN_ATTEMPTS = 3
 
 
 class ControlLoop:
@@ -1244,6 +1250,20 @@ class ControlLoop:
             return  # a stop came meanwhile (it dropped the request already)
         if reading is not None and not plan_starts_near(planned, reading.q_rad):
             # The arm moved while the planner worked (a hold settling): plan again from here.
+            if pending.attempts >= MAX_PLAN_ATTEMPTS and pending.verdict is not None:
+                self._give_up(t, pending.verdict, pending.target, replan_failed="it kept moving")
+                return
+            if pending.attempts >= MAX_PLAN_ATTEMPTS:
+                self._setpoint_id = None
+                self._reject(
+                    "setpoint",
+                    f"the arm kept moving while {MAX_PLAN_ATTEMPTS} plans were made from it "
+                    "(each plan's start was left before it was ready); let it settle and send "
+                    "the setpoint again",
+                    setpoint_id=pending.setpoint_id,
+                    kind="no_plan",
+                )
+                return
             self._request_plan(
                 t,
                 pending.target,
@@ -1252,6 +1272,8 @@ class ControlLoop:
                 reading.q_rad,
                 verdict=pending.verdict,
             )
+            if self._pending is not None:
+                self._pending.attempts = pending.attempts + 1
             return
         assert planned.plan is not None
         self._event(

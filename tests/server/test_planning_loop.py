@@ -10,6 +10,7 @@ into the rail. The simulator's link contact is the judge of collisions.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -186,3 +187,31 @@ def test_a_stall_is_replanned_once_then_given_up_with_the_reason() -> None:
         assert first_stall.stage is Stage.HOLD
         assert end.transitions[-1].t_s > first_stall.t_s
         assert "transit" in end.stalled["detail"]
+
+
+def test_a_plan_whose_start_the_arm_has_left_is_made_again_then_refused(rig: Rig) -> None:
+    # The planner answers with plans from a pose 0.3 rad away (as if the arm had moved while
+    # it worked): the loop plans again from the measured pose, at most 3 times, then refuses.
+    target = rig.target("inner_hull", 0.9, 0.75)
+    q_now = rig.loop.tick_once().reading.q_rad  # type: ignore[union-attr]
+    elsewhere = rig.planner.plan(target, np.asarray(q_now) + np.array([0.3, 0, 0, 0, 0, 0]))
+    real_submit = rig.planner.submit
+    calls: list[np.ndarray] = []
+
+    def stale_submit(t: Target, q: Any, **_: Any) -> Any:
+        calls.append(np.asarray(q))
+        done: Future[Target] = Future()
+        done.set_result(elsewhere)
+        return done
+
+    rig.planner.submit = stale_submit  # type: ignore[method-assign]
+    try:
+        rig.loop.submit(SetTarget(target=target, setpoint_id="sp"))
+        s = rig.run(1.0, lambda s: any(e["type"] == "rejected" for e in rig.events("rejected")))
+    finally:
+        rig.planner.submit = real_submit  # type: ignore[method-assign]
+    assert len(calls) == 3
+    assert all(np.max(np.abs(q - np.asarray(q_now))) < 0.05 for q in calls)  # from the arm
+    (refusal,) = rig.events("rejected")
+    assert refusal["kind"] == "no_plan" and "kept moving" in refusal["reason"]
+    assert s.target is None and s.setpoint_id is None
