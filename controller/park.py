@@ -56,7 +56,13 @@ class ParkGains:
         accel_rad_s2: Its acceleration and deceleration [rad/s²]: a trapezoidal profile,
             so the joints do not overshoot the top speed when the walk starts (a step in
             the reference speed made them reach 1.5× it).
-        tolerance_rad: Parked when every joint is this close [rad].
+        tolerance_rad: Parked when every joint is this close (and slower than
+            ``settle_speed_rad_s``) [rad]. 0.1 rad: the park's joint PD has no integral, so
+            friction and the model's error leave a joint short of its reference; measured
+            on the simulator, J5 stops 0.07–0.09 rad short (direct walk and route alike),
+            and with 0.05 rad such a park was called overdue ("blocked?") and held with
+            torque on instead of finishing. At the rest pose 0.1 rad (6°) changes nothing:
+            with the torque off the brakeless arm settles onto the rail anyway.
         settle_speed_rad_s: ... and slower than this [rad/s].
         route_slow_lag_rad: Along a route, the route's clock slows once a joint lags
             its reference by more than this [rad] ...
@@ -75,7 +81,7 @@ class ParkGains:
     )
     speed_rad_s: float = 0.25
     accel_rad_s2: float = 0.5
-    tolerance_rad: float = 0.05
+    tolerance_rad: float = 0.1
     settle_speed_rad_s: float = 0.05
     route_slow_lag_rad: float = 0.05
     route_max_lag_rad: float = 0.15

@@ -46,7 +46,7 @@ PARKED = np.array(PARK_Q_RAD)
 TORQUE_LIMIT_NM = gains_for("improved").torque_limit_nm
 #: Where a park counts as arrived in these runs: the park's soft joint PD (no integral)
 #: leaves J5 of the simulated arm (friction, model error) up to ~0.07 rad short, with the
-#: direct walk as with a route (the law's ``parked`` asks 0.05 rad).
+#: direct walk as with a route (``ParkGains.tolerance_rad`` is 0.1 rad for that reason).
 ARRIVED_RAD = 0.1
 
 
