@@ -259,6 +259,16 @@ class _PendingPlan:
     verdict: StallVerdict | None = None
     attempts: int = 1
 
+    def about(self) -> dict[str, Any]:
+        """What the request is for, as ``plan`` events and the frame's ``planning`` say it."""
+        return {
+            "purpose": self.purpose,
+            "setpoint_id": self.setpoint_id,
+            "wall": self.target.wall,
+            "u_m": self.target.u_m,
+            "v_m": self.target.v_m,
+        }
+
 
 #: Plans from the measured pose a setpoint gets when the arm keeps moving away from each
 #: plan's start while it is made (a hold still settling); then it is refused.
@@ -1177,11 +1187,7 @@ class ControlLoop:
             {
                 "type": "plan",
                 "outcome": "planning",
-                "purpose": purpose,
-                "setpoint_id": setpoint_id,
-                "wall": target.wall,
-                "u_m": target.u_m,
-                "v_m": target.v_m,
+                **self._pending.about(),
                 "reason": "planning a collision-free path from the measured pose",
             }
         )
@@ -1191,18 +1197,7 @@ class ControlLoop:
         if pending is None:
             return
         pending.future.cancel()  # if it has not started; else its answer is dropped
-        self._event(
-            {
-                "type": "plan",
-                "outcome": "dropped",
-                "purpose": pending.purpose,
-                "setpoint_id": pending.setpoint_id,
-                "wall": pending.target.wall,
-                "u_m": pending.target.u_m,
-                "v_m": pending.target.v_m,
-                "reason": why,
-            }
-        )
+        self._event({"type": "plan", "outcome": "dropped", **pending.about(), "reason": why})
 
     def _take_plan(self, t: float) -> None:
         """Start the planned setpoint once its plan is ready (polled every tick; never
@@ -1211,13 +1206,7 @@ class ControlLoop:
         if pending is None or not pending.future.done():
             return
         self._pending = None
-        where = {
-            "purpose": pending.purpose,
-            "setpoint_id": pending.setpoint_id,
-            "wall": pending.target.wall,
-            "u_m": pending.target.u_m,
-            "v_m": pending.target.v_m,
-        }
+        where = pending.about()
         try:
             planned = pending.future.result()
         except UnreachableTargetError as exc:
@@ -1481,14 +1470,7 @@ class ControlLoop:
             stalled=self._stalled,
             planning=None
             if self._pending is None
-            else {
-                "setpoint_id": self._pending.setpoint_id,
-                "purpose": self._pending.purpose,
-                "wall": self._pending.target.wall,
-                "u_m": self._pending.target.u_m,
-                "v_m": self._pending.target.v_m,
-                "since_s": round(self._pending.t_s, 3),
-            },
+            else {**self._pending.about(), "since_s": round(self._pending.t_s, 3)},
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:

@@ -14,24 +14,9 @@ from controller import avoidance as av
 from controller.collision import CollisionModel, Release
 from controller.errors import InvalidTargetError, ModelFileError
 from controller.model import DEFAULT_URDF_PATH, ArmModel
-from controller.tank import Tank, load_tank
+from controller.tank import Tank
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
-
-
-@pytest.fixture(scope="module")
-def tank() -> Tank:
-    return load_tank()
-
-
-@pytest.fixture(scope="module")
-def arm(tank: Tank) -> ArmModel:
-    return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-@pytest.fixture(scope="module")
-def cm(arm: ArmModel, tank: Tank) -> CollisionModel:
-    return CollisionModel.build(arm, tank)
 
 
 def _configs(arm: ArmModel, n: int, seed: int) -> np.ndarray:

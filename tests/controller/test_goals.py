@@ -31,40 +31,9 @@ from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
 from controller.tank import Tank, load_tank
 from controller.target import Target
+from tests.controller.conftest import unchecked_target
 
 Q_PARK = np.array(PARK_Q_RAD)
-
-
-@pytest.fixture(scope="module")
-def tank() -> Tank:
-    return load_tank()
-
-
-@pytest.fixture(scope="module")
-def arm(tank: Tank) -> ArmModel:
-    return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-@pytest.fixture(scope="module")
-def cm(arm: ArmModel, tank: Tank) -> CollisionModel:
-    return CollisionModel.build(arm, tank)
-
-
-def _target(tank: Tank, wall: str, u: float, v: float, standoff: float = 0.01) -> Target:
-    """The setpoint without the reachability check of wall_target (that is what is
-    under test here)."""
-    p, n = tank.point_on_wall(wall, u, v)
-    return Target(
-        wall=wall,
-        u_m=u,
-        v_m=v,
-        p_wall_world_m=p,
-        normal_world=n,
-        p_desired_world_m=p + standoff * n,
-        y_desired_world=-n,
-        standoff_m=standoff,
-        q_ik_rad=np.zeros(6),
-    )
 
 
 POINTS = [
@@ -85,7 +54,7 @@ CORNER = ("shell", 1.9235127718950844, 1.3147498747936122)
 def test_every_goal_is_a_converged_clear_pose_within_the_limits(
     arm: ArmModel, cm: CollisionModel, tank: Tank, wall: str, u: float, v: float
 ) -> None:
-    target = _target(tank, wall, u, v)
+    target = unchecked_target(tank, wall, u, v)
     params = GoalParams()
     search = find_goals(arm, cm, target, Q_PARK, params=params)
     assert search.candidates, search
@@ -146,7 +115,7 @@ def test_goals_do_not_depend_on_the_start_pose(
 ) -> None:
     """The bug of target.py's check (its IK starts from the present pose) is gone: the
     same point gives the same goal set from any start; only the ranking moves."""
-    target = _target(tank, "ceiling", 0.6, 0.9)
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
     a = find_goals(arm, cm, target, Q_PARK)
     b = find_goals(arm, cm, target, np.zeros(6))
     again = find_goals(arm, cm, target, Q_PARK)
@@ -161,7 +130,7 @@ def test_goals_do_not_depend_on_the_start_pose(
 def test_a_point_out_of_reach_is_refused_with_the_reason(
     arm: ArmModel, cm: CollisionModel, tank: Tank
 ) -> None:
-    target = _target(tank, "fore_bulkhead", 0.6, 0.9)
+    target = unchecked_target(tank, "fore_bulkhead", 0.6, 0.9)
     with pytest.raises(UnreachableTargetError, match="no IK branch within the joint limits"):
         goal_configurations(arm, cm, target, Q_PARK)
 
@@ -171,7 +140,7 @@ def test_the_floor_beside_the_body_collides_in_every_branch(
 ) -> None:
     """From the carriage, the floor beside the robot body is within the chain's reach
     only with the upper arm through the body: refused, naming the pair."""
-    target = _target(tank, "floor", 0.95, 0.35)
+    target = unchecked_target(tank, "floor", 0.95, 0.35)
     with pytest.raises(UnreachableTargetError, match=r"every branch collides.*link2/robot_body"):
         goal_configurations(arm, cm, target, Q_PARK)
 
@@ -261,7 +230,7 @@ def test_the_corner_point_has_a_leg_and_its_old_refusal_was_a_branch_jump(
     ``leg_branch_rad``, with the step the IK really takes; with the halving steps of
     today the wrist follows the line on its branch and the point has goals (their legs
     are checked in full in the test above)."""
-    target = _target(tank, *CORNER)
+    target = unchecked_target(tank, *CORNER)
     fixed = GoalParams(leg_min_step_m=GoalParams().leg_step_m)
     search = find_goals(arm, cm, target, Q_PARK, params=fixed)
     best = _nearest_failure(search)
@@ -306,7 +275,7 @@ def test_a_leg_beyond_the_joint_limits_is_refused_with_the_ik_residual(
     branches can, the others stop on a joint limit): refused with those alone, the
     reason says how far out the tool got, where the IK fails, by how much and which
     joint is on its limit, and names no pair."""
-    target = _target(tank, *CORNER)
+    target = unchecked_target(tank, *CORNER)
     params = GoalParams(pre_distance_m=0.3, pre_distances_m=())
     search = replace(find_goals(arm, cm, target, Q_PARK, params=params), candidates=())
     best = _nearest_failure(search)
@@ -366,7 +335,7 @@ def test_a_leg_refused_for_a_pair_names_it_with_its_true_clearance(
     params: GoalParams,
     kind: str,
 ) -> None:
-    target = _target(tank, *point)
+    target = unchecked_target(tank, *point)
     search = find_goals(arm, cm, target, Q_PARK, params=params)
     if kind == "pre_pose":
         best = max(search.leg_blocked, key=LegFailure.progress)
@@ -393,7 +362,7 @@ def test_a_leg_refused_for_a_pair_names_it_with_its_true_clearance(
 def test_every_branch_colliding_names_the_pair_with_its_true_distance(
     arm: ArmModel, cm: CollisionModel, tank: Tank
 ) -> None:
-    target = _target(tank, "floor", 0.95, 0.35)
+    target = unchecked_target(tank, "floor", 0.95, 0.35)
     params = GoalParams()
     search = find_goals(arm, cm, target, Q_PARK, params=params)
     assert search.converged and not search.candidates and not search.leg_blocked
@@ -450,7 +419,7 @@ def test_a_pair_claim_never_contradicts_itself(
         ),
         leg_branch_rad=0.25,
     )
-    reason = search.refusal(_target(load_tank(), "shell", 1.9, 1.3)).reason
+    reason = search.refusal(unchecked_target(load_tank(), "shell", 1.9, 1.3)).reason
     (claim,) = _claims(reason)
     _, how, x_cm, y_cm = claim
     assert how == ("overlaps by" if distance_m < 0.0 else "is")
@@ -470,7 +439,7 @@ def test_a_pre_pose_inside_the_transit_margin_is_kept_down_to_the_goal_margin(
     the transit's margin, so the goals keep the pre-pose with the most clearance, at
     least the goal margin (the planner relaxes the transit around it)."""
     params = GoalParams()
-    target = _target(tank, *point)
+    target = unchecked_target(tank, *point)
     search = find_goals(arm, cm, target, Q_PARK, params=params)
     assert search.candidates, search.refusal(target).reason
     cdata = cm.create_data()
@@ -489,7 +458,7 @@ def test_a_pre_pose_keeping_the_transit_margin_is_preferred(
     """Where a leg length gives a pre-pose with the transit's full margin, it is the one
     taken (the relaxation only where nothing else reaches the wall)."""
     params = GoalParams()
-    search = find_goals(arm, cm, _target(tank, "ceiling", 0.6, 0.9), Q_PARK, params=params)
+    search = find_goals(arm, cm, unchecked_target(tank, "ceiling", 0.6, 0.9), Q_PARK, params=params)
     slack = cm.resolution_slack_m(params.resolution_rad)
     assert search.candidates
     assert all(c.pre_clearance_m >= params.pre_margin_m + slack for c in search.candidates)

@@ -19,41 +19,12 @@ from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
 from controller.path import JointPath, Plan
 from controller.planner import PlannerLimits, plan_to_target, time_parametrise
-from controller.tank import Tank, load_tank
+from controller.tank import Tank
 from controller.target import Target, wall_target
+from tests.controller.conftest import unchecked_target
 
 Q_PARK = np.array(PARK_Q_RAD)
 LIMITS = PlannerLimits()
-
-
-@pytest.fixture(scope="module")
-def tank() -> Tank:
-    return load_tank()
-
-
-@pytest.fixture(scope="module")
-def arm(tank: Tank) -> ArmModel:
-    return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-@pytest.fixture(scope="module")
-def cm(arm: ArmModel, tank: Tank) -> CollisionModel:
-    return CollisionModel.build(arm, tank)
-
-
-def _target(tank: Tank, wall: str, u: float, v: float) -> Target:
-    p, n = tank.point_on_wall(wall, u, v)
-    return Target(
-        wall=wall,
-        u_m=u,
-        v_m=v,
-        p_wall_world_m=p,
-        normal_world=n,
-        p_desired_world_m=p + 0.01 * n,
-        y_desired_world=-n,
-        standoff_m=0.01,
-        q_ik_rad=np.zeros(6),
-    )
 
 
 def _dense(qa: np.ndarray, qb: np.ndarray, step_rad: float) -> np.ndarray:
@@ -186,7 +157,7 @@ SCENARIOS = [
 def test_scenario_points_get_a_clear_plan(
     arm: ArmModel, cm: CollisionModel, tank: Tank, wall: str, u: float, v: float
 ) -> None:
-    target = _target(tank, wall, u, v)
+    target = unchecked_target(tank, wall, u, v)
     plan = plan_to_target(arm, cm, target, Q_PARK)
     _check_plan(plan, cm, arm, target, Q_PARK)
     assert plan.planner in ("direct", "ompl:RRTConnect")
@@ -201,7 +172,7 @@ def test_the_ceiling_above_the_rail_needs_the_search(
 ) -> None:
     """From the park pose the straight joint-space move to (0.6, 0.9) on the ceiling
     collides (the law's local minimum): the plan goes around."""
-    plan = plan_to_target(arm, cm, _target(tank, "ceiling", 0.6, 0.9), Q_PARK)
+    plan = plan_to_target(arm, cm, unchecked_target(tank, "ceiling", 0.6, 0.9), Q_PARK)
     assert plan.planner == "ompl:RRTConnect"
     assert len(plan.transit.q_rad) > 2
 
@@ -210,11 +181,11 @@ def test_the_floor_beside_the_body_is_refused_naming_the_pair(
     arm: ArmModel, cm: CollisionModel, tank: Tank
 ) -> None:
     with pytest.raises(UnreachableTargetError, match=r"every branch collides.*link2/robot_body"):
-        plan_to_target(arm, cm, _target(tank, "floor", 0.95, 0.35), Q_PARK)
+        plan_to_target(arm, cm, unchecked_target(tank, "floor", 0.95, 0.35), Q_PARK)
 
 
 def test_plans_are_deterministic_for_a_seed(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
-    target = _target(tank, "ceiling", 0.6, 0.9)
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
     a = plan_to_target(arm, cm, target, Q_PARK, seed=3)
     b = plan_to_target(arm, cm, target, Q_PARK, seed=3)
     np.testing.assert_array_equal(a.transit.q_rad, b.transit.q_rad)
@@ -223,7 +194,7 @@ def test_plans_are_deterministic_for_a_seed(arm: ArmModel, cm: CollisionModel, t
 
 
 def test_bad_input_is_refused(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
-    target = _target(tank, "ceiling", 0.6, 0.9)
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
     with pytest.raises(InvalidTargetError, match="finite"):
         plan_to_target(arm, cm, target, [math.nan, 0, 0, 0, 0, 0])
     with pytest.raises(InvalidTargetError):
@@ -234,11 +205,11 @@ def test_bad_input_is_refused(arm: ArmModel, cm: CollisionModel, tank: Tank) -> 
     with pytest.raises(InvalidTargetError, match="outside wall"):
         wall_target(tank, arm, data, "ceiling", 0.6, 3.5)
     with pytest.raises(UnreachableTargetError, match="no IK branch within the joint limits"):
-        plan_to_target(arm, cm, _target(tank, "fore_bulkhead", 0.6, 0.9), Q_PARK)
+        plan_to_target(arm, cm, unchecked_target(tank, "fore_bulkhead", 0.6, 0.9), Q_PARK)
 
 
 def test_a_stalled_branch_can_be_excluded(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
-    target = _target(tank, "ceiling", 0.6, 0.9)
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
     first = plan_to_target(arm, cm, target, Q_PARK)
     assert first.alternatives
     again = plan_to_target(arm, cm, target, Q_PARK, exclude_branches=(first.goal.branch,))
@@ -255,7 +226,7 @@ def test_a_start_inside_the_margin_escapes(arm: ArmModel, cm: CollisionModel, ta
     full margin."""
     from controller.ik import solve_tool_pose
 
-    first_target = _target(tank, "shell", 2.05, 0.7)
+    first_target = unchecked_target(tank, "shell", 2.05, 0.7)
     goal = plan_to_target(arm, cm, first_target, Q_PARK).goal.q_rad
     # Latched: the magnet face on the wall (no standoff).
     ik = solve_tool_pose(
@@ -271,7 +242,7 @@ def test_a_start_inside_the_margin_escapes(arm: ArmModel, cm: CollisionModel, ta
     data = cm.create_data()
     c0 = cm.clearance(data, latched)
     assert c0 < LIMITS.clearance_margin_m
-    target = _target(tank, "ceiling", 0.6, 0.9)
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
     plan = plan_to_target(arm, cm, target, latched)
     balls = _balls(cm, data, latched, plan.q_pre_rad)
     assert balls[0][1] == pytest.approx(c0 - 2.0 * cm.resolution_slack_m(LIMITS.resolution_rad))
@@ -288,7 +259,7 @@ def test_a_ceiling_point_beside_the_pipe_arrives_at_a_pre_pose_inside_the_margin
     pipe), is planned: the pre-pose keeps at least the goal margin, and along the
     transit every state outside the two balls keeps the full margin, every one inside
     the relaxed threshold (the pre-pose's clearance, never below the goal margin)."""
-    target = _target(tank, "ceiling", u, v)
+    target = unchecked_target(tank, "ceiling", u, v)
     plan = plan_to_target(arm, cm, target, Q_PARK)
     _check_plan(plan, cm, arm, target, Q_PARK)
     data = cm.create_data()
@@ -373,7 +344,7 @@ def test_no_planned_path_comes_closer_than_the_margin(
     else:
         u, v = fu * wall.size_u_m, fv * wall.size_v_m
     assume(wall.contains(u, v))
-    target = _target(tank, wall.name, u, v)
+    target = unchecked_target(tank, wall.name, u, v)
     try:
         plan = plan_to_target(arm, cm, target, Q_PARK)
     except UnreachableTargetError as exc:

@@ -152,17 +152,17 @@ def test_a_clear_while_the_planner_works_drops_the_request(rig: Rig) -> None:
 
 
 def test_a_point_without_a_collision_free_path_is_refused_and_nothing_moves(rig: Rig) -> None:
-    # Every branch excluded: what the planner says when a replan has no branch left.
-    target = rig.target("ceiling", 0.6, 0.9)
-    planned = rig.planner.plan(target, rig.loop.tick_once().reading.q_rad)  # type: ignore[union-attr]
-    assert planned.plan is not None
-    branches = [planned.plan.goal.branch, *(a.branch for a in planned.plan.alternatives)]
-    blocked = Planner(rig.arm, rig.tank)
-    try:
-        with pytest.raises(Exception, match="branch"):
-            blocked.plan(target, PARK_Q_RAD, exclude_branches=branches)
-    finally:
-        blocked.close()
+    # Reachable by IK, but every goal branch has the tool inside the longitudinal pipe's
+    # margin: the loop's plan fails, the setpoint is refused with the reason, the arm holds.
+    q0 = np.array(rig.loop.tick_once().reading.q_rad)  # type: ignore[union-attr]
+    rig.loop.submit(SetTarget(target=rig.target("inner_hull", 0.85, 1.15), setpoint_id="sp"))
+    end = rig.run(1.0, lambda s: False)
+    (refusal,) = rig.events("rejected")
+    assert refusal["kind"] == "no_plan" and refusal["setpoint_id"] == "sp"
+    assert "every branch collides" in refusal["reason"]
+    assert [e["outcome"] for e in rig.events("plan")] == ["planning", "failed"]
+    assert end.target is None and end.setpoint_id is None and end.stage is Stage.HOLD
+    assert np.max(np.abs(end.reading.q_rad - q0)) < 0.02  # type: ignore[union-attr]
 
 
 def test_a_stall_is_replanned_once_then_given_up_with_the_reason() -> None:
