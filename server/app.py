@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import queue
 import threading
@@ -32,6 +33,12 @@ from hardware.sim import SimConfig
 from server.backends import build_backend
 from server.console import Console
 from server.errors import TrustedHosts
+from server.inspection import (
+    InspectionRecord,
+    build_record,
+    carriage_now_m,
+    records_from_dicts,
+)
 from server.loop import ControlLoop, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
@@ -207,6 +214,10 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 )
                 await asyncio.to_thread(scene.start)
                 stack.push_async_callback(asyncio.to_thread, scene.stop)
+                # The latest mission's inspection results on the walls, across restarts.
+                latest = await asyncio.to_thread(_latest_inspections, store)
+                if latest is not None:
+                    scene.show_inspections(*latest)
             if planner is not None:
                 # Its process's start (imports, collision model) before the loop's real time.
                 await asyncio.to_thread(planner.wait_ready)
@@ -339,13 +350,49 @@ async def _mission_runner(console: Console) -> None:
                     await asyncio.to_thread(console.store.point_started, mission_id, progress.index)
                 else:
                     result = _point_result(progress, wall_clock.get(progress.index))
+                    record = _inspection(console, mission.points, progress, result)
                     await asyncio.to_thread(
-                        console.store.record_result, mission_id, progress.index, result
+                        functools.partial(
+                            console.store.record_result,
+                            mission_id,
+                            progress.index,
+                            result,
+                            inspection=record.to_dict(),
+                        )
                     )
+                    if console.scene is not None:
+                        console.scene.add_inspection(mission_id, record)
             if not run.done:
                 await asyncio.sleep(0.05)
         if run.final != "cancelled":  # a cancel is recorded by the route
             await asyncio.to_thread(console.store.finish, mission_id, run.final)
+
+
+def _inspection(
+    console: Console,
+    points: Sequence[MissionPoint],
+    outcome: PointOutcome,
+    result: PointResult,
+) -> InspectionRecord:
+    """The point's inspection record: where it is, where the carriage stood, the verdict."""
+    carriage_m = carriage_now_m(console.loop.latest(), console.settings.carriage_m, console.tank)
+    return build_record(
+        points[outcome.index],
+        outcome,
+        tank=console.tank,
+        carriage_m=carriage_m,
+        started_at=None if result.started_at is None else result.started_at.isoformat(),
+        finished_at=None if result.finished_at is None else result.finished_at.isoformat(),
+    )
+
+
+def _latest_inspections(store: MissionStore) -> tuple[str, list[InspectionRecord]] | None:
+    """The newest mission with inspection records, and its records."""
+    for mission in store.list(limit=20):
+        rows = store.inspections(mission.id)
+        if rows:
+            return mission.id, records_from_dicts(rows)
+    return None
 
 
 def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[PlannedPoint]:

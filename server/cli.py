@@ -7,7 +7,8 @@ Subcommands:
     campaign     many reachable wall setpoints, aggregate figures
     emulate-bus  a virtual Dynamixel Protocol 1.0 bus on a pty, backed by the simulator
     calibrate    actuator offsets from a motion-capture log (appendix B)
-    report       PNG figures (the report's kinds) from an MCAP recording
+    report       PNG figures (the report's kinds) from an MCAP recording, or a mission's
+                 report (--mission ID: HTML with inline figures, and CSV)
     recording    ``recording repair FILE``: a recording left unfinished (kill -9, power
                  cut) rewritten with its summary and index
 
@@ -294,7 +295,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     emu.add_argument("args", nargs=argparse.REMAINDER)
 
-    sub.add_parser("report", help="PNG figures from an MCAP recording", add_help=False)
+    sub.add_parser(
+        "report",
+        help="PNG figures from an MCAP recording; --mission ID: a mission's report",
+        add_help=False,
+    )
     rec = sub.add_parser("recording", help="recordings: repair one left unfinished by a crash")
     rec_sub = rec.add_subparsers(dest="recording_command", required=True)
     repair = rec_sub.add_parser(

@@ -30,6 +30,7 @@ import numpy as np
 from controller.impedance import Stage
 from controller.target import SMALL_STROKE_REACH_M, Target
 from server.commands import ClearTarget, Command, ReleaseLatch, SetTarget
+from server.inspection import Finding
 from server.loop import Snapshot
 from server.safety import LoopState
 
@@ -95,6 +96,14 @@ class PointOutcome:
         within_small_stroke: The latch point is within the small stroke's reach.
         alarms: Messages of the alarms raised or changed during the point.
         stalled: The stall verdict (the frame's ``stalled``), if any.
+        finding: What the point came to for its inspection record
+            (:class:`server.inspection.Finding`: latched, refused, stalled, faulted).
+        q_rad: Joint angles [rad] at the latch (``q_at == "latch"``) or at the verdict.
+        q_at: ``latch`` or ``verdict``.
+        p_tool_world_m: The tool point then, tank frame [m].
+        final_error_m: Position error at the verdict [m].
+        stage_s: Time per stage bucket (:data:`server.inspection.STAGE_KEYS`) [s], each
+            step's interval counted in the bucket its snapshot shows.
     """
 
     index: int
@@ -110,6 +119,12 @@ class PointOutcome:
     within_small_stroke: bool | None = None
     alarms: tuple[str, ...] = ()
     stalled: dict[str, Any] | None = None
+    finding: Finding = Finding.REFUSED
+    q_rad: tuple[float, ...] | None = None
+    q_at: str = "verdict"
+    p_tool_world_m: tuple[float, ...] | None = None
+    final_error_m: float | None = None
+    stage_s: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -130,6 +145,10 @@ class _Current:
     residual_m: float | None = None
     orientation_deg: float | None = None
     t_phase_s: float = 0.0
+    t_seen_s: float = 0.0
+    stage_s: dict[str, float] = field(default_factory=dict)
+    q_latch_rad: tuple[float, ...] | None = None
+    p_tool_latch_m: tuple[float, ...] | None = None
 
 
 @dataclass
@@ -199,17 +218,23 @@ class MissionRun:
             return self._send(snapshot)
         cur = self._current
         assert cur is not None
+        if self._phase in (_Phase.WAIT, _Phase.DWELL):
+            _count_stage_time(cur, snapshot, dwell=self._phase is _Phase.DWELL)
         if self._phase is _Phase.WAIT:
             return self._wait(snapshot, events, cur)
         if self._phase is _Phase.DWELL:
             if snapshot.state is not LoopState.RUNNING:
                 # A stop while latched ends the mission; the stop keeps the latch.
                 self._verdict(
-                    snapshot, cur, Outcome.FAILED, f"stopped while latched: {snapshot.reason}"
+                    snapshot,
+                    cur,
+                    Outcome.FAILED,
+                    f"stopped while latched: {snapshot.reason}",
+                    finding=Finding.FAULTED,
                 )
                 return self._finish(snapshot, "failed", snapshot.reason)
             if t - cur.t_phase_s >= self.points[cur.index].dwell_s:
-                self._verdict(snapshot, cur, Outcome.REACHED)
+                self._verdict(snapshot, cur, Outcome.REACHED, finding=Finding.LATCHED)
                 self._phase, cur.t_phase_s = _Phase.SETTLE, t
                 return [ReleaseLatch(by="mission")]
             return []
@@ -226,12 +251,21 @@ class MissionRun:
         self._next += 1
         point = self.points[index]
         cur = _Current(
-            index=index, setpoint_id=f"{self.setpoint_prefix}-{index}", t_start_s=snapshot.t_s
+            index=index,
+            setpoint_id=f"{self.setpoint_prefix}-{index}",
+            t_start_s=snapshot.t_s,
+            t_seen_s=snapshot.t_s,
         )
         self._current = cur
         self._progress.append(PointStarted(index=index, t_s=snapshot.t_s))
         if point.target is None:
-            self._verdict(snapshot, cur, Outcome.FAILED, point.error or "not resolvable")
+            self._verdict(
+                snapshot,
+                cur,
+                Outcome.FAILED,
+                point.error or "not resolvable",
+                finding=Finding.REFUSED,
+            )
             return self._send(snapshot)
         self._phase, cur.t_phase_s = _Phase.WAIT, snapshot.t_s
         return [SetTarget(target=point.target, setpoint_id=cur.setpoint_id)]
@@ -245,18 +279,22 @@ class MissionRun:
                 if event.get("kind") == "no_plan":
                     # A valid point the planner found no path to from here: this point
                     # fails, the mission goes on (the arm held where it was).
-                    self._verdict(snapshot, cur, Outcome.FAILED, reason)
+                    self._verdict(snapshot, cur, Outcome.FAILED, reason, finding=Finding.REFUSED)
                     return self._send(snapshot)
-                self._verdict(snapshot, cur, Outcome.FAILED, f"refused: {reason}")
+                self._verdict(
+                    snapshot, cur, Outcome.FAILED, f"refused: {reason}", finding=Finding.REFUSED
+                )
                 return self._finish(snapshot, "failed", f"point {cur.index} refused: {reason}")
         stalled = snapshot.stalled
         if stalled is not None and stalled.get("setpoint_id") == cur.setpoint_id:
             detail = f"stalled ({stalled['cause']}): {stalled['detail']}"
-            self._verdict(snapshot, cur, Outcome.STALLED, detail, stalled=stalled)
+            self._verdict(
+                snapshot, cur, Outcome.STALLED, detail, stalled=stalled, finding=Finding.STALLED
+            )
             return self._send(snapshot)  # the loop holds; on to the next point
         if snapshot.state is not LoopState.RUNNING and snapshot.setpoint_id != cur.setpoint_id:
             detail = f"loop {snapshot.state.value}: {snapshot.reason}"
-            self._verdict(snapshot, cur, Outcome.FAILED, detail)
+            self._verdict(snapshot, cur, Outcome.FAILED, detail, finding=Finding.FAULTED)
             return self._finish(snapshot, "failed", detail)
         d = snapshot.diagnostics
         if snapshot.setpoint_id == cur.setpoint_id and d is not None:
@@ -266,11 +304,18 @@ class MissionRun:
                 cur.t_latch_s = snapshot.t_s
                 cur.residual_m = d.position_error_m
                 cur.orientation_deg = math.degrees(d.orientation_error_rad)
+                cur.p_tool_latch_m = tuple(float(x) for x in d.p_ee_world_m)
+                if snapshot.reading is not None:
+                    cur.q_latch_rad = tuple(float(x) for x in snapshot.reading.q_rad)
                 self._phase, cur.t_phase_s = _Phase.DWELL, snapshot.t_s
                 return []
         if snapshot.t_s - cur.t_start_s >= self.point_timeout_s:
             self._verdict(
-                snapshot, cur, Outcome.FAILED, f"not latched within {self.point_timeout_s:.0f} s"
+                snapshot,
+                cur,
+                Outcome.FAILED,
+                f"not latched within {self.point_timeout_s:.0f} s",
+                finding=Finding.STALLED,
             )
             return [ClearTarget(), *self._send(snapshot)]
         return []
@@ -282,6 +327,7 @@ class MissionRun:
         outcome: Outcome,
         detail: str = "",
         *,
+        finding: Finding,
         stalled: dict[str, Any] | None = None,
     ) -> None:
         offset: float | None = None
@@ -289,6 +335,17 @@ class MissionRun:
         d = snapshot.diagnostics
         if outcome is Outcome.REACHED and d is not None and target is not None:
             offset = float(np.linalg.norm(d.p_ee_world_m - target.p_wall_world_m))
+        # Where the arm was: at the latch for a latched point, else at the verdict.
+        q_rad, p_tool, q_at = cur.q_latch_rad, cur.p_tool_latch_m, "latch"
+        if finding is not Finding.LATCHED or q_rad is None:
+            q_at = "verdict"
+            q_rad = None if snapshot.reading is None else tuple(map(float, snapshot.reading.q_rad))
+            p_tool = None if d is None else tuple(float(x) for x in d.p_ee_world_m)
+        final_error: float | None = None
+        if d is not None and snapshot.setpoint_id == cur.setpoint_id:
+            final_error = float(d.position_error_m)
+        elif stalled is not None:
+            final_error = float(stalled.get("position_error_m", math.nan))
         self._progress.append(
             PointOutcome(
                 index=cur.index,
@@ -304,6 +361,12 @@ class MissionRun:
                 within_small_stroke=None if offset is None else offset <= SMALL_STROKE_REACH_M,
                 alarms=_alarms_since(snapshot, cur.t_start_s),
                 stalled=stalled,
+                finding=finding,
+                q_rad=q_rad,
+                q_at=q_at,
+                p_tool_world_m=p_tool,
+                final_error_m=final_error,
+                stage_s=dict(cur.stage_s),
             )
         )
 
@@ -313,6 +376,28 @@ class MissionRun:
         # Done with the wall: hold with no setpoint it would creep toward but never latch
         # on again (a stall verdict, which holds already, stays shown).
         return [ClearTarget()] if snapshot.setpoint_id is not None else []
+
+
+def _count_stage_time(cur: _Current, snapshot: Snapshot, *, dwell: bool) -> None:
+    """Add the time since the point's last step to the bucket this snapshot shows: the
+    planner at work for this point, the planned transit, the law's stage, or the dwell."""
+    dt = snapshot.t_s - cur.t_seen_s
+    cur.t_seen_s = snapshot.t_s
+    if dt <= 0.0:
+        return
+    planning = snapshot.planning
+    d = snapshot.diagnostics
+    if dwell:
+        key = "dwell"
+    elif planning is not None and planning.get("setpoint_id") == cur.setpoint_id:
+        key = "planning"
+    elif d is not None and getattr(d, "transit", False):
+        key = "transit"
+    elif snapshot.stage in (Stage.APPROACH, Stage.INTEGRATE, Stage.COMPLIANT):
+        key = snapshot.stage.value
+    else:
+        key = "hold"  # hold, or stalled: the arm holds short of the point
+    cur.stage_s[key] = cur.stage_s.get(key, 0.0) + dt
 
 
 def _alarms_since(snapshot: Snapshot, t_s: float) -> tuple[str, ...]:

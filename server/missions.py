@@ -42,7 +42,7 @@ from typing import Any
 from controller.errors import RoboshipError
 
 #: Schema version written to ``PRAGMA user_version``.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: Longest mission name [characters].
 MAX_NAME_CHARS = 200
 #: Longest wall name [characters].
@@ -277,9 +277,21 @@ DROP TABLE results;
 ALTER TABLE results_v2 RENAME TO results;
 """
 
+# Version 3: each point with a verdict may carry its inspection record
+# (:class:`server.inspection.InspectionRecord` as JSON), written with the result.
+_SCHEMA_V3 = """
+CREATE TABLE inspections (
+    mission_id TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    record TEXT NOT NULL,
+    PRIMARY KEY (mission_id, idx),
+    FOREIGN KEY (mission_id, idx) REFERENCES points (mission_id, idx) ON DELETE CASCADE
+) WITHOUT ROWID;
+"""
+
 #: ``_MIGRATIONS[v]`` takes a database from version ``v`` to ``v + 1`` (version 1's text
 #: is frozen: it is what older files were made with).
-_MIGRATIONS: dict[int, str] = {0: _SCHEMA_V1, 1: _SCHEMA_V2}
+_MIGRATIONS: dict[int, str] = {0: _SCHEMA_V1, 1: _SCHEMA_V2, 2: _SCHEMA_V3}
 
 _RESULT_COLUMNS = (
     "state, reached, time_to_margin_s, residual_m, orientation_error_deg, latch_offset_m, "
@@ -354,6 +366,23 @@ class MissionStore:
             ]
             missions = [self._load(cur, i) for i in ids]
         return [m for m in missions if m is not None]
+
+    def inspections(self, mission_id: str) -> builtins.list[dict[str, Any]]:
+        """The inspection records of a mission's points, by point index (JSON forms of
+        :class:`server.inspection.InspectionRecord`; points without a verdict have none).
+
+        Raises:
+            MissionNotFoundError: Unknown id.
+        """
+        with self._tx(write=False) as cur:
+            self._state(cur, mission_id)
+            return [
+                json.loads(row[0])
+                for row in cur.execute(
+                    "SELECT record FROM inspections WHERE mission_id = ? ORDER BY idx",
+                    (mission_id,),
+                )
+            ]
 
     # -- transitions ---------------------------------------------------------------------
 
@@ -440,8 +469,16 @@ class MissionStore:
             self._set_mission(cur, mission_id, MissionState.RUNNING, current_index=idx)
             return self._require(cur, mission_id)
 
-    def record_result(self, mission_id: str, idx: int, result: PointResult) -> Mission:
-        """Store the outcome of point ``idx``.
+    def record_result(
+        self,
+        mission_id: str,
+        idx: int,
+        result: PointResult,
+        *,
+        inspection: dict[str, Any] | None = None,
+    ) -> Mission:
+        """Store the outcome of point ``idx`` (and its inspection record, in the same
+        transaction: :meth:`inspections` reads it back).
 
         Allowed while the mission runs, for a point that is pending (skipped
         without starting) or running; and after :meth:`cancel` for the point that
@@ -466,6 +503,12 @@ class MissionStore:
             alarms = json.dumps(list(result.alarms), allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise MissionError(f"alarms must be JSON-able: {exc}") from None
+        record: str | None = None
+        if inspection is not None:
+            try:
+                record = json.dumps(inspection, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise MissionError(f"the inspection record must be finite JSON: {exc}") from None
         with self._tx() as cur:
             state, current = self._state(cur, mission_id)
             point_state, point_detail = self._point_state(cur, mission_id, idx)
@@ -508,6 +551,11 @@ class MissionStore:
                     idx,
                 ),
             )
+            if record is not None:
+                cur.execute(
+                    "INSERT OR REPLACE INTO inspections (mission_id, idx, record) VALUES (?, ?, ?)",
+                    (mission_id, idx, record),
+                )
             n = self._count_points(cur, mission_id)
             next_index = current if in_flight_at_cancel else min(idx + 1, n)
             self._set_mission(cur, mission_id, state, current_index=next_index)

@@ -430,9 +430,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         0 on success, 2 if the file cannot be reported on.
     """
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if any(a == "--mission" or a.startswith("--mission=") for a in args_in):
+        # ``roboship report --mission ID``: a mission's report from the missions database.
+        from server import inspection_report
+
+        return inspection_report.main(args_in)
     parser = argparse.ArgumentParser(
         prog="roboship report",
-        description="Figures (PNG) of a run recorded by the console (an .mcap file).",
+        description="Figures (PNG) of a run recorded by the console (an .mcap file). "
+        "With --mission ID [--data-dir DIR] [--out DIR]: that mission's report (HTML with "
+        "inline figures, and CSV of its points) from the missions database.",
     )
     parser.add_argument("file", type=Path, help="the recording (run-*.mcap or alarm-*.mcap)")
     parser.add_argument(
@@ -441,7 +449,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="output directory (default: <file without .mcap>-report next to the file)",
     )
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_in)
     file: Path = args.file
     out: Path = args.out if args.out is not None else file.with_name(f"{file.stem}-report")
     try:

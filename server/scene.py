@@ -21,6 +21,10 @@ What is drawn (all in the tank frame, z up, metres):
 * the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
 * after latching, the small stroke's 10 cm reach circle on the wall;
 * the latest proposal: green reachable, red not, grey still being checked;
+* the inspection records of the latest mission (issue 17): one marker per point on its
+  wall, coloured by result (:data:`server.inspection.FINDING_COLOURS`: green latched,
+  grey refused, amber stalled, red faulted); a click on a marker shows its record (a
+  label at the marker and the record in viser's panel);
 * with the global planner (issue 16): the proposal's plan, computed on the verdict
   worker from the measured pose, as a preview — the planned tool path (cyan) and the
   goal configuration as a ghost arm (a semi-transparent copy of the link meshes placed
@@ -69,6 +73,7 @@ from controller.target import (
     Target,
     wall_target,
 )
+from server.inspection import FINDING_COLOURS, InspectionRecord, record_lines
 from server.loop import LoopState, Snapshot
 
 if TYPE_CHECKING:
@@ -128,6 +133,9 @@ PLAN_DONE_COLOUR = (110, 110, 125)
 PLAN_GHOST_OPACITY = 0.22
 #: Points of a drawn path at most (the plan's tool path is resampled to this).
 PATH_DRAW_POINTS = 128
+#: Radius of an inspection marker [m], and how far it stands off its wall [m].
+INSPECTION_MARKER_RADIUS_M = 0.018
+INSPECTION_MARKER_LIFT_M = 0.006
 #: A refusal's reason in the 3D label is cut at this many characters (the page has it all).
 LABEL_REASON_CHARS = 60
 
@@ -705,6 +713,14 @@ class SceneView:
         self._plan_points: FloatArray = np.zeros((0, 3))
         self._plan_split = -1
         self.redraws = 0
+        # Inspection records: set from the mission runner (the event loop), drawn here.
+        self._inspection_lock = threading.Lock()
+        self._inspections: tuple[str | None, dict[int, InspectionRecord]] = (None, {})
+        self._inspections_dirty = threading.Event()
+        #: The markers drawn: point index → (record, viser handle).
+        self.inspection_markers: dict[int, tuple[InspectionRecord, Any]] = {}
+        #: The record last shown by a click on its marker.
+        self.shown_inspection: InspectionRecord | None = None
 
     def _measured_q(self) -> FloatArray | None:
         """The latest snapshot's measured joints [rad] (the verdict worker plans from it)."""
@@ -992,6 +1008,71 @@ class SceneView:
         except InvalidTargetError as exc:
             log.info("3D view click ignored: %s", exc)
 
+    # -------------------------------------------------------------- inspections
+
+    def show_inspections(self, mission_id: str | None, records: list[InspectionRecord]) -> None:
+        """Show these records (one mission's) as markers, replacing those shown; any
+        thread."""
+        with self._inspection_lock:
+            self._inspections = (mission_id, {r.index: r for r in records})
+        self._inspections_dirty.set()
+
+    def add_inspection(self, mission_id: str, record: InspectionRecord) -> None:
+        """Add (or replace) one point's record; a record of another mission than the one
+        shown starts that mission's set. Any thread."""
+        with self._inspection_lock:
+            shown, records = self._inspections
+            records = dict(records) if shown == mission_id else {}
+            records[record.index] = record
+            self._inspections = (mission_id, records)
+        self._inspections_dirty.set()
+
+    def _draw_inspections(self) -> None:
+        with self._inspection_lock:
+            _, records = self._inspections
+        scene = self._server.scene
+        for index in list(self.inspection_markers):
+            old, handle = self.inspection_markers[index]
+            if records.get(index) is not old:
+                handle.remove()
+                del self.inspection_markers[index]
+        for index, record in sorted(records.items()):
+            if index in self.inspection_markers or record.p_world_m is None:
+                continue
+            p = np.asarray(record.p_world_m, dtype=np.float64)
+            n = np.asarray(record.normal_world or (0.0, 0.0, 0.0), dtype=np.float64)
+            handle = scene.add_icosphere(
+                f"/inspections/point_{index}",
+                radius=INSPECTION_MARKER_RADIUS_M,
+                color=FINDING_COLOURS[record.result],
+                position=tuple(float(x) for x in p + INSPECTION_MARKER_LIFT_M * n),
+                cast_shadow=False,
+            )
+            handle.on_click(lambda _event, r=record: self.show_record(r))
+            self.inspection_markers[index] = (record, handle)
+
+    def show_record(self, record: InspectionRecord) -> None:
+        """What a click on a marker does: the record's summary as a label at the marker,
+        the whole record in viser's panel."""
+        self.shown_inspection = record
+        h = self._handles
+        at = np.asarray(record.p_world_m or (0.0, 0.0, 0.0), dtype=np.float64)
+        n = np.asarray(record.normal_world or (0.0, 0.0, 0.0), dtype=np.float64)
+        text = record.summary()
+        if h.get("inspection_label") is None:
+            h["inspection_label"] = self._server.scene.add_label(
+                "/inspections/label", text, font_screen_scale=TOOL_LABEL_SCALE, anchor="top-center"
+            )
+        label = h["inspection_label"]
+        label.text = text
+        label.position = tuple(float(x) for x in at + 0.03 * n)
+        label.visible = True
+        markdown = "\n".join(f"- {line}" for line in record_lines(record))
+        if h.get("inspection_md") is None:
+            h["inspection_md"] = self._server.gui.add_markdown(markdown)
+        else:
+            h["inspection_md"].content = markdown
+
     def _run(self) -> None:
         while not self._stop.is_set():
             t0 = time.monotonic()
@@ -1003,6 +1084,9 @@ class SceneView:
                 if self._proposal_dirty.is_set():
                     self._proposal_dirty.clear()
                     self._draw_proposal(self.proposals.latest())
+                if self._inspections_dirty.is_set():
+                    self._inspections_dirty.clear()
+                    self._draw_inspections()
             except Exception:  # the view must never die or take the console down
                 log.exception("3D view update failed")
             self._stop.wait(max(0.0, self._period_s - (time.monotonic() - t0)))

@@ -403,3 +403,40 @@ class SceneInfo(BaseModel):
 
     viser_url: str | None
     proposal: ProposalModel | None
+
+
+class InspectionRecordInfo(BaseModel):
+    """``GET /api/missions/{id}/inspections``: one point's inspection record
+    (:class:`server.inspection.InspectionRecord`; tank frame, SI units, radians)."""
+
+    version: int
+    index: int
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: list[float] | None = Field(description="the wall point, tank frame [m]")
+    normal_world: list[float] | None = Field(description="the wall's inward normal there")
+    carriage_m: float | None = Field(description="carriage position along the rail [m]")
+    result: Literal["latched", "refused", "stalled", "faulted"]
+    verdict: str = Field(description="the mission runner's verdict: reached, stalled, failed")
+    detail: str
+    q_rad: list[float] | None = Field(description="joint angles J1..J6 at q_at [rad]")
+    q_at: Literal["latch", "verdict"]
+    p_tool_world_m: list[float] | None = Field(description="the tool point at q_at [m]")
+    residual_m: float | None = Field(description="position error when the magnet latched [m]")
+    orientation_error_deg: float | None
+    final_error_m: float | None = Field(description="position error at the verdict [m]")
+    latch_offset_m: float | None
+    within_small_stroke: bool | None
+    time_to_margin_s: float | None
+    time_to_latch_s: float | None
+    duration_s: float
+    stage_s: dict[str, float] = Field(
+        description="time per stage bucket [s]: planning, transit, approach, integrate, "
+        "compliant, dwell, hold"
+    )
+    alarms: list[str]
+    t_start_s: float
+    t_end_s: float
+    started_at: str | None
+    finished_at: str | None

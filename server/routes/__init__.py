@@ -10,6 +10,7 @@
 ``gains``      ``/api/gains`` (GET, PUT)
 ``lease``      ``/api/lease`` (GET, POST, DELETE), ``/take``, ``/heartbeat``
 ``missions``   ``/api/missions``, ``/api/missions/{id}``, ``/{id}/cancel``
+``report``     ``/api/missions/{id}/inspections``, ``/{id}/report`` (HTML), ``/{id}/report.csv``
 ``sim``        ``/api/sim/fault``
 ``schema``     ``/api/schema/state``, ``/api/schema/events`` (the wire's JSON Schemas)
 ``ws``         ``/ws/state`` (``?events=true``)
@@ -30,6 +31,7 @@ from server.routes import (
     lease,
     missions,
     plan,
+    report,
     schema,
     servos,
     setpoint,
@@ -40,7 +42,19 @@ from server.routes import (
 )
 
 api = APIRouter(prefix="/api")
-for _module in (state, setpoint, plan, stops, alarms, servos, gains, sim, lease, missions):
+for _module in (
+    state,
+    setpoint,
+    plan,
+    stops,
+    alarms,
+    servos,
+    gains,
+    sim,
+    lease,
+    missions,
+    report,
+):
     api.include_router(_module.router)
 
 #: Everything the app serves besides the page: the REST API under ``/api`` and the
