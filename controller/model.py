@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -179,8 +179,17 @@ class ArmModel:
         )
 
     def with_base(self, T_world_base: pin.SE3) -> ArmModel:
-        """The same arm mounted at another base placement (a new model)."""
-        return ArmModel.load(self.urdf_path, T_world_base=T_world_base)
+        """The same arm mounted at another base placement (a new model; this one is not
+        modified). A copy re-placed, not a new parse of the URDF: cheap enough for a
+        carriage stop (about a millisecond)."""
+        placement = pin.SE3(T_world_base)
+        delta = placement * self.T_world_base.inverse()
+        model = pin.Model(self.model)
+        model.jointPlacements[1] = delta * model.jointPlacements[1]
+        for frame in model.frames:
+            if frame.parentJoint == 0 and frame.name != "universe":
+                frame.placement = delta * frame.placement
+        return replace(self, model=model, T_world_base=placement)
 
     def create_data(self) -> pin.Data:
         """A fresh ``pin.Data``; each thread must own its own."""

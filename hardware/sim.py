@@ -361,6 +361,8 @@ class SimulatedArm:
             derived from it. ``None`` loads the packaged URDF at the tank's default
             carriage position (or at the origin without a tank).
         config: Simulator parameters.
+        carriage_m: Where the carriage stands on the rail [m] (the robot body's box;
+            ``nominal`` must be mounted there); ``None``: the tank's default position.
     """
 
     def __init__(
@@ -370,13 +372,19 @@ class SimulatedArm:
         tank: Tank | None = None,
         nominal: ArmModel | None = None,
         config: SimConfig | None = None,
+        carriage_m: float | None = None,
     ) -> None:
         self.config = config or SimConfig()
         if nominal is None:
-            base = tank.T_world_base() if tank is not None else pin.SE3.Identity()
+            base = tank.T_world_base(carriage_m) if tank is not None else pin.SE3.Identity()
             nominal = ArmModel.load(T_world_base=base)
         self.nominal = nominal
         self.tank = tank
+        self.carriage_m = (
+            None
+            if tank is None
+            else (tank.carriage.position_m if carriage_m is None else float(carriage_m))
+        )
         self.true_arm = _draw_true_arm(self.config)
         self.model = _build_true_model(nominal, self.config, self.true_arm)
         self._data = self.model.createData()
@@ -942,8 +950,33 @@ class SimulatedArm:
         self._link_names = names
         self._link_radius = np.array([link[1] for link in _LINKS])
         if self.tank is not None:
-            body = self.tank.robot_body()
+            body = self.tank.robot_body(self.carriage_m)
             self._body_center, self._body_half = body.center_m, body.half_extents_m
+
+    def mount_at(self, carriage_m: float) -> None:
+        """Move the arm's base (and the robot body) to ``carriage_m`` [m] along the rail,
+        the joints as they are: what the simulated carriage does once it stands. The
+        carriage drive calls it (:class:`hardware.carriage.SimCarriageDrive`).
+
+        Raises:
+            InvalidTargetError: The position is not finite or off the travel.
+            ValueError: The simulator has no tank.
+        """
+        if self.tank is None:
+            raise ValueError("a simulator without a tank has no carriage")
+        T_new = self.tank.T_world_base(carriage_m)
+        delta = T_new * self.nominal.T_world_base.inverse()
+        self.nominal = self.nominal.with_base(T_new)
+        self.model.jointPlacements[1] = delta * self.model.jointPlacements[1]
+        for frame in self.model.frames:
+            if frame.parentJoint == 0 and frame.name != "universe":
+                frame.placement = delta * frame.placement
+        self._data = self.model.createData()
+        self.carriage_m = float(carriage_m)
+        self._collision_pairs()
+        self._lc_n = 0
+        self._nearest_m = 0.0  # re-check the links against the moved obstacles
+        self._check_collisions()
 
     def _link_broad_phase(self) -> None:
         """Once per servo period: the link-obstacle pairs closer than a margin, each

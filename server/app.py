@@ -30,7 +30,7 @@ from controller.target import wall_target
 from hardware.backend import ArmBackend
 from hardware.clock import Clock, RealTimeClock
 from hardware.sim import SimConfig
-from server.backends import build_backend
+from server.backends import build_backend, build_carriage_drive
 from server.console import Console
 from server.errors import TrustedHosts
 from server.inspection import (
@@ -149,6 +149,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             hardware_file=settings.hardware_file,
             port=settings.port,
             baud=settings.baud,
+            carriage_m=settings.carriage_m,
         )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         planner = (
@@ -171,6 +172,9 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             obstacles=obstacles,
             realtime_priority=settings.realtime_priority,
             planner=planner,
+            tank=tank,
+            carriage=build_carriage_drive(arm_backend, tank, settings.carriage_m),
+            carriage_m=settings.carriage_m,
         )
         # Everything opened is closed whatever fails later, newest first: the loop (park,
         # torque off) before the 3D view, the recorder and the database.
@@ -396,16 +400,17 @@ def _latest_inspections(store: MissionStore) -> tuple[str, list[InspectionRecord
 
 
 def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[PlannedPoint]:
-    data = console.arm.create_data()
+    mount = console.mount()
+    data = mount.arm.create_data()
     planned = []
     for p in points:
         target, error = None, ""
         try:
             # With the planner the loop plans each point from where the arm is when the
             # point's turn comes (its goal branches decide what is collision-free).
-            obstacles = console.obstacles if console.planner is None else None
+            obstacles = mount.obstacles if console.planner is None else None
             target = wall_target(
-                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
+                console.tank, mount.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
             )
         except (InvalidTargetError, UnreachableTargetError) as exc:
             error = str(exc)

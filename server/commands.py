@@ -15,10 +15,13 @@ from server.alarms import AlarmKind, Severity
 
 @dataclass(frozen=True)
 class SetTarget:
-    """Pursue a validated wall setpoint."""
+    """Pursue a validated wall setpoint; ``carriage_m``: the carriage stop it was
+    checked at [m] (refused if the carriage stands elsewhere by the time it arrives;
+    ``None``: not checked against a stop)."""
 
     target: Target
     setpoint_id: str
+    carriage_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,27 @@ class AckAllAlarms:
     """Acknowledge every latched alarm."""
 
 
+@dataclass(frozen=True)
+class Park:
+    """Drop the setpoint and walk the arm to the rest pose (along the last plan's checked
+    path, as the e-stop's park does), then hold it there; refused while latched."""
+
+
+@dataclass(frozen=True)
+class MoveCarriage:
+    """Move the carriage to ``position_m`` [m] along the rail: only with the arm parked
+    and the magnet off (else a ``rejected`` event says why)."""
+
+    position_m: float
+
+
+@dataclass(frozen=True)
+class ConfirmCarriage:
+    """A manual carriage stands at ``position_m`` [m] (the operator says so)."""
+
+    position_m: float
+
+
 Command = (
     SetTarget
     | ClearTarget
@@ -113,4 +137,7 @@ Command = (
     | InjectFault
     | ExternalAlarm
     | AckAllAlarms
+    | Park
+    | MoveCarriage
+    | ConfirmCarriage
 )

@@ -19,9 +19,11 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from controller.avoidance import Obstacles
 from controller.model import ArmModel
+from controller.stand import Stand, StandFinder
 from controller.tank import Tank
 from server.loop import ControlLoop, Snapshot
 from server.missions import MissionStore
+from server.mounting import Mount, mount_at
 from server.planning import Planner
 from server.recorder import Recorder
 from server.scene import SceneView
@@ -59,6 +61,8 @@ class Console:
     setpoint_counter: int = 0
     _frame: tuple[int, str] = (-1, "")
     _counter_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _stand_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _stands: StandFinder | None = field(default=None, repr=False)
 
     def frame(self, snapshot: Snapshot) -> str:
         """The JSON text of a snapshot, serialised once for all WebSocket clients."""
@@ -67,6 +71,23 @@ class Console:
             text = frame_json(snapshot)
             self._frame = (snapshot.seq, text)
         return text
+
+    def mount(self) -> Mount:
+        """Where the arm is mounted now (the loop's, swapped at each carriage stop): the
+        arm model and obstacles every setpoint must be checked with."""
+        mount = self.loop.mount
+        if mount is None:
+            mount = mount_at(self.tank, self.arm, self.settings.carriage_m)
+        return mount
+
+    def where_to_stand(self, wall: str, u_m: float, v_m: float) -> Stand:
+        """Where the carriage must stand for (wall, u, v), nearest the stop it is at
+        (:class:`controller.stand.StandFinder`, one for the console, one caller at a time:
+        route threads wait for each other here, never the loop)."""
+        with self._stand_lock:
+            if self._stands is None:
+                self._stands = StandFinder(self.arm, self.tank, seed=self.settings.seed)
+            return self._stands.find(wall, u_m, v_m, prefer_m=self.mount().carriage_m)
 
     def next_setpoint_id(self) -> str:
         """A new setpoint id (``sp-1``, ``sp-2``, …), distinct whatever thread asks."""

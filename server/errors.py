@@ -235,6 +235,7 @@ PROBLEM_TITLES: dict[str, str] = {
     "loop-not-running": "The loop is stopped",
     "servo-blocked": "A servo cannot hold the arm",
     "stale-proposal": "The proposal is no longer the one confirmed",
+    "carriage": "The carriage cannot move now",
     "not-ready": "The console is not ready yet",
     "internal": "The console failed while answering",
 }

@@ -69,8 +69,10 @@ from controller.stall import (
     integral_clamped,
     stall_step,
 )
+from controller.tank import Tank
 from controller.target import Target
 from hardware.backend import ArmBackend, JointCommand, JointReading, SimControls
+from hardware.carriage import CarriageDrive, CarriageError, CarriageStatus
 from hardware.clock import Clock
 from hardware.errors import CommunicationError
 from hardware.realtime import promote_current_thread
@@ -81,9 +83,12 @@ from server.commands import (
     AckAllAlarms,
     ClearTarget,
     Command,
+    ConfirmCarriage,
     EmergencyStop,
     ExternalAlarm,
     InjectFault,
+    MoveCarriage,
+    Park,
     ProtectiveStop,
     RecoverServo,
     ReleaseLatch,
@@ -97,6 +102,7 @@ from server.guards import (
     recover_group,
     servo_blockers,
 )
+from server.mounting import Mount, mount_at
 from server.planning import Planner, plan_starts_near
 from server.safety import (
     Action,
@@ -301,6 +307,13 @@ class ControlLoop:
             the measured pose first (the arm holds meanwhile, the request runs on the
             planner's thread); a stall verdict is followed by one replan before the loop
             gives up. Without it, the law pursues the setpoint directly (as the report).
+        tank: The compartment; with ``carriage`` the loop can move the carriage.
+        carriage: The carriage drive (:mod:`hardware.carriage`). The loop moves it only
+            with the arm parked (:class:`server.commands.Park`, or after an e-stop's
+            park) and the magnet off; once it stands, the loop re-mounts the arm's
+            model, the obstacles and the planner there (:attr:`mount`).
+        carriage_m: Where the carriage stands at the start [m] (``arm`` must be mounted
+            there); ``None``: the tank's default.
     """
 
     def __init__(
@@ -320,6 +333,9 @@ class ControlLoop:
         obstacles: Obstacles | None = None,
         realtime_priority: int = 0,
         planner: Planner | None = None,
+        tank: Tank | None = None,
+        carriage: CarriageDrive | None = None,
+        carriage_m: float | None = None,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("period_s must be positive")
@@ -392,6 +408,19 @@ class ControlLoop:
         # The last minute of measured periods, summarised once a second (not every tick).
         self._periods = np.zeros(max(int(60.0 / period_s), 1))
         self._period_stats = (0.0, 0.0, 0.0)
+        # The carriage: where the arm is mounted (swapped by this thread, read by all),
+        # the drive, and the park the loop runs while RUNNING (for a carriage move).
+        if carriage is not None and tank is None:
+            raise ValueError("a carriage drive needs the tank")
+        self._tank = tank
+        self._drive = carriage
+        #: Where the arm is mounted now (``None`` without a tank); replaced, never mutated.
+        self.mount: Mount | None = None if tank is None else mount_at(tank, arm, carriage_m)
+        if self.mount is not None:
+            self.arm = self.mount.arm
+        self._carriage_status: CarriageStatus | None = None
+        self._carriage_moving = False
+        self._rest: _Walk | _JointHold | None = None
 
     # --- lifecycle (called from other threads) ---------------------------------------------------
 
@@ -603,6 +632,7 @@ class ControlLoop:
         try:
             self._drain_commands(t)
             self._take_plan(t)
+            self._carriage_tick(t)
             try:
                 reading = self.backend.read()
                 _check_finite(reading)
@@ -674,6 +704,9 @@ class ControlLoop:
             return None
         if hold is Hold.PARK:
             self._walk_tick(t, state)
+            return None
+        if self._rest is not None:
+            self._rest_tick(t, state)
             return None
         assert self._memory is not None
         if (
@@ -923,6 +956,14 @@ class ControlLoop:
         there was one (the e-stop never waits for a planner: that route was planned with
         the setpoint), else straight to the rest pose; ``None`` (and a hold) when a plan
         was followed but the arm is on none of its checked ground."""
+        walk = self._walk_plan(t, state, plan)
+        if isinstance(walk, str):
+            self._dispatch(t, ParkHeld(reason=walk))
+            return None
+        return walk
+
+    def _walk_plan(self, t: float, state: ArmState, plan: _Walk) -> _Walk | str:
+        """:meth:`_start_walk`'s walk, or why there is none."""
         q = np.asarray(state.q_rad, dtype=np.float64)
         if self._escape is None:
             travel = float(np.abs(self._park_q - q).max())
@@ -937,14 +978,10 @@ class ControlLoop:
         followed, memory = self._escape
         route = escape_route(q, followed, memory, gains=self._park_gains, q_park_rad=self._park_q)
         if route is None:
-            self._dispatch(
-                t,
-                ParkHeld(
-                    reason="the arm is on none of the planned setpoint's checked paths, so "
-                    "no collision-free park route is known from here"
-                ),
+            return (
+                "the arm is on none of the planned setpoint's checked paths, so "
+                "no collision-free park route is known from here"
             )
-            return None
         park_memory = start_route(state, route.path, self._park_gains)
         goal = np.array(route.path.q_end_rad)
         duration = park_memory.route_remaining_s  # the start blend and the slow-down included
@@ -967,6 +1004,10 @@ class ControlLoop:
         self._safety, actions = transition(self._safety, event)
         if self._safety.hold is Hold.LAW or self._safety.hold is Hold.TORQUE_OFF:
             self._plan = None
+        if self._safety.hold is not Hold.LAW:
+            self._rest = None
+        elif isinstance(event, StopAsked) and isinstance(self._rest, _Walk):
+            self._rest = _JointHold()  # a protective stop holds: the park stops where it is
         if self._safety.state is not LoopState.ESTOP_PARKING:
             self._park_info = None
         for action in actions:
@@ -991,6 +1032,7 @@ class ControlLoop:
             assert reading is not None, "a re-seed needs the measured pose"
             self._memory = initial_memory(self.arm, self._data, _state(reading))
             self._magnet = bool(reading.magnet_on)
+            self._rest = None
             self._stage_change(t, Stage.HOLD, self._safety.reason)
         elif isinstance(action, LawStops):
             if self._memory is not None and self._memory.stage is not Stage.HOLD:
@@ -1072,6 +1114,18 @@ class ControlLoop:
                 if not moving_allowed
                 else _blocked_text(self._blockers)
             )
+            if not refusal and self._carriage_moving:
+                refusal = "the carriage is moving: the arm stays parked until it stands"
+            if (
+                not refusal
+                and command.carriage_m is not None
+                and self.mount is not None
+                and abs(command.carriage_m - self.mount.carriage_m) > 1e-6
+            ):
+                refusal = (
+                    f"the setpoint was checked at carriage {command.carriage_m:.2f} m but the "
+                    f"carriage stands at {self.mount.carriage_m:.2f} m: send it again"
+                )
             if refusal:
                 self._event(
                     {
@@ -1085,6 +1139,7 @@ class ControlLoop:
             self._clear_verdict(t)
             self._drop_pending("a new setpoint came")
             self._replanned = False
+            self._leave_rest()
             self._pursue(t, command.target, command.setpoint_id)
         elif isinstance(command, ClearTarget):
             self._clear_verdict(t)
@@ -1095,7 +1150,22 @@ class ControlLoop:
         elif isinstance(command, EmergencyStop):
             self._estop(command.reason)
         elif isinstance(command, Resume):
-            self._resume(t)
+            if self._carriage_moving:
+                self._reject("resume", "the carriage is moving: resume once it stands")
+            else:
+                self._resume(t)
+        elif isinstance(command, Park):
+            self._park(t)
+        elif isinstance(command, MoveCarriage):
+            self._move_carriage(t, command.position_m)
+        elif isinstance(command, ConfirmCarriage):
+            if self._drive is None:
+                self._reject("carriage", "this console has no carriage drive")
+            else:
+                try:
+                    self._drive.confirm(command.position_m)
+                except CarriageError as exc:
+                    self._reject("carriage", str(exc))
         elif isinstance(command, ReleaseLatch):
             if self._memory is not None and self._memory.stage is Stage.COMPLIANT:
                 self._memory, transition = release(self._memory, t, command.by)
@@ -1279,11 +1349,176 @@ class ControlLoop:
             self._stall_hold = False
         self._target, self._setpoint_id = planned, pending.setpoint_id
 
+    # --- the park for a carriage move, and the carriage -----------------------------------------
+
+    def _park(self, t: float) -> None:
+        """:class:`Park`: drop the setpoint, walk to the rest pose, hold there."""
+        if self._state is LoopState.ESTOPPED and self._safety.hold is Hold.TORQUE_OFF:
+            return  # parked by the e-stop already
+        if self._state is not LoopState.RUNNING:
+            self._reject("park", f"loop is {self._state.value}: resume first")
+            return
+        if self._latched():
+            self._reject("park", "latched on the wall: release the latch first")
+            return
+        if self._rest is not None:
+            return
+        self._clear_verdict(t)
+        self._drop_pending("the arm is parking")
+        self._target, self._setpoint_id = None, None
+        self._rest = _Walk()
+        self._stage_change(t, Stage.HOLD, "parking: walking to the rest pose")
+
+    def _leave_rest(self) -> None:
+        """A setpoint after a park: the law takes over from the measured pose."""
+        if self._rest is None:
+            return
+        self._rest = None
+        if self._last_reading is not None:
+            self._memory = initial_memory(self.arm, self._data, _state(self._last_reading))
+
+    def _rest_tick(self, t: float, state: ArmState) -> None:
+        """One tick of the park asked for while running: the e-stop's walk (along the last
+        plan's checked route if there was one), then a joint hold at the rest pose."""
+        plan = self._rest
+        if isinstance(plan, _JointHold):
+            self._rest = self._joint_hold(state, plan)
+            return
+        assert isinstance(plan, _Walk)
+        if plan.memory is None:
+            walk = self._walk_plan(t, state, plan)
+            if isinstance(walk, str):
+                self._reject("park", f"cannot park: {walk}; holding here")
+                self._rest = _JointHold()
+                return
+            plan = walk
+        elif t > plan.deadline_s:
+            self._reject("park", "the park did not arrive in time (blocked?); holding here")
+            self._rest = _JointHold()
+            return
+        assert plan.memory is not None
+        command, memory, parked = park_step(
+            self.arm,
+            self._data,
+            state,
+            self._park_q,
+            self._park_gains,
+            plan.memory,
+            self._gains.torque_limit_nm,
+        )
+        self._send(command)
+        if parked and not plan.route_parks:
+            self._reject(
+                "park",
+                "retreated along the planned path; it has no collision-free path from there "
+                "to the rest pose: holding here",
+            )
+        self._rest = _JointHold() if parked else replace(plan, memory=memory)
+
+    def _unparked(self) -> str:
+        """Why the carriage may not move now (``""``: the arm is parked, the magnet off)."""
+        reading = self._last_reading
+        if reading is None:
+            return "no joint reading yet"
+        if self._magnet or bool(reading.magnet_on):
+            return "the magnet is on: release the latch and park the arm first"
+        if self._target is not None or self._pending is not None:
+            return "a setpoint is pursued: park the arm first"
+        state, hold = self._state, self._safety.hold
+        if state is LoopState.ESTOPPED and hold is Hold.TORQUE_OFF:
+            pass  # the e-stop parked the arm
+        elif state in (LoopState.RUNNING, LoopState.PROTECTIVE_STOP):
+            if not isinstance(self._rest, _JointHold):
+                return "the arm is not parked: park it first"
+        else:
+            return f"the loop is {state.value}: the carriage moves only with the arm parked"
+        off = np.abs(np.asarray(reading.q_rad) - self._park_q)
+        if float(off.max()) > self._park_gains.tolerance_rad:
+            worst = int(np.argmax(off))
+            return (
+                f"the arm is not at the rest pose (J{worst + 1} "
+                f"{np.degrees(off[worst]):.0f}° off): park it first"
+            )
+        return ""
+
+    def _move_carriage(self, t: float, position_m: float) -> None:
+        if self._drive is None or self._tank is None:
+            self._reject("carriage", "this console has no carriage drive")
+            return
+        if self._carriage_moving:
+            self._reject("carriage", "the carriage is already moving")
+            return
+        why = self._unparked()
+        if why:
+            self._reject("carriage", f"the carriage cannot move: {why}")
+            return
+        try:
+            self._drive.start(position_m, t)
+        except CarriageError as exc:
+            self._reject("carriage", str(exc))
+            return
+        self._carriage_moving = True
+        self._carriage_status = self._drive.poll(t)
+
+    def _carriage_tick(self, t: float) -> None:
+        """Poll the drive; once the carriage stands after a move, re-mount everything at the
+        new stop. A move that finds the arm unparked (it cannot, by the refusals above)
+        stops the carriage and the arm."""
+        if self._drive is None:
+            return
+        status = self._drive.poll(t)
+        why = self._unparked() if self._carriage_moving and status.moving else ""
+        if why and self._state is LoopState.RUNNING:
+            self._drive.halt(t)
+            self._protective_stop(f"the arm left its park while the carriage moved: {why}")
+            status = self._drive.poll(t)
+        self._carriage_status = status
+        if self._carriage_moving and not status.moving:
+            self._carriage_moving = False
+            self._remount(t, status.position_m)
+
+    def _remount(self, t: float, carriage_m: float) -> None:
+        """The arm's mounting at ``carriage_m``: the model, the obstacles, the planner's
+        collision model; the simulator's base moved with its drive."""
+        assert self._tank is not None
+        if self.mount is not None and abs(self.mount.carriage_m - carriage_m) < 1e-9:
+            return
+        mount = mount_at(self._tank, self.arm, carriage_m)
+        self.arm = mount.arm
+        self._data = mount.arm.create_data()
+        if self._obstacles is not None:
+            self._obstacles = mount.obstacles
+        self._escape = None  # the last plan was checked at the old stop
+        if self.planner is not None:
+            self.planner.set_carriage(carriage_m)
+        if self._last_reading is not None:
+            self._memory = initial_memory(self.arm, self._data, _state(self._last_reading))
+        self.mount = mount
+        log.info("carriage at %.3f m: model, obstacles and planner re-mounted", carriage_m)
+        self._event({"type": "loop", "state": self._state.value, "reason": self._reason})
+
+    def _carriage_info(self) -> dict[str, Any] | None:
+        status = self._carriage_status
+        if self._drive is None or status is None:
+            return None
+        return {
+            "position_m": round(status.position_m, 4),
+            "target_m": round(status.target_m, 4),
+            "moving": self._carriage_moving,
+            "awaiting": status.awaiting,
+            "parked": not self._unparked(),
+            "drive": self._drive.kind,
+        }
+
     def _protective_stop(self, reason: str) -> None:
+        if self._drive is not None and self._carriage_moving:
+            self._drive.halt(self.clock.now())
         latched = self._memory is not None and self._memory.stage is Stage.COMPLIANT
         self._dispatch(self.clock.now(), StopAsked(reason=reason, latched=latched))
 
     def _estop(self, reason: str) -> None:
+        if self._drive is not None and self._carriage_moving:
+            self._drive.halt(self.clock.now())
         self._dispatch(self.clock.now(), EstopAsked(reason=reason, latched=self._latched()))
 
     def _resume(self, t: float) -> None:
@@ -1471,6 +1706,8 @@ class ControlLoop:
             planning=None
             if self._pending is None
             else {**self._pending.about(), "since_s": round(self._pending.t_s, 3)},
+            carriage_m=None if self.mount is None else self.mount.carriage_m,
+            carriage=self._carriage_info(),
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:
@@ -1497,6 +1734,9 @@ _VERBS: dict[type, str] = {
     InjectFault: "inject",
     AckAlarm: "ack",
     ReleaseLatch: "release",
+    Park: "park",
+    MoveCarriage: "carriage",
+    ConfirmCarriage: "carriage",
 }
 
 

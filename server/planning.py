@@ -91,6 +91,12 @@ def _start_worker(
     _WORKER = Planner(arm, tank, carriage_m, time_budget_s=time_budget_s, seed=seed, limits=limits)
 
 
+def _remount_in_worker(carriage_m: float) -> float:
+    assert _WORKER is not None, "the planner process was not initialised"
+    _WORKER._remount(carriage_m)
+    return carriage_m
+
+
 def _plan_in_worker(
     target: Target, q_start_rad: FloatArray, exclude_branches: tuple[str, ...]
 ) -> Target:
@@ -144,6 +150,8 @@ class Planner:
         from controller.collision import CollisionModel
 
         self.collision = CollisionModel.build(arm, tank, carriage_m)
+        #: The carriage stop the planner plans for [m] (the latest asked for).
+        self.carriage_m = self.collision.carriage_m
         self._executor: Executor
         if process:
             self._executor = ProcessPoolExecutor(
@@ -177,12 +185,37 @@ class Planner:
             self._started.result(timeout=timeout_s)
 
     def _datas(self) -> tuple[pin.Data, CollisionData]:
-        """This thread's ``pin.Data`` and collision data (each thread owns its own)."""
+        """This thread's ``pin.Data`` and collision data (each thread owns its own), for
+        the current mounting."""
         datas = getattr(self._local, "datas", None)
-        if datas is None:
-            datas = (self.arm.create_data(), self.collision.create_data())
+        if datas is None or datas[0] is not self.collision:
+            datas = (self.collision, self.arm.create_data(), self.collision.create_data())
             self._local.datas = datas
-        return datas
+        return datas[1], datas[2]
+
+    def _remount(self, carriage_m: float) -> None:
+        """Re-build the arm's mounting and the collision model at ``carriage_m`` [m] (on
+        the worker: requests queued before it plan at the old stop, after it at the new)."""
+        from controller.collision import CollisionModel
+
+        arm = self.arm.with_base(self.tank.T_world_base(carriage_m))
+        collision = CollisionModel.build(arm, self.tank, carriage_m)
+        self.arm, self.collision = arm, collision
+
+    def set_carriage(self, carriage_m: float) -> Future[float]:
+        """Plan for the carriage at ``carriage_m`` [m] from now on: the worker re-mounts
+        before the next request (never waited for on the caller's thread)."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        self.carriage_m = float(carriage_m)
+        if self.process:
+            return self._executor.submit(_remount_in_worker, float(carriage_m))
+
+        def remount() -> float:
+            self._remount(float(carriage_m))
+            return float(carriage_m)
+
+        return self._executor.submit(remount)
 
     def plan(
         self,

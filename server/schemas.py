@@ -440,3 +440,37 @@ class InspectionRecordInfo(BaseModel):
     t_end_s: float
     started_at: str | None
     finished_at: str | None
+
+
+class CarriageRequest(_Strict):
+    """``POST /api/carriage`` (move it) and ``POST /api/carriage/confirm`` (a manual
+    carriage stands here): a position along the rail."""
+
+    position_m: Finite = Field(description="carriage position along the rail from its start [m]")
+
+
+class CarriageAccepted(BaseModel):
+    """``202``: the loop moves the carriage (once it stands, the arm is re-mounted there)."""
+
+    accepted: bool = True
+    command: str
+    from_m: float = Field(description="where the carriage stands now [m]")
+    position_m: float = Field(description="where it goes [m]")
+    estimated_s: float | None = Field(
+        description="the move's estimated duration [s] (null: a manual carriage)"
+    )
+
+
+class StandAnswer(BaseModel):
+    """``GET /api/carriage/stand``: where the carriage must stand to reach a wall point."""
+
+    wall: str
+    u_m: float
+    v_m: float
+    carriage_m: float | None = Field(
+        description="the stop nearest the current one with a collision-free plan [m] "
+        "(null: none along the travel)"
+    )
+    here_m: float = Field(description="where the carriage stands now [m]")
+    tried_m: list[float] = Field(description="the stops tried, in order [m]")
+    reason: str = Field(description="why no stop reaches it (empty when one does)")

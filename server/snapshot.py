@@ -83,6 +83,12 @@ class Snapshot:
             (``setpoint`` or ``replan``), ``wall``, ``u_m``, ``v_m``, ``since_s`` (loop
             clock); the arm holds meanwhile. The plan itself, once there, is
             ``target.plan``.
+        carriage_m: Where the arm is mounted now [m along the rail]: the stop the model,
+            the obstacles and the planner are built for (during a move: the stop it left).
+        carriage: The carriage: ``position_m`` (now, also while moving), ``target_m``,
+            ``moving``, ``awaiting`` (what a manual drive asks the operator), ``parked``
+            (the arm at the rest pose with the magnet off: a move may start), ``drive``
+            (``sim`` or ``manual``); ``None`` without a carriage drive.
     """
 
     seq: int
@@ -107,3 +113,5 @@ class Snapshot:
     park: dict[str, Any] | None = None
     stalled: dict[str, Any] | None = None
     planning: dict[str, Any] | None = None
+    carriage_m: float | None = None
+    carriage: dict[str, Any] | None = None

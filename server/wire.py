@@ -269,6 +269,19 @@ class Planning(_Wire):
     since_s: float = Field(description="When it was asked [s, loop clock]")
 
 
+class Carriage(_Wire):
+    """``carriage``: the carriage on the rail and whether it may move."""
+
+    position_m: float = Field(description="Where it is along the rail now, also moving [m]")
+    target_m: float = Field(description="Where it was sent [m] (its position at rest)")
+    moving: bool = Field(description="A move is under way (the arm stays parked)")
+    awaiting: str = Field(description='What a manual drive asks the operator ("" if nothing)')
+    parked: bool = Field(
+        description="The arm is at the rest pose with the magnet off: a move may start"
+    )
+    drive: Literal["sim", "manual"] = Field(description="The simulator's drive, or by hand")
+
+
 class PlanProgress(PlanSummary):
     """``plan``: the plan of the setpoint pursued, and how far along it the arm is."""
 
@@ -312,6 +325,13 @@ class StateFrame(_Wire):
     )
     plan: PlanProgress | None = Field(
         description="The global plan of the setpoint pursued, or null (no planner, none)"
+    )
+    carriage_m: float | None = Field(
+        description="Where the arm is mounted [m along the rail]: the stop the model, "
+        "obstacles and planner are built for (null: no tank given to the loop)",
+    )
+    carriage: Carriage | None = Field(
+        description="The carriage drive's state (null: no carriage drive)"
     )
     alarms: list[Alarm] = Field(description="Latched alarms")
     collisions: list[Collision] = Field(description="Simulator contacts now")
@@ -454,6 +474,8 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
         stalled=None if s.stalled is None else StalledVerdict(**s.stalled),
         planning=None if s.planning is None else Planning(**s.planning),
         plan=None if tgt is None or tgt.plan is None else _plan_progress(tgt.plan, d),
+        carriage_m=None if s.carriage_m is None else round(s.carriage_m, 4),
+        carriage=None if s.carriage is None else Carriage(**s.carriage),
         alarms=[Alarm(**a) for a in s.alarms],
         collisions=[Collision(**c) for c in s.collisions],
         q_rad=None if r is None else _round(r.q_rad),
@@ -524,7 +546,8 @@ class RejectedEvent(_EventBase):
 
     type: Literal["rejected"]
     command: str = Field(
-        description="``setpoint``, ``resume``, ``recover``, ``inject``, ``ack``; or the "
+        description="``setpoint``, ``resume``, ``recover``, ``inject``, ``ack``, ``park``, "
+        "``carriage``; or the "
         "command's class name (``Resume``, ``RecoverServo``) when the bus did not answer"
     )
     reason: str = Field(description="Why, for an operator")

@@ -5,6 +5,7 @@
 ``setpoint``   ``/api/setpoint`` (POST, DELETE)
 ``plan``       ``/api/plan`` (GET: preview a global plan; nothing moves)
 ``stops``      ``/api/stop``, ``/api/estop``, ``/api/resume``, ``/api/release``
+``carriage``   ``/api/carriage``, ``/api/carriage/confirm``, ``/api/park``, ``/api/carriage/stand``
 ``alarms``     ``/api/alarms``, ``/api/alarms/ack``, ``/api/alarms/{id}/ack``
 ``servos``     ``/api/servos/{servo}/recover``
 ``gains``      ``/api/gains`` (GET, PUT)
@@ -27,6 +28,7 @@ from fastapi import APIRouter
 
 from server.routes import (
     alarms,
+    carriage,
     gains,
     lease,
     missions,
@@ -47,6 +49,7 @@ for _module in (
     setpoint,
     plan,
     stops,
+    carriage,
     alarms,
     servos,
     gains,

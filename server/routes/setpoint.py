@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
+from controller.errors import UnreachableTargetError
+from controller.stand import refusal_with_stand
 from controller.target import point_target, wall_target
 from server.console import Console, Controlling
 from server.errors import ApiProblem
@@ -40,39 +42,43 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
     refuse_if_blocked(console, "no setpoint")
     if body.proposal_id is not None:
         _check_proposal(console, body)
-    data = console.arm.create_data()
+    mount = console.mount()  # the arm as it is mounted at this carriage stop
+    data = mount.arm.create_data()
     # With the planner, the goal branches and the path decide what is collision-free (every
     # IK branch, not the few poses the target check tries); without it, the target check.
-    obstacles = console.obstacles if console.planner is None else None
-    if body.wall is not None:
-        assert body.u_m is not None and body.v_m is not None
-        target = wall_target(
-            console.tank,
-            console.arm,
-            data,
-            body.wall,
-            body.u_m,
-            body.v_m,
-            standoff_m=body.standoff_m,
-            obstacles=obstacles,
-        )
-    else:
-        assert body.p_world_m is not None
-        target = point_target(
-            console.tank,
-            console.arm,
-            data,
-            body.p_world_m,
-            body.normal,
-            standoff_m=body.standoff_m,
-            obstacles=obstacles,
-        )
-    if console.planner is not None:
-        # Proved feasible before anything moves: a goal branch and a collision-free path
-        # from the measured pose, or 422 with the reason. (Planned on the planner's thread.)
-        target = console.planner.plan_waiting(target, measured_q(console))
+    obstacles = mount.obstacles if console.planner is None else None
+    try:
+        if body.wall is not None:
+            assert body.u_m is not None and body.v_m is not None
+            target = wall_target(
+                console.tank,
+                mount.arm,
+                data,
+                body.wall,
+                body.u_m,
+                body.v_m,
+                standoff_m=body.standoff_m,
+                obstacles=obstacles,
+            )
+        else:
+            assert body.p_world_m is not None
+            target = point_target(
+                console.tank,
+                mount.arm,
+                data,
+                body.p_world_m,
+                body.normal,
+                standoff_m=body.standoff_m,
+                obstacles=obstacles,
+            )
+        if console.planner is not None:
+            # Proved feasible before anything moves: a goal branch and a collision-free
+            # path from the measured pose, or 422 with the reason (on the planner's thread).
+            target = console.planner.plan_waiting(target, measured_q(console))
+    except UnreachableTargetError as exc:
+        raise _with_stand(console, body, exc, mount.carriage_m) from None
     sp = console.next_setpoint_id()
-    console.loop.submit(SetTarget(target=target, setpoint_id=sp))
+    console.loop.submit(SetTarget(target=target, setpoint_id=sp, carriage_m=mount.carriage_m))
     return SetpointAccepted(
         id=sp,
         wall=target.wall,
@@ -81,6 +87,21 @@ def post_setpoint(body: SetpointRequest, console: Controlling) -> SetpointAccept
         p_world_m=as_list(target.p_wall_world_m),
         normal_world=as_list(target.normal_world),
         plan=None if target.plan is None else PlanSummary(**target.plan.summary()),  # type: ignore[arg-type]
+    )
+
+
+def _with_stand(
+    console: Console, body: SetpointRequest, exc: UnreachableTargetError, here_m: float
+) -> UnreachableTargetError:
+    """The refusal at this stop, naming the nearest carriage stop that reaches the wall
+    point ("reachable from carriage 1.65 m"), if the console has a carriage."""
+    if body.wall is None or body.u_m is None or body.v_m is None or console.loop.mount is None:
+        return exc
+    stand = console.where_to_stand(body.wall, body.u_m, body.v_m)
+    return UnreachableTargetError(
+        refusal_with_stand(exc.reason, stand, here_m),
+        residual_m=exc.residual_m,
+        residual_rad=exc.residual_rad,
     )
 
 

@@ -91,6 +91,8 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
         # Since issue 16 (the global planner):
         "planning": s.planning,
         "plan": None if tgt is None or tgt.plan is None else _legacy_plan(s),
+        "carriage_m": None if s.carriage_m is None else round(s.carriage_m, 4),
+        "carriage": s.carriage,
         "alarms": list(s.alarms),
         "collisions": list(s.collisions),
         "q_rad": None if r is None else _round(r.q_rad),
