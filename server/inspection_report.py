@@ -147,7 +147,7 @@ def render_csv(records: Sequence[InspectionRecord]) -> str:
 
 def _wall_maps_svg(tank: Tank, records: Sequence[InspectionRecord]) -> str:
     """Each wall seen from inside, its openings, the points on it numbered and coloured."""
-    pad, gap, title_h = 14.0, 24.0, 18.0
+    pad, gap, title_h, min_col_px = 14.0, 24.0, 34.0, 150.0
     cells = []
     for wall in tank.walls:
         w = wall.size_u_m * WALL_SCALE_PX
@@ -156,7 +156,7 @@ def _wall_maps_svg(tank: Tank, records: Sequence[InspectionRecord]) -> str:
     per_row = 3
     rows = [cells[i : i + per_row] for i in range(0, len(cells), per_row)]
     col_w = [
-        max((c[1] for c in (row[i] for row in rows if i < len(row))), default=0.0)
+        max([min_col_px, *(row[i][1] for row in rows if i < len(row))])  # a title fits
         for i in range(per_row)
     ]
     row_h = [max(c[2] for c in row) for row in rows]
@@ -176,8 +176,10 @@ def _wall_maps_svg(tank: Tank, records: Sequence[InspectionRecord]) -> str:
             parts.append(
                 f'<g class="wall" data-wall="{html.escape(wall.name)}">'
                 f'<text x="{x0:.1f}" y="{y0 + 12:.1f}" class="wall-title">'
-                f"{html.escape(wall.name.replace('_', ' '))} "
-                f"({wall.size_u_m:g} × {wall.size_v_m:g} m, {len(on_wall)} points)</text>"
+                f"{html.escape(wall.name.replace('_', ' '))}</text>"
+                f'<text x="{x0:.1f}" y="{y0 + 26:.1f}" class="axis">'
+                f"{wall.size_u_m:g} × {wall.size_v_m:g} m · {len(on_wall)} "
+                f"point{'' if len(on_wall) == 1 else 's'}</text>"
                 f'<rect x="{x0:.1f}" y="{top:.1f}" width="{w:.1f}" height="{h:.1f}" '
                 'fill="#eef1f4" stroke="#5a6470"/>'
             )
@@ -270,7 +272,7 @@ def _residuals_svg(records: Sequence[InspectionRecord]) -> str:
     """The residual error at the latch per latched point, against the 2 cm margin."""
     left, top, plot_h, bar_w, gap = 54.0, 16.0, 160.0, 22.0, 10.0
     n = max(len(records), 1)
-    width = left + n * (bar_w + gap) + 20.0
+    width = max(360.0, left + n * (bar_w + gap) + 20.0)
     height = top + plot_h + 40.0
     top_mm = 1000.0 * MARGIN_POSITION_M * 1.25
     worst = max((r.residual_m or 0.0 for r in records), default=0.0)
@@ -320,8 +322,8 @@ def _residuals_svg(records: Sequence[InspectionRecord]) -> str:
             f"{mm:.1f} mm at the latch</title></rect>"
         )
     parts.append(
-        f'<text x="{left}" y="{height - 6:.0f}" class="axis">point (letters: no latch — '
-        "r refused, s stalled, f faulted)</text></svg>"
+        f'<text x="{left}" y="{height - 6:.0f}" class="axis">point; no latch: r refused, '
+        "s stalled, f faulted</text></svg>"
     )
     return "".join(parts)
 
@@ -333,14 +335,14 @@ body { font: 14px/1.4 system-ui, sans-serif; margin: 24px; color: #1d2125; }
 h1 { font-size: 20px; margin: 0 0 4px; } h2 { font-size: 16px; margin: 22px 0 8px; }
 .muted { color: #5a6470; } .figure { display: block; margin: 6px 0 14px; max-width: 100%; }
 .axis, .marker-label { font: 11px system-ui, sans-serif; fill: #3a4148; }
-.wall-title { font: 12px system-ui, sans-serif; fill: #1d2125; }
+.wall-title { font: 600 12px system-ui, sans-serif; fill: #1d2125; }
 table { border-collapse: collapse; font-size: 12px; } th, td { border: 1px solid #ccd2d8;
 padding: 3px 6px; vertical-align: top; text-align: left; } th { background: #eef1f4; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
 .result { display: inline-block; padding: 0 6px; border-radius: 3px; color: #fff; }
 .legend span { margin-right: 14px; } .swatch { display: inline-block; width: 10px;
 height: 10px; margin-right: 4px; border-radius: 50%; }
-ul.record { margin: 0; padding-left: 16px; }
+ul.record { margin: 0 0 8px; padding-left: 0; list-style: none; }
 """
 
 

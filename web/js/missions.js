@@ -3,6 +3,7 @@
 
 import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
+import { showFindings } from "./results.js";
 import { formPoint, tank, wallOptions } from "./setpoint.js";
 
 const $ = (id) => document.getElementById(id);
@@ -60,7 +61,13 @@ function progress(m) {
   return `${reached}/${n} reached${failed ? `, ${failed} failed` : ""}`;
 }
 
+let listKey = "";
+
 function renderList(missions) {
+  // Rebuilt only when something shown changed: a row is not replaced under the pointer.
+  const key = JSON.stringify([selectedId, missions.slice(0, 20).map((m) => [m.id, m.name, m.state, progress(m)])]);
+  if (key === listKey) return;
+  listKey = key;
   const body = $("mission-list").tBodies[0];
   body.textContent = "";
   if (!missions.length) {
@@ -179,6 +186,7 @@ async function refreshSelected() {
     const m = await api.get(`/api/missions/${encodeURIComponent(id)}`);
     if (id !== selectedId) return;
     renderDetail(m);
+    showFindings(m);
     selectedTerminalSeen = TERMINAL.has(m.state);
   } catch (err) {
     if (err.status === 404) {
