@@ -25,7 +25,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from controller.collision import CollisionData, CollisionModel
-from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.errors import UnreachableTargetError
 from controller.goals import goal_configurations
 from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
@@ -36,7 +36,7 @@ from controller.target import Target, wall_target
 FloatArray = npt.NDArray[np.float64]
 
 #: Spacing of the carriage stops searched along the travel [m].
-STAND_STEP_M = 0.05
+STAND_STEP_M = 0.1
 #: Margin on the sampled reach of the arm before a stop is skipped unseen [m].
 REACH_MARGIN_M = 0.05
 
@@ -297,11 +297,113 @@ def refusal_with_stand(message: str, stand: Stand, here_m: float) -> str:
     return f"{message}; reachable from carriage {stand.carriage_m:.2f} m"
 
 
-__all__ = [
-    "STAND_STEP_M",
-    "InvalidTargetError",
-    "Stand",
-    "StandFinder",
-    "refusal_with_stand",
-    "travel_stops",
-]
+# --- missions by stop ------------------------------------------------------------------------
+
+#: A point is tried from another point's stop within this distance along the rail [m].
+GROUP_WINDOW_M = 0.5
+
+
+@dataclass(frozen=True, kw_only=True)
+class StopPlan:
+    """A mission's points grouped by carriage stop.
+
+    Attributes:
+        stops_m: The stops in visiting order [m].
+        stop_of: Per point (mission order): its stop [m], or ``None`` when no stop
+            reaches it.
+        order: The points' indices in visiting order (stop by stop; within a stop, the
+            mission's order); the refused ones are not in it.
+        reasons: Per point: why no stop reaches it, else ``""``.
+        plan_time_s: Per point: the estimated time of its planned transit and approach
+            from the rest pose at its stop [s] (``None`` for a refused point).
+        start_m: Where the carriage stood when the plan was made [m].
+        moves: Carriage moves (a first stop where it stands is no move).
+        travel_m: Carriage travel over the mission [m].
+    """
+
+    stops_m: tuple[float, ...]
+    stop_of: tuple[float | None, ...]
+    order: tuple[int, ...]
+    reasons: tuple[str, ...]
+    plan_time_s: tuple[float | None, ...]
+    start_m: float
+    moves: int
+    travel_m: float
+
+    def points_at(self, stop_m: float) -> tuple[int, ...]:
+        """The points visited at ``stop_m``, in visiting order."""
+        return tuple(i for i in self.order if self.stop_of[i] == stop_m)
+
+
+def plan_stops(
+    finder: StandFinder,
+    points: Sequence[tuple[str, float, float]],
+    start_m: float,
+    *,
+    window_m: float = GROUP_WINDOW_M,
+) -> StopPlan:
+    """Group ``points`` (wall, u, v) by carriage stop: fewest moves, then shortest travel.
+
+    Each point's own stop is where :meth:`StandFinder.find` plans it from (nearest the
+    point). Those stops are the candidates; a point is also covered by another candidate
+    within ``window_m`` whose goal check passes for it (the loop plans it from the
+    measured pose when its turn comes). A greedy cover picks the stop that serves the most
+    points not yet served (ties: nearest the start), then each point goes to the chosen
+    stop that serves it nearest its own; the stops are visited in one sweep along the rail
+    from the end nearer ``start_m`` (for stops on a line, the shortest travel that visits
+    them all).
+
+    Raises:
+        InvalidTargetError: A point is not on its wall.
+    """
+    stands = [finder.find(w, u, v) for w, u, v in points]
+    own = [s.carriage_m for s in stands]
+    candidates = sorted({c for c in own if c is not None})
+    serves: dict[float, set[int]] = {c: set() for c in candidates}
+    for i, (w, u, v) in enumerate(points):
+        mine = own[i]
+        if mine is None:
+            continue
+        for c in candidates:
+            if c == mine or (
+                abs(c - mine) <= window_m + 1e-9 and finder.goal_ok(c, w, u, v) is not None
+            ):
+                serves[c].add(i)
+    chosen: list[float] = []
+    todo = {i for i, c in enumerate(own) if c is not None}
+    while todo:
+        best = max(candidates, key=lambda c: (len(serves[c] & todo), -abs(c - start_m)))
+        chosen.append(best)
+        todo -= serves[best]
+    stop_of: list[float | None] = []
+    for i, mine in enumerate(own):
+        if mine is None:
+            stop_of.append(None)
+            continue
+        stop_of.append(min((c for c in chosen if i in serves[c]), key=lambda c: abs(c - mine)))
+    used = sorted({c for c in stop_of if c is not None})
+    if used and abs(used[-1] - start_m) < abs(used[0] - start_m):
+        used.reverse()
+    order = tuple(i for c in used for i in range(len(points)) if stop_of[i] == c)
+    travel = 0.0
+    here = start_m
+    moves = 0
+    for c in used:
+        if abs(c - here) > 1e-9:
+            moves += 1
+            travel += abs(c - here)
+            here = c
+    plan_time = tuple(
+        None if s.target is None or s.target.plan is None else s.target.plan.estimated_time_s
+        for s in stands
+    )
+    return StopPlan(
+        stops_m=tuple(used),
+        stop_of=tuple(stop_of),
+        order=order,
+        reasons=tuple(s.reason if s.carriage_m is None else "" for s in stands),
+        plan_time_s=plan_time,
+        start_m=float(start_m),
+        moves=moves,
+        travel_m=round(travel, 6),
+    )

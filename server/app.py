@@ -42,6 +42,7 @@ from server.inspection import (
 from server.loop import ControlLoop, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
+from server.mounting import mount_at
 from server.paths import web_dir
 from server.planning import Planner
 from server.recorder import Recorder
@@ -337,9 +338,12 @@ async def _mission_runner(console: Console) -> None:
         if mission is None or mission_id in console.cancelled:
             continue
         await asyncio.to_thread(console.store.start, mission_id)
-        # IK and the obstacle check for every point, once, off the event loop.
-        planned = await asyncio.to_thread(_plan_points, console, mission.points)
-        run = MissionRun(planned, setpoint_prefix=f"{mission_id}-{console.next_setpoint_id()}")
+        # IK and the obstacle check for every point, once, off the event loop; with a
+        # carriage, each at its stop, visited stop by stop.
+        planned, order = await asyncio.to_thread(_plan_points, console, mission_id, mission.points)
+        run = MissionRun(
+            planned, setpoint_prefix=f"{mission_id}-{console.next_setpoint_id()}", order=order
+        )
         mark = console.loop.events_since(0)[0]
         wall_clock: dict[int, datetime] = {}
         while not run.done:
@@ -348,6 +352,13 @@ async def _mission_runner(console: Console) -> None:
             mark, events = console.loop.events_since(mark)
             for command in run.step(console.loop.latest(), events):
                 console.loop.submit(command)
+            console.mission_progress[mission_id] = {
+                "phase": run.phase,
+                "point": run.current_index,
+                "carriage_target_m": run.carriage_target_m,
+                "moves": run.moves,
+                "travel_m": round(run.travel_m, 3),
+            }
             for progress in run.take_progress():  # in order: a start before its verdict
                 if isinstance(progress, PointStarted):
                     wall_clock[progress.index] = datetime.now(UTC)
@@ -399,7 +410,13 @@ def _latest_inspections(store: MissionStore) -> tuple[str, list[InspectionRecord
     return None
 
 
-def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[PlannedPoint]:
+def _plan_points(
+    console: Console, mission_id: str, points: Sequence[MissionPoint]
+) -> tuple[list[PlannedPoint], list[int] | None]:
+    """The points resolved (with a carriage: each with the arm mounted at its stop), and
+    the visiting order (``None``: the mission's)."""
+    if console.loop.mount is not None:
+        return _plan_points_by_stop(console, mission_id, points)
     mount = console.mount()
     data = mount.arm.create_data()
     planned = []
@@ -419,7 +436,43 @@ def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[Plann
                 wall=p.wall, u_m=p.u_m, v_m=p.v_m, dwell_s=p.dwell_s, target=target, error=error
             )
         )
-    return planned
+    return planned, None
+
+
+def _plan_points_by_stop(
+    console: Console, mission_id: str, points: Sequence[MissionPoint]
+) -> tuple[list[PlannedPoint], list[int]]:
+    plan = console.stop_plans.get(mission_id)
+    if plan is None or abs(plan.start_m - console.mount().carriage_m) > 1e-6:
+        # Made where the carriage no longer stands (or lost with a restart): again.
+        plan = console.plan_stops([(p.wall, p.u_m, p.v_m) for p in points])
+        console.stop_plans[mission_id] = plan
+    planned = []
+    for i, p in enumerate(points):
+        stop = plan.stop_of[i]
+        target, error = None, plan.reasons[i] or "no carriage stop reaches it"
+        if stop is not None:
+            mount = mount_at(console.tank, console.arm, stop)
+            try:
+                target = wall_target(
+                    console.tank, mount.arm, mount.arm.create_data(), p.wall, p.u_m, p.v_m
+                )
+                error = ""
+            except (InvalidTargetError, UnreachableTargetError) as exc:
+                error = str(exc)
+        planned.append(
+            PlannedPoint(
+                wall=p.wall,
+                u_m=p.u_m,
+                v_m=p.v_m,
+                dwell_s=p.dwell_s,
+                target=target,
+                error=error,
+                carriage_m=stop,
+            )
+        )
+    refused = [i for i in range(len(points)) if plan.stop_of[i] is None]
+    return planned, [*plan.order, *refused]
 
 
 _POINT_STATE = {

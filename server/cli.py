@@ -131,6 +131,27 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _carriage(text: str) -> float | str:
+    """``--carriage``: a position along the rail [m], or ``auto`` (where to stand)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            "--carriage must be a position along the rail [m] or 'auto'"
+        ) from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError("--carriage must be a finite position [m] or 'auto'")
+    return value
+
+
+_CARRIAGE_HELP = (
+    "carriage position along the rail [m], or 'auto': the stop nearest the point from "
+    "which the planner finds a collision-free plan (default: the tank file's)"
+)
+
+
 def _uv(text: str) -> tuple[float, ...]:
     return _floats(text, 2, "--at U,V")
 
@@ -220,7 +241,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--at", type=_uv, help="U,V [m] on the wall")
     sim.add_argument("--normal", type=_xyz, help="inward normal NX,NY,NZ with --target")
     sim.add_argument("--seed", type=int, default=0, help="seed of the simulated arm")
-    sim.add_argument("--carriage", type=float, default=None, help="carriage position [m]")
+    sim.add_argument("--carriage", type=_carriage, default=None, help=_CARRIAGE_HELP)
     sim.add_argument("--trace", default=None, help="write a per-tick CSV trace here")
     sim.add_argument("--settle", type=float, default=3.0, help="run on after latching [s]")
     sim.add_argument(
@@ -252,7 +273,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     plan.add_argument("--wall", required=True, help="wall name (see the tank file)")
     plan.add_argument("--at", type=_uv, required=True, help="U,V [m] on the wall")
-    plan.add_argument("--carriage", type=float, default=None, help="carriage position [m]")
+    plan.add_argument("--carriage", type=_carriage, default=None, help=_CARRIAGE_HELP)
     plan.add_argument(
         "--from-q",
         type=lambda text: _floats(text, 6, "six joint angles Q1,...,Q6 [rad]"),
@@ -368,6 +389,13 @@ def _parser() -> argparse.ArgumentParser:
         help="visit the points one after the other in one run (heat carries over)",
     )
     camp.add_argument("--dwell", type=float, default=None, help="time latched on each point [s]")
+    camp.add_argument(
+        "--carriage",
+        type=_carriage,
+        default=None,
+        help="carriage position [m] for every point, or 'auto': each point from the stop "
+        "nearest it that plans (default: the tank file's position)",
+    )
     camp.add_argument("--ambient", type=float, default=None, help="tank air temperature [°C]")
     camp.add_argument(
         "--initial-temperature", type=float, default=None, help="servo temperature at start [°C]"
@@ -435,6 +463,13 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.wall is not None and args.at is None:
         print("roboship simulate: --wall needs --at U,V", file=sys.stderr)
         return EXIT_BAD_INPUT
+    carriage_m = args.carriage
+    if carriage_m == "auto":
+        if args.wall is None:
+            print("roboship simulate: --carriage auto needs --wall and --at", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        carriage_m = _stand(args.tank, args.wall, args.at, args.seed).carriage_m
+        print(f"carriage auto: {carriage_m:.2f} m", file=sys.stderr)
     scenario = Scenario(
         wall=args.wall,
         u_m=args.at[0] if args.at else math.nan,
@@ -447,7 +482,7 @@ def _simulate(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         settle_s=args.settle,
         seed=args.seed,
-        carriage_m=args.carriage,
+        carriage_m=carriage_m,
         tank_path=args.tank,
         avoidance=args.avoidance,
         redundancy=args.redundancy,
@@ -473,8 +508,10 @@ def _simulate(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from controller.errors import UnreachableTargetError
     from controller.model import ArmModel
     from controller.park import PARK_Q_RAD
+    from controller.stand import StandFinder, refusal_with_stand
     from controller.tank import load_tank
     from controller.target import wall_target
     from server.planning import Planner
@@ -483,7 +520,12 @@ def _plan(args: argparse.Namespace) -> int:
         print("roboship plan: refused: --budget must be a time > 0 s", file=sys.stderr)
         return EXIT_BAD_INPUT
     tank = load_tank(args.tank)
-    arm = ArmModel.load(T_world_base=tank.T_world_base(args.carriage))
+    carriage_m = args.carriage
+    if carriage_m == "auto":
+        carriage_m = _stand(
+            args.tank, args.wall, args.at, args.seed, budget_s=args.budget
+        ).carriage_m
+    arm = ArmModel.load(T_world_base=tank.T_world_base(carriage_m))
     q_start = np.array(PARK_Q_RAD if args.from_q is None else args.from_q, dtype=np.float64)
     if np.any(q_start < arm.q_min_rad) or np.any(q_start > arm.q_max_rad):
         print(
@@ -492,22 +534,32 @@ def _plan(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_BAD_INPUT
-    target = wall_target(tank, arm, arm.create_data(), args.wall, args.at[0], args.at[1])
-    planner = Planner(arm, tank, args.carriage, time_budget_s=args.budget, seed=args.seed)
+    planner = Planner(arm, tank, carriage_m, time_budget_s=args.budget, seed=args.seed)
     try:
+        target = wall_target(tank, arm, arm.create_data(), args.wall, args.at[0], args.at[1])
         planned = planner.plan(target, q_start)
+    except UnreachableTargetError as exc:
+        # Name the nearest stop from which the point plans ("reachable from carriage 1.65 m").
+        here = tank.carriage.position_m if carriage_m is None else float(carriage_m)
+        finder = StandFinder(arm, tank, time_budget_s=args.budget, seed=args.seed)
+        stand = finder.find(args.wall, args.at[0], args.at[1], prefer_m=here)
+        raise UnreachableTargetError(
+            refusal_with_stand(exc.reason, stand, here),
+            residual_m=exc.residual_m,
+            residual_rad=exc.residual_rad,
+        ) from None
     finally:
         planner.close()
     plan = planned.plan
     assert plan is not None
-    out = {
+    out: dict[str, Any] = {
         "target": {
             "wall": planned.wall,
             "u_m": planned.u_m,
             "v_m": planned.v_m,
             "p_world_m": [round(float(x), 4) for x in planned.p_wall_world_m],
         },
-        "carriage_m": args.carriage,
+        "carriage_m": tank.carriage.position_m if carriage_m is None else carriage_m,
         "q_start_rad": [round(float(x), 6) for x in q_start],
         **plan.summary(),
         "tool_path_world_m": [[round(float(x), 4) for x in p] for p in plan.tool_path_world_m],
@@ -517,7 +569,8 @@ def _plan(args: argparse.Namespace) -> int:
         return 0
     t = out["target"]
     print(
-        f"planned {t['wall']} ({t['u_m']:.3f}, {t['v_m']:.3f}) m with {plan.planner}: "
+        f"planned {t['wall']} ({t['u_m']:.3f}, {t['v_m']:.3f}) m from carriage "
+        f"{out['carriage_m']:.2f} m with {plan.planner}: "
         f"branch {plan.goal.branch}, smallest clearance {plan.min_clearance_m * 100:.1f} cm, "
         f"transit {plan.transit.duration_s:.1f} s, estimated {plan.estimated_time_s:.1f} s "
         f"(planned in {plan.plan_time_s:.2f} s)"
@@ -529,6 +582,34 @@ def _plan(args: argparse.Namespace) -> int:
     if plan.park is None:
         print("  no collision-free park path from the pre-pose: an e-stop there holds")
     return 0
+
+
+def _stand(
+    tank_path: str | None,
+    wall: str,
+    at: tuple[float, ...],
+    seed: int,
+    *,
+    budget_s: float = 1.0,
+) -> Any:
+    """Where to stand for (wall, u, v) (:class:`controller.stand.StandFinder`): the stop
+    nearest the point that plans; a point no stop reaches is refused (exit 2)."""
+    from controller.errors import UnreachableTargetError
+    from controller.model import ArmModel
+    from controller.stand import StandFinder
+    from controller.tank import load_tank
+
+    tank = load_tank(tank_path)
+    finder = StandFinder(ArmModel.load(), tank, time_budget_s=budget_s, seed=seed)
+    stand = finder.find(wall, at[0], at[1])
+    if stand.carriage_m is None:
+        raise UnreachableTargetError(
+            f"{wall} at u={at[0]:.3f} m, v={at[1]:.3f} m: no carriage stop along the rail "
+            f"reaches it ({stand.reason})",
+            residual_m=math.nan,
+            residual_rad=math.nan,
+        )
+    return stand
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -553,6 +634,9 @@ def _campaign(args: argparse.Namespace) -> int:
         "planner": args.planner,
         "draw": args.draw,
     }
+    if args.compare and args.carriage is not None:
+        print("roboship campaign: --carriage is not for --compare", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.compare:
         compared = compare_options(args.n, args.seed, **common)
         if args.json:
@@ -564,6 +648,7 @@ def _campaign(args: argparse.Namespace) -> int:
         args.n,
         args.seed,
         **common,
+        carriage=args.carriage,
         avoidance=args.avoidance,
         redundancy=args.redundancy,
         load_sharing=args.load_sharing,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -19,7 +20,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from controller.avoidance import Obstacles
 from controller.model import ArmModel
-from controller.stand import Stand, StandFinder
+from controller.stand import Stand, StandFinder, StopPlan, plan_stops
 from controller.tank import Tank
 from server.loop import ControlLoop, Snapshot
 from server.missions import MissionStore
@@ -58,6 +59,10 @@ class Console:
     #: Mission ids for the runner; put only on the event loop (see :meth:`enqueue_mission`).
     mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)
     cancelled: set[str] = field(default_factory=set)
+    #: Each mission's plan by carriage stop, as made at its creation (by id).
+    stop_plans: dict[str, StopPlan] = field(default_factory=dict)
+    #: The mission running now and its runner's progress between stops (the runner's).
+    mission_progress: dict[str, dict[str, object]] = field(default_factory=dict)
     setpoint_counter: int = 0
     _frame: tuple[int, str] = (-1, "")
     _counter_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -79,6 +84,18 @@ class Console:
         if mount is None:
             mount = mount_at(self.tank, self.arm, self.settings.carriage_m)
         return mount
+
+    def plan_stops(self, points: Sequence[tuple[str, float, float]]) -> StopPlan:
+        """``points`` (wall, u, v) grouped by carriage stop from where the carriage stands
+        (:func:`controller.stand.plan_stops`; seconds: one caller at a time).
+
+        Raises:
+            InvalidTargetError: A point is not on its wall.
+        """
+        with self._stand_lock:
+            if self._stands is None:
+                self._stands = StandFinder(self.arm, self.tank, seed=self.settings.seed)
+            return plan_stops(self._stands, points, self.mount().carriage_m)
 
     def where_to_stand(self, wall: str, u_m: float, v_m: float) -> Stand:
         """Where the carriage must stand for (wall, u, v), nearest the stop it is at

@@ -29,7 +29,7 @@ import numpy as np
 
 from controller.impedance import Stage
 from controller.target import SMALL_STROKE_REACH_M, Target
-from server.commands import ClearTarget, Command, ReleaseLatch, SetTarget
+from server.commands import ClearTarget, Command, MoveCarriage, Park, ReleaseLatch, SetTarget
 from server.inspection import Finding
 from server.loop import Snapshot
 from server.safety import LoopState
@@ -38,6 +38,8 @@ from server.safety import LoopState
 POINT_TIMEOUT_S = 60.0
 #: After a release, the arm is given this long before the next setpoint [s].
 SETTLE_S = 0.5
+#: Longest a park or a carriage move between stops may take [s].
+MOVE_TIMEOUT_S = 120.0
 
 
 class Outcome(StrEnum):
@@ -49,6 +51,8 @@ class Outcome(StrEnum):
 
 
 class _Phase(StrEnum):
+    PARK = "park"
+    MOVE = "move"
     SEND = "send"
     WAIT = "wait"
     DWELL = "dwell"
@@ -67,6 +71,8 @@ class PlannedPoint:
         dwell_s: Time latched at the point [s].
         target: The validated setpoint, or ``None`` when it could not be resolved.
         error: Why it could not (the target error's words), else ``""``.
+        carriage_m: The carriage stop it is visited from [m] (``target`` is resolved with
+            the arm mounted there); ``None``: wherever the carriage stands.
     """
 
     wall: str
@@ -75,6 +81,7 @@ class PlannedPoint:
     dwell_s: float
     target: Target | None
     error: str = ""
+    carriage_m: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -156,16 +163,24 @@ class MissionRun:
     """A mission's progress; drive it with :meth:`step` (see the module docstring).
 
     Args:
-        points: The resolved points, in order.
+        points: The resolved points, in the mission's order.
         setpoint_prefix: Setpoint ids are ``{prefix}-{index}``.
         point_timeout_s: Longest a point may take to latch [s].
         settle_s: Time after a release before the next setpoint [s].
+        order: The points' indices in visiting order (``None``: the mission's order);
+            with carriage stops, stop by stop (:func:`controller.stand.plan_stops`).
+            Before a point whose ``carriage_m`` is not where the carriage stands, the arm
+            parks (:class:`~server.commands.Park`) and the carriage moves there.
     """
 
     points: Sequence[PlannedPoint]
     setpoint_prefix: str = "mission"
     point_timeout_s: float = POINT_TIMEOUT_S
     settle_s: float = SETTLE_S
+    order: Sequence[int] | None = None
+    #: Carriage moves done, and the travel [m].
+    moves: int = 0
+    travel_m: float = 0.0
     #: ``running`` until done; then ``done``, ``failed`` or ``cancelled``.
     final: str = "running"
     #: Why the mission ended early, if it did.
@@ -175,6 +190,19 @@ class MissionRun:
     _current: _Current | None = None
     _progress: list[PointStarted | PointOutcome] = field(default_factory=list)
     _cancel: bool = False
+    _move_to: float | None = None
+    _t_move_s: float = 0.0
+
+    @property
+    def phase(self) -> str:
+        """``park`` and ``move`` between stops; ``send``, ``wait``, ``dwell``, ``settle``
+        at a point; ``done``."""
+        return self._phase.value
+
+    @property
+    def carriage_target_m(self) -> float | None:
+        """The stop the carriage is being moved to, while parking or moving."""
+        return self._move_to if self._phase in (_Phase.PARK, _Phase.MOVE) else None
 
     @property
     def done(self) -> bool:
@@ -216,6 +244,8 @@ class MissionRun:
             return self._finish(snapshot, "cancelled", None)
         if self._phase is _Phase.SEND:
             return self._send(snapshot)
+        if self._phase in (_Phase.PARK, _Phase.MOVE):
+            return self._between_stops(snapshot, events)
         cur = self._current
         assert cur is not None
         if self._phase in (_Phase.WAIT, _Phase.DWELL):
@@ -244,12 +274,53 @@ class MissionRun:
 
     # --- phases ----------------------------------------------------------------------------
 
+    def _visit(self) -> list[int]:
+        return list(range(len(self.points))) if self.order is None else list(self.order)
+
+    def _between_stops(self, snapshot: Snapshot, events: Sequence[dict[str, Any]]) -> list[Command]:
+        """Park, then move the carriage to the next point's stop, then go on."""
+        assert self._move_to is not None
+        for event in events:
+            if event.get("type") == "rejected" and event.get("command") in ("park", "carriage"):
+                why = f"carriage move to {self._move_to:.2f} m refused: {event.get('reason')}"
+                return self._finish(snapshot, "failed", why)
+        if snapshot.state is not LoopState.RUNNING:
+            why = f"loop {snapshot.state.value} while moving the carriage: {snapshot.reason}"
+            return self._finish(snapshot, "failed", why)
+        if snapshot.t_s - self._t_move_s > MOVE_TIMEOUT_S:
+            why = f"the carriage did not reach {self._move_to:.2f} m in {MOVE_TIMEOUT_S:.0f} s"
+            return self._finish(snapshot, "failed", why)
+        carriage = snapshot.carriage or {}
+        if self._phase is _Phase.PARK:
+            if carriage.get("parked") and not carriage.get("moving"):
+                self._phase = _Phase.MOVE
+                return [MoveCarriage(position_m=self._move_to)]
+            return []
+        there = snapshot.carriage_m is not None and abs(snapshot.carriage_m - self._move_to) < 1e-6
+        if there and not carriage.get("moving"):
+            self.moves += 1
+            self._phase = _Phase.SEND
+            return self._send(snapshot)
+        return []
+
     def _send(self, snapshot: Snapshot) -> list[Command]:
-        if self._next >= len(self.points):
+        visit = self._visit()
+        if self._next >= len(visit):
             return self._finish(snapshot, "done", None)
-        index = self._next
-        self._next += 1
+        index = visit[self._next]
         point = self.points[index]
+        if (
+            point.target is not None
+            and point.carriage_m is not None
+            and snapshot.carriage_m is not None
+            and abs(point.carriage_m - snapshot.carriage_m) > 1e-6
+        ):
+            # Another stop: park, move the carriage, then this point (planned from there).
+            self.travel_m += abs(point.carriage_m - snapshot.carriage_m)
+            self._move_to, self._t_move_s = point.carriage_m, snapshot.t_s
+            self._phase, self._current = _Phase.PARK, None
+            return [Park()]
+        self._next += 1
         cur = _Current(
             index=index,
             setpoint_id=f"{self.setpoint_prefix}-{index}",
@@ -268,7 +339,9 @@ class MissionRun:
             )
             return self._send(snapshot)
         self._phase, cur.t_phase_s = _Phase.WAIT, snapshot.t_s
-        return [SetTarget(target=point.target, setpoint_id=cur.setpoint_id)]
+        return [
+            SetTarget(target=point.target, setpoint_id=cur.setpoint_id, carriage_m=point.carriage_m)
+        ]
 
     def _wait(
         self, snapshot: Snapshot, events: Sequence[dict[str, Any]], cur: _Current

@@ -75,6 +75,7 @@ from controller.target import (
 )
 from server.inspection import FINDING_COLOURS, InspectionRecord, record_lines
 from server.loop import LoopState, Snapshot
+from server.mounting import mount_at
 
 if TYPE_CHECKING:
     from controller.path import Plan
@@ -531,6 +532,7 @@ class ProposalDesk:
         self._tank = tank
         self._arm = arm
         self._obstacles = obstacles
+        self._mounted = (arm, obstacles)
         self._planner = planner
         self._q_measured = q_measured
         self._lock = threading.Lock()
@@ -541,6 +543,11 @@ class ProposalDesk:
 
     def on_change(self, listener: Callable[[Proposal], None]) -> None:
         self._listeners.append(listener)
+
+    def remount(self, arm: ArmModel, obstacles: Obstacles | None) -> None:
+        """Check proposals with the arm mounted at a new carriage stop (one assignment:
+        the verdict worker reads the pair whole)."""
+        self._mounted = (arm, obstacles if self._obstacles is not None else None)
 
     def latest(self) -> Proposal | None:
         with self._lock:
@@ -583,19 +590,20 @@ class ProposalDesk:
     def _check(self, proposal: Proposal) -> None:
         if self._superseded(proposal):
             return  # superseded before its turn: a click flood costs one check
-        data = self._arm.create_data()
+        arm, obstacles = self._mounted
+        data = arm.create_data()
         planner = self._planner
         try:
             # With the planner the goal branches and the path decide what is
             # collision-free (as POST /api/setpoint does); without it, the target check.
             target = wall_target(
                 self._tank,
-                self._arm,
+                arm,
                 data,
                 proposal.wall,
                 proposal.u_m,
                 proposal.v_m,
-                obstacles=self._obstacles if planner is None else None,
+                obstacles=obstacles if planner is None else None,
             )
             if planner is not None:
                 if self._superseded(proposal):
@@ -686,7 +694,8 @@ class SceneView:
         self._host = host
         self._port = port
         self._period_s = 1.0 / rate_hz
-        self._carriage_m = carriage_m
+        self._carriage_m = tank.carriage.position_m if carriage_m is None else float(carriage_m)
+        self._mounted_m: float | None = self._carriage_m
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._server: Any = None
@@ -859,7 +868,7 @@ class SceneView:
                 position=tuple(0.5 * (capsule.start_m + capsule.end_m)),
             )
         body = tank.robot_body(self._carriage_m)
-        scene.add_box(
+        self._handles["robot_body"] = scene.add_box(
             "/tank/robot_body",
             color=BODY_COLOUR,
             dimensions=tuple(2.0 * body.half_extents_m),
@@ -1091,10 +1100,38 @@ class SceneView:
                 log.exception("3D view update failed")
             self._stop.wait(max(0.0, self._period_s - (time.monotonic() - t0)))
 
+    def _follow_carriage(self, snap: Snapshot) -> None:
+        """The carriage where the snapshot says: the robot body and the arm's base drawn
+        at its position (also while it moves), the proposals checked with the arm as it is
+        mounted (``carriage_m``, once it stands)."""
+        if snap.carriage_m is not None and snap.carriage_m != self._mounted_m:
+            mount = mount_at(self.tank, self.arm, snap.carriage_m)
+            self.proposals.remount(mount.arm, mount.obstacles)
+            self._mounted_m = snap.carriage_m
+        if snap.carriage is None:
+            return
+        position = float(snap.carriage["position_m"])
+        if self._carriage_m is not None and abs(position - self._carriage_m) < 1e-6:
+            return
+        T_new = self.tank.T_world_base(position)
+        delta = T_new * self.arm.T_world_base.inverse()
+        self.arm = self.arm.with_base(T_new)
+        for g in self._geom_model.geometryObjects:
+            if g.parentJoint == 0:
+                g.placement = delta * g.placement
+        self._data = self.arm.create_data()
+        self._ghost_data = self.arm.create_data()
+        self._carriage_m = position
+        body = self.tank.robot_body(position)
+        handle = self._handles.get("robot_body")
+        if handle is not None:
+            handle.position = tuple(float(x) for x in body.center_m)
+
     def draw(self, snap: Snapshot) -> None:
         """Redraw the arm, the setpoint and the stage from one snapshot."""
         if snap.reading is None:
             return
+        self._follow_carriage(snap)
         q = np.asarray(snap.reading.q_rad, dtype=np.float64)
         pin.forwardKinematics(self.arm.model, self._data, q)
         pin.updateGeometryPlacements(self.arm.model, self._data, self._geom_model, self._geom_data)

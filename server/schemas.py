@@ -474,3 +474,39 @@ class StandAnswer(BaseModel):
     here_m: float = Field(description="where the carriage stands now [m]")
     tried_m: list[float] = Field(description="the stops tried, in order [m]")
     reason: str = Field(description="why no stop reaches it (empty when one does)")
+
+
+class StopInfo(BaseModel):
+    """One carriage stop of a mission's plan."""
+
+    carriage_m: float = Field(description="where the carriage stands [m along the rail]")
+    points: list[int] = Field(description="the points visited there, in order (indices)")
+    estimated_s: float = Field(description="the points' estimated time there [s]")
+
+
+class RefusedPointInfo(BaseModel):
+    """A point no carriage stop reaches."""
+
+    index: int
+    reason: str
+
+
+class MissionPlanInfo(BaseModel):
+    """A mission's points by carriage stop (fewest moves, then shortest travel), shown
+    before it starts; with ``progress`` while it runs."""
+
+    start_m: float = Field(description="where the carriage stood when it was planned [m]")
+    stops: list[StopInfo] = Field(description="the stops in visiting order")
+    moves: int = Field(description="carriage moves")
+    travel_m: float = Field(description="carriage travel [m]")
+    estimated_s: float = Field(
+        description="estimated mission time [s]: each point's planned transit and approach "
+        "from the rest pose, its latch, dwell and release, and each move (park, travel at "
+        "the simulated carriage's speed, unpark)"
+    )
+    refused: list[RefusedPointInfo] = Field(description="points no stop reaches (not visited)")
+    progress: dict[str, Any] | None = Field(
+        default=None,
+        description="while it runs: ``phase`` (``park``/``move`` between stops, else the "
+        "point's), ``point`` (index), ``carriage_target_m``, ``moves``, ``travel_m``",
+    )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
@@ -20,14 +21,17 @@ from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import Gains, Stage, Transition, gains_for
 from controller.model import ArmModel
+from controller.stand import StandFinder, StopPlan, plan_stops
 from controller.tank import Tank, load_tank
 from controller.target import SMALL_STROKE_REACH_M, Target, point_target, wall_target
+from hardware.carriage import SIM_CARRIAGE_SPEED_M_S
 from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
-from server.backends import build_backend
+from server.backends import build_backend, build_carriage_drive
 from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
+from server.mission_stops import plan_info
 from server.planning import Planner, default_enabled
 
 
@@ -212,6 +216,7 @@ def run_scenario(
         hardware_file=scenario.hardware_path,
         port=scenario.port,
         baud=scenario.baud,
+        carriage_m=scenario.carriage_m,
     )
     sim = backend if isinstance(backend, SimulatedArm) else None
     planner = (
@@ -468,8 +473,14 @@ def run_campaign(
     ambient_c: float | None = None,
     planner: bool | None = None,
     draw: str = "reachable",
+    carriage: float | str | None = None,
 ) -> dict[str, Any]:
     """``n`` wall points; aggregate figures.
+
+    ``carriage``: the carriage position for every point [m] (``None``: the tank's
+    default), or ``auto``: each point from the stop nearest it along the rail from which
+    the planner finds a collision-free plan (:class:`controller.stand.StandFinder`; a
+    point no stop reaches is refused, with the reason). Not with ``mission``.
 
     Each point is run from the parked pose with cold servos (``settle_s`` = ``dwell_s``
     or 3 s after the latch), or, with ``mission``, all points in one run, one after the
@@ -486,8 +497,14 @@ def run_campaign(
     """
     if draw not in DRAWS:
         raise InvalidTargetError(f"must be one of {', '.join(DRAWS)}", field="draw")
+    if carriage is not None and carriage != "auto" and mission:
+        raise InvalidTargetError(
+            "a mission campaign runs from the default stop, or by stop with 'auto'",
+            field="carriage",
+        )
     tank = load_tank(tank_path)
-    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    fixed_m = None if carriage is None or carriage == "auto" else float(carriage)
+    arm = ArmModel.load(T_world_base=tank.T_world_base(fixed_m))
     gains = gains_for(
         mode,
         integral=integral,
@@ -504,16 +521,50 @@ def run_campaign(
     data = arm.create_data()
     # Without the planner the avoiding console refuses setpoints reachable only through a
     # collision in the poses it tries; with it, the goal branches and the path decide.
-    obstacles = Obstacles.from_tank(tank) if gains.avoidance_enabled and not planning else None
+    obstacles = (
+        Obstacles.from_tank(tank, fixed_m) if gains.avoidance_enabled and not planning else None
+    )
     drawn: list[tuple[str, float, float]]
     if draw == "uniform":
         drawn = draw_uniform_points(n, seed, tank=tank)
     else:
         drawn = [(t.wall, t.u_m, t.v_m) for t in draw_reachable_points(n, seed, tank=tank, arm=arm)]
     indexed: list[tuple[int, Target]] = []  # the index seeds the simulated arm of each point
+    stops: dict[int, float | None] = {}  # the carriage of each point
+    finder = StandFinder(arm, tank, seed=seed) if carriage == "auto" else None
+    if mission and finder is not None:
+        return _campaign_by_stop(
+            drawn,
+            finder,
+            n=n,
+            seed=seed,
+            draw=draw,
+            planning=planning,
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=30.0 if dwell_s is None else dwell_s,
+            point_timeout_s=duration_s,
+            sim=sim,
+        )
     for k, (wall, u, v) in enumerate(drawn):
         try:
-            indexed.append((k, wall_target(tank, arm, data, wall, u, v, obstacles=obstacles)))
+            if finder is not None:
+                stand = finder.find(wall, u, v)
+                if stand.carriage_m is None:
+                    raise UnreachableTargetError(
+                        f"{wall} at u={u:.3f} m, v={v:.3f} m: no carriage stop along the "
+                        f"rail reaches it ({stand.reason})",
+                        residual_m=math.nan,
+                        residual_rad=math.nan,
+                    )
+                assert stand.target is not None
+                stops[k] = stand.carriage_m
+                indexed.append((k, replace(stand.target, plan=None)))
+            else:
+                target = wall_target(tank, arm, data, wall, u, v, obstacles=obstacles)
+                stops[k] = fixed_m
+                indexed.append((k, target))
         except (InvalidTargetError, UnreachableTargetError) as exc:
             rejected.append({"target": {"wall": wall, "u_m": u, "v_m": v}, "reason": str(exc)})
     if mission:
@@ -554,9 +605,14 @@ def run_campaign(
             seed=seed * 1000 + k,
             sim=sim,
             planner=planning,
+            carriage_m=stops[k],
         )
+        stop_m = stops[k]
+        mounted = arm if finder is None or stop_m is None else finder.stop(stop_m).arm
         try:
-            runs.append(run_scenario(scenario, gains=gains, prepared=(tank, arm, target)))
+            run = run_scenario(scenario, gains=gains, prepared=(tank, mounted, target))
+            run["carriage_m"] = tank.carriage.position_m if stops[k] is None else stops[k]
+            runs.append(run)
         except UnreachableTargetError as exc:  # no collision-free plan: refused
             rejected.append(
                 {
@@ -584,6 +640,8 @@ def run_campaign(
         "n": n,
         "seed": seed,
         "draw": draw,
+        "carriage": carriage,
+        "carriage_stops_m": sorted({r["carriage_m"] for r in runs}),
         "planner": planning,
         "integral": integral,
         "gravity_compensation": gravity,
@@ -626,6 +684,7 @@ def run_campaign(
                 k: r[k]
                 for k in (
                     "target",
+                    "carriage_m",
                     "reached",
                     "time_to_margin_s",
                     "stalled",
@@ -693,6 +752,79 @@ class _PointFigures:
     t_latched_truth: float | None = None
 
 
+def _campaign_by_stop(
+    drawn: list[tuple[str, float, float]],
+    finder: StandFinder,
+    *,
+    n: int,
+    seed: int,
+    draw: str,
+    planning: bool,
+    gains: Gains,
+    tank: Tank,
+    arm: ArmModel,
+    dwell_s: float,
+    point_timeout_s: float,
+    sim: SimConfig,
+) -> dict[str, Any]:
+    """``campaign --mission --carriage auto``: the drawn points by carriage stop, then one
+    mission over those some stop reaches, stop by stop."""
+    t0 = time.perf_counter()
+    plan = plan_stops(finder, drawn, tank.carriage.position_m)
+    plan_s = time.perf_counter() - t0
+    rejected = [
+        {"target": {"wall": w, "u_m": u, "v_m": v}, "reason": plan.reasons[i]}
+        for i, (w, u, v) in enumerate(drawn)
+        if plan.stop_of[i] is None
+    ]
+    kept = [i for i in range(len(drawn)) if plan.stop_of[i] is not None]
+    targets = []
+    for i in kept:
+        stop = plan.stop_of[i]
+        assert stop is not None
+        mounted = finder.stop(stop)
+        w, u, v = drawn[i]
+        targets.append(wall_target(tank, mounted.arm, mounted.data, w, u, v))
+    # The plan over the kept points only (their indices renumbered).
+    renumber = {i: k for k, i in enumerate(kept)}
+    kept_plan = replace(
+        plan,
+        stop_of=tuple(plan.stop_of[i] for i in kept),
+        order=tuple(renumber[i] for i in plan.order),
+        reasons=tuple(plan.reasons[i] for i in kept),
+        plan_time_s=tuple(plan.plan_time_s[i] for i in kept),
+    )
+    mission_planner = Planner(arm, tank, seed=seed) if planning else None
+    try:
+        result = run_mission(
+            targets,
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=dwell_s,
+            point_timeout_s=point_timeout_s,
+            seed=seed,
+            sim=sim,
+            planner=mission_planner,
+            by_stop=kept_plan,
+        )
+    finally:
+        if mission_planner is not None:
+            mission_planner.close()
+    return {
+        "n": n,
+        "seed": seed,
+        "draw": draw,
+        "carriage": "auto",
+        "planner": planning,
+        "rejected": len(rejected),
+        "rejected_targets": rejected,
+        "stop_plan": plan_info(kept_plan, [dwell_s] * len(targets)),
+        "stop_plan_time_s": round(plan_s, 1),
+        **result,
+    }
+
+
 def run_mission(
     targets: list[Target],
     *,
@@ -706,11 +838,16 @@ def run_mission(
     sim: SimConfig | None = None,
     carriage_m: float | None = None,
     planner: Planner | None = None,
+    by_stop: StopPlan | None = None,
 ) -> dict[str, Any]:
     """Visit ``targets`` in order in one lock-step run with the console's own mission
     runner (:class:`server.mission_run.MissionRun`): send the setpoint, wait for the latch
     (at most ``point_timeout_s``), stay latched ``dwell_s``, release, next. The servos'
     heat carries over.
+
+    ``by_stop``: the targets' plan by carriage stop (:func:`controller.stand.plan_stops`;
+    ``targets`` then resolved each at its stop, ``arm`` mounted at ``by_stop.start_m``):
+    visited stop by stop, the arm parked and the simulated carriage moved between stops.
 
     The mission ends early if the loop refuses a point (a servo at its limit) or stops
     (a servo shut down: an overheat or an overload puts it in a protective stop).
@@ -722,7 +859,11 @@ def run_mission(
     """
     clock = LockstepClock()
     config = replace(sim or SimConfig(), seed=seed)
-    backend = build_backend("sim", clock=clock, tank=tank, arm=arm, sim=config)
+    if by_stop is not None:
+        carriage_m = by_stop.start_m
+    backend = build_backend(
+        "sim", clock=clock, tank=tank, arm=arm, sim=config, carriage_m=carriage_m
+    )
     assert isinstance(backend, SimulatedArm)
     loop = ControlLoop(
         backend,
@@ -733,16 +874,33 @@ def run_mission(
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, carriage_m),
         planner=planner,  # each point planned from where the arm is when its turn comes
+        tank=tank if by_stop is not None else None,
+        carriage=None if by_stop is None else build_carriage_drive(backend, tank, carriage_m),
+        carriage_m=carriage_m,
+    )
+    stops: list[float | None] = (
+        [None] * len(targets)
+        if by_stop is None
+        else [by_stop.stop_of[i] for i in range(len(targets))]
     )
     planned = [
-        PlannedPoint(wall=t.wall, u_m=t.u_m, v_m=t.v_m, dwell_s=dwell_s, target=t) for t in targets
+        PlannedPoint(
+            wall=t.wall, u_m=t.u_m, v_m=t.v_m, dwell_s=dwell_s, target=t, carriage_m=stops[i]
+        )
+        for i, t in enumerate(targets)
     ]
-    run = MissionRun(planned, point_timeout_s=point_timeout_s)
+    run = MissionRun(
+        planned,
+        point_timeout_s=point_timeout_s,
+        order=None if by_stop is None else list(by_stop.order),
+    )
     watch = _Watch()
     figures = [_PointFigures() for _ in targets]
     outcomes: dict[int, PointOutcome] = {}
     mark = 0
     budget_s = len(targets) * (point_timeout_s + dwell_s + run.settle_s + 1.0)
+    if by_stop is not None:  # each move: the park, the travel, the margin
+        budget_s += by_stop.travel_m / SIM_CARRIAGE_SPEED_M_S + by_stop.moves * 60.0
     loop.open_lockstep()
     try:
         t0 = clock.now()
@@ -795,6 +953,8 @@ def run_mission(
         "j2_mean_abs_torque_nm": round(float(watch.abs_torque_sum[1] / max(watch.ticks, 1)), 3),
         "j2_max_temperature_c": max(watch.max_temperature_c[1:3].tolist()),
         "simulated_s": round(clock.now(), 3),
+        "carriage_moves": run.moves,
+        "carriage_travel_m": round(run.travel_m, 3),
         **watch.figures(),
         "points": [_point_summary(p, planned[p.index], figures[p.index]) for p in visited],
     }
@@ -804,6 +964,7 @@ def _point_summary(p: PointOutcome, point: PlannedPoint, fig: _PointFigures) -> 
     refused = p.detail.removeprefix("refused: ") if p.detail.startswith("refused: ") else None
     return {
         "target": {"wall": point.wall, "u_m": point.u_m, "v_m": point.v_m},
+        "carriage_m": point.carriage_m,
         "outcome": p.outcome.value,
         "reached": p.time_to_margin_s is not None,
         "latched": p.time_to_latch_s is not None,

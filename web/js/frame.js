@@ -57,6 +57,13 @@ export const FRAME_FIELDS = [
   "planning.u_m",
   "planning.v_m",
   "planning.since_s",
+  "carriage_m",
+  "carriage",
+  "carriage.position_m",
+  "carriage.target_m",
+  "carriage.moving",
+  "carriage.awaiting",
+  "carriage.parked",
   "plan",
   "plan.planner",
   "plan.branch",
@@ -169,6 +176,10 @@ export const stalled = (f) => f.stalled || null;
 export const planning = (f) => f.planning || null;
 /** The global plan of the setpoint pursued (summary, progress, tool path), or null. */
 export const plan = (f) => f.plan || null;
+/** Where the arm is mounted along the rail [m], or null (no carriage, older server). */
+export const carriageM = (f) => (Number.isFinite(f.carriage_m) ? f.carriage_m : null);
+/** The carriage drive's state (position while moving, target, parked), or null. */
+export const carriage = (f) => f.carriage || null;
 export const alarms = (f) => f.alarms || [];
 export const collisions = (f) => f.collisions || [];
 /** Servo health in bus order, or null when the tick's bus read failed. */

@@ -87,6 +87,20 @@ export function updateHeader(frame) {
   // While the stop banner is up it states the facts; the line below the header is for running.
   setText($("loop-reason"), s.banner ? "" : s.activity);
   setText($("backend"), F.backend(frame) || "—");
+  const car = F.carriage(frame);
+  const mounted = F.carriageM(frame);
+  const carNode = $("carriage");
+  let carText = mounted === null ? "—" : `${mounted.toFixed(2)} m`;
+  if (car && car.moving) {
+    carText = `${car.position_m.toFixed(2)} → ${car.target_m.toFixed(2)} m`;
+    if (car.awaiting) carText += " (confirm)";
+  }
+  setText(carNode, carText);
+  setAttr(carNode, "data-moving", String(Boolean(car && car.moving)));
+  carNode.title = car && car.awaiting
+    ? car.awaiting
+    : "Where the carriage stands on the rail (the arm is mounted there)" +
+      (car ? (car.parked ? "; the arm is parked: the carriage may move" : "") : "");
 
   const stage = $("stage");
   setAttr(stage, "data-stage", s.stage);
