@@ -45,7 +45,7 @@ def move_carriage(body: CarriageRequest, console: Controlling) -> CarriageAccept
         console.tank.T_world_base(body.position_m)
     except InvalidTargetError as exc:
         raise ApiProblem(
-            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
             str(exc),
             kind="invalid-request",
             field="position_m",
