@@ -3,11 +3,13 @@ and the report as one self-contained HTML document or as CSV of the points."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, status
 from fastapi.responses import HTMLResponse, Response
 
 from server.console import ConsoleDep
-from server.errors import ApiProblem
+from server.errors import PROBLEM_MEDIA_TYPE, ApiProblem
 from server.inspection import InspectionRecord, records_from_dicts
 from server.inspection_report import render_csv, render_html
 from server.missions import Mission, MissionNotFoundError
@@ -15,6 +17,17 @@ from server.routes._common import OPEN, problems
 from server.schemas import InspectionRecordInfo
 
 router = APIRouter(tags=["missions"])
+
+#: The error answers of the routes that answer HTML or CSV: FastAPI files a ``responses=``
+#: model under the route's own media type (``create_app`` moves only JSON ones), so the
+#: problem details are declared as what they are here.
+_DOC_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {
+        "description": answer["description"],
+        "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+    }
+    for code, answer in {**OPEN, **problems(404)}.items()
+}
 
 
 def _load(console: ConsoleDep, mission_id: str) -> tuple[Mission, list[InspectionRecord]]:
@@ -47,7 +60,7 @@ def mission_inspections(mission_id: str, console: ConsoleDep) -> list[Inspection
 @router.get(
     "/missions/{mission_id}/report",
     response_class=HTMLResponse,
-    responses={**OPEN, **problems(404)},
+    responses=_DOC_ERRORS,
 )
 def mission_report(mission_id: str, console: ConsoleDep) -> HTMLResponse:
     """The mission's report: one HTML document that needs no network (figures as inline
@@ -64,9 +77,12 @@ def mission_report(mission_id: str, console: ConsoleDep) -> HTMLResponse:
     "/missions/{mission_id}/report.csv",
     response_class=Response,
     responses={
-        200: {"content": {"text/csv": {}}, "description": "the points, one row each"},
-        **OPEN,
-        **problems(404),
+        200: {
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+            "description": "the points, one row each (columns: "
+            "server.inspection_report.CSV_COLUMNS)",
+        },
+        **_DOC_ERRORS,
     },
 )
 def mission_report_csv(mission_id: str, console: ConsoleDep) -> Response:

@@ -82,7 +82,11 @@ def test_every_operation_declares_its_errors_as_problem_details() -> None:
                 media = (
                     "application/schema+json"
                     if path.startswith("/api/schema/")
-                    else ("application/json")
+                    else "text/html"  # a mission's report, one self-contained document
+                    if path.endswith("/report")
+                    else "text/csv"
+                    if path.endswith("/report.csv")
+                    else "application/json"
                 )
                 assert content[media]["schema"], name
             errors = {c: r for c, r in op["responses"].items() if c[0] in "45"}
