@@ -1012,6 +1012,8 @@ class SceneView:
         if len(self._last_click_s) > 64:
             self._last_click_s.clear()
         self._last_click_s[client] = now
+        if self.marker_on_ray(event.ray_origin, event.ray_direction) is not None:
+            return  # a click on an inspection marker shows its record (its own callback)
         try:
             self.proposals.propose_ray(event.ray_origin, event.ray_direction)
         except InvalidTargetError as exc:
@@ -1036,17 +1038,39 @@ class SceneView:
             self._inspections = (mission_id, records)
         self._inspections_dirty.set()
 
+    def marker_on_ray(self, origin: npt.ArrayLike, direction: npt.ArrayLike) -> int | None:
+        """The index of the inspection marker a click ray passes through (the nearest
+        along the ray), or ``None``."""
+        o = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(direction, dtype=np.float64)
+        norm = float(np.linalg.norm(d))
+        if not norm > 0.0 or not np.all(np.isfinite(o)) or not np.all(np.isfinite(d)):
+            return None
+        d = d / norm
+        best: tuple[float, int] | None = None
+        for index, (_, handle) in list(self.inspection_markers.items()):
+            c = np.asarray(handle.position, dtype=np.float64) - o
+            along = float(c @ d)
+            off_ray_m = float(np.linalg.norm(c - along * d))
+            hit = along > 0.0 and off_ray_m <= INSPECTION_MARKER_RADIUS_M
+            if hit and (best is None or along < best[0]):
+                best = (along, index)
+        return None if best is None else best[1]
+
     def _draw_inspections(self) -> None:
         with self._inspection_lock:
             _, records = self._inspections
         scene = self._server.scene
-        for index in list(self.inspection_markers):
-            old, handle = self.inspection_markers[index]
+        # Built aside and swapped in whole: a reader on another thread (a click's ray
+        # test) never sees a marker half replaced.
+        markers = dict(self.inspection_markers)
+        for index in list(markers):
+            old, handle = markers[index]
             if records.get(index) is not old:
                 handle.remove()
-                del self.inspection_markers[index]
+                del markers[index]
         for index, record in sorted(records.items()):
-            if index in self.inspection_markers or record.p_world_m is None:
+            if index in markers or record.p_world_m is None:
                 continue
             p = np.asarray(record.p_world_m, dtype=np.float64)
             n = np.asarray(record.normal_world or (0.0, 0.0, 0.0), dtype=np.float64)
@@ -1058,7 +1082,8 @@ class SceneView:
                 cast_shadow=False,
             )
             handle.on_click(lambda _event, r=record: self.show_record(r))
-            self.inspection_markers[index] = (record, handle)
+            markers[index] = (record, handle)
+        self.inspection_markers = markers
 
     def show_record(self, record: InspectionRecord) -> None:
         """What a click on a marker does: the record's summary as a label at the marker,

@@ -264,6 +264,14 @@ class _Event:
     """What viser hands a node's click callback (the view does not read it)."""
 
 
+class _Click:
+    """The two fields of viser's ``SceneClickEvent`` that the view reads."""
+
+    def __init__(self, origin: np.ndarray, direction: np.ndarray) -> None:
+        self.ray_origin = tuple(origin)
+        self.ray_direction = tuple(direction)
+
+
 def test_the_view_puts_a_marker_on_the_wall_for_each_point_and_a_click_shows_its_record(
     mission_run: tuple[_Run, list[PlannedPoint]],
 ) -> None:
@@ -300,6 +308,21 @@ def test_the_view_puts_a_marker_on_the_wall_for_each_point_and_a_click_shows_its
         label = view._handles["inspection_label"]
         assert "point 3" in label.text and "stalled" in label.text
         assert "why stalled" in view._handles["inspection_md"].content
+        # A click through a marker is for its record, not a setpoint proposal; one beside
+        # the marker proposes the wall point as before.
+        marker = np.asarray(view.inspection_markers[0][1].position)
+        normal = np.asarray(records[0].normal_world)
+        assert view.marker_on_ray(marker + 0.5 * normal, -normal) == 0
+        view._on_click(_Click(marker + 0.5 * normal, -normal))
+        time.sleep(0.3)
+        assert view.proposals.latest() is None
+        beside = marker + np.array([0.1, 0.0, 0.0])
+        assert view.marker_on_ray(beside + 0.5 * normal, -normal) is None
+        time.sleep(0.25)  # the view takes one click per 0.2 s from a browser
+        view._on_click(_Click(beside + 0.5 * normal, -normal))
+        _wait(lambda: view.proposals.latest() is not None)
+        proposal = view.proposals.latest()
+        assert proposal is not None and proposal.wall == "inner_hull"
         # A replaced record replaces its marker; another mission's records start afresh.
         view.add_inspection("m-1", replace(records[0], detail="again"))
         _wait(lambda: view.inspection_markers[0][0].detail == "again")
