@@ -142,6 +142,8 @@ class StandFinder:
             stops.add(round(float(s), 6))
         self.stops_m: tuple[float, ...] = tuple(sorted(stops))
         self._stops: dict[float, _Stop] = {}
+        # Goal checks done: (stop, wall, u, v) → the setpoint there, or None.
+        self._goals: dict[tuple[float, str, float, float], Target | None] = {}
         self.reach_m = reach_radius_m(arm) + REACH_MARGIN_M
 
     def stop(self, carriage_m: float) -> _Stop:
@@ -162,6 +164,9 @@ class StandFinder:
             InvalidTargetError: The point is not on the wall (at every stop alike).
         """
         stop = self.stop(carriage_m)
+        key = (stop.carriage_m, wall, float(u_m), float(v_m))
+        if key in self._goals:
+            return self._goals[key]
         try:
             target = wall_target(self.tank, stop.arm, stop.data, wall, u_m, v_m)
             goal_configurations(
@@ -173,7 +178,9 @@ class StandFinder:
                 collision_data=stop.collision_data,
             )
         except UnreachableTargetError:
+            self._goals[key] = None
             return None
+        self._goals[key] = target
         return target
 
     def plan_at(
@@ -235,12 +242,14 @@ class StandFinder:
         q_start_rad: npt.ArrayLike = PARK_Q_RAD,
         max_plans: int = 4,
         exclude_m: Sequence[float] = (),
+        max_checks: int | None = None,
     ) -> Stand:
         """Where to stand for (wall, u, v): the stops within reach, nearest ``prefer_m``
         first (``None``: the stop under the point along the rail); at each the goal
         check, and where it passes a plan from ``q_start_rad``; the first that plans (at
         most ``max_plans`` plans tried). ``exclude_m``: stops not to try (already
-        refused, say).
+        refused, say). ``max_checks``: goal checks at most (``None``: every stop within
+        reach).
 
         Raises:
             InvalidTargetError: The point is not on the wall (NaN, off it, in an opening).
@@ -254,7 +263,7 @@ class StandFinder:
         tried: list[float] = []
         plans = 0
         for s in sorted(stops, key=lambda c: (abs(c - prefer), c)):
-            if plans >= max_plans:
+            if plans >= max_plans or (max_checks is not None and len(tried) >= max_checks):
                 break
             tried.append(s)
             target = self.goal_ok(s, wall, u_m, v_m)
@@ -301,6 +310,9 @@ def refusal_with_stand(message: str, stand: Stand, here_m: float) -> str:
 
 #: A point is tried from another point's stop within this distance along the rail [m].
 GROUP_WINDOW_M = 0.5
+#: Goal checks per point when a mission is grouped by stop: the stops within 0.6 m of
+#: the one under the point (a second or two per point; the whole travel takes ten).
+PLAN_STOP_CHECKS = 12
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -356,7 +368,7 @@ def plan_stops(
     Raises:
         InvalidTargetError: A point is not on its wall.
     """
-    stands = [finder.find(w, u, v) for w, u, v in points]
+    stands = [finder.find(w, u, v, max_checks=PLAN_STOP_CHECKS) for w, u, v in points]
     own = [s.carriage_m for s in stands]
     candidates = sorted({c for c in own if c is not None})
     serves: dict[float, set[int]] = {c: set() for c in candidates}

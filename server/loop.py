@@ -165,6 +165,11 @@ log = logging.getLogger(__name__)
 #: An e-stop park that has not arrived this long after its travel at park speed is
 #: taken as blocked [s].
 PARK_SETTLE_MARGIN_S = 10.0
+#: The carriage moves only with every joint this close to the rest pose [rad]: the park's
+#: joint PD has no integral and leaves J5 up to 0.1 rad short on the simulator (more on a
+#: loaded machine); 0.2 rad (11°) from the rest pose the arm is still folded on the
+#: carriage, clear of the walls.
+CARRIAGE_PARK_TOLERANCE_RAD = 0.2
 #: An e-stop while latched keeps the magnet on this long while the controller's torque
 #: is handed over to the joint hold [s]: the wall keeps the arm still meanwhile, so
 #: letting go afterwards starts no motion (letting go at once threw J5 at 0.62 rad/s).
@@ -1433,7 +1438,7 @@ class ControlLoop:
         else:
             return f"the loop is {state.value}: the carriage moves only with the arm parked"
         off = np.abs(np.asarray(reading.q_rad) - self._park_q)
-        if float(off.max()) > self._park_gains.tolerance_rad:
+        if float(off.max()) > CARRIAGE_PARK_TOLERANCE_RAD:
             worst = int(np.argmax(off))
             return (
                 f"the arm is not at the rest pose (J{worst + 1} "

@@ -769,10 +769,20 @@ def _campaign_by_stop(
 ) -> dict[str, Any]:
     """``campaign --mission --carriage auto``: the drawn points by carriage stop, then one
     mission over those some stop reaches, stop by stop."""
+    rejected: list[dict[str, Any]] = []
+    on_walls = []
+    for w, u, v in drawn:
+        try:
+            tank.point_on_wall(w, u, v)
+        except InvalidTargetError as exc:  # in an opening, say
+            rejected.append({"target": {"wall": w, "u_m": u, "v_m": v}, "reason": str(exc)})
+            continue
+        on_walls.append((w, u, v))
+    drawn = on_walls
     t0 = time.perf_counter()
     plan = plan_stops(finder, drawn, tank.carriage.position_m)
     plan_s = time.perf_counter() - t0
-    rejected = [
+    rejected += [
         {"target": {"wall": w, "u_m": u, "v_m": v}, "reason": plan.reasons[i]}
         for i, (w, u, v) in enumerate(drawn)
         if plan.stop_of[i] is None

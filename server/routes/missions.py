@@ -95,7 +95,7 @@ def _stop_plan(console: Console, body: MissionRequest) -> StopPlan:
         raise exc
 
 
-@router.post("/missions/plan", response_model=MissionPlanInfo, responses=TOKEN)
+@router.post("/missions/plan", response_model=MissionPlanInfo, responses={**TOKEN, **problems(409)})
 def plan_mission(body: MissionRequest, console: Authorized) -> MissionPlanInfo:
     """The mission's points by carriage stop, from where the carriage stands: the stops in
     visiting order (fewest moves, then shortest travel), the points at each, the moves,

@@ -23,6 +23,7 @@ from hardware.carriage import CarriageError, ManualCarriageDrive, SimCarriageDri
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.loop import (
+    CARRIAGE_PARK_TOLERANCE_RAD,
     ConfirmCarriage,
     ControlLoop,
     EmergencyStop,
@@ -148,7 +149,7 @@ def test_a_move_is_refused_unparked_or_latched_then_done_parked_and_everything_r
     parked = loop.run_lockstep(30.0, on_tick=lambda s: bool(s.carriage and s.carriage["parked"]))
     assert parked is not None and parked.carriage is not None and parked.carriage["parked"]
     assert parked.reading is not None
-    assert np.abs(parked.reading.q_rad - np.array(PARK_Q_RAD)).max() <= 0.1
+    assert np.abs(parked.reading.q_rad - np.array(PARK_Q_RAD)).max() <= CARRIAGE_PARK_TOLERANCE_RAD
     loop.submit(MoveCarriage(position_m=1.5))
     moving = loop.run_lockstep(2.0)
     assert moving is not None and moving.carriage is not None and moving.carriage["moving"]
@@ -221,7 +222,7 @@ _COMMANDS = st.one_of(
 def _parked_now(s: Snapshot) -> bool:
     assert s.reading is not None
     off = np.abs(np.asarray(s.reading.q_rad) - np.array(PARK_Q_RAD)).max()
-    return (not s.magnet_on) and (not s.reading.magnet_on) and off <= 0.1 + 1e-9
+    return (not s.magnet_on) and (not s.reading.magnet_on) and off <= CARRIAGE_PARK_TOLERANCE_RAD
 
 
 @settings(

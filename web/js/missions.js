@@ -5,6 +5,7 @@ import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { showFindings } from "./results.js";
 import { formPoint, tank, wallOptions } from "./setpoint.js";
+import { renderStopPlan } from "./stops.js";
 
 const $ = (id) => document.getElementById(id);
 const TERMINAL = new Set(["done", "cancelled", "interrupted", "failed"]);
@@ -187,6 +188,7 @@ async function refreshSelected() {
     if (id !== selectedId) return;
     renderDetail(m);
     showFindings(m);
+    refreshRunPlan(id);
     selectedTerminalSeen = TERMINAL.has(m.state);
   } catch (err) {
     if (err.status === 404) {
@@ -196,7 +198,30 @@ async function refreshSelected() {
   }
 }
 
+async function refreshRunPlan(id) {
+  try {
+    const plan = await api.get(`/api/missions/${encodeURIComponent(id)}/plan`);
+    if (id === selectedId) renderStopPlan($("mission-run-plan"), plan);
+  } catch {
+    renderStopPlan($("mission-run-plan"), null); // no carriage, or planned before a restart
+  }
+}
+
 export function initMissions() {
+  const planButton = $("mission-plan-stops");
+  planButton.dataset.needs = "token";
+  applyPermission(planButton);
+  planButton.addEventListener("click", () =>
+    withBusy(planButton, async () => {
+      const points = editorPoints();
+      if (!points.length) {
+        notify("error", "No plan: add at least one point.");
+        return;
+      }
+      const r = await command("Mission plan", "POST", "/api/missions/plan", { json: { points } });
+      renderStopPlan($("mission-plan"), r.ok ? r.body : null);
+    }),
+  );
   const send = $("mission-send");
   send.dataset.needs = "lease";
   applyPermission(send);
