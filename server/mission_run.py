@@ -192,6 +192,7 @@ class MissionRun:
     _cancel: bool = False
     _move_to: float | None = None
     _t_move_s: float = 0.0
+    _retried: set[int] = field(default_factory=set)
 
     @property
     def phase(self) -> str:
@@ -293,6 +294,10 @@ class MissionRun:
         carriage = snapshot.carriage or {}
         if self._phase is _Phase.PARK:
             if carriage.get("parked") and not carriage.get("moving"):
+                here = snapshot.carriage_m
+                if here is not None and abs(here - self._move_to) < 1e-6:
+                    self._phase = _Phase.SEND  # parked at the point's own stop: plan again
+                    return self._send(snapshot)
                 self._phase = _Phase.MOVE
                 return [MoveCarriage(position_m=self._move_to)]
             return []
@@ -349,6 +354,20 @@ class MissionRun:
         for event in events:
             if event.get("type") == "rejected" and event.get("setpoint_id") == cur.setpoint_id:
                 reason = str(event.get("reason", ""))
+                point = self.points[cur.index]
+                if (
+                    event.get("kind") == "no_plan"
+                    and point.carriage_m is not None
+                    and cur.index not in self._retried
+                ):
+                    # By stop, each point was proved from the rest pose at its stop: no
+                    # path from where the last point left the arm, so park and plan it
+                    # again from there (once).
+                    self._retried.add(cur.index)
+                    self._next -= 1
+                    self._move_to, self._t_move_s = point.carriage_m, snapshot.t_s
+                    self._phase, self._current = _Phase.PARK, None
+                    return [Park()]
                 if event.get("kind") == "no_plan":
                     # A valid point the planner found no path to from here: this point
                     # fails, the mission goes on (the arm held where it was).
