@@ -78,11 +78,15 @@ def test_the_records_of_a_console_mission(run: dict[str, Any]) -> None:
     assert r.status_code == 200, r.text
     records = r.json()
     tank = load_tank()
-    assert [x["index"] for x in records] == [0, 1]
+    results = run["mission"]["results"]
+    # Every point with a verdict has its record (a failed mission skips the rest).
+    with_verdict = [i for i, r in enumerate(results) if r["state"] != "skipped"]
+    assert [x["index"] for x in records] == with_verdict and with_verdict[0] == 0
     # On a loaded machine the planner may refuse a point or the loop give up on it: each
     # record must say what the stored result says, with the figures of its kind.
     expected = {"reached": ("latched", "latch"), "stalled": ("stalled", "verdict")}
-    for rec, point, result in zip(records, POINTS, run["mission"]["results"], strict=True):
+    for rec in records:
+        point, result = POINTS[rec["index"]], results[rec["index"]]
         result_of, q_at = expected.get(result["state"], ("refused", "verdict"))
         if rec["result"] == "faulted":  # a stop: stored as failed, like a refusal
             result_of = "faulted"
@@ -127,7 +131,8 @@ def test_the_report_is_one_self_contained_html_and_the_csv_parses_back(
     assert "<script" not in page and "<link" not in page and "<img" not in page
     assert not re.search(r"""(?:src|href)\s*=\s*["'](?:https?:)?//""", page)
     assert "default-src 'none'" in page
-    assert page.count("<svg") == 3 and page.count('class="marker"') == 2
+    n = len(run["records"].json())
+    assert page.count("<svg") == 3 and page.count('class="marker"') == n
     c = run["csv"]
     assert c.status_code == 200 and c.headers["content-type"].startswith("text/csv")
     assert "attachment" in c.headers["content-disposition"]
