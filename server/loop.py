@@ -990,7 +990,7 @@ class ControlLoop:
         park_memory = start_route(state, route.path, self._park_gains)
         goal = np.array(route.path.q_end_rad)
         duration = park_memory.route_remaining_s  # the start blend and the slow-down included
-        log.info("e-stop park along the %s route (%.1f s)", route.kind, duration)
+        log.info("park along the %s route (%.1f s)", route.kind, duration)
         return replace(
             plan,
             memory=park_memory,
