@@ -243,7 +243,8 @@ _CHILD = textwrap.dedent(
     store.start(m.id)
     store.point_started(m.id, 0)
     store.record_result(m.id, 0, PointResult(state=PointState.REACHED, reached=True,
-                                             residual_m=0.012, alarms=("a1",)))
+                                             residual_m=0.012, alarms=("a1",)),
+                        inspection={"index": 0, "result": "latched", "residual_m": 0.012})
     store.point_started(m.id, 1)
     print(m.id, flush=True)
     time.sleep(60)
@@ -273,6 +274,9 @@ def test_mission_survives_kill_9(tmp_path: Path) -> None:
         assert before is not None and before.state == "running"
         assert before.results[0].state == "reached" and before.results[0].residual_m == 0.012
         assert before.results[0].alarms == ("a1",)
+        # The point's inspection record was committed with its result.
+        record = {"index": 0, "result": "latched", "residual_m": 0.012}
+        assert store.inspections(mission_id) == [record]
         assert store.recover_after_restart() == [mission_id]
         after = store.get(mission_id)
         assert after is not None and after.state == "interrupted"
@@ -281,6 +285,7 @@ def test_mission_survives_kill_9(tmp_path: Path) -> None:
         assert [r.state for r in after.results[2:]] == ["skipped", "skipped"]
         assert all(m.state != "running" for m in store.list())
         assert not any(r.state in ("pending", "running") for r in after.results)
+        assert store.inspections(mission_id) == [record]  # the point in flight has none
 
 
 def _worker(store: MissionStore, k: int, n_missions: int, errors: list[BaseException]) -> None:
@@ -371,3 +376,7 @@ def test_a_version_1_file_migrates_keeping_its_results_and_takes_a_stalled_point
         )
         got = store.get(mission.id)
         assert got is not None and got.results[0].state == "stalled"
+        # Schema 3: an old mission has no inspection records.
+        assert store.inspections("m1") == []
+        with pytest.raises(MissionNotFoundError):
+            store.inspections("no-such-mission")
