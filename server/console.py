@@ -92,6 +92,8 @@ class Console:
         Raises:
             InvalidTargetError: A point is not on its wall.
         """
+        if self.planner is not None:  # seconds of Python: in the planner's process
+            return self.planner.plan_stops_waiting(points, self.mount().carriage_m)
         with self._stand_lock:
             if self._stands is None:
                 self._stands = StandFinder(self.arm, self.tank, seed=self.settings.seed)
@@ -99,12 +101,16 @@ class Console:
 
     def where_to_stand(self, wall: str, u_m: float, v_m: float) -> Stand:
         """Where the carriage must stand for (wall, u, v), nearest the stop it is at
-        (:class:`controller.stand.StandFinder`, one for the console, one caller at a time:
-        route threads wait for each other here, never the loop)."""
+        (:class:`controller.stand.StandFinder`): on the planner's worker process when
+        there is one (seconds of Python there would hold the GIL from the control loop),
+        else here, one caller at a time."""
+        here = self.mount().carriage_m
+        if self.planner is not None:  # seconds of Python: in the planner's process
+            return self.planner.where_to_stand_waiting(wall, u_m, v_m, here)
         with self._stand_lock:
             if self._stands is None:
                 self._stands = StandFinder(self.arm, self.tank, seed=self.settings.seed)
-            return self._stands.find(wall, u_m, v_m, prefer_m=self.mount().carriage_m)
+            return self._stands.find(wall, u_m, v_m, prefer_m=here)
 
     def next_setpoint_id(self) -> str:
         """A new setpoint id (``sp-1``, ``sp-2``, …), distinct whatever thread asks."""

@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from controller.collision import CollisionData
     from controller.path import GoalConfiguration
     from controller.planner import PlannerLimits
+    from controller.stand import Stand, StandFinder, StopPlan
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +96,16 @@ def _remount_in_worker(carriage_m: float) -> float:
     assert _WORKER is not None, "the planner process was not initialised"
     _WORKER._remount(carriage_m)
     return carriage_m
+
+
+def _stand_in_worker(wall: str, u_m: float, v_m: float, prefer_m: float | None) -> Stand:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.where_to_stand(wall, u_m, v_m, prefer_m)
+
+
+def _stops_in_worker(points: tuple[tuple[str, float, float], ...], start_m: float) -> StopPlan:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.plan_stops(points, start_m)
 
 
 def _plan_in_worker(
@@ -176,6 +187,7 @@ class Planner:
             self._started = None
         self._local = threading.local()
         self._closed = False
+        self._stands: StandFinder | None = None
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Wait until the worker process has started (its imports and collision model: a
@@ -297,6 +309,53 @@ class Planner:
         """:meth:`submit` and wait (a route thread): one request at a time on the planner
         thread, whoever asks."""
         return self.submit(target, q_start_rad, exclude_branches=exclude_branches).result()
+
+    # --- where to stand (controller/stand.py), on the worker: seconds of Python ----------------
+
+    def _finder(self) -> StandFinder:
+        from controller.stand import StandFinder
+
+        if self._stands is None:
+            self._stands = StandFinder(
+                self.arm, self.tank, time_budget_s=self.time_budget_s, seed=self.seed
+            )
+        return self._stands
+
+    def where_to_stand(
+        self, wall: str, u_m: float, v_m: float, prefer_m: float | None = None
+    ) -> Stand:
+        """Where the carriage must stand for (wall, u, v), nearest ``prefer_m``
+        (:meth:`controller.stand.StandFinder.find`), on the calling thread."""
+        return self._finder().find(wall, u_m, v_m, prefer_m=prefer_m)
+
+    def plan_stops(self, points: Sequence[tuple[str, float, float]], start_m: float) -> StopPlan:
+        """``points`` grouped by carriage stop (:func:`controller.stand.plan_stops`), on
+        the calling thread."""
+        from controller.stand import plan_stops
+
+        return plan_stops(self._finder(), points, start_m)
+
+    def where_to_stand_waiting(
+        self, wall: str, u_m: float, v_m: float, prefer_m: float | None = None
+    ) -> Stand:
+        """:meth:`where_to_stand` on the planner's worker, waited for (a route thread):
+        in the console's process it would hold the GIL from the control loop for seconds."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        if self.process:
+            return self._executor.submit(_stand_in_worker, wall, u_m, v_m, prefer_m).result()
+        return self._executor.submit(self.where_to_stand, wall, u_m, v_m, prefer_m).result()
+
+    def plan_stops_waiting(
+        self, points: Sequence[tuple[str, float, float]], start_m: float
+    ) -> StopPlan:
+        """:meth:`plan_stops` on the planner's worker, waited for."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        pts = tuple((str(w), float(u), float(v)) for w, u, v in points)
+        if self.process:
+            return self._executor.submit(_stops_in_worker, pts, float(start_m)).result()
+        return self._executor.submit(self.plan_stops, pts, float(start_m)).result()
 
     def close(self) -> None:
         """Finish the request under way, drop the queued ones."""
