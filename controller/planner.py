@@ -316,8 +316,10 @@ def _rrt_connect(
     limits: PlannerLimits,
     budget_s: float,
     seed: int,
+    clock: Callable[[], float] = time.thread_time,
 ) -> list[FloatArray] | None:
-    """RRTConnect from ``q_start`` to ``q_goal`` in the joint box; the vertices, or None."""
+    """RRTConnect from ``q_start`` to ``q_goal`` in the joint box, within ``budget_s`` of
+    ``clock``; the vertices, or None."""
     if budget_s <= 0.0:
         return None
     with _OMPL_LOCK:
@@ -347,11 +349,9 @@ def _rrt_connect(
         planner = og.RRTConnect(si)
         planner.setProblemDefinition(pdef)
         planner.setup()
-        deadline = time.perf_counter() + budget_s
+        deadline = clock() + budget_s
         cap = validity.checks + limits.max_state_checks
-        ptc = ob.PlannerTerminationCondition(
-            lambda: validity.checks > cap or time.perf_counter() > deadline
-        )
+        ptc = ob.PlannerTerminationCondition(lambda: validity.checks > cap or clock() > deadline)
         status = planner.solve(ptc)
         solved = str(status) == "Exact solution"
         path = pdef.getSolutionPath() if solved else None
@@ -502,13 +502,14 @@ def _transit(
     limits: PlannerLimits,
     budget_s: float,
     seed: int,
+    clock: Callable[[], float] = time.thread_time,
 ) -> tuple[list[FloatArray], str] | None:
     """The shortened vertex list from ``q_start`` to ``q_goal`` and its planner's name."""
     if validity.motion(q_start, q_goal):
         return [q_start, q_goal], "direct"
     if not validity.state(q_goal):
         return None
-    found = _rrt_connect(arm, validity, q_start, q_goal, limits, budget_s, seed)
+    found = _rrt_connect(arm, validity, q_start, q_goal, limits, budget_s, seed, clock)
     if found is None:
         return None
     rng = np.random.default_rng(seed)
@@ -528,7 +529,7 @@ def plan_to_target(
     collision_data: CollisionData | None = None,
     exclude_branches: Sequence[str] = (),
     goal_params: GoalParams | None = None,
-    clock: Callable[[], float] = time.perf_counter,
+    clock: Callable[[], float] = time.thread_time,
 ) -> Plan:
     """A collision-free, timed path from ``q_start_rad`` to ``target``'s pre-pose, with
     the goal, the last leg and the park path (see the module docstring).
@@ -545,7 +546,10 @@ def plan_to_target(
         collision_data: The caller's collision data (a fresh one if None).
         exclude_branches: Goal branches not to use (a replan after a stall in one).
         goal_params: Goal search and ranking; by default with the margins of ``limits``.
-        clock: Wall clock for the budget and ``plan_time_s``.
+        clock: The budget's clock: by default the CPU time of the planning thread, so a
+            busy machine makes a plan slower, never worse (a wall-clock budget failed
+            plans on a loaded CI machine that a quiet one found). ``plan_time_s`` is
+            wall time.
 
     Raises:
         InvalidTargetError: ``q_start_rad`` is not six finite numbers, or the target's
@@ -553,7 +557,7 @@ def plan_to_target(
         UnreachableTargetError: No goal branch (the reason says why), every branch
             excluded, or no collision-free path within the budget.
     """
-    t_begin = clock()
+    t_begin, t_begin_wall = clock(), time.perf_counter()
     lim = PlannerLimits() if limits is None else limits
     q_start = np.asarray(q_start_rad, dtype=np.float64)
     if q_start.shape != (NQ,) or not np.all(np.isfinite(q_start)):
@@ -604,7 +608,9 @@ def plan_to_target(
         )
         remaining = time_budget_s - (clock() - t_begin) - lim.park_budget_s
         share = remaining if rank == len(candidates) - 1 else max(0.6 * remaining, 0.1)
-        found = _transit(arm, validity, q_start, cand.q_pre_rad, lim, share, seed + 7919 * rank)
+        found = _transit(
+            arm, validity, q_start, cand.q_pre_rad, lim, share, seed + 7919 * rank, clock
+        )
         if found is not None:
             chosen = (cand, found[0], found[1])
             break
@@ -618,7 +624,8 @@ def plan_to_target(
             else ""
         )
         raise UnreachableTargetError(
-            f"{where}: no collision-free path found in {elapsed:.2f} s from the present pose"
+            f"{where}: no collision-free path found in {elapsed:.2f} s of planning from the "
+            "present pose"
             f"{start_note} to any of {len(candidates)} goal branch(es); move the arm clear "
             "or the carriage along the rail, or pick another point",
             residual_m=0.0,
@@ -632,7 +639,9 @@ def plan_to_target(
     )
     q_park = np.array(PARK_Q_RAD, dtype=np.float64)
     park_budget = max(min(lim.park_budget_s, time_budget_s - (clock() - t_begin)), 0.05)
-    park_found = _transit(arm, park_validity, cand.q_pre_rad, q_park, lim, park_budget, seed + 1)
+    park_found = _transit(
+        arm, park_validity, cand.q_pre_rad, q_park, lim, park_budget, seed + 1, clock
+    )
     park = None if park_found is None else time_parametrise(park_found[0], lim, arm=arm)
     # Figures: clearance over the timed transit (every sample; the segments between are
     # certified) and the last leg (wall released); the tool path for the preview.
@@ -648,7 +657,7 @@ def plan_to_target(
         transit=transit,
         park=park,
         min_clearance_m=float(min_clearance),
-        plan_time_s=float(clock() - t_begin),
+        plan_time_s=float(time.perf_counter() - t_begin_wall),
         estimated_time_s=float(transit.duration_s + cand.pre_distance_m / lim.approach_speed_m_s),
         tool_path_world_m=np.array(tool),
         alternatives=alternatives,

@@ -27,7 +27,7 @@ from controller.model import ArmModel
 from controller.tank import load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
-from hardware.clock import Clock, RealTimeClock
+from hardware.clock import Clock, PacedClock, RealTimeClock
 from hardware.sim import SimConfig
 from server.backends import build_backend
 from server.console import Console
@@ -132,7 +132,13 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
-        clock = RealTimeClock()
+        # The simulator's time waits for a late loop (at most 2 periods per tick) instead
+        # of jumping with the wall clock; the servos' physics does not wait.
+        clock: Clock = (
+            PacedClock(max_lead_s=2 * settings.period_s)
+            if settings.backend == "sim"
+            else RealTimeClock()
+        )
         arm_backend = backend or build_backend(
             settings.backend,
             clock=clock,

@@ -1461,6 +1461,7 @@ class ControlLoop:
                 period_p50_s=self._period_stats[0],
                 period_p99_s=self._period_stats[1],
                 period_max_s=self._period_stats[2],
+                sim_lag_s=float(getattr(self.clock, "lag_s", 0.0)),
             ),
             backend=self.backend_name,
             options=self._options(),

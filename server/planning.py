@@ -54,8 +54,12 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Planning time budget of one request [s] (the issue's goal: p95 ≤ 1 s).
 PLAN_BUDGET_S = 1.0
-#: ``nice`` increment of the planner's process (the loop's process keeps 0).
-PLANNER_NICE = 10
+#: ``nice`` increment of the planner's process (the loop's process keeps 0). Low enough
+#: that the planner is not starved by other busy processes on the console PC (the page's
+#: browser, a CI machine's neighbours: at 10 a plan took seconds more on a loaded machine),
+#: high enough that the loop's process wins when both want one core. The plan's budget
+#: is CPU time (:func:`controller.planner.plan_to_target`): starving delays, never fails.
+PLANNER_NICE = 5
 #: A plan is used as it is if the arm is this close to its start (max over joints) [rad];
 #: farther, the loop plans again from the measured pose.
 START_TOLERANCE_RAD = 0.05

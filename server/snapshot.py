@@ -29,6 +29,8 @@ class Timing:
         period_p50_s: Median measured period over the last minute [s].
         period_p99_s: 99th percentile of the measured period over the last minute [s].
         period_max_s: Longest measured period over the last minute [s].
+        sim_lag_s: How far the simulated world is behind the wall clock [s]: it waits
+            for a late loop (:class:`~hardware.clock.PacedClock`); 0 on the servos.
     """
 
     period_s: float
@@ -41,6 +43,7 @@ class Timing:
     period_p50_s: float = 0.0
     period_p99_s: float = 0.0
     period_max_s: float = 0.0
+    sim_lag_s: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)

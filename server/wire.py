@@ -77,6 +77,10 @@ class LoopTiming(_Wire):
     period_p50_s: float = Field(description="Median measured period over the last minute [s]")
     period_p99_s: float = Field(description="99th percentile of the period, last minute [s]")
     period_max_s: float = Field(description="Longest measured period over the last minute [s]")
+    sim_lag_s: float = Field(
+        description="How far the simulated world is behind the wall clock [s] (it waits for "
+        "a late loop instead of jumping); 0 on the servos"
+    )
 
 
 class TransitionModel(_Wire):
@@ -429,6 +433,7 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
             period_p50_s=timing.period_p50_s,
             period_p99_s=timing.period_p99_s,
             period_max_s=timing.period_max_s,
+            sim_lag_s=round(timing.sim_lag_s, 3),
         ),
         stage=s.stage,
         stage_reason=s.transitions[-1].reason if s.transitions else "",

@@ -13,6 +13,13 @@ import pytest
 # module builds settings; subprocesses inherit it).
 os.environ["XDG_DATA_HOME"] = tempfile.mkdtemp(prefix="roboship-tests-xdg-")
 os.environ.pop("ROBOSHIP_DATA_DIR", None)
+# The consoles the tests start run in real time on a shared 2-core machine whose
+# neighbours (or hypervisor) take the CPU for a second at a time: a CI run saw 30 % of
+# ticks overrun and a 4.1 s gap. The simulator waits for a late loop (PacedClock), so
+# that costs the simulated arm nothing; a protective stop after 5 overruns in a row
+# would fail the test for the machine's sake. The watchdog itself is tested with its
+# limit set explicitly (tests/server/test_loop.py).
+os.environ.setdefault("ROBOSHIP_OVERRUN_LIMIT", "50")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -107,7 +107,7 @@ class Console:
             )
             r.raise_for_status()
             headers["X-Lease"] = r.json()["lease_id"]
-        return httpx.request(method, f"{self.url}{path}", json=json, headers=headers, timeout=10)
+        return httpx.request(method, f"{self.url}{path}", json=json, headers=headers, timeout=60)
 
     def state(self) -> dict[str, Any]:
         r = httpx.get(f"{self.url}/api/state", timeout=5)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -191,6 +192,44 @@ def test_plans_are_deterministic_for_a_seed(arm: ArmModel, cm: CollisionModel, t
     np.testing.assert_array_equal(a.transit.q_rad, b.transit.q_rad)
     np.testing.assert_array_equal(a.transit.t_s, b.transit.t_s)
     assert a.goal.branch == b.goal.branch
+
+
+def test_the_budget_is_spent_on_its_clock(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:
+    """A clock that has run out at once leaves the search nothing: the point that needs
+    it is refused, saying so (the budget is measured on the clock given)."""
+    ticks = itertools.count()
+    with pytest.raises(UnreachableTargetError, match="no collision-free path found"):
+        plan_to_target(
+            arm, cm, unchecked_target(tank, "ceiling", 0.6, 0.9), Q_PARK,
+            clock=lambda: 100.0 * next(ticks),
+        )  # fmt: skip
+
+
+def test_a_busy_machine_makes_a_plan_slower_not_different(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """Three threads keep the interpreter busy (as a loaded console PC takes the CPU from
+    the planner's process): the default budget is the planning thread's CPU time, so the
+    plan is the one a quiet machine finds, only later."""
+    target = unchecked_target(tank, "ceiling", 0.6, 0.9)
+    quiet = plan_to_target(arm, cm, target, Q_PARK, seed=5, time_budget_s=0.5)
+    stop = threading.Event()
+
+    def hog() -> None:
+        while not stop.is_set():
+            sum(range(2000))
+
+    hogs = [threading.Thread(target=hog, daemon=True) for _ in range(3)]
+    for h in hogs:
+        h.start()
+    try:
+        busy = plan_to_target(arm, cm, target, Q_PARK, seed=5, time_budget_s=0.5)
+    finally:
+        stop.set()
+        for h in hogs:
+            h.join()
+    assert busy.goal.branch == quiet.goal.branch
+    np.testing.assert_array_equal(busy.transit.q_rad, quiet.transit.q_rad)
 
 
 def test_bad_input_is_refused(arm: ArmModel, cm: CollisionModel, tank: Tank) -> None:

@@ -20,12 +20,6 @@ from websockets.exceptions import WebSocketException
 
 from tests.net import free_port
 
-# The servers run in subprocesses that the tests kill -9 on purpose; their Popen objects
-# are reaped, but CPython still reports the pipes it made for exec errors.
-pytestmark = pytest.mark.filterwarnings(
-    "ignore::ResourceWarning", "ignore::pytest.PytestUnraisableExceptionWarning"
-)
-
 TOKEN = "e2e-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -37,6 +31,9 @@ class Server:
         self.port = free_port()
         self.data_dir = data_dir
         self.proc: subprocess.Popen[bytes] | None = None
+        # A file, not a pipe: nobody reads a pipe while the test runs, and a full one would
+        # block the server's logging (its loop thread among them).
+        self.log = data_dir / f"serve-{self.port}.log"
 
     @property
     def url(self) -> str:
@@ -44,12 +41,13 @@ class Server:
 
     def start(self) -> Server:
         env = {**os.environ, "ROBOSHIP_TOKEN": TOKEN, "ROBOSHIP_DATA_DIR": str(self.data_dir)}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--http-port", str(self.port)],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-        )
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "server.cli", "serve", "--http-port", str(self.port)],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         t0 = time.monotonic()
         while time.monotonic() - t0 < 60:
             if self.proc.poll() is not None:
@@ -100,7 +98,7 @@ def test_setpoint_stages_stream_over_the_websocket_to_latched(server: Server) ->
         async with websockets.connect(f"ws://127.0.0.1:{server.port}/ws/state") as ws:
             first = json.loads(await ws.recv())
             assert first["type"] == "state"
-            async with httpx.AsyncClient() as client:
+            async with httpx.AsyncClient(timeout=60) as client:  # a setpoint is planned first
                 r = await client.post(
                     f"{server.url}/api/setpoint",
                     headers=headers,
@@ -117,7 +115,7 @@ def test_setpoint_stages_stream_over_the_websocket_to_latched(server: Server) ->
 
     frames = asyncio.run(run())
     stages = [f["stage"] for f in frames]
-    assert "approach" in stages and stages[-1] == "compliant"
+    assert "approach" in stages and stages[-1] == "compliant", server.log.read_text()[-4000:]
     assert frames[-1]["setpoint"]["wall"] == "inner_hull"
     seqs = [f["seq"] for f in frames]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # fresh frames only
@@ -133,7 +131,7 @@ def test_events_stream_over_the_websocket_when_asked_and_only_then(server: Serve
         async with websockets.connect(url + "?events=true") as ws, websockets.connect(url) as plain:
             await ws.recv()
             await plain.recv()
-            async with httpx.AsyncClient() as client:
+            async with httpx.AsyncClient(timeout=60) as client:
                 r = await client.post(f"{server.url}/api/servos/3/recover", headers=headers)
                 assert r.status_code == 202, r.text
             events: list[dict[str, Any]] = []

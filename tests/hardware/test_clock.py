@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import random
 import time
 
 import pytest
 
-from hardware.clock import Clock, LockstepClock, RealTimeClock
+from hardware.clock import Clock, LockstepClock, PacedClock, RealTimeClock
 
 
 def test_lockstep_clock_jumps_and_never_goes_back() -> None:
@@ -19,7 +20,7 @@ def test_lockstep_clock_jumps_and_never_goes_back() -> None:
 
 
 def test_both_clocks_are_clocks() -> None:
-    clocks: list[Clock] = [LockstepClock(), RealTimeClock()]
+    clocks: list[Clock] = [LockstepClock(), RealTimeClock(), PacedClock(0.02)]
     for clock in clocks:
         t = clock.now()
         clock.sleep_until(t + 0.001)
@@ -90,3 +91,59 @@ def test_spin_only_when_the_deadline_is_close(monkeypatch: pytest.MonkeyPatch) -
 def test_bad_spin_margin_is_refused(spin_s: float) -> None:
     with pytest.raises(ValueError, match="spin_s"):
         RealTimeClock(spin_s=spin_s)
+
+
+def test_paced_time_keeps_real_time_while_the_loop_keeps_up() -> None:
+    clock = PacedClock(max_lead_s=0.02)
+    t0 = time.perf_counter()
+    for k in range(1, 26):
+        clock.sleep_until(k * 0.004)
+        assert clock.now() >= k * 0.004
+    wall = time.perf_counter() - t0
+    assert clock.now() == pytest.approx(wall, abs=0.02)  # no lag but the sleeps' own
+    assert clock.lag_s < 0.02
+
+
+def test_a_late_process_does_not_make_simulated_time_jump() -> None:
+    """A tick whose work takes 0.3 s of wall time advances simulated time by at most
+    ``max_lead_s``; the next sleep resumes there, and the lag is what was lost."""
+    clock = PacedClock(max_lead_s=0.02)
+    clock.sleep_until(0.01)
+    start = clock.now()
+    time.sleep(0.3)  # the machine is busy / the VM is descheduled mid-tick
+    end = clock.now()
+    assert 0.01 < end - start <= 0.02 + 1e-9  # the overrun is still seen (> one period)
+    clock.sleep_until(0.02)  # already past: time holds
+    assert clock.now() == pytest.approx(end, abs=0.002)
+    clock.sleep_until(end + 0.01)
+    assert clock.now() == pytest.approx(end + 0.01, abs=0.003)
+    assert clock.lag_s == pytest.approx(0.3 - 0.01, abs=0.05)
+
+
+def test_a_sleep_that_wakes_late_resumes_at_its_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = PacedClock(max_lead_s=0.02)
+    real_sleep = time.sleep
+    monkeypatch.setattr(time, "sleep", lambda s: real_sleep(s + 0.25))  # woken 0.25 s late
+    clock.sleep_until(0.05)
+    monkeypatch.setattr(time, "sleep", real_sleep)
+    assert 0.05 <= clock.now() < 0.05 + 0.02
+
+
+def test_paced_time_never_goes_back() -> None:
+    clock = PacedClock(max_lead_s=0.005)
+    last = clock.now()
+    rng = random.Random(4)
+    t = 0.0
+    for _ in range(200):
+        t += rng.choice([0.001, 0.002, -0.003])
+        if rng.random() < 0.1:
+            time.sleep(0.01)
+        clock.sleep_until(t)
+        now = clock.now()
+        assert now >= last
+        last = now
+
+
+def test_paced_lead_is_validated() -> None:
+    with pytest.raises(ValueError, match="max_lead_s"):
+        PacedClock(max_lead_s=0.0)

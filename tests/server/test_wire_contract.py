@@ -65,6 +65,7 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
             "period_p50_s": s.timing.period_p50_s,
             "period_p99_s": s.timing.period_p99_s,
             "period_max_s": s.timing.period_max_s,
+            "sim_lag_s": round(s.timing.sim_lag_s, 3),
         },
         "stage": s.stage.value,
         "stage_reason": s.transitions[-1].reason if s.transitions else "",

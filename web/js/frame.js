@@ -25,6 +25,7 @@ export const FRAME_FIELDS = [
   "loop.period_p50_s",
   "loop.period_p99_s",
   "loop.period_max_s",
+  "loop.sim_lag_s",
   "stage",
   "transitions",
   "transitions[].stage",

@@ -120,7 +120,12 @@ export function updateHeader(frame) {
     $("loop-period"),
     `${num(loop.period_p50_s * 1000, 1)} / ${num(loop.period_p99_s * 1000, 1)} / ${num(loop.period_max_s * 1000, 1)} ms`,
   );
-  setText($("loop-overruns"), `${loop.overruns ?? "—"} of ${loop.cycles ?? "—"} ticks`);
+  const lag = loop.sim_lag_s ?? 0;
+  setText(
+    $("loop-overruns"),
+    `${loop.overruns ?? "—"} of ${loop.cycles ?? "—"} ticks` +
+      (lag >= 0.05 ? `; the simulator waited ${num(lag, 1)} s for the loop (it runs behind real time)` : ""),
+  );
   setText($("loop-comm"), String(loop.comm_failures ?? "—"));
   // Live contacts only (the simulator's): latched collision alarms are in the alarm list.
   const coll = F.collisions(frame);
