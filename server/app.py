@@ -132,10 +132,12 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
-        # The simulator's time waits for a late loop (at most 2 periods per tick) instead
-        # of jumping with the wall clock; the servos' physics does not wait.
+        # The simulator's time waits for a late loop instead of jumping with the wall
+        # clock: at most 1.5 periods per tick (the law holds still with every command that
+        # late, tests/server/test_loop.py; at 2 periods it shakes); the servos' physics
+        # does not wait.
         clock: Clock = (
-            PacedClock(max_lead_s=2 * settings.period_s)
+            PacedClock(max_lead_s=1.5 * settings.period_s)
             if settings.backend == "sim"
             else RealTimeClock()
         )

@@ -215,3 +215,41 @@ def test_the_watchdog_stops_the_arm_after_k_overruns_in_a_row() -> None:
     finally:
         slow[0] = False
         loop.stop()
+
+
+class _LateWrites:
+    """The simulator with every command written ``delay_s`` after its reading (a late,
+    loaded loop under the served simulator's PacedClock: up to 1.5 periods)."""
+
+    def __init__(self, sim: SimulatedArm, clock: LockstepClock, delay_s: float) -> None:
+        self._sim, self._clock, self._delay_s = sim, clock, delay_s
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._sim, name)
+
+    def write(self, command: Any) -> Any:
+        self._clock.sleep_until(self._clock.now() + self._delay_s)
+        return self._sim.write(command)
+
+
+def test_the_hold_stays_still_with_commands_as_late_as_the_paced_clock_lets_them_be() -> None:
+    """The served simulator's clock lets a late tick's command land at most 1.5 periods
+    after its reading (server/app.py). The law must hold the arm still at that delay
+    (at 2 periods it shakes by half a radian: the bound is not arbitrary)."""
+    tank = load_tank()
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    clock = LockstepClock()
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
+    late = _LateWrites(sim, clock, 1.5 * 0.01)
+    loop = ControlLoop(
+        late, arm, gains_for("improved"), clock, 0.01, park_on_shutdown=False,  # type: ignore[arg-type]
+        overrun_limit=10**6,
+    )  # fmt: skip
+    loop.open_lockstep()
+    loop.run_lockstep(2.0)
+    qs = []
+    for _ in range(200):
+        loop.tick_once()
+        qs.append(sim.truth().q_rad.copy())
+    loop.close_lockstep()
+    assert np.ptp(np.array(qs), axis=0).max() < 0.01
