@@ -70,6 +70,7 @@ from hardware.dynamixel.protocol import (
     status_packet,
     wire_time_s,
 )
+from hardware.realtime import promote_current_thread
 from hardware.servos import (
     AMPS_PER_TORQUE_UNIT,
     COUNTS_PER_REV,
@@ -90,6 +91,9 @@ RDT_UNIT_S = 2e-6
 SPIN_S = 0.0003
 #: Advance the simulator at least this often while the bus is idle [s].
 IDLE_TICK_S = 0.002
+#: SCHED_FIFO priority the emulator asks for (above the console loop's 50: it plays
+#: the servos' firmware, which no host process delays).
+EMULATOR_PRIORITY = 60
 #: A partial packet older than this is dropped (e-Manual "byte to byte time") [s].
 BYTE_GAP_S = 0.1
 #: Longest READ answered with data (a status packet's LEN byte must fit, and the SDK
@@ -962,6 +966,13 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer at once (no wire time, no Return Delay Time)",
     )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=EMULATOR_PRIORITY,
+        help="SCHED_FIFO priority of the emulator when the OS allows it (servo firmware "
+        f"answers whatever the host is doing; default {EMULATOR_PRIORITY}); 0: normal",
+    )
     return parser
 
 
@@ -992,6 +1003,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModelFileError as exc:
         print(f"emulate-bus: {exc}", file=sys.stderr)
         return 2
+    # A servo chain answers within its Return Delay Time whatever the host does; an
+    # emulator that waits for a CPU behind a loaded machine's other processes answers a
+    # ping after the driver's 34 ms packet timeout (seen: every ping of an open lost at a
+    # load average of 10 on 2 cores). Real-time priority where the OS grants it.
+    realtime = promote_current_thread(args.realtime_priority, name="bus-emulator")
     sim.open()
     emulator = BusEmulator(
         config, sim, baud=baud, wire_timing=not args.no_wire_timing, seed=args.seed
@@ -1007,6 +1023,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "ids": [d.bus_id for d in emulator.devices],
                 "wire_timing": emulator.wire_timing,
                 "pid": os.getpid(),
+                "realtime": realtime,
             }
         )
         return bus.serve()

@@ -4,6 +4,7 @@ process on a pty (real bytes, real timing), and the in-process core."""
 from __future__ import annotations
 
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -441,6 +442,20 @@ def test_emulator_process_exits_cleanly() -> None:
     assert proc is not None and proc.returncode == 0  # reaped, exited cleanly
     process.close()  # idempotent
     assert not os.path.exists(process.port)  # the pty went with the process
+
+
+def test_the_emulator_asks_for_real_time_priority_and_says_what_it_got() -> None:
+    """Servo firmware answers whatever the host does: the emulator runs SCHED_FIFO where
+    the OS grants it (root here and in CI) and says so in its port line; with
+    ``--realtime-priority 0`` it does not ask."""
+    with EmulatorProcess(baud=1_000_000, seed=1) as process:
+        granted = str(process.info["realtime"])
+    if sys.platform.startswith("linux") and os.geteuid() == 0:
+        assert granted.startswith("SCHED_FIFO priority 60"), granted
+    else:
+        assert granted.startswith(("SCHED_FIFO", "normal scheduling")), granted
+    with EmulatorProcess(baud=1_000_000, seed=1, extra_args=["--realtime-priority", "0"]) as p:
+        assert str(p.info["realtime"]).startswith("normal scheduling (real-time priority not")
 
 
 # --- the core, in-process --------------------------------------------------------------------
