@@ -28,7 +28,7 @@ from controller.model import ArmModel
 from controller.tank import load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
-from hardware.clock import Clock, RealTimeClock
+from hardware.clock import Clock, PacedClock, RealTimeClock
 from hardware.sim import SimConfig
 from server.backends import build_backend, build_carriage_drive
 from server.console import Console
@@ -140,7 +140,15 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
-        clock = RealTimeClock()
+        # The simulator's time waits for a late loop instead of jumping with the wall
+        # clock: at most 1.5 periods per tick (the law holds still with every command that
+        # late, tests/server/test_loop.py; at 2 periods it shakes); the servos' physics
+        # does not wait.
+        clock: Clock = (
+            PacedClock(max_lead_s=1.5 * settings.period_s)
+            if settings.backend == "sim"
+            else RealTimeClock()
+        )
         arm_backend = backend or build_backend(
             settings.backend,
             clock=clock,
