@@ -175,6 +175,10 @@ def compiled_kernels() -> None:
     warm_up(None, SimConfig())
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.usefixtures("compiled_kernels")
 @pytest.mark.parametrize(
     ("args", "delay_s"),
@@ -203,6 +207,10 @@ def test_ctrl_c_exits_130_without_a_traceback(
             stdin=subprocess.PIPE,  # the bus emulator reads commands from it until EOF
             stdout=subprocess.DEVNULL,
             stderr=err,
+            # Ctrl-C as a terminal delivers it: whatever the test runner inherited (a
+            # suite started in the background by a script ignores SIGINT, and a child
+            # keeps an ignored SIGINT ignored, as roboship itself does on purpose).
+            preexec_fn=_default_sigint,
         )
     try:
         if args[0] == "serve":
