@@ -23,6 +23,7 @@ from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright, sync_
 from playwright.sync_api import Error as PlaywrightError
 
 from tests.net import free_port
+from tests.signals import default_sigint
 
 CHROMIUM = Path(os.environ.get("ROBOSHIP_CHROMIUM", "/usr/bin/chromium"))
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -76,7 +77,9 @@ class Console:
         cmd = [sys.executable, "-m", "server.cli", "serve", "--http-port", str(self.port)]
         cmd += ["--viser-port", str(self.viser_port)]
         with self.log.open("wb") as log:
-            self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                cmd, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=default_sigint
+            )
         t0 = time.monotonic()
         while time.monotonic() - t0 < 90:
             if self.proc.poll() is not None:

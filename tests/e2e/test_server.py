@@ -19,6 +19,7 @@ import websockets
 from websockets.exceptions import WebSocketException
 
 from tests.net import free_port
+from tests.signals import default_sigint
 
 TOKEN = "e2e-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -47,6 +48,7 @@ class Server:
                 env=env,
                 stdout=log,
                 stderr=subprocess.STDOUT,
+                preexec_fn=default_sigint,  # stop() Ctrl-Cs it
             )
         t0 = time.monotonic()
         while time.monotonic() - t0 < 60:

@@ -19,6 +19,7 @@ import httpx
 import pytest
 
 from tests.net import free_port
+from tests.signals import default_sigint
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -175,10 +176,6 @@ def compiled_kernels() -> None:
     warm_up(None, SimConfig())
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.mark.usefixtures("compiled_kernels")
 @pytest.mark.parametrize(
     ("args", "delay_s"),
@@ -207,10 +204,7 @@ def test_ctrl_c_exits_130_without_a_traceback(
             stdin=subprocess.PIPE,  # the bus emulator reads commands from it until EOF
             stdout=subprocess.DEVNULL,
             stderr=err,
-            # Ctrl-C as a terminal delivers it: whatever the test runner inherited (a
-            # suite started in the background by a script ignores SIGINT, and a child
-            # keeps an ignored SIGINT ignored, as roboship itself does on purpose).
-            preexec_fn=_default_sigint,
+            preexec_fn=default_sigint,  # Ctrl-C reaches it however the suite was started
         )
     try:
         if args[0] == "serve":

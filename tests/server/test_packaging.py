@@ -24,6 +24,7 @@ from pathlib import Path
 import httpx
 
 from tests.net import free_port
+from tests.signals import default_sigint
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -112,6 +113,7 @@ def test_a_wheel_install_serves_the_page_and_keeps_data_in_the_xdg_dir(tmp_path:
             env=env,
             stdout=out,
             stderr=subprocess.STDOUT,
+            preexec_fn=default_sigint,  # Ctrl-C reaches it however the suite was started
         )
     url = f"http://127.0.0.1:{port}"
     try:
