@@ -78,7 +78,8 @@ class Stand:
         carriage_m: The stop nearest the preferred one from which the planner found a
             collision-free plan [m]; ``None`` if none did.
         target: The point's setpoint at that stop, with its plan from ``q_start_rad``.
-        reason: Why there is none (the refusal at the preferred stop), else ``""``.
+        reason: Why there is none (the last planner refusal, or the stops that had no
+            collision-free pose), else ``""``.
     """
 
     wall: str
@@ -259,7 +260,7 @@ class StandFinder:
         prefer = float(prefer_m)
         skip = {round(float(x), 6) for x in exclude_m}
         stops = [s for s in self.within_reach(wall, u_m, v_m) if s not in skip]
-        reason = "no carriage stop along the travel reaches it with a collision-free pose"
+        reason: str | None = None  # the last planner refusal, if a plan was tried
         tried: list[float] = []
         plans = 0
         for s in sorted(stops, key=lambda c: (abs(c - prefer), c)):
@@ -278,6 +279,14 @@ class StandFinder:
             return Stand(
                 wall=wall, u_m=u_m, v_m=v_m, tried_m=tuple(tried), carriage_m=s, target=planned
             )
+        if reason is None and tried:
+            of = f" of the {len(stops)} within the arm's reach" if len(tried) < len(stops) else ""
+            reason = (
+                f"no collision-free pose at the {len(tried)} stops tried{of}, "
+                f"{min(tried):.2f}-{max(tried):.2f} m"
+            )
+        elif reason is None:
+            reason = f"farther than the arm's reach ({self.reach_m:.2f} m) from every stop"
         return Stand(
             wall=wall,
             u_m=u_m,

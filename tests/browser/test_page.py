@@ -439,7 +439,9 @@ def test_mission_from_the_page_reports_per_point_results(page: Page, console: Co
     listed = page.locator("#mission-list tr", has_text="browser mission").first
     expect(listed).to_be_visible(timeout=5000)
     point = page.locator("#mission-results tr[data-point='0']")
-    expect(point).to_have_attribute("data-state", re.compile("running|reached"), timeout=10_000)
+    # Its first point starts once the runner has it planned from where the arm is (parked
+    # and planned again if there is no path from there): seconds, more on a loaded machine.
+    expect(point).to_have_attribute("data-state", re.compile("running|reached"), timeout=60_000)
     mission_id = listed.get_attribute("data-mission-id")
     final = wait_for(lambda: _finished_mission(console, str(mission_id)), 120, "the mission")
     # The page shows the server's per-point result, whatever the sim made of it.

@@ -38,8 +38,9 @@ from tests.browser.test_page import (
 #: link2/robot_body is 9.1 cm inside in the best of them").
 NO_PATH = {"wall": "floor", "u_m": 1.13, "v_m": 0.38}
 #: Reachable by inverse kinematics, but every goal branch has the tool inside the
-#: longitudinal pipe's margin (``roboship plan --wall inner_hull --at 0.85,1.15``): a
-#: mission with it is refused at once, naming the point.
+#: longitudinal pipe's margin (``roboship plan --wall inner_hull --at 0.85,1.15``), and so
+#: from every carriage stop along the rail (``roboship plan --carriage auto``): a mission
+#: with it is refused at once, naming the point.
 NO_PLAN_IN_MISSION = {"wall": "inner_hull", "u_m": 0.85, "v_m": 1.15}
 #: In the aft bulkhead's manhole (u 0.3-0.9, v 0.3-0.7): not a valid point at all (422
 #: before any planning).
@@ -143,7 +144,7 @@ def test_preview_a_reachable_point_shows_the_plans_figures(watched: Page, consol
     fill_point(page, REACHABLE)
     page.click("#sp-preview")
     box = page.locator("#sp-plan")
-    expect(box).to_have_attribute("data-source", "preview", timeout=15_000)
+    expect(box).to_have_attribute("data-source", "preview", timeout=60_000)
     expect(box).to_be_visible()
     expect(page.locator("#sp-plan-where")).to_contain_text("inner_hull (0.90, 0.75)")
     # The same figures as the API's, in words.
@@ -176,7 +177,7 @@ def test_a_sent_point_follows_its_plan_to_compliant(watched: Page, console: Cons
     take_control(page)
     fill_point(page, REACHABLE)
     page.click("#sp-send")
-    expect(page.locator("#sp-result")).to_contain_text("Planned: branch", timeout=15_000)
+    expect(page.locator("#sp-result")).to_contain_text("Planned: branch", timeout=60_000)
     box = page.locator("#sp-plan")
     expect(box).to_have_attribute("data-source", "accepted")
     expect(page.locator("#plan-branch")).not_to_be_empty()
@@ -223,13 +224,15 @@ def test_a_point_without_a_path_is_refused_with_the_reason(watched: Page, consol
     fill_point(page, NO_PATH)
     page.click("#sp-preview")
     box = page.locator("#sp-plan")
-    expect(box).to_have_attribute("data-source", "refused", timeout=15_000)
+    # The planner's answer: it spends a CPU budget, so on a loaded machine it comes late (the
+    # page waits as long, web/js/api.js PLANNING_TIMEOUT_MS).
+    expect(box).to_have_attribute("data-source", "refused", timeout=60_000)
     expect(page.locator("#sp-plan-figures")).to_be_hidden()
     expect(page.locator("#sp-plan-reason")).to_contain_text(reason[:40])
     # Send: refused with the reason, "no collision-free path", and nothing moves.
     page.click("#sp-send")
     result = page.locator("#sp-result")
-    expect(result).to_have_attribute("data-refusal", "no_plan", timeout=15_000)
+    expect(result).to_have_attribute("data-refusal", "no_plan", timeout=60_000)
     expect(result).to_contain_text("no collision-free path")
     expect(result).to_contain_text("Nothing moves")
     expect(page.locator("#current-setpoint")).to_contain_text("none")
@@ -257,12 +260,14 @@ def test_a_missions_points_are_planned_by_the_loop_and_shown(
     ensure_idle(console)
     open_console(page, console)
     q0 = still_joints(console)
-    # A point with no collision-free goal branch is refused with the mission, naming it,
-    # before anything moves (the path itself is planned when the point's turn comes).
+    # A point with no collision-free goal branch from any carriage stop is refused with the
+    # mission, naming it, before anything moves (the path itself is planned when the
+    # point's turn comes; a point another stop reaches is planned there).
     points = [{**NO_PLAN_IN_MISSION, "dwell_s": 0.5}, {**REACHABLE, "dwell_s": 0.5}]
     r = console.api("POST", "/api/missions", json={"name": "x", "points": points}, lease=True)
     assert r.status_code == 422, r.text
-    assert "point 0" in r.json()["detail"] and "every branch collides" in r.json()["detail"]
+    detail = r.json()["detail"]
+    assert "point 0" in detail and "no carriage stop along the rail reaches it" in detail
     assert np.max(np.abs(joints(console) - q0)) < 0.02
     body = {"name": "plan view", "points": [{**REACHABLE, "dwell_s": 0.5}]}
     r = console.api("POST", "/api/missions", json=body, lease=True)
@@ -271,7 +276,7 @@ def test_a_missions_points_are_planned_by_the_loop_and_shown(
     try:
         # Its point: planned by the loop from where the arm is, then followed.
         planned = page.locator("#timeline li.event[data-type='plan'][data-outcome='planned']")
-        expect(planned.first).to_be_visible(timeout=30_000)
+        expect(planned.first).to_be_visible(timeout=60_000)
         expect(planned.first).to_contain_text("branch")
         asked = page.locator("#timeline li.event[data-type='plan'][data-outcome='planning']")
         expect(asked).to_have_count(1)

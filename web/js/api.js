@@ -8,6 +8,15 @@
 
 const TOKEN_KEY = "roboship.token";
 
+/**
+ * How long a call that the server answers only after planning may take [ms]: a setpoint,
+ * a path preview, a mission (every point checked, by carriage stop), where to stand. The
+ * planner spends a CPU budget, so on a busy machine its answer comes late but right; a
+ * page that gave up sooner would say "not confirmed" of a setpoint the server then
+ * accepts. The server's answer, not the page's patience, decides (docs/server.md).
+ */
+export const PLANNING_TIMEOUT_MS = 60000;
+
 export class ApiError extends Error {
   /**
    * @param {number} status HTTP status (0 for a network failure).

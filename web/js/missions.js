@@ -1,6 +1,7 @@
 // Mission editor (a list of wall points with dwell), the mission list, and the live
 // per-point results of the selected mission.
 
+import { PLANNING_TIMEOUT_MS } from "./api.js";
 import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { showFindings } from "./results.js";
@@ -218,7 +219,7 @@ export function initMissions() {
         notify("error", "No plan: add at least one point.");
         return;
       }
-      const r = await command("Mission plan", "POST", "/api/missions/plan", { json: { points } });
+      const r = await command("Mission plan", "POST", "/api/missions/plan", { json: { points }, timeoutMs: PLANNING_TIMEOUT_MS });
       renderStopPlan($("mission-plan"), r.ok ? r.body : null);
     }),
   );
@@ -237,7 +238,7 @@ export function initMissions() {
         return;
       }
       const name = $("mission-name").value.trim() || "inspection";
-      const r = await command("Mission", "POST", "/api/missions", { json: { name, points }, lease: true });
+      const r = await command("Mission", "POST", "/api/missions", { json: { name, points }, lease: true, timeoutMs: PLANNING_TIMEOUT_MS });
       if (r.ok) {
         notify("ok", `Mission ${r.body.name} queued (${r.body.points.length} points).`);
         select(r.body.id);

@@ -5,6 +5,7 @@
 //
 // Nothing here moves the arm: the preview is a GET (token, no lease).
 
+import { PLANNING_TIMEOUT_MS } from "./api.js";
 import { api, bus, num, setAttr, setText } from "./app.js";
 import { notify } from "./messages.js";
 import { planStatus, shortId } from "./status.js";
@@ -81,7 +82,7 @@ export async function fetchPlan(point) {
   const q = new URLSearchParams({ wall: point.wall, u_m: String(point.u_m), v_m: String(point.v_m) });
   try {
     // The planner serves one request at a time, with a 1 s budget each: allow a queue.
-    const body = await api.request("GET", `/api/plan?${q}`, { timeoutMs: 20000 });
+    const body = await api.request("GET", `/api/plan?${q}`, { timeoutMs: PLANNING_TIMEOUT_MS });
     return { ok: true, body };
   } catch (error) {
     return { ok: false, error };

@@ -4,6 +4,7 @@
 // Nothing here moves the arm except the "Send setpoint" and "Confirm and send" buttons,
 // which go through the authenticated API with the lease.
 
+import { PLANNING_TIMEOUT_MS } from "./api.js";
 import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
 import * as F from "./frame.js";
 import { notify } from "./messages.js";
@@ -107,7 +108,7 @@ const pointWords = (p) => `${p.wall} (${num(p.u_m)}, ${num(p.v_m)}) m`;
 
 async function sendSetpoint(point, label, node) {
   result(node, "info", `${label}: ${point.wall ? "planning and sending…" : "sending…"}`);
-  const r = await command(label, "POST", "/api/setpoint", { json: point, lease: true });
+  const r = await command(label, "POST", "/api/setpoint", { json: point, lease: true, timeoutMs: PLANNING_TIMEOUT_MS });
   if (r.ok) {
     const b = r.body;
     let text = `${label} accepted as ${b.id}: ${b.wall} (u, v) = (${num(b.u_m)}, ${num(b.v_m)}) m, point ${vec(b.p_world_m)} m.`;
