@@ -39,16 +39,6 @@ SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[Healt
 
 
 @pytest.fixture(scope="module")
-def tank() -> Tank:
-    return load_tank()
-
-
-@pytest.fixture(scope="module")
-def arm(tank: Tank) -> ArmModel:
-    return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-@pytest.fixture(scope="module")
 def obstacles(tank: Tank) -> av.Obstacles:
     return av.Obstacles.from_tank(tank)
 

@@ -32,16 +32,6 @@ from controller.target import Target, wall_target
 
 
 @pytest.fixture(scope="module")
-def tank() -> Tank:
-    return load_tank()
-
-
-@pytest.fixture(scope="module")
-def arm(tank: Tank) -> ArmModel:
-    return ArmModel.load(T_world_base=tank.T_world_base())
-
-
-@pytest.fixture(scope="module")
 def far_target(tank: Tank, arm: ArmModel) -> Target:
     """A far point on the inner hull: the stretched arm, joint 2 heavily loaded."""
     return wall_target(tank, arm, arm.create_data(), "inner_hull", 1.39, 0.63)
