@@ -27,6 +27,10 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
         yield c
 
 
+#: A wait gives up after this many times its timeout in wall time (a loop that stalled).
+WALL_FACTOR = 4.0
+
+
 def lease(client: TestClient) -> dict[str, str]:
     r = client.post("/api/lease", json={"holder": "test"}, headers=AUTH)
     assert r.status_code == 201, r.text
@@ -34,16 +38,28 @@ def lease(client: TestClient) -> dict[str, str]:
 
 
 def wait_for(client: TestClient, predicate: Any, timeout_s: float = 15.0) -> dict[str, Any]:
+    """The state once ``predicate`` holds, within ``timeout_s`` of the loop's clock: the
+    served simulator's time, which a loaded machine slows (``hardware.clock.PacedClock``)
+    so that a wall-clock deadline would fail a test of behaviour for the machine's speed.
+    A loop that stops ticking fails it after ``WALL_FACTOR`` times as long in wall time."""
     t0 = time.monotonic()
+    loop_t0: float | None = None
     state: dict[str, Any] = {}
-    while time.monotonic() - t0 < timeout_s:
+    elapsed = 0.0
+    while elapsed < timeout_s and time.monotonic() - t0 < WALL_FACTOR * timeout_s:
         r = client.get("/api/state")
         if r.status_code == 200:  # 503 until the loop's first tick
             state = r.json()
             if predicate(state):
                 return state
+            if loop_t0 is None:
+                loop_t0 = float(state["t_s"])
+            elapsed = float(state["t_s"]) - loop_t0
         time.sleep(0.05)
-    raise AssertionError(f"condition not met in {timeout_s} s; last state {state.get('loop')}")
+    raise AssertionError(
+        f"condition not met in {timeout_s} s of the loop's clock ({elapsed:.1f} s passed, "
+        f"{time.monotonic() - t0:.1f} s of wall time); last state {state.get('loop')}"
+    )
 
 
 def test_health_state_and_tank_are_open_to_observers(client: TestClient) -> None:
