@@ -282,7 +282,7 @@ class StandFinder:
         if reason is None and tried:
             of = f" of the {len(stops)} within the arm's reach" if len(tried) < len(stops) else ""
             reason = (
-                f"no collision-free pose at the {len(tried)} stops tried{of}, "
+                f"no pose reaching it clear of the obstacles at the {len(tried)} stops tried{of}, "
                 f"{min(tried):.2f}-{max(tried):.2f} m"
             )
         elif reason is None:

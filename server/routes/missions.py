@@ -78,21 +78,20 @@ def create_mission(body: MissionRequest, console: Controlling) -> MissionInfo:
 
 
 def _stop_plan(console: Console, body: MissionRequest) -> StopPlan:
-    try:
-        return console.plan_stops([(p.wall, p.u_m, p.v_m) for p in body.points])
-    except InvalidTargetError as exc:
-        # Which point: the first the wall check refuses.
-        for i, p in enumerate(body.points):
-            try:
-                console.tank.point_on_wall(p.wall, p.u_m, p.v_m)
-            except InvalidTargetError as point_exc:
-                raise ApiProblem(
-                    status.HTTP_422_UNPROCESSABLE_CONTENT,
-                    f"point {i} ({p.wall}, {p.u_m}, {p.v_m}): {point_exc}",
-                    kind="invalid-target",
-                    field=f"points.{i}",
-                ) from None
-        raise exc
+    """The points by carriage stop, after every point is checked on its wall: a point off
+    its wall (or in an opening) is refused at once, naming it, not after seconds of
+    searching stops for the points before it."""
+    for i, p in enumerate(body.points):
+        try:
+            console.tank.point_on_wall(p.wall, p.u_m, p.v_m)
+        except InvalidTargetError as exc:
+            raise ApiProblem(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"point {i} ({p.wall}, {p.u_m}, {p.v_m}): {exc}",
+                kind="invalid-target",
+                field=f"points.{i}",
+            ) from None
+    return console.plan_stops([(p.wall, p.u_m, p.v_m) for p in body.points])
 
 
 @router.post("/missions/plan", response_model=MissionPlanInfo, responses={**TOKEN, **problems(409)})

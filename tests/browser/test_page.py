@@ -552,11 +552,12 @@ def test_layout_keeps_the_estop_in_view(
     open_console(page, console, view3d=True)
     page.wait_for_timeout(1000)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"layout-{width}x{height}.png"))
+    # The 3D view renders in software WebGL: on a loaded machine the page answers slowly.
+    page.screenshot(path=str(ARTIFACTS / f"layout-{width}x{height}.png"), timeout=60_000)
     page.evaluate("window.scrollTo(0, document.documentElement.scrollHeight)")
     page.wait_for_timeout(300)
     for sel in ("#estop", "#stop", "#conn", "#stage"):
-        box = page.locator(sel).bounding_box()
+        box = page.locator(sel).bounding_box(timeout=60_000)
         assert box is not None, sel
         assert box["y"] >= 0 and box["y"] + box["height"] <= height, (sel, box)
         assert box["x"] >= 0 and box["x"] + box["width"] <= width, (sel, box)

@@ -79,3 +79,27 @@ def test_a_missions_plan_by_stop_is_shown_before_it_starts(client: TestClient) -
         headers=AUTH,
     )
     assert bad.status_code == 422 and bad.json()["field"] == "points.0"
+
+
+def test_a_mission_with_a_point_off_its_wall_is_refused_before_any_stop_is_searched(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The wall check of every point comes first: the point is named at once (not after
+    seconds of searching stops for the points before it) and no mission is created."""
+    headers = lease(client)
+    wait_for(client, lambda s: s["q_rad"] is not None)
+    console = client.app.state.console  # type: ignore[attr-defined]
+    searched: list[object] = []
+    monkeypatch.setattr(console, "plan_stops", lambda points: searched.append(points))
+    body = {
+        "name": "one bad point",
+        "points": [
+            {"wall": "inner_hull", "u_m": 0.6, "v_m": 0.75, "dwell_s": 1.0},
+            {"wall": "inner_hull", "u_m": 7.5, "v_m": 0.75, "dwell_s": 1.0},
+        ],
+    }
+    r = client.post("/api/missions", json=body, headers=headers)
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == "points.1" and "point 1" in r.json()["detail"]
+    assert searched == []
+    assert client.get("/api/missions").json() == []
