@@ -25,6 +25,7 @@ setup(
     package_dir={"server.web": "web"},
     package_data={
         "controller": ["models/*.urdf", "models/*.toml"],
+        "server": ["foxglove_schemas/*.json", "foxglove_schemas/LICENSE", "foxglove_schemas/*.md"],
         "hardware": ["models/*.toml"],
         **{package: ["*"] for package in web_packages},
     },

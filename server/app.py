@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import functools
+import importlib.metadata
+import json
 import logging
 import queue
 import threading
@@ -24,15 +27,18 @@ from fastapi.staticfiles import StaticFiles
 
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.impedance import Gains
 from controller.model import ArmModel
-from controller.tank import load_tank
+from controller.tank import DEFAULT_TANK_PATH, Tank, load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
 from hardware.clock import Clock, PacedClock, RealTimeClock
+from hardware.config import DEFAULT_HARDWARE_PATH
 from hardware.sim import SimConfig
 from server.backends import build_backend, build_carriage_drive
 from server.console import Console
 from server.errors import TrustedHosts
+from server.foxglove_view import FoxgloveRecording, FoxgloveView
 from server.inspection import (
     InspectionRecord,
     build_record,
@@ -46,6 +52,7 @@ from server.mounting import mount_at
 from server.paths import web_dir
 from server.planning import Planner
 from server.recorder import Recorder
+from server.recordings import RecordingIndex
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
@@ -133,6 +140,56 @@ class _RecorderFeed:
                 self._recorder.dump_alarm(event)
 
 
+def recording_extras(
+    settings: Settings, tank: Tank, arm: ArmModel, gains: Gains
+) -> FoxgloveRecording:
+    """What every recording carries besides the JSON state: Foxglove's channels, the URDF,
+    tank and hardware files as attachments, metadata ``roboship`` (version, mode, backend,
+    period, mount) and ``gains`` (each field of the gains at the file's start, as JSON)."""
+    try:
+        version = importlib.metadata.version("roboship")
+    except importlib.metadata.PackageNotFoundError:
+        version = app_version()
+    tank_file = settings.tank_file or DEFAULT_TANK_PATH
+    hardware_file = settings.hardware_file or DEFAULT_HARDWARE_PATH
+    about = {
+        "version": version,
+        "mode": gains.mode,
+        "backend": settings.backend,
+        "period_s": repr(settings.period_s),
+        "carriage_m": "" if settings.carriage_m is None else repr(settings.carriage_m),
+        "seed": str(settings.seed),
+        "tank": tank.name,
+        "tank_file": str(tank_file),
+        "hardware_file": str(hardware_file),
+        "urdf": str(arm.urdf_path),
+    }
+    gains_record = {
+        name: json.dumps(value, default=_jsonable, sort_keys=True)
+        for name, value in dataclasses.asdict(gains).items()
+    }
+    return FoxgloveRecording(
+        FoxgloveView(tank, arm.urdf_path, settings.carriage_m),
+        metadata={"roboship": about, "gains": gains_record},
+        files=(
+            ("tank.toml", "application/toml", Path(tank_file)),
+            ("hardware.toml", "application/toml", Path(hardware_file)),
+        ),
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    return str(value)
+
+
+def app_version() -> str:
+    """The console's version (the package's)."""
+    return "0.1.0"
+
+
 def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI:
     """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one)."""
 
@@ -201,6 +258,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                     settings.data_dir / "recordings",
                     on_failure=lambda error: _RecorderFeed.report_failure(loop, error),
                     on_recovered=lambda path: _RecorderFeed.report_recovered(loop, path),
+                    extras=recording_extras(settings, tank, arm, loop.gains),
                 )
                 if settings.record
                 else None
@@ -252,6 +310,9 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 scene=scene,
                 planner=planner,
                 aio_loop=asyncio.get_running_loop(),
+                recordings=RecordingIndex(
+                    settings.data_dir / "recordings", settings.data_dir / "reports"
+                ),
             )
             app.state.console = console
             runner = asyncio.create_task(_mission_runner(console))

@@ -27,6 +27,7 @@ from server.missions import MissionStore
 from server.mounting import Mount, mount_at
 from server.planning import Planner
 from server.recorder import Recorder
+from server.recordings import RecordingIndex
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
@@ -55,6 +56,8 @@ class Console:
     planner: Planner | None = None
     #: The app's event loop (the lifespan's): pool threads hand missions to it.
     aio_loop: asyncio.AbstractEventLoop | None = None
+    #: The recordings directory for ``/api/recordings`` (``None``: built on first use).
+    recordings: RecordingIndex | None = None
     started_at: float = field(default_factory=time.monotonic)
     #: Mission ids for the runner; put only on the event loop (see :meth:`enqueue_mission`).
     mission_queue: asyncio.Queue[str] = field(default_factory=asyncio.Queue)

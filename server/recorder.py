@@ -24,6 +24,13 @@ writer reports it (``on_failure``), keeps what is queued, and after
 :meth:`Recorder.dump_alarm` writes ``alarm-<id>-<UTC>.mcap``: the last
 ``dump_seconds`` of snapshots (by their ``t_s``), kept in a ring buffer by the
 writer thread, plus the alarm record on channel ``/alarm``.
+
+Beside the JSON state, a :class:`RecordingExtras` (the console gives
+:class:`server.foxglove_view.FoxgloveRecording`) adds, from the writer thread, more
+channels computed from each snapshot (Foxglove's ``/tf``, ``/joint_states``), messages
+at the start of every file (``/robot_description``, ``/scene``), attachments (URDF,
+tank and hardware files) and metadata records (version, mode, gains); alarm dumps carry
+them too. Whatever the extras cost is paid on the writer thread, never by the loop.
 """
 
 from __future__ import annotations
@@ -37,11 +44,11 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from mcap.exceptions import InvalidMagic
 from mcap.reader import NonSeekingReader
@@ -88,6 +95,37 @@ _RING_MAX = 100_000
 _DUMPS_MAX = 64
 #: Longest time the writer thread sleeps between looks at the queue [s].
 _POLL_S = 0.02
+
+
+class RecordingExtras(Protocol):
+    """What a recording carries besides ``/state``, ``/events`` and ``/alarm``.
+
+    Every method is called from the recorder's writer thread only (an implementation may
+    own thread-unsafe state, e.g. a ``pin.Data``); one that raises costs the record it
+    was asked for (counted in :attr:`Recorder.errors`), never the recording.
+    """
+
+    def channels(self) -> Sequence[tuple[str, dict[str, Any]]]:
+        """``(topic, JSON schema)`` of the extra channels; ``title`` names the schema."""
+        ...
+
+    def attachments(self) -> Sequence[tuple[str, str, bytes]]:
+        """``(name, media type, data)`` attached to every file."""
+        ...
+
+    def metadata(self) -> Mapping[str, Mapping[str, str]]:
+        """Metadata records (name → string map) of every file."""
+        ...
+
+    def opening(self, t_ns: int) -> Sequence[tuple[str, dict[str, Any]]]:
+        """``(topic, message)`` written at the start of every file, at UNIX time ``t_ns``."""
+        ...
+
+    def per_snapshot(
+        self, snapshot: dict[str, Any], t_ns: int
+    ) -> Sequence[tuple[str, dict[str, Any]]]:
+        """``(topic, message)`` derived from one snapshot (may be none: decimated)."""
+        ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -198,6 +236,7 @@ class Recorder:
             fails; for the console, an alarm.
         on_recovered: Called (from the writer thread) with the new run file once
             recording restarted after a failure; for the console, the alarm cleared.
+        extras: More channels, attachments and metadata (see :class:`RecordingExtras`).
     """
 
     def __init__(
@@ -212,6 +251,7 @@ class Recorder:
         retry_period_s: float = 2.0,
         on_failure: Callable[[str], None] | None = None,
         on_recovered: Callable[[Path], None] | None = None,
+        extras: RecordingExtras | None = None,
     ) -> None:
         for name, value in (
             ("flush_period_s", flush_period_s),
@@ -233,6 +273,7 @@ class Recorder:
         self.retry_period_s = float(retry_period_s)
         self._on_failure = on_failure
         self._on_recovered = on_recovered
+        self._extras = extras
 
         self._lock = threading.Lock()
         # Queued (submission number, UNIX time [ns], record); the numbers order dumps
@@ -262,12 +303,16 @@ class Recorder:
         self._start_error: BaseException | None = None
 
         # Writer-thread state (touched only by the writer thread once started).
-        self._ring: deque[tuple[float, int, int, bytes]] = deque(maxlen=_RING_MAX)
+        # (t_s, UNIX time [ns], sequence, /state data, the extras' (topic, data)).
+        self._ring: deque[tuple[float, int, int, bytes, tuple[tuple[str, bytes], ...]]] = deque(
+            maxlen=_RING_MAX
+        )
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._retries = 0
         self._state_channel = 0
         self._events_channel = 0
+        self._extra_channels: dict[str, int] = {}
 
     # -- properties ----------------------------------------------------------------------
 
@@ -535,13 +580,34 @@ class Recorder:
         data = self._encode(snapshot)
         if data is None:
             return
+        extra = self._derived(snapshot, t_ns)
         t = float(t_s)
         if self._ring and t < self._ring[-1][0]:
             self._ring.clear()  # time base restarted: history no longer comparable
-        self._ring.append((t, t_ns, seq & 0xFFFFFFFF, data))
+        self._ring.append((t, t_ns, seq & 0xFFFFFFFF, data, extra))
         while self._ring and self._ring[0][0] < t - self.dump_seconds:
             self._ring.popleft()
         self._add(self._state_channel, t_ns, data, seq & 0xFFFFFFFF)
+        for topic, extra_data in extra:
+            channel = self._extra_channels.get(topic)
+            if channel is not None:
+                self._add(channel, t_ns, extra_data, seq & 0xFFFFFFFF)
+
+    def _derived(self, snapshot: dict[str, Any], t_ns: int) -> tuple[tuple[str, bytes], ...]:
+        """The extras' messages of one snapshot, encoded (none if they fail)."""
+        if self._extras is None:
+            return ()
+        try:
+            messages = self._extras.per_snapshot(snapshot, t_ns)
+        except Exception:
+            self._errors += 1
+            return ()
+        out = []
+        for topic, message in messages:
+            encoded = self._encode(message)
+            if encoded is not None:
+                out.append((topic, encoded))
+        return tuple(out)
 
     def _write_event(self, t_ns: int, record: dict[str, Any]) -> None:
         if not isinstance(record, dict):
@@ -587,10 +653,21 @@ class Recorder:
                 state_ch, alarm_ch = _register(
                     w, (STATE_TOPIC, STATE_SCHEMA), (ALARM_TOPIC, EVENT_SCHEMA)
                 )
-                for _t, log_ns, seq, data in self._ring:
+                first_ns = self._ring[0][1] if self._ring else t_ns
+                extra_ch = self._write_extras(w, first_ns)
+                for _t, log_ns, seq, data, extra in self._ring:
                     w.add_message(
                         state_ch, log_time=log_ns, data=data, publish_time=log_ns, sequence=seq
                     )
+                    for topic, extra_data in extra:
+                        if topic in extra_ch:
+                            w.add_message(
+                                extra_ch[topic],
+                                log_time=log_ns,
+                                data=extra_data,
+                                publish_time=log_ns,
+                                sequence=seq,
+                            )
                 w.add_message(alarm_ch, log_time=t_ns, data=alarm_data, publish_time=t_ns)
                 w.finish()
                 f.flush()
@@ -616,6 +693,7 @@ class Recorder:
             self._state_channel, self._events_channel = _register(
                 writer, (STATE_TOPIC, STATE_SCHEMA), (EVENTS_TOPIC, EVENT_SCHEMA)
             )
+            self._extra_channels = self._write_extras(writer, time.time_ns())
             writer.flush()  # header, schemas and channels on disk at once
             os.fsync(f.fileno())
             _fsync_dir(self.directory)
@@ -627,6 +705,35 @@ class Recorder:
         self._stream, self._writer, self._path = f, writer, path
         with self._lock:
             self._paths.append(path)
+
+    def _write_extras(self, writer: Writer, t_ns: int) -> dict[str, int]:
+        """The extras' channels, attachments, metadata and opening messages in a new file;
+        returns the channel id of each extra topic. Extras that fail are left out (and
+        counted): the file itself must still open."""
+        extras = self._extras
+        if extras is None:
+            return {}
+        try:
+            ids = dict(zip(
+                (topic for topic, _ in extras.channels()),
+                _register(writer, *extras.channels()),
+                strict=True,
+            ))  # fmt: skip
+            for name, media_type, data in extras.attachments():
+                writer.add_attachment(
+                    create_time=t_ns, log_time=t_ns, name=name, media_type=media_type, data=data
+                )
+            for name, record in extras.metadata().items():
+                writer.add_metadata(name, dict(record))
+            for topic, message in extras.opening(t_ns):
+                encoded = self._encode(message)
+                if encoded is not None and topic in ids:
+                    writer.add_message(ids[topic], log_time=t_ns, data=encoded, publish_time=t_ns)
+        except Exception:
+            log.exception("recorder: the recording's extras failed (written without them)")
+            self._errors += 1
+            return {}
+        return ids
 
     def _flush(self) -> None:
         if self._writer is None:

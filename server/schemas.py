@@ -261,6 +261,31 @@ class HealthRecorder(BaseModel):
     dropped: int = 0
 
 
+class RecordingInfoModel(BaseModel):
+    """One recording in ``GET /api/recordings``."""
+
+    name: str = Field(description="File name (run-<UTC>.mcap or alarm-<id>-<UTC>.mcap)")
+    kind: Literal["run", "alarm"] = Field(description="A run file or an alarm dump")
+    size_bytes: int = Field(description="File size [bytes]")
+    start_unix_s: float | None = Field(description="First message (UNIX time) [s]")
+    duration_s: float | None = Field(description="Span of its messages [s]")
+    messages: int | None = Field(description="Messages (null: the live file, not counted)")
+    complete: bool = Field(description="Closed cleanly (false: crashed, or being written)")
+    live: bool = Field(description="Being written now")
+    alarm_id: str | None = Field(default=None, description="The alarm of a dump")
+    alarm_message: str | None = Field(default=None, description="What the alarm said")
+
+
+class RecordingReport(BaseModel):
+    """``POST /api/recordings/{name}/report``: the report's figures of a recording."""
+
+    name: str
+    figures: list[str] = Field(description="URLs of the PNG figures, in figure order")
+    notes: list[str] = Field(description="Why figures were skipped or drawn incomplete")
+    snapshots: int = Field(description="/state snapshots read")
+    complete: bool = Field(description="The recording was closed cleanly")
+
+
 class Health(BaseModel):
     """``GET /api/health``."""
 

@@ -12,6 +12,7 @@
 ``lease``      ``/api/lease`` (GET, POST, DELETE), ``/take``, ``/heartbeat``
 ``missions``   ``/api/missions``, ``/api/missions/{id}``, ``/{id}/cancel``
 ``report``     ``/api/missions/{id}/inspections``, ``/{id}/report`` (HTML), ``/{id}/report.csv``
+``recordings`` ``/api/recordings``, ``/{name}`` (MCAP), ``/{name}/report``, ``/{name}/figures/{f}``
 ``sim``        ``/api/sim/fault``
 ``schema``     ``/api/schema/state``, ``/api/schema/events`` (the wire's JSON Schemas)
 ``ws``         ``/ws/state`` (``?events=true``)
@@ -33,6 +34,7 @@ from server.routes import (
     lease,
     missions,
     plan,
+    recordings,
     report,
     schema,
     servos,
@@ -57,6 +59,7 @@ for _module in (
     lease,
     missions,
     report,
+    recordings,
 ):
     api.include_router(_module.router)
 
