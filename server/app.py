@@ -289,6 +289,18 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 latest = await asyncio.to_thread(_latest_inspections, store)
                 if latest is not None:
                     scene.show_inspections(*latest)
+            if settings.foxglove_port is not None:
+                from server.foxglove_live import FoxgloveLive
+
+                live = FoxgloveLive(
+                    FoxgloveView(tank, arm.urdf_path, settings.carriage_m),
+                    host=settings.host,
+                    port=settings.foxglove_port,
+                )
+                await asyncio.to_thread(live.start)
+                stack.push_async_callback(asyncio.to_thread, live.stop)
+                loop.add_sink(live.put)
+                app.state.foxglove = live
             if planner is not None:
                 # Its process's start (imports, collision model) before the loop's real time.
                 await asyncio.to_thread(planner.wait_ready)

@@ -307,6 +307,15 @@ def _parser() -> argparse.ArgumentParser:
         "$XDG_DATA_HOME/roboship or ~/.local/share/roboship; or ROBOSHIP_DATA_DIR)",
     )
     serve.add_argument("--mode", choices=("seed", "improved"), default=None)
+    serve.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="also start Foxglove's WebSocket server (live 3D view) on PORT (default 8765)",
+    )
     _add_option_flags(serve)
 
     emu = sub.add_parser(
@@ -753,6 +762,7 @@ def _serve(args: argparse.Namespace) -> int:
             "viser_port": args.viser_port,
             "mode": args.mode,
             "data_dir": args.data_dir,
+            "foxglove_port": args.foxglove,
             **_option_kwargs(args),
         }.items()
         if v is not None
@@ -790,6 +800,9 @@ def _serve(args: argparse.Namespace) -> int:
     print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")
     print(f"  API docs {url}/docs ; commands need 'Authorization: Bearer {settings.token}'")
     print(f"  data in {settings.data_dir}")
+    if settings.foxglove_port is not None:
+        fox_host = "localhost" if host in ("127.0.0.1", "0.0.0.0") else host
+        print(f"  Foxglove live view: open ws://{fox_host}:{settings.foxglove_port} in Foxglove")
     if settings.backend == "dynamixel":
         print(f"  hardware file {settings.hardware_file or 'packaged'}")
     # Bind the HTTP port before anything starts: uvicorn would bind only after the

@@ -100,6 +100,8 @@ class Settings(BaseSettings):
             (:func:`server.paths.default_data_dir`), never the working directory.
             ``~`` is expanded and a relative path made absolute when loaded.
         record: Record every run to MCAP.
+        foxglove_port: Start Foxglove's WebSocket server (live 3D view) on this port
+            beside the console; ``None``: off (``serve --foxglove [PORT]``).
         overrun_limit: Consecutive overruns that trigger a protective stop.
         comm_failure_limit: Consecutive failed bus reads that trigger a protective stop.
         avoidance: Obstacle avoidance (appendix C); ``None``: the mode's default.
@@ -137,6 +139,7 @@ class Settings(BaseSettings):
     allowed_hosts: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1", "::1"])
     data_dir: Path = Field(default_factory=default_data_dir)
     record: bool = True
+    foxglove_port: int | None = Field(default=None, ge=0, le=65535)
     overrun_limit: int = Field(default=5, ge=1)
     comm_failure_limit: int = Field(default=5, ge=1)
     avoidance: bool | None = None

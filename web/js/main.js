@@ -9,6 +9,7 @@ import { initMessages } from "./messages.js";
 import { initMissions } from "./missions.js";
 import { initPlan, updatePlanFrame } from "./plan.js";
 import { initPlots, pushFrame } from "./plots.js";
+import { initRecordings } from "./recordings.js";
 import { initRecovery, updateRecovery } from "./recovery.js";
 import { updateServos } from "./servos.js";
 import { initSetpoint, updateSetpointFrame } from "./setpoint.js";
@@ -112,6 +113,7 @@ function start() {
   initPlan();
   initGains();
   initMissions();
+  initRecordings();
 
   const socket = new StateSocket("/ws/state?events=true");
   socket.addEventListener("status", (ev) => setConnection(ev.detail.connected, ev.detail.text));
