@@ -70,6 +70,7 @@ class FoxgloveLive:
         self._thread: threading.Thread | None = None
         self._server: Any = None
         self._channels: dict[str, Any] = {}
+        self._context: Any = None
         self.published = 0
 
     @property
@@ -85,7 +86,8 @@ class FoxgloveLive:
         """
         import foxglove
 
-        context = foxglove.Context()
+        # Kept: the channels close when their context is collected.
+        context = self._context = foxglove.Context()
         for topic, schema in (*channel_schemas(), (STATE_TOPIC, STATE_SCHEMA)):
             self._channels[topic] = foxglove.Channel(
                 topic,

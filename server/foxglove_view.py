@@ -368,7 +368,7 @@ class FoxgloveRecording:
     ) -> None:
         self.view = view
         self._metadata = metadata or {}
-        self._files = files
+        self.files = files
         self.tf_period_s = float(tf_period_s)
         self.scene_period_s = float(scene_period_s)
         self._last_tf_s = -math.inf
@@ -380,7 +380,7 @@ class FoxgloveRecording:
 
     def attachments(self) -> list[tuple[str, str, bytes]]:
         out = [("robot.urdf", "application/xml", self.view.urdf_text.encode())]
-        for name, media_type, path in self._files:
+        for name, media_type, path in self.files:
             try:
                 out.append((name, media_type, Path(path).read_bytes()))
             except OSError as exc:
