@@ -401,7 +401,7 @@ class FoxgloveRecording:
         if t_s < self._last_tf_s:  # the time base restarted
             self._last_tf_s = self._last_scene_s = -math.inf
         out: list[tuple[str, dict[str, Any]]] = []
-        if t_s - self._last_tf_s >= self.tf_period_s:
+        if t_s - self._last_tf_s >= self.tf_period_s - 1e-9:
             tf = self.view.transforms(snapshot, t_ns)
             if tf is not None:
                 self._last_tf_s = t_s

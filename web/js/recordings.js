@@ -8,6 +8,7 @@ import { api, el, setText } from "./app.js";
 const REFRESH_MS = 10000;
 let panel = null;
 let timer = null;
+let busy = false;
 
 function fmtBytes(n) {
   if (!Number.isFinite(n)) return "—";
@@ -28,25 +29,53 @@ function fmtStart(unixS) {
   return new Date(unixS * 1000).toISOString().replace("T", " ").slice(0, 19) + " UTC";
 }
 
-function row(rec) {
-  const url = `/api/recordings/${encodeURIComponent(rec.name)}`;
-  const kind = rec.kind === "alarm"
+function kindCell(rec) {
+  return rec.kind === "alarm"
     ? el("span", { class: "rec-alarm", title: rec.alarm_message || "", text: `alarm ${rec.alarm_id || ""}`.trim() })
     : el("span", { text: rec.live ? "run (recording)" : rec.complete ? "run" : "run (unclosed)" });
+}
+
+function row(rec) {
+  const url = `/api/recordings/${encodeURIComponent(rec.name)}`;
   const download = el("a", { href: url, download: rec.name, class: "rec-download", text: "download" });
   const figures = el("button", { type: "button", class: "link rec-figures", text: "figures" });
   figures.addEventListener("click", () => showFigures(rec.name, figures));
   const tr = el(
     "tr",
     { "data-name": rec.name },
-    el("td", { class: "mono small", text: fmtStart(rec.start_unix_s) }),
-    el("td", {}, kind),
-    el("td", { class: "mono rec-duration", text: fmtDuration(rec.duration_s) }),
-    el("td", { class: "mono rec-size", text: fmtBytes(rec.size_bytes) }),
+    el("td", { class: "mono small rec-start" }),
+    el("td", { class: "rec-kind" }),
+    el("td", { class: "mono rec-duration" }),
+    el("td", { class: "mono rec-size" }),
     el("td", {}, download, " ", figures),
   );
   tr.title = rec.name;
   return tr;
+}
+
+/** Fill a row's cells (in place: a refresh must not replace a button being clicked). */
+function fill(tr, rec) {
+  setText(tr.querySelector(".rec-start"), fmtStart(rec.start_unix_s));
+  const kind = kindCell(rec);
+  const cell = tr.querySelector(".rec-kind");
+  if (cell.textContent !== kind.textContent) cell.replaceChildren(kind);
+  setText(tr.querySelector(".rec-duration"), fmtDuration(rec.duration_s));
+  setText(tr.querySelector(".rec-size"), fmtBytes(rec.size_bytes));
+}
+
+/** The table as the list says, newest first, reusing the rows already there. */
+function render(list) {
+  const body = panel.querySelector("#recordings tbody");
+  const have = new Map([...body.rows].map((tr) => [tr.dataset.name, tr]));
+  const rows = list.map((rec) => {
+    const tr = have.get(rec.name) || row(rec);
+    fill(tr, rec);
+    have.delete(rec.name);
+    return tr;
+  });
+  for (const gone of have.values()) gone.remove();
+  const same = rows.length === body.rows.length && rows.every((tr, i) => body.rows[i] === tr);
+  if (!same) body.replaceChildren(...rows);
 }
 
 async function showFigures(name, button) {
@@ -71,16 +100,19 @@ async function showFigures(name, button) {
 }
 
 export async function refreshRecordings() {
-  if (!panel) return;
+  if (!panel || busy) return;
+  busy = true;
   const status = panel.querySelector("#recordings-status");
   try {
-    const list = await api.get("/api/recordings");
-    const body = panel.querySelector("#recordings tbody");
-    body.replaceChildren(...list.map(row));
+    const list = await api.request("GET", "/api/recordings", { auth: false, timeoutMs: 30000 });
+    render(list);
     const dumps = list.filter((r) => r.kind === "alarm").length;
     setText(status, list.length ? `${list.length} files, ${dumps} alarm dump${dumps === 1 ? "" : "s"}` : "No recordings yet.");
   } catch (err) {
-    setText(status, `Recordings: ${err.message}`);
+    // The rows of the last answer stay; the status says this refresh failed.
+    setText(status, `Recordings: refresh failed (${err.message})`);
+  } finally {
+    busy = false;
   }
 }
 
