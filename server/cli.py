@@ -816,6 +816,19 @@ def _serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_BAD_INPUT
+    if settings.foxglove_port:
+        # Checked here too (foxglove-sdk binds it in the lifespan): a taken port is one
+        # line and exit 2, not a failed startup with a traceback.
+        try:
+            _bind(host, settings.foxglove_port).close()
+        except OSError as exc:
+            sock.close()
+            print(
+                f"roboship serve: --foxglove: cannot listen on {host}:{settings.foxglove_port}: "
+                f"{exc.strerror or exc} (choose another port: --foxglove PORT)",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
     with sock:
         config = uvicorn.Config(
             create_app(settings),

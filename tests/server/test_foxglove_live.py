@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import socket
 import struct
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -112,3 +114,23 @@ def test_a_taken_port_is_a_clear_error() -> None:
         live = FoxgloveLive(FoxgloveView(load_tank()), port=port)
         with pytest.raises(RuntimeError, match=rf"cannot listen on 127.0.0.1:{port}.*--foxglove"):
             live.start()
+
+
+def test_serve_with_a_taken_foxglove_port_is_one_line_and_exit_2(tmp_path: Any) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        cmd = [sys.executable, "-m", "server.cli", "serve", "--foxglove", str(port)]
+        r = subprocess.run(
+            [*cmd, "--http-port", str(free_port()), "--data-dir", str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"roboship serve: --foxglove: cannot listen on 127.0.0.1:{port}: Address already in use "
+        "(choose another port: --foxglove PORT)"
+    ]
+    assert not list(tmp_path.glob("recordings/*.mcap"))  # nothing started
