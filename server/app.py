@@ -148,8 +148,8 @@ def recording_extras(
     period, mount) and ``gains`` (each field of the gains at the file's start, as JSON)."""
     try:
         version = importlib.metadata.version("roboship")
-    except importlib.metadata.PackageNotFoundError:
-        version = app_version()
+    except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
+        version = "unknown"
     tank_file = settings.tank_file or DEFAULT_TANK_PATH
     hardware_file = settings.hardware_file or DEFAULT_HARDWARE_PATH
     about = {
@@ -183,11 +183,6 @@ def _jsonable(value: Any) -> Any:
     if callable(tolist):
         return tolist()
     return str(value)
-
-
-def app_version() -> str:
-    """The console's version (the package's)."""
-    return "0.1.0"
 
 
 def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI:

@@ -46,6 +46,7 @@ import pinocchio as pin
 from controller.errors import InvalidTargetError
 from controller.model import DEFAULT_URDF_PATH, JOINT_NAMES
 from controller.tank import Tank
+from server.scene import wall_pieces
 
 TF_TOPIC = "/tf"
 JOINTS_TOPIC = "/joint_states"
@@ -314,8 +315,6 @@ class FoxgloveView:
             u_axis = wall.point(1.0, 0.0) - o
             v_axis = wall.point(0.0, 1.0) - o
             R = np.column_stack([u_axis, v_axis, np.cross(u_axis, v_axis)])
-            from server.scene import wall_pieces
-
             for u0, u1, v0, v1 in wall_pieces(wall):
                 centre = wall.point(0.5 * (u0 + u1), 0.5 * (v0 + v1))
                 size = (u1 - u0, v1 - v0, _WALL_THICKNESS_M)
