@@ -43,11 +43,16 @@ def _until(ws: ClientConnection, op: str, timeout_s: float = 30.0) -> dict[str, 
     raise TimeoutError(op)
 
 
-def _messages(ws: ClientConnection, n: int, timeout_s: float = 30.0) -> list[tuple[int, bytes]]:
-    """``n`` Message Data frames (opcode 1: subscription id u32, log time u64, payload)."""
+def _messages(
+    ws: ClientConnection, want: dict[int, int], timeout_s: float = 30.0
+) -> list[tuple[int, bytes]]:
+    """Message Data frames (opcode 1: subscription id u32, log time u64, payload) until
+    ``want[sub]`` of each subscription came."""
     out = []
     t0 = time.monotonic()
-    while len(out) < n and time.monotonic() - t0 < timeout_s:
+    while time.monotonic() - t0 < timeout_s:
+        if all(sum(s == sub for s, _ in out) >= n for sub, n in want.items()):
+            break
         msg = ws.recv(timeout=timeout_s)
         if isinstance(msg, bytes) and msg[0] == 1:
             (sub,) = struct.unpack_from("<I", msg, 1)
@@ -92,7 +97,8 @@ def test_foxglove_clients_see_the_arm(tmp_path: Any) -> None:
                 }
             )
         )
-        got = _messages(ws, 40)
+        # /robot_description comes every 2 s (the protocol has no latching).
+        got = _messages(ws, {ids["/tf"]: 20, ids["/robot_description"]: 1})
         state = client.get("/api/state").json()
     tf_schema = json.loads(advertised["/tf"]["schema"])
     tfs = [json.loads(data) for sub, data in got if sub == ids["/tf"]]
