@@ -91,9 +91,7 @@ class RecordingIndex:
             )
         path = self.directory / name
         if not path.is_file():
-            raise RecordingNotFoundError(
-                f"no recording {name!r} in {self.directory} (GET /api/recordings lists them)"
-            )
+            raise RecordingNotFoundError(f"no recording {name!r} (GET /api/recordings lists them)")
         return path
 
     def list(self, live: Path | None = None) -> list[RecordingInfo]:
