@@ -211,6 +211,18 @@ class Wall:
                 return o
         return None
 
+    def nearest_opening(self, u_m: float, v_m: float) -> tuple[Opening | None, float]:
+        """The opening nearest ``(u_m, v_m)`` and the distance to its rim [m] (0 inside
+        it); ``(None, inf)`` on a wall without openings."""
+        best: tuple[Opening | None, float] = (None, math.inf)
+        for o in self.openings:
+            du = max(o.u_min_m - u_m, 0.0, u_m - o.u_max_m)
+            dv = max(o.v_min_m - v_m, 0.0, v_m - o.v_max_m)
+            d = math.hypot(du, dv)
+            if d < best[1]:
+                best = (o, d)
+        return best
+
     def in_extent(self, u_m: float, v_m: float, tol_m: float = WALL_EXTENT_TOL_M) -> bool:
         """Whether ``(u_m, v_m)`` [m] lies on the rectangle (within ``tol_m``), holes ignored."""
         return (

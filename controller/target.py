@@ -37,6 +37,10 @@ MARGIN_ORIENTATION_RAD = math.radians(10.0)
 SMALL_STROKE_REACH_M = 0.10
 #: Default distance of the desired tool point in front of the wall [m].
 DEFAULT_STANDOFF_M = 0.01
+#: Radius of the electromagnet's face [m] (the tool's cylinder in ``roboship.urdf``,
+#: link6): a setpoint is on solid wall only if the whole face is, so it keeps this far
+#: from an opening's rim (a face half over a manhole neither holds nor lies flat).
+MAGNET_FACE_RADIUS_M = 0.045
 #: Poses tried for a collision-free goal before a setpoint is rejected (with obstacles).
 COLLISION_FREE_ATTEMPTS = 12
 
@@ -202,6 +206,29 @@ def _collision_free(
     )
 
 
+def solid_wall_point(
+    tank: Tank, wall: str, u_m: float, v_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """:meth:`controller.tank.Tank.point_on_wall` for a setpoint: the point and inward
+    normal, with the magnet's whole face (:data:`MAGNET_FACE_RADIUS_M`) on solid wall.
+
+    Raises:
+        InvalidTargetError: As ``point_on_wall``, or the face overhangs an opening.
+    """
+    p, n = tank.point_on_wall(wall, u_m, v_m)
+    opening, rim_m = tank.wall(wall).nearest_opening(u_m, v_m)
+    if opening is not None and rim_m < MAGNET_FACE_RADIUS_M:
+        r_cm = MAGNET_FACE_RADIUS_M * 100
+        raise InvalidTargetError(
+            f"(u_m, v_m) = ({u_m:g}, {v_m:g}) m is {rim_m * 100:.1f} cm from the rim of "
+            f"opening {opening.name!r} of wall {wall!r}: the magnet's face (radius "
+            f"{r_cm:.1f} cm) would overhang it; pick a point at least {r_cm:.1f} cm from the "
+            "rim",
+            field="u_m,v_m",
+        )
+    return p, n
+
+
 def wall_target(
     tank: Tank,
     arm: ArmModel,
@@ -230,7 +257,7 @@ def wall_target(
     standoff = _finite(standoff_m, "standoff_m")
     if not 0.0 <= standoff <= 0.05:
         raise InvalidTargetError("must be between 0 and 0.05 m", field="standoff_m")
-    p, n = tank.point_on_wall(wall, u, v)
+    p, n = solid_wall_point(tank, wall, u, v)
     return _reachable(arm, data, wall, u, v, p, n, standoff, q_hint_rad, obstacles)
 
 
@@ -270,5 +297,5 @@ def point_target(
                 f"{np.round(n_wall, 3).tolist()}; give the inward normal (into the tank)",
                 field="normal",
             )
-    p_on = wall.point(u, v)
+    p_on, _ = solid_wall_point(tank, wall.name, u, v)
     return _reachable(arm, data, wall.name, u, v, p_on, n_wall, standoff, q_hint_rad, obstacles)

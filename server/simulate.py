@@ -23,7 +23,13 @@ from controller.impedance import Gains, Stage, Transition, gains_for
 from controller.model import ArmModel
 from controller.stand import StandFinder, StopPlan, plan_stops
 from controller.tank import Tank, load_tank
-from controller.target import SMALL_STROKE_REACH_M, Target, point_target, wall_target
+from controller.target import (
+    SMALL_STROKE_REACH_M,
+    Target,
+    point_target,
+    solid_wall_point,
+    wall_target,
+)
 from hardware.carriage import SIM_CARRIAGE_SPEED_M_S
 from hardware.clock import Clock, LockstepClock, RealTimeClock
 from hardware.servos import SERVOS, ServoError
@@ -773,8 +779,8 @@ def _campaign_by_stop(
     on_walls = []
     for w, u, v in drawn:
         try:
-            tank.point_on_wall(w, u, v)
-        except InvalidTargetError as exc:  # in an opening, say
+            solid_wall_point(tank, w, u, v)
+        except InvalidTargetError as exc:  # in an opening or at its rim, say
             rejected.append({"target": {"wall": w, "u_m": u, "v_m": v}, "reason": str(exc)})
             continue
         on_walls.append((w, u, v))

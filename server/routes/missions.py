@@ -6,7 +6,7 @@ from fastapi import APIRouter, status
 
 from controller.errors import InvalidTargetError
 from controller.stand import StopPlan
-from controller.target import wall_target
+from controller.target import solid_wall_point, wall_target
 from server.console import Authorized, Console, ConsoleDep, Controlling
 from server.errors import ApiProblem
 from server.loop import ClearTarget
@@ -79,11 +79,11 @@ def create_mission(body: MissionRequest, console: Controlling) -> MissionInfo:
 
 def _stop_plan(console: Console, body: MissionRequest) -> StopPlan:
     """The points by carriage stop, after every point is checked on its wall: a point off
-    its wall (or in an opening) is refused at once, naming it, not after seconds of
+    its wall (or in or at the rim of an opening) is refused at once, naming it, not after seconds of
     searching stops for the points before it."""
     for i, p in enumerate(body.points):
         try:
-            console.tank.point_on_wall(p.wall, p.u_m, p.v_m)
+            solid_wall_point(console.tank, p.wall, p.u_m, p.v_m)
         except InvalidTargetError as exc:
             raise ApiProblem(
                 status.HTTP_422_UNPROCESSABLE_CONTENT,

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from controller.errors import InvalidTargetError, ModelFileError
 from controller.tank import DEFAULT_TANK_PATH, Tank, load_tank
+from controller.target import MAGNET_FACE_RADIUS_M, solid_wall_point
 
 CENTRE = np.array([1.5, 0.6, 0.7])
 WALL_NAMES = ["floor", "ceiling", "shell", "inner_hull", "aft_bulkhead", "fore_bulkhead"]
@@ -118,6 +119,38 @@ def test_point_in_manhole_rejected(tank: Tank) -> None:
     tank.point_on_wall("aft_bulkhead", 0.3, 0.5)
     with pytest.raises(InvalidTargetError, match="manhole"):
         tank.locate([3.0, 0.6, 0.5])
+
+
+@given(u=st.floats(0.0, 1.2), v=st.floats(0.0, 1.4))
+@settings(max_examples=200, deadline=None)
+def test_the_distance_to_an_openings_rim_matches_brute_force(u: float, v: float) -> None:
+    wall = load_tank().wall("aft_bulkhead")
+    opening, rim_m = wall.nearest_opening(u, v)
+    assert opening is not None and opening.name == "manhole"
+    # Brute force: the nearest of a dense set of points on the opening's closed rectangle.
+    uu, vv = np.meshgrid(
+        np.linspace(opening.u_min_m, opening.u_max_m, 601),
+        np.linspace(opening.v_min_m, opening.v_max_m, 401),
+    )
+    brute = float(np.min(np.hypot(uu - u, vv - v)))
+    assert rim_m == pytest.approx(brute, abs=1.5e-3)
+    if opening.contains(u, v):
+        assert rim_m == 0.0
+
+
+def test_a_setpoint_keeps_the_magnets_face_off_an_openings_rim(tank: Tank) -> None:
+    """On solid wall but 0.4 cm from the manhole's rim: refused for a setpoint (the
+    magnet's face would overhang the hole), with the distance and how far to keep; the
+    point is still on the wall for everything else (picking, the 3D view)."""
+    tank.point_on_wall("fore_bulkhead", 0.904, 0.473)
+    with pytest.raises(InvalidTargetError) as exc:
+        solid_wall_point(tank, "fore_bulkhead", 0.904, 0.473)
+    assert exc.value.field == "u_m,v_m"
+    assert "0.4 cm from the rim of opening 'manhole'" in exc.value.reason
+    assert "at least 4.5 cm" in exc.value.reason
+    p, n = solid_wall_point(tank, "fore_bulkhead", 0.9 + MAGNET_FACE_RADIUS_M + 1e-3, 0.473)
+    assert n.tolist() == [-1.0, 0.0, 0.0] and p[0] == 3.0
+    solid_wall_point(tank, "floor", 1.0, 0.5)  # no openings: only the wall check
 
 
 @pytest.mark.parametrize(("u", "v", "field"), [(math.nan, 0.5, "u_m"), (0.5, math.inf, "v_m")])
