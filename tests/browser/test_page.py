@@ -435,7 +435,8 @@ def test_mission_from_the_page_reports_per_point_results(page: Page, console: Co
     row.locator(".mp-dwell").fill("1")
     page.fill("#mission-name", "browser mission")
     page.click("#mission-send")
-    expect(page.locator("#messages")).to_contain_text("queued")
+    # Created once every point is planned by carriage stop: seconds on the planner's worker.
+    expect(page.locator("#messages")).to_contain_text("queued", timeout=60_000)
     listed = page.locator("#mission-list tr", has_text="browser mission").first
     expect(listed).to_be_visible(timeout=5000)
     point = page.locator("#mission-results tr[data-point='0']")
