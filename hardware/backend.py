@@ -91,17 +91,39 @@ class JointCommand:
         torque_nm: Joint torques for J1..J5 [N·m]; joint 2's is the total of its
             two servos, which share it.
         q6_goal_rad: Goal position of the J6 position servo [rad].
+        joint2_master_share: The fraction of joint 2's torque the J2 master gives; the
+            slave gives the rest. 0.5 (both alike) unless one of the pair is lost: then
+            1.0 (the master alone) or 0.0 (the slave alone), so that the live servo is
+            commanded the whole joint torque and the lost one nothing (a servo whose
+            Torque Limit is 0 commanded a torque counts as an overload).
     """
 
     torque_nm: FloatArray = field()
     q6_goal_rad: float
+    joint2_master_share: float = 0.5
 
     def __post_init__(self) -> None:
         tau = _frozen(self.torque_nm, (N_TORQUE_JOINTS,), "torque_nm")
         if not np.all(np.isfinite(tau)) or not np.isfinite(self.q6_goal_rad):
             raise ValueError("JointCommand must be finite")
+        if not 0.0 <= self.joint2_master_share <= 1.0:
+            raise ValueError(
+                f"joint2_master_share must be within 0..1, got {self.joint2_master_share!r}"
+            )
         object.__setattr__(self, "torque_nm", tau)
         object.__setattr__(self, "q6_goal_rad", float(self.q6_goal_rad))
+        object.__setattr__(self, "joint2_master_share", float(self.joint2_master_share))
+
+    def servo_torques_nm(self) -> FloatArray:
+        """The output torque each servo is to give, in bus order (7; J6, a position servo,
+        0) [N·m]: joint 2's split by :attr:`joint2_master_share`."""
+        out = np.zeros(N_SERVOS)
+        for s, slot in enumerate(SERVOS[:-1]):
+            out[s] = self.torque_nm[slot.joint]
+        share = self.joint2_master_share
+        out[1] *= share
+        out[2] *= 1.0 - share
+        return out
 
 
 class ArmBackend(Protocol):

@@ -68,6 +68,11 @@ class ServoSpec:
         gear_ratio: Gearbox reduction.
         standby_current_a: Current drawn with the motor idle [A].
         torque_mode: Whether Goal Torque (address 71) exists (MX-106 only).
+        heat_capacity_j_k: Heat capacity of the whole servo, the one node of the thermal
+            model ``C dT/dt = I²R − (T − T_amb)/R_th`` [J/K] (an estimate: the datasheet
+            gives none; the simulator's value, ``docs/simulator.md``).
+        thermal_resistance_k_w: Servo-to-air thermal resistance ``R_th`` [K/W] (an
+            estimate, as ``heat_capacity_j_k``).
         temperature_limit_c: Factory Temperature Limit (address 11) [°C].
     """
 
@@ -81,6 +86,8 @@ class ServoSpec:
     gear_ratio: float
     standby_current_a: float
     torque_mode: bool
+    heat_capacity_j_k: float
+    thermal_resistance_k_w: float
     temperature_limit_c: float = 80.0
 
     @property
@@ -127,6 +134,8 @@ MX_106 = ServoSpec(
     gear_ratio=225.0,
     standby_current_a=0.1,
     torque_mode=True,
+    heat_capacity_j_k=110.0,
+    thermal_resistance_k_w=2.4,
 )
 
 MX_28 = ServoSpec(
@@ -140,7 +149,70 @@ MX_28 = ServoSpec(
     gear_ratio=193.0,
     standby_current_a=0.1,
     torque_mode=False,
+    heat_capacity_j_k=45.0,
+    thermal_resistance_k_w=5.0,
 )
+
+
+# --- what one servo can hold: the thermal model's steady state and its overload timer -----------
+
+#: Air temperature in the tank that the holding figures below assume [°C] (the simulator's
+#: default ambient). A hotter tank lowers them: see :func:`continuous_torque_nm`.
+DESIGN_AMBIENT_C = 25.0
+#: The console's early overheat warning level (``server.alarms.AlarmBook``) [°C]: a servo
+#: holding a load for good must settle under it, or the load itself raises the warning.
+WARNING_TEMPERATURE_C = 70.0
+#: What fraction of Goal Torque 1023 a servo may be asked for at most while it must not trip
+#: its overload timer: the simulator (as the firmware) counts a command at ≥ 99.5 % of what
+#: the servo can deliver, for ``overload_dwell_s`` (1 s), as an overload. 95 % leaves room
+#: for the supply's sag under load (0.05 Ω: 12 V → ≈ 11.6 V at 8 A, stall torque −3 %) and
+#: for back-EMF at the slow speeds of a fold (−0.9 N·m per 0.5 rad/s against the motion).
+PEAK_FRACTION = 0.95
+
+
+def steady_temperature_c(spec: ServoSpec, torque_nm: float, ambient_c: float) -> float:
+    """Where the one-node thermal model settles holding ``torque_nm`` for good [°C].
+
+    ``C dT/dt = I²R − (T − T_amb)/R_th`` with ``I = |τ|/k_t + I_standby`` (the simulator's
+    :mod:`hardware._sim_kernels`, ``servo_tick``) settles at ``T_amb + R_th · I²R``.
+    """
+    current_a = abs(torque_nm) / spec.torque_constant_nm_per_a + spec.standby_current_a
+    return ambient_c + spec.thermal_resistance_k_w * current_a**2 * spec.winding_resistance_ohm
+
+
+def continuous_torque_nm(spec: ServoSpec, *, ambient_c: float, ceiling_c: float) -> float:
+    """The largest torque whose steady temperature is ``ceiling_c`` [N·m] (0 if even the
+    standby current settles above it): held from any start below ``ceiling_c`` the
+    servo never passes it, and from above it cools toward it.
+
+    Inverting :func:`steady_temperature_c`: ``I = √((T_c − T_amb) / (R_th R))``,
+    ``τ = k_t (I − I_standby)``. For an MX-106 (k_t = 8.4/5.2 = 1.615 N·m/A,
+    R = 12/5.2 = 2.31 Ω, R_th = 2.4 K/W) in 25 °C air: 4.93 N·m settles at 80 °C,
+    4.44 N·m at 70 °C.
+    """
+    headroom_w = (ceiling_c - ambient_c) / spec.thermal_resistance_k_w
+    if headroom_w <= 0.0:
+        return 0.0
+    current_a = math.sqrt(headroom_w / spec.winding_resistance_ohm)
+    return max(0.0, (current_a - spec.standby_current_a) * spec.torque_constant_nm_per_a)
+
+
+def time_to_temperature_s(
+    spec: ServoSpec, torque_nm: float, *, from_c: float, to_c: float, ambient_c: float
+) -> float:
+    """How long holding ``torque_nm`` takes to heat the servo from ``from_c`` to ``to_c``
+    [s] (``inf`` if it settles below ``to_c``; 0 if already there).
+
+    The one-node model is a first-order lag of time constant ``τ_th = C R_th`` (264 s on
+    an MX-106) toward :func:`steady_temperature_c`: ``t = τ_th ln((T_ss − T₀)/(T_ss − T₁))``.
+    """
+    if from_c >= to_c:
+        return 0.0
+    t_ss = steady_temperature_c(spec, torque_nm, ambient_c)
+    if t_ss <= to_c:
+        return math.inf
+    tau_s = spec.heat_capacity_j_k * spec.thermal_resistance_k_w
+    return tau_s * math.log((t_ss - from_c) / (t_ss - to_c))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -174,6 +246,30 @@ SERVO_JOINT: tuple[int, ...] = tuple(s.joint for s in SERVOS)
 N_SERVOS = len(SERVOS)
 #: Number of servos on each joint (joint 2 has two).
 SERVOS_PER_JOINT: tuple[int, ...] = tuple(SERVO_JOINT.count(j) for j in range(6))
+
+
+#: **What one MX-106 holds indefinitely** [N·m]: the torque the thermal model settles at
+#: the 70 °C early-warning level with, in :data:`DESIGN_AMBIENT_C` air (4.44 N·m; at 80 °C
+#: it would be 4.93 N·m, with no margin for the 1 °C reading or a warmer tank). Joint 2's
+#: gravity torque must come under it for one servo of the pair to carry the joint for good.
+MX106_HOLD_NM = continuous_torque_nm(
+    MX_106, ambient_c=DESIGN_AMBIENT_C, ceiling_c=WARNING_TEMPERATURE_C
+)
+#: **What one MX-106 gives for a few seconds** [N·m]: :data:`PEAK_FRACTION` of Goal Torque
+#: 1023 (7.03 of 7.44 N·m), below the overload timer's 99.5 % (a command held at the limit
+#: for 1 s shuts the servo down: the way a lone J2 servo used to trip). Thermally it is a
+#: short load: 45.8 W of I²R settles at 135 °C, so from the 70 °C warning level it reaches
+#: 80 °C in :data:`MX106_PEAK_S` (≈ 44 s), ample for a fold that takes 1–2 s.
+MX106_PEAK_NM = PEAK_FRACTION * MX_106.goal_torque_max_nm
+#: How long one MX-106 gives :data:`MX106_PEAK_NM` from the 70 °C warning level before its
+#: 80 °C shutdown [s].
+MX106_PEAK_S = time_to_temperature_s(
+    MX_106,
+    MX106_PEAK_NM,
+    from_c=WARNING_TEMPERATURE_C,
+    to_c=MX_106.temperature_limit_c,
+    ambient_c=DESIGN_AMBIENT_C,
+)
 
 
 # --- conversions ---------------------------------------------------------------------------

@@ -52,7 +52,10 @@ from hardware.clock import Clock
 from hardware.errors import BackendStateError
 from hardware.servos import (
     DEFAULT_SHUTDOWN_MASK,
+    DESIGN_AMBIENT_C,
     MAGNITUDE_MAX,
+    MX_28,
+    MX_106,
     N_SERVOS,
     RAD_PER_COUNT,
     RAD_S_PER_SPEED_UNIT,
@@ -161,13 +164,16 @@ class SimConfig:
     supply_resistance_ohm: float = 0.05
     min_voltage_v: float = 6.0
     max_voltage_v: float = 16.0
-    ambient_c: float = 25.0
-    heat_capacity_j_k: tuple[float, float] = (110.0, 45.0)
-    thermal_resistance_k_w: tuple[float, float] = (2.4, 5.0)
+    ambient_c: float = DESIGN_AMBIENT_C
+    heat_capacity_j_k: tuple[float, float] = (MX_106.heat_capacity_j_k, MX_28.heat_capacity_j_k)
+    thermal_resistance_k_w: tuple[float, float] = (
+        MX_106.thermal_resistance_k_w,
+        MX_28.thermal_resistance_k_w,
+    )
     overload_dwell_s: float = 1.0
     overheat_hysteresis_c: float = 2.0
     shutdown_mask: int = int(DEFAULT_SHUTDOWN_MASK)
-    joint2_hardware_pair: bool = True
+    joint2_hardware_pair: bool = False
     joint_stop_stiffness_nm_rad: float = 400.0
     joint_stop_damping_nm_s_rad: float = 2.0
     wall_stiffness_n_m: float = 8.0e4
@@ -586,10 +592,7 @@ class SimulatedArm:
         if not self._torque_enabled:
             raise BackendStateError("torque is disabled; call enable_torque() before write()")
         self.advance_to(self._clock.now())
-        tau = np.asarray(command.torque_nm)
-        per_servo = np.zeros(N_SERVOS)
-        per_servo[[0, 3, 4, 5]] = tau[[0, 2, 3, 4]]
-        per_servo[[_J2_MASTER, _J2_SLAVE]] = 0.5 * tau[1]
+        per_servo = command.servo_torques_nm()
         units = per_servo / self._unit_nm
         if self.config.torque_quantization:
             units = np.round(units)
@@ -604,7 +607,11 @@ class SimulatedArm:
         self._q6_goal = (goal_counts - offset6) * RAD_PER_COUNT
         self._refresh_servos()
         sent = _S[:N_TORQUE_JOINTS] @ self._goal_servo
-        return JointCommand(torque_nm=sent, q6_goal_rad=goal_counts * RAD_PER_COUNT)
+        return JointCommand(
+            torque_nm=sent,
+            q6_goal_rad=goal_counts * RAD_PER_COUNT,
+            joint2_master_share=command.joint2_master_share,
+        )
 
     def set_magnet(self, on: bool) -> None:
         self._require_open()

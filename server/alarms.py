@@ -59,6 +59,8 @@ class AlarmKind(StrEnum):
     CONTROLLER_FAULT = "controller_fault"
     RECORDER = "recorder"
     STALL = "stall"
+    #: Joint 2's servo pair degraded: one servo warns or is lost (``server.degraded``).
+    JOINT2 = "joint2"
 
 
 class Severity(StrEnum):
@@ -91,6 +93,7 @@ DEFAULT_SEVERITY: Mapping[AlarmKind, Severity] = MappingProxyType(
         AlarmKind.CONTROLLER_FAULT: Severity.CRITICAL,
         AlarmKind.RECORDER: Severity.WARNING,
         AlarmKind.STALL: Severity.WARNING,
+        AlarmKind.JOINT2: Severity.CRITICAL,
     }
 )
 

@@ -75,7 +75,7 @@ from hardware.clock import Clock
 from hardware.errors import CommunicationError
 from hardware.realtime import promote_current_thread
 from hardware.servos import SERVOS
-from server.alarms import AlarmBook, AlarmKind, Severity
+from server.alarms import Alarm, AlarmBook, AlarmKind, Severity
 from server.commands import (
     AckAlarm,
     AckAllAlarms,
@@ -91,6 +91,7 @@ from server.commands import (
     SetGains,
     SetTarget,
 )
+from server.degraded import J2Pair
 from server.guards import (
     ServoBlocker,
     cause_present,
@@ -374,6 +375,8 @@ class ControlLoop:
         self._stalled: dict[str, Any] | None = None
         self._stall_hold = False  # the hold after a verdict is shown as ``stalled``
         self._colliding: set[str] = set()
+        # Joint 2's servo pair: early warning, a lost servo (server/degraded.py).
+        self.joint2 = J2Pair(arm, None if planner is None else planner.collision)
         # Global planning: the request under way, and whether this setpoint was replanned.
         self.planner = planner
         self._pending: _PendingPlan | None = None
@@ -622,6 +625,7 @@ class ControlLoop:
             ):
                 names = ", ".join(a.source for a in changed if a.kind == AlarmKind.SERVO_SHUTDOWN)
                 self._protective_stop(f"servo shutdown on {names} (limp; the other joints hold)")
+            self._joint2_pair(t, reading, changed)
             for a in changed:
                 self._event({"type": "alarm", **self.alarms.to_dict(a)})
             self._collision_alarms(t)
@@ -676,6 +680,14 @@ class ControlLoop:
             self._walk_tick(t, state)
             return None
         assert self._memory is not None
+        if self._target is not None:
+            self.joint2.cancel_relief()  # a new setpoint: the operator's call
+        override = self.joint2.command(state, self._gains.torque_limit_nm)
+        if override is not None:
+            self._send(override)
+            return None
+        if self.joint2.take_handback():
+            self._memory = initial_memory(self.arm, self._data, state)
         if (
             self._gains.avoidance_enabled
             and self.obstacles is None
@@ -811,6 +823,31 @@ class ControlLoop:
         for source in self._colliding - now.keys():
             self.alarms.clear(AlarmKind.COLLISION, source, t)
         self._colliding = set(now)
+
+    def _joint2_pair(self, t: float, reading: JointReading, changed: list[Alarm]) -> None:
+        """Joint 2's servo pair (:mod:`server.degraded`): an early warning stops the
+        approach, a lost servo changes the command map and folds the arm; the alarm says
+        what is held and what to do."""
+        notice = self.joint2.observe(
+            t,
+            reading,
+            changed,
+            latched=self._latched(),
+            may_move=self._safety.hold is Hold.LAW and self._torque_on,
+        )
+        if notice is None:
+            return
+        if notice.drop_target and self._target is not None:
+            self._target, self._setpoint_id = None, None
+            self._clear_verdict(t)
+            self._stage_change(t, Stage.HOLD, "approach stopped: a J2 servo warms toward 80 °C")
+        if notice.drop_target:
+            self._drop_pending("a J2 servo warms toward 80 °C")
+        if notice.message:
+            severity = Severity.CRITICAL if notice.critical else Severity.WARNING
+            self._alarm(AlarmKind.JOINT2, "J2 pair", notice.message, severity)
+        elif (cleared := self.alarms.clear(AlarmKind.JOINT2, "J2 pair", t)) is not None:
+            self._event({"type": "alarm", **self.alarms.to_dict(cleared)})
 
     def _joint_hold(self, state: ArmState, plan: _JointHold) -> _JointHold:
         """One tick of a joint hold (the park move toward the pose it is already at)."""
@@ -1040,7 +1077,11 @@ class ControlLoop:
             self.backend.set_magnet(command.magnet_on)
             self._magnet = command.magnet_on
         self.backend.write(
-            JointCommand(torque_nm=command.torque_nm[:5], q6_goal_rad=command.q6_goal_rad)
+            JointCommand(
+                torque_nm=self.joint2.shape(command.torque_nm)[:5],
+                q6_goal_rad=command.q6_goal_rad,
+                joint2_master_share=self.joint2.master_share,
+            )
         )
 
     # --- commands --------------------------------------------------------------------------------

@@ -13,8 +13,9 @@ when it changes. Workarounds for dynamixel-sdk 4.1.0 (``shared/notes/dynamixel.m
 * ``LATENCY_TIMER`` (16 ms) only sets the reply timeout; it is set from the
   configuration (keep it ≥ the USB adapter's latency timer, see README).
 
-Joint 2: with ``joint2_pairing = "commanded"`` (the default) both servos get the
-same output torque — half the joint's each, the slave in its own direction — in
+Joint 2: with ``joint2_pairing = "commanded"`` (the default) both servos get their
+share of the joint torque — half each, the slave in its own direction, unless the
+command's ``joint2_master_share`` puts it all on the one servo left of the pair — in
 the same SYNC_WRITE packet, so they can never be commanded apart. With
 ``"hardware"`` the slave runs in dual mode (Drive Mode bit 1) and follows the
 master's output; only the master is commanded (and then gives half the joint
@@ -414,13 +415,21 @@ class DynamixelArm:
         tau = np.asarray(command.torque_nm, dtype=np.float64)
         units = []
         sent = np.zeros(N_TORQUE_JOINTS)
+        master_share = command.joint2_master_share
+        hardware_pair = self.config.bus.joint2_pairing == "hardware"
+        if hardware_pair:
+            # The slave follows its master's output: only the pair's total can be set,
+            # half of it on the master's Goal Torque (a lost master takes both down).
+            master_share = 0.5
         for s in self._mx106:
-            share = 0.5 if s.joint == 1 else 1.0
+            share = 1.0
+            if s.joint == 1:
+                share = master_share if s is not self._slave else 1.0 - master_share
             raw = round(share * tau[s.joint] * s.direction / self._torque_unit_nm)
             raw = max(-MAGNITUDE_MAX, min(MAGNITUDE_MAX, raw))
             units.append(raw)
             sent[s.joint] += raw * s.direction * self._torque_unit_nm
-            if s is self._slave and self.config.bus.joint2_pairing == "hardware":
+            if s is self._slave and hardware_pair:
                 # The slave follows its master's output and ignores its own goal.
                 units[-1] = 0
         self._sync_goal_torque(units)
@@ -432,7 +441,7 @@ class DynamixelArm:
             self._sync_write_word(_GOAL_POSITION, [s6.bus_id], [counts])
             self._last_q6_goal = counts
         q6_sent = counts_to_rad(counts, offset_counts=s6.offset_counts, direction=s6.direction)
-        return JointCommand(torque_nm=sent, q6_goal_rad=q6_sent)
+        return JointCommand(torque_nm=sent, q6_goal_rad=q6_sent, joint2_master_share=master_share)
 
     def set_magnet(self, on: bool) -> None:
         """Switch the electromagnet through its board on the bus."""

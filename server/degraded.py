@@ -1,0 +1,454 @@
+"""Joint 2 on one servo: the degraded mode of the master/slave pair (issue 18).
+
+Joint 2 is driven by two MX-106 that share its torque. Stretched, the arm needs about
+11 N·m there; one MX-106 gives :data:`~hardware.servos.MX106_PEAK_NM` for a few tens
+of seconds and :data:`~hardware.servos.MX106_HOLD_NM` for good. So what the console does
+when one of them warns or goes decides whether the arm falls:
+
+* **Early warning** (the alarm book's overheat warning on either J2 servo), free: the
+  approach is stopped (the setpoint dropped) and the arm moves, along a collision-free
+  straight joint path (the planner's certified segment check), by J3 and J5 only, to a
+  pose whose joint-2 load one servo can hold; then it holds there on both servos, which
+  then carry half of that each and cool. Latched: it stays latched (the magnet holds the
+  tool on the wall) and the alarm says so.
+* **Sudden loss** (a J2 servo at Torque Limit 0), free or parked: the command map puts
+  joint 2's whole torque on the live servo (the lost one is commanded nothing), capped
+  at its peak so that its own overload timer never runs; and at once the arm folds J3
+  and J5 (:mod:`controller.fold`) to bring joint 2's load under that peak and then under
+  the holding value, and holds there. Latched: it stays latched, joint 2 on the live
+  servo within its peak. The alarm says what is held, what is not and what to do.
+* Resume after a loss only through the guards (:mod:`server.guards`): the lost servo
+  blocks it until the pair is recovered together; once both have torque again the
+  degraded mode ends and the loop re-seeds its hold where the arm is.
+
+The loop thread owns this object (one owner of the arm); it calls :meth:`J2Pair.observe`
+once per reading, :meth:`J2Pair.command` where the law would run, and
+:meth:`J2Pair.shape` on every command it sends.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.collision import CollisionModel
+from controller.fold import FoldGoal, FoldParams, fold_goal, fold_path, joint2_load_nm
+from controller.impedance import ArmState, ControlCommand
+from controller.model import ArmModel
+from controller.park import ParkGains, ParkMemory, park_step, start_park, start_route
+from hardware.backend import JointReading
+from hardware.servos import (
+    DESIGN_AMBIENT_C,
+    MX106_HOLD_NM,
+    MX106_PEAK_NM,
+    MX106_PEAK_S,
+    MX_106,
+    SERVOS,
+    time_to_temperature_s,
+)
+from server.alarms import Alarm, AlarmKind
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Bus indices of the J2 pair (master, slave).
+J2_SERVOS: tuple[int, int] = (1, 2)
+#: A fold aims this far under its bound [N·m]: the payload margin covers the model's
+#: error, this the PD's error and the reading's quantisation.
+LOAD_MARGIN_NM = 0.3
+#: The fold's joint gains: the park's, faster (the tank is cluttered, but a fold is a
+#: short, collision-checked move and a slow one lets joint 2 sag).
+FOLD_GAINS = ParkGains(
+    speed_rad_s=1.5,
+    accel_rad_s2=6.0,
+    stiffness_nm_rad=np.array([15.0, 40.0, 20.0, 6.0, 8.0, 2.0]),
+    route_max_lag_rad=0.3,
+    route_slow_lag_rad=0.15,
+)
+#: The slower gains of an early-warning move (both servos still work: no hurry).
+RELIEF_GAINS = ParkGains(speed_rad_s=0.5, accel_rad_s2=1.0)
+
+
+class J2Mode(StrEnum):
+    """What the pair is doing."""
+
+    NORMAL = "normal"
+    #: Early warning: moving to a pose one servo could hold (both servos still on).
+    RELIEF = "relief"
+    #: One servo lost, free: folding, then holding the fold.
+    FOLD = "fold"
+    #: One servo lost, latched: the magnet holds the tool; joint 2 on the live servo.
+    LATCHED = "latched"
+    #: Both lost: joint 2 is limp; nothing here can hold it.
+    LIMP = "limp"
+
+
+@dataclass(frozen=True, kw_only=True)
+class J2Notice:
+    """What the loop must do or say after :meth:`J2Pair.observe`.
+
+    Attributes:
+        message: The joint-2 alarm's text (what is held, what is not, what to do);
+            empty: clear the alarm.
+        critical: The alarm's severity is critical (a servo lost), else a warning.
+        drop_target: Stop the approach: drop the setpoint (the module moves the arm).
+    """
+
+    message: str
+    critical: bool
+    drop_target: bool = False
+
+
+class J2Pair:
+    """The degraded-mode state of joint 2's servo pair (loop thread only).
+
+    Args:
+        arm: The nominal model.
+        collision: The compartment's collision model (the planner's), or ``None``: then
+            no fold is proved collision-free and none is made (the arm holds where it
+            is, joint 2 on the live servo, and the alarm says so).
+        peak_nm: What the live servo may give for a few seconds [N·m].
+        hold_nm: What it may give for good [N·m].
+        params: The fold search.
+    """
+
+    def __init__(
+        self,
+        arm: ArmModel,
+        collision: CollisionModel | None,
+        *,
+        peak_nm: float = MX106_PEAK_NM,
+        hold_nm: float = MX106_HOLD_NM,
+        params: FoldParams | None = None,
+    ) -> None:
+        self.arm = arm
+        self.collision = collision
+        self._cdata = None if collision is None else collision.create_data()
+        self._data = arm.create_data()
+        self.peak_nm = peak_nm
+        self.hold_nm = hold_nm
+        self.params = params or FoldParams()
+        self.mode = J2Mode.NORMAL
+        #: Bus index of the live servo while one is lost.
+        self.live: int | None = None
+        self._goal: FoldGoal | None = None
+        self._memory: ParkMemory | None = None
+        self._hold_q: FloatArray | None = None
+        self._arrived = False
+        self._handback = False
+        self._warned = False
+        self._folded_notice = False
+        self._lost_name = ""
+        self._cause = ""
+
+    # --- the command map -------------------------------------------------------------------
+
+    @property
+    def active(self) -> bool:
+        """One servo of the pair is lost (the command map is changed)."""
+        return self.live is not None
+
+    @property
+    def master_share(self) -> float:
+        """The fraction of joint 2's torque the master gives (1: master alone, 0: slave)."""
+        if self.live is None:
+            return 0.5
+        return 1.0 if self.live == J2_SERVOS[0] else 0.0
+
+    def shape(self, torque_nm: FloatArray) -> FloatArray:
+        """Joint torques as sent: joint 2 capped at what the live servo gives."""
+        if self.live is None:
+            return torque_nm
+        out = np.array(torque_nm, dtype=np.float64)
+        out[1] = float(np.clip(out[1], -self.peak_nm, self.peak_nm))
+        return out
+
+    # --- observing the servos ----------------------------------------------------------------
+
+    def observe(
+        self,
+        t_s: float,
+        reading: JointReading,
+        changed: list[Alarm],
+        *,
+        latched: bool,
+        may_move: bool,
+    ) -> J2Notice | None:
+        """Follow the pair from one reading; what the loop must do or say, if anything.
+
+        Args:
+            t_s: Time [s].
+            reading: The servos now.
+            changed: The alarms this reading changed.
+            latched: The magnet holds the tool on the wall.
+            may_move: The law is in charge (running or a protective stop's hold, torque
+                on): a fold or a relief move may start.
+        """
+        down = [i for i in J2_SERVOS if reading.torque_limit[i] <= 0.0]
+        q = np.asarray(reading.q_rad, dtype=np.float64)
+        if self._folded_notice and len(down) == 1 and self.live is not None:
+            self._folded_notice = False
+            return self._folded(q, float(reading.temperature_c[self.live]))
+        if not down:
+            if self.live is not None or self.mode is J2Mode.LIMP:
+                self._reset(handback=True)
+                return J2Notice(message="", critical=True)
+            if self.mode is J2Mode.NORMAL and may_move and self._new_j2_warning(changed):
+                return self._relief(q, reading, latched=latched)
+            return None
+        if len(down) == 2:
+            if self.mode is not J2Mode.LIMP:
+                self._reset(handback=False)
+                self.mode = J2Mode.LIMP
+                return J2Notice(
+                    message="J2 master and J2 slave are both shut down: joint 2 is limp and "
+                    "nothing holds it; "
+                    + (
+                        "the magnet holds the tool on the wall. "
+                        if latched
+                        else "the arm sags onto what is under it. "
+                    )
+                    + "Recover the J2 pair once both are at or below 75 °C, then resume.",
+                    critical=True,
+                )
+            return None
+        lost = down[0]
+        live = J2_SERVOS[1] if lost == J2_SERVOS[0] else J2_SERVOS[0]
+        if self.live == live:
+            return None
+        self.live = live
+        self._lost_name = SERVOS[lost].name
+        errors = int(reading.errors[lost])
+        self._cause = "overheat" if errors & 0x04 else ("overload" if errors & 0x20 else "shutdown")
+        load = joint2_load_nm(self.arm, self._data, q, self.params.payload_margin_kg)
+        live_name = SERVOS[live].name
+        held = (
+            f"{live_name} now gives all of joint 2's torque, capped at {self.peak_nm:.1f} N·m "
+            f"(its peak: about {MX106_PEAK_S:.0f} s before 80 °C) and {self.hold_nm:.1f} N·m "
+            "for good"
+        )
+        todo = (
+            f"Do: let {self._lost_name} cool to 75 °C, recover the J2 pair (both together), "
+            "then resume; or e-stop to park."
+        )
+        if latched:
+            self.mode = J2Mode.LATCHED
+            return J2Notice(
+                message=f"{self._lost_name} lost ({self._cause}). The arm stays latched: the "
+                f"magnet holds the tool on the wall; {held}; the other joints hold. "
+                "Do not release the latch until the pair is recovered: free, joint 2 needs "
+                f"{load:.1f} N·m here. " + todo,
+                critical=True,
+            )
+        self.mode = J2Mode.FOLD
+        if not may_move:
+            return J2Notice(
+                message=f"{self._lost_name} lost ({self._cause}); {held}. The loop is not "
+                "in control of the arm (parking or stopped): no fold. " + todo,
+                critical=True,
+            )
+        bound = self.hold_nm - LOAD_MARGIN_NM
+        goal = self._fold(q, bound)
+        if goal is None and load > self.peak_nm - LOAD_MARGIN_NM:
+            goal = self._fold(q, self.peak_nm - LOAD_MARGIN_NM)
+        self._goal = goal
+        self._memory = None
+        self._arrived = goal is None
+        self._hold_q = q.copy()
+        if goal is None:
+            what = (
+                f"no collision-free fold of J3 and J5 found; joint 2 holds where it is on "
+                f"{live_name} (load {load:.1f} N·m"
+                + (
+                    f", above its {self.hold_nm:.1f} N·m for good: it heats toward 80 °C)"
+                    if load > self.hold_nm
+                    else ", within what it holds for good)"
+                )
+            )
+        elif goal.motion_rad == 0.0:
+            what = f"joint 2's load here ({load:.1f} N·m) is within what {live_name} holds"
+        else:
+            what = (
+                f"folding J3 and J5 ({goal.motion_rad:.2f} rad, collision-checked) to bring "
+                f"joint 2's load from {load:.1f} to {goal.load_nm:.1f} N·m"
+                + (
+                    ""
+                    if goal.load_nm <= self.hold_nm
+                    else f" (still above its {self.hold_nm:.1f} N·m for good: it heats)"
+                )
+            )
+        return J2Notice(
+            message=f"{self._lost_name} lost ({self._cause}): the setpoint is dropped; "
+            f"{held}; {what}; J1, J2, J4 and J6 hold. " + todo,
+            critical=True,
+        )
+
+    def _folded(self, q: FloatArray, live_c: float) -> J2Notice:
+        assert self.live is not None
+        load = joint2_load_nm(self.arm, self._data, q, self.params.payload_margin_kg)
+        live_name = SERVOS[self.live].name
+        todo = (
+            f"Do: let {self._lost_name} cool to 75 °C, recover the J2 pair (both together), "
+            "then resume; or e-stop to park."
+        )
+        head = f"{self._lost_name} lost ({self._cause}); the setpoint is dropped. Folded: "
+        if load <= self.hold_nm:
+            return J2Notice(
+                message=head + f"joint 2's load is {load:.1f} N·m, within the "
+                f"{self.hold_nm:.1f} N·m {live_name} holds for good: every joint holds, "
+                f"joint 2 on {live_name} alone. " + todo,
+                critical=True,
+            )
+        left = time_to_temperature_s(
+            MX_106, load, from_c=live_c, to_c=MX_106.temperature_limit_c, ambient_c=DESIGN_AMBIENT_C
+        )
+        return J2Notice(
+            message=head + f"joint 2's load is {load:.1f} N·m, above the {self.hold_nm:.1f} "
+            f"N·m {live_name} holds for good (no collision-free fold lower): it reaches 80 °C "
+            f"in about {left:.0f} s and then joint 2 is limp. Recover the J2 pair before "
+            "that, or e-stop to park now.",
+            critical=True,
+        )
+
+    def _new_j2_warning(self, changed: list[Alarm]) -> bool:
+        names = {SERVOS[i].name for i in J2_SERVOS}
+        warn = any(
+            a.kind == AlarmKind.OVERHEAT_WARNING and a.active and a.source in names for a in changed
+        )
+        if warn and not self._warned:
+            self._warned = True
+            return True
+        if not any(a.kind == AlarmKind.OVERHEAT_WARNING and a.source in names for a in changed):
+            return False
+        self._warned = any(
+            a.kind == AlarmKind.OVERHEAT_WARNING and a.active and a.source in names for a in changed
+        )
+        return False
+
+    def _relief(self, q: FloatArray, reading: JointReading, *, latched: bool) -> J2Notice:
+        load = joint2_load_nm(self.arm, self._data, q, self.params.payload_margin_kg)
+        hot = max(float(reading.temperature_c[i]) for i in J2_SERVOS)
+        if latched:
+            return J2Notice(
+                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the arm stays latched "
+                "(the magnet holds it on the wall, which takes part of joint 2's load); "
+                "finish the measurement and release, or e-stop to park.",
+                critical=False,
+            )
+        if load <= self.hold_nm - LOAD_MARGIN_NM:
+            return J2Notice(
+                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C); joint 2's load here "
+                f"({load:.1f} N·m) is one servo's to hold: the arm stays; let it cool.",
+                critical=False,
+            )
+        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM)
+        if goal is None:
+            return J2Notice(
+                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C); joint 2 carries "
+                f"{load:.1f} N·m, more than one servo holds ({self.hold_nm:.1f} N·m), and no "
+                "collision-free fold of J3 and J5 was found: lower the load or park now.",
+                critical=False,
+            )
+        self.mode = J2Mode.RELIEF
+        self._goal = goal
+        self._memory = None
+        self._arrived = False
+        return J2Notice(
+            message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is stopped "
+            f"and the arm moves J3 and J5 ({goal.motion_rad:.2f} rad, collision-checked) to "
+            f"a pose one servo can hold (joint 2's load {load:.1f} → {goal.load_nm:.1f} N·m), "
+            "and holds there while the pair cools; then send the setpoint again or park.",
+            critical=False,
+            drop_target=True,
+        )
+
+    def _fold(self, q: FloatArray, bound_nm: float) -> FoldGoal | None:
+        if self.collision is None or self._cdata is None:
+            return None
+        return fold_goal(
+            self.arm, self._data, self.collision, self._cdata, q, bound_nm, self.params
+        )
+
+    def _reset(self, *, handback: bool) -> None:
+        was_moving = self.mode in (J2Mode.FOLD, J2Mode.RELIEF)
+        self.mode = J2Mode.NORMAL
+        self.live = None
+        self._goal = None
+        self._memory = None
+        self._hold_q = None
+        self._arrived = False
+        self._handback = handback and was_moving
+
+    # --- moving the arm --------------------------------------------------------------------------
+
+    def cancel_relief(self) -> bool:
+        """The operator sent a new setpoint during an early-warning move: hand the arm back
+        to the law (True if a move was cancelled; the loop re-seeds its hold)."""
+        if self.mode is not J2Mode.RELIEF:
+            return False
+        self._reset(handback=False)
+        return True
+
+    def take_handback(self) -> bool:
+        """Whether the module just gave the arm back to the law (the loop then re-seeds the
+        law's hold at the measured pose: no jump to a stale reference)."""
+        out, self._handback = self._handback, False
+        return out
+
+    def command(self, state: ArmState, torque_limit_nm: FloatArray) -> ControlCommand | None:
+        """The fold (or relief move) and then the hold of its end, or ``None`` where the
+        law is in charge (normal, latched)."""
+        if self.mode not in (J2Mode.FOLD, J2Mode.RELIEF):
+            return None
+        gains = FOLD_GAINS if self.mode is J2Mode.FOLD else RELIEF_GAINS
+        if self._memory is None:
+            if self._goal is not None and self._goal.motion_rad > 0.0:
+                path = fold_path(state.q_rad, self._goal, self.params)
+                self._memory = start_route(state, path, gains)
+            else:
+                self._memory = start_park(state)
+                self._hold_q = np.array(state.q_rad, dtype=np.float64)
+        limit = np.array(torque_limit_nm, dtype=np.float64)
+        if self.live is not None:
+            limit[1] = min(limit[1], self.peak_nm)
+        q_goal = self._hold_q if self._hold_q is not None else np.asarray(state.q_rad)
+        command, memory, arrived = park_step(
+            self.arm, self._data, state, q_goal, gains, self._memory, limit
+        )
+        self._memory = memory
+        if arrived and not self._arrived:
+            self._arrived = True
+            log.info("joint 2 %s: arrived at q=%s", self.mode.value, np.round(state.q_rad, 3))
+            if self.mode is J2Mode.RELIEF:
+                # Both servos still work: the law holds the relief pose from here.
+                self._reset(handback=True)
+            elif self._goal is not None and self._goal.load_nm > self.hold_nm - LOAD_MARGIN_NM:
+                # Under the peak now; from here, a second fold to what it holds for good.
+                self._second_stage(state)
+            if self.mode is J2Mode.FOLD and self._arrived:
+                self._folded_notice = True
+        return command
+
+    def _second_stage(self, state: ArmState) -> None:
+        q = np.asarray(state.q_rad, dtype=np.float64)
+        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM)
+        if goal is None or goal.motion_rad == 0.0:
+            return
+        log.info("joint 2 on one servo: second fold to %.1f N·m", goal.load_nm)
+        self._goal = goal
+        self._memory = start_route(state, fold_path(q, goal, self.params), FOLD_GAINS)
+        self._arrived = False
+
+    def status(self) -> dict[str, object]:
+        """For the snapshot and the bench: the mode, the live servo, the fold."""
+        return {
+            "mode": self.mode.value,
+            "live": None if self.live is None else SERVOS[self.live].name,
+            "fold_load_nm": None if self._goal is None else round(self._goal.load_nm, 2),
+            "folded": self._arrived,
+        }
