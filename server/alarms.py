@@ -641,7 +641,7 @@ class AlarmBook:
         if sv.partner is not None:
             limp = (
                 f"{sv.joint_label} has lost {sv.name}: {sv.partner} carries the joint alone "
-                "and may overload too"
+                "(the J2 pair alarm says what holds)"
             )
         else:
             limp = f"{sv.joint_label} is limp"

@@ -29,7 +29,7 @@ once per reading, :meth:`J2Pair.command` where the law would run, and
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -59,19 +59,29 @@ FloatArray = npt.NDArray[np.float64]
 #: Bus indices of the J2 pair (master, slave).
 J2_SERVOS: tuple[int, int] = (1, 2)
 #: A fold aims this far under its bound [N·m]: the payload margin covers the model's
-#: error, this the PD's error and the reading's quantisation.
+#: error, this the joint PD's (it stops short of the goal by what the nominal gravity
+#: misses over its stiffness) and the reading's.
 LOAD_MARGIN_NM = 0.3
 #: The fold's joint gains: the park's, faster (the tank is cluttered, but a fold is a
 #: short, collision-checked move and a slow one lets joint 2 sag).
 FOLD_GAINS = ParkGains(
     speed_rad_s=1.5,
     accel_rad_s2=6.0,
-    stiffness_nm_rad=np.array([15.0, 40.0, 20.0, 6.0, 8.0, 2.0]),
+    stiffness_nm_rad=np.array([15.0, 40.0, 40.0, 6.0, 25.0, 2.0]),
     route_max_lag_rad=0.3,
     route_slow_lag_rad=0.15,
 )
+#: How much lower the tool may end after an early-warning move [m]: both servos still
+#: work, so the move is controlled all the way and need not keep the tool's height.
+RELIEF_TOOL_DROP_M = 1.0
 #: The slower gains of an early-warning move (both servos still work: no hurry).
-RELIEF_GAINS = ParkGains(speed_rad_s=0.5, accel_rad_s2=1.0)
+RELIEF_GAINS = ParkGains(
+    speed_rad_s=0.5,
+    accel_rad_s2=1.0,
+    # Stiffer on J3 and J5 than the park (15, 6): the PD has no integral, and a fold that
+    # stops 0.1 rad short (the park's J5) misses its load bound by 0.3 N·m (measured).
+    stiffness_nm_rad=np.array([15.0, 30.0, 40.0, 6.0, 25.0, 2.0]),
+)
 
 
 class J2Mode(StrEnum):
@@ -342,17 +352,22 @@ class J2Pair:
             )
         if load <= self.hold_nm - LOAD_MARGIN_NM:
             return J2Notice(
-                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C); joint 2's load here "
-                f"({load:.1f} N·m) is one servo's to hold: the arm stays; let it cool.",
+                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
+                f"stopped; joint 2's load here ({load:.1f} N·m) is one servo's to hold: the "
+                "arm holds here while the pair cools; then send the setpoint again or park.",
                 critical=False,
+                drop_target=True,
             )
-        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM)
+        # Both servos still work: a controlled move, so the tool may end lower.
+        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM, relief=True)
         if goal is None:
             return J2Notice(
-                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C); joint 2 carries "
-                f"{load:.1f} N·m, more than one servo holds ({self.hold_nm:.1f} N·m), and no "
-                "collision-free fold of J3 and J5 was found: lower the load or park now.",
+                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
+                f"stopped and the arm holds here; joint 2 carries {load:.1f} N·m, more than "
+                f"one servo holds ({self.hold_nm:.1f} N·m), and no collision-free fold of J3 "
+                "and J5 was found: park now (e-stop), before a servo shuts down.",
                 critical=False,
+                drop_target=True,
             )
         self.mode = J2Mode.RELIEF
         self._goal = goal
@@ -367,12 +382,11 @@ class J2Pair:
             drop_target=True,
         )
 
-    def _fold(self, q: FloatArray, bound_nm: float) -> FoldGoal | None:
+    def _fold(self, q: FloatArray, bound_nm: float, *, relief: bool = False) -> FoldGoal | None:
         if self.collision is None or self._cdata is None:
             return None
-        return fold_goal(
-            self.arm, self._data, self.collision, self._cdata, q, bound_nm, self.params
-        )
+        params = replace(self.params, max_tool_drop_m=RELIEF_TOOL_DROP_M) if relief else self.params
+        return fold_goal(self.arm, self._data, self.collision, self._cdata, q, bound_nm, params)
 
     def _reset(self, *, handback: bool) -> None:
         was_moving = self.mode in (J2Mode.FOLD, J2Mode.RELIEF)
