@@ -55,19 +55,29 @@ class FoldParams:
             (a fold lifts or keeps the tool; it must not throw it down).
         speed_rad_s: Top joint speed of the timed fold [rad/s].
         accel_rad_s2: Its acceleration [rad/s²].
+        sag_rad: The load bound must hold with joint 2 this much lower too [rad]: a live
+            servo short of the load lets joint 2 sag while the fold moves, and a sag
+            toward the horizontal lengthens the lever (measured on the simulator: a fold
+            judged at the pose of the loss alone ended with joint 2 fallen 1 rad).
     """
 
     payload_margin_kg: float = 0.2
-    steps: int = 41
+    steps: int = 33
     max_fold_rad: float = 2.5
     clearance_m: float = 0.005
     resolution_rad: float = 0.05
     max_tool_drop_m: float = 0.02
-    speed_rad_s: float = 1.5
-    accel_rad_s2: float = 6.0
+    speed_rad_s: float = 2.0
+    accel_rad_s2: float = 10.0
+    sag_rad: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("payload_margin_kg", "clearance_m", "max_tool_drop_m"):
+        for name in (
+            "payload_margin_kg",
+            "clearance_m",
+            "max_tool_drop_m",
+            "sag_rad",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"FoldParams.{name} must be finite and >= 0, got {value!r}")
@@ -85,7 +95,8 @@ class FoldGoal:
 
     Attributes:
         q_rad: The folded pose [rad] (J3 and J5 changed only).
-        load_nm: Its joint-2 load bound, :func:`joint2_load_nm` [N·m].
+        load_nm: Its joint-2 load bound, :func:`joint2_load_nm`, the larger of the pose's
+            and the pose's with joint 2 sagged by ``sag_rad`` [N·m].
         load_from_nm: The same bound at the start pose [N·m].
         motion_rad: Largest joint motion of the fold [rad].
         tool_rise_m: How much higher the tool ends than it started [m] (≥ −max drop).
@@ -116,6 +127,176 @@ def joint2_load_nm(
     return abs(g2) + abs(extra)
 
 
+@dataclass(frozen=True, kw_only=True)
+class FoldStage:
+    """One acceptable outcome of a fold search, in preference order.
+
+    Attributes:
+        bound_nm: Joint 2's load bound at the folded pose [N·m].
+        max_tool_drop_m: How much lower the tool may end [m].
+    """
+
+    bound_nm: float
+    max_tool_drop_m: float
+
+
+class FoldSearch:
+    """The smallest collision-free fold of J3 and J5 from ``q_rad`` for the first of
+    ``stages`` that has one, found in slices (:meth:`run`) so that the caller's control
+    loop keeps its period: candidates are visited smallest motion first (max-norm), each
+    judged by its load bound (the pose's and the pose sagged by ``sag_rad``) and its tool
+    height; a candidate that would improve on the best stage so far gets the certified
+    straight-segment check (or, with ``straight=False``, a clearance check of the pose
+    only, for a planner to find the way). The work is counted in candidates, not in
+    seconds, so a search is deterministic.
+
+    Args:
+        arm, data: The nominal model and the caller's ``pin.Data``.
+        collision, collision_data: The compartment's collision model and the caller's data.
+        q_rad: The pose to fold from [rad].
+        stages: Acceptable outcomes, best first.
+        params: The grid, margins and fold timing.
+        straight: Check the straight segment (else only the folded pose).
+        first_found: Stop at the first clear candidate of any stage (the smallest fold
+            that helps at all), instead of looking on for one of a better stage: when
+            joint 2 is already sagging, time counts more than the stage.
+    """
+
+    def __init__(
+        self,
+        arm: ArmModel,
+        data: pin.Data,
+        collision: CollisionModel,
+        collision_data: CollisionData,
+        q_rad: npt.ArrayLike,
+        stages: tuple[FoldStage, ...],
+        params: FoldParams | None = None,
+        *,
+        straight: bool = True,
+        first_found: bool = False,
+    ) -> None:
+        if not stages:
+            raise ValueError("a fold search needs at least one stage")
+        self.arm, self.data = arm, data
+        self.collision, self.collision_data = collision, collision_data
+        self.params = p = params or FoldParams()
+        self.stages = stages
+        self.straight = straight
+        self.first_found = first_found
+        self.q0 = np.asarray(q_rad, dtype=np.float64).reshape(NQ).copy()
+        # Joint 2 sags the way gravity pulls it: against the torque that holds it.
+        self._sag = -math.copysign(p.sag_rad, float(arm.gravity(data, self.q0)[1]))
+        self._ceiling = max(st.bound_nm for st in stages)
+        self.load0 = self._load(self.q0)
+        self.z0 = float(arm.forward(data, self.q0).translation[2])
+        j3, j5 = FOLD_JOINTS
+        axes = []
+        for j in (j3, j5):
+            lo = max(arm.q_min_rad[j], self.q0[j] - p.max_fold_rad)
+            hi = min(arm.q_max_rad[j], self.q0[j] + p.max_fold_rad)
+            axes.append(np.linspace(lo, hi, p.steps))
+        a3, a5 = np.meshgrid(axes[0], axes[1], indexing="ij")
+        grid = np.repeat(self.q0[None, :], a3.size, axis=0)
+        grid[:, j3], grid[:, j5] = a3.ravel(), a5.ravel()
+        motion = np.max(np.abs(grid - self.q0), axis=1)
+        order = np.argsort(motion, kind="stable")
+        self._grid, self._motion = grid[order], motion[order]
+        self._next = 0
+        self._best: tuple[int, FoldGoal] | None = None
+        self.done = False
+        if self.load0 <= stages[0].bound_nm:
+            self._best = (
+                0,
+                FoldGoal(
+                    q_rad=self.q0,
+                    load_nm=self.load0,
+                    load_from_nm=self.load0,
+                    motion_rad=0.0,
+                    tool_rise_m=0.0,
+                ),
+            )
+            self.done = True
+
+    def _load(self, q: FloatArray, ceiling_nm: float = math.inf) -> float:
+        """The load bound at ``q`` and at ``q`` sagged (the plain one alone once it is
+        above ``ceiling_nm``: the candidate is out either way)."""
+        p = self.params
+        plain = joint2_load_nm(self.arm, self.data, q, p.payload_margin_kg)
+        if plain > ceiling_nm:
+            return plain
+        sagged = q.copy()
+        sagged[1] = np.clip(q[1] + self._sag, self.arm.q_min_rad[1], self.arm.q_max_rad[1])
+        return max(plain, joint2_load_nm(self.arm, self.data, sagged, p.payload_margin_kg))
+
+    @property
+    def visited(self) -> int:
+        """Candidates visited so far."""
+        return self._next
+
+    @property
+    def best(self) -> FoldGoal | None:
+        """The best fold found so far (final once :attr:`done`)."""
+        return None if self._best is None else self._best[1]
+
+    @property
+    def best_stage(self) -> int | None:
+        """Index in ``stages`` of :attr:`best`."""
+        return None if self._best is None else self._best[0]
+
+    def run(self, work: int = 10**9) -> bool:
+        """Visit at most ``work`` candidates (a segment check counts as 10); True once the
+        search is done (:attr:`best` is then the answer, or ``None``)."""
+        p = self.params
+        spent = 0
+        while not self.done and spent < work:
+            if self._next >= len(self._grid):
+                self.done = True
+                break
+            i = self._next
+            self._next += 1
+            spent += 1
+            q = self._grid[i]
+            limit = len(self.stages) if self._best is None else self._best[0]
+            if limit == 0:
+                self.done = True
+                break
+            load = self._load(q, self._ceiling)
+            if load > self._ceiling:
+                continue
+            rise = float(self.arm.forward(self.data, q).translation[2]) - self.z0
+            stage = next(
+                (
+                    k
+                    for k, st in enumerate(self.stages[:limit])
+                    if load <= st.bound_nm and rise >= -st.max_tool_drop_m
+                ),
+                None,
+            )
+            if stage is None:
+                continue
+            spent += 10
+            if self.straight:
+                clear = self.collision.segment_clear(
+                    self.collision_data, self.q0, q, p.clearance_m, p.resolution_rad
+                )
+            else:
+                clear = self.collision.clearance(self.collision_data, q) >= p.clearance_m
+            if clear:
+                self._best = (
+                    stage,
+                    FoldGoal(
+                        q_rad=q.copy(),
+                        load_nm=load,
+                        load_from_nm=self.load0,
+                        motion_rad=float(self._motion[i]),
+                        tool_rise_m=rise,
+                    ),
+                )
+                if stage == 0 or self.first_found:
+                    self.done = True
+        return self.done
+
+
 def fold_goal(
     arm: ArmModel,
     data: pin.Data,
@@ -124,48 +305,29 @@ def fold_goal(
     q_rad: npt.ArrayLike,
     bound_nm: float,
     params: FoldParams | None = None,
+    *,
+    straight: bool = True,
 ) -> FoldGoal | None:
     """The smallest fold of J3 and J5 from ``q_rad`` whose joint-2 load bound is at most
-    ``bound_nm``, with the tool not lower than ``max_tool_drop_m`` below where it is, and
-    a collision-free straight segment to it; ``None`` if the grid has none.
-
-    Candidates are tried smallest motion first (max-norm), so the first clear one is the
-    quickest fold; a pose already under the bound is its own goal (no motion).
+    ``bound_nm`` (at the pose and with joint 2 sagged by ``sag_rad``), with the tool not
+    lower than ``max_tool_drop_m`` below where it is, and a collision-free straight
+    segment to it (``straight=False``: a clear pose); ``None`` if the grid has none. A
+    pose already under the bound is its own goal (no motion). :class:`FoldSearch` in
+    one go.
     """
     p = params or FoldParams()
-    q0 = np.asarray(q_rad, dtype=np.float64).reshape(NQ)
-    load0 = joint2_load_nm(arm, data, q0, p.payload_margin_kg)
-    z0 = float(arm.forward(data, q0).translation[2])
-    if load0 <= bound_nm:
-        return FoldGoal(
-            q_rad=q0, load_nm=load0, load_from_nm=load0, motion_rad=0.0, tool_rise_m=0.0
-        )
-    j3, j5 = FOLD_JOINTS
-    axes = []
-    for j in (j3, j5):
-        lo = max(arm.q_min_rad[j], q0[j] - p.max_fold_rad)
-        hi = min(arm.q_max_rad[j], q0[j] + p.max_fold_rad)
-        axes.append(np.linspace(lo, hi, p.steps))
-    found: list[tuple[float, float, float, FloatArray]] = []
-    for a3 in axes[0]:
-        for a5 in axes[1]:
-            q = q0.copy()
-            q[j3], q[j5] = a3, a5
-            motion = float(np.max(np.abs(q - q0)))
-            load = joint2_load_nm(arm, data, q, p.payload_margin_kg)
-            if load > bound_nm:
-                continue
-            rise = float(arm.forward(data, q).translation[2]) - z0
-            if rise < -p.max_tool_drop_m:
-                continue
-            found.append((motion, load, rise, q))
-    found.sort(key=lambda c: (c[0], c[1]))
-    for motion, load, rise, q in found:
-        if collision.segment_clear(collision_data, q0, q, p.clearance_m, p.resolution_rad):
-            return FoldGoal(
-                q_rad=q, load_nm=load, load_from_nm=load0, motion_rad=motion, tool_rise_m=rise
-            )
-    return None
+    search = FoldSearch(
+        arm,
+        data,
+        collision,
+        collision_data,
+        q_rad,
+        (FoldStage(bound_nm=bound_nm, max_tool_drop_m=p.max_tool_drop_m),),
+        p,
+        straight=straight,
+    )
+    search.run()
+    return search.best
 
 
 def fold_path(

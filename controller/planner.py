@@ -663,3 +663,40 @@ def plan_to_target(
         alternatives=alternatives,
         planner=planner_name,
     )
+
+
+def plan_joint_move(
+    arm: ArmModel,
+    collision: CollisionModel,
+    q_start_rad: npt.ArrayLike,
+    q_goal_rad: npt.ArrayLike,
+    *,
+    time_budget_s: float = 1.0,
+    seed: int = 0,
+    limits: PlannerLimits | None = None,
+    collision_data: CollisionData | None = None,
+    clock: Callable[[], float] = time.thread_time,
+) -> JointPath | None:
+    """A collision-free, timed joint-space path from ``q_start_rad`` to the configuration
+    ``q_goal_rad`` (a direct move if it is clear, else RRTConnect and shortcuts, as a
+    transit), or ``None`` if none is found within the budget (or the goal is not clear).
+
+    For moves to a pose rather than a wall point (issue 18: to a pose one joint-2 servo
+    can hold). The clearances are the transit's (``limits.clearance_margin_m``, relaxed
+    near a start inside it, never below ``limits.goal_margin_m`` near the goal).
+    """
+    lim = PlannerLimits() if limits is None else limits
+    q_start = np.asarray(q_start_rad, dtype=np.float64).reshape(NQ)
+    q_goal = np.asarray(q_goal_rad, dtype=np.float64).reshape(NQ)
+    cdata = collision.create_data() if collision_data is None else collision_data
+    validity = _Validity(
+        collision,
+        cdata,
+        q_start,
+        lim,
+        lim.clearance_margin_m,
+        q_end=q_goal,
+        end_floor_m=lim.goal_margin_m,
+    )
+    found = _transit(arm, validity, q_start, q_goal, lim, time_budget_s, seed, clock)
+    return None if found is None else time_parametrise(found[0], lim, arm=arm)

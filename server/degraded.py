@@ -29,17 +29,26 @@ once per reading, :meth:`J2Pair.command` where the law would run, and
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
 
-from controller.collision import CollisionModel
-from controller.fold import FoldGoal, FoldParams, fold_goal, fold_path, joint2_load_nm
+from controller.fold import (
+    FoldGoal,
+    FoldParams,
+    FoldSearch,
+    FoldStage,
+    fold_goal,
+    fold_path,
+    joint2_load_nm,
+)
 from controller.impedance import ArmState, ControlCommand
 from controller.model import ArmModel
 from controller.park import ParkGains, ParkMemory, park_step, start_park, start_route
+from controller.path import JointPath
 from hardware.backend import JointReading
 from hardware.servos import (
     DESIGN_AMBIENT_C,
@@ -51,6 +60,7 @@ from hardware.servos import (
     time_to_temperature_s,
 )
 from server.alarms import Alarm, AlarmKind
+from server.planning import Planner
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +72,23 @@ J2_SERVOS: tuple[int, int] = (1, 2)
 #: error, this the joint PD's (it stops short of the goal by what the nominal gravity
 #: misses over its stiffness) and the reading's.
 LOAD_MARGIN_NM = 0.3
+#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 5
+#: (the issue's goal for a fall). Allowing 15 and 40 cm as well was measured worse: the
+#: lowered folds became the worst falls of the bench and saved no case that fell.
+FOLD_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.05)
+#: Fold candidates judged per tick (a segment check counts as 10): ≈ 5 ms of a 10 ms
+#: period, so the whole grid takes at most ≈ 0.2 s while the arm holds.
+FOLD_SEARCH_WORK = 60
+#: ... and in the first tick after the loss [candidates].
+FOLD_SEARCH_FIRST_WORK = 400
+#: A first fold under the peak aims this far under it [N·m]: the live servo must also
+#: win back what joint 2 sagged while the fold moved.
+PEAK_MARGIN_NM = 1.0
 #: The fold's joint gains: the park's, faster (the tank is cluttered, but a fold is a
 #: short, collision-checked move and a slow one lets joint 2 sag).
 FOLD_GAINS = ParkGains(
-    speed_rad_s=1.5,
-    accel_rad_s2=6.0,
+    speed_rad_s=2.0,
+    accel_rad_s2=10.0,
     stiffness_nm_rad=np.array([15.0, 40.0, 40.0, 6.0, 25.0, 2.0]),
     route_max_lag_rad=0.3,
     route_slow_lag_rad=0.15,
@@ -74,6 +96,9 @@ FOLD_GAINS = ParkGains(
 #: How much lower the tool may end after an early-warning move [m]: both servos still
 #: work, so the move is controlled all the way and need not keep the tool's height.
 RELIEF_TOOL_DROP_M = 1.0
+#: Clearance of a pose the planner is asked to plan an early-warning move to [m]: above
+#: its transit margin (``PlannerLimits.clearance_margin_m``, 2 cm) and the check's slack.
+PLANNED_GOAL_CLEARANCE_M = 0.03
 #: The slower gains of an early-warning move (both servos still work: no hurry).
 RELIEF_GAINS = ParkGains(
     speed_rad_s=0.5,
@@ -119,9 +144,10 @@ class J2Pair:
 
     Args:
         arm: The nominal model.
-        collision: The compartment's collision model (the planner's), or ``None``: then
-            no fold is proved collision-free and none is made (the arm holds where it
-            is, joint 2 on the live servo, and the alarm says so).
+        planner: The console's planner: its collision model proves folds collision-free,
+            and it plans an early-warning move where no straight one is clear. ``None``:
+            no fold is proved and none is made (the arm holds where it is, joint 2 on
+            the live servo, and the alarm says so).
         peak_nm: What the live servo may give for a few seconds [N·m].
         hold_nm: What it may give for good [N·m].
         params: The fold search.
@@ -130,13 +156,15 @@ class J2Pair:
     def __init__(
         self,
         arm: ArmModel,
-        collision: CollisionModel | None,
+        planner: Planner | None,
         *,
         peak_nm: float = MX106_PEAK_NM,
         hold_nm: float = MX106_HOLD_NM,
         params: FoldParams | None = None,
     ) -> None:
         self.arm = arm
+        self.planner = planner
+        collision = None if planner is None else planner.collision
         self.collision = collision
         self._cdata = None if collision is None else collision.create_data()
         self._data = arm.create_data()
@@ -153,6 +181,11 @@ class J2Pair:
         self._handback = False
         self._warned = False
         self._folded_notice = False
+        self._future: Future[JointPath | None] | None = None
+        self._search: FoldSearch | None = None
+        self._search_done_notice = False
+        self._load_at_loss = 0.0
+        self._no_path = False
         self._lost_name = ""
         self._cause = ""
 
@@ -201,6 +234,18 @@ class J2Pair:
         """
         down = [i for i in J2_SERVOS if reading.torque_limit[i] <= 0.0]
         q = np.asarray(reading.q_rad, dtype=np.float64)
+        if self._no_path:
+            self._no_path = False
+            return J2Notice(
+                message="A J2 servo warms toward 80 °C: the approach is stopped and the arm "
+                "holds here; the planner found no collision-free path to a pose one servo "
+                "can hold: park now (e-stop), before a servo shuts down.",
+                critical=False,
+            )
+        if self._search_done_notice and len(down) == 1 and self.live is not None:
+            self._search_done_notice = False
+            if not (self._folded_notice and self._goal is not None):
+                return self._search_notice()
         if self._folded_notice and len(down) == 1 and self.live is not None:
             self._folded_notice = False
             return self._folded(q, float(reading.temperature_c[self.live]))
@@ -262,20 +307,64 @@ class J2Pair:
                 "in control of the arm (parking or stopped): no fold. " + todo,
                 critical=True,
             )
-        bound = self.hold_nm - LOAD_MARGIN_NM
-        goal = self._fold(q, bound)
-        if goal is None and load > self.peak_nm - LOAD_MARGIN_NM:
-            goal = self._fold(q, self.peak_nm - LOAD_MARGIN_NM)
-        self._goal = goal
+        self._goal = None
         self._memory = None
-        self._arrived = goal is None
+        self._arrived = False
         self._hold_q = q.copy()
+        self._load_at_loss = load
+        if self.collision is None or self._cdata is None:
+            self._arrived = True
+            what = "no collision model to prove a fold (no planner): joint 2 holds where it is"
+        else:
+            # Searched in slices over the next ticks (the loop keeps its period); the
+            # arm holds meanwhile, joint 2 on the live servo at most at its peak.
+            self._search = FoldSearch(
+                self.arm,
+                self._data,
+                self.collision,
+                self._cdata,
+                q,
+                self._stages(),
+                self.params,
+                # Beyond the peak joint 2 is already sagging: the first fold that helps.
+                first_found=load > self.peak_nm,
+            )
+            what = (
+                f"joint 2 carries {load:.1f} N·m here; finding a collision-free fold of J3 and J5"
+            )
+        return J2Notice(
+            message=f"{self._lost_name} lost ({self._cause}): the setpoint is dropped; "
+            f"{held}; {what}; J1, J2, J4 and J6 hold. " + todo,
+            critical=True,
+        )
+
+    def _stages(self) -> tuple[FoldStage, ...]:
+        """What a fold after a loss may end at, best first: under what the live servo
+        holds for good, else under its peak; the tool kept within 2 cm, else 5 cm."""
+        hold = self.hold_nm - LOAD_MARGIN_NM
+        peak = self.peak_nm - PEAK_MARGIN_NM
+        out = []
+        for drop in FOLD_TOOL_DROPS_M:
+            out += [FoldStage(bound_nm=hold, max_tool_drop_m=drop)]
+            out += [FoldStage(bound_nm=peak, max_tool_drop_m=drop)]
+        return tuple(out)
+
+    def _search_notice(self) -> J2Notice:
+        assert self.live is not None
+        live_name = SERVOS[self.live].name
+        goal, load = self._goal, self._load_at_loss
+        todo = (
+            f"Do: let {self._lost_name} cool to 75 °C, recover the J2 pair (both together), "
+            "then resume; or e-stop to park."
+        )
         if goal is None:
             what = (
-                f"no collision-free fold of J3 and J5 found; joint 2 holds where it is on "
+                f"no collision-free fold of J3 and J5 found; joint 2 holds where it can on "
                 f"{live_name} (load {load:.1f} N·m"
                 + (
-                    f", above its {self.hold_nm:.1f} N·m for good: it heats toward 80 °C)"
+                    f", above its {self.peak_nm:.1f} N·m peak: joint 2 sags)"
+                    if load > self.peak_nm
+                    else f", above its {self.hold_nm:.1f} N·m for good: it heats)"
                     if load > self.hold_nm
                     else ", within what it holds for good)"
                 )
@@ -284,8 +373,13 @@ class J2Pair:
             what = f"joint 2's load here ({load:.1f} N·m) is within what {live_name} holds"
         else:
             what = (
-                f"folding J3 and J5 ({goal.motion_rad:.2f} rad, collision-checked) to bring "
-                f"joint 2's load from {load:.1f} to {goal.load_nm:.1f} N·m"
+                f"folding J3 and J5 ({goal.motion_rad:.2f} rad, collision-checked"
+                + (
+                    f", the tool {-goal.tool_rise_m * 100:.0f} cm lower"
+                    if goal.tool_rise_m < -0.02
+                    else ""
+                )
+                + f") to bring joint 2's load from {load:.1f} to {goal.load_nm:.1f} N·m"
                 + (
                     ""
                     if goal.load_nm <= self.hold_nm
@@ -294,7 +388,8 @@ class J2Pair:
             )
         return J2Notice(
             message=f"{self._lost_name} lost ({self._cause}): the setpoint is dropped; "
-            f"{held}; {what}; J1, J2, J4 and J6 hold. " + todo,
+            f"{live_name} gives all of joint 2's torque (at most {self.peak_nm:.1f} N·m); "
+            f"{what}; J1, J2, J4 and J6 hold. " + todo,
             critical=True,
         )
 
@@ -360,6 +455,23 @@ class J2Pair:
             )
         # Both servos still work: a controlled move, so the tool may end lower.
         goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM, relief=True)
+        if goal is None and self.planner is not None:
+            # No straight fold is clear: a pose that is, and the planner finds the way.
+            goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM, relief=True, straight=False)
+            if goal is not None:
+                self.mode = J2Mode.RELIEF
+                self._goal = goal
+                self._memory = None
+                self._arrived = False
+                self._future = self.planner.submit_move(q, goal.q_rad)
+                return J2Notice(
+                    message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
+                    "stopped; the arm holds while the planner finds a collision-free path to "
+                    f"a pose one servo can hold (joint 2's load {load:.1f} → "
+                    f"{goal.load_nm:.1f} N·m).",
+                    critical=False,
+                    drop_target=True,
+                )
         if goal is None:
             return J2Notice(
                 message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
@@ -382,16 +494,35 @@ class J2Pair:
             drop_target=True,
         )
 
-    def _fold(self, q: FloatArray, bound_nm: float, *, relief: bool = False) -> FoldGoal | None:
+    def _fold(
+        self, q: FloatArray, bound_nm: float, *, relief: bool = False, straight: bool = True
+    ) -> FoldGoal | None:
         if self.collision is None or self._cdata is None:
             return None
         params = replace(self.params, max_tool_drop_m=RELIEF_TOOL_DROP_M) if relief else self.params
-        return fold_goal(self.arm, self._data, self.collision, self._cdata, q, bound_nm, params)
+        if not straight:
+            # The planner only plans to a goal clear by its transit margin.
+            params = replace(params, clearance_m=PLANNED_GOAL_CLEARANCE_M)
+        return fold_goal(
+            self.arm,
+            self._data,
+            self.collision,
+            self._cdata,
+            q,
+            bound_nm,
+            params,
+            straight=straight,
+        )
 
     def _reset(self, *, handback: bool) -> None:
         was_moving = self.mode in (J2Mode.FOLD, J2Mode.RELIEF)
         self.mode = J2Mode.NORMAL
         self.live = None
+        if self._future is not None:
+            self._future.cancel()
+            self._future = None
+        self._search = None
+        self._search_done_notice = False
         self._goal = None
         self._memory = None
         self._hold_q = None
@@ -420,6 +551,32 @@ class J2Pair:
         if self.mode not in (J2Mode.FOLD, J2Mode.RELIEF):
             return None
         gains = FOLD_GAINS if self.mode is J2Mode.FOLD else RELIEF_GAINS
+        if self._search is not None:
+            if self._memory is None:
+                self._memory = start_park(state)
+            # The first slice is large (one late tick, ≈ 30 ms): the sooner the fold
+            # starts, the less joint 2 sags; the rest in slices that keep the period.
+            first = self._search.visited == 0
+            if not self._search.run(FOLD_SEARCH_FIRST_WORK if first else FOLD_SEARCH_WORK):
+                return self._hold(state, gains, torque_limit_nm)
+            self._goal = self._search.best
+            self._search = None
+            self._memory = None
+            self._arrived = self._goal is None
+            self._search_done_notice = True
+        if self._future is not None:
+            if not self._future.done():
+                if self._memory is None or self._memory.route is not None:
+                    self._memory = start_park(state)
+                    self._hold_q = np.array(state.q_rad, dtype=np.float64)
+                return self._hold(state, gains, torque_limit_nm)
+            future, self._future = self._future, None
+            path = None if future.cancelled() or future.exception() else future.result()
+            if path is None:
+                self._no_path = True
+                self._reset(handback=True)
+                return None
+            self._memory = start_route(state, path, gains)
         if self._memory is None:
             if self._goal is not None and self._goal.motion_rad > 0.0:
                 path = fold_path(state.q_rad, self._goal, self.params)
@@ -427,14 +584,7 @@ class J2Pair:
             else:
                 self._memory = start_park(state)
                 self._hold_q = np.array(state.q_rad, dtype=np.float64)
-        limit = np.array(torque_limit_nm, dtype=np.float64)
-        if self.live is not None:
-            limit[1] = min(limit[1], self.peak_nm)
-        q_goal = self._hold_q if self._hold_q is not None else np.asarray(state.q_rad)
-        command, memory, arrived = park_step(
-            self.arm, self._data, state, q_goal, gains, self._memory, limit
-        )
-        self._memory = memory
+        command, arrived = self._step(state, gains, torque_limit_nm)
         if arrived and not self._arrived:
             self._arrived = True
             log.info("joint 2 %s: arrived at q=%s", self.mode.value, np.round(state.q_rad, 3))
@@ -447,6 +597,25 @@ class J2Pair:
             if self.mode is J2Mode.FOLD and self._arrived:
                 self._folded_notice = True
         return command
+
+    def _step(
+        self, state: ArmState, gains: ParkGains, torque_limit_nm: FloatArray
+    ) -> tuple[ControlCommand, bool]:
+        assert self._memory is not None
+        limit = np.array(torque_limit_nm, dtype=np.float64)
+        if self.live is not None:
+            limit[1] = min(limit[1], self.peak_nm)
+        q_goal = self._hold_q if self._hold_q is not None else np.asarray(state.q_rad)
+        command, memory, arrived = park_step(
+            self.arm, self._data, state, q_goal, gains, self._memory, limit
+        )
+        self._memory = memory
+        return command, arrived
+
+    def _hold(
+        self, state: ArmState, gains: ParkGains, torque_limit_nm: FloatArray
+    ) -> ControlCommand:
+        return self._step(state, gains, torque_limit_nm)[0]
 
     def _second_stage(self, state: ArmState) -> None:
         q = np.asarray(state.q_rad, dtype=np.float64)

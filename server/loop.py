@@ -376,7 +376,7 @@ class ControlLoop:
         self._stall_hold = False  # the hold after a verdict is shown as ``stalled``
         self._colliding: set[str] = set()
         # Joint 2's servo pair: early warning, a lost servo (server/degraded.py).
-        self.joint2 = J2Pair(arm, None if planner is None else planner.collision)
+        self.joint2 = J2Pair(arm, planner)
         # Global planning: the request under way, and whether this setpoint was replanned.
         self.planner = planner
         self._pending: _PendingPlan | None = None

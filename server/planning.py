@@ -45,7 +45,7 @@ from controller.target import Target
 
 if TYPE_CHECKING:
     from controller.collision import CollisionData
-    from controller.path import GoalConfiguration
+    from controller.path import GoalConfiguration, JointPath
     from controller.planner import PlannerLimits
 
 log = logging.getLogger(__name__)
@@ -100,6 +100,11 @@ def _plan_in_worker(
 ) -> Target:
     assert _WORKER is not None, "the planner process was not initialised"
     return _WORKER.plan(target, q_start_rad, exclude_branches=exclude_branches)
+
+
+def _move_in_worker(q_start_rad: FloatArray, q_goal_rad: FloatArray) -> JointPath | None:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.plan_move(q_start_rad, q_goal_rad)
 
 
 def _goals_in_worker(target: Target) -> tuple[GoalConfiguration, ...]:
@@ -218,6 +223,35 @@ class Planner:
             limits=self.limits,
         )
         return replace(target, plan=plan)
+
+    def plan_move(self, q_start_rad: npt.ArrayLike, q_goal_rad: npt.ArrayLike) -> JointPath | None:
+        """A collision-free timed path between two poses, on the calling thread
+        (:func:`controller.planner.plan_joint_move`), or ``None``."""
+        from controller.planner import plan_joint_move
+
+        _, cdata = self._datas()
+        return plan_joint_move(
+            self.arm,
+            self.collision,
+            q_start_rad,
+            q_goal_rad,
+            time_budget_s=self.time_budget_s,
+            seed=self.seed,
+            limits=self.limits,
+            collision_data=cdata,
+        )
+
+    def submit_move(
+        self, q_start_rad: npt.ArrayLike, q_goal_rad: npt.ArrayLike
+    ) -> Future[JointPath | None]:
+        """:meth:`plan_move` on the planner's worker (the loop polls the future)."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        qa = np.array(q_start_rad, dtype=np.float64)
+        qb = np.array(q_goal_rad, dtype=np.float64)
+        if self.process:
+            return self._executor.submit(_move_in_worker, qa, qb)
+        return self._executor.submit(self.plan_move, qa, qb)
 
     def goals(self, target: Target) -> tuple[GoalConfiguration, ...]:
         """The collision-free goal branches of ``target`` (each with a clear straight last

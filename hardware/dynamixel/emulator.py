@@ -486,16 +486,20 @@ class BusEmulator:
             assert dev.servo is not None and dev.config is not None
             if dev.config.joint < N_TORQUE_JOINTS:
                 tau[dev.config.joint] += servo_nm[dev.servo]
+        share = 0.5
         if self._slave_index is not None:
             slave = self.servos[self._slave_index]
             if slave.has("Drive Mode") and slave.get("Drive Mode") & ct.DRIVE_MODE_SLAVE:
                 tau[1] = 2.0 * servo_nm[self._master_index]  # the slave follows the master
+            elif abs(tau[1]) > 1e-9:
+                # Commanded apart: each servo gives its own goal (one may carry it all).
+                share = min(max(servo_nm[self._master_index] / tau[1], 0.0), 1.0)
         q6 = 0.0
         j6 = self.config.joint_servo(5)
         dev6 = self.servos[self.config.servos.index(j6)]
         counts = dev6.get("Goal Position")
         q6 = j6.direction * (counts - j6.offset_counts) * RAD_PER_COUNT
-        return JointCommand(torque_nm=tau, q6_goal_rad=q6)
+        return JointCommand(torque_nm=tau, q6_goal_rad=q6, joint2_master_share=share)
 
     def _after_writes(self, touched: list[tuple[_Device, set[str]]]) -> None:
         """Side effects of a packet's writes on the simulator."""

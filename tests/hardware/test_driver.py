@@ -99,6 +99,18 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
     # the tool off it again).
     assert q6_error < 0.05
     assert reading.torque_enabled and arm.stats.cycles > 10
+    # Joint 2 on the slave alone (its master lost, issue 18): the slave's own Goal Torque
+    # carries the whole joint, the master's is 0.
+    j2_on_slave = JointCommand(
+        torque_nm=np.array([0, 3.0, 0, 0, 0]), q6_goal_rad=0.2, joint2_master_share=0.0
+    )
+    for _ in range(5):
+        sent = arm.write(j2_on_slave)
+        reading = arm.read()
+    assert sent.torque_nm[1] == pytest.approx(3.0, abs=0.01)
+    assert abs(reading.load[1]) < 0.01
+    assert abs(reading.load[2]) == pytest.approx(3.0 / 7.44, abs=0.05)
+    arm.write(JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.2))
 
 
 def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:

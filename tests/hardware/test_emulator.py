@@ -654,6 +654,9 @@ def test_goal_torque_becomes_joint_torque(pairing: Literal["commanded", "hardwar
     tau = sim.commands[-1].torque_nm
     j2 = 2 * 200 if pairing == "hardware" else 200 + 150  # slave's direction is −1
     assert tau == pytest.approx(np.array([100, j2, 0, -5, 0]) * unit)
+    # Commanded apart, each servo's own goal is its share of joint 2 (issue 18).
+    share = 0.5 if pairing == "hardware" else 200 / 350
+    assert sim.commands[-1].joint2_master_share == pytest.approx(share)
     write(emu, 1, "Torque Limit", 50)  # Goal Torque is capped by Torque Limit
     assert sim.commands[-1].torque_nm[0] == pytest.approx(50 * unit)
     write(emu, 2, "Torque Enable", 0)

@@ -245,7 +245,8 @@ def test_an_early_warning_stops_the_approach_and_moves_to_a_pose_one_servo_holds
     rig.loop.run_lockstep(6.0)
     q = rig.sim.truth().q_rad
     assert rig.loop.joint2.mode is J2Mode.NORMAL  # arrived; the law holds there
-    assert joint2_load_nm(rig.arm, rig.arm.create_data(), q, 0.2) <= MX106_HOLD_NM
+    # The true arm's joint-2 gravity torque there is one servo's to hold for good.
+    assert abs(rig.sim.gravity_torque(q)[1]) <= MX106_HOLD_NM
     assert load_before > MX106_HOLD_NM
     assert rig.sim.collision_log[n_log:] == []
     q_end = rig.sim.truth().q_rad
