@@ -6,16 +6,18 @@ of seconds and :data:`~hardware.servos.MX106_HOLD_NM` for good. So what the cons
 when one of them warns or goes decides whether the arm falls:
 
 * **Early warning** (the alarm book's overheat warning on either J2 servo), free: the
-  approach is stopped (the setpoint dropped) and the arm moves, along a collision-free
-  straight joint path (the planner's certified segment check), by J3 and J5 only, to a
-  pose whose joint-2 load one servo can hold; then it holds there on both servos, which
-  then carry half of that each and cool. Latched: it stays latched (the magnet holds the
+  approach is stopped (the setpoint dropped) and the arm moves J3 and J5 to a pose whose
+  joint-2 load one servo can hold, along a collision-free straight joint path (the
+  planner's certified segment check) or, where none is clear, a path the planner plans
+  (:meth:`server.planning.Planner.submit_move`); then it holds there on both servos,
+  which carry half of that each and cool. Latched: it stays latched (the magnet holds the
   tool on the wall) and the alarm says so.
 * **Sudden loss** (a J2 servo at Torque Limit 0), free or parked: the command map puts
   joint 2's whole torque on the live servo (the lost one is commanded nothing), capped
-  at its peak so that its own overload timer never runs; and at once the arm folds J3
-  and J5 (:mod:`controller.fold`) to bring joint 2's load under that peak and then under
-  the holding value, and holds there. Latched: it stays latched, joint 2 on the live
+  at its peak so that its own overload timer never runs; and the arm folds J3 and J5
+  (:class:`controller.fold.FoldSearch`, searched in slices over the first ticks) to bring
+  joint 2's load under the holding value, or under the peak and from there under the
+  holding value, and holds there. Latched: it stays latched, joint 2 on the live
   servo within its peak. The alarm says what is held, what is not and what to do.
 * Resume after a loss only through the guards (:mod:`server.guards`): the lost servo
   blocks it until the pair is recovered together; once both have torque again the
@@ -626,12 +628,3 @@ class J2Pair:
         self._goal = goal
         self._memory = start_route(state, fold_path(q, goal, self.params), FOLD_GAINS)
         self._arrived = False
-
-    def status(self) -> dict[str, object]:
-        """For the snapshot and the bench: the mode, the live servo, the fold."""
-        return {
-            "mode": self.mode.value,
-            "live": None if self.live is None else SERVOS[self.live].name,
-            "fold_load_nm": None if self._goal is None else round(self._goal.load_nm, 2),
-            "folded": self._arrived,
-        }
