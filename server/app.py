@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import queue
 import threading
@@ -29,12 +30,19 @@ from controller.target import wall_target
 from hardware.backend import ArmBackend
 from hardware.clock import Clock, PacedClock, RealTimeClock
 from hardware.sim import SimConfig
-from server.backends import build_backend
+from server.backends import build_backend, build_carriage_drive
 from server.console import Console
 from server.errors import TrustedHosts
+from server.inspection import (
+    InspectionRecord,
+    build_record,
+    carriage_now_m,
+    records_from_dicts,
+)
 from server.loop import ControlLoop, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
+from server.mounting import mount_at
 from server.paths import web_dir
 from server.planning import Planner
 from server.recorder import Recorder
@@ -132,10 +140,12 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
-        # The simulator's time waits for a late loop (at most 2 periods per tick) instead
-        # of jumping with the wall clock; the servos' physics does not wait.
+        # The simulator's time waits for a late loop instead of jumping with the wall
+        # clock: at most 1.5 periods per tick (the law holds still with every command that
+        # late, tests/server/test_loop.py; at 2 periods it shakes); the servos' physics
+        # does not wait.
         clock: Clock = (
-            PacedClock(max_lead_s=2 * settings.period_s)
+            PacedClock(max_lead_s=1.5 * settings.period_s)
             if settings.backend == "sim"
             else RealTimeClock()
         )
@@ -148,6 +158,7 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             hardware_file=settings.hardware_file,
             port=settings.port,
             baud=settings.baud,
+            carriage_m=settings.carriage_m,
         )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         planner = (
@@ -170,6 +181,9 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             obstacles=obstacles,
             realtime_priority=settings.realtime_priority,
             planner=planner,
+            tank=tank,
+            carriage=build_carriage_drive(arm_backend, tank, settings.carriage_m),
+            carriage_m=settings.carriage_m,
         )
         # Everything opened is closed whatever fails later, newest first: the loop (park,
         # torque off) before the 3D view, the recorder and the database.
@@ -213,6 +227,10 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
                 )
                 await asyncio.to_thread(scene.start)
                 stack.push_async_callback(asyncio.to_thread, scene.stop)
+                # The latest mission's inspection results on the walls, across restarts.
+                latest = await asyncio.to_thread(_latest_inspections, store)
+                if latest is not None:
+                    scene.show_inspections(*latest)
             if planner is not None:
                 # Its process's start (imports, collision model) before the loop's real time.
                 await asyncio.to_thread(planner.wait_ready)
@@ -328,9 +346,12 @@ async def _mission_runner(console: Console) -> None:
         if mission is None or mission_id in console.cancelled:
             continue
         await asyncio.to_thread(console.store.start, mission_id)
-        # IK and the obstacle check for every point, once, off the event loop.
-        planned = await asyncio.to_thread(_plan_points, console, mission.points)
-        run = MissionRun(planned, setpoint_prefix=f"{mission_id}-{console.next_setpoint_id()}")
+        # IK and the obstacle check for every point, once, off the event loop; with a
+        # carriage, each at its stop, visited stop by stop.
+        planned, order = await asyncio.to_thread(_plan_points, console, mission_id, mission.points)
+        run = MissionRun(
+            planned, setpoint_prefix=f"{mission_id}-{console.next_setpoint_id()}", order=order
+        )
         mark = console.loop.events_since(0)[0]
         wall_clock: dict[int, datetime] = {}
         while not run.done:
@@ -339,32 +360,82 @@ async def _mission_runner(console: Console) -> None:
             mark, events = console.loop.events_since(mark)
             for command in run.step(console.loop.latest(), events):
                 console.loop.submit(command)
+            console.mission_progress[mission_id] = {
+                "phase": run.phase,
+                "point": run.current_index,
+                "carriage_target_m": run.carriage_target_m,
+                "moves": run.moves,
+                "travel_m": round(run.travel_m, 3),
+            }
             for progress in run.take_progress():  # in order: a start before its verdict
                 if isinstance(progress, PointStarted):
                     wall_clock[progress.index] = datetime.now(UTC)
                     await asyncio.to_thread(console.store.point_started, mission_id, progress.index)
                 else:
                     result = _point_result(progress, wall_clock.get(progress.index))
+                    record = _inspection(console, mission.points, progress, result)
                     await asyncio.to_thread(
-                        console.store.record_result, mission_id, progress.index, result
+                        functools.partial(
+                            console.store.record_result,
+                            mission_id,
+                            progress.index,
+                            result,
+                            inspection=record.to_dict(),
+                        )
                     )
+                    if console.scene is not None:
+                        console.scene.add_inspection(mission_id, record)
             if not run.done:
                 await asyncio.sleep(0.05)
         if run.final != "cancelled":  # a cancel is recorded by the route
             await asyncio.to_thread(console.store.finish, mission_id, run.final)
 
 
-def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[PlannedPoint]:
-    data = console.arm.create_data()
+def _inspection(
+    console: Console,
+    points: Sequence[MissionPoint],
+    outcome: PointOutcome,
+    result: PointResult,
+) -> InspectionRecord:
+    """The point's inspection record: where it is, where the carriage stood, the verdict."""
+    carriage_m = carriage_now_m(console.loop.latest(), console.settings.carriage_m, console.tank)
+    return build_record(
+        points[outcome.index],
+        outcome,
+        tank=console.tank,
+        carriage_m=carriage_m,
+        started_at=None if result.started_at is None else result.started_at.isoformat(),
+        finished_at=None if result.finished_at is None else result.finished_at.isoformat(),
+    )
+
+
+def _latest_inspections(store: MissionStore) -> tuple[str, list[InspectionRecord]] | None:
+    """The newest mission with inspection records, and its records."""
+    for mission in store.list(limit=20):
+        rows = store.inspections(mission.id)
+        if rows:
+            return mission.id, records_from_dicts(rows)
+    return None
+
+
+def _plan_points(
+    console: Console, mission_id: str, points: Sequence[MissionPoint]
+) -> tuple[list[PlannedPoint], list[int] | None]:
+    """The points resolved (with a carriage: each with the arm mounted at its stop), and
+    the visiting order (``None``: the mission's)."""
+    if console.loop.mount is not None:
+        return _plan_points_by_stop(console, mission_id, points)
+    mount = console.mount()
+    data = mount.arm.create_data()
     planned = []
     for p in points:
         target, error = None, ""
         try:
             # With the planner the loop plans each point from where the arm is when the
             # point's turn comes (its goal branches decide what is collision-free).
-            obstacles = console.obstacles if console.planner is None else None
+            obstacles = mount.obstacles if console.planner is None else None
             target = wall_target(
-                console.tank, console.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
+                console.tank, mount.arm, data, p.wall, p.u_m, p.v_m, obstacles=obstacles
             )
         except (InvalidTargetError, UnreachableTargetError) as exc:
             error = str(exc)
@@ -373,7 +444,43 @@ def _plan_points(console: Console, points: Sequence[MissionPoint]) -> list[Plann
                 wall=p.wall, u_m=p.u_m, v_m=p.v_m, dwell_s=p.dwell_s, target=target, error=error
             )
         )
-    return planned
+    return planned, None
+
+
+def _plan_points_by_stop(
+    console: Console, mission_id: str, points: Sequence[MissionPoint]
+) -> tuple[list[PlannedPoint], list[int]]:
+    plan = console.stop_plans.get(mission_id)
+    if plan is None or abs(plan.start_m - console.mount().carriage_m) > 1e-6:
+        # Made where the carriage no longer stands (or lost with a restart): again.
+        plan = console.plan_stops([(p.wall, p.u_m, p.v_m) for p in points])
+        console.stop_plans[mission_id] = plan
+    planned = []
+    for i, p in enumerate(points):
+        stop = plan.stop_of[i]
+        target, error = None, plan.reasons[i] or "no carriage stop reaches it"
+        if stop is not None:
+            mount = mount_at(console.tank, console.arm, stop)
+            try:
+                target = wall_target(
+                    console.tank, mount.arm, mount.arm.create_data(), p.wall, p.u_m, p.v_m
+                )
+                error = ""
+            except (InvalidTargetError, UnreachableTargetError) as exc:
+                error = str(exc)
+        planned.append(
+            PlannedPoint(
+                wall=p.wall,
+                u_m=p.u_m,
+                v_m=p.v_m,
+                dwell_s=p.dwell_s,
+                target=target,
+                error=error,
+                carriage_m=stop,
+            )
+        )
+    refused = [i for i in range(len(points)) if plan.stop_of[i] is None]
+    return planned, [*plan.order, *refused]
 
 
 _POINT_STATE = {

@@ -29,7 +29,8 @@ import numpy as np
 
 from controller.impedance import Stage
 from controller.target import SMALL_STROKE_REACH_M, Target
-from server.commands import ClearTarget, Command, ReleaseLatch, SetTarget
+from server.commands import ClearTarget, Command, MoveCarriage, Park, ReleaseLatch, SetTarget
+from server.inspection import Finding
 from server.loop import Snapshot
 from server.safety import LoopState
 
@@ -37,6 +38,8 @@ from server.safety import LoopState
 POINT_TIMEOUT_S = 60.0
 #: After a release, the arm is given this long before the next setpoint [s].
 SETTLE_S = 0.5
+#: Longest a park or a carriage move between stops may take [s].
+MOVE_TIMEOUT_S = 120.0
 
 
 class Outcome(StrEnum):
@@ -48,6 +51,8 @@ class Outcome(StrEnum):
 
 
 class _Phase(StrEnum):
+    PARK = "park"
+    MOVE = "move"
     SEND = "send"
     WAIT = "wait"
     DWELL = "dwell"
@@ -66,6 +71,8 @@ class PlannedPoint:
         dwell_s: Time latched at the point [s].
         target: The validated setpoint, or ``None`` when it could not be resolved.
         error: Why it could not (the target error's words), else ``""``.
+        carriage_m: The carriage stop it is visited from [m] (``target`` is resolved with
+            the arm mounted there); ``None``: wherever the carriage stands.
     """
 
     wall: str
@@ -74,6 +81,7 @@ class PlannedPoint:
     dwell_s: float
     target: Target | None
     error: str = ""
+    carriage_m: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,6 +103,14 @@ class PointOutcome:
         within_small_stroke: The latch point is within the small stroke's reach.
         alarms: Messages of the alarms raised or changed during the point.
         stalled: The stall verdict (the frame's ``stalled``), if any.
+        finding: What the point came to for its inspection record
+            (:class:`server.inspection.Finding`: latched, refused, stalled, faulted).
+        q_rad: Joint angles [rad] at the latch (``q_at == "latch"``) or at the verdict.
+        q_at: ``latch`` or ``verdict``.
+        p_tool_world_m: The tool point then, tank frame [m].
+        final_error_m: Position error at the verdict [m].
+        stage_s: Time per stage bucket (:data:`server.inspection.STAGE_KEYS`) [s], each
+            step's interval counted in the bucket its snapshot shows.
     """
 
     index: int
@@ -110,6 +126,12 @@ class PointOutcome:
     within_small_stroke: bool | None = None
     alarms: tuple[str, ...] = ()
     stalled: dict[str, Any] | None = None
+    finding: Finding = Finding.REFUSED
+    q_rad: tuple[float, ...] | None = None
+    q_at: str = "verdict"
+    p_tool_world_m: tuple[float, ...] | None = None
+    final_error_m: float | None = None
+    stage_s: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -130,6 +152,10 @@ class _Current:
     residual_m: float | None = None
     orientation_deg: float | None = None
     t_phase_s: float = 0.0
+    t_seen_s: float = 0.0
+    stage_s: dict[str, float] = field(default_factory=dict)
+    q_latch_rad: tuple[float, ...] | None = None
+    p_tool_latch_m: tuple[float, ...] | None = None
 
 
 @dataclass
@@ -137,16 +163,24 @@ class MissionRun:
     """A mission's progress; drive it with :meth:`step` (see the module docstring).
 
     Args:
-        points: The resolved points, in order.
+        points: The resolved points, in the mission's order.
         setpoint_prefix: Setpoint ids are ``{prefix}-{index}``.
         point_timeout_s: Longest a point may take to latch [s].
         settle_s: Time after a release before the next setpoint [s].
+        order: The points' indices in visiting order (``None``: the mission's order);
+            with carriage stops, stop by stop (:func:`controller.stand.plan_stops`).
+            Before a point whose ``carriage_m`` is not where the carriage stands, the arm
+            parks (:class:`~server.commands.Park`) and the carriage moves there.
     """
 
     points: Sequence[PlannedPoint]
     setpoint_prefix: str = "mission"
     point_timeout_s: float = POINT_TIMEOUT_S
     settle_s: float = SETTLE_S
+    order: Sequence[int] | None = None
+    #: Carriage moves done, and the travel [m].
+    moves: int = 0
+    travel_m: float = 0.0
     #: ``running`` until done; then ``done``, ``failed`` or ``cancelled``.
     final: str = "running"
     #: Why the mission ended early, if it did.
@@ -156,6 +190,20 @@ class MissionRun:
     _current: _Current | None = None
     _progress: list[PointStarted | PointOutcome] = field(default_factory=list)
     _cancel: bool = False
+    _move_to: float | None = None
+    _t_move_s: float = 0.0
+    _retried: set[int] = field(default_factory=set)
+
+    @property
+    def phase(self) -> str:
+        """``park`` and ``move`` between stops; ``send``, ``wait``, ``dwell``, ``settle``
+        at a point; ``done``."""
+        return self._phase.value
+
+    @property
+    def carriage_target_m(self) -> float | None:
+        """The stop the carriage is being moved to, while parking or moving."""
+        return self._move_to if self._phase in (_Phase.PARK, _Phase.MOVE) else None
 
     @property
     def done(self) -> bool:
@@ -197,19 +245,27 @@ class MissionRun:
             return self._finish(snapshot, "cancelled", None)
         if self._phase is _Phase.SEND:
             return self._send(snapshot)
+        if self._phase in (_Phase.PARK, _Phase.MOVE):
+            return self._between_stops(snapshot, events)
         cur = self._current
         assert cur is not None
+        if self._phase in (_Phase.WAIT, _Phase.DWELL):
+            _count_stage_time(cur, snapshot, dwell=self._phase is _Phase.DWELL)
         if self._phase is _Phase.WAIT:
             return self._wait(snapshot, events, cur)
         if self._phase is _Phase.DWELL:
             if snapshot.state is not LoopState.RUNNING:
                 # A stop while latched ends the mission; the stop keeps the latch.
                 self._verdict(
-                    snapshot, cur, Outcome.FAILED, f"stopped while latched: {snapshot.reason}"
+                    snapshot,
+                    cur,
+                    Outcome.FAILED,
+                    f"stopped while latched: {snapshot.reason}",
+                    finding=Finding.FAULTED,
                 )
                 return self._finish(snapshot, "failed", snapshot.reason)
             if t - cur.t_phase_s >= self.points[cur.index].dwell_s:
-                self._verdict(snapshot, cur, Outcome.REACHED)
+                self._verdict(snapshot, cur, Outcome.REACHED, finding=Finding.LATCHED)
                 self._phase, cur.t_phase_s = _Phase.SETTLE, t
                 return [ReleaseLatch(by="mission")]
             return []
@@ -219,22 +275,78 @@ class MissionRun:
 
     # --- phases ----------------------------------------------------------------------------
 
+    def _visit(self) -> list[int]:
+        return list(range(len(self.points))) if self.order is None else list(self.order)
+
+    def _between_stops(self, snapshot: Snapshot, events: Sequence[dict[str, Any]]) -> list[Command]:
+        """Park, then move the carriage to the next point's stop, then go on."""
+        assert self._move_to is not None
+        for event in events:
+            if event.get("type") == "rejected" and event.get("command") in ("park", "carriage"):
+                why = f"carriage move to {self._move_to:.2f} m refused: {event.get('reason')}"
+                return self._finish(snapshot, "failed", why)
+        if snapshot.state is not LoopState.RUNNING:
+            why = f"loop {snapshot.state.value} while moving the carriage: {snapshot.reason}"
+            return self._finish(snapshot, "failed", why)
+        if snapshot.t_s - self._t_move_s > MOVE_TIMEOUT_S:
+            why = f"the carriage did not reach {self._move_to:.2f} m in {MOVE_TIMEOUT_S:.0f} s"
+            return self._finish(snapshot, "failed", why)
+        carriage = snapshot.carriage or {}
+        if self._phase is _Phase.PARK:
+            if carriage.get("parked") and not carriage.get("moving"):
+                here = snapshot.carriage_m
+                if here is not None and abs(here - self._move_to) < 1e-6:
+                    self._phase = _Phase.SEND  # parked at the point's own stop: plan again
+                    return self._send(snapshot)
+                self._phase = _Phase.MOVE
+                return [MoveCarriage(position_m=self._move_to)]
+            return []
+        there = snapshot.carriage_m is not None and abs(snapshot.carriage_m - self._move_to) < 1e-6
+        if there and not carriage.get("moving"):
+            self.moves += 1
+            self._phase = _Phase.SEND
+            return self._send(snapshot)
+        return []
+
     def _send(self, snapshot: Snapshot) -> list[Command]:
-        if self._next >= len(self.points):
+        visit = self._visit()
+        if self._next >= len(visit):
             return self._finish(snapshot, "done", None)
-        index = self._next
-        self._next += 1
+        index = visit[self._next]
         point = self.points[index]
+        if (
+            point.target is not None
+            and point.carriage_m is not None
+            and snapshot.carriage_m is not None
+            and abs(point.carriage_m - snapshot.carriage_m) > 1e-6
+        ):
+            # Another stop: park, move the carriage, then this point (planned from there).
+            self.travel_m += abs(point.carriage_m - snapshot.carriage_m)
+            self._move_to, self._t_move_s = point.carriage_m, snapshot.t_s
+            self._phase, self._current = _Phase.PARK, None
+            return [Park()]
+        self._next += 1
         cur = _Current(
-            index=index, setpoint_id=f"{self.setpoint_prefix}-{index}", t_start_s=snapshot.t_s
+            index=index,
+            setpoint_id=f"{self.setpoint_prefix}-{index}",
+            t_start_s=snapshot.t_s,
+            t_seen_s=snapshot.t_s,
         )
         self._current = cur
         self._progress.append(PointStarted(index=index, t_s=snapshot.t_s))
         if point.target is None:
-            self._verdict(snapshot, cur, Outcome.FAILED, point.error or "not resolvable")
+            self._verdict(
+                snapshot,
+                cur,
+                Outcome.FAILED,
+                point.error or "not resolvable",
+                finding=Finding.REFUSED,
+            )
             return self._send(snapshot)
         self._phase, cur.t_phase_s = _Phase.WAIT, snapshot.t_s
-        return [SetTarget(target=point.target, setpoint_id=cur.setpoint_id)]
+        return [
+            SetTarget(target=point.target, setpoint_id=cur.setpoint_id, carriage_m=point.carriage_m)
+        ]
 
     def _wait(
         self, snapshot: Snapshot, events: Sequence[dict[str, Any]], cur: _Current
@@ -242,21 +354,39 @@ class MissionRun:
         for event in events:
             if event.get("type") == "rejected" and event.get("setpoint_id") == cur.setpoint_id:
                 reason = str(event.get("reason", ""))
+                point = self.points[cur.index]
+                if (
+                    event.get("kind") == "no_plan"
+                    and point.carriage_m is not None
+                    and cur.index not in self._retried
+                ):
+                    # By stop, each point was proved from the rest pose at its stop: no
+                    # path from where the last point left the arm, so park and plan it
+                    # again from there (once).
+                    self._retried.add(cur.index)
+                    self._next -= 1
+                    self._move_to, self._t_move_s = point.carriage_m, snapshot.t_s
+                    self._phase, self._current = _Phase.PARK, None
+                    return [Park()]
                 if event.get("kind") == "no_plan":
                     # A valid point the planner found no path to from here: this point
                     # fails, the mission goes on (the arm held where it was).
-                    self._verdict(snapshot, cur, Outcome.FAILED, reason)
+                    self._verdict(snapshot, cur, Outcome.FAILED, reason, finding=Finding.REFUSED)
                     return self._send(snapshot)
-                self._verdict(snapshot, cur, Outcome.FAILED, f"refused: {reason}")
+                self._verdict(
+                    snapshot, cur, Outcome.FAILED, f"refused: {reason}", finding=Finding.REFUSED
+                )
                 return self._finish(snapshot, "failed", f"point {cur.index} refused: {reason}")
         stalled = snapshot.stalled
         if stalled is not None and stalled.get("setpoint_id") == cur.setpoint_id:
             detail = f"stalled ({stalled['cause']}): {stalled['detail']}"
-            self._verdict(snapshot, cur, Outcome.STALLED, detail, stalled=stalled)
+            self._verdict(
+                snapshot, cur, Outcome.STALLED, detail, stalled=stalled, finding=Finding.STALLED
+            )
             return self._send(snapshot)  # the loop holds; on to the next point
         if snapshot.state is not LoopState.RUNNING and snapshot.setpoint_id != cur.setpoint_id:
             detail = f"loop {snapshot.state.value}: {snapshot.reason}"
-            self._verdict(snapshot, cur, Outcome.FAILED, detail)
+            self._verdict(snapshot, cur, Outcome.FAILED, detail, finding=Finding.FAULTED)
             return self._finish(snapshot, "failed", detail)
         d = snapshot.diagnostics
         if snapshot.setpoint_id == cur.setpoint_id and d is not None:
@@ -266,11 +396,18 @@ class MissionRun:
                 cur.t_latch_s = snapshot.t_s
                 cur.residual_m = d.position_error_m
                 cur.orientation_deg = math.degrees(d.orientation_error_rad)
+                cur.p_tool_latch_m = tuple(float(x) for x in d.p_ee_world_m)
+                if snapshot.reading is not None:
+                    cur.q_latch_rad = tuple(float(x) for x in snapshot.reading.q_rad)
                 self._phase, cur.t_phase_s = _Phase.DWELL, snapshot.t_s
                 return []
         if snapshot.t_s - cur.t_start_s >= self.point_timeout_s:
             self._verdict(
-                snapshot, cur, Outcome.FAILED, f"not latched within {self.point_timeout_s:.0f} s"
+                snapshot,
+                cur,
+                Outcome.FAILED,
+                f"not latched within {self.point_timeout_s:.0f} s",
+                finding=Finding.STALLED,
             )
             return [ClearTarget(), *self._send(snapshot)]
         return []
@@ -282,6 +419,7 @@ class MissionRun:
         outcome: Outcome,
         detail: str = "",
         *,
+        finding: Finding,
         stalled: dict[str, Any] | None = None,
     ) -> None:
         offset: float | None = None
@@ -289,6 +427,17 @@ class MissionRun:
         d = snapshot.diagnostics
         if outcome is Outcome.REACHED and d is not None and target is not None:
             offset = float(np.linalg.norm(d.p_ee_world_m - target.p_wall_world_m))
+        # Where the arm was: at the latch for a latched point, else at the verdict.
+        q_rad, p_tool, q_at = cur.q_latch_rad, cur.p_tool_latch_m, "latch"
+        if finding is not Finding.LATCHED or q_rad is None:
+            q_at = "verdict"
+            q_rad = None if snapshot.reading is None else tuple(map(float, snapshot.reading.q_rad))
+            p_tool = None if d is None else tuple(float(x) for x in d.p_ee_world_m)
+        final_error: float | None = None
+        if d is not None and snapshot.setpoint_id == cur.setpoint_id:
+            final_error = float(d.position_error_m)
+        elif stalled is not None:
+            final_error = float(stalled.get("position_error_m", math.nan))
         self._progress.append(
             PointOutcome(
                 index=cur.index,
@@ -304,6 +453,12 @@ class MissionRun:
                 within_small_stroke=None if offset is None else offset <= SMALL_STROKE_REACH_M,
                 alarms=_alarms_since(snapshot, cur.t_start_s),
                 stalled=stalled,
+                finding=finding,
+                q_rad=q_rad,
+                q_at=q_at,
+                p_tool_world_m=p_tool,
+                final_error_m=final_error,
+                stage_s=dict(cur.stage_s),
             )
         )
 
@@ -313,6 +468,28 @@ class MissionRun:
         # Done with the wall: hold with no setpoint it would creep toward but never latch
         # on again (a stall verdict, which holds already, stays shown).
         return [ClearTarget()] if snapshot.setpoint_id is not None else []
+
+
+def _count_stage_time(cur: _Current, snapshot: Snapshot, *, dwell: bool) -> None:
+    """Add the time since the point's last step to the bucket this snapshot shows: the
+    planner at work for this point, the planned transit, the law's stage, or the dwell."""
+    dt = snapshot.t_s - cur.t_seen_s
+    cur.t_seen_s = snapshot.t_s
+    if dt <= 0.0:
+        return
+    planning = snapshot.planning
+    d = snapshot.diagnostics
+    if dwell:
+        key = "dwell"
+    elif planning is not None and planning.get("setpoint_id") == cur.setpoint_id:
+        key = "planning"
+    elif d is not None and getattr(d, "transit", False):
+        key = "transit"
+    elif snapshot.stage in (Stage.APPROACH, Stage.INTEGRATE, Stage.COMPLIANT):
+        key = snapshot.stage.value
+    else:
+        key = "hold"  # hold, or stalled: the arm holds short of the point
+    cur.stage_s[key] = cur.stage_s.get(key, 0.0) + dt
 
 
 def _alarms_since(snapshot: Snapshot, t_s: float) -> tuple[str, ...]:

@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from controller.collision import CollisionData
     from controller.path import GoalConfiguration, JointPath
     from controller.planner import PlannerLimits
+    from controller.stand import Stand, StandFinder, StopPlan
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,22 @@ def _start_worker(
         os.nice(PLANNER_NICE)
     arm = ArmModel.load(urdf_path, T_world_base=pin.SE3(T_world_base))
     _WORKER = Planner(arm, tank, carriage_m, time_budget_s=time_budget_s, seed=seed, limits=limits)
+
+
+def _remount_in_worker(carriage_m: float) -> float:
+    assert _WORKER is not None, "the planner process was not initialised"
+    _WORKER._remount(carriage_m)
+    return carriage_m
+
+
+def _stand_in_worker(wall: str, u_m: float, v_m: float, prefer_m: float | None) -> Stand:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.where_to_stand(wall, u_m, v_m, prefer_m)
+
+
+def _stops_in_worker(points: tuple[tuple[str, float, float], ...], start_m: float) -> StopPlan:
+    assert _WORKER is not None, "the planner process was not initialised"
+    return _WORKER.plan_stops(points, start_m)
 
 
 def _plan_in_worker(
@@ -153,6 +170,8 @@ class Planner:
         from controller.collision import CollisionModel
 
         self.collision = CollisionModel.build(arm, tank, carriage_m)
+        #: The carriage stop the planner plans for [m] (the latest asked for).
+        self.carriage_m = self.collision.carriage_m
         self._executor: Executor
         if process:
             self._executor = ProcessPoolExecutor(
@@ -177,6 +196,7 @@ class Planner:
             self._started = None
         self._local = threading.local()
         self._closed = False
+        self._stands: StandFinder | None = None
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Wait until the worker process has started (its imports and collision model: a
@@ -186,12 +206,37 @@ class Planner:
             self._started.result(timeout=timeout_s)
 
     def _datas(self) -> tuple[pin.Data, CollisionData]:
-        """This thread's ``pin.Data`` and collision data (each thread owns its own)."""
+        """This thread's ``pin.Data`` and collision data (each thread owns its own), for
+        the current mounting."""
         datas = getattr(self._local, "datas", None)
-        if datas is None:
-            datas = (self.arm.create_data(), self.collision.create_data())
+        if datas is None or datas[0] is not self.collision:
+            datas = (self.collision, self.arm.create_data(), self.collision.create_data())
             self._local.datas = datas
-        return datas
+        return datas[1], datas[2]
+
+    def _remount(self, carriage_m: float) -> None:
+        """Re-build the arm's mounting and the collision model at ``carriage_m`` [m] (on
+        the worker: requests queued before it plan at the old stop, after it at the new)."""
+        from controller.collision import CollisionModel
+
+        arm = self.arm.with_base(self.tank.T_world_base(carriage_m))
+        collision = CollisionModel.build(arm, self.tank, carriage_m)
+        self.arm, self.collision = arm, collision
+
+    def set_carriage(self, carriage_m: float) -> Future[float]:
+        """Plan for the carriage at ``carriage_m`` [m] from now on: the worker re-mounts
+        before the next request (never waited for on the caller's thread)."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        self.carriage_m = float(carriage_m)
+        if self.process:
+            return self._executor.submit(_remount_in_worker, float(carriage_m))
+
+        def remount() -> float:
+            self._remount(float(carriage_m))
+            return float(carriage_m)
+
+        return self._executor.submit(remount)
 
     def plan(
         self,
@@ -302,6 +347,53 @@ class Planner:
         """:meth:`submit` and wait (a route thread): one request at a time on the planner
         thread, whoever asks."""
         return self.submit(target, q_start_rad, exclude_branches=exclude_branches).result()
+
+    # --- where to stand (controller/stand.py), on the worker: seconds of Python ----------------
+
+    def _finder(self) -> StandFinder:
+        from controller.stand import StandFinder
+
+        if self._stands is None:
+            self._stands = StandFinder(
+                self.arm, self.tank, time_budget_s=self.time_budget_s, seed=self.seed
+            )
+        return self._stands
+
+    def where_to_stand(
+        self, wall: str, u_m: float, v_m: float, prefer_m: float | None = None
+    ) -> Stand:
+        """Where the carriage must stand for (wall, u, v), nearest ``prefer_m``
+        (:meth:`controller.stand.StandFinder.find`), on the calling thread."""
+        return self._finder().find(wall, u_m, v_m, prefer_m=prefer_m)
+
+    def plan_stops(self, points: Sequence[tuple[str, float, float]], start_m: float) -> StopPlan:
+        """``points`` grouped by carriage stop (:func:`controller.stand.plan_stops`), on
+        the calling thread."""
+        from controller.stand import plan_stops
+
+        return plan_stops(self._finder(), points, start_m)
+
+    def where_to_stand_waiting(
+        self, wall: str, u_m: float, v_m: float, prefer_m: float | None = None
+    ) -> Stand:
+        """:meth:`where_to_stand` on the planner's worker, waited for (a route thread):
+        in the console's process it would hold the GIL from the control loop for seconds."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        if self.process:
+            return self._executor.submit(_stand_in_worker, wall, u_m, v_m, prefer_m).result()
+        return self._executor.submit(self.where_to_stand, wall, u_m, v_m, prefer_m).result()
+
+    def plan_stops_waiting(
+        self, points: Sequence[tuple[str, float, float]], start_m: float
+    ) -> StopPlan:
+        """:meth:`plan_stops` on the planner's worker, waited for."""
+        if self._closed:
+            raise RuntimeError("the planner is closed")
+        pts = tuple((str(w), float(u), float(v)) for w, u, v in points)
+        if self.process:
+            return self._executor.submit(_stops_in_worker, pts, float(start_m)).result()
+        return self._executor.submit(self.plan_stops, pts, float(start_m)).result()
 
     def close(self) -> None:
         """Finish the request under way, drop the queued ones."""

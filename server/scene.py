@@ -21,6 +21,10 @@ What is drawn (all in the tank frame, z up, metres):
 * the end-effector as a sphere coloured by stage with a label (stage, error, magnet);
 * after latching, the small stroke's 10 cm reach circle on the wall;
 * the latest proposal: green reachable, red not, grey still being checked;
+* the inspection records of the latest mission (issue 17): one marker per point on its
+  wall, coloured by result (:data:`server.inspection.FINDING_COLOURS`: green latched,
+  grey refused, amber stalled, red faulted); a click on a marker shows its record (a
+  label at the marker and the record in viser's panel);
 * with the global planner (issue 16): the proposal's plan, computed on the verdict
   worker from the measured pose, as a preview — the planned tool path (cyan) and the
   goal configuration as a ghost arm (a semi-transparent copy of the link meshes placed
@@ -69,7 +73,9 @@ from controller.target import (
     Target,
     wall_target,
 )
+from server.inspection import FINDING_COLOURS, InspectionRecord, record_lines
 from server.loop import LoopState, Snapshot
+from server.mounting import mount_at
 
 if TYPE_CHECKING:
     from controller.path import Plan
@@ -128,6 +134,9 @@ PLAN_DONE_COLOUR = (110, 110, 125)
 PLAN_GHOST_OPACITY = 0.22
 #: Points of a drawn path at most (the plan's tool path is resampled to this).
 PATH_DRAW_POINTS = 128
+#: Radius of an inspection marker [m], and how far it stands off its wall [m].
+INSPECTION_MARKER_RADIUS_M = 0.018
+INSPECTION_MARKER_LIFT_M = 0.006
 #: A refusal's reason in the 3D label is cut at this many characters (the page has it all).
 LABEL_REASON_CHARS = 60
 
@@ -523,6 +532,7 @@ class ProposalDesk:
         self._tank = tank
         self._arm = arm
         self._obstacles = obstacles
+        self._mounted = (arm, obstacles)
         self._planner = planner
         self._q_measured = q_measured
         self._lock = threading.Lock()
@@ -533,6 +543,11 @@ class ProposalDesk:
 
     def on_change(self, listener: Callable[[Proposal], None]) -> None:
         self._listeners.append(listener)
+
+    def remount(self, arm: ArmModel, obstacles: Obstacles | None) -> None:
+        """Check proposals with the arm mounted at a new carriage stop (one assignment:
+        the verdict worker reads the pair whole)."""
+        self._mounted = (arm, obstacles if self._obstacles is not None else None)
 
     def latest(self) -> Proposal | None:
         with self._lock:
@@ -575,19 +590,20 @@ class ProposalDesk:
     def _check(self, proposal: Proposal) -> None:
         if self._superseded(proposal):
             return  # superseded before its turn: a click flood costs one check
-        data = self._arm.create_data()
+        arm, obstacles = self._mounted
+        data = arm.create_data()
         planner = self._planner
         try:
             # With the planner the goal branches and the path decide what is
             # collision-free (as POST /api/setpoint does); without it, the target check.
             target = wall_target(
                 self._tank,
-                self._arm,
+                arm,
                 data,
                 proposal.wall,
                 proposal.u_m,
                 proposal.v_m,
-                obstacles=self._obstacles if planner is None else None,
+                obstacles=obstacles if planner is None else None,
             )
             if planner is not None:
                 if self._superseded(proposal):
@@ -678,7 +694,8 @@ class SceneView:
         self._host = host
         self._port = port
         self._period_s = 1.0 / rate_hz
-        self._carriage_m = carriage_m
+        self._carriage_m = tank.carriage.position_m if carriage_m is None else float(carriage_m)
+        self._mounted_m: float | None = self._carriage_m
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._server: Any = None
@@ -705,6 +722,14 @@ class SceneView:
         self._plan_points: FloatArray = np.zeros((0, 3))
         self._plan_split = -1
         self.redraws = 0
+        # Inspection records: set from the mission runner (the event loop), drawn here.
+        self._inspection_lock = threading.Lock()
+        self._inspections: tuple[str | None, dict[int, InspectionRecord]] = (None, {})
+        self._inspections_dirty = threading.Event()
+        #: The markers drawn: point index → (record, viser handle).
+        self.inspection_markers: dict[int, tuple[InspectionRecord, Any]] = {}
+        #: The record last shown by a click on its marker.
+        self.shown_inspection: InspectionRecord | None = None
 
     def _measured_q(self) -> FloatArray | None:
         """The latest snapshot's measured joints [rad] (the verdict worker plans from it)."""
@@ -843,7 +868,7 @@ class SceneView:
                 position=tuple(0.5 * (capsule.start_m + capsule.end_m)),
             )
         body = tank.robot_body(self._carriage_m)
-        scene.add_box(
+        self._handles["robot_body"] = scene.add_box(
             "/tank/robot_body",
             color=BODY_COLOUR,
             dimensions=tuple(2.0 * body.half_extents_m),
@@ -987,10 +1012,100 @@ class SceneView:
         if len(self._last_click_s) > 64:
             self._last_click_s.clear()
         self._last_click_s[client] = now
+        if self.marker_on_ray(event.ray_origin, event.ray_direction) is not None:
+            return  # a click on an inspection marker shows its record (its own callback)
         try:
             self.proposals.propose_ray(event.ray_origin, event.ray_direction)
         except InvalidTargetError as exc:
             log.info("3D view click ignored: %s", exc)
+
+    # -------------------------------------------------------------- inspections
+
+    def show_inspections(self, mission_id: str | None, records: list[InspectionRecord]) -> None:
+        """Show these records (one mission's) as markers, replacing those shown; any
+        thread."""
+        with self._inspection_lock:
+            self._inspections = (mission_id, {r.index: r for r in records})
+        self._inspections_dirty.set()
+
+    def add_inspection(self, mission_id: str, record: InspectionRecord) -> None:
+        """Add (or replace) one point's record; a record of another mission than the one
+        shown starts that mission's set. Any thread."""
+        with self._inspection_lock:
+            shown, records = self._inspections
+            records = dict(records) if shown == mission_id else {}
+            records[record.index] = record
+            self._inspections = (mission_id, records)
+        self._inspections_dirty.set()
+
+    def marker_on_ray(self, origin: npt.ArrayLike, direction: npt.ArrayLike) -> int | None:
+        """The index of the inspection marker a click ray passes through (the nearest
+        along the ray), or ``None``."""
+        o = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(direction, dtype=np.float64)
+        norm = float(np.linalg.norm(d))
+        if not norm > 0.0 or not np.all(np.isfinite(o)) or not np.all(np.isfinite(d)):
+            return None
+        d = d / norm
+        best: tuple[float, int] | None = None
+        for index, (_, handle) in list(self.inspection_markers.items()):
+            c = np.asarray(handle.position, dtype=np.float64) - o
+            along = float(c @ d)
+            off_ray_m = float(np.linalg.norm(c - along * d))
+            hit = along > 0.0 and off_ray_m <= INSPECTION_MARKER_RADIUS_M
+            if hit and (best is None or along < best[0]):
+                best = (along, index)
+        return None if best is None else best[1]
+
+    def _draw_inspections(self) -> None:
+        with self._inspection_lock:
+            _, records = self._inspections
+        scene = self._server.scene
+        # Built aside and swapped in whole: a reader on another thread (a click's ray
+        # test) never sees a marker half replaced.
+        markers = dict(self.inspection_markers)
+        for index in list(markers):
+            old, handle = markers[index]
+            if records.get(index) is not old:
+                handle.remove()
+                del markers[index]
+        for index, record in sorted(records.items()):
+            if index in markers or record.p_world_m is None:
+                continue
+            p = np.asarray(record.p_world_m, dtype=np.float64)
+            n = np.asarray(record.normal_world or (0.0, 0.0, 0.0), dtype=np.float64)
+            handle = scene.add_icosphere(
+                f"/inspections/point_{index}",
+                radius=INSPECTION_MARKER_RADIUS_M,
+                color=FINDING_COLOURS[record.result],
+                position=tuple(float(x) for x in p + INSPECTION_MARKER_LIFT_M * n),
+                cast_shadow=False,
+            )
+            handle.on_click(lambda _event, r=record: self.show_record(r))
+            markers[index] = (record, handle)
+        self.inspection_markers = markers
+
+    def show_record(self, record: InspectionRecord) -> None:
+        """What a click on a marker does: the record's summary as a label at the marker,
+        the whole record in viser's panel."""
+        self.shown_inspection = record
+        h = self._handles
+        at = np.asarray(record.p_world_m or (0.0, 0.0, 0.0), dtype=np.float64)
+        n = np.asarray(record.normal_world or (0.0, 0.0, 0.0), dtype=np.float64)
+        text = record.summary()
+        if h.get("inspection_label") is None:
+            h["inspection_label"] = self._server.scene.add_label(
+                "/inspections/label", text, font_screen_scale=TOOL_LABEL_SCALE, anchor="top-center"
+            )
+        label = h["inspection_label"]
+        label.text = text
+        label.position = tuple(float(x) for x in at + 0.03 * n)
+        label.visible = True
+        markdown = "\n".join(f"- {line}" for line in record_lines(record))
+        if h.get("inspection_md") is None:
+            h["inspection_md"] = self._server.gui.add_markdown(markdown)
+        else:
+            h["inspection_md"].content = markdown
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -1003,14 +1118,45 @@ class SceneView:
                 if self._proposal_dirty.is_set():
                     self._proposal_dirty.clear()
                     self._draw_proposal(self.proposals.latest())
+                if self._inspections_dirty.is_set():
+                    self._inspections_dirty.clear()
+                    self._draw_inspections()
             except Exception:  # the view must never die or take the console down
                 log.exception("3D view update failed")
             self._stop.wait(max(0.0, self._period_s - (time.monotonic() - t0)))
+
+    def _follow_carriage(self, snap: Snapshot) -> None:
+        """The carriage where the snapshot says: the robot body and the arm's base drawn
+        at its position (also while it moves), the proposals checked with the arm as it is
+        mounted (``carriage_m``, once it stands)."""
+        if snap.carriage_m is not None and snap.carriage_m != self._mounted_m:
+            mount = mount_at(self.tank, self.arm, snap.carriage_m)
+            self.proposals.remount(mount.arm, mount.obstacles)
+            self._mounted_m = snap.carriage_m
+        if snap.carriage is None:
+            return
+        position = float(snap.carriage["position_m"])
+        if self._carriage_m is not None and abs(position - self._carriage_m) < 1e-6:
+            return
+        T_new = self.tank.T_world_base(position)
+        delta = T_new * self.arm.T_world_base.inverse()
+        self.arm = self.arm.with_base(T_new)
+        for g in self._geom_model.geometryObjects:
+            if g.parentJoint == 0:
+                g.placement = delta * g.placement
+        self._data = self.arm.create_data()
+        self._ghost_data = self.arm.create_data()
+        self._carriage_m = position
+        body = self.tank.robot_body(position)
+        handle = self._handles.get("robot_body")
+        if handle is not None:
+            handle.position = tuple(float(x) for x in body.center_m)
 
     def draw(self, snap: Snapshot) -> None:
         """Redraw the arm, the setpoint and the stage from one snapshot."""
         if snap.reading is None:
             return
+        self._follow_carriage(snap)
         q = np.asarray(snap.reading.q_rad, dtype=np.float64)
         pin.forwardKinematics(self.arm.model, self._data, q)
         pin.updateGeometryPlacements(self.arm.model, self._data, self._geom_model, self._geom_data)

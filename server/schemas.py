@@ -403,3 +403,110 @@ class SceneInfo(BaseModel):
 
     viser_url: str | None
     proposal: ProposalModel | None
+
+
+class InspectionRecordInfo(BaseModel):
+    """``GET /api/missions/{id}/inspections``: one point's inspection record
+    (:class:`server.inspection.InspectionRecord`; tank frame, SI units, radians)."""
+
+    version: int
+    index: int
+    wall: str
+    u_m: float
+    v_m: float
+    p_world_m: list[float] | None = Field(description="the wall point, tank frame [m]")
+    normal_world: list[float] | None = Field(description="the wall's inward normal there")
+    carriage_m: float | None = Field(description="carriage position along the rail [m]")
+    result: Literal["latched", "refused", "stalled", "faulted"]
+    verdict: str = Field(description="the mission runner's verdict: reached, stalled, failed")
+    detail: str
+    q_rad: list[float] | None = Field(description="joint angles J1..J6 at q_at [rad]")
+    q_at: Literal["latch", "verdict"]
+    p_tool_world_m: list[float] | None = Field(description="the tool point at q_at [m]")
+    residual_m: float | None = Field(description="position error when the magnet latched [m]")
+    orientation_error_deg: float | None
+    final_error_m: float | None = Field(description="position error at the verdict [m]")
+    latch_offset_m: float | None
+    within_small_stroke: bool | None
+    time_to_margin_s: float | None
+    time_to_latch_s: float | None
+    duration_s: float
+    stage_s: dict[str, float] = Field(
+        description="time per stage bucket [s]: planning, transit, approach, integrate, "
+        "compliant, dwell, hold"
+    )
+    alarms: list[str]
+    t_start_s: float
+    t_end_s: float
+    started_at: str | None
+    finished_at: str | None
+
+
+class CarriageRequest(_Strict):
+    """``POST /api/carriage`` (move it) and ``POST /api/carriage/confirm`` (a manual
+    carriage stands here): a position along the rail."""
+
+    position_m: Finite = Field(description="carriage position along the rail from its start [m]")
+
+
+class CarriageAccepted(BaseModel):
+    """``202``: the loop moves the carriage (once it stands, the arm is re-mounted there)."""
+
+    accepted: bool = True
+    command: str
+    from_m: float = Field(description="where the carriage stands now [m]")
+    position_m: float = Field(description="where it goes [m]")
+    estimated_s: float | None = Field(
+        description="the move's estimated duration [s] (null: a manual carriage)"
+    )
+
+
+class StandAnswer(BaseModel):
+    """``GET /api/carriage/stand``: where the carriage must stand to reach a wall point."""
+
+    wall: str
+    u_m: float
+    v_m: float
+    carriage_m: float | None = Field(
+        description="the stop nearest the current one with a collision-free plan [m] "
+        "(null: none along the travel)"
+    )
+    here_m: float = Field(description="where the carriage stands now [m]")
+    tried_m: list[float] = Field(description="the stops tried, in order [m]")
+    reason: str = Field(description="why no stop reaches it (empty when one does)")
+
+
+class StopInfo(BaseModel):
+    """One carriage stop of a mission's plan."""
+
+    carriage_m: float = Field(description="where the carriage stands [m along the rail]")
+    points: list[int] = Field(description="the points visited there, in order (indices)")
+    estimated_s: float = Field(description="the points' estimated time there [s]")
+
+
+class RefusedPointInfo(BaseModel):
+    """A point no carriage stop reaches."""
+
+    index: int
+    reason: str
+
+
+class MissionPlanInfo(BaseModel):
+    """A mission's points by carriage stop (fewest moves, then shortest travel), shown
+    before it starts; with ``progress`` while it runs."""
+
+    start_m: float = Field(description="where the carriage stood when it was planned [m]")
+    stops: list[StopInfo] = Field(description="the stops in visiting order")
+    moves: int = Field(description="carriage moves")
+    travel_m: float = Field(description="carriage travel [m]")
+    estimated_s: float = Field(
+        description="estimated mission time [s]: each point's planned transit and approach "
+        "from the rest pose, its latch, dwell and release, and each move (park, travel at "
+        "the simulated carriage's speed, unpark)"
+    )
+    refused: list[RefusedPointInfo] = Field(description="points no stop reaches (not visited)")
+    progress: dict[str, Any] | None = Field(
+        default=None,
+        description="while it runs: ``phase`` (``park``/``move`` between stops, else the "
+        "point's), ``point`` (index), ``carriage_target_m``, ``moves``, ``travel_m``",
+    )

@@ -5,11 +5,13 @@
 ``setpoint``   ``/api/setpoint`` (POST, DELETE)
 ``plan``       ``/api/plan`` (GET: preview a global plan; nothing moves)
 ``stops``      ``/api/stop``, ``/api/estop``, ``/api/resume``, ``/api/release``
+``carriage``   ``/api/carriage``, ``/api/carriage/confirm``, ``/api/park``, ``/api/carriage/stand``
 ``alarms``     ``/api/alarms``, ``/api/alarms/ack``, ``/api/alarms/{id}/ack``
 ``servos``     ``/api/servos/{servo}/recover``
 ``gains``      ``/api/gains`` (GET, PUT)
 ``lease``      ``/api/lease`` (GET, POST, DELETE), ``/take``, ``/heartbeat``
 ``missions``   ``/api/missions``, ``/api/missions/{id}``, ``/{id}/cancel``
+``report``     ``/api/missions/{id}/inspections``, ``/{id}/report`` (HTML), ``/{id}/report.csv``
 ``sim``        ``/api/sim/fault``
 ``schema``     ``/api/schema/state``, ``/api/schema/events`` (the wire's JSON Schemas)
 ``ws``         ``/ws/state`` (``?events=true``)
@@ -26,10 +28,12 @@ from fastapi import APIRouter
 
 from server.routes import (
     alarms,
+    carriage,
     gains,
     lease,
     missions,
     plan,
+    report,
     schema,
     servos,
     setpoint,
@@ -40,7 +44,20 @@ from server.routes import (
 )
 
 api = APIRouter(prefix="/api")
-for _module in (state, setpoint, plan, stops, alarms, servos, gains, sim, lease, missions):
+for _module in (
+    state,
+    setpoint,
+    plan,
+    stops,
+    carriage,
+    alarms,
+    servos,
+    gains,
+    sim,
+    lease,
+    missions,
+    report,
+):
     api.include_router(_module.router)
 
 #: Everything the app serves besides the page: the REST API under ``/api`` and the

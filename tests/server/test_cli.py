@@ -19,6 +19,7 @@ import httpx
 import pytest
 
 from tests.net import free_port
+from tests.signals import default_sigint
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -203,6 +204,7 @@ def test_ctrl_c_exits_130_without_a_traceback(
             stdin=subprocess.PIPE,  # the bus emulator reads commands from it until EOF
             stdout=subprocess.DEVNULL,
             stderr=err,
+            preexec_fn=default_sigint,  # Ctrl-C reaches it however the suite was started
         )
     try:
         if args[0] == "serve":

@@ -3,7 +3,9 @@
 
 import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
+import { showFindings } from "./results.js";
 import { formPoint, tank, wallOptions } from "./setpoint.js";
+import { renderStopPlan } from "./stops.js";
 
 const $ = (id) => document.getElementById(id);
 const TERMINAL = new Set(["done", "cancelled", "interrupted", "failed"]);
@@ -60,7 +62,13 @@ function progress(m) {
   return `${reached}/${n} reached${failed ? `, ${failed} failed` : ""}`;
 }
 
+let listKey = "";
+
 function renderList(missions) {
+  // Rebuilt only when something shown changed: a row is not replaced under the pointer.
+  const key = JSON.stringify([selectedId, missions.slice(0, 20).map((m) => [m.id, m.name, m.state, progress(m)])]);
+  if (key === listKey) return;
+  listKey = key;
   const body = $("mission-list").tBodies[0];
   body.textContent = "";
   if (!missions.length) {
@@ -179,6 +187,8 @@ async function refreshSelected() {
     const m = await api.get(`/api/missions/${encodeURIComponent(id)}`);
     if (id !== selectedId) return;
     renderDetail(m);
+    showFindings(m);
+    refreshRunPlan(id);
     selectedTerminalSeen = TERMINAL.has(m.state);
   } catch (err) {
     if (err.status === 404) {
@@ -188,7 +198,30 @@ async function refreshSelected() {
   }
 }
 
+async function refreshRunPlan(id) {
+  try {
+    const plan = await api.get(`/api/missions/${encodeURIComponent(id)}/plan`);
+    if (id === selectedId) renderStopPlan($("mission-run-plan"), plan);
+  } catch {
+    renderStopPlan($("mission-run-plan"), null); // no carriage, or planned before a restart
+  }
+}
+
 export function initMissions() {
+  const planButton = $("mission-plan-stops");
+  planButton.dataset.needs = "token";
+  applyPermission(planButton);
+  planButton.addEventListener("click", () =>
+    withBusy(planButton, async () => {
+      const points = editorPoints();
+      if (!points.length) {
+        notify("error", "No plan: add at least one point.");
+        return;
+      }
+      const r = await command("Mission plan", "POST", "/api/missions/plan", { json: { points } });
+      renderStopPlan($("mission-plan"), r.ok ? r.body : null);
+    }),
+  );
   const send = $("mission-send");
   send.dataset.needs = "lease";
   applyPermission(send);
