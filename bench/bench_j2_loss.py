@@ -115,6 +115,7 @@ def lose_and_watch(rig: Rig, after_s: float) -> dict[str, Any]:
         "joint2_load_end_nm": round(float(abs(sim.gravity_torque(q_end)[1])), 2),
         "joint2_bound_end_nm": round(joint2_load_nm(rig.arm, rig.arm.create_data(), q_end), 2),
         "mode": loop.joint2.mode.value,
+        "fold_source": loop.joint2.fold_source or None,
         "alarm": joint2[-1].message if joint2 else None,
     }
 

@@ -59,6 +59,13 @@ class FoldParams:
             servo short of the load lets joint 2 sag while the fold moves, and a sag
             toward the horizontal lengthens the lever (measured on the simulator: a fold
             judged at the pose of the loss alone ended with joint 2 fallen 1 rad).
+        joint2_peak_nm: What joint 2's live servo gives at most [N·m]: a fold's
+            acceleration is limited so that its reaction on joint 2 (the mass matrix's
+            coupling ``M₂ⱼ q̈ⱼ`` of J3 and J5) keeps joint 2's demand under it
+            (:func:`fold_accel_rad_s2`).
+        min_accel_rad_s2: A fold that would need a slower start than this to keep that
+            is refused [rad/s²] (one that loads an already short joint 2: the way a fold
+            once made it fall 0.72 m).
     """
 
     payload_margin_kg: float = 0.2
@@ -70,6 +77,8 @@ class FoldParams:
     speed_rad_s: float = 2.0
     accel_rad_s2: float = 10.0
     sag_rad: float = 0.3
+    joint2_peak_nm: float = 7.0
+    min_accel_rad_s2: float = 2.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -81,7 +90,14 @@ class FoldParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"FoldParams.{name} must be finite and >= 0, got {value!r}")
-        for name in ("max_fold_rad", "resolution_rad", "speed_rad_s", "accel_rad_s2"):
+        for name in (
+            "max_fold_rad",
+            "resolution_rad",
+            "speed_rad_s",
+            "accel_rad_s2",
+            "joint2_peak_nm",
+            "min_accel_rad_s2",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"FoldParams.{name} must be finite and > 0, got {value!r}")
@@ -99,7 +115,10 @@ class FoldGoal:
             and the pose's with joint 2 sagged by ``sag_rad`` [N·m].
         load_from_nm: The same bound at the start pose [N·m].
         motion_rad: Largest joint motion of the fold [rad].
-        tool_rise_m: How much higher the tool ends than it started [m] (≥ −max drop).
+        tool_rise_m: How much higher the tool is than it started [m] at its lowest along
+            the fold's straight segment (≥ −max drop).
+        accel_rad_s2: The fold's acceleration [rad/s²] (:func:`fold_accel_rad_s2`; the
+            params' where it is larger).
     """
 
     q_rad: FloatArray
@@ -107,6 +126,7 @@ class FoldGoal:
     load_from_nm: float
     motion_rad: float
     tool_rise_m: float
+    accel_rad_s2: float = math.inf
 
 
 def joint2_load_nm(
@@ -125,6 +145,84 @@ def joint2_load_nm(
     J = arm.jacobian(data, q)
     extra = float(J[:3, 1] @ np.array([0.0, 0.0, payload_kg * _G]))
     return abs(g2) + abs(extra)
+
+
+#: Poses along a fold's straight segment at which the tool's height is checked (the
+#: end's alone misses a fold whose tool dips on the way: measured 6.7 cm mid-fold for one
+#: ending 4.5 cm lower).
+PATH_SAMPLES = 8
+
+
+def lowest_rise_m(
+    arm: ArmModel, data: pin.Data, q_from_rad: FloatArray, q_to_rad: FloatArray, z0_m: float
+) -> float:
+    """How much higher than ``z0_m`` the tool is at its lowest along the straight joint
+    segment from ``q_from_rad`` to ``q_to_rad`` [m] (negative: lower), sampled at
+    :data:`PATH_SAMPLES` poses and the end."""
+    lowest = math.inf
+    for s in np.linspace(1.0 / PATH_SAMPLES, 1.0, PATH_SAMPLES):
+        q = q_from_rad + s * (q_to_rad - q_from_rad)
+        lowest = min(lowest, float(arm.forward(data, q).translation[2]) - z0_m)
+    return lowest
+
+
+def fold_accel_rad_s2(
+    arm: ArmModel,
+    data: pin.Data,
+    q_from_rad: FloatArray,
+    q_to_rad: FloatArray,
+    load_from_nm: float,
+    load_to_nm: float,
+    params: FoldParams,
+) -> float | None:
+    """The fastest start and stop of the straight fold ``q_from → q_to`` whose reaction
+    on joint 2 keeps its demand under ``joint2_peak_nm`` [rad/s²], at most the params'
+    ``accel_rad_s2``; ``None`` if that needs less than ``min_accel_rad_s2``.
+
+    Moving J3 and J5 along ``d`` (max-norm 1) at ``s̈`` asks joint 2, held still, for
+    ``G₂ + (M(q) d)₂ s̈`` (the rigid-body equation, speeds small): the start (``+s̈`` at
+    ``q_from``) and the stop (``−s̈`` at ``q_to``) each add to joint 2's load or take
+    from it by the sign of ``(M d)₂`` against ``G₂``. Where it adds, ``s̈`` is bounded
+    so that the load bound plus the reaction stays under the peak; an already short
+    joint 2 (load above the peak) takes no adding start at all.
+    """
+    q0 = np.asarray(q_from_rad, dtype=np.float64)
+    q1 = np.asarray(q_to_rad, dtype=np.float64)
+    d = q1 - q0
+    length = float(np.max(np.abs(d)))
+    if length == 0.0:
+        return params.accel_rad_s2
+    d /= length
+    accel = params.accel_rad_s2
+    sign = math.copysign(1.0, float(arm.gravity(data, q0)[1]))
+    for q, load, phase in ((q0, load_from_nm, 1.0), (q1, load_to_nm, -1.0)):
+        adds = sign * phase * float((arm.mass_matrix(data, q) @ d)[1])
+        if adds <= 0.0:
+            continue
+        room = params.joint2_peak_nm - load
+        if room <= 0.0:
+            return None
+        accel = min(accel, room / adds)
+    return None if accel < params.min_accel_rad_s2 else accel
+
+
+def fold_load_nm(
+    arm: ArmModel,
+    data: pin.Data,
+    q_rad: npt.ArrayLike,
+    params: FoldParams,
+    *,
+    q_from_rad: npt.ArrayLike,
+) -> float:
+    """The load bound a fold is judged by at ``q_rad`` [N·m]: :func:`joint2_load_nm` with
+    the payload margin, the larger of the pose's and the pose's with joint 2 sagged by
+    ``sag_rad`` the way gravity pulls it at ``q_from_rad`` (where the fold starts)."""
+    q = np.asarray(q_rad, dtype=np.float64)
+    sag = -math.copysign(params.sag_rad, float(arm.gravity(data, np.asarray(q_from_rad))[1]))
+    plain = joint2_load_nm(arm, data, q, params.payload_margin_kg)
+    sagged = q.copy()
+    sagged[1] = np.clip(q[1] + sag, arm.q_min_rad[1], arm.q_max_rad[1])
+    return max(plain, joint2_load_nm(arm, data, sagged, params.payload_margin_kg))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -243,6 +341,16 @@ class FoldSearch:
         """Index in ``stages`` of :attr:`best`."""
         return None if self._best is None else self._best[0]
 
+    def _stage(self, load_nm: float, rise_m: float, limit: int) -> int | None:
+        return next(
+            (
+                k
+                for k, st in enumerate(self.stages[:limit])
+                if load_nm <= st.bound_nm and rise_m >= -st.max_tool_drop_m
+            ),
+            None,
+        )
+
     def run(self, work: int = 10**9) -> bool:
         """Visit at most ``work`` candidates (a segment check counts as 10); True once the
         search is done (:attr:`best` is then the answer, or ``None``)."""
@@ -264,15 +372,19 @@ class FoldSearch:
             if load > self._ceiling:
                 continue
             rise = float(self.arm.forward(self.data, q).translation[2]) - self.z0
-            stage = next(
-                (
-                    k
-                    for k, st in enumerate(self.stages[:limit])
-                    if load <= st.bound_nm and rise >= -st.max_tool_drop_m
-                ),
-                None,
-            )
+            stage = self._stage(load, rise, limit)
             if stage is None:
+                continue
+            # The tool's height along the way, not only at the end.
+            spent += 2
+            rise = min(rise, lowest_rise_m(self.arm, self.data, self.q0, q, self.z0))
+            stage = self._stage(load, rise, limit)
+            if stage is None:
+                continue
+            # Its start and stop must not load joint 2 beyond the peak.
+            spent += 2
+            accel = fold_accel_rad_s2(self.arm, self.data, self.q0, q, self.load0, load, p)
+            if accel is None:
                 continue
             spent += 10
             if self.straight:
@@ -290,6 +402,7 @@ class FoldSearch:
                         load_from_nm=self.load0,
                         motion_rad=float(self._motion[i]),
                         tool_rise_m=rise,
+                        accel_rad_s2=accel,
                     ),
                 )
                 if stage == 0 or self.first_found:
@@ -336,4 +449,5 @@ def fold_path(
     """The fold as a timed straight joint-space path (trapezoidal, rest to rest)."""
     p = params or FoldParams()
     q0 = np.asarray(q_from_rad, dtype=np.float64).reshape(NQ)
-    return timed_path(np.stack([q0, goal.q_rad]), p.speed_rad_s, p.accel_rad_s2)
+    accel = min(p.accel_rad_s2, goal.accel_rad_s2)
+    return timed_path(np.stack([q0, goal.q_rad]), p.speed_rad_s, accel)

@@ -31,9 +31,11 @@ once per reading, :meth:`J2Pair.command` where the law would run, and
 from __future__ import annotations
 
 import logging
+import math
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -43,9 +45,11 @@ from controller.fold import (
     FoldParams,
     FoldSearch,
     FoldStage,
-    fold_goal,
+    fold_accel_rad_s2,
+    fold_load_nm,
     fold_path,
     joint2_load_nm,
+    lowest_rise_m,
 )
 from controller.impedance import ArmState, ControlCommand
 from controller.model import ArmModel
@@ -59,6 +63,7 @@ from hardware.servos import (
     MX106_PEAK_S,
     MX_106,
     SERVOS,
+    steady_temperature_c,
     time_to_temperature_s,
 )
 from server.alarms import Alarm, AlarmKind
@@ -77,12 +82,19 @@ LOAD_MARGIN_NM = 0.3
 #: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 5
 #: (the issue's goal for a fall). Allowing 15 and 40 cm as well was measured worse: the
 #: lowered folds became the worst falls of the bench and saved no case that fell.
-FOLD_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.05)
-#: Fold candidates judged per tick (a segment check counts as 10): ≈ 5 ms of a 10 ms
-#: period, so the whole grid takes at most ≈ 0.2 s while the arm holds.
+FOLD_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.04)
+#: Fold candidates judged per tick (a segment check counts as 10) once a search is
+#: needed (a loss the standby fold does not cover, an early warning, a second fold):
+#: ≈ 5 ms of a 10 ms period, so no tick waits on a search; the whole grid takes at most
+#: ≈ 0.2–0.4 s while the arm holds.
 FOLD_SEARCH_WORK = 60
-#: ... and in the first tick after the loss [candidates].
-FOLD_SEARCH_FIRST_WORK = 400
+#: Fold candidates judged per tick for the **standby fold** while the pair is normal and
+#: the arm free (≈ 1 ms of a 10 ms period): the fold a loss would take from the pose the
+#: arm is at, kept ready so that the fold starts in the tick that reads the loss.
+STANDBY_WORK = 15
+#: The standby fold is searched again once the arm moved this far from where it was
+#: searched for [rad, max-norm]; below, a ready one is kept (at rest: searched once).
+STANDBY_MOVED_RAD = 0.05
 #: A first fold under the peak aims this far under it [N·m]: the live servo must also
 #: win back what joint 2 sagged while the fold moved.
 PEAK_MARGIN_NM = 1.0
@@ -172,7 +184,7 @@ class J2Pair:
         self._data = arm.create_data()
         self.peak_nm = peak_nm
         self.hold_nm = hold_nm
-        self.params = params or FoldParams()
+        self.params = replace(params or FoldParams(), joint2_peak_nm=peak_nm)
         self.mode = J2Mode.NORMAL
         #: Bus index of the live servo while one is lost.
         self.live: int | None = None
@@ -190,6 +202,24 @@ class J2Pair:
         self._no_path = False
         self._lost_name = ""
         self._cause = ""
+        self._since_s = 0.0
+        self._message = ""
+        self._load_now = 0.0
+        self._latched_limp = False
+        self._latched_now = False
+        self._hot_c = 0.0
+        self._relief_load = 0.0
+        self._search_params = self.params
+        #: The standby fold: its search under way, and the last one done.
+        self._standby: FoldSearch | None = None
+        self._standby_ready: tuple[FloatArray, FoldGoal | None, FoldStage | None] | None = None
+        #: Where the search under way is for (``loss``, ``second``, ``relief``,
+        #: ``relief_planned``), and a notice for the next :meth:`observe`.
+        self._search_for = ""
+        self._queued: J2Notice | None = None
+        #: How the fold of the last loss was found (``standby``, ``search``): for tests
+        #: and the bench.
+        self.fold_source = ""
 
     # --- the command map -------------------------------------------------------------------
 
@@ -204,6 +234,83 @@ class J2Pair:
         if self.live is None:
             return 0.5
         return 1.0 if self.live == J2_SERVOS[0] else 0.0
+
+    def status(self) -> dict[str, Any] | None:
+        """The degraded state for the state frame (``None`` while the pair is normal):
+        ``mode``, ``lost_servo``, ``live_servo``, ``cause``, ``since_s``, joint 2's load
+        bound now (``load_nm``, the nominal model plus the payload margin) against what
+        the live servo gives (``hold_nm`` for good, ``peak_nm`` for a few seconds), and in
+        words ``held`` (what holds and by what), ``not_held`` (what does not, or what
+        will not for good) and ``action`` (what the operator should do); ``message`` is
+        the ``joint2`` alarm's text."""
+        if self.mode is J2Mode.NORMAL:
+            return None
+        live = None if self.live is None else SERVOS[self.live].name
+        lost = self._lost_name or None
+        load, hold, peak = self._load_now, self.hold_nm, self.peak_nm
+        recover = (
+            f"let {lost} cool to 75 °C, recover the J2 pair (both together), then resume; "
+            "or e-stop to park"
+        )
+        if self.mode is J2Mode.RELIEF:
+            held = "every joint, joint 2 on both servos (one of them warns of heat)"
+            not_held = "the approach: stopped; the arm moves J3 and J5 to a pose one servo can hold"
+            action = "let the pair cool, then send the setpoint again; or e-stop to park"
+        elif self.mode is J2Mode.LATCHED:
+            held = (
+                f"the tool on the wall by the magnet; joint 2 on {live} alone "
+                f"(at most {peak:.1f} N·m); the other joints"
+            )
+            not_held = (
+                f"the arm off the wall: free, joint 2 would need {load:.1f} N·m"
+                + (f", more than {live} holds for good ({hold:.1f} N·m)" if load > hold else "")
+                + ": do not release the latch"
+            )
+            action = recover
+        elif self.mode is J2Mode.LIMP:
+            held = "J1, J3, J4, J5 and J6" + (
+                "; the magnet holds the tool on the wall" if self._latched_limp else ""
+            )
+            not_held = "joint 2: both servos are shut down, it is limp"
+            action = (
+                "let both J2 servos cool to 75 °C, recover the J2 pair (both together), "
+                "then resume; or e-stop to park"
+            )
+        else:
+            folding = self._search is not None or (self._memory is not None and not self._arrived)
+            held = f"J1, J4 and J6; joint 2 on {live} alone (at most {peak:.1f} N·m); " + (
+                "J3 and J5 fold to shorten joint 2's lever" if folding else "J3 and J5"
+            )
+            if load > peak:
+                not_held = (
+                    f"joint 2 fully: its load {load:.1f} N·m is above {live}'s "
+                    f"{peak:.1f} N·m peak, it sags" + (" until the fold is done" if folding else "")
+                )
+            elif load > hold:
+                not_held = (
+                    f"joint 2 for good: its load {load:.1f} N·m is above the {hold:.1f} N·m "
+                    f"{live} holds for good, it heats toward 80 °C"
+                )
+            else:
+                not_held = (
+                    f"nothing now: joint 2's load {load:.1f} N·m is within the {hold:.1f} N·m "
+                    f"{live} holds for good; the setpoint is dropped"
+                )
+            action = recover
+        return {
+            "mode": self.mode.value,
+            "lost_servo": lost,
+            "live_servo": live,
+            "cause": self._cause or None,
+            "since_s": round(self._since_s, 3),
+            "load_nm": round(load, 2),
+            "hold_nm": round(hold, 2),
+            "peak_nm": round(peak, 2),
+            "held": held,
+            "not_held": not_held,
+            "action": action,
+            "message": self._message,
+        }
 
     def shape(self, torque_nm: FloatArray) -> FloatArray:
         """Joint torques as sent: joint 2 capped at what the live servo gives."""
@@ -234,6 +341,30 @@ class J2Pair:
             may_move: The law is in charge (running or a protective stop's hold, torque
                 on): a fold or a relief move may start.
         """
+        mode = self.mode
+        self._latched_now = latched
+        notice = self._observe(t_s, reading, changed, latched=latched, may_move=may_move)
+        if notice is None and self._queued is not None:
+            notice, self._queued = self._queued, None
+        if self.mode is not mode:
+            self._since_s = t_s
+            self._latched_limp = latched
+        if self.mode is not J2Mode.NORMAL:
+            q = np.asarray(reading.q_rad, dtype=np.float64)
+            self._load_now = joint2_load_nm(self.arm, self._data, q, self.params.payload_margin_kg)
+        if notice is not None:
+            self._message = notice.message
+        return notice
+
+    def _observe(
+        self,
+        t_s: float,
+        reading: JointReading,
+        changed: list[Alarm],
+        *,
+        latched: bool,
+        may_move: bool,
+    ) -> J2Notice | None:
         down = [i for i in J2_SERVOS if reading.torque_limit[i] <= 0.0]
         q = np.asarray(reading.q_rad, dtype=np.float64)
         if self._no_path:
@@ -314,12 +445,21 @@ class J2Pair:
         self._arrived = False
         self._hold_q = q.copy()
         self._load_at_loss = load
+        self._standby = None
         if self.collision is None or self._cdata is None:
             self._arrived = True
             what = "no collision model to prove a fold (no planner): joint 2 holds where it is"
+        elif (goal := self._from_standby(q)) is not None:
+            # The standby fold, checked from here (one segment): it starts this tick.
+            self.fold_source = "standby"
+            self._goal = goal
+            self._search_done_notice = True
+            what = f"joint 2 carries {load:.1f} N·m here; folding J3 and J5 at once"
         else:
             # Searched in slices over the next ticks (the loop keeps its period); the
             # arm holds meanwhile, joint 2 on the live servo at most at its peak.
+            self.fold_source = "search"
+            self._search_for = "loss"
             self._search = FoldSearch(
                 self.arm,
                 self._data,
@@ -339,6 +479,95 @@ class J2Pair:
             f"{held}; {what}; J1, J2, J4 and J6 hold. " + todo,
             critical=True,
         )
+
+    def _from_standby(self, q: FloatArray) -> FoldGoal | None:
+        """The standby fold, moved to the pose ``q`` and checked from there (its J3 and
+        J5 goal as they were, else its J3 and J5 motion from here): the load bound of
+        its stage, the tool's height along the way and the straight segment; ``None``
+        if there is none or it fails."""
+        ready = self._standby_ready
+        if ready is None or self.collision is None or self._cdata is None:
+            return None
+        q0, best, stage = ready
+        if best is None or stage is None:
+            return None
+        if best.motion_rad == 0.0:
+            # The pose needed no fold: is this one still within the bound?
+            load = fold_load_nm(self.arm, self._data, q, self.params, q_from_rad=q)
+            if load > stage.bound_nm:
+                return None
+            return FoldGoal(
+                q_rad=q.copy(), load_nm=load, load_from_nm=load, motion_rad=0.0, tool_rise_m=0.0
+            )
+        p = self.params
+        z0 = float(self.arm.forward(self._data, q).translation[2])
+        load0 = fold_load_nm(self.arm, self._data, q, p, q_from_rad=q)
+        # Any stage will do here (the loss is now); the worst one bounds the check.
+        bound = max(st.bound_nm for st in self._stages())
+        drop = max(st.max_tool_drop_m for st in self._stages())
+        delta = best.q_rad - q0
+        for fold in (best.q_rad, q + delta, q + 1.3 * delta):
+            goal_q = q.copy()
+            goal_q[[2, 4]] = np.clip(
+                fold[[2, 4]], self.arm.q_min_rad[[2, 4]], self.arm.q_max_rad[[2, 4]]
+            )
+            motion = float(np.max(np.abs(goal_q - q)))
+            if motion == 0.0:
+                continue
+            load = fold_load_nm(self.arm, self._data, goal_q, p, q_from_rad=q)
+            if load > bound or load >= load0:
+                continue
+            rise = lowest_rise_m(self.arm, self._data, q, goal_q, z0)
+            if rise < -drop:
+                continue
+            accel = fold_accel_rad_s2(self.arm, self._data, q, goal_q, load0, load, p)
+            if accel is None:
+                continue
+            if self.collision.segment_clear(
+                self._cdata, q, goal_q, p.clearance_m, p.resolution_rad
+            ):
+                return FoldGoal(
+                    q_rad=goal_q,
+                    load_nm=load,
+                    load_from_nm=load0,
+                    motion_rad=motion,
+                    tool_rise_m=rise,
+                    accel_rad_s2=accel,
+                )
+        return None
+
+    def _standby_step(self, state: ArmState) -> None:
+        """Keep the standby fold current (normal, free, with a collision model): once
+        the arm moved :data:`STANDBY_MOVED_RAD` from where it was found, the last one is
+        checked from here (one tick); if it fails, a new one is searched in slices of
+        :data:`STANDBY_WORK` (the first fold that helps)."""
+        if self.collision is None or self._cdata is None or self._latched_now:
+            self._standby = None
+            return
+        q = np.asarray(state.q_rad, dtype=np.float64)
+        if self._standby is None:
+            ready = self._standby_ready
+            if ready is not None and float(np.max(np.abs(q - ready[0]))) < STANDBY_MOVED_RAD:
+                return
+            if ready is not None and (moved := self._from_standby(q)) is not None:
+                self._standby_ready = (q.copy(), moved, ready[2])
+                return
+            self._standby = FoldSearch(
+                self.arm,
+                self._data,
+                self.collision,
+                self._cdata,
+                q,
+                self._stages(),
+                self.params,
+                first_found=True,
+            )
+            return  # the grid's set-up is this tick's work
+        search = self._standby
+        if search.run(STANDBY_WORK):
+            self._standby = None
+            stage = None if search.best_stage is None else search.stages[search.best_stage]
+            self._standby_ready = (search.q0, search.best, stage)
 
     def _stages(self) -> tuple[FoldStage, ...]:
         """What a fold after a loss may end at, best first: under what the live servo
@@ -414,6 +643,16 @@ class J2Pair:
         left = time_to_temperature_s(
             MX_106, load, from_c=live_c, to_c=MX_106.temperature_limit_c, ambient_c=DESIGN_AMBIENT_C
         )
+        if not math.isfinite(left):
+            settles = steady_temperature_c(MX_106, load, DESIGN_AMBIENT_C)
+            return J2Notice(
+                message=head + f"joint 2's load is {load:.1f} N·m, above the {self.hold_nm:.1f} "
+                f"N·m {live_name} holds for good (no collision-free fold lower): it settles "
+                f"near {settles:.0f} °C, past the 70 °C warning and short of the 80 °C "
+                "shutdown, with no margin for a warmer tank. Recover the J2 pair soon, or "
+                "e-stop to park.",
+                critical=True,
+            )
         return J2Notice(
             message=head + f"joint 2's load is {load:.1f} N·m, above the {self.hold_nm:.1f} "
             f"N·m {live_name} holds for good (no collision-free fold lower): it reaches 80 °C "
@@ -440,6 +679,7 @@ class J2Pair:
     def _relief(self, q: FloatArray, reading: JointReading, *, latched: bool) -> J2Notice:
         load = joint2_load_nm(self.arm, self._data, q, self.params.payload_margin_kg)
         hot = max(float(reading.temperature_c[i]) for i in J2_SERVOS)
+        self._hot_c = hot
         if latched:
             return J2Notice(
                 message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the arm stays latched "
@@ -455,63 +695,56 @@ class J2Pair:
                 critical=False,
                 drop_target=True,
             )
-        # Both servos still work: a controlled move, so the tool may end lower.
-        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM, relief=True)
-        if goal is None and self.planner is not None:
-            # No straight fold is clear: a pose that is, and the planner finds the way.
-            goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM, relief=True, straight=False)
-            if goal is not None:
-                self.mode = J2Mode.RELIEF
-                self._goal = goal
-                self._memory = None
-                self._arrived = False
-                self._future = self.planner.submit_move(q, goal.q_rad)
-                return J2Notice(
-                    message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
-                    "stopped; the arm holds while the planner finds a collision-free path to "
-                    f"a pose one servo can hold (joint 2's load {load:.1f} → "
-                    f"{goal.load_nm:.1f} N·m).",
-                    critical=False,
-                    drop_target=True,
-                )
-        if goal is None:
-            return J2Notice(
-                message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is "
-                f"stopped and the arm holds here; joint 2 carries {load:.1f} N·m, more than "
-                f"one servo holds ({self.hold_nm:.1f} N·m), and no collision-free fold of J3 "
-                "and J5 was found: park now (e-stop), before a servo shuts down.",
-                critical=False,
-                drop_target=True,
-            )
+        if self.collision is None or self._cdata is None:
+            return self._relief_none(load)
+        # Both servos still work: the arm holds (the law's hold, then this module's) while
+        # a fold is searched in slices; a controlled move, so the tool may end lower.
         self.mode = J2Mode.RELIEF
-        self._goal = goal
+        self._goal = None
         self._memory = None
         self._arrived = False
+        self._hold_q = q.copy()
+        self._relief_load = load
+        self._start_search("relief", q, straight=True)
         return J2Notice(
             message=f"A J2 servo warms toward 80 °C ({hot:.0f} °C): the approach is stopped "
-            f"and the arm moves J3 and J5 ({goal.motion_rad:.2f} rad, collision-checked) to "
-            f"a pose one servo can hold (joint 2's load {load:.1f} → {goal.load_nm:.1f} N·m), "
-            "and holds there while the pair cools; then send the setpoint again or park.",
+            f"and the arm holds while a collision-free fold of J3 and J5 to a pose one servo "
+            f"can hold is found (joint 2's load here {load:.1f} N·m, one servo holds "
+            f"{self.hold_nm:.1f} for good).",
             critical=False,
             drop_target=True,
         )
 
-    def _fold(
-        self, q: FloatArray, bound_nm: float, *, relief: bool = False, straight: bool = True
-    ) -> FoldGoal | None:
-        if self.collision is None or self._cdata is None:
-            return None
-        params = replace(self.params, max_tool_drop_m=RELIEF_TOOL_DROP_M) if relief else self.params
-        if not straight:
-            # The planner only plans to a goal clear by its transit margin.
-            params = replace(params, clearance_m=PLANNED_GOAL_CLEARANCE_M)
-        return fold_goal(
+    def _relief_none(self, load: float) -> J2Notice:
+        return J2Notice(
+            message=f"A J2 servo warms toward 80 °C ({self._hot_c:.0f} °C): the approach is "
+            f"stopped and the arm holds here; joint 2 carries {load:.1f} N·m, more than one "
+            f"servo holds ({self.hold_nm:.1f} N·m), and no collision-free fold of J3 and J5 "
+            "was found: park now (e-stop), before a servo shuts down.",
+            critical=False,
+            drop_target=True,
+        )
+
+    def _start_search(self, purpose: str, q: FloatArray, *, straight: bool = True) -> None:
+        """A fold search from ``q`` for ``purpose``, run in slices by :meth:`command`."""
+        assert self.collision is not None and self._cdata is not None
+        hold = self.hold_nm - LOAD_MARGIN_NM
+        params = self.params
+        if purpose.startswith("relief"):
+            params = replace(params, max_tool_drop_m=RELIEF_TOOL_DROP_M)
+            if not straight:
+                # The planner only plans to a goal clear by its transit margin.
+                params = replace(params, clearance_m=PLANNED_GOAL_CLEARANCE_M)
+        stages = (FoldStage(bound_nm=hold, max_tool_drop_m=params.max_tool_drop_m),)
+        self._search_for = purpose
+        self._search_params = params
+        self._search = FoldSearch(
             self.arm,
             self._data,
             self.collision,
             self._cdata,
             q,
-            bound_nm,
+            stages,
             params,
             straight=straight,
         )
@@ -524,7 +757,9 @@ class J2Pair:
             self._future.cancel()
             self._future = None
         self._search = None
+        self._search_for = ""
         self._search_done_notice = False
+        self._queued = None
         self._goal = None
         self._memory = None
         self._hold_q = None
@@ -550,22 +785,22 @@ class J2Pair:
     def command(self, state: ArmState, torque_limit_nm: FloatArray) -> ControlCommand | None:
         """The fold (or relief move) and then the hold of its end, or ``None`` where the
         law is in charge (normal, latched)."""
+        if self.mode is J2Mode.NORMAL:
+            self._standby_step(state)
+            return None
         if self.mode not in (J2Mode.FOLD, J2Mode.RELIEF):
             return None
         gains = FOLD_GAINS if self.mode is J2Mode.FOLD else RELIEF_GAINS
         if self._search is not None:
-            if self._memory is None:
+            if self._memory is None or self._memory.route is not None:
                 self._memory = start_park(state)
-            # The first slice is large (one late tick, ≈ 30 ms): the sooner the fold
-            # starts, the less joint 2 sags; the rest in slices that keep the period.
-            first = self._search.visited == 0
-            if not self._search.run(FOLD_SEARCH_FIRST_WORK if first else FOLD_SEARCH_WORK):
+                self._hold_q = np.array(state.q_rad, dtype=np.float64)
+            # In slices that keep the period; the arm holds meanwhile.
+            if not self._search.run(FOLD_SEARCH_WORK):
                 return self._hold(state, gains, torque_limit_nm)
-            self._goal = self._search.best
-            self._search = None
-            self._memory = None
-            self._arrived = self._goal is None
-            self._search_done_notice = True
+            search, self._search = self._search, None
+            if not self._searched(search, state):
+                return None
         if self._future is not None:
             if not self._future.done():
                 if self._memory is None or self._memory.route is not None:
@@ -619,12 +854,61 @@ class J2Pair:
     ) -> ControlCommand:
         return self._step(state, gains, torque_limit_nm)[0]
 
-    def _second_stage(self, state: ArmState) -> None:
+    def _searched(self, search: FoldSearch, state: ArmState) -> bool:
+        """A search is done: act on it. False: the module gave the arm back to the law."""
+        purpose, self._search_for = self._search_for, ""
+        goal = search.best
         q = np.asarray(state.q_rad, dtype=np.float64)
-        goal = self._fold(q, self.hold_nm - LOAD_MARGIN_NM)
-        if goal is None or goal.motion_rad == 0.0:
-            return
-        log.info("joint 2 on one servo: second fold to %.1f N·m", goal.load_nm)
-        self._goal = goal
-        self._memory = start_route(state, fold_path(q, goal, self.params), FOLD_GAINS)
+        if purpose == "loss":
+            self._goal = goal
+            self._memory = None
+            self._arrived = goal is None
+            self._search_done_notice = True
+            return True
+        if purpose == "second":
+            if goal is None or goal.motion_rad == 0.0:
+                self._arrived = True
+                self._folded_notice = True
+                return True
+            log.info("joint 2 on one servo: second fold to %.1f N·m", goal.load_nm)
+            self._goal = goal
+            self._memory = start_route(state, fold_path(q, goal, self.params), FOLD_GAINS)
+            return True
+        # An early warning's move.
+        if goal is not None and purpose == "relief":
+            self._goal = goal
+            self._memory = None
+            self._queued = J2Notice(
+                message=f"A J2 servo warms toward 80 °C ({self._hot_c:.0f} °C): the approach "
+                f"is stopped and the arm moves J3 and J5 ({goal.motion_rad:.2f} rad, "
+                "collision-checked) to a pose one servo can hold (joint 2's load "
+                f"{self._relief_load:.1f} → {goal.load_nm:.1f} N·m), and holds there while the "
+                "pair cools; then send the setpoint again or park.",
+                critical=False,
+            )
+            return True
+        if goal is None and purpose == "relief" and self.planner is not None:
+            # No straight fold is clear: a pose that is, and the planner finds the way.
+            self._start_search("relief_planned", q, straight=False)
+            return True
+        if goal is not None and self.planner is not None:
+            self._goal = goal
+            self._future = self.planner.submit_move(q, goal.q_rad)
+            self._queued = J2Notice(
+                message=f"A J2 servo warms toward 80 °C ({self._hot_c:.0f} °C): the approach "
+                "is stopped; the arm holds while the planner finds a collision-free path to "
+                f"a pose one servo can hold (joint 2's load {self._relief_load:.1f} → "
+                f"{goal.load_nm:.1f} N·m).",
+                critical=False,
+            )
+            return True
+        load = self._relief_load
+        self._reset(handback=True)
+        self._queued = self._relief_none(load)
+        return False
+
+    def _second_stage(self, state: ArmState) -> None:
+        """Under the peak now: search (in slices) a second fold to the holding value."""
+        q = np.asarray(state.q_rad, dtype=np.float64)
         self._arrived = False
+        self._start_search("second", q)

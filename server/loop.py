@@ -1755,6 +1755,7 @@ class ControlLoop:
             else {**self._pending.about(), "since_s": round(self._pending.t_s, 3)},
             carriage_m=None if self.mount is None else self.mount.carriage_m,
             carriage=self._carriage_info(),
+            joint2=self.joint2.status(),
         )
         self._shared.snapshot = snapshot
         for sink in self._sinks:

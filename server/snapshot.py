@@ -92,6 +92,11 @@ class Snapshot:
             ``moving``, ``awaiting`` (what a manual drive asks the operator), ``parked``
             (the arm at the rest pose with the magnet off: a move may start), ``drive``
             (``sim`` or ``manual``); ``None`` without a carriage drive.
+        joint2: Joint 2's servo pair in its degraded mode
+            (:meth:`server.degraded.J2Pair.status`: the mode, which servo is lost and
+            which carries the joint, its load against what that servo gives, and in
+            words what is held, what is not and what to do); ``None`` while the pair
+            is normal.
     """
 
     seq: int
@@ -118,3 +123,4 @@ class Snapshot:
     planning: dict[str, Any] | None = None
     carriage_m: float | None = None
     carriage: dict[str, Any] | None = None
+    joint2: dict[str, Any] | None = None

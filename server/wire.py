@@ -286,6 +286,29 @@ class Carriage(_Wire):
     drive: Literal["sim", "manual"] = Field(description="The simulator's drive, or by hand")
 
 
+class Joint2(_Wire):
+    """``joint2``: joint 2's servo pair in its degraded mode (:mod:`server.degraded`)."""
+
+    mode: Literal["relief", "fold", "latched", "limp"] = Field(
+        description="``relief``: a J2 servo warns of heat, the arm moves to a pose one servo "
+        "holds; ``fold``: one is lost, the arm free, J3 and J5 fold; ``latched``: one is "
+        "lost, the magnet holds the tool; ``limp``: both are lost"
+    )
+    lost_servo: str | None = Field(description="The lost servo (``J2 master``), or null")
+    live_servo: str | None = Field(description="The servo carrying joint 2 alone, or null")
+    cause: str | None = Field(description="Why the servo was lost (``overheat``, ...)")
+    since_s: float = Field(description="When this mode began [s, loop clock]")
+    load_nm: float = Field(
+        description="Joint 2's gravity load now: the model's plus a payload margin [N·m]"
+    )
+    hold_nm: float = Field(description="What one MX-106 holds for good [N·m]")
+    peak_nm: float = Field(description="What one MX-106 gives for a few seconds [N·m]")
+    held: str = Field(description="What holds the arm now, and by what")
+    not_held: str = Field(description="What does not hold (or not for good)")
+    action: str = Field(description="What the operator should do")
+    message: str = Field(description="The ``joint2`` alarm's text")
+
+
 class PlanProgress(PlanSummary):
     """``plan``: the plan of the setpoint pursued, and how far along it the arm is."""
 
@@ -336,6 +359,9 @@ class StateFrame(_Wire):
     )
     carriage: Carriage | None = Field(
         description="The carriage drive's state (null: no carriage drive)"
+    )
+    joint2: Joint2 | None = Field(
+        description="Joint 2's servo pair in its degraded mode (null: both servos normal)"
     )
     alarms: list[Alarm] = Field(description="Latched alarms")
     collisions: list[Collision] = Field(description="Simulator contacts now")
@@ -481,6 +507,7 @@ def state_frame(snapshot: Snapshot) -> StateFrame:
         plan=None if tgt is None or tgt.plan is None else _plan_progress(tgt.plan, d),
         carriage_m=None if s.carriage_m is None else round(s.carriage_m, 4),
         carriage=None if s.carriage is None else Carriage(**s.carriage),
+        joint2=None if s.joint2 is None else Joint2(**s.joint2),
         alarms=[Alarm(**a) for a in s.alarms],
         collisions=[Collision(**c) for c in s.collisions],
         q_rad=None if r is None else _round(r.q_rad),

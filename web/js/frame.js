@@ -65,6 +65,17 @@ export const FRAME_FIELDS = [
   "carriage.moving",
   "carriage.awaiting",
   "carriage.parked",
+  "joint2",
+  "joint2.mode",
+  "joint2.lost_servo",
+  "joint2.live_servo",
+  "joint2.cause",
+  "joint2.load_nm",
+  "joint2.hold_nm",
+  "joint2.peak_nm",
+  "joint2.held",
+  "joint2.not_held",
+  "joint2.action",
   "plan",
   "plan.planner",
   "plan.branch",
@@ -181,6 +192,8 @@ export const plan = (f) => f.plan || null;
 export const carriageM = (f) => (Number.isFinite(f.carriage_m) ? f.carriage_m : null);
 /** The carriage drive's state (position while moving, target, parked), or null. */
 export const carriage = (f) => f.carriage || null;
+/** Joint 2's servo pair in its degraded mode (held / not held / what to do), or null. */
+export const joint2 = (f) => f.joint2 || null;
 export const alarms = (f) => f.alarms || [];
 export const collisions = (f) => f.collisions || [];
 /** Servo health in bus order, or null when the tick's bus read failed. */

@@ -75,6 +75,34 @@ function renderBanner(s) {
   blockers.querySelectorAll(".recover-status").forEach((node) => showOutcome(node, node.dataset.group));
 }
 
+const J2_TITLES = {
+  relief: "J2 servo warm: moving to a pose one servo holds",
+  fold: "J2 on one servo: arm free",
+  latched: "J2 on one servo: latched",
+  limp: "J2 limp: both servos lost",
+};
+
+/** Joint 2's degraded mode (frame.joint2): what is held, what is not, what to do. */
+function renderJoint2(frame) {
+  const box = $("joint2-banner");
+  const j = F.joint2(frame);
+  box.hidden = !j;
+  if (!j) {
+    box.removeAttribute("data-mode");
+    return;
+  }
+  setAttr(box, "data-mode", j.mode);
+  const who = j.lost_servo ? ` (${j.lost_servo} lost${j.cause ? `: ${j.cause}` : ""}; ${j.live_servo || "none"} carries joint 2)` : "";
+  setText($("joint2-title"), (J2_TITLES[j.mode] || `J2 pair: ${j.mode}`) + who);
+  setText(
+    $("joint2-load"),
+    `joint 2 load ${num(j.load_nm, 1)} N·m; one servo: ${num(j.hold_nm, 1)} for good, ${num(j.peak_nm, 1)} peak`,
+  );
+  setText($("joint2-held"), j.held);
+  setText($("joint2-not-held"), j.not_held);
+  setText($("joint2-action"), j.action);
+}
+
 export function updateHeader(frame) {
   lastFrame = frame;
   const s = derive(frame);
@@ -121,6 +149,7 @@ export function updateHeader(frame) {
 
   setAttr($("topbar"), "data-alert", s.pill.tone);
   renderBanner(s);
+  renderJoint2(frame);
   // Draw the eye to Resume when the loop waits for it — unless a servo blocks it.
   const blockers = F.resumeBlockers(frame);
   const resume = $("resume");
