@@ -116,6 +116,8 @@ def lose_and_watch(rig: Rig, after_s: float) -> dict[str, Any]:
         "joint2_bound_end_nm": round(joint2_load_nm(rig.arm, rig.arm.create_data(), q_end), 2),
         "mode": loop.joint2.mode.value,
         "fold_source": loop.joint2.fold_source or None,
+        "fold_search": loop.joint2.fold_found if loop.joint2.fold_source == "search" else None,
+        "q_loss_rad": [round(float(x), 3) for x in truth.q_rad],
         "alarm": joint2[-1].message if joint2 else None,
     }
 

@@ -35,6 +35,9 @@ FloatArray = npt.NDArray[np.float64]
 
 #: The joints a fold moves (0-based: J3 and J5).
 FOLD_JOINTS: tuple[int, int] = (2, 4)
+#: Poses of a fold's segment check done in one piece (:meth:`FoldSearch.run` checks a
+#: long segment in chunks over several calls, so that a call's work stays bounded).
+SEGMENT_CHUNK_POSES = 5
 #: Standard gravity [m/s²].
 _G = 9.81
 
@@ -66,6 +69,11 @@ class FoldParams:
         min_accel_rad_s2: A fold that would need a slower start than this to keep that
             is refused [rad/s²] (one that loads an already short joint 2: the way a fold
             once made it fall 0.72 m).
+        short_reaction_nm: What a fold's start may add to an already short joint 2's
+            load [N·m] (a fold that relieves it soon is worth a little more sag now).
+        refuse_adding_start: Refuse a fold that would need a start slower than
+            ``min_accel_rad_s2`` to keep those bounds; False: start it at that (the last
+            resort, when no other fold exists and joint 2 falls anyway).
     """
 
     payload_margin_kg: float = 0.2
@@ -79,6 +87,8 @@ class FoldParams:
     sag_rad: float = 0.3
     joint2_peak_nm: float = 7.0
     min_accel_rad_s2: float = 2.0
+    refuse_adding_start: bool = True
+    short_reaction_nm: float = 0.5
 
     def __post_init__(self) -> None:
         for name in (
@@ -201,9 +211,13 @@ def fold_accel_rad_s2(
             continue
         room = params.joint2_peak_nm - load
         if room <= 0.0:
+            room = params.short_reaction_nm
+        if room <= 0.0 and params.refuse_adding_start:
             return None
-        accel = min(accel, room / adds)
-    return None if accel < params.min_accel_rad_s2 else accel
+        accel = min(accel, max(room, 0.0) / adds)
+    if accel < params.min_accel_rad_s2:
+        return None if params.refuse_adding_start else params.min_accel_rad_s2
+    return accel
 
 
 def fold_load_nm(
@@ -301,6 +315,8 @@ class FoldSearch:
         self._grid, self._motion = grid[order], motion[order]
         self._next = 0
         self._best: tuple[int, FoldGoal] | None = None
+        #: A candidate whose segment is being checked: (stage, goal, checked up to s).
+        self._pending: tuple[int, FoldGoal, float] | None = None
         self.done = False
         if self.load0 <= stages[0].bound_nm:
             self._best = (
@@ -352,11 +368,17 @@ class FoldSearch:
         )
 
     def run(self, work: int = 10**9) -> bool:
-        """Visit at most ``work`` candidates (a segment check counts as 10); True once the
-        search is done (:attr:`best` is then the answer, or ``None``)."""
+        """Do at most ``work`` units of the search, about one collision or load check each
+        (a candidate's load bound 1, its tool heights along the way 2, its start and stop
+        1, each :data:`SEGMENT_CHUNK_POSES` poses of its segment check 1 per pose — a long
+        segment is checked in chunks over several calls); True once the search is done
+        (:attr:`best` is then the answer, or ``None``)."""
         p = self.params
         spent = 0
         while not self.done and spent < work:
+            if self._pending is not None:
+                spent += self._check_chunk()
+                continue
             if self._next >= len(self._grid):
                 self.done = True
                 break
@@ -382,32 +404,51 @@ class FoldSearch:
             if stage is None:
                 continue
             # Its start and stop must not load joint 2 beyond the peak.
-            spent += 2
+            spent += 1
             accel = fold_accel_rad_s2(self.arm, self.data, self.q0, q, self.load0, load, p)
             if accel is None:
                 continue
-            spent += 10
+            goal = FoldGoal(
+                q_rad=q.copy(),
+                load_nm=load,
+                load_from_nm=self.load0,
+                motion_rad=float(self._motion[i]),
+                tool_rise_m=rise,
+                accel_rad_s2=accel,
+            )
             if self.straight:
-                clear = self.collision.segment_clear(
-                    self.collision_data, self.q0, q, p.clearance_m, p.resolution_rad
-                )
-            else:
-                clear = self.collision.clearance(self.collision_data, q) >= p.clearance_m
-            if clear:
-                self._best = (
-                    stage,
-                    FoldGoal(
-                        q_rad=q.copy(),
-                        load_nm=load,
-                        load_from_nm=self.load0,
-                        motion_rad=float(self._motion[i]),
-                        tool_rise_m=rise,
-                        accel_rad_s2=accel,
-                    ),
-                )
-                if stage == 0 or self.first_found:
-                    self.done = True
+                self._pending = (stage, goal, 0.0)
+                continue
+            spent += 1
+            if self.collision.clearance(self.collision_data, q) >= p.clearance_m:
+                self._found(stage, goal)
         return self.done
+
+    def _check_chunk(self) -> int:
+        """The next chunk of the pending candidate's segment check; the units spent."""
+        assert self._pending is not None
+        p = self.params
+        stage, goal, s0 = self._pending
+        poses = max(goal.motion_rad / p.resolution_rad, 1.0)
+        s1 = min(1.0, s0 + SEGMENT_CHUNK_POSES / poses)
+        d = goal.q_rad - self.q0
+        clear = self.collision.segment_clear(
+            self.collision_data, self.q0 + s0 * d, self.q0 + s1 * d, p.clearance_m, p.resolution_rad
+        )
+        spent = math.ceil((s1 - s0) * poses) + 1
+        if not clear:
+            self._pending = None
+        elif s1 >= 1.0:
+            self._pending = None
+            self._found(stage, goal)
+        else:
+            self._pending = (stage, goal, s1)
+        return spent
+
+    def _found(self, stage: int, goal: FoldGoal) -> None:
+        self._best = (stage, goal)
+        if stage == 0 or self.first_found:
+            self.done = True
 
 
 def fold_goal(

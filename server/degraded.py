@@ -87,14 +87,18 @@ FOLD_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.04)
 #: needed (a loss the standby fold does not cover, an early warning, a second fold):
 #: ≈ 5 ms of a 10 ms period, so no tick waits on a search; the whole grid takes at most
 #: ≈ 0.2–0.4 s while the arm holds.
-FOLD_SEARCH_WORK = 60
+FOLD_SEARCH_WORK = 40
 #: Fold candidates judged per tick for the **standby fold** while the pair is normal and
 #: the arm free (≈ 1 ms of a 10 ms period): the fold a loss would take from the pose the
 #: arm is at, kept ready so that the fold starts in the tick that reads the loss.
-STANDBY_WORK = 15
+STANDBY_WORK = 8
 #: The standby fold is searched again once the arm moved this far from where it was
 #: searched for [rad, max-norm]; below, a ready one is kept (at rest: searched once).
 STANDBY_MOVED_RAD = 0.05
+#: The last resort's allowance for the tool's dip [m]: when no fold keeps the 2–4 cm and
+#: joint 2 is short, it falls to whatever is under it (measured: 1.08 m onto the robot
+#: body), so a fold that dips the tool 10 cm on the way is the lesser fall.
+LAST_DROP_M = 0.10
 #: A first fold under the peak aims this far under it [N·m]: the live servo must also
 #: win back what joint 2 sagged while the fold moved.
 PEAK_MARGIN_NM = 1.0
@@ -220,6 +224,8 @@ class J2Pair:
         #: How the fold of the last loss was found (``standby``, ``search``): for tests
         #: and the bench.
         self.fold_source = ""
+        #: When and how the last loss's search ended (for the bench).
+        self.fold_found: dict[str, Any] | None = None
 
     # --- the command map -------------------------------------------------------------------
 
@@ -449,7 +455,11 @@ class J2Pair:
         if self.collision is None or self._cdata is None:
             self._arrived = True
             what = "no collision model to prove a fold (no planner): joint 2 holds where it is"
-        elif (goal := self._from_standby(q)) is not None:
+        elif (goal := self._from_standby(q)) is not None and (
+            load > self.peak_nm or self._first_stage(goal)
+        ):
+            # Joint 2 short (it sags until the fold), or the standby is as good as a
+            # search could find (the first stage): no tick to lose.
             # The standby fold, checked from here (one segment): it starts this tick.
             self.fold_source = "standby"
             self._goal = goal
@@ -506,7 +516,7 @@ class J2Pair:
         bound = max(st.bound_nm for st in self._stages())
         drop = max(st.max_tool_drop_m for st in self._stages())
         delta = best.q_rad - q0
-        for fold in (best.q_rad, q + delta, q + 1.3 * delta):
+        for fold in (best.q_rad, q + delta):
             goal_q = q.copy()
             goal_q[[2, 4]] = np.clip(
                 fold[[2, 4]], self.arm.q_min_rad[[2, 4]], self.arm.q_max_rad[[2, 4]]
@@ -523,18 +533,24 @@ class J2Pair:
             accel = fold_accel_rad_s2(self.arm, self._data, q, goal_q, load0, load, p)
             if accel is None:
                 continue
-            if self.collision.segment_clear(
+            # One segment check at most (the tick of the loss stays short).
+            if not self.collision.segment_clear(
                 self._cdata, q, goal_q, p.clearance_m, p.resolution_rad
             ):
-                return FoldGoal(
-                    q_rad=goal_q,
-                    load_nm=load,
-                    load_from_nm=load0,
-                    motion_rad=motion,
-                    tool_rise_m=rise,
-                    accel_rad_s2=accel,
-                )
+                return None
+            return FoldGoal(
+                q_rad=goal_q,
+                load_nm=load,
+                load_from_nm=load0,
+                motion_rad=motion,
+                tool_rise_m=rise,
+                accel_rad_s2=accel,
+            )
         return None
+
+    def _first_stage(self, goal: FoldGoal) -> bool:
+        first = self._stages()[0]
+        return goal.load_nm <= first.bound_nm and goal.tool_rise_m >= -first.max_tool_drop_m
 
     def _standby_step(self, state: ArmState) -> None:
         """Keep the standby fold current (normal, free, with a collision model): once
@@ -548,9 +564,6 @@ class J2Pair:
         if self._standby is None:
             ready = self._standby_ready
             if ready is not None and float(np.max(np.abs(q - ready[0]))) < STANDBY_MOVED_RAD:
-                return
-            if ready is not None and (moved := self._from_standby(q)) is not None:
-                self._standby_ready = (q.copy(), moved, ready[2])
                 return
             self._standby = FoldSearch(
                 self.arm,
@@ -730,12 +743,18 @@ class J2Pair:
         assert self.collision is not None and self._cdata is not None
         hold = self.hold_nm - LOAD_MARGIN_NM
         params = self.params
+        stages = (FoldStage(bound_nm=hold, max_tool_drop_m=params.max_tool_drop_m),)
+        if purpose == "loss_last_resort":
+            params = replace(params, refuse_adding_start=False)
+            stages = (
+                FoldStage(bound_nm=self.peak_nm - PEAK_MARGIN_NM, max_tool_drop_m=LAST_DROP_M),
+            )
         if purpose.startswith("relief"):
             params = replace(params, max_tool_drop_m=RELIEF_TOOL_DROP_M)
             if not straight:
                 # The planner only plans to a goal clear by its transit margin.
                 params = replace(params, clearance_m=PLANNED_GOAL_CLEARANCE_M)
-        stages = (FoldStage(bound_nm=hold, max_tool_drop_m=params.max_tool_drop_m),)
+            stages = (FoldStage(bound_nm=hold, max_tool_drop_m=params.max_tool_drop_m),)
         self._search_for = purpose
         self._search_params = params
         self._search = FoldSearch(
@@ -747,6 +766,7 @@ class J2Pair:
             stages,
             params,
             straight=straight,
+            first_found=purpose == "loss_last_resort",
         )
 
     def _reset(self, *, handback: bool) -> None:
@@ -859,7 +879,28 @@ class J2Pair:
         purpose, self._search_for = self._search_for, ""
         goal = search.best
         q = np.asarray(state.q_rad, dtype=np.float64)
-        if purpose == "loss":
+        if purpose == "loss" and goal is None and self._load_at_loss > self.peak_nm:
+            # Joint 2 is short and no fold keeps every guard: it falls unless the load
+            # comes down, so the last resort, still collision-checked and under the
+            # peak: the tool may dip 10 cm on the way, a start that adds to joint 2's
+            # load starts slowly.
+            self._start_search("loss_last_resort", q)
+            return True
+        if purpose.startswith("loss"):
+            self.fold_found = {
+                "last_resort": purpose == "loss_last_resort",
+                "t_s": round(state.t_s, 3),
+                "visited": search.visited,
+                "sag_rad": round(float(abs(q[1] - search.q0[1])), 3),
+                "goal": None
+                if goal is None
+                else {
+                    "motion_rad": round(goal.motion_rad, 3),
+                    "load_nm": round(goal.load_nm, 2),
+                    "load_from_nm": round(goal.load_from_nm, 2),
+                    "accel_rad_s2": round(goal.accel_rad_s2, 1),
+                },
+            }
             self._goal = goal
             self._memory = None
             self._arrived = goal is None

@@ -4,6 +4,7 @@ contact and tool truth are the judges."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from controller.avoidance import Obstacles
-from controller.fold import joint2_load_nm
+from controller.fold import FoldSearch, joint2_load_nm
 from controller.impedance import Stage, gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
@@ -29,8 +30,9 @@ from hardware.servos import (
 )
 from hardware.sim import SimConfig, SimulatedArm
 from server.alarms import Alarm, AlarmKind
-from server.degraded import J2Mode
+from server.degraded import FOLD_SEARCH_WORK, STANDBY_WORK, J2Mode, J2Pair
 from server.loop import (
+    ClearTarget,
     ControlLoop,
     InjectFault,
     LoopState,
@@ -40,6 +42,7 @@ from server.loop import (
     Snapshot,
 )
 from server.planning import Planner
+from server.wire import frame_json, state_frame
 
 MASTER, SLAVE = 1, 2
 
@@ -252,3 +255,64 @@ def test_an_early_warning_stops_the_approach_and_moves_to_a_pose_one_servo_holds
     q_end = rig.sim.truth().q_rad
     rig.loop.run_lockstep(1.0)
     assert np.abs(rig.sim.truth().q_rad - q_end).max() < 0.05  # held, no drift
+
+
+# --- the frame, and no tick waiting on a search ------------------------------------------
+
+
+def test_the_frame_says_what_is_held_what_is_not_and_what_to_do(rig: Rig) -> None:
+    rig.loop.run_lockstep(1.0)
+    assert state_frame(rig.loop.tick_once()).joint2 is None
+    lose_master(rig, 2.0)
+    frame = state_frame(rig.loop.tick_once())
+    j2 = frame.joint2
+    assert j2 is not None and j2.mode == "fold"
+    assert j2.lost_servo == "J2 master" and j2.live_servo == "J2 slave" and j2.cause == "overheat"
+    assert j2.hold_nm == pytest.approx(MX106_HOLD_NM, abs=0.01)
+    assert j2.peak_nm == pytest.approx(MX106_PEAK_NM, abs=0.01)
+    q = rig.sim.truth().q_rad
+    assert j2.load_nm == pytest.approx(joint2_load_nm(rig.arm, rig.arm.create_data(), q, 0.2), 0.05)
+    assert "J2 slave alone" in j2.held
+    assert j2.not_held and "recover the J2 pair" in j2.action
+    assert j2.message == rig.joint2_alarm().message
+    # Round trip through the wire's JSON.
+    assert json.loads(frame_json(rig.loop.tick_once()))["joint2"]["mode"] == "fold"
+
+
+def test_no_tick_waits_on_a_fold_search(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    works: list[int] = []
+    run = FoldSearch.run
+
+    def counted(self: FoldSearch, work: int = 10**9) -> bool:
+        works.append(work)
+        return run(self, work)
+
+    monkeypatch.setattr(FoldSearch, "run", counted)
+    # An early warning's fold, then a loss in the approach: every search in slices.
+    rig.loop.submit(SetTarget(target=rig.target(), setpoint_id="wall"))
+    rig.loop.run_lockstep(2.5, on_tick=latched)
+    rig.loop.submit(InjectFault(kind="overheat", servo=SLAVE, value=72.0))
+    rig.loop.run_lockstep(3.0)
+    rig.loop.submit(SetTarget(target=rig.target(), setpoint_id="wall2"))
+    rig.loop.run_lockstep(1.5, on_tick=latched)
+    lose_master(rig, 3.0)
+    assert works, "the loop searched no fold"
+    assert max(works) <= FOLD_SEARCH_WORK
+    assert STANDBY_WORK in works  # the standby fold, kept while normal
+
+
+def test_a_short_joint_2_folds_in_the_tick_of_the_loss_from_the_standby(rig: Rig) -> None:
+    # Stopped on the way to the wall (the law holds there), with a live servo that gives
+    # less than joint 2 needs (its peak at 90 % of the load): joint 2 is short from the
+    # first tick of the loss, so the fold must not wait on a search.
+    rig.loop.submit(SetTarget(target=rig.target(), setpoint_id="wall"))
+    rig.loop.run_lockstep(2.0, on_tick=latched)
+    rig.loop.submit(ClearTarget())
+    rig.loop.run_lockstep(0.5)
+    q = rig.sim.truth().q_rad
+    load = joint2_load_nm(rig.arm, rig.arm.create_data(), q, 0.2)
+    rig.loop.joint2 = J2Pair(rig.arm, rig.loop.planner, peak_nm=0.9 * load, hold_nm=0.7 * load)
+    rig.loop.run_lockstep(1.5)  # normal: the standby fold is searched meanwhile
+    fall, _, hits, _ = lose_master(rig, 3.0)
+    assert rig.loop.joint2.fold_source == "standby"
+    assert fall <= 0.05 and hits == set()

@@ -94,6 +94,8 @@ def legacy_frame(s: Snapshot) -> dict[str, Any]:
         "plan": None if tgt is None or tgt.plan is None else _legacy_plan(s),
         "carriage_m": None if s.carriage_m is None else round(s.carriage_m, 4),
         "carriage": s.carriage,
+        # Since issue 18 (joint 2 on one servo):
+        "joint2": s.joint2,
         "alarms": list(s.alarms),
         "collisions": list(s.collisions),
         "q_rad": None if r is None else _round(r.q_rad),
