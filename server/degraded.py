@@ -99,6 +99,9 @@ STANDBY_MOVED_RAD = 0.05
 #: joint 2 is short, it falls to whatever is under it (measured: 1.08 m onto the robot
 #: body), so a fold that dips the tool 10 cm on the way is the lesser fall.
 LAST_DROP_M = 0.10
+#: ... and its load bound: joint 2 sagged this much [rad], this far under the peak [N·m].
+LAST_SAG_RAD = 0.1
+LAST_MARGIN_NM = 0.5
 #: A first fold under the peak aims this far under it [N·m]: the live servo must also
 #: win back what joint 2 sagged while the fold moved.
 PEAK_MARGIN_NM = 1.0
@@ -745,9 +748,9 @@ class J2Pair:
         params = self.params
         stages = (FoldStage(bound_nm=hold, max_tool_drop_m=params.max_tool_drop_m),)
         if purpose == "loss_last_resort":
-            params = replace(params, refuse_adding_start=False)
+            params = replace(params, refuse_adding_start=False, sag_rad=LAST_SAG_RAD)
             stages = (
-                FoldStage(bound_nm=self.peak_nm - PEAK_MARGIN_NM, max_tool_drop_m=LAST_DROP_M),
+                FoldStage(bound_nm=self.peak_nm - LAST_MARGIN_NM, max_tool_drop_m=LAST_DROP_M),
             )
         if purpose.startswith("relief"):
             params = replace(params, max_tool_drop_m=RELIEF_TOOL_DROP_M)
