@@ -17,7 +17,8 @@ servo's peak temperature and whether it shut down too, and joint 2's load at the
 
 Goals: fall ≤ 5 cm and no collision in the approach; ≤ 1 cm latched.
 
-Usage: ``.venv/bin/python bench/bench_j2_loss.py [--n 6] [--seed 1] [--after 10]``
+Usage: ``.venv/bin/python bench/bench_j2_loss.py [--n 6] [--seed 1] [--after 10]``;
+``--pose q1,...,q6`` runs one case from rest at that pose instead.
 """
 
 from __future__ import annotations
@@ -55,9 +56,12 @@ class Rig:
     loop: ControlLoop
 
 
-def make_rig(tank: Tank, arm: ArmModel, planner: Planner, seed: int) -> Rig:
+def make_rig(
+    tank: Tank, arm: ArmModel, planner: Planner, seed: int, q_rad: tuple[float, ...] | None = None
+) -> Rig:
     clock = LockstepClock()
-    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=seed))
+    config = SimConfig(seed=seed) if q_rad is None else SimConfig(seed=seed, initial_q_rad=q_rad)
+    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=config)
     loop = ControlLoop(
         sim,
         arm,
@@ -131,7 +135,28 @@ def main() -> None:
         "--fractions", default="0.35,0.7", help="loss moments, as fractions of the time to latch"
     )
     ap.add_argument("--verbose", action="store_true", help="the alarm texts too")
+    ap.add_argument(
+        "--pose",
+        help="only this case: the arm at rest at these 6 joint angles [rad, comma-separated], "
+        "held 0.3 s by the loop, then the loss",
+    )
     args = ap.parse_args()
+    if args.pose is not None:
+        q = tuple(float(x) for x in args.pose.split(","))
+        if len(q) != 6:
+            ap.error(f"--pose needs 6 joint angles, got {len(q)}: {args.pose!r}")
+        tank = load_tank()
+        arm = ArmModel.load(T_world_base=tank.T_world_base())
+        planner = Planner(arm, tank)
+        try:
+            rig = make_rig(tank, arm, planner, 2, q)
+            rig.loop.run_lockstep(0.3)
+            case = {"stage": "pose", "q_rad": list(q), **lose_and_watch(rig, args.after)}
+            rig.loop.close_lockstep()
+        finally:
+            planner.close()
+        print(json.dumps(case, indent=1))
+        return
     fractions = [float(x) for x in args.fractions.split(",")]
     t_begin = time.perf_counter()
     tank = load_tank()
