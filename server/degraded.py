@@ -626,7 +626,8 @@ class J2Pair:
                     if goal.tool_rise_m < -0.02
                     else ""
                 )
-                + f") to bring joint 2's load from {load:.1f} to {goal.load_nm:.1f} N·m"
+                + f") to bring joint 2's load bound from {goal.load_from_nm:.1f} to "
+                f"{goal.load_nm:.1f} N·m"
                 + (
                     ""
                     if goal.load_nm <= self.hold_nm

@@ -8,7 +8,7 @@ import re
 import pytest
 from playwright.sync_api import Page, expect
 
-from tests.browser.conftest import Console
+from tests.browser.conftest import Console, shot
 from tests.browser.test_page import ensure_idle, open_console, script_errors, wait_for
 
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning")
@@ -37,6 +37,7 @@ def test_a_lost_j2_servo_shows_what_is_held_what_is_not_and_what_to_do(
     frame = wait_for(lambda: console.state()["joint2"], 5, "the frame's joint2")
     assert frame["mode"] == "fold" and frame["live_servo"] == "J2 slave"
     expect(page.locator("#joint2-action")).to_have_text(frame["action"])
+    shot(page, "joint2-lost", full_page=False)
     # Resume is refused while the master is down (the guards of the safety issue).
     assert console.api("POST", "/api/resume", lease=True).status_code == 409
     expect(page.locator("#stop-blockers")).to_contain_text("J2 master")
