@@ -391,8 +391,8 @@ class FoldSearch:
                 self.done = True
                 break
             load = self._load(q, self._ceiling)
-            if load > self._ceiling or load >= self.load0:
-                continue  # out of every stage, or no help at all
+            if load > self._ceiling:
+                continue
             rise = float(self.arm.forward(self.data, q).translation[2]) - self.z0
             stage = self._stage(load, rise, limit)
             if stage is None:
