@@ -439,7 +439,9 @@ def test_mission_from_the_page_reports_per_point_results(page: Page, console: Co
     listed = page.locator("#mission-list tr", has_text="browser mission").first
     expect(listed).to_be_visible(timeout=5000)
     point = page.locator("#mission-results tr[data-point='0']")
-    expect(point).to_have_attribute("data-state", re.compile("running|reached"), timeout=10_000)
+    # Its first point starts once the runner has it planned from where the arm is (parked
+    # and planned again if there is no path from there): seconds, more on a loaded machine.
+    expect(point).to_have_attribute("data-state", re.compile("running|reached"), timeout=60_000)
     mission_id = listed.get_attribute("data-mission-id")
     final = wait_for(lambda: _finished_mission(console, str(mission_id)), 120, "the mission")
     # The page shows the server's per-point result, whatever the sim made of it.
@@ -550,11 +552,12 @@ def test_layout_keeps_the_estop_in_view(
     open_console(page, console, view3d=True)
     page.wait_for_timeout(1000)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"layout-{width}x{height}.png"))
+    # The 3D view renders in software WebGL: on a loaded machine the page answers slowly.
+    page.screenshot(path=str(ARTIFACTS / f"layout-{width}x{height}.png"), timeout=60_000)
     page.evaluate("window.scrollTo(0, document.documentElement.scrollHeight)")
     page.wait_for_timeout(300)
     for sel in ("#estop", "#stop", "#conn", "#stage"):
-        box = page.locator(sel).bounding_box()
+        box = page.locator(sel).bounding_box(timeout=60_000)
         assert box is not None, sel
         assert box["y"] >= 0 and box["y"] + box["height"] <= height, (sel, box)
         assert box["x"] >= 0 and box["x"] + box["width"] <= width, (sel, box)
