@@ -59,6 +59,8 @@ class AlarmKind(StrEnum):
     CONTROLLER_FAULT = "controller_fault"
     RECORDER = "recorder"
     STALL = "stall"
+    #: Joint 2's servo pair degraded: one servo warns or is lost (``server.degraded``).
+    JOINT2 = "joint2"
 
 
 class Severity(StrEnum):
@@ -91,6 +93,7 @@ DEFAULT_SEVERITY: Mapping[AlarmKind, Severity] = MappingProxyType(
         AlarmKind.CONTROLLER_FAULT: Severity.CRITICAL,
         AlarmKind.RECORDER: Severity.WARNING,
         AlarmKind.STALL: Severity.WARNING,
+        AlarmKind.JOINT2: Severity.CRITICAL,
     }
 )
 
@@ -638,7 +641,7 @@ class AlarmBook:
         if sv.partner is not None:
             limp = (
                 f"{sv.joint_label} has lost {sv.name}: {sv.partner} carries the joint alone "
-                "and may overload too"
+                "(the J2 pair alarm says what holds)"
             )
         else:
             limp = f"{sv.joint_label} is limp"
