@@ -339,6 +339,44 @@ class TankInfo(BaseModel):
     )
 
 
+class JointInfo(BaseModel):
+    """A joint of the arm: its range and the controller's torque limit."""
+
+    name: str = Field(description="Joint label (``J1`` .. ``J6``)")
+    q_min_rad: float = Field(description="Lower joint limit [rad]")
+    q_max_rad: float = Field(description="Upper joint limit [rad]")
+    torque_limit_nm: float = Field(
+        description="Largest torque the controller commands on this joint now (gains) [N·m]"
+    )
+    servos: list[str] = Field(description="The servos that drive it, bus order")
+
+
+class ServoInfo(BaseModel):
+    """A servo on the bus: which joint it drives and what it can give."""
+
+    name: str = Field(description="Servo label (``J2 master``)")
+    joint: str = Field(description="The joint it drives")
+    model: str = Field(description="Servo model (``MX-106``)")
+    stall_torque_nm: float = Field(
+        description="Stall torque at the nominal voltage [N·m]: the scale of the frame's "
+        "``servos[].load`` and ``servos[].torque_limit`` fractions"
+    )
+
+
+class ArmInfo(BaseModel):
+    """``GET /api/arm``: the joints' ranges and the servos, for the page's joint panel."""
+
+    joints: list[JointInfo]
+    servos: list[ServoInfo]
+    limit_zone_rad: float = Field(
+        description="Width of the band inside each joint limit the page marks [rad]: "
+        "the goal selection's joint-limit zone (a goal there pays, the planner avoids it)"
+    )
+    at_limit_rad: float = Field(
+        description="A joint this close to a limit is at it (the stall verdict's tolerance) [rad]"
+    )
+
+
 class AlarmRecord(BaseModel):
     """An alarm (latched) or an alarm event (history: ``type`` ``alarm`` and its time)."""
 

@@ -9,18 +9,25 @@ import time
 
 from fastapi import APIRouter, Request, status
 
+from controller.goals import GoalParams
+from controller.model import JOINT_NAMES
+from controller.stall import StallConfig
+from hardware.servos import SERVOS
 from server.console import ConsoleDep
 from server.errors import ApiProblem
 from server.routes._common import OPEN, as_list, problems
 from server.schemas import (
     ArmBaseInfo,
+    ArmInfo,
     BodyInfo,
     Health,
     HealthRecorder,
+    JointInfo,
     PipeInfo,
     ProposalModel,
     RailInfo,
     SceneInfo,
+    ServoInfo,
     TankInfo,
     WallInfo,
     WallOpening,
@@ -67,6 +74,38 @@ def state(console: ConsoleDep) -> StateFrame:
             status.HTTP_503_SERVICE_UNAVAILABLE, "the loop has not ticked yet", kind="not-ready"
         )
     return state_frame(snap)
+
+
+@router.get("/arm", response_model=ArmInfo, responses=OPEN)
+def arm(console: ConsoleDep) -> ArmInfo:
+    """The joints' ranges and torque limits and the servos on the bus (static but for
+    the torque limits, which follow ``PUT /api/gains``): what the page's joint panel
+    draws the frame's ``q_rad``, ``dq_rad_s``, ``torques_nm`` and ``servos`` against."""
+    model = console.loop.arm
+    limit_nm = console.loop.gains.torque_limit_nm
+    return ArmInfo(
+        joints=[
+            JointInfo(
+                name=name,
+                q_min_rad=float(model.q_min_rad[j]),
+                q_max_rad=float(model.q_max_rad[j]),
+                torque_limit_nm=float(limit_nm[j]),
+                servos=[s.name for s in SERVOS if s.joint == j],
+            )
+            for j, name in enumerate(JOINT_NAMES)
+        ],
+        servos=[
+            ServoInfo(
+                name=s.name,
+                joint=JOINT_NAMES[s.joint],
+                model=s.spec.name,
+                stall_torque_nm=s.spec.stall_torque_nm,
+            )
+            for s in SERVOS
+        ],
+        limit_zone_rad=GoalParams().limit_ref_rad,
+        at_limit_rad=StallConfig().limit_tolerance_rad,
+    )
 
 
 @router.get("/tank", response_model=TankInfo, responses=OPEN)

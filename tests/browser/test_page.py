@@ -142,7 +142,8 @@ def lit_pixels(page: Page, selector: str) -> int:
     """Pixels of a canvas that are not transparent (something was drawn)."""
     count: int = page.evaluate(
         """(sel) => {
-            const c = document.querySelector(sel);
+            const e = document.querySelector(sel);
+            const c = e.tagName === 'CANVAS' ? e : e.querySelector('canvas');
             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let n = 0;
             for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++;

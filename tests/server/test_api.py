@@ -55,6 +55,24 @@ def test_health_state_and_tank_are_open_to_observers(client: TestClient) -> None
     assert client.get("/openapi.json").status_code == 200
 
 
+def test_arm_gives_the_joint_ranges_the_servos_and_the_torque_limits(client: TestClient) -> None:
+    """``GET /api/arm`` (open): what the page's joint panel draws the frame against."""
+    arm = client.get("/api/arm").json()
+    assert [j["name"] for j in arm["joints"]] == ["J1", "J2", "J3", "J4", "J5", "J6"]
+    by_name = {j["name"]: j for j in arm["joints"]}
+    assert by_name["J2"]["servos"] == ["J2 master", "J2 slave"]
+    assert all(len(j["servos"]) == 1 for n, j in by_name.items() if n != "J2")
+    assert [s["name"] for s in arm["servos"]] == [
+        s["name"] for s in wait_for(client, lambda s: s["servos"] is not None)["servos"]
+    ]
+    state = wait_for(client, lambda s: s["q_rad"] is not None)
+    for j, q in zip(arm["joints"], state["q_rad"], strict=True):
+        assert j["q_min_rad"] < q < j["q_max_rad"], (j, q)
+    gains = client.get("/api/gains").json()
+    assert [j["torque_limit_nm"] for j in arm["joints"]] == gains["torque_limit_nm"]
+    assert 0 < arm["at_limit_rad"] < arm["limit_zone_rad"]
+
+
 @pytest.mark.parametrize(
     ("body", "field", "words"),
     [

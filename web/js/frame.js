@@ -100,11 +100,14 @@ export const FRAME_FIELDS = [
   "servos[].voltage_v",
   "servos[].torque_limit",
   "servos[].errors",
+  "q_rad",
+  "dq_rad_s",
   "p_ee_world_m",
   "position_error_m",
   "orientation_error_rad",
   "e_p_world_m",
   "within_margin",
+  "saturated",
   "torques_nm",
   "torques_nm.spring",
   "torques_nm.damping",
@@ -193,3 +196,9 @@ export const errorVector = (f) => f.e_p_world_m || null;
 export const withinMargin = (f) => f.within_margin === true;
 /** Torque by term, per joint [N·m], or null. */
 export const torques = (f) => f.torques_nm || null;
+/** Measured joint angles J1..J6 [rad], or null (a failed bus read). */
+export const jointAngles = (f) => f.q_rad || null;
+/** Measured joint speeds J1..J6 [rad/s], or null. */
+export const jointSpeeds = (f) => f.dq_rad_s || null;
+/** Per joint: the command was clipped at its torque limit, or null (no controller). */
+export const saturated = (f) => f.saturated || null;

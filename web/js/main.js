@@ -5,6 +5,10 @@ import { initAlarms, resetAlarms, updateAlarms } from "./alarms.js";
 import { initControl, leaseStats } from "./control.js";
 import { initGains } from "./gains.js";
 import { initHeader, setConnection, updateHeader } from "./header.js";
+import { initJoints, updateJoints } from "./joints.js";
+import { initKeys } from "./keys.js";
+import { initProgress, updateProgressFrame } from "./progress.js";
+import { initTheme } from "./theme.js";
 import { initMessages } from "./messages.js";
 import { initMissions } from "./missions.js";
 import { initPlan, updatePlanFrame } from "./plan.js";
@@ -62,7 +66,7 @@ function render() {
   const frame = latest;
   document.getElementById("conn").dataset.seq = String(F.seq(frame));
   // Each panel is isolated: one failing must not freeze the others (or the e-stop state).
-  for (const update of [updateHeader, updateTimeline, updateSetpointFrame, updatePlanFrame]) {
+  for (const update of [updateHeader, updateTimeline, updateSetpointFrame, updatePlanFrame, updateJoints, updateProgressFrame]) {
     try {
       update(frame);
     } catch (err) {
@@ -102,8 +106,12 @@ function plotsNote(frame) {
 }
 
 function start() {
+  initTheme();
   initMessages(document.getElementById("messages"));
   initHeader();
+  initKeys();
+  initJoints();
+  initProgress();
   initControl();
   initPlots();
   initAlarms();

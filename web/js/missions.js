@@ -5,6 +5,7 @@ import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { showFindings } from "./results.js";
 import { formPoint, tank, wallOptions } from "./setpoint.js";
+import { showMission, showMissionPlan } from "./progress.js";
 import { renderStopPlan } from "./stops.js";
 
 const $ = (id) => document.getElementById(id);
@@ -187,6 +188,7 @@ async function refreshSelected() {
     const m = await api.get(`/api/missions/${encodeURIComponent(id)}`);
     if (id !== selectedId) return;
     renderDetail(m);
+    showMission(m);
     showFindings(m);
     refreshRunPlan(id);
     selectedTerminalSeen = TERMINAL.has(m.state);
@@ -194,6 +196,7 @@ async function refreshSelected() {
     if (err.status === 404) {
       selectedId = null;
       $("mission-detail").hidden = true;
+      showMission(null);
     }
   }
 }
@@ -201,7 +204,10 @@ async function refreshSelected() {
 async function refreshRunPlan(id) {
   try {
     const plan = await api.get(`/api/missions/${encodeURIComponent(id)}/plan`);
-    if (id === selectedId) renderStopPlan($("mission-run-plan"), plan);
+    if (id === selectedId) {
+      renderStopPlan($("mission-run-plan"), plan);
+      showMissionPlan(id, plan);
+    }
   } catch {
     renderStopPlan($("mission-run-plan"), null); // no carriage, or planned before a restart
   }

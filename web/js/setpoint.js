@@ -4,7 +4,7 @@
 // Nothing here moves the arm except the "Send setpoint" and "Confirm and send" buttons,
 // which go through the authenticated API with the lease.
 
-import { api, applyPermission, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
+import { api, applyPermission, bus, command, el, num, setAttr, setBlocked, setText, vec, withBusy } from "./app.js";
 import * as F from "./frame.js";
 import { notify } from "./messages.js";
 import { fetchPlan, isNoPlan, markPlanStale, noPlanText, planFigures, showPlan } from "./plan.js";
@@ -161,6 +161,27 @@ function project(w, p) {
   return { u: dot(w.u_axis), v: dot(w.v_axis), n: dot(w.normal) };
 }
 
+/** The wall map's colours from the theme (style.css: --map-*). */
+function mapColours() {
+  const st = getComputedStyle(document.documentElement);
+  const v = (name, fallback) => st.getPropertyValue(name).trim() || fallback;
+  return {
+    wall: v("--map-wall", "#1b2733"),
+    edge: v("--map-edge", "#4a5d70"),
+    grid: v("--map-grid", "#24323f"),
+    hole: v("--map-hole", "#0b1015"),
+    holeEdge: v("--map-hole-edge", "#6b7b8c"),
+    text: v("--map-text", "#93a1b0"),
+    tool: v("--map-tool", "#f0f4f8"),
+    followed: v("--map-followed", "#aa82ff"),
+    preview: v("--map-preview", "#5ac8ff"),
+    setpoint: v("--ok", "#3fb950"),
+    proposal: v("--accent", "#4ea1ff"),
+    form: v("--map-form", "#e3a82b"),
+    outside: v("--crit", "#ff5a4f"),
+  };
+}
+
 function drawMap() {
   mapDirty = false;
   const canvas = $("sp-map");
@@ -183,14 +204,15 @@ function drawMap() {
   const X = (u) => ox + u * scale;
   const Y = (v) => oy - v * scale;
   canvas._map = { ox, oy, scale, su, sv };
+  const c = mapColours();
 
-  ctx.fillStyle = "#1b2733";
+  ctx.fillStyle = c.wall;
   ctx.fillRect(X(0), Y(sv), su * scale, sv * scale);
-  ctx.strokeStyle = "#4a5d70";
+  ctx.strokeStyle = c.edge;
   ctx.lineWidth = 1;
   ctx.strokeRect(X(0) + 0.5, Y(sv) + 0.5, su * scale - 1, sv * scale - 1);
   // grid every 0.5 m
-  ctx.strokeStyle = "#24323f";
+  ctx.strokeStyle = c.grid;
   for (let u = 0.5; u < su; u += 0.5) {
     ctx.beginPath();
     ctx.moveTo(X(u) + 0.5, Y(0));
@@ -204,15 +226,15 @@ function drawMap() {
     ctx.stroke();
   }
   for (const o of w.openings || []) {
-    ctx.fillStyle = "#0b1015";
+    ctx.fillStyle = c.hole;
     ctx.fillRect(X(o.u_m[0]), Y(o.v_m[1]), (o.u_m[1] - o.u_m[0]) * scale, (o.v_m[1] - o.v_m[0]) * scale);
-    ctx.strokeStyle = "#6b7b8c";
+    ctx.strokeStyle = c.holeEdge;
     ctx.strokeRect(X(o.u_m[0]), Y(o.v_m[1]), (o.u_m[1] - o.u_m[0]) * scale, (o.v_m[1] - o.v_m[0]) * scale);
-    ctx.fillStyle = "#93a1b0";
+    ctx.fillStyle = c.text;
     ctx.font = "10px system-ui, sans-serif";
     ctx.fillText(o.name, X(o.u_m[0]) + 3, Y(o.v_m[1]) + 11);
   }
-  ctx.fillStyle = "#93a1b0";
+  ctx.fillStyle = c.text;
   ctx.font = "10px system-ui, sans-serif";
   ctx.fillText("u →", X(su) - 22, oy + 12);
   ctx.fillText("v ↑", X(0) - 14, Y(sv) - 4);
@@ -223,7 +245,7 @@ function drawMap() {
   if (tool) {
     const p = project(w, tool);
     if (p.n > -0.05 && p.n < 0.6) {
-      ctx.fillStyle = "#f0f4f8";
+      ctx.fillStyle = c.tool;
       ctx.beginPath();
       ctx.arc(X(p.u), Y(p.v), 3, 0, 2 * Math.PI);
       ctx.fill();
@@ -232,11 +254,11 @@ function drawMap() {
   // the planned tool paths, projected on this wall: the one followed, the preview
   const sp = lastFrame && F.setpoint(lastFrame);
   const followed = lastFrame && F.plan(lastFrame);
-  if (followed && sp && sp.wall === w.name) drawPath(ctx, w, followed.tool_path_world_m, X, Y, "#aa82ff", []);
-  if (previewPath && previewPath.wall === w.name) drawPath(ctx, w, previewPath.points, X, Y, "#5ac8ff", [5, 3]);
+  if (followed && sp && sp.wall === w.name) drawPath(ctx, w, followed.tool_path_world_m, X, Y, c.followed, []);
+  if (previewPath && previewPath.wall === w.name) drawPath(ctx, w, previewPath.points, X, Y, c.preview, [5, 3]);
   // the setpoint being pursued
   if (sp && sp.wall === w.name) {
-    ctx.strokeStyle = "#3fb950";
+    ctx.strokeStyle = c.setpoint;
     ctx.lineWidth = 2;
     ctx.beginPath();
     ctx.arc(X(sp.u_m), Y(sp.v_m), 7, 0, 2 * Math.PI);
@@ -244,7 +266,7 @@ function drawMap() {
   }
   // the 3D view's proposal
   if (proposal && proposal.wall === w.name) {
-    ctx.strokeStyle = "#4ea1ff";
+    ctx.strokeStyle = c.proposal;
     ctx.lineWidth = 2;
     const x = X(proposal.u_m);
     const y = Y(proposal.v_m);
@@ -260,7 +282,7 @@ function drawMap() {
   const f = formPoint();
   if (Number.isFinite(f.u_m) && Number.isFinite(f.v_m)) {
     const inside = f.u_m >= 0 && f.u_m <= su && f.v_m >= 0 && f.v_m <= sv;
-    ctx.strokeStyle = inside ? "#e3a82b" : "#ff5a4f";
+    ctx.strokeStyle = inside ? c.form : c.outside;
     ctx.lineWidth = 1.5;
     const x = X(Math.min(Math.max(f.u_m, 0), su));
     const y = Y(Math.min(Math.max(f.v_m, 0), sv));
@@ -528,6 +550,9 @@ export function initSetpoint() {
       // Sent, or refused because it is no longer the latest: not the same point twice.
       if (r.ok || (r.error && r.error.status === 409)) sentProposal = id;
     }).then(renderProposal);
+  });
+  bus.addEventListener("theme", () => {
+    mapDirty = true;
   });
   $("proposal-edit").addEventListener("click", () => {
     if (!proposal) return;

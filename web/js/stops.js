@@ -4,7 +4,8 @@
 
 import { el } from "./app.js";
 
-const PHASES = {
+/** The mission runner's phases in words (also the progress bar's, web/js/progress.js). */
+export const PHASES = {
   park: "parking the arm for the carriage",
   move: "moving the carriage",
   send: "sending the point",
@@ -14,7 +15,8 @@ const PHASES = {
   done: "done",
 };
 
-function duration(s) {
+/** A duration [s] in words: "42 s", "3 min 5 s". */
+export function duration(s) {
   if (!Number.isFinite(s)) return "—";
   return s >= 90 ? `${Math.floor(s / 60)} min ${Math.round(s % 60)} s` : `${Math.round(s)} s`;
 }
