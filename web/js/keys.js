@@ -10,7 +10,7 @@
 // control lease (the same rule as the buttons: observers cannot command the arm). The
 // arm's hardwired emergency stop remains the primary one; the page's E-STOP is a
 // software stop, and keys typed inside the embedded 3D view (another page, in an
-// iframe) stay there: click the page first.
+// iframe) stay there: the page takes the focus back as soon as the pointer leaves it.
 
 import { blockReason } from "./app.js";
 import { notify } from "./messages.js";
@@ -72,6 +72,13 @@ export function initKeys() {
       kbd.textContent = k.label;
       button.append(kbd);
     }
+  }
+  // A click in the 3D view gives its (cross-origin) document the keyboard: take it back
+  // when the pointer leaves the view, so that the stop keys work again.
+  for (const frame of document.querySelectorAll("iframe")) {
+    frame.addEventListener("mouseleave", () => {
+      if (document.activeElement === frame) frame.blur();
+    });
   }
   window.addEventListener("keydown", onKeyDown, { capture: true });
   window.addEventListener("keyup", onKeyUp, { capture: true });
