@@ -157,9 +157,11 @@ def browser(playwright_session: Playwright) -> Iterator[Browser]:
 
 @pytest.fixture
 def page(browser: Browser, request: pytest.FixtureRequest) -> Iterator[Page]:
-    """A fresh page (its own context); errors logged by the page collect in
+    """A fresh page (its own context, dark colour scheme); errors logged by the page collect in
     ``page.console_errors``; a screenshot of the last state is saved at teardown."""
-    context = browser.new_context(viewport={"width": 1600, "height": 1000})
+    # The system's dark setting, so the page is in its control-room theme (the colours
+    # the tests of the wall map look for); test_operator.py tries the light one.
+    context = browser.new_context(viewport={"width": 1600, "height": 1000}, color_scheme="dark")
     pg = context.new_page()
     errors: list[str] = []
 

@@ -12,6 +12,7 @@ import csv
 import io
 import re
 from collections.abc import Iterator
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -147,10 +148,15 @@ def test_joint_bars_match_the_state(page: Page, console: Console) -> None:
     open_console(page, console)
     expect(page.locator(".joint")).to_have_count(6, timeout=10_000)
     # J2's two servos side by side, one cell each.
-    master = page.locator('.joint[data-joint="J2"] .servo-cell[data-servo="J2 master"]')
-    slave = page.locator('.joint[data-joint="J2"] .servo-cell[data-servo="J2 slave"]')
-    mb, sb = master.bounding_box(), slave.bounding_box()
-    assert mb and sb and abs(mb["y"] - sb["y"]) < 2 and sb["x"] > mb["x"] + mb["width"] - 1
+    # (Both measured at once: the panels above still change height while data comes in.)
+    mb, sb = page.evaluate(
+        """() => ['J2 master', 'J2 slave'].map((n) => {
+            const r = document.querySelector(
+                `.joint[data-joint="J2"] .servo-cell[data-servo="${n}"]`).getBoundingClientRect();
+            return {x: r.x, y: r.y, width: r.width};
+        })"""
+    )
+    assert abs(mb["y"] - sb["y"]) < 2 and sb["x"] > mb["x"] + mb["width"] - 1, (mb, sb)
     # Once the arm has settled (the joints still), the bars show the measured angles.
     wait_for(
         lambda: max(abs(v) for v in console.state()["dq_rad_s"]) < 0.01, 90, "the arm to settle"
@@ -230,12 +236,29 @@ def _plot(page: Page, name: str, expr: str) -> Any:
     )
 
 
+#: The test's own WebSocket beside the page's: every frame the server sent it, by wall_time.
+WATCH_FRAMES = """
+if (window.top === window) {
+  window.__frames = new Map();
+  const ws = new WebSocket(`ws://${location.host}/ws/state`);
+  ws.onmessage = (e) => {
+    const f = JSON.parse(e.data);
+    if (f.type === 'state') window.__frames.set(f.wall_time, f);
+  };
+}
+"""
+
+
 def test_plots_read_hover_link_pause_zoom_and_export_60_s(page: Page, console: Console) -> None:
     ensure_idle(console)
+    page.add_init_script(WATCH_FRAMES)
     open_console(page, console)
     # Something that moves: a setpoint (the error and the torques change).
     console.api("POST", "/api/setpoint", REACHABLE_2, lease=True).raise_for_status()
-    page.wait_for_function("() => window.roboshipPlots.charts.xyz.u.data[0].length > 60")
+    page.wait_for_function(
+        "() => { const u = window.roboshipPlots.charts.xyz.u;"
+        " return u.data[1].filter((v) => v !== null).length > 60; }"
+    )
     # Pause: the plots freeze while frames keep coming.
     page.click("#plots-pause")
     expect(page.locator("#plots-pause")).to_have_attribute("data-paused", "true")
@@ -245,23 +268,45 @@ def test_plots_read_hover_link_pause_zoom_and_export_60_s(page: Page, console: C
     page.wait_for_timeout(300)
     assert _plot(page, "xyz", "u.data[0].length") == n_paused
 
-    # Hover: the readout shows the values of the point under the cursor.
+    # Hover: the readout shows the values of the frame under the cursor, as the server
+    # sent it (the test's own WebSocket keeps every frame by its wall_time).
     box = page.locator("#plot-xyz .u-over").bounding_box()
     assert box
-    x, y = box["x"] + box["width"] * 0.6, box["y"] + box["height"] / 2
-    page.mouse.move(x, y)
+    y = box["y"] + box["height"] / 2
+    left0 = page.evaluate(
+        """() => { const u = window.roboshipPlots.charts.xyz.u, x = u.data[0];
+            for (let i = Math.floor(x.length * 0.8); i > 0; i--) {
+                const f = window.__frames.get(x[i]);
+                if (f && f.e_p_world_m) return u.valToPos(x[i], 'x');
+            }
+            return null; }"""
+    )
+    assert left0 is not None, "no frame both in the plot and seen by the test"
+    frame: dict[str, Any] | None = None
+    for dx in (0, 1, -1, 2, -2, 3, -3, 4, -4):
+        page.mouse.move(box["x"] + left0 + dx, y)
+        frame = page.evaluate(
+            """() => { const u = window.roboshipPlots.charts.xyz.u;
+                const i = u.cursor.idx;
+                const f = i === null ? null : window.__frames.get(u.data[0][i]);
+                return f && f.e_p_world_m ? f : null; }"""
+        )
+        if frame is not None:
+            break
+    assert frame is not None, "the cursor found no frame the test saw"
     idx = _plot(page, "xyz", "u.cursor.idx")
-    assert idx is not None
-    values = _plot(page, "xyz", f"[u.data[1][{idx}], u.data[2][{idx}], u.data[3][{idx}]]")
     # The point under the cursor is the one nearest to its x.
     t_cursor = _plot(page, "xyz", "u.posToVal(u.cursor.left, 'x')")
     ts = _plot(page, "xyz", "u.data[0]")
     assert min(range(len(ts)), key=lambda i: abs(ts[i] - t_cursor)) == idx
     legend = page.locator('.legend[data-for="plot-xyz"]')
     expect(legend.locator(".at")).to_have_attribute("data-mode", "cursor")
-    for label, v in zip(("x", "y", "z"), values, strict=True):
-        want = "—" if v is None else f"{v:.2f}"
-        expect(legend.locator(f'.item[data-series="{label}"] .val')).to_have_text(f"{want} cm")
+    for label, e_m in zip(("x", "y", "z"), frame["e_p_world_m"], strict=True):
+        shown = legend.locator(f'.item[data-series="{label}"] .val').inner_text()
+        assert shown.endswith(" cm") and abs(float(shown[:-3]) - e_m * 100) < 0.006, (shown, e_m)
+    temps = page.locator('.legend[data-for="plot-temps"]')
+    master = temps.locator('.item[data-series="J2 master"] .val').inner_text()
+    assert float(master.split()[0]) == pytest.approx(frame["servos"][1]["temperature_c"], abs=0.06)
     # Linked cursors: the other plots' cursors stand at the same time.
     for other in ("position", "orientation", "torques", "temps"):
         t_other = _plot(page, other, "u.posToVal(u.cursor.left, 'x')")
@@ -299,16 +344,31 @@ def test_plots_read_hover_link_pause_zoom_and_export_60_s(page: Page, console: C
     walls = [float(r["wall_time_s"]) for r in rows]
     assert walls == sorted(walls)
     assert 59.5 <= walls[-1] - walls[0] <= 60.0, walls[-1] - walls[0]
-    # ... at the frame rate (30 Hz; a few frames lost under load are fine) ...
-    assert len(rows) > 60 * 20, len(rows)
+    # ... every frame the page got, with no hole (the WebSocket sends up to 30 Hz, fewer
+    # when this 2-core machine is loaded: 16 Hz measured beside Chromium) ...
+    assert len(rows) > 60 * 8, len(rows)
+    assert max(b - a for a, b in pairwise(walls)) < 1.0
     # ... with every plotted column, units in the names, and the values the plots show.
     header = set(rows[0])
     assert {"loop_t_s", "position_error_cm", "e_x_world_cm", "orientation_error_deg"} <= header
     assert {"tau_total_J2_nm", "temperature_J2_master_c", "temperature_J2_slave_c"} <= header
-    last_plot = _plot(page, "position", "u.data[0].length")
-    assert last_plot > 0
-    buffered = page.evaluate("() => window.roboshipPlots.csvText().split('\\n').length")
-    assert buffered >= len(rows)
+    # The rows are the frames as the server sent them (those the test's socket saw too).
+    seen = page.evaluate(
+        "() => [...window.__frames.values()].map((f) => [f.wall_time, f.position_error_m,"
+        " f.servos ? f.servos[1].temperature_c : null])"
+    )
+    by_wall = {f"{w:.4f}": (e, t) for w, e, t in seen}
+    matched = 0
+    for r in rows:
+        known = by_wall.get(r["wall_time_s"])
+        if known is None:
+            continue
+        matched += 1
+        e_m, temp_c = known
+        got = r["position_error_cm"]
+        assert (got == "" and e_m is None) or abs(float(got) - e_m * 100) < 1e-4, (r, e_m)
+        assert float(r["temperature_J2_master_c"]) == pytest.approx(temp_c, abs=1e-4)
+    assert matched > 300, matched
     # The newest row is a real frame: its loop time is at most a few seconds before now.
     assert console.state()["t_s"] - float(rows[-1]["loop_t_s"]) < 5
     ensure_idle(console)
@@ -325,9 +385,9 @@ def test_a_mission_shows_its_progress_point_stage_and_eta(page: Page, console: C
     r = console.api("POST", "/api/missions", {"name": "progress", "points": points}, lease=True)
     r.raise_for_status()
     mission_id = r.json()["id"]
+    # Started elsewhere (here the API), the running mission is selected by itself.
     row = page.locator(f'#mission-list tr[data-mission-id="{mission_id}"]')
-    expect(row).to_be_visible(timeout=5000)
-    row.click()
+    expect(row).to_have_class(re.compile("selected"), timeout=10_000)
     box = page.locator("#mission-progress")
     expect(box).to_be_visible(timeout=5000)
     expect(box).to_have_attribute("data-total", "2")

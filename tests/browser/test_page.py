@@ -543,7 +543,7 @@ def test_a_proposal_from_the_3d_view_is_confirmed_on_the_page(page: Page, consol
     assert script_errors(page) == []
 
 
-@pytest.mark.parametrize(("width", "height"), [(1920, 1080), (1366, 768)])
+@pytest.mark.parametrize(("width", "height"), [(1920, 1080), (1366, 768), (1024, 768)])
 def test_layout_keeps_the_estop_in_view(
     page: Page, console: Console, width: int, height: int
 ) -> None:

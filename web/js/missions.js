@@ -175,7 +175,12 @@ function select(id) {
 
 async function refreshList() {
   try {
-    renderList(await api.get("/api/missions"));
+    const missions = await api.get("/api/missions");
+    renderList(missions);
+    // A mission started elsewhere (the CLI, another page) shows its progress here too,
+    // as long as the operator has not picked one.
+    const running = missions.find((m) => m.state === "running");
+    if (!selectedId && running) select(running.id);
   } catch {
     /* shown by the connection state */
   }

@@ -89,9 +89,10 @@ function push(frame) {
   const n = buf.wall.length;
   if (n && wall < buf.wall[n - 1]) clearBuffer(); // the clock went back (a restart)
   const values = frameValues(frame);
+  // New columns first (padded to the rows before this frame), then the row.
+  for (const name of Object.keys(values)) column(name);
   buf.wall.push(wall);
   buf.t.push(Number.isFinite(t) ? t : null);
-  for (const name of Object.keys(values)) column(name);
   for (const [name, c] of buf.cols) c.push(name in values ? values[name] : null);
   // Drop what is older than the buffer, in batches (shift() per frame is O(n)).
   const cut = buf.wall[buf.wall.length - 1] - BUFFER_S;

@@ -18,6 +18,7 @@ const TERMINAL = new Set(["done", "cancelled", "interrupted", "failed"]);
 let mission = null;
 let plan = null;
 let stage = "";
+let planningNow = false;
 
 function startedAt(m) {
   const t = m.results.map((r) => (r.started_at ? Date.parse(r.started_at) : NaN)).filter(Number.isFinite);
@@ -84,7 +85,8 @@ function render() {
     if (between && plan.progress.carriage_target_m !== null && plan.progress.carriage_target_m !== undefined) {
       what += ` to ${plan.progress.carriage_target_m.toFixed(2)} m`;
     }
-    if ((!phase || phase === "wait") && stage) what += ` — stage ${stage}`;
+    if ((!phase || phase === "wait") && planningNow) what += " — planning the path (the arm holds)";
+    else if ((!phase || phase === "wait") && stage) what += ` — stage ${stage}`;
     const where = pt && !between ? `point #${i + 1} (${pt.wall}, u ${pt.u_m.toFixed(2)} m, v ${pt.v_m.toFixed(2)} m): ` : between ? "" : "";
     setText(point, `${where}${what}`);
     setAttr(point, "data-point", pt && !between ? String(i) : "");
@@ -117,11 +119,9 @@ export function showMissionPlan(id, p) {
 
 /** Per frame (at most 10 Hz): the controller's stage, and the ETA ticks. */
 export function updateProgressFrame(frame) {
-  const s = F.stage(frame);
-  if (s !== stage || mission) {
-    stage = s;
-    if (mission && !TERMINAL.has(mission.state)) render();
-  }
+  stage = F.stage(frame);
+  planningNow = F.planning(frame) !== null;
+  if (mission && !TERMINAL.has(mission.state)) render();
 }
 
 export function initProgress() {
