@@ -2,9 +2,10 @@
 //
 // Escape is never taken by a text field: the listener is on window in the capture
 // phase, so it runs before any field, select or dialog sees the key, and it does not
-// depend on where the focus is. Space is STOP everywhere except while typing in a text
-// field, a select or a text area (there it types a space or opens the list); on a
-// focused button it stops instead of pressing the button.
+// depend on where the focus is. Space is STOP everywhere except in the controls that use
+// it themselves: a text field or area (it types a space), a select (it opens the list), a
+// checkbox or radio button (it ticks it); on a focused button it stops instead of
+// pressing the button (Enter still presses it).
 //
 // Who can press them: anyone logged in with the console token, with or without the
 // control lease (the same rule as the buttons: observers cannot command the arm). The
@@ -21,7 +22,8 @@ export const STOP_KEYS = {
   stop: { key: " ", aria: "Space", label: "Space" },
 };
 
-const TYPING = new Set(["text", "search", "password", "email", "url", "tel", "number"]);
+// Inputs that use Space themselves: typing, and ticking a box or a radio button.
+const TYPING = new Set(["text", "search", "password", "email", "url", "tel", "number", "checkbox", "radio"]);
 
 /** Does `target` take a Space for itself (typing, a select's list)? */
 function takesSpace(target) {
