@@ -210,23 +210,6 @@ def test_joint_bars_match_the_state(page: Page, console: Console) -> None:
     ensure_idle(console)
 
 
-def test_a_shut_down_servo_shows_in_its_joint_cell(page: Page, console: Console) -> None:
-    ensure_idle(console)
-    open_console(page, console)
-    expect(page.locator(".joint")).to_have_count(6, timeout=10_000)
-    console.inject_fault("overload", servo=2).raise_for_status()  # J2 slave
-    wait_for(lambda: console.state()["servos"][2]["torque_limit"] <= 0, 10, "the shutdown")
-    cell = page.locator('.servo-cell[data-servo="J2 slave"]')
-    expect(cell).to_have_attribute("data-state", "shutdown", timeout=5000)
-    expect(cell.locator(".tl-state")).to_have_text("shut down (limit 0)")
-    expect(page.locator('.servo-cell[data-servo="J2 master"]')).not_to_have_attribute(
-        "data-state", "shutdown"
-    )
-    shot(page, "joints-shutdown")
-    ensure_idle(console)  # recovers the servo and resumes
-    expect(cell).not_to_have_attribute("data-state", "shutdown", timeout=10_000)
-
-
 # --- 3. plots ------------------------------------------------------------------------------------
 
 
@@ -254,7 +237,8 @@ def test_plots_read_hover_link_pause_zoom_and_export_60_s(page: Page, console: C
     page.add_init_script(WATCH_FRAMES)
     open_console(page, console)
     # Something that moves: a setpoint (the error and the torques change).
-    console.api("POST", "/api/setpoint", REACHABLE_2, lease=True).raise_for_status()
+    r = console.api("POST", "/api/setpoint", REACHABLE_2, lease=True)
+    assert r.status_code == 202, r.text
     page.wait_for_function(
         "() => { const u = window.roboshipPlots.charts.xyz.u;"
         " return u.data[1].filter((v) => v !== null).length > 60; }"
@@ -518,3 +502,25 @@ def test_a_tablet_gets_44_px_command_buttons_and_no_sideways_scroll(
         )
     shot(page, "tablet-1024", full_page=False)
     assert page.console_errors == []  # type: ignore[attr-defined]
+
+
+# --- 2 again: a servo that shut down (last: it leaves the arm where it sagged) ---------------
+
+
+def test_a_shut_down_servo_shows_in_its_joint_cell(page: Page, console: Console) -> None:
+    """Last in the file: J2 limp, the arm sags (into the robot body at times), and the
+    poses the other tests start from would be the sagged one."""
+    ensure_idle(console)
+    open_console(page, console)
+    expect(page.locator(".joint")).to_have_count(6, timeout=10_000)
+    console.inject_fault("overload", servo=2).raise_for_status()  # J2 slave
+    wait_for(lambda: console.state()["servos"][2]["torque_limit"] <= 0, 10, "the shutdown")
+    cell = page.locator('.servo-cell[data-servo="J2 slave"]')
+    expect(cell).to_have_attribute("data-state", "shutdown", timeout=5000)
+    expect(cell.locator(".tl-state")).to_have_text("shut down (limit 0)")
+    expect(page.locator('.servo-cell[data-servo="J2 master"]')).not_to_have_attribute(
+        "data-state", "shutdown"
+    )
+    shot(page, "joints-shutdown")
+    ensure_idle(console)  # recovers the servo and resumes
+    expect(cell).not_to_have_attribute("data-state", "shutdown", timeout=10_000)

@@ -179,7 +179,7 @@ async function refreshList() {
     renderList(missions);
     // A mission started elsewhere (the CLI, another page) shows its progress here too,
     // as long as the operator has not picked one.
-    const running = missions.find((m) => m.state === "running");
+    const running = missions.find((m) => m.state === "running" || m.state === "pending");
     if (!selectedId && running) select(running.id);
   } catch {
     /* shown by the connection state */
