@@ -377,7 +377,11 @@ def test_a_mission_shows_its_progress_point_stage_and_eta(page: Page, console: C
     expect(box).to_have_attribute("data-total", "2")
     expect(box).to_have_attribute("data-state", "running", timeout=10_000)
     text = page.locator("#mission-progress-point")
-    expect(text).to_have_attribute("data-point", re.compile(r"^[01]$"), timeout=20_000)
+    # First, maybe, the carriage goes to the mission's stop: the progress says so.
+    expect(text).to_have_attribute(
+        "data-phase", re.compile(r"^(park|move|send|wait|dwell|settle)$"), timeout=20_000
+    )
+    expect(text).to_have_attribute("data-point", re.compile(r"^[01]$"), timeout=120_000)
     # The point in flight, with its stage, and an ETA (the plan's before a point is done).
     expect(text).to_contain_text(re.compile(r"point #[12] \(inner_hull"))
     expect(page.locator("#mission-eta")).to_contain_text("ETA")

@@ -77,9 +77,9 @@ export function initKeys() {
   }
   // A click in the 3D view gives its (cross-origin) document the keyboard: take it back
   // when the pointer leaves the view, so that the stop keys work again.
-  for (const frame of document.querySelectorAll("iframe")) {
-    frame.addEventListener("mouseleave", () => {
-      if (document.activeElement === frame) frame.blur();
+  for (const view of document.querySelectorAll("iframe")) {
+    view.addEventListener("mouseleave", () => {
+      if (document.activeElement === view) view.blur();
     });
   }
   window.addEventListener("keydown", onKeyDown, { capture: true });
