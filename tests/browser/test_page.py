@@ -142,7 +142,8 @@ def lit_pixels(page: Page, selector: str) -> int:
     """Pixels of a canvas that are not transparent (something was drawn)."""
     count: int = page.evaluate(
         """(sel) => {
-            const c = document.querySelector(sel);
+            const e = document.querySelector(sel);
+            const c = e.tagName === 'CANVAS' ? e : e.querySelector('canvas');
             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let n = 0;
             for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++;
@@ -545,7 +546,7 @@ def test_a_proposal_from_the_3d_view_is_confirmed_on_the_page(page: Page, consol
     assert script_errors(page) == []
 
 
-@pytest.mark.parametrize(("width", "height"), [(1920, 1080), (1366, 768)])
+@pytest.mark.parametrize(("width", "height"), [(1920, 1080), (1366, 768), (1024, 768)])
 def test_layout_keeps_the_estop_in_view(
     page: Page, console: Console, width: int, height: int
 ) -> None:

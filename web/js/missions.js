@@ -6,6 +6,7 @@ import { api, applyPermission, command, el, num, withBusy } from "./app.js";
 import { notify } from "./messages.js";
 import { showFindings } from "./results.js";
 import { formPoint, tank, wallOptions } from "./setpoint.js";
+import { showMission, showMissionPlan } from "./progress.js";
 import { renderStopPlan } from "./stops.js";
 
 const $ = (id) => document.getElementById(id);
@@ -175,7 +176,12 @@ function select(id) {
 
 async function refreshList() {
   try {
-    renderList(await api.get("/api/missions"));
+    const missions = await api.get("/api/missions");
+    renderList(missions);
+    // A mission started elsewhere (the CLI, another page) shows its progress here too,
+    // as long as the operator has not picked one.
+    const running = missions.find((m) => m.state === "running" || m.state === "pending");
+    if (!selectedId && running) select(running.id);
   } catch {
     /* shown by the connection state */
   }
@@ -188,6 +194,7 @@ async function refreshSelected() {
     const m = await api.get(`/api/missions/${encodeURIComponent(id)}`);
     if (id !== selectedId) return;
     renderDetail(m);
+    showMission(m);
     showFindings(m);
     refreshRunPlan(id);
     selectedTerminalSeen = TERMINAL.has(m.state);
@@ -195,6 +202,7 @@ async function refreshSelected() {
     if (err.status === 404) {
       selectedId = null;
       $("mission-detail").hidden = true;
+      showMission(null);
     }
   }
 }
@@ -202,7 +210,10 @@ async function refreshSelected() {
 async function refreshRunPlan(id) {
   try {
     const plan = await api.get(`/api/missions/${encodeURIComponent(id)}/plan`);
-    if (id === selectedId) renderStopPlan($("mission-run-plan"), plan);
+    if (id === selectedId) {
+      renderStopPlan($("mission-run-plan"), plan);
+      showMissionPlan(id, plan);
+    }
   } catch {
     renderStopPlan($("mission-run-plan"), null); // no carriage, or planned before a restart
   }
