@@ -407,6 +407,62 @@ def _parser() -> argparse.ArgumentParser:
         help="reachable: only IK-reachable points (default); uniform: over all walls, "
         "unfiltered (the console refuses what it cannot do, with the reason)",
     )
+    camp.add_argument(
+        "--arms",
+        type=int,
+        default=None,
+        help="run every point on N simulated arms (simulator seeds 0..N-1), the points "
+        "drawn from --seed alone (default: point k on the arm of seed 1000*SEED+k)",
+    )
+    camp.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="processes running the campaign's runs (default: the CPUs this process may "
+        "use; 1: in this process)",
+    )
+    camp.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run on a Dask distributed cluster (tcp://HOST:8786; 'local': a LocalCluster "
+        "of --jobs workers started here). Needs pip install 'roboship[cluster]' here and on "
+        "every worker",
+    )
+    camp.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="stream every run's record to FILE (JSON lines) as it finishes",
+    )
+    camp.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --out: keep the runs already in FILE (by the hash of their inputs) and "
+        "run only the others (failed ones again)",
+    )
+    camp.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="repeatable; run the product of the values, one row per combination. KEY: a "
+        "field of PUT /api/gains (free.k_t_n_m, compliant.damping_nm_s_rad, "
+        "torque_limit_nm, integral_enabled, mode, ...; a vector takes one value for all "
+        "joints or a|b|c|d|e|f), scale (the seed tables' factor) or rate_hz",
+    )
+    camp.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help="control rate of the runs [Hz] (default 100, the console's; 10 to <1000)",
+    )
+    camp.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress on stderr (default: a bar on a terminal, plain lines otherwise)",
+    )
     _add_controller_options(camp)
     return parser
 
@@ -613,14 +669,51 @@ def _stand(
 
 
 def _campaign(args: argparse.Namespace) -> int:
+    from server.campaign import SweepError, check_out, usable_cpus
     from server.simulate import compare_options, run_campaign
 
+    def refuse(message: str) -> int:
+        print(f"roboship campaign: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
     if args.n < 1:
-        print("roboship campaign: --n must be at least 1", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return refuse("--n must be at least 1")
     if args.dwell is not None and not (math.isfinite(args.dwell) and args.dwell >= 0.0):
-        print("roboship campaign: --dwell must be a time >= 0 s", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return refuse("--dwell must be a time >= 0 s")
+    if args.arms is not None and args.arms < 1:
+        return refuse("--arms must be at least 1")
+    if args.jobs is not None and args.jobs < 1:
+        return refuse("--jobs must be at least 1 (1: in this process)")
+    if args.rate_hz is not None and not (math.isfinite(args.rate_hz) and 10 <= args.rate_hz < 1000):
+        return refuse("--rate-hz must be a control rate in [10, 1000) Hz")
+    try:
+        check_out(args.out, args.resume)
+    except SweepError as exc:
+        return refuse(str(exc))
+    if args.mission or args.compare:
+        what = "--mission" if args.mission else "--compare"
+        given = [
+            name
+            for name, value in (
+                ("--arms", args.arms),
+                ("--scheduler", args.scheduler),
+                ("--out", args.out),
+                ("--sweep", args.sweep or None),
+            )
+            if value is not None
+        ]
+        if args.mission and args.jobs not in (None, 1):
+            given.append("--jobs")
+        if given:
+            return refuse(
+                f"{', '.join(given)} not with {what} "
+                + (
+                    "(a mission is one run: its points share the arm and its heat)"
+                    if args.mission
+                    else "(run the option sets one by one with --avoidance etc.)"
+                )
+            )
+    jobs = usable_cpus() if args.jobs is None else args.jobs
     common: dict[str, Any] = {
         "mode": args.mode,
         "integral": not args.no_integral,
@@ -633,33 +726,53 @@ def _campaign(args: argparse.Namespace) -> int:
         "ambient_c": args.ambient,
         "planner": args.planner,
         "draw": args.draw,
+        "rate_hz": args.rate_hz,
+        "progress": not args.no_progress,
     }
+    if not args.mission:
+        common["jobs"] = jobs
     if args.compare and args.carriage is not None:
-        print("roboship campaign: --carriage is not for --compare", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if args.compare:
-        compared = compare_options(args.n, args.seed, **common)
-        if args.json:
-            print(json.dumps(compared))
-        else:
-            _print_comparison(compared)
-        return 0
-    result = run_campaign(
-        args.n,
-        args.seed,
-        **common,
-        carriage=args.carriage,
-        avoidance=args.avoidance,
-        redundancy=args.redundancy,
-        load_sharing=args.load_sharing,
-    )
+        return refuse("--carriage is not for --compare")
+    try:
+        if args.sweep:
+            return _sweep(args, jobs)
+        if args.compare:
+            compared = compare_options(args.n, args.seed, **common)
+            if args.json:
+                print(json.dumps(compared))
+            else:
+                _print_comparison(compared)
+            return 0
+        result = run_campaign(
+            args.n,
+            args.seed,
+            **common,
+            carriage=args.carriage,
+            avoidance=args.avoidance,
+            redundancy=args.redundancy,
+            load_sharing=args.load_sharing,
+            **(
+                {}
+                if args.mission
+                else {
+                    "arms": args.arms,
+                    "scheduler": args.scheduler,
+                    "out": args.out,
+                    "resume": args.resume,
+                }
+            ),
+        )
+    except SweepError as exc:
+        return refuse(str(exc))
     if args.json:
         print(json.dumps(result))
     elif args.mission:
         _print_comparison({"n": args.n, "seed": args.seed, "options": {"mission": result}})
     else:
         print(
-            f"{result['n']} setpoints, mode {result['mode']}: reached "
+            f"{result['runs_total']} runs ({result['n']} setpoints"
+            + (f" x {result['arms']} arms" if result["arms"] else "")
+            + f"), mode {result['mode']}: reached "
             f"{result['reached_fraction']:.0%}, latched {result['latched_fraction']:.0%}; "
             f"time to margin median {result['median_time_to_margin_s']} s, worst "
             f"{result['worst_time_to_margin_s']} s; overloads {result['runs_with_overload']}, "
@@ -670,6 +783,114 @@ def _campaign(args: argparse.Namespace) -> int:
                 if result["stalls_by_cause"]
                 else ""
             )
+            + f"; refused {result['rejected']}; failed {result['failed']}"
+        )
+        for f in result["failed_tasks"]:
+            t = f["target"]
+            print(
+                f"  failed: {t['wall']} ({t['u_m']:.3f}, {t['v_m']:.3f}) arm {f['arm_seed']}: "
+                f"{f['error']}"
+            )
+    return 0
+
+
+def _sweep(args: argparse.Namespace, jobs: int) -> int:
+    """``campaign --sweep``: the product of the values, one summary per combination."""
+    from server.campaign import (
+        DEFAULT_RATE_HZ,
+        Task,
+        check_combinations,
+        combinations,
+        label_of,
+        parse_sweep,
+        point_campaigns,
+    )
+    from server.simulate import draw_campaign_points
+
+    sweep = parse_sweep(args.sweep)
+    combos = combinations(sweep)
+    base = Task(
+        mode=args.mode,
+        integral=not args.no_integral,
+        gravity=not args.no_gravity,
+        avoidance=args.avoidance,
+        redundancy=args.redundancy,
+        load_sharing=args.load_sharing,
+        duration_s=args.duration,
+        dwell_s=args.dwell,
+        tank_path=args.tank,
+        initial_temperature_c=args.initial_temperature,
+        ambient_c=args.ambient,
+        seed=args.seed,
+        carriage=args.carriage,
+        rate_hz=DEFAULT_RATE_HZ if args.rate_hz is None else args.rate_hz,
+    )
+    check_combinations(base, combos, args.planner)  # a bad value: refused before the draw
+    drawn = draw_campaign_points(
+        args.n, args.seed, draw=args.draw, tank_path=args.tank, carriage=args.carriage
+    )
+    results = point_campaigns(
+        drawn,
+        base,
+        n=args.n,
+        draw=args.draw,
+        planner=args.planner,
+        combos=combos,
+        arms=args.arms,
+        jobs=jobs,
+        scheduler=args.scheduler,
+        out=args.out,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    keys = [k for k, _ in sweep]
+    if args.json:
+        dropped = ("runs", "rejected_targets")
+        print(
+            json.dumps(
+                {
+                    "n": args.n,
+                    "seed": args.seed,
+                    "arms": args.arms,
+                    "sweep": {k: [v for kk, vv in sweep if kk == k for v in vv] for k in keys},
+                    "combinations": [
+                        {
+                            "values": {
+                                k: list(v) if isinstance(v, tuple) else v
+                                for k, v in r["values"].items()
+                            },
+                            **{k: v for k, v in r["summary"].items() if k not in dropped},
+                        }
+                        for r in results
+                    ],
+                }
+            )
+        )
+        return 0
+    labels = [label_of(r["values"]) for r in results]
+    width = max(len("combination"), *(len(x) for x in labels)) + 2
+    first = results[0]["summary"]
+    print(
+        f"{first['runs_total']} runs per combination ({args.n} setpoints"
+        + (f" x {args.arms} arms" if args.arms else "")
+        + f", seed {args.seed}), {len(results)} combinations:"
+    )
+    print(
+        f"{'combination':<{width}}{'reached':>8}{'latched':>8}{'median s':>9}{'worst s':>8}"
+        f"{'stalled':>8}{'refused':>8}{'overload':>9}{'overheat':>9}{'collide':>8}"
+        f"{'failed':>7}"
+    )
+    for label, r in zip(labels, results, strict=True):
+        s = r["summary"]
+
+        def num(value: Any) -> str:
+            return "-" if value is None else f"{value:.2f}"
+
+        print(
+            f"{label:<{width}}{s['reached_fraction']:>8.0%}{s['latched_fraction']:>8.0%}"
+            f"{num(s['median_time_to_margin_s']):>9}{num(s['worst_time_to_margin_s']):>8}"
+            f"{s['stalled']:>8}{s['rejected']:>8}{s['runs_with_overload']:>9}"
+            f"{s['runs_with_overheat']:>9}{s['runs_with_collision']:>8}{s['failed']:>7}"
         )
     return 0
 

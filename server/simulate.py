@@ -33,6 +33,7 @@ from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
 from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
 from server.mission_stops import plan_info
 from server.planning import Planner, default_enabled
+from server.progress import Progress
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -455,6 +456,32 @@ def draw_uniform_points(n: int, seed: int, *, tank: Tank) -> list[tuple[str, flo
 DRAWS = ("reachable", "uniform")
 
 
+def _draw(
+    n: int, seed: int, *, draw: str, tank: Tank, arm: ArmModel
+) -> list[tuple[str, float, float]]:
+    if draw == "uniform":
+        return draw_uniform_points(n, seed, tank=tank)
+    return [(t.wall, t.u_m, t.v_m) for t in draw_reachable_points(n, seed, tank=tank, arm=arm)]
+
+
+def draw_campaign_points(
+    n: int,
+    seed: int,
+    *,
+    draw: str = "reachable",
+    tank_path: str | Path | None = None,
+    carriage: float | str | None = None,
+) -> list[tuple[str, float, float]]:
+    """The ``(wall, u, v)`` points ``campaign`` draws from ``seed`` (``draw``: :data:`DRAWS`;
+    ``reachable`` from the carriage's position, the tank's for ``None`` and ``auto``)."""
+    if draw not in DRAWS:
+        raise InvalidTargetError(f"must be one of {', '.join(DRAWS)}", field="draw")
+    tank = load_tank(tank_path)
+    fixed_m = None if carriage is None or carriage == "auto" else float(carriage)
+    arm = ArmModel.load(T_world_base=tank.T_world_base(fixed_m))
+    return _draw(n, seed, draw=draw, tank=tank, arm=arm)
+
+
 def run_campaign(
     n: int,
     seed: int,
@@ -474,8 +501,22 @@ def run_campaign(
     planner: bool | None = None,
     draw: str = "reachable",
     carriage: float | str | None = None,
+    arms: int | None = None,
+    rate_hz: float | None = None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """``n`` wall points; aggregate figures.
+
+    Without ``mission`` each (point, arm) is one task of :mod:`server.campaign`, run on
+    ``jobs`` processes or the Dask ``scheduler``, streamed to ``out`` (JSONL; ``resume``
+    skips the tasks already there); ``arms``: every point on the simulated arms of seeds
+    ``0 .. arms-1`` (``None``: point ``k`` on the arm of seed ``1000 seed + k``, as
+    always). ``rate_hz``: the control rate (``None``: 100 Hz). ``progress``: done/total and
+    ETA on stderr.
 
     ``carriage``: the carriage position for every point [m] (``None``: the tank's
     default), or ``auto``: each point from the stop nearest it along the rail from which
@@ -524,15 +565,42 @@ def run_campaign(
     obstacles = (
         Obstacles.from_tank(tank, fixed_m) if gains.avoidance_enabled and not planning else None
     )
-    drawn: list[tuple[str, float, float]]
-    if draw == "uniform":
-        drawn = draw_uniform_points(n, seed, tank=tank)
-    else:
-        drawn = [(t.wall, t.u_m, t.v_m) for t in draw_reachable_points(n, seed, tank=tank, arm=arm)]
-    indexed: list[tuple[int, Target]] = []  # the index seeds the simulated arm of each point
-    stops: dict[int, float | None] = {}  # the carriage of each point
+    drawn = _draw(n, seed, draw=draw, tank=tank, arm=arm)
+    if not mission:
+        from server.campaign import DEFAULT_RATE_HZ, Task, point_campaigns
+
+        base = Task(
+            mode=mode,
+            integral=integral,
+            gravity=gravity,
+            avoidance=avoidance,
+            redundancy=redundancy,
+            load_sharing=load_sharing,
+            planner=planning,
+            duration_s=duration_s,
+            dwell_s=dwell_s,
+            tank_path=None if tank_path is None else str(tank_path),
+            initial_temperature_c=initial_temperature_c,
+            ambient_c=ambient_c,
+            seed=seed,
+            carriage=carriage,
+            rate_hz=DEFAULT_RATE_HZ if rate_hz is None else rate_hz,
+        )
+        return point_campaigns(
+            drawn,
+            base,
+            n=n,
+            draw=draw,
+            planner=planner,
+            arms=arms,
+            jobs=jobs,
+            scheduler=scheduler,
+            out=out,
+            resume=resume,
+            progress=progress,
+        )[0]["summary"]
     finder = StandFinder(arm, tank, seed=seed) if carriage == "auto" else None
-    if mission and finder is not None:
+    if finder is not None:
         return _campaign_by_stop(
             drawn,
             finder,
@@ -546,165 +614,39 @@ def run_campaign(
             dwell_s=30.0 if dwell_s is None else dwell_s,
             point_timeout_s=duration_s,
             sim=sim,
+            progress=progress,
         )
-    for k, (wall, u, v) in enumerate(drawn):
+    targets: list[Target] = []
+    for wall, u, v in drawn:
         try:
-            if finder is not None:
-                stand = finder.find(wall, u, v)
-                if stand.carriage_m is None:
-                    raise UnreachableTargetError(
-                        f"{wall} at u={u:.3f} m, v={v:.3f} m: no carriage stop along the "
-                        f"rail reaches it ({stand.reason})",
-                        residual_m=math.nan,
-                        residual_rad=math.nan,
-                    )
-                assert stand.target is not None
-                stops[k] = stand.carriage_m
-                indexed.append((k, replace(stand.target, plan=None)))
-            else:
-                target = wall_target(tank, arm, data, wall, u, v, obstacles=obstacles)
-                stops[k] = fixed_m
-                indexed.append((k, target))
+            targets.append(wall_target(tank, arm, data, wall, u, v, obstacles=obstacles))
         except (InvalidTargetError, UnreachableTargetError) as exc:
             rejected.append({"target": {"wall": wall, "u_m": u, "v_m": v}, "reason": str(exc)})
-    if mission:
-        mission_planner = Planner(arm, tank, seed=seed) if planning else None
-        try:
-            result = run_mission(
-                [t for _, t in indexed],
-                gains=gains,
-                tank=tank,
-                arm=arm,
-                dwell_s=30.0 if dwell_s is None else dwell_s,
-                point_timeout_s=duration_s,
-                seed=seed,
-                sim=sim,
-                planner=mission_planner,
-            )
-        finally:
-            if mission_planner is not None:
-                mission_planner.close()
-        return {
-            "n": n,
-            "seed": seed,
-            "draw": draw,
-            "planner": planning,
-            "rejected": len(rejected),
-            "rejected_targets": rejected,
-            **result,
-        }
-    runs = []
-    for k, target in indexed:
-        scenario = Scenario(
-            wall=target.wall,
-            u_m=target.u_m,
-            v_m=target.v_m,
-            mode=mode,
-            duration_s=duration_s + (dwell_s or 0.0),
-            settle_s=3.0 if dwell_s is None else dwell_s,
-            seed=seed * 1000 + k,
+    mission_planner = Planner(arm, tank, seed=seed) if planning else None
+    try:
+        result = run_mission(
+            targets,
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=30.0 if dwell_s is None else dwell_s,
+            point_timeout_s=duration_s,
+            seed=seed,
             sim=sim,
-            planner=planning,
-            carriage_m=stops[k],
+            planner=mission_planner,
+            progress=progress,
         )
-        stop_m = stops[k]
-        mounted = arm if finder is None or stop_m is None else finder.stop(stop_m).arm
-        try:
-            run = run_scenario(scenario, gains=gains, prepared=(tank, mounted, target))
-            run["carriage_m"] = tank.carriage.position_m if stops[k] is None else stops[k]
-            runs.append(run)
-        except UnreachableTargetError as exc:  # no collision-free plan: refused
-            rejected.append(
-                {
-                    "target": {"wall": target.wall, "u_m": target.u_m, "v_m": target.v_m},
-                    "reason": str(exc),
-                }
-            )
-    accepted = len(runs)
-    times = [r["time_to_margin_s"] for r in runs if r["time_to_margin_s"] is not None]
-    plan_times = [r["plan_time_s"] for r in runs if r["plan_time_s"] is not None]
-    overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
-    overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
-    clearances = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
-    stalls: dict[str, int] = {}
-    for r in runs:
-        if r["stalled"] is not None:
-            stalls[r["stalled"]["cause"]] = stalls.get(r["stalled"]["cause"], 0) + 1
-    refusals: dict[str, int] = {}
-    for rej in rejected:
-        key = _refusal_kind(rej["reason"])
-        refusals[key] = refusals.get(key, 0) + 1
-    within = sum(bool(r["latch_within_small_stroke"]) for r in runs)
+    finally:
+        if mission_planner is not None:
+            mission_planner.close()
     return {
-        "mode": mode,
         "n": n,
         "seed": seed,
         "draw": draw,
-        "carriage": carriage,
-        "carriage_stops_m": sorted({r["carriage_m"] for r in runs}),
         "planner": planning,
-        "integral": integral,
-        "gravity_compensation": gravity,
-        **options_of(gains),
-        "accepted": accepted,
-        "reached_fraction": round(sum(r["reached"] for r in runs) / n, 3),
-        "latched_fraction": round(sum(r["latched"] for r in runs) / n, 3),
-        "clean_fraction": round(sum(r["reached"] and not r["collisions"] for r in runs) / n, 3),
-        "reached_of_accepted": None
-        if not accepted
-        else round(sum(r["reached"] for r in runs) / accepted, 3),
-        "latched_within_small_stroke_of_accepted": None
-        if not accepted
-        else round(within / accepted, 3),
         "rejected": len(rejected),
-        "refusals_by_reason": dict(sorted(refusals.items())),
-        "stalled": sum(stalls.values()),
-        "stalls_by_cause": dict(sorted(stalls.items())),
-        "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
-        "worst_time_to_margin_s": None
-        if not times or len(times) < accepted
-        else round(max(times), 3),
-        "median_plan_time_s": None if not plan_times else round(float(np.median(plan_times)), 4),
-        "max_plan_time_s": None if not plan_times else round(max(plan_times), 4),
-        "runs_with_overload": overloads,
-        "runs_with_overheat": overheats,
-        "runs_with_j2_overheat": sum(_j2_overheated(r["faults"]) for r in runs),
-        "runs_with_collision": sum(bool(r["collisions"]) for r in runs),
-        "runs_replanned": sum(bool(r["replans"]) for r in runs),
-        "j2_mean_abs_torque_nm": round(
-            float(np.mean([r["mean_abs_torque_nm"][1] for r in runs])) if runs else 0.0, 3
-        ),
-        "j2_max_temperature_c": max(
-            (max(r["max_temperature_c"][1:3]) for r in runs), default=math.nan
-        ),
-        "min_clearance_m": None if not clearances else min(clearances),
-        "runs_via_waypoints": sum(r["waypoints"] > 0 for r in runs),
-        "runs": [
-            {
-                k: r[k]
-                for k in (
-                    "target",
-                    "carriage_m",
-                    "reached",
-                    "time_to_margin_s",
-                    "stalled",
-                    "latched",
-                    "latch_within_small_stroke",
-                    "final_position_error_m",
-                    "faults",
-                    "collisions",
-                    "waypoints",
-                    "min_clearance_m",
-                    "mean_abs_torque_nm",
-                    "planned",
-                    "plan_time_s",
-                    "planned_min_clearance_m",
-                    "replans",
-                )
-            }
-            for r in runs
-        ],
         "rejected_targets": rejected,
+        **result,
     }
 
 
@@ -766,6 +708,7 @@ def _campaign_by_stop(
     dwell_s: float,
     point_timeout_s: float,
     sim: SimConfig,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """``campaign --mission --carriage auto``: the drawn points by carriage stop, then one
     mission over those some stop reaches, stop by stop."""
@@ -817,6 +760,7 @@ def _campaign_by_stop(
             sim=sim,
             planner=mission_planner,
             by_stop=kept_plan,
+            progress=progress,
         )
     finally:
         if mission_planner is not None:
@@ -849,6 +793,7 @@ def run_mission(
     carriage_m: float | None = None,
     planner: Planner | None = None,
     by_stop: StopPlan | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Visit ``targets`` in order in one lock-step run with the console's own mission
     runner (:class:`server.mission_run.MissionRun`): send the setpoint, wait for the latch
@@ -858,6 +803,8 @@ def run_mission(
     ``by_stop``: the targets' plan by carriage stop (:func:`controller.stand.plan_stops`;
     ``targets`` then resolved each at its stop, ``arm`` mounted at ``by_stop.start_m``):
     visited stop by stop, the arm parked and the simulated carriage moved between stops.
+
+    ``progress``: points done/total and an ETA on stderr (:class:`server.progress.Progress`).
 
     The mission ends early if the loop refuses a point (a servo at its limit) or stops
     (a servo shut down: an overheat or an overload puts it in a protective stop).
@@ -911,8 +858,10 @@ def run_mission(
     budget_s = len(targets) * (point_timeout_s + dwell_s + run.settle_s + 1.0)
     if by_stop is not None:  # each move: the park, the travel, the margin
         budget_s += by_stop.travel_m / SIM_CARRIAGE_SPEED_M_S + by_stop.moves * 60.0
+    shown = Progress("mission", len(targets), enabled=progress)
     loop.open_lockstep()
     try:
+        shown.__enter__()
         t0 = clock.now()
         for k in range(math.ceil(budget_s / period_s)):
             snap = loop.tick_once()
@@ -930,11 +879,16 @@ def run_mission(
                 loop.submit(command)
             for outcome in run.take_results():
                 outcomes[outcome.index] = outcome
+                shown.advance(
+                    failed=int(outcome.outcome is not Outcome.REACHED),
+                    stage=f"point {outcome.index + 1} {outcome.outcome.value}",
+                )
             if run.done:
                 loop.tick_once()  # the last command (clear the setpoint)
                 break
             clock.sleep_until(t0 + (k + 1) * period_s)
     finally:
+        shown.__exit__(None, None, None)
         loop.close_lockstep()
     faults = watch.faults
     visited = [outcomes[i] for i in sorted(outcomes)]

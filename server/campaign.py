@@ -1,0 +1,784 @@
+"""Campaigns at scale: one run is one task; the campaign is a map over tasks and a
+reduce into the summary ``campaign`` has always printed.
+
+A :class:`Task` is every input of one run (mode, options, gains overrides, the arm's
+simulator seed, the wall point, the carriage). :func:`run_task` is a pure function of
+it: it loads the world, resolves the setpoint and runs it with
+:func:`server.simulate.run_scenario`; the result is the same for the same task on any
+process or machine (the planner's *wall-clock* planning times excepted, which are
+measurements). :func:`execute` wraps it so that a task that raises comes back as a
+``failed`` record with its traceback's last line, and the campaign goes on.
+
+:func:`run_tasks` maps the tasks
+
+* in this process (``jobs=1``),
+* on a process pool (``jobs=N``; forkserver workers, SIGINT left to the parent),
+* or on a Dask distributed cluster (``scheduler=ADDRESS``, ``local`` for a
+  :class:`distributed.LocalCluster` of ``jobs`` workers started here),
+
+streams each result as one JSON line to ``out`` as it finishes (``resume``: the tasks
+already there, by the hash of their inputs, are not run again) and returns the results
+in task order, whatever the order they finished in.
+
+``--sweep KEY=V1,V2`` (:func:`parse_sweep`): keys are the gains' fields as ``PUT
+/api/gains`` takes them (``free.k_t_n_m``, ``compliant.damping_nm_s_rad``,
+``torque_limit_nm``, ``integral_enabled``, ``mode`` …), plus ``scale`` (the seed mode's
+Tables 1–2 factor: springs and integral × scale, damping × scale / 10, as the scale table
+of docs/controller.md) and ``rate_hz`` (the control rate).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import signal
+import traceback
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.avoidance import Obstacles
+from controller.errors import InvalidTargetError, UnreachableTargetError
+from controller.impedance import Gains, gains_for, seed_gains
+from controller.model import ArmModel
+from controller.stand import StandFinder
+from controller.tank import Tank, load_tank
+from controller.target import Target, wall_target
+from hardware.sim import SimConfig
+from server.progress import Progress
+
+#: The control rate of a campaign run unless told [Hz] (``Scenario.period_s`` 0.01 s).
+DEFAULT_RATE_HZ = 100.0
+#: The control rates the console accepts [Hz] (``Settings.period_s`` in (0.001, 0.1] s).
+RATE_HZ_RANGE = (10.0, 1000.0)
+#: Bumped when a task's meaning changes, so that ``--resume`` does not reuse old results.
+TASK_VERSION = 1
+
+_STAGES = ("free", "compliant")
+_STAGE_FIELDS = {
+    "k_t_n_m": "scalar",
+    "k_o_nm_rad": "scalar",
+    "damping_nm_s_rad": "vector",
+    "integral": "vector",
+}
+_TOP_FIELDS = {
+    "mode": "mode",
+    "integral_enabled": "bool",
+    "gravity_compensation": "bool",
+    "torque_limit_nm": "vector",
+}
+#: Every ``--sweep`` key, with the kind of value it takes.
+SWEEP_KEYS: dict[str, str] = {
+    **_TOP_FIELDS,
+    **{f"{s}.{f}": kind for s in _STAGES for f, kind in _STAGE_FIELDS.items()},
+    "scale": "positive",
+    "rate_hz": "rate",
+}
+_N_JOINTS = 6
+
+
+class SweepError(ValueError):
+    """A ``--sweep`` that cannot be run; the message says what to change."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Task:
+    """Every input of one campaign run (JSON-able; its hash is its key).
+
+    Attributes:
+        mode: ``seed`` or ``improved``.
+        integral: Integral action on.
+        gravity: Gravity compensation on.
+        avoidance: Obstacle avoidance (``None``: the mode's default).
+        redundancy: Null-space task (``None``: the mode's default).
+        load_sharing: Load sharing (``None``: the mode's default).
+        planner: Global planning on.
+        duration_s: Longest simulated time to the latch [s].
+        dwell_s: Time latched (``None``: 3 s of settling) [s].
+        rate_hz: Control rate [Hz].
+        tank_path: Tank file (``None``: the packaged compartment).
+        initial_temperature_c: Servo temperature at start [°C] (``None``: the ambient).
+        ambient_c: Tank air temperature [°C] (``None``: the simulator's).
+        gains: Overrides of the gains, ``(key, value)`` with the keys of ``PUT
+            /api/gains`` (``free.k_t_n_m``; a vector as six values).
+        scale: The seed mode's table factor (``None``: ``SEED_SCALE``).
+        seed: The campaign's seed (the draw of the points, the carriage stop finder).
+        arm_seed: The simulated arm's seed (its deviations from the URDF, the planner).
+        wall: Wall name.
+        u_m: Wall coordinate [m].
+        v_m: Wall coordinate [m].
+        carriage: Carriage position [m], ``None`` (the tank's) or ``auto``.
+    """
+
+    mode: str = "improved"
+    integral: bool = True
+    gravity: bool = True
+    avoidance: bool | None = None
+    redundancy: bool | None = None
+    load_sharing: bool | None = None
+    planner: bool = True
+    duration_s: float = 30.0
+    dwell_s: float | None = None
+    rate_hz: float = DEFAULT_RATE_HZ
+    tank_path: str | None = None
+    initial_temperature_c: float | None = None
+    ambient_c: float | None = None
+    gains: tuple[tuple[str, Any], ...] = ()
+    scale: float | None = None
+    seed: int = 0
+    arm_seed: int = 0
+    wall: str = ""
+    u_m: float = math.nan
+    v_m: float = math.nan
+    carriage: float | str | None = None
+
+    def inputs(self) -> dict[str, Any]:
+        """The task as JSON (what its key hashes)."""
+        out = asdict(self)
+        out["gains"] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in self.gains]
+        return out
+
+    def key(self) -> str:
+        """The hash of the task's inputs (``--resume`` skips the keys in ``--out``)."""
+        text = json.dumps(
+            {"version": TASK_VERSION, **self.inputs()}, sort_keys=True, allow_nan=True
+        )
+        return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+# -- gains ------------------------------------------------------------------------------
+
+
+def task_gains(task: Task) -> Gains:
+    """The gains of ``task``: the mode's (``scale``: the seed tables scaled), then the
+    overrides, validated as ``PUT /api/gains`` validates its body."""
+    if task.scale is not None:
+        if task.mode != "seed":
+            raise SweepError(
+                "scale multiplies the seed mode's Tables 1-2: use it with --mode seed "
+                "(or --sweep mode=seed)"
+            )
+        s = float(task.scale)
+        base = seed_gains(
+            integral=task.integral,
+            gravity=task.gravity,
+            scale={"spring": s, "integral": s, "damping": s / 10.0},
+            avoidance=bool(task.avoidance),
+            redundancy=bool(task.redundancy),
+            load_sharing=bool(task.load_sharing),
+        )
+    else:
+        base = gains_for(
+            task.mode,
+            integral=task.integral,
+            gravity=task.gravity,
+            avoidance=task.avoidance,
+            redundancy=task.redundancy,
+            load_sharing=task.load_sharing,
+        )
+    if not task.gains:
+        return base
+    from pydantic import ValidationError
+
+    from server.gains_body import gains_from_model, gains_model
+    from server.schemas import GainsModel
+
+    body = gains_model(base).model_dump()
+    for key, value in task.gains:
+        where = body
+        *parents, name = key.split(".")
+        for part in parents:
+            where = where[part]
+        where[name] = list(value) if isinstance(value, tuple) else value
+    try:
+        model = GainsModel.model_validate(body)
+    except ValidationError as exc:
+        errors = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
+        )
+        values = ", ".join(f"{k}={_format_value(v)}" for k, v in task.gains)
+        raise SweepError(
+            f"gains {values} refused as PUT /api/gains refuses them: {errors}"
+        ) from None
+    return gains_from_model(base, model)
+
+
+# -- one run ----------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=8)
+def _world(tank_path: str | None, carriage_m: float | None) -> tuple[Tank, ArmModel, Obstacles]:
+    """The tank, the arm mounted at ``carriage_m`` and the obstacles, loaded once per
+    process (read-only for a run: the serial campaign always shared them)."""
+    tank = load_tank(tank_path)
+    arm = ArmModel.load(T_world_base=tank.T_world_base(carriage_m))
+    return tank, arm, Obstacles.from_tank(tank, carriage_m)
+
+
+def _target(task: Task) -> tuple[Tank, ArmModel, Target, float | None]:
+    """The setpoint of ``task`` (raises the typed refusals) and the arm it runs on."""
+    fixed_m = None if task.carriage is None or task.carriage == "auto" else float(task.carriage)
+    tank, arm, obstacles = _world(task.tank_path, fixed_m)
+    if task.carriage == "auto":
+        # A finder of its own: nothing it caches is shared with another task.
+        finder = StandFinder(arm, tank, seed=task.seed)
+        stand = finder.find(task.wall, task.u_m, task.v_m)
+        if stand.carriage_m is None:
+            raise UnreachableTargetError(
+                f"{task.wall} at u={task.u_m:.3f} m, v={task.v_m:.3f} m: no carriage stop "
+                f"along the rail reaches it ({stand.reason})",
+                residual_m=math.nan,
+                residual_rad=math.nan,
+            )
+        assert stand.target is not None
+        return (
+            tank,
+            finder.stop(stand.carriage_m).arm,
+            replace(stand.target, plan=None),
+            (stand.carriage_m),
+        )
+    gains = task_gains(task)
+    # Without the planner the avoiding console refuses setpoints reachable only through
+    # a collision in the poses it tries; with it, the goal branches and the path decide.
+    avoid = obstacles if gains.avoidance_enabled and not task.planner else None
+    target = wall_target(
+        tank, arm, arm.create_data(), task.wall, task.u_m, task.v_m, obstacles=avoid
+    )
+    return tank, arm, target, fixed_m
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """Run one task: ``{"status": "ok", "run": <the run's record>}`` or ``{"status":
+    "refused", "reason": ...}`` (the console would not take the setpoint). Raises what
+    the run raises."""
+    from server.simulate import Scenario, run_scenario
+
+    gains = task_gains(task)
+    try:
+        tank, arm, target, carriage_m = _target(task)
+    except (InvalidTargetError, UnreachableTargetError) as exc:
+        return {"status": "refused", "reason": str(exc)}
+    sim = SimConfig(initial_temperature_c=task.initial_temperature_c)
+    if task.ambient_c is not None:
+        sim = replace(sim, ambient_c=task.ambient_c)
+    scenario = Scenario(
+        wall=target.wall,
+        u_m=target.u_m,
+        v_m=target.v_m,
+        mode=task.mode,
+        duration_s=task.duration_s + (task.dwell_s or 0.0),
+        settle_s=3.0 if task.dwell_s is None else task.dwell_s,
+        period_s=1.0 / task.rate_hz,
+        seed=task.arm_seed,
+        sim=sim,
+        planner=task.planner,
+        carriage_m=carriage_m,
+    )
+    try:
+        run = run_scenario(scenario, gains=gains, prepared=(tank, arm, target))
+    except UnreachableTargetError as exc:  # no collision-free plan: refused
+        return {"status": "refused", "reason": str(exc)}
+    run["carriage_m"] = tank.carriage.position_m if carriage_m is None else carriage_m
+    return {"status": "ok", "run": run}
+
+
+def execute(task: Task) -> dict[str, Any]:
+    """:func:`run_task`, with an exception recorded as a ``failed`` result (the last
+    line of its traceback, and where it was raised) instead of raised."""
+    try:
+        return run_task(task)
+    except Exception as exc:
+        frames = traceback.extract_tb(exc.__traceback__)
+        where = f"{frames[-1].filename}:{frames[-1].lineno} in {frames[-1].name}" if frames else ""
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return {"status": "failed", "error": last, "where": where}
+
+
+def _execute_indexed(item: tuple[int, Task]) -> tuple[int, dict[str, Any]]:
+    return item[0], execute(item[1])
+
+
+def _worker_init() -> None:
+    # Ctrl-C goes to the whole foreground group: the parent decides (it stops the pool);
+    # a worker must not print a KeyboardInterrupt traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+# -- the map ----------------------------------------------------------------------------
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (``campaign --jobs``' default)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _serial(items: Sequence[tuple[int, Task]]) -> Iterator[tuple[int, dict[str, Any]]]:
+    for item in items:
+        yield _execute_indexed(item)
+
+
+def _pool(items: Sequence[tuple[int, Task]], jobs: int) -> Iterator[tuple[int, dict[str, Any]]]:
+    # forkserver: workers forked from a clean server that has imported the simulator
+    # once (no fork of this process and its threads, no re-import per worker).
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["server.campaign", "server.simulate"])
+    with context.Pool(min(jobs, len(items)), initializer=_worker_init) as pool:
+        yield from pool.imap_unordered(_execute_indexed, items, chunksize=1)
+
+
+def _dask(
+    items: Sequence[tuple[int, Task]], scheduler: str, jobs: int
+) -> Iterator[tuple[int, dict[str, Any]]]:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise SweepError(
+            "--scheduler needs Dask distributed: pip install 'roboship[cluster]' "
+            "(and the project installed on every worker)"
+        ) from None
+    cluster = None
+    if scheduler == "local":
+        cluster = LocalCluster(
+            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None
+        )
+        address: Any = cluster
+    else:
+        address = scheduler
+    try:
+        with Client(address, set_as_default=False) as client:
+            futures = {
+                client.submit(execute, task, key=f"roboship-task-{i}-{task.key()}", pure=False): i
+                for i, task in items
+            }
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def _read_out(path: Path) -> dict[str, dict[str, Any]]:
+    """The finished results in a ``--out`` file, by key (a line cut by a crash, and the
+    failed tasks, which are run again, left out)."""
+    done: dict[str, dict[str, Any]] = {}
+    with path.open() as lines:
+        for line in lines:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict) and record.get("status") in ("ok", "refused"):
+                done[str(record.get("key"))] = record
+    return done
+
+
+def _result_of(record: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in record.items() if k not in ("key", "index", "task")}
+
+
+def check_out(out: str | Path | None, resume: bool) -> None:
+    """Refuse an ``--out``/``--resume`` pair that would lose results or cannot work
+    (checked before anything runs)."""
+    if resume and out is None:
+        raise SweepError("--resume needs --out FILE (the file to resume)")
+    if out is None:
+        return
+    path = Path(out)
+    if path.is_dir():
+        raise SweepError(f"--out {path} is a directory: give a file")
+    if not resume and path.exists() and path.stat().st_size > 0:
+        raise SweepError(
+            f"--out {path} exists: add --resume to skip the tasks already there, or "
+            "give another file"
+        )
+    if not path.parent.is_dir():
+        raise SweepError(f"--out {path}: no directory {path.parent}")
+
+
+def run_tasks(
+    tasks: Sequence[Task],
+    *,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    label: str = "campaign",
+) -> list[dict[str, Any]]:
+    """Run ``tasks``; their results (:func:`execute`) in the order of ``tasks``.
+
+    Args:
+        tasks: The tasks.
+        jobs: Processes (1: this one); with ``scheduler="local"``, the workers.
+        scheduler: A Dask scheduler's address (``tcp://host:8786``), or ``local``.
+        out: JSONL file: one line per finished task (key, index, task, result), written
+            as it finishes. Must not exist unless ``resume``.
+        resume: Keep ``out``'s finished tasks (by key) and run only the others.
+        progress: Show done/total, failures and ETA on stderr (:class:`Progress`).
+        label: The progress lines' prefix.
+    """
+    if jobs < 1:
+        raise SweepError(f"jobs must be at least 1, got {jobs}")
+    check_out(out, resume)
+    results: dict[int, dict[str, Any]] = {}
+    keys = [t.key() for t in tasks]
+    path = None if out is None else Path(out)
+    if path is not None and resume and path.exists():
+        done = _read_out(path)
+        results = {i: _result_of(done[k]) for i, k in enumerate(keys) if k in done}
+    todo = [(i, t) for i, t in enumerate(tasks) if i not in results]
+    stream = None if path is None else path.open("a")
+    try:
+        with Progress(label, len(tasks), enabled=progress, done=len(results)) as shown:
+            if scheduler is not None:
+                mapped: Iterable[tuple[int, dict[str, Any]]] = _dask(todo, scheduler, jobs)
+            elif jobs == 1 or len(todo) <= 1:
+                mapped = _serial(todo)
+            else:
+                mapped = _pool(todo, jobs)
+            for i, result in mapped:
+                results[i] = result
+                if stream is not None:
+                    line = {"key": keys[i], "index": i, "task": tasks[i].inputs(), **result}
+                    stream.write(json.dumps(line) + "\n")
+                    stream.flush()
+                shown.advance(failed=int(result["status"] == "failed"))
+    finally:
+        if stream is not None:
+            stream.close()
+    return [results[i] for i in range(len(tasks))]
+
+
+# -- sweeps -----------------------------------------------------------------------------
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, tuple):
+        return "|".join(_format_value(v) for v in value)
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _number(text: str, key: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise SweepError(f"--sweep {key}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise SweepError(f"--sweep {key}: {text!r} is not a finite number")
+    return value
+
+
+def _value(key: str, kind: str, text: str) -> Any:
+    text = text.strip()
+    if kind == "mode":
+        if text not in ("seed", "improved"):
+            raise SweepError(f"--sweep mode: {text!r} must be seed or improved")
+        return text
+    if kind == "bool":
+        low = text.lower()
+        if low in ("true", "on", "1", "yes"):
+            return True
+        if low in ("false", "off", "0", "no"):
+            return False
+        raise SweepError(f"--sweep {key}: {text!r} must be true or false")
+    if kind == "vector":
+        parts = text.split("|")
+        if len(parts) == 1:
+            return (_number(parts[0], key),) * _N_JOINTS
+        if len(parts) != _N_JOINTS:
+            raise SweepError(
+                f"--sweep {key}: {text!r} must be one value for all joints or "
+                f"{_N_JOINTS} values a|b|c|d|e|f"
+            )
+        return tuple(_number(p, key) for p in parts)
+    value = _number(text, key)
+    if kind == "positive" and value <= 0.0:
+        raise SweepError(f"--sweep {key}: {text!r} must be > 0")
+    if kind == "rate":
+        lo, hi = RATE_HZ_RANGE
+        if not lo <= value < hi:
+            raise SweepError(
+                f"--sweep rate_hz: {text!r} must be a control rate in [{lo:g}, {hi:g}) Hz"
+            )
+    return value
+
+
+def parse_sweep(items: Sequence[str]) -> list[tuple[str, list[Any]]]:
+    """``--sweep KEY=V1,V2,...`` options as ``(key, values)``, in the order given.
+
+    Raises:
+        SweepError: an unknown key, a key given twice, a value of the wrong kind.
+    """
+    out: list[tuple[str, list[Any]]] = []
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not text.strip():
+            raise SweepError(f"--sweep {item!r}: write KEY=V1,V2,... (e.g. free.k_t_n_m=200,400)")
+        if key not in SWEEP_KEYS:
+            raise SweepError(
+                f"--sweep: unknown key {key!r}; the keys are the fields of PUT /api/gains "
+                f"plus scale and rate_hz: {', '.join(SWEEP_KEYS)}"
+            )
+        if any(k == key for k, _ in out):
+            raise SweepError(f"--sweep {key} is given twice: give all its values in one")
+        values = [_value(key, SWEEP_KEYS[key], v) for v in text.split(",")]
+        if len({json.dumps(v) for v in values}) != len(values):
+            raise SweepError(f"--sweep {key}: a value is given twice")
+        out.append((key, values))
+    return out
+
+
+def combinations(sweep: Sequence[tuple[str, list[Any]]]) -> list[dict[str, Any]]:
+    """The product of the sweep's values, the last key varying fastest (one empty
+    combination without a sweep)."""
+    keys = [k for k, _ in sweep]
+    return [
+        dict(zip(keys, values, strict=True)) for values in itertools.product(*(v for _, v in sweep))
+    ]
+
+
+def label_of(combination: dict[str, Any]) -> str:
+    """``free.k_t_n_m=200 scale=20``."""
+    return " ".join(f"{k}={_format_value(v)}" for k, v in combination.items())
+
+
+def apply_combination(task: Task, combination: dict[str, Any]) -> Task:
+    """``task`` with one sweep combination's values."""
+    changes: dict[str, Any] = {}
+    gains = dict(task.gains)
+    for key, value in combination.items():
+        if key == "mode":
+            changes["mode"] = value
+        elif key == "scale":
+            changes["scale"] = float(value)
+        elif key == "rate_hz":
+            changes["rate_hz"] = float(value)
+        else:
+            gains[key] = value
+    return replace(task, **changes, gains=tuple(gains.items()))
+
+
+# -- the campaign -----------------------------------------------------------------------
+
+
+def check_combinations(
+    base: Task, combos: Sequence[dict[str, Any]], planner: bool | None
+) -> list[tuple[Task, Gains]]:
+    """Each combination's task template and gains (``planner=None``: the mode's
+    default); raises :class:`SweepError` for the first one ``PUT /api/gains`` would
+    refuse, before anything runs."""
+    from server.planning import default_enabled
+
+    lo, hi = RATE_HZ_RANGE
+    if not lo <= base.rate_hz < hi:
+        raise SweepError(
+            f"rate_hz must be a control rate in [{lo:g}, {hi:g}) Hz, got {base.rate_hz:g}"
+        )
+    out = []
+    for combination in combos:
+        task = apply_combination(base, combination)
+        task = replace(task, planner=default_enabled(task.mode) if planner is None else planner)
+        out.append((task, task_gains(task)))
+    return out
+
+
+def point_campaigns(
+    drawn: Sequence[tuple[str, float, float]],
+    base: Task,
+    *,
+    n: int,
+    draw: str,
+    planner: bool | None,
+    combos: Sequence[dict[str, Any]] = ({},),
+    arms: int | None = None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> list[dict[str, Any]]:
+    """The campaign over the ``drawn`` points for each sweep combination: ``[{"values":
+    combination, "summary": <campaign summary>}]``, in the order of ``combos``.
+
+    Every combination's gains are built (and validated) before anything runs. Tasks:
+    combination × point × arm, in that order; ``arms=None`` runs point ``k`` on the arm
+    of seed ``1000 base.seed + k`` (the pairing ``campaign`` always had), ``arms=N`` every
+    point on the arms of seeds ``0 .. N-1``. ``planner=None``: each combination's mode's
+    default."""
+
+    if arms is not None and arms < 1:
+        raise SweepError(f"arms must be at least 1, got {arms}")
+    lo, hi = RATE_HZ_RANGE
+    if not lo <= base.rate_hz < hi:
+        raise SweepError(
+            f"rate_hz must be a control rate in [{lo:g}, {hi:g}) Hz, got {base.rate_hz:g}"
+        )
+    per_combo: list[tuple[dict[str, Any], Gains, list[Task]]] = []
+    tasks: list[Task] = []
+    checked = check_combinations(base, combos, planner)  # all refused before any run
+    for combination, (first, gains) in zip(combos, checked, strict=True):
+        mine = [
+            replace(first, wall=w, u_m=u, v_m=v, arm_seed=arm_seed)
+            for k, (w, u, v) in enumerate(drawn)
+            for arm_seed in ([base.seed * 1000 + k] if arms is None else range(arms))
+        ]
+        per_combo.append((combination, gains, mine))
+        tasks += mine
+    results = run_tasks(
+        tasks, jobs=jobs, scheduler=scheduler, out=out, resume=resume, progress=progress
+    )
+    out_list = []
+    start = 0
+    for combination, gains, mine in per_combo:
+        mine_results = results[start : start + len(mine)]
+        start += len(mine)
+        out_list.append(
+            {
+                "values": combination,
+                "summary": summarize(
+                    mine, mine_results, gains=gains, n=n, draw=draw, arms=arms, base=mine[0]
+                ),
+            }
+        )
+    return out_list
+
+
+def summarize(
+    tasks: Sequence[Task],
+    results: Sequence[dict[str, Any]],
+    *,
+    gains: Gains,
+    n: int,
+    draw: str,
+    arms: int | None,
+    base: Task,
+) -> dict[str, Any]:
+    """The reduce: one combination's results as the summary ``campaign`` prints (the
+    fractions over all its runs: points × arms, failed ones included)."""
+    from server.simulate import _j2_overheated, _refusal_kind, options_of
+
+    total = len(tasks)
+    runs = [r["run"] for r in results if r["status"] == "ok"]
+    rejected = [
+        {"target": {"wall": t.wall, "u_m": t.u_m, "v_m": t.v_m}, "reason": r["reason"]}
+        for t, r in zip(tasks, results, strict=True)
+        if r["status"] == "refused"
+    ]
+    failed = [
+        {
+            "target": {"wall": t.wall, "u_m": t.u_m, "v_m": t.v_m},
+            "arm_seed": t.arm_seed,
+            "error": r["error"],
+            "where": r.get("where", ""),
+        }
+        for t, r in zip(tasks, results, strict=True)
+        if r["status"] == "failed"
+    ]
+    accepted = len(runs)
+    times = [r["time_to_margin_s"] for r in runs if r["time_to_margin_s"] is not None]
+    plan_times = [r["plan_time_s"] for r in runs if r["plan_time_s"] is not None]
+    overloads = sum(any("OVERLOAD" in f["errors"] for f in r["faults"]) for r in runs)
+    overheats = sum(any("OVERHEATING" in f["errors"] for f in r["faults"]) for r in runs)
+    clearances = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
+    stalls: dict[str, int] = {}
+    for r in runs:
+        if r["stalled"] is not None:
+            stalls[r["stalled"]["cause"]] = stalls.get(r["stalled"]["cause"], 0) + 1
+    refusals: dict[str, int] = {}
+    for rej in rejected:
+        key = _refusal_kind(rej["reason"])
+        refusals[key] = refusals.get(key, 0) + 1
+    within = sum(bool(r["latch_within_small_stroke"]) for r in runs)
+    return {
+        "mode": gains.mode,
+        "n": n,
+        "seed": base.seed,
+        "arms": arms,
+        "runs_total": total,
+        "rate_hz": base.rate_hz,
+        "draw": draw,
+        "carriage": base.carriage,
+        "carriage_stops_m": sorted({r["carriage_m"] for r in runs}),
+        "planner": base.planner,
+        "integral": gains.integral_enabled,
+        "gravity_compensation": gains.gravity_compensation,
+        **options_of(gains),
+        "accepted": accepted,
+        "failed": len(failed),
+        "failed_tasks": failed,
+        "reached_fraction": round(sum(r["reached"] for r in runs) / total, 3),
+        "latched_fraction": round(sum(r["latched"] for r in runs) / total, 3),
+        "clean_fraction": round(sum(r["reached"] and not r["collisions"] for r in runs) / total, 3),
+        "reached_of_accepted": None
+        if not accepted
+        else round(sum(r["reached"] for r in runs) / accepted, 3),
+        "latched_within_small_stroke_of_accepted": None
+        if not accepted
+        else round(within / accepted, 3),
+        "rejected": len(rejected),
+        "refusals_by_reason": dict(sorted(refusals.items())),
+        "stalled": sum(stalls.values()),
+        "stalls_by_cause": dict(sorted(stalls.items())),
+        "median_time_to_margin_s": None if not times else round(float(np.median(times)), 3),
+        "worst_time_to_margin_s": None
+        if not times or len(times) < accepted
+        else round(max(times), 3),
+        "median_plan_time_s": None if not plan_times else round(float(np.median(plan_times)), 4),
+        "max_plan_time_s": None if not plan_times else round(max(plan_times), 4),
+        "runs_with_overload": overloads,
+        "runs_with_overheat": overheats,
+        "runs_with_j2_overheat": sum(_j2_overheated(r["faults"]) for r in runs),
+        "runs_with_collision": sum(bool(r["collisions"]) for r in runs),
+        "runs_replanned": sum(bool(r["replans"]) for r in runs),
+        "j2_mean_abs_torque_nm": round(
+            float(np.mean([r["mean_abs_torque_nm"][1] for r in runs])) if runs else 0.0, 3
+        ),
+        "j2_max_temperature_c": max(
+            (max(r["max_temperature_c"][1:3]) for r in runs), default=math.nan
+        ),
+        "min_clearance_m": None if not clearances else min(clearances),
+        "runs_via_waypoints": sum(r["waypoints"] > 0 for r in runs),
+        "runs": [
+            {
+                k: r[k]
+                for k in (
+                    "target",
+                    "seed",
+                    "carriage_m",
+                    "reached",
+                    "time_to_margin_s",
+                    "stalled",
+                    "latched",
+                    "latch_within_small_stroke",
+                    "final_position_error_m",
+                    "faults",
+                    "collisions",
+                    "waypoints",
+                    "min_clearance_m",
+                    "mean_abs_torque_nm",
+                    "planned",
+                    "plan_time_s",
+                    "planned_min_clearance_m",
+                    "replans",
+                )
+            }
+            for r in runs
+        ],
+        "rejected_targets": rejected,
+    }
