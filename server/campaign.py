@@ -30,6 +30,7 @@ of docs/controller.md) and ``rate_hz`` (the control rate).
 from __future__ import annotations
 
 import functools
+import gc
 import hashlib
 import itertools
 import json
@@ -306,10 +307,11 @@ def _execute_indexed(item: tuple[int, Task]) -> tuple[int, dict[str, Any]]:
     return item[0], execute(item[1])
 
 
-def _worker_init() -> None:
+def _worker_init(ready: Any) -> None:
     # Ctrl-C goes to the whole foreground group: the parent decides (it stops the pool);
     # a worker must not print a KeyboardInterrupt traceback of its own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ready.release()
 
 
 # -- the map ----------------------------------------------------------------------------
@@ -333,8 +335,33 @@ def _pool(items: Sequence[tuple[int, Task]], jobs: int) -> Iterator[tuple[int, d
     # once (no fork of this process and its threads, no re-import per worker).
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["server.campaign", "server.simulate"])
-    with context.Pool(min(jobs, len(items)), initializer=_worker_init) as pool:
+    n = min(jobs, len(items))
+    ready = context.Semaphore(0)
+    # Ctrl-C held back until every worker is up: a pool terminated while a worker is
+    # still being forked leaves that worker a traceback to print (a semaphore gone).
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    pool = None
+    try:
+        try:
+            pool = context.Pool(n, initializer=_worker_init, initargs=(ready,))
+            for _ in range(n):
+                ready.acquire(timeout=300.0)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a Ctrl-C held back: here
         yield from pool.imap_unordered(_execute_indexed, items, chunksize=1)
+    except BaseException as exc:
+        # The interrupted frames (the pool's iterator among them) hold the pool: free
+        # them, or the pool's semaphores outlive a process that leaves with os._exit.
+        traceback.clear_frames(exc.__traceback__)
+        raise
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        # Freed now, not when the traceback of a Ctrl-C is (never, if the process
+        # leaves with os._exit): the resource tracker would report leaked semaphores.
+        del pool, ready
+        gc.collect()
 
 
 def _dask(
@@ -361,7 +388,7 @@ def _dask(
                 client.submit(execute, task, key=f"roboship-task-{i}-{task.key()}", pure=False): i
                 for i, task in items
             }
-            for future in as_completed(futures):
+            for future in as_completed(list(futures), loop=client.loop):
                 yield futures[future], future.result()
     finally:
         if cluster is not None:
@@ -439,6 +466,11 @@ def run_tasks(
         results = {i: _result_of(done[k]) for i, k in enumerate(keys) if k in done}
     todo = [(i, t) for i, t in enumerate(tasks) if i not in results]
     stream = None if path is None else path.open("a")
+    if stream is not None and stream.tell() > 0:
+        with path.open("rb") as tail:  # type: ignore[union-attr]
+            tail.seek(-1, os.SEEK_END)
+            if tail.read(1) != b"\n":
+                stream.write("\n")  # after a line cut by a crash: start a new one
     try:
         with Progress(label, len(tasks), enabled=progress, done=len(results)) as shown:
             if scheduler is not None:

@@ -1,0 +1,306 @@
+"""Campaigns at scale (server/campaign.py): one run is one pure task; a process pool and
+a Dask cluster give the serial results in the serial order; results stream to JSONL and
+``--resume`` skips what is there; a task that raises is recorded and the campaign goes
+on; ``--sweep`` over the gains' API field names."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.impedance import SEED_SCALE, TABLE_1, gains_for
+from server import campaign as campaign_module
+from server.campaign import (
+    SweepError,
+    Task,
+    check_out,
+    combinations,
+    parse_sweep,
+    run_tasks,
+    task_gains,
+)
+from server.cli import main
+from server.progress import Progress
+from server.simulate import draw_campaign_points
+
+#: Short runs: the improved controller latches in about 3 s on these points.
+DURATION_S = 8.0
+
+
+def _timeless(value: Any) -> Any:
+    """``value`` without the planner's wall-clock planning times (measurements)."""
+    if isinstance(value, dict):
+        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k}
+    if isinstance(value, list):
+        return [_timeless(v) for v in value]
+    return value
+
+
+@pytest.fixture(scope="module")
+def tasks() -> list[Task]:
+    """Two points of seed 5 on two simulated arms each: four tasks."""
+    drawn = draw_campaign_points(2, 5)
+    return [
+        Task(seed=5, arm_seed=arm, wall=w, u_m=u, v_m=v, duration_s=DURATION_S, dwell_s=0.5)
+        for w, u, v in drawn
+        for arm in (0, 1)
+    ]
+
+
+@pytest.fixture(scope="module")
+def serial(tasks: list[Task]) -> list[dict[str, Any]]:
+    return run_tasks(tasks, jobs=1, progress=False)
+
+
+def test_the_serial_runs_are_real_runs_on_distinct_arms(
+    tasks: list[Task], serial: list[dict[str, Any]]
+) -> None:
+    assert [r["status"] for r in serial] == ["ok"] * 4
+    runs = [r["run"] for r in serial]
+    assert [r["seed"] for r in runs] == [0, 1, 0, 1]
+    assert all(r["reached"] and r["simulated_s"] > 1.0 for r in runs)
+    # Two arms on one point: the same setpoint, different arms (different trajectories).
+    assert runs[0]["target"] == runs[1]["target"]
+    assert runs[0]["max_abs_torque_nm"] != runs[1]["max_abs_torque_nm"]
+
+
+def test_a_process_pool_gives_the_serial_results_in_the_serial_order(
+    tasks: list[Task], serial: list[dict[str, Any]]
+) -> None:
+    pooled = run_tasks(tasks, jobs=2, progress=False)
+    assert _timeless(pooled) == _timeless(serial)
+
+
+def test_a_dask_cluster_gives_the_serial_results_in_the_serial_order(
+    tasks: list[Task], serial: list[dict[str, Any]]
+) -> None:
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        clustered = run_tasks(tasks, scheduler=cluster.scheduler_address, progress=False)
+    assert _timeless(clustered) == _timeless(serial)
+
+
+def test_results_stream_to_jsonl_and_resume_runs_only_what_is_missing(
+    tasks: list[Task], serial: list[dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "runs.jsonl"
+    lines = [
+        {"key": t.key(), "index": i, "task": t.inputs(), **r}
+        for i, (t, r) in enumerate(zip(tasks, serial, strict=True))
+    ]
+    # As a crash leaves it: two finished, one failed (run again), a line cut mid-write.
+    failed = {**lines[2], "status": "failed", "error": "MemoryError", "run": None}
+    out.write_text(
+        json.dumps(lines[0]) + "\n" + json.dumps(lines[1]) + "\n" + json.dumps(failed) + "\n"
+        '{"key": "' + tasks[3].key()[:10]
+    )
+    ran: list[Task] = []
+
+    def fake_run(task: Task) -> dict[str, Any]:
+        ran.append(task)
+        return serial[tasks.index(task)]
+
+    monkeypatch.setattr(campaign_module, "run_task", fake_run)
+    with pytest.raises(SweepError, match="exists: add --resume"):
+        run_tasks(tasks, out=out, progress=False)
+    resumed = run_tasks(tasks, out=out, resume=True, progress=False)
+    assert ran == [tasks[2], tasks[3]]
+    assert _timeless(resumed) == _timeless(serial)
+    # Every task now has a finished line: a second resume runs nothing.
+    ran.clear()
+    assert _timeless(run_tasks(tasks, out=out, resume=True, progress=False)) == _timeless(serial)
+    assert ran == []
+    written = [json.loads(x) for x in out.read_text().splitlines()[-2:]]
+    assert [w["index"] for w in written] == [2, 3]
+    assert all(w["key"] == tasks[w["index"]].key() and w["status"] == "ok" for w in written)
+
+
+def test_a_task_that_raises_is_recorded_and_the_campaign_goes_on(
+    tasks: list[Task], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import server.simulate
+
+    real = server.simulate.run_scenario
+
+    def flaky(scenario: Any, **kwargs: Any) -> dict[str, Any]:
+        if scenario.seed == 1:
+            raise ZeroDivisionError("the arm of seed 1 divides by zero")
+        return real(scenario, **kwargs)
+
+    monkeypatch.setattr(server.simulate, "run_scenario", flaky)
+    argv = ["campaign", "--n", "2", "--seed", "5", "--arms", "2", "--jobs", "1"]
+    assert main([*argv, "--duration", str(DURATION_S), "--json"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)  # one object: the progress went to stderr
+    assert summary["runs_total"] == 4 and summary["arms"] == 2
+    assert summary["failed"] == 2 and summary["accepted"] == 2
+    assert summary["reached_fraction"] == 0.5  # of all four runs, the failed included
+    assert {f["arm_seed"] for f in summary["failed_tasks"]} == {1}
+    assert all(
+        f["error"] == "ZeroDivisionError: the arm of seed 1 divides by zero"
+        and "in flaky" in f["where"]
+        for f in summary["failed_tasks"]
+    )
+    assert "campaign: 4/4 done, 2 failed" in captured.err
+
+
+def test_a_task_key_is_the_hash_of_its_inputs() -> None:
+    task = Task(seed=5, arm_seed=0, wall="inner_hull", u_m=0.9, v_m=0.75)
+    assert task.key() == Task(seed=5, arm_seed=0, wall="inner_hull", u_m=0.9, v_m=0.75).key()
+    changed = [
+        Task(seed=5, arm_seed=1, wall="inner_hull", u_m=0.9, v_m=0.75),
+        Task(seed=5, arm_seed=0, wall="inner_hull", u_m=0.9, v_m=0.76),
+        Task(seed=5, arm_seed=0, wall="inner_hull", u_m=0.9, v_m=0.75, rate_hz=200.0),
+        Task(seed=5, arm_seed=0, wall="inner_hull", u_m=0.9, v_m=0.75, carriage="auto"),
+        Task(
+            seed=5,
+            arm_seed=0,
+            wall="inner_hull",
+            u_m=0.9,
+            v_m=0.75,
+            gains=(("free.k_t_n_m", 200.0),),
+        ),
+    ]
+    assert len({task.key(), *(t.key() for t in changed)}) == 1 + len(changed)
+
+
+def test_sweep_keys_are_the_api_fields_and_bad_values_are_refused() -> None:
+    sweep = parse_sweep(
+        ["free.k_t_n_m=200,400", "compliant.damping_nm_s_rad=1|1|1|0.5|0.5|0.1", "rate_hz=50"]
+    )
+    assert sweep[1] == ("compliant.damping_nm_s_rad", [(1.0, 1.0, 1.0, 0.5, 0.5, 0.1)])
+    combos = combinations(sweep)
+    assert [c["free.k_t_n_m"] for c in combos] == [200.0, 400.0]
+    assert parse_sweep(["free.integral=2"])[0][1] == [(2.0,) * 6]
+    assert parse_sweep(["integral_enabled=false,true"])[0][1] == [False, True]
+    for bad, why in [
+        ("free.k_t=1", "unknown key 'free.k_t'"),
+        ("free.k_t_n_m", "KEY=V1,V2"),
+        ("free.k_t_n_m=abc", "not a number"),
+        ("free.k_t_n_m=nan", "not a finite number"),
+        ("free.k_t_n_m=1,1", "given twice"),
+        ("torque_limit_nm=1|2", "one value for all joints or 6 values"),
+        ("integral_enabled=maybe", "true or false"),
+        ("mode=fast", "seed or improved"),
+        ("rate_hz=5", r"\[10, 1000\) Hz"),
+        ("scale=0", "must be > 0"),
+    ]:
+        with pytest.raises(SweepError, match=why):
+            parse_sweep([bad])
+    with pytest.raises(SweepError, match="given twice"):
+        parse_sweep(["scale=1", "scale=2"])
+
+
+def test_sweep_values_set_the_gains_as_the_api_would() -> None:
+    base = Task(mode="improved")
+    task = campaign_module.apply_combination(
+        base, {"free.k_t_n_m": 200.0, "torque_limit_nm": (2.0,) * 6, "rate_hz": 50.0}
+    )
+    gains = task_gains(task)
+    assert gains.free.spring.K_t[0, 0] == 200.0 and task.rate_hz == 50.0
+    assert np.array_equal(gains.torque_limit_nm, [2.0] * 6)
+    default = gains_for("improved")
+    assert gains.free.spring.K_o[0, 0] == default.free.spring.K_o[0, 0]
+    # Scale: the seed tables × scale (springs, integral), damping × scale / 10.
+    scaled = task_gains(Task(mode="seed", scale=50.0))
+    assert scaled.free.spring.K_t[0, 0] == pytest.approx(TABLE_1.k_t * 50.0)
+    assert scaled.free.damping_nm_s_rad[0] == pytest.approx(TABLE_1.damping[0] * 5.0)
+    seed = task_gains(Task(mode="seed", scale=SEED_SCALE["spring"]))
+    assert np.array_equal(seed.free.integral, gains_for("seed").free.integral)
+    with pytest.raises(SweepError, match="with --mode seed"):
+        task_gains(Task(mode="improved", scale=20.0))
+    over = campaign_module.apply_combination(base, {"torque_limit_nm": (20.0,) * 6})
+    with pytest.raises(SweepError, match=r"torque_limit_nm: .*servo capacity"):
+        task_gains(over)
+
+
+def test_sweep_prints_a_row_per_combination(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["campaign", "--n", "1", "--seed", "5", "--jobs", "1", "--duration", str(DURATION_S)]
+    assert main([*argv, "--sweep", "free.k_t_n_m=200,400", "--sweep", "rate_hz=100"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("1 runs per combination (1 setpoints, seed 5), 2 combinations")
+    assert "reached" in out[1] and "failed" in out[1]
+    assert out[2].startswith("free.k_t_n_m=200 rate_hz=100 ")
+    assert out[3].startswith("free.k_t_n_m=400 rate_hz=100 ")
+    assert len(out) == 4
+
+
+def test_sweep_json_is_one_object(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["campaign", "--n", "1", "--seed", "5", "--jobs", "1", "--mode", "seed"]
+    argv += ["--no-planner", "--duration", "4", "--sweep", "scale=10,50", "--json"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["sweep"] == {"scale": [10.0, 50.0]}
+    assert [c["values"] for c in result["combinations"]] == [{"scale": 10.0}, {"scale": 50.0}]
+    assert all(c["runs_total"] == 1 and c["mode"] == "seed" for c in result["combinations"])
+    assert "campaign: 2/2 done, 0 failed" in captured.err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--jobs", "0"], "--jobs must be at least 1"),
+        (["--arms", "0"], "--arms must be at least 1"),
+        (["--resume"], "--resume needs --out FILE"),
+        (["--rate-hz", "5"], "--rate-hz must be a control rate"),
+        (["--mission", "--sweep", "scale=1"], "--sweep not with --mission"),
+        (["--compare", "--out", "x.jsonl"], "--out not with --compare"),
+        (["--sweep", "scale=20"], "with --mode seed"),
+        (["--sweep", "free.k_t_n_m=9000"], "less than or equal to 5000"),
+    ],
+)
+def test_campaign_refuses_bad_options_before_running(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["campaign", "--n", "1", *args]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and captured.out == ""
+
+
+def test_out_that_exists_is_not_overwritten(tmp_path: Path) -> None:
+    out = tmp_path / "runs.jsonl"
+    out.write_text("{}\n")
+    with pytest.raises(SweepError, match="exists"):
+        check_out(out, resume=False)
+    check_out(out, resume=True)
+    with pytest.raises(SweepError, match="is a directory"):
+        check_out(tmp_path, resume=False)
+    with pytest.raises(SweepError, match="no directory"):
+        check_out(tmp_path / "missing" / "runs.jsonl", resume=False)
+    assert out.read_text() == "{}\n"
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_is_plain_lines_off_a_terminal_and_a_bar_on_one() -> None:
+    plain = io.StringIO()
+    with Progress("campaign", 3, stream=plain, interval_s=1e9) as progress:
+        for failed in (0, 1, 0):
+            progress.advance(failed=failed)
+    lines = plain.getvalue().splitlines()
+    # The first and the last line always; none between (the interval is long).
+    assert lines[0].startswith("campaign: 0/3 done, 0 failed")
+    assert lines[-1].startswith("campaign: 3/3 done, 1 failed") and "ETA" not in lines[-1]
+    assert len(lines) == 2
+    terminal = _Terminal()
+    with Progress("campaign", 3, stream=terminal) as progress:
+        progress.advance(failed=1)
+        progress.advance(2)
+    shown = terminal.getvalue()
+    assert "3/3" in shown and "1 failed" in shown and "━" in shown
+    assert "done," not in shown  # the bar, not the plain lines
+    quiet = io.StringIO()
+    with Progress("campaign", 3, stream=quiet, enabled=False) as progress:
+        progress.advance(3)
+    assert quiet.getvalue() == ""
