@@ -930,17 +930,24 @@ def _calibrate(args: argparse.Namespace) -> int:
         else calibrated_hardware_file(resolve_data_dir(args.data_dir))
     )
     config_path = target if args.hardware or target.is_file() else DEFAULT_HARDWARE_PATH
+    from server.progress import Progress
+
     config = load_hardware_config(config_path)
-    log = load_mocap_log(args.log)
-    result = calibrate(
-        log,
-        config,
-        ArmModel.load(),
-        pivot_in_j6_m=args.pivot,
-        estimate_pivot=args.estimate_pivot,
-        estimate_base=args.estimate_base,
-    )
-    area = marker_area_check(log) if log.p_markers_base_m is not None else None
+    with Progress("calibrate") as progress:
+        progress.stage(f"reading {args.log}")
+        log = load_mocap_log(args.log)
+        progress.stage(f"fitting the offsets to {len(log.t_s)} samples")
+        result = calibrate(
+            log,
+            config,
+            ArmModel.load(),
+            pivot_in_j6_m=args.pivot,
+            estimate_pivot=args.estimate_pivot,
+            estimate_base=args.estimate_base,
+        )
+        if log.p_markers_base_m is not None:
+            progress.stage("checking the marker area")
+        area = marker_area_check(log) if log.p_markers_base_m is not None else None
     if args.json:
         print(json.dumps(result_to_dict(result), allow_nan=False))
     else:

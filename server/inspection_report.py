@@ -484,7 +484,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--tank", default=None, help="tank file (default: the packaged one)")
     args = parser.parse_args(argv)
-    return mission_report(args.mission, data_dir=args.data_dir, out=args.out, tank_file=args.tank)
+    from server.progress import Progress
+
+    with Progress("report") as progress:
+        progress.stage(f"mission {args.mission}")
+        return mission_report(
+            args.mission, data_dir=args.data_dir, out=args.out, tank_file=args.tank
+        )
 
 
 if __name__ == "__main__":

@@ -180,7 +180,7 @@ class Progress:
             self._task = bar.add_task(
                 self.label, total=self.total, completed=self.done, failed=self.failed
             )
-        else:
+        elif self.total is not None:  # stages-only work: its first stage is the first line
             self._show(final=False, force=True)
         return self
 

@@ -106,8 +106,15 @@ def render_report(mcap_path: str | Path, out_dir: str | Path) -> list[Path]:
     return list(result.figures)
 
 
-def build_report(mcap_path: str | Path, out_dir: str | Path) -> ReportResult:
+def build_report(
+    mcap_path: str | Path,
+    out_dir: str | Path,
+    *,
+    on_stage: Callable[[str], None] | None = None,
+) -> ReportResult:
     """Read ``mcap_path`` and write its figures into ``out_dir`` (created if missing).
+
+    ``on_stage``: told what is being done (reading, each figure), for a progress display.
 
     Raises:
         ValueError: The file is missing, empty, unreadable, not MCAP, or holds no
@@ -116,6 +123,8 @@ def build_report(mcap_path: str | Path, out_dir: str | Path) -> ReportResult:
     path = Path(mcap_path)
     status = ReadStatus()
     data = _Data()
+    if on_stage is not None:
+        on_stage(f"reading {path.name}")
     try:
         for message in iter_recording(path, topics=[STATE_TOPIC], status=status):
             _add(data, message.data)
@@ -150,7 +159,9 @@ def build_report(mcap_path: str | Path, out_dir: str | Path) -> ReportResult:
         ("05-integral-action.png", lambda: _fig_integral(data, t, col, notes)),
         ("06-torques-by-term.png", lambda: _fig_torques(data, t, col, notes)),
     ]
-    for name, make in plots:
+    for k, (name, make) in enumerate(plots):
+        if on_stage is not None:
+            on_stage(f"figure {k + 1}/{len(plots)} {name}")
         fig = make()
         if isinstance(fig, str):
             notes.append(f"{name} skipped: {fig}")
@@ -452,8 +463,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(args_in)
     file: Path = args.file
     out: Path = args.out if args.out is not None else file.with_name(f"{file.stem}-report")
+    from server.progress import Progress
+
     try:
-        result = build_report(file, out)
+        with Progress("report") as progress:
+            result = build_report(file, out, on_stage=progress.stage)
     except ValueError as exc:
         print(f"roboship report: {exc}", file=sys.stderr)
         return 2

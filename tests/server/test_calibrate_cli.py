@@ -42,8 +42,12 @@ def test_calibrate_writes_offsets_the_driver_reads(tmp_path: Path) -> None:
     shutil.copy(DEFAULT_HARDWARE_PATH, hw)
     out = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw), "--write", "--json")
     assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout)
+    result = json.loads(out.stdout)  # one JSON object: the progress is on stderr
     assert result["identifiable"]
+    progress = [line for line in out.stderr.splitlines() if line.startswith("calibrate:")]
+    assert progress[0] == f"calibrate: reading {csv}: 0 s elapsed"
+    assert progress[1].startswith(f"calibrate: fitting the offsets to {len(log.t_s)} samples:")
+    assert progress[-1].startswith("calibrate: done:")
     written = load_hardware_config(hw)
     got = [written.joint_servo(j).offset_counts for j in range(6)]
     np.testing.assert_allclose(got, TRUE, atol=1.0)

@@ -156,8 +156,14 @@ def test_cli(full_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str])
     copy = tmp_path / "run-x.mcap"
     copy.write_bytes(full_run.read_bytes())
     assert main([str(copy)]) == 0  # default: a folder next to the file
-    printed = capsys.readouterr().out.split()
+    captured = capsys.readouterr()
+    printed = captured.out.split()
     assert printed == [str(tmp_path / "run-x-report" / name) for name in NAMES]
+    # The progress, on stderr: reading, then each figure, then done.
+    stages = [line.split(":")[1].strip() for line in captured.err.splitlines()]
+    assert stages[0] == "reading run-x.mcap"
+    assert stages[1:7] == [f"figure {k + 1}/6 {name}" for k, name in enumerate(NAMES)]
+    assert stages[7] == "done"
     assert sorted(p.name for p in (tmp_path / "run-x-report").iterdir()) == NAMES
 
     small = _record(tmp_path / "small", [_snapshot(i, dt_s=0.1) for i in range(50)])

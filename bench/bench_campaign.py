@@ -1,0 +1,92 @@
+"""Benchmark: one campaign of 16 runs, serial (``--jobs 1``), on a 2-process pool
+(``--jobs 2``) and on a 2-worker Dask ``LocalCluster``, in one run. Prints JSON.
+
+The 16 runs: 8 reachable points of ``--seed`` on 2 simulated arms each (``campaign --n 8
+--arms 2``), improved mode with the planner, 30 s at most to the latch and 3 s after it.
+Wall time includes the pool's and the cluster's start (forkserver and workers
+importing the simulator; the cluster's start is reported separately too). The
+results of the three are compared (the planner's wall-clock planning times excepted).
+
+    .venv/bin/python bench/bench_campaign.py [--points 8 --arms 2 --seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+from typing import Any
+
+from server.campaign import Task, run_tasks, usable_cpus
+from server.simulate import draw_campaign_points
+
+
+def _timeless(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k}
+    if isinstance(value, list):
+        return [_timeless(v) for v in value]
+    return value
+
+
+def _cpu_s() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=8)
+    parser.add_argument("--arms", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args()
+    drawn = draw_campaign_points(args.points, args.seed)
+    tasks = [
+        Task(seed=args.seed, arm_seed=arm, wall=w, u_m=u, v_m=v)
+        for w, u, v in drawn
+        for arm in range(args.arms)
+    ]
+    out: dict[str, Any] = {
+        "runs": len(tasks),
+        "points": args.points,
+        "arms": args.arms,
+        "seed": args.seed,
+        "cpus_usable": usable_cpus(),
+        "load_avg_1min_at_start": round(os.getloadavg()[0], 2),
+        "machine": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+    }
+    results = {}
+    for name, jobs in (("jobs_1", 1), ("jobs_2", 2)):
+        t0, c0 = time.perf_counter(), _cpu_s()
+        results[name] = run_tasks(tasks, jobs=jobs, progress=False)
+        out[f"{name}_wall_s"] = round(time.perf_counter() - t0, 2)
+        out[f"{name}_cpu_s"] = round(_cpu_s() - c0, 2)
+    from distributed import LocalCluster
+
+    t0 = time.perf_counter()
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        started = time.perf_counter()
+        results["cluster_2"] = run_tasks(tasks, scheduler=cluster.scheduler_address, progress=False)
+        done = time.perf_counter()
+    out["cluster_2_start_s"] = round(started - t0, 2)
+    out["cluster_2_wall_s"] = round(done - started, 2)
+    out["cluster_2_wall_with_start_s"] = round(done - t0, 2)
+    serial = out["jobs_1_wall_s"]
+    out["speedup_jobs_2"] = round(serial / out["jobs_2_wall_s"], 2)
+    out["speedup_cluster_2"] = round(serial / out["cluster_2_wall_s"], 2)
+    out["cluster_vs_pool"] = round(out["cluster_2_wall_s"] / out["jobs_2_wall_s"], 3)
+    reference = _timeless(results["jobs_1"])
+    out["identical_results"] = {k: _timeless(v) == reference for k, v in results.items()}
+    out["statuses"] = sorted({r["status"] for r in results["jobs_1"]})
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
