@@ -383,7 +383,15 @@ def _dask(
     else:
         address = scheduler
     try:
-        with Client(address, set_as_default=False) as client:
+        try:
+            client = Client(address, set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise SweepError(
+                f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc}); start one "
+                "with 'dask scheduler' and workers with 'dask worker ADDRESS', or use "
+                "--scheduler local"
+            ) from None
+        with client:
             futures = {
                 client.submit(execute, task, key=f"roboship-task-{i}-{task.key()}", pure=False): i
                 for i, task in items
