@@ -304,3 +304,47 @@ def test_progress_is_plain_lines_off_a_terminal_and_a_bar_on_one() -> None:
     with Progress("campaign", 3, stream=quiet, enabled=False) as progress:
         progress.advance(3)
     assert quiet.getvalue() == ""
+
+
+def test_ctrl_c_stops_a_pooled_campaign_and_keeps_the_finished_runs(tmp_path: Path) -> None:
+    """SIGINT while the pool runs: exit 130, no traceback from the parent or a worker, no
+    leaked semaphores reported, and every line of ``--out`` whole."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.signals import default_sigint
+
+    out = tmp_path / "runs.jsonl"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROBOSHIP_")}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2])
+    argv = ["campaign", "--n", "6", "--seed", "5", "--jobs", "2", "--duration", "8"]
+    log = tmp_path / "stderr.log"
+    with log.open("wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", *argv, "--out", str(out)],
+            env=env,
+            cwd=tmp_path,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            preexec_fn=default_sigint,
+        )
+    try:
+        while proc.poll() is None and not (out.exists() and out.read_text().count("\n") >= 1):
+            time.sleep(0.2)
+        assert proc.poll() is None, log.read_text()  # six runs: still running after one
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    stderr = log.read_text()
+    assert code == 130, stderr
+    assert "Traceback" not in stderr and "leaked" not in stderr, stderr
+    assert stderr.rstrip().endswith("roboship: interrupted"), stderr
+    lines = out.read_text().splitlines()
+    assert 1 <= len(lines) < 6
+    assert all(json.loads(line)["status"] == "ok" for line in lines)
