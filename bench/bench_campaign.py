@@ -3,9 +3,12 @@
 
 The 16 runs: 8 reachable points of ``--seed`` on 2 simulated arms each (``campaign --n 8
 --arms 2``), improved mode with the planner, 30 s at most to the latch and 3 s after it.
-Wall time includes the pool's and the cluster's start (forkserver and workers
-importing the simulator; the cluster's start is reported separately too). The
-results of the three are compared (the planner's wall-clock planning times excepted).
+Wall time includes the pool's start (forkserver and workers importing the simulator);
+the cluster's start is reported separately. ``*_cpus_obtained``: the CPU time the runs
+took (measured in the process that ran each) over the wall time, i.e. how many cores
+the campaign actually got: on a shared machine the other load takes the rest, and
+the speedups are only meaningful where this is near the worker count. The results of
+the three are compared (the measured times excepted).
 
     .venv/bin/python bench/bench_campaign.py [--points 8 --arms 2 --seed 1]
 """
@@ -16,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import time
 from typing import Any
 
@@ -26,16 +28,15 @@ from server.simulate import draw_campaign_points
 
 def _timeless(value: Any) -> Any:
     if isinstance(value, dict):
-        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k}
+        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k and k != "timing"}
     if isinstance(value, list):
         return [_timeless(v) for v in value]
     return value
 
 
-def _cpu_s() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+def _tasks_cpu_s(results: list[dict[str, Any]]) -> float:
+    """The CPU time the runs took, measured in the process that ran each."""
+    return sum(r["timing"]["cpu_s"] for r in results)
 
 
 def main() -> None:
@@ -62,10 +63,9 @@ def main() -> None:
     }
     results = {}
     for name, jobs in (("jobs_1", 1), ("jobs_2", 2)):
-        t0, c0 = time.perf_counter(), _cpu_s()
+        t0 = time.perf_counter()
         results[name] = run_tasks(tasks, jobs=jobs, progress=False)
         out[f"{name}_wall_s"] = round(time.perf_counter() - t0, 2)
-        out[f"{name}_cpu_s"] = round(_cpu_s() - c0, 2)
     from distributed import LocalCluster
 
     t0 = time.perf_counter()
@@ -78,6 +78,14 @@ def main() -> None:
     out["cluster_2_start_s"] = round(started - t0, 2)
     out["cluster_2_wall_s"] = round(done - started, 2)
     out["cluster_2_wall_with_start_s"] = round(done - t0, 2)
+    for name, r in results.items():
+        cpu = _tasks_cpu_s(r)
+        wall = out[f"{name}_wall_s"]
+        out[f"{name}_tasks_cpu_s"] = round(cpu, 2)
+        # CPUs' worth the runs got on average (2 = both cores all the time): below the
+        # worker count, the machine's other load took the rest.
+        out[f"{name}_cpus_obtained"] = round(cpu / wall, 2)
+        out[f"{name}_processes"] = len({x["timing"]["pid"] for x in r})
     serial = out["jobs_1_wall_s"]
     out["speedup_jobs_2"] = round(serial / out["jobs_2_wall_s"], 2)
     out["speedup_cluster_2"] = round(serial / out["cluster_2_wall_s"], 2)

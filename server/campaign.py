@@ -38,6 +38,7 @@ import math
 import multiprocessing
 import os
 import signal
+import time
 import traceback
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -54,7 +55,20 @@ from controller.stand import StandFinder
 from controller.tank import Tank, load_tank
 from controller.target import Target, wall_target
 from hardware.sim import SimConfig
+from server.planning import Planner, default_enabled
 from server.progress import Progress
+from server.simulate import (
+    DRAWS,
+    OPTION_SETS,
+    Scenario,
+    _campaign_by_stop,
+    _draw,
+    _j2_overheated,
+    _refusal_kind,
+    options_of,
+    run_mission,
+    run_scenario,
+)
 
 #: The control rate of a campaign run unless told [Hz] (``Scenario.period_s`` 0.01 s).
 DEFAULT_RATE_HZ = 100.0
@@ -260,8 +274,6 @@ def run_task(task: Task) -> dict[str, Any]:
     """Run one task: ``{"status": "ok", "run": <the run's record>}`` or ``{"status":
     "refused", "reason": ...}`` (the console would not take the setpoint). Raises what
     the run raises."""
-    from server.simulate import Scenario, run_scenario
-
     gains = task_gains(task)
     try:
         tank, arm, target, carriage_m = _target(task)
@@ -293,14 +305,23 @@ def run_task(task: Task) -> dict[str, Any]:
 
 def execute(task: Task) -> dict[str, Any]:
     """:func:`run_task`, with an exception recorded as a ``failed`` result (the last
-    line of its traceback, and where it was raised) instead of raised."""
+    line of its traceback, and where it was raised) instead of raised; ``timing``: this
+    execution's wall and CPU time [s] and process (measurements, not results)."""
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        return run_task(task)
+        result = run_task(task)
     except Exception as exc:
         frames = traceback.extract_tb(exc.__traceback__)
         where = f"{frames[-1].filename}:{frames[-1].lineno} in {frames[-1].name}" if frames else ""
         last = traceback.format_exception_only(type(exc), exc)[-1].strip()
-        return {"status": "failed", "error": last, "where": where}
+        result = {"status": "failed", "error": last, "where": where}
+    # Measurements of this execution (not inputs' consequences: they differ run to run).
+    result["timing"] = {
+        "wall_s": round(time.perf_counter() - wall0, 3),
+        "cpu_s": round(time.process_time() - cpu0, 3),
+        "pid": os.getpid(),
+    }
+    return result
 
 
 def _execute_indexed(item: tuple[int, Task]) -> tuple[int, dict[str, Any]]:
@@ -623,8 +644,6 @@ def check_combinations(
     """Each combination's task template and gains (``planner=None``: the mode's
     default); raises :class:`SweepError` for the first one ``PUT /api/gains`` would
     refuse, before anything runs."""
-    from server.planning import default_enabled
-
     lo, hi = RATE_HZ_RANGE
     if not lo <= base.rate_hz < hi:
         raise SweepError(
@@ -711,8 +730,6 @@ def summarize(
 ) -> dict[str, Any]:
     """The reduce: one combination's results as the summary ``campaign`` prints (the
     fractions over all its runs: points × arms, failed ones included)."""
-    from server.simulate import _j2_overheated, _refusal_kind, options_of
-
     total = len(tasks)
     runs = [r["run"] for r in results if r["status"] == "ok"]
     rejected = [
@@ -822,3 +839,193 @@ def summarize(
         ],
         "rejected_targets": rejected,
     }
+
+
+# -- the campaign command -----------------------------------------------------------
+
+
+def run_campaign(
+    n: int,
+    seed: int,
+    *,
+    mode: str = "improved",
+    integral: bool = True,
+    gravity: bool = True,
+    duration_s: float = 30.0,
+    tank_path: str | Path | None = None,
+    avoidance: bool | None = None,
+    redundancy: bool | None = None,
+    load_sharing: bool | None = None,
+    dwell_s: float | None = None,
+    mission: bool = False,
+    initial_temperature_c: float | None = None,
+    ambient_c: float | None = None,
+    planner: bool | None = None,
+    draw: str = "reachable",
+    carriage: float | str | None = None,
+    arms: int | None = None,
+    rate_hz: float | None = None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """``n`` wall points; aggregate figures.
+
+    Without ``mission`` each (point, arm) is one task of :mod:`server.campaign`, run on
+    ``jobs`` processes or the Dask ``scheduler``, streamed to ``out`` (JSONL; ``resume``
+    skips the tasks already there); ``arms``: every point on the simulated arms of seeds
+    ``0 .. arms-1`` (``None``: point ``k`` on the arm of seed ``1000 seed + k``, as
+    always). ``rate_hz``: the control rate (``None``: 100 Hz). ``progress``: done/total and
+    ETA on stderr.
+
+    ``carriage``: the carriage position for every point [m] (``None``: the tank's
+    default), or ``auto``: each point from the stop nearest it along the rail from which
+    the planner finds a collision-free plan (:class:`controller.stand.StandFinder`; a
+    point no stop reaches is refused, with the reason). Not with ``mission``.
+
+    Each point is run from the parked pose with cold servos (``settle_s`` = ``dwell_s``
+    or 3 s after the latch), or, with ``mission``, all points in one run, one after the
+    other with ``dwell_s`` latched on each (:func:`run_mission`), so the servos' heat
+    carries over from point to point as on a real inspection. ``ambient_c`` and
+    ``initial_temperature_c`` set the tank air and the servos' starting temperature
+    (a hot tank, an arm that has been working).
+
+    ``draw`` (:data:`DRAWS`): ``reachable`` (only IK-reachable points) or ``uniform``
+    (over all walls; the console refuses what it cannot do, with the reason, and the
+    fractions ``*_of_accepted`` count the points it accepted). ``planner``: global planning
+    (``None``: on in ``improved`` mode); without it, with avoidance on, a point reachable
+    only through a collision in the poses tried is refused.
+    """
+    if draw not in DRAWS:
+        raise InvalidTargetError(f"must be one of {', '.join(DRAWS)}", field="draw")
+    if carriage is not None and carriage != "auto" and mission:
+        raise InvalidTargetError(
+            "a mission campaign runs from the default stop, or by stop with 'auto'",
+            field="carriage",
+        )
+    tank = load_tank(tank_path)
+    fixed_m = None if carriage is None or carriage == "auto" else float(carriage)
+    arm = ArmModel.load(T_world_base=tank.T_world_base(fixed_m))
+    gains = gains_for(
+        mode,
+        integral=integral,
+        gravity=gravity,
+        avoidance=avoidance,
+        redundancy=redundancy,
+        load_sharing=load_sharing,
+    )
+    planning = default_enabled(mode) if planner is None else planner
+    sim = SimConfig(initial_temperature_c=initial_temperature_c)
+    if ambient_c is not None:
+        sim = replace(sim, ambient_c=ambient_c)
+    rejected: list[dict[str, Any]] = []
+    data = arm.create_data()
+    # Without the planner the avoiding console refuses setpoints reachable only through a
+    # collision in the poses it tries; with it, the goal branches and the path decide.
+    obstacles = (
+        Obstacles.from_tank(tank, fixed_m) if gains.avoidance_enabled and not planning else None
+    )
+    drawn = _draw(n, seed, draw=draw, tank=tank, arm=arm)
+    if not mission:
+        base = Task(
+            mode=mode,
+            integral=integral,
+            gravity=gravity,
+            avoidance=avoidance,
+            redundancy=redundancy,
+            load_sharing=load_sharing,
+            planner=planning,
+            duration_s=duration_s,
+            dwell_s=dwell_s,
+            tank_path=None if tank_path is None else str(tank_path),
+            initial_temperature_c=initial_temperature_c,
+            ambient_c=ambient_c,
+            seed=seed,
+            carriage=carriage,
+            rate_hz=DEFAULT_RATE_HZ if rate_hz is None else rate_hz,
+        )
+        return point_campaigns(
+            drawn,
+            base,
+            n=n,
+            draw=draw,
+            planner=planner,
+            arms=arms,
+            jobs=jobs,
+            scheduler=scheduler,
+            out=out,
+            resume=resume,
+            progress=progress,
+        )[0]["summary"]
+    finder = StandFinder(arm, tank, seed=seed) if carriage == "auto" else None
+    if finder is not None:
+        return _campaign_by_stop(
+            drawn,
+            finder,
+            n=n,
+            seed=seed,
+            draw=draw,
+            planning=planning,
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=30.0 if dwell_s is None else dwell_s,
+            point_timeout_s=duration_s,
+            sim=sim,
+            progress=progress,
+        )
+    targets: list[Target] = []
+    for wall, u, v in drawn:
+        try:
+            targets.append(wall_target(tank, arm, data, wall, u, v, obstacles=obstacles))
+        except (InvalidTargetError, UnreachableTargetError) as exc:
+            rejected.append({"target": {"wall": wall, "u_m": u, "v_m": v}, "reason": str(exc)})
+    mission_planner = Planner(arm, tank, seed=seed) if planning else None
+    try:
+        result = run_mission(
+            targets,
+            gains=gains,
+            tank=tank,
+            arm=arm,
+            dwell_s=30.0 if dwell_s is None else dwell_s,
+            point_timeout_s=duration_s,
+            seed=seed,
+            sim=sim,
+            planner=mission_planner,
+            progress=progress,
+        )
+    finally:
+        if mission_planner is not None:
+            mission_planner.close()
+    return {
+        "n": n,
+        "seed": seed,
+        "draw": draw,
+        "planner": planning,
+        "rejected": len(rejected),
+        "rejected_targets": rejected,
+        **result,
+    }
+
+
+def compare_options(
+    n: int,
+    seed: int,
+    *,
+    options: tuple[str, ...] = tuple(OPTION_SETS),
+    **campaign: Any,
+) -> dict[str, Any]:
+    """The same campaign for each option set of :data:`OPTION_SETS` (``campaign
+    --compare``); each entry without its per-point runs."""
+    out: dict[str, Any] = {"n": n, "seed": seed, "options": {}}
+    for name in options:
+        avoid, red, share = OPTION_SETS[name]
+        result = run_campaign(
+            n, seed, avoidance=avoid, redundancy=red, load_sharing=share, **campaign
+        )
+        out["options"][name] = {
+            k: v for k, v in result.items() if k not in ("runs", "points", "rejected_targets")
+        }
+    return out

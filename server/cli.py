@@ -669,8 +669,7 @@ def _stand(
 
 
 def _campaign(args: argparse.Namespace) -> int:
-    from server.campaign import SweepError, check_out, usable_cpus
-    from server.simulate import compare_options, run_campaign
+    from server.campaign import SweepError, check_out, compare_options, run_campaign, usable_cpus
 
     def refuse(message: str) -> int:
         print(f"roboship campaign: {message}", file=sys.stderr)

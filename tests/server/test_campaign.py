@@ -33,9 +33,10 @@ DURATION_S = 8.0
 
 
 def _timeless(value: Any) -> Any:
-    """``value`` without the planner's wall-clock planning times (measurements)."""
+    """``value`` without the measured times (the planner's wall-clock planning times, the
+    task's ``timing``)."""
     if isinstance(value, dict):
-        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k}
+        return {k: _timeless(v) for k, v in value.items() if "plan_time" not in k and k != "timing"}
     if isinstance(value, list):
         return [_timeless(v) for v in value]
     return value
@@ -125,16 +126,14 @@ def test_results_stream_to_jsonl_and_resume_runs_only_what_is_missing(
 def test_a_task_that_raises_is_recorded_and_the_campaign_goes_on(
     tasks: list[Task], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import server.simulate
-
-    real = server.simulate.run_scenario
+    real = campaign_module.run_scenario
 
     def flaky(scenario: Any, **kwargs: Any) -> dict[str, Any]:
         if scenario.seed == 1:
             raise ZeroDivisionError("the arm of seed 1 divides by zero")
         return real(scenario, **kwargs)
 
-    monkeypatch.setattr(server.simulate, "run_scenario", flaky)
+    monkeypatch.setattr(campaign_module, "run_scenario", flaky)
     argv = ["campaign", "--n", "2", "--seed", "5", "--arms", "2", "--jobs", "1"]
     assert main([*argv, "--duration", str(DURATION_S), "--json"]) == 0
     captured = capsys.readouterr()
@@ -348,3 +347,14 @@ def test_ctrl_c_stops_a_pooled_campaign_and_keeps_the_finished_runs(tmp_path: Pa
     lines = out.read_text().splitlines()
     assert 1 <= len(lines) < 6
     assert all(json.loads(line)["status"] == "ok" for line in lines)
+
+
+def test_a_mission_shows_its_points_as_they_are_done(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["campaign", "--mission", "--n", "2", "--seed", "5", "--dwell", "0.5"]
+    assert main([*argv, "--duration", str(DURATION_S), "--json"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)  # one object: the progress is on stderr
+    assert result["points_visited"] == 2
+    lines = [line for line in captured.err.splitlines() if line.startswith("mission:")]
+    assert lines[0].startswith("mission: 0/2 done")
+    assert lines[-1].startswith("mission: point 2 reached: 2/2 done, 0 failed")

@@ -18,8 +18,9 @@ from controller.impedance import Diagnostics, Stage, gains_for
 from hardware.backend import JointReading
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
+from server.campaign import run_campaign
 from server.loop import ControlLoop, SetTarget, Snapshot
-from server.simulate import Scenario, build, run_campaign, run_scenario
+from server.simulate import Scenario, build, run_scenario
 
 # Setpoints where the PD controller stalls on friction in the default tank.
 PD_STALLS = [("ceiling", 0.9, 0.6), ("inner_hull", 1.3, 0.9), ("inner_hull", 0.9, 0.75)]
