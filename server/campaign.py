@@ -76,6 +76,10 @@ DEFAULT_RATE_HZ = 100.0
 RATE_HZ_RANGE = (10.0, 1000.0)
 #: Bumped when a task's meaning changes, so that ``--resume`` does not reuse old results.
 TASK_VERSION = 1
+#: The planner's wall-clock budget in a campaign run [s]: far above what a search takes,
+#: so a search ends at its state-check cap (deterministic), never at a deadline that a
+#: loaded machine reaches first (the console's 1 s did, at 4 helpers on 2 cores).
+CAMPAIGN_PLAN_BUDGET_S = 60.0
 
 _STAGES = ("free", "compliant")
 _STAGE_FIELDS = {
@@ -244,7 +248,7 @@ def _target(task: Task) -> tuple[Tank, ArmModel, Target, float | None]:
     tank, arm, obstacles = _world(task.tank_path, fixed_m)
     if task.carriage == "auto":
         # A finder of its own: nothing it caches is shared with another task.
-        finder = StandFinder(arm, tank, seed=task.seed)
+        finder = StandFinder(arm, tank, seed=task.seed, time_budget_s=CAMPAIGN_PLAN_BUDGET_S)
         stand = finder.find(task.wall, task.u_m, task.v_m)
         if stand.carriage_m is None:
             raise UnreachableTargetError(
@@ -294,6 +298,7 @@ def run_task(task: Task) -> dict[str, Any]:
         sim=sim,
         planner=task.planner,
         carriage_m=carriage_m,
+        plan_budget_s=CAMPAIGN_PLAN_BUDGET_S,
     )
     try:
         run = run_scenario(scenario, gains=gains, prepared=(tank, arm, target))

@@ -69,6 +69,10 @@ class Scenario:
             the arm's start pose before the run (a refusal if there is no collision-free
             path) and followed; a stall gets one replan. ``None``: on in ``improved``
             mode, off in ``seed`` mode.
+        plan_budget_s: The planner's wall-clock budget [s] (searches, and the park path's
+            search a quarter of it); ``None``: the console's. A budget that never binds
+            leaves the state-check cap as the only end of a search, so the run does not
+            depend on how fast the machine is (``campaign`` runs so).
     """
 
     wall: str | None = None
@@ -94,6 +98,7 @@ class Scenario:
     redundancy: bool | None = None
     load_sharing: bool | None = None
     planner: bool | None = None
+    plan_budget_s: float | None = None
 
     def planner_enabled(self) -> bool:
         """Whether this run plans (the option, or the mode's default)."""
@@ -220,8 +225,16 @@ def run_scenario(
         carriage_m=scenario.carriage_m,
     )
     sim = backend if isinstance(backend, SimulatedArm) else None
+    budget: dict[str, Any] = {}
+    if scenario.plan_budget_s is not None:
+        from controller.planner import PlannerLimits  # OMPL: loaded only where one plans
+
+        budget = {
+            "time_budget_s": scenario.plan_budget_s,
+            "limits": PlannerLimits(park_budget_s=scenario.plan_budget_s / 4.0),
+        }
     planner = (
-        Planner(arm, tank, scenario.carriage_m, seed=scenario.seed)
+        Planner(arm, tank, scenario.carriage_m, seed=scenario.seed, **budget)
         if scenario.planner_enabled()
         else None
     )
