@@ -10,7 +10,13 @@ the campaign actually got: on a shared machine the other load takes the rest, an
 the speedups are only meaningful where this is near the worker count. The results of
 the three are compared (the measured times excepted).
 
+Then the reachable draw of the issue's example (``campaign --n 30 --seed 8675``: IK on
+the candidates until 30 are reachable, the slow part of that campaign's start), in this
+process and on a 2-process pool (:func:`server.campaign.draw_points`), the points
+compared.
+
     .venv/bin/python bench/bench_campaign.py [--points 8 --arms 2 --seed 1]
+        [--draw-n 30 --draw-seed 8675]
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import platform
 import time
 from typing import Any
 
-from server.campaign import Task, run_tasks, usable_cpus
+from server.campaign import Task, draw_points, run_tasks, usable_cpus
 from server.simulate import draw_campaign_points
 
 
@@ -44,6 +50,8 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=8)
     parser.add_argument("--arms", type=int, default=2)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--draw-n", type=int, default=30)
+    parser.add_argument("--draw-seed", type=int, default=8675)
     args = parser.parse_args()
     drawn = draw_campaign_points(args.points, args.seed)
     tasks = [
@@ -93,6 +101,13 @@ def main() -> None:
     reference = _timeless(results["jobs_1"])
     out["identical_results"] = {k: _timeless(v) == reference for k, v in results.items()}
     out["statuses"] = sorted({r["status"] for r in results["jobs_1"]})
+    draws = {}
+    for name, jobs in (("draw_jobs_1", 1), ("draw_jobs_2", 2)):
+        t0 = time.perf_counter()
+        draws[name] = draw_points(args.draw_n, args.draw_seed, jobs=jobs)
+        out[f"{name}_wall_s"] = round(time.perf_counter() - t0, 2)
+    out["speedup_draw_2"] = round(out["draw_jobs_1_wall_s"] / out["draw_jobs_2_wall_s"], 2)
+    out["identical_draw"] = draws["draw_jobs_1"] == draws["draw_jobs_2"]
     print(json.dumps(out, indent=1))
 
 

@@ -40,7 +40,7 @@ import os
 import signal
 import time
 import traceback
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -65,9 +65,12 @@ from server.simulate import (
     _draw,
     _j2_overheated,
     _refusal_kind,
+    draw_campaign_points,
     options_of,
+    reachable_candidates,
     run_mission,
     run_scenario,
+    too_few_reachable,
 )
 
 #: The control rate of a campaign run unless told [Hz] (``Scenario.period_s`` 0.01 s).
@@ -356,7 +359,17 @@ def _serial(items: Sequence[tuple[int, Task]]) -> Iterator[tuple[int, dict[str, 
         yield _execute_indexed(item)
 
 
-def _pool(items: Sequence[tuple[int, Task]], jobs: int) -> Iterator[tuple[int, dict[str, Any]]]:
+def _pool(
+    items: Sequence[Any],
+    jobs: int,
+    fn: Callable[[Any], tuple[int, Any]] | None = None,
+    *,
+    ordered: bool = False,
+) -> Generator[tuple[int, Any], None, None]:
+    """``fn`` (default: a task's execution) over ``items`` on ``jobs`` worker processes:
+    as they finish, or in the order of ``items`` (``ordered``). Closing the iterator
+    early stops the workers (the draw stops once it has its points)."""
+    fn = _execute_indexed if fn is None else fn
     # forkserver: workers forked from a clean server that has imported the simulator
     # once (no fork of this process and its threads, no re-import per worker).
     context = multiprocessing.get_context("forkserver")
@@ -374,7 +387,8 @@ def _pool(items: Sequence[tuple[int, Task]], jobs: int) -> Iterator[tuple[int, d
                 ready.acquire(timeout=300.0)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a Ctrl-C held back: here
-        yield from pool.imap_unordered(_execute_indexed, items, chunksize=1)
+        mapper = pool.imap if ordered else pool.imap_unordered
+        yield from mapper(fn, items, chunksize=1)
     except BaseException as exc:
         # The interrupted frames (the pool's iterator among them) hold the pool: free
         # them, or the pool's semaphores outlive a process that leaves with os._exit.
@@ -388,6 +402,52 @@ def _pool(items: Sequence[tuple[int, Task]], jobs: int) -> Iterator[tuple[int, d
         # leaves with os._exit): the resource tracker would report leaked semaphores.
         del pool, ready
         gc.collect()
+
+
+def _reachable_indexed(
+    item: tuple[int, str | None, float | None, str, float, float],
+) -> tuple[int, bool]:
+    """Whether candidate ``i`` of the draw is a reachable setpoint (a worker's part of
+    :func:`draw_points`)."""
+    i, tank_path, carriage_m, wall, u, v = item
+    tank, arm, _ = _world(tank_path, carriage_m)
+    try:
+        wall_target(tank, arm, arm.create_data(), wall, u, v)
+    except (InvalidTargetError, UnreachableTargetError):
+        return i, False
+    return i, True
+
+
+def draw_points(
+    n: int,
+    seed: int,
+    *,
+    draw: str = "reachable",
+    tank_path: str | None = None,
+    carriage: float | str | None = None,
+    jobs: int = 1,
+) -> list[tuple[str, float, float]]:
+    """The points ``campaign`` draws (:func:`server.simulate.draw_campaign_points`), the
+    reachable draw's candidates checked on ``jobs`` processes: the same points, in the
+    same order (the first ``n`` reachable candidates), in a fraction of the time (the
+    check of a candidate out of reach is the slow part of a campaign's start)."""
+    if draw != "reachable" or jobs <= 1:
+        return draw_campaign_points(n, seed, draw=draw, tank_path=tank_path, carriage=carriage)
+    tank = load_tank(tank_path)
+    fixed_m = None if carriage is None or carriage == "auto" else float(carriage)
+    candidates = reachable_candidates(seed, tank=tank)
+    items = [(i, tank_path, fixed_m, w, u, v) for i, (w, u, v) in enumerate(candidates)]
+    found: list[tuple[str, float, float]] = []
+    checks = _pool(items, jobs, _reachable_indexed, ordered=True)
+    try:
+        for i, ok in checks:
+            if ok:
+                found.append(candidates[i])
+                if len(found) == n:
+                    return found
+    finally:
+        checks.close()  # the workers stop: the candidates past the n-th are not needed
+    raise too_few_reachable(len(found))
 
 
 def _dask(
@@ -932,7 +992,18 @@ def run_campaign(
     obstacles = (
         Obstacles.from_tank(tank, fixed_m) if gains.avoidance_enabled and not planning else None
     )
-    drawn = _draw(n, seed, draw=draw, tank=tank, arm=arm)
+    drawn = (
+        _draw(n, seed, draw=draw, tank=tank, arm=arm)
+        if mission or scheduler is not None
+        else draw_points(
+            n,
+            seed,
+            draw=draw,
+            tank_path=None if tank_path is None else str(tank_path),
+            carriage=carriage,
+            jobs=jobs,
+        )
+    )
     if not mission:
         base = Task(
             mode=mode,

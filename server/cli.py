@@ -809,11 +809,11 @@ def _sweep(args: argparse.Namespace, jobs: int) -> int:
         Task,
         check_combinations,
         combinations,
+        draw_points,
         label_of,
         parse_sweep,
         point_campaigns,
     )
-    from server.simulate import draw_campaign_points
 
     sweep = parse_sweep(args.sweep)
     combos = combinations(sweep)
@@ -834,8 +834,13 @@ def _sweep(args: argparse.Namespace, jobs: int) -> int:
         rate_hz=DEFAULT_RATE_HZ if args.rate_hz is None else args.rate_hz,
     )
     check_combinations(base, combos, args.planner)  # a bad value: refused before the draw
-    drawn = draw_campaign_points(
-        args.n, args.seed, draw=args.draw, tank_path=args.tank, carriage=args.carriage
+    drawn = draw_points(
+        args.n,
+        args.seed,
+        draw=args.draw,
+        tank_path=args.tank,
+        carriage=args.carriage,
+        jobs=1 if args.scheduler is not None else jobs,
     )
     results = point_campaigns(
         drawn,

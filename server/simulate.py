@@ -416,29 +416,52 @@ def options_of(gains: Gains) -> dict[str, bool]:
     }
 
 
-def draw_reachable_points(
-    n: int, seed: int, *, tank: Tank, arm: ArmModel, max_attempts: int = 2000
-) -> list[Target]:
-    """``n`` wall setpoints drawn uniformly over the walls' areas and kept if reachable."""
+#: Candidates ``draw_reachable_points`` tries before it gives up.
+DRAW_MAX_ATTEMPTS = 2000
+
+
+def reachable_candidates(
+    seed: int, *, tank: Tank, max_attempts: int = DRAW_MAX_ATTEMPTS
+) -> list[tuple[str, float, float]]:
+    """The ``(wall, u, v)`` candidates :func:`draw_reachable_points` tries, in its order:
+    uniform over the walls' areas. Its random draws do not depend on which candidates are
+    reachable, so the candidates can be checked in any order, or in parallel
+    (``campaign --jobs``), and the first ``n`` reachable ones are the same points."""
     rng = np.random.default_rng(seed)
-    data = arm.create_data()
     areas = np.array([w.size_u_m * w.size_v_m for w in tank.walls])
-    found: list[Target] = []
+    out = []
     for _ in range(max_attempts):
-        if len(found) == n:
-            break
         wall = tank.walls[int(rng.choice(len(tank.walls), p=areas / areas.sum()))]
         u, v = float(rng.uniform(0, wall.size_u_m)), float(rng.uniform(0, wall.size_v_m))
+        out.append((wall.name, u, v))
+    return out
+
+
+def too_few_reachable(found: int, max_attempts: int = DRAW_MAX_ATTEMPTS) -> UnreachableTargetError:
+    """The refusal of a draw that found only ``found`` reachable points."""
+    return UnreachableTargetError(
+        f"found only {found} reachable wall points in {max_attempts} draws",
+        residual_m=math.nan,
+        residual_rad=math.nan,
+    )
+
+
+def draw_reachable_points(
+    n: int, seed: int, *, tank: Tank, arm: ArmModel, max_attempts: int = DRAW_MAX_ATTEMPTS
+) -> list[Target]:
+    """``n`` wall setpoints drawn uniformly over the walls' areas and kept if reachable
+    (the first ``n`` of :func:`reachable_candidates` that :func:`wall_target` accepts)."""
+    data = arm.create_data()
+    found: list[Target] = []
+    for wall, u, v in reachable_candidates(seed, tank=tank, max_attempts=max_attempts):
+        if len(found) == n:
+            break
         try:
-            found.append(wall_target(tank, arm, data, wall.name, u, v))
+            found.append(wall_target(tank, arm, data, wall, u, v))
         except (InvalidTargetError, UnreachableTargetError):
             continue
     if len(found) < n:
-        raise UnreachableTargetError(
-            f"found only {len(found)} reachable wall points in {max_attempts} draws",
-            residual_m=math.nan,
-            residual_rad=math.nan,
-        )
+        raise too_few_reachable(len(found), max_attempts)
     return found
 
 

@@ -88,6 +88,21 @@ def test_a_dask_cluster_gives_the_serial_results_in_the_serial_order(
     assert _timeless(clustered) == _timeless(serial)
 
 
+def test_the_draw_on_a_pool_gives_the_serial_points_in_the_serial_order() -> None:
+    """The reachable draw's candidates checked on two processes: the same first ``n``
+    reachable points as the serial draw (the check of a candidate out of reach is the
+    slow part of a campaign's start). Seed 8675 is the issue's own example; its first
+    candidates include points out of reach, so the order matters."""
+    serial = draw_campaign_points(5, 8675)
+    pooled = campaign_module.draw_points(5, 8675, jobs=2)
+    assert pooled == serial
+    candidates = campaign_module.reachable_candidates(8675, tank=campaign_module.load_tank())
+    assert candidates.index(serial[-1]) + 1 > len(serial)  # some refused on the way
+    assert campaign_module.draw_points(3, 8675, draw="uniform", jobs=2) == (
+        draw_campaign_points(3, 8675, draw="uniform")
+    )
+
+
 def test_results_stream_to_jsonl_and_resume_runs_only_what_is_missing(
     tasks: list[Task], serial: list[dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
