@@ -398,6 +398,10 @@ def _pool(
         if pool is not None:
             pool.terminate()
             pool.join()
+            # A map closed early (the draw, once it has its points) leaves its iterator in
+            # the pool's cache, and the iterator holds the pool: drop it, so the pool and
+            # its semaphores are freed below (else a Ctrl-C later reports them leaked).
+            pool._cache.clear()  # type: ignore[attr-defined]
         # Freed now, not when the traceback of a Ctrl-C is (never, if the process
         # leaves with os._exit): the resource tracker would report leaked semaphores.
         del pool, ready
@@ -446,7 +450,12 @@ def draw_points(
                 if len(found) == n:
                     return found
     finally:
-        checks.close()  # the workers stop: the candidates past the n-th are not needed
+        # The workers stop (the candidates past the n-th are not needed), and the pool is
+        # freed now: its iterator and the pool hold each other, and a pool left to the
+        # cyclic collector outlives a Ctrl-C (os._exit), its semaphores reported leaked.
+        checks.close()
+        del checks
+        gc.collect()
     raise too_few_reachable(len(found))
 
 

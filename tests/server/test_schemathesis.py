@@ -83,9 +83,13 @@ def test_every_operation_declares_its_errors_as_problem_details() -> None:
                     "application/schema+json"
                     if path.startswith("/api/schema/")
                     else "text/html"  # a mission's report, one self-contained document
-                    if path.endswith("/report")
+                    if path == "/api/missions/{mission_id}/report"
                     else "text/csv"
                     if path.endswith("/report.csv")
+                    else "application/octet-stream"  # a recording, the MCAP file itself
+                    if path == "/api/recordings/{name}"
+                    else "image/png"  # a recording's report figure
+                    if "/figures/" in path
                     else "application/json"
                 )
                 assert content[media]["schema"], name
