@@ -46,7 +46,7 @@ from server.inspection import (
     records_from_dicts,
 )
 from server.loop import ControlLoop, Snapshot
-from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
+from server.mission_run import MissionRun, PlannedPoint, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.mounting import mount_at
 from server.paths import web_dir
@@ -56,6 +56,7 @@ from server.recordings import RecordingIndex
 from server.scene import SceneView
 from server.security import Gatekeeper
 from server.settings import Settings
+from server.verdicts import Outcome, PointOutcome
 from server.wire import frame_dict
 
 log = logging.getLogger(__name__)

@@ -26,29 +26,19 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from controller.errors import InvalidTargetError
 from controller.tank import Tank
+from server.verdicts import STAGE_KEYS, Finding, PointOutcome
 
 if TYPE_CHECKING:
-    from server.mission_run import PointOutcome
     from server.missions import MissionPoint
 
 #: Version of a stored record's JSON form (``InspectionRecord.to_dict``).
 RECORD_VERSION = 1
-
-
-class Finding(StrEnum):
-    """What a mission's point came to (compares equal to its string value)."""
-
-    LATCHED = "latched"
-    REFUSED = "refused"
-    STALLED = "stalled"
-    FAULTED = "faulted"
 
 
 #: Marker colour of each result (RGB 0..255), the same in the 3D view, the page and the
@@ -59,11 +49,6 @@ FINDING_COLOURS: Mapping[Finding, tuple[int, int, int]] = {
     Finding.STALLED: (245, 170, 30),
     Finding.FAULTED: (230, 50, 50),
 }
-
-#: The stage-time buckets, in the order a point goes through them: waiting for the
-#: planner, following the planned transit, the three stages of the law, latched on the
-#: wall (the dwell), and holding (``hold``, or ``stalled`` after a stall verdict).
-STAGE_KEYS = ("planning", "transit", "approach", "integrate", "compliant", "dwell", "hold")
 
 
 def _finite(x: Any) -> float | None:
@@ -251,7 +236,7 @@ def build_record(
 
     Args:
         point: The mission's point (wall and ``(u, v)``).
-        outcome: The runner's verdict on it (:class:`server.mission_run.PointOutcome`).
+        outcome: The runner's verdict on it (:class:`server.verdicts.PointOutcome`).
         tank: The compartment (for the tank-frame point and normal).
         carriage_m: The carriage position during the point [m].
         started_at: When the point started (ISO 8601 UTC).

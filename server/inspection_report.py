@@ -33,13 +33,12 @@ from controller.tank import Tank
 from controller.target import MARGIN_POSITION_M
 from server.inspection import (
     FINDING_COLOURS,
-    STAGE_KEYS,
-    Finding,
     InspectionRecord,
     record_lines,
     records_from_dicts,
 )
 from server.missions import Mission
+from server.verdicts import STAGE_KEYS, Finding
 
 #: The CSV's columns, in order (one row per point with a record).
 CSV_COLUMNS: tuple[str, ...] = (

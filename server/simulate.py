@@ -36,10 +36,11 @@ from hardware.servos import SERVOS, ServoError
 from hardware.sim import SimConfig, SimulatedArm
 from server.backends import build_backend, build_carriage_drive
 from server.loop import ControlLoop, LoopState, SetTarget, Snapshot
-from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome
+from server.mission_run import MissionRun, PlannedPoint
 from server.mission_stops import plan_info
 from server.planning import Planner, default_enabled
 from server.progress import Progress
+from server.verdicts import Outcome, PointOutcome
 
 
 @dataclass(frozen=True, kw_only=True)

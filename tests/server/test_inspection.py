@@ -26,8 +26,6 @@ from hardware.sim import SimConfig, SimulatedArm
 from server.commands import EmergencyStop
 from server.inspection import (
     FINDING_COLOURS,
-    STAGE_KEYS,
-    Finding,
     InspectionRecord,
     build_record,
     carriage_now_m,
@@ -35,10 +33,11 @@ from server.inspection import (
 )
 from server.inspection_report import CSV_COLUMNS, render_csv
 from server.loop import ControlLoop, Snapshot
-from server.mission_run import MissionRun, PlannedPoint, PointOutcome, PointStarted
+from server.mission_run import MissionRun, PlannedPoint, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.scene import INSPECTION_MARKER_LIFT_M, SceneView
 from server.simulate import Scenario, build
+from server.verdicts import STAGE_KEYS, Finding, PointOutcome
 from tests.net import free_port
 
 STEP_S = 0.05  # the runner is stepped at 20 Hz, as the console does

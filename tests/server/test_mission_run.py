@@ -8,8 +8,9 @@ from controller.impedance import gains_for
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.loop import ControlLoop, InjectFault
-from server.mission_run import MissionRun, Outcome, PlannedPoint, PointOutcome, PointStarted
+from server.mission_run import MissionRun, PlannedPoint, PointStarted
 from server.simulate import Scenario, build
+from server.verdicts import Outcome, PointOutcome
 
 
 def _loop() -> tuple[ControlLoop, PlannedPoint]:
