@@ -1039,10 +1039,7 @@ def _follow_plan(
         )
     t_end = memory.t_transit_end_s
     scale = 0.0 if t_end is None else 1.0 - (t - t_end) / params.posture_fade_s
-    if leg and float(np.max(np.abs(q - leg[-1]))) >= params.leg_sample_rad:
-        leg = (*leg, q.copy())
-        if len(leg) > params.leg_samples_max:
-            leg = leg[:-1:2] + leg[-1:]  # every other one, the newest kept
+    leg = extend_leg(leg, q, params)
     return PathTerm(
         transit=False,
         ended=False,
@@ -1057,6 +1054,25 @@ def _follow_plan(
         t_transit_end_s=t_end,
         leg_q_rad=leg,
     )
+
+
+def extend_leg(
+    leg_q_rad: tuple[FloatArray, ...], q_rad: FloatArray, params: PathParams
+) -> tuple[FloatArray, ...]:
+    """The last leg's record (:attr:`Memory.leg_q_rad`) with the measured ``q_rad``
+    [rad] appended if it is ``params.leg_sample_rad`` or more (max-norm) from the newest
+    sample; past ``params.leg_samples_max`` every other sample is dropped, the newest kept.
+    An empty record (the leg has not begun) stays empty.
+
+    The record is travelled ground, whatever moved the arm along it: the law here, and
+    the magnet's pull during an e-stop's latched handover (``server.loop``), where the
+    law no longer runs but the arm still moves onto the wall."""
+    if not leg_q_rad or float(np.max(np.abs(q_rad - leg_q_rad[-1]))) < params.leg_sample_rad:
+        return leg_q_rad
+    leg = (*leg_q_rad, np.array(q_rad, dtype=np.float64))
+    if len(leg) > params.leg_samples_max:
+        leg = leg[:-1:2] + leg[-1:]  # every other one, the newest kept
+    return leg
 
 
 def _path_torque(

@@ -46,6 +46,7 @@ from controller.impedance import (
     Memory,
     Stage,
     Transition,
+    extend_leg,
     initial_memory,
     release,
     step,
@@ -925,6 +926,14 @@ class ControlLoop:
             plan.feedforward_nm,
         )
         self._plan = replace(plan, hold=replace(hold, memory=memory))
+        if self._escape is not None:
+            # The magnet still pulls the arm along the leg onto the wall (an e-stop just
+            # after the compliant stage began): that too is travelled ground, and the
+            # walk's retreat starts from where the pull left the arm.
+            followed, law_memory = self._escape
+            leg = extend_leg(law_memory.leg_q_rad, np.asarray(state.q_rad), self._gains.path)
+            if leg is not law_memory.leg_q_rad:
+                self._escape = (followed, replace(law_memory, leg_q_rad=leg))
         k = min(max((t - plan.t0_s) / ESTOP_LATCHED_HANDOVER_S, 0.0), 1.0)
         done = k >= 1.0
         self._send(

@@ -68,4 +68,4 @@ def test_the_frame_says_whether_torque_is_on_and_how_far_the_park_is(
     parking = wait_for(client, lambda s: s["loop"]["state"] == "estop_parking")
     assert parking["park"] is not None and 0.0 <= parking["park"]["progress"] <= 1.0
     done = wait_for(client, lambda s: s["loop"]["state"] == "estopped", 40.0)
-    assert done["torque_on"] is False and done["park"] is None
+    assert done["torque_on"] is False and done["park"] is None, done["loop"]["reason"]

@@ -138,6 +138,41 @@ def test_an_estop_at_the_wall_retreats_along_the_plan_without_a_collision(rig: R
         assert np.max(np.abs(reading.q_rad - np.asarray(PARK_Q_RAD))) < 0.1
 
 
+def test_an_estop_as_the_magnet_starts_pulling_retreats_from_where_the_pull_left_the_arm(
+    rig: Rig,
+) -> None:
+    """An e-stop on the first compliant tick: during the handover the law no longer runs
+    but the magnet still pulls the arm along the leg onto the wall. The leg's record (the
+    escape route's travelled ground) follows the arm, so the walk starts on it and parks
+    with torque off. CI at 48fb243, under load: the pull left the arm 0.109 rad past the
+    newest sample, beyond the route's 0.1 rad tolerance, and the e-stop held with torque
+    on ("on none of the planned setpoint's checked paths")."""
+    rig.loop.submit(SetTarget(target=rig.target("inner_hull", 0.9, 0.75), setpoint_id="sp"))
+    started = rig.run(40.0, lambda s: s.stage is Stage.COMPLIANT or s.stalled is not None)
+    assert started.stage is Stage.COMPLIANT and started.target is not None
+    assert started.target.plan is not None
+    q_at_estop = rig.sim.truth().q_rad.copy()
+    rig.loop.submit(EmergencyStop(reason="test"))
+    off_leg_rad: list[float] = []
+
+    def until(s: Snapshot) -> bool:
+        if s.park is not None and s.park["phase"] == "walking" and not off_leg_rad:
+            escape = rig.loop._escape  # the route's ground as the walk began
+            assert escape is not None
+            q = rig.sim.truth().q_rad
+            leg = np.array(escape[1].leg_q_rad)
+            off_leg_rad.append(float(np.abs(leg - q).max(axis=1).min()))
+            assert float(np.abs(q - q_at_estop).max()) > 0.05  # the magnet did pull
+        return s.state in (LoopState.ESTOPPED, LoopState.FAULTED, LoopState.STOPPED)
+
+    end = rig.run(90.0, until)
+    # Within a sample spacing (0.02 rad) and a tick's motion of the newest sample.
+    assert off_leg_rad, f"the walk never began: {end.reason}"
+    assert off_leg_rad[0] <= 0.03
+    assert end.state is LoopState.ESTOPPED and not end.torque_on, end.reason
+    assert not rig.sim.collision_log, rig.sim.collision_log
+
+
 def test_a_clear_while_the_planner_works_drops_the_request(rig: Rig) -> None:
     rig.loop.submit(SetTarget(target=rig.target("ceiling", 0.6, 0.9), setpoint_id="sp"))
     assert rig.loop.tick_once().planning is not None
