@@ -167,8 +167,17 @@ def swing_toward(R_world_ee: FloatArray, y_desired_world: FloatArray) -> FloatAr
     """The desired orientation of the 5-DOF task: the end-effector rotated by the
     smallest rotation that brings its y-axis (the tool axis) onto ``y_desired_world``.
 
-    The report adds a virtual joint about the wall normal; its spring-energy
-    optimum is exactly this frame, so no torque is spent turning about the normal.
+    The report adds a virtual joint about the wall normal (the desired frame may turn
+    about it freely). For an **isotropic** rotational stiffness ``K_o = k I`` (the
+    report's Tables 1 and 2, and every gain set the console ships) the spring's
+    rotational energy ``k (1 − cos θ)`` depends only on the angle θ of the relative
+    rotation, and the smallest rotation that aligns the tool axis is exactly the virtual
+    joint's optimum: no torque is spent turning about the normal. For an anisotropic
+    ``K_o`` (or a coupling ``K_c``) it is not: ``V = −tr(G_o (R_e^d − I))`` weighs the
+    axes differently and the energy-optimal turn about the normal is not zero
+    (``tests/controller/test_spatial.py`` finds it by minimising over the virtual
+    joint); this frame is then a choice (no twist), not that optimum, and the spring
+    pulls the tool about its axis by ``−∂V/∂φ`` there.
     """
     y = R_world_ee[:, 1]
     target = np.asarray(y_desired_world, dtype=np.float64)

@@ -93,6 +93,64 @@ def test_swing_toward_aligns_the_tool_axis_without_twisting_about_it(
         assert abs(w @ R[:, 1]) < 1e-7
 
 
+def _energy_over_the_virtual_joint(
+    R: np.ndarray, p: np.ndarray, y_d: np.ndarray, K: SpringStiffness
+) -> tuple[float, float]:
+    """(φ*, V(φ*) − V(0)): the turn about ``y_d`` of the swing frame that minimises the
+    spring energy, by a dense scan refined with golden-section search (no closed form)."""
+    Rs = swing_toward(R, y_d)
+    y = y_d / np.linalg.norm(y_d)
+
+    def V(phi: float) -> float:
+        Rd = pin.exp3(phi * y) @ Rs
+        return spring_energy(pin.SE3(Rd, np.zeros(3)).actInv(pin.SE3(R, p)), K)
+
+    grid = np.linspace(-np.pi, np.pi, 721)
+    i = int(np.argmin([V(g) for g in grid]))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(80):
+        c, d = b - g * (b - a), a + g * (b - a)
+        a, b = (a, d) if V(c) < V(d) else (c, b)
+    phi = 0.5 * (a + b)
+    return float(phi), V(phi) - V(0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(rot=vec3, target=vec3, trans=vec3)
+def test_the_swing_frame_is_the_virtual_joints_optimum_for_an_isotropic_spring(
+    rot: np.ndarray, target: np.ndarray, trans: np.ndarray
+) -> None:
+    """Minimising the whole spring energy (eq. 2.5's potential) over the virtual joint
+    about the wall normal lands on the swing frame when K_t and K_o are isotropic."""
+    if np.linalg.norm(target) < 1e-3:
+        target = np.array([0.0, 0.0, 1.0])
+    R = pin.exp3(2.5 * rot)
+    if float(R[:, 1] @ target) / np.linalg.norm(target) < -0.95:
+        return  # near antiparallel: the swing's axis is a choice
+    K = SpringStiffness.diagonal(250.0, 3.0)
+    phi, gain = _energy_over_the_virtual_joint(R, 0.2 * trans, target, K)
+    assert abs(phi) < 1e-4 and gain > -1e-9
+
+
+def test_the_swing_frame_is_not_the_optimum_for_an_anisotropic_rotational_stiffness() -> None:
+    """With K_o = diag(1, 3, 9) and the tool axis 51° off the normal, the energy-optimal
+    turn about the normal is 19° (found here by minimisation), and turning there stores a
+    fifth less energy than the swing frame does."""
+    K = SpringStiffness(K_t=250.0 * np.eye(3), K_o=np.diag([1.0, 3.0, 9.0]), K_c=np.zeros((3, 3)))
+    R = pin.exp3(np.array([1.0, 0.3, -0.8]))
+    y_d = np.array([0.3, 0.9, 0.2])
+    phi, gain = _energy_over_the_virtual_joint(R, np.zeros(3), y_d, K)
+    H_swing = pin.SE3(swing_toward(R, y_d), np.zeros(3)).actInv(pin.SE3(R, np.zeros(3)))
+    at_swing = spring_energy(H_swing, K)
+    assert abs(phi) > 0.2  # [rad]
+    assert gain < -0.1 * at_swing  # [J]
+    # The same spring made isotropic (its mean stiffness) has its optimum back at zero.
+    iso = SpringStiffness.diagonal(250.0, float(np.trace(K.K_o)) / 3.0)
+    phi_iso, _ = _energy_over_the_virtual_joint(R, np.zeros(3), y_d, iso)
+    assert abs(phi_iso) < 1e-4
+
+
 def test_orientation_error_is_axis_times_sine() -> None:
     u = np.array([1.0, 2.0, 2.0]) / 3.0
     R_ee = pin.exp3(np.array([0.1, -0.4, 0.2]))
