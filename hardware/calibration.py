@@ -21,7 +21,7 @@ from __future__ import annotations
 import csv
 import math
 import sysconfig
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -59,10 +59,22 @@ NULL_RATIO = 1e-3
 NULL_SHARE_MAX = 0.1
 #: Index of joint 6 in pinocchio's model (0 is the universe).
 _J6 = NQ
-#: Markers fixed in joint 6's frame relative to the pivot [m] (synthetic logs only):
-#: no three collinear, all distances different, as a tracker needs.
+#: The report's Table B.1: the areas of the end-effector marker set's four triangles
+#: [cm²], taken here in the order of :data:`TRIANGLES` (the report numbers its triangles
+#: but does not name their markers). In that order they satisfy the identity of four
+#: coplanar markers in convex order m1-m2-m4-m3, A(m1m2m4) + A(m1m3m4) = A(m1m2m3) +
+#: A(m2m3m4) (50.9 + 61.6 = 45.5 + 67.0 = 112.5 cm², the quadrilateral's area), which no
+#: other pairing of the four numbers with a planar set does as well.
+TABLE_B1_AREAS_CM2: tuple[float, float, float, float] = (45.5, 50.9, 61.6, 67.0)
+#: A triangle's mean area is *biased* against its reference when it is off by more than
+#: this fraction of it (and more than 3 standard errors of the mean): 2 % of an area is a
+#: 1 % length scale, e.g. a motion-capture calibration off by 5 mm in 0.5 m.
+AREA_BIAS_FRACTION = 0.02
+#: Markers fixed in joint 6's frame relative to the pivot [m] (synthetic logs only): a
+#: planar set whose triangles have exactly the areas of Table B.1 (m1 the pivot, as in the
+#: report; no three collinear, all six distances different, as a tracker needs).
 _MARKERS_FROM_PIVOT_M = np.array(
-    [[0.0, 0.0, 0.0], [0.045, 0.010, 0.0], [0.005, 0.055, 0.0], [0.010, 0.020, 0.040]]
+    [[0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [-0.01375, 0.091, 0.0], [0.12, 0.1018, 0.0]]
 )
 
 
@@ -440,6 +452,14 @@ class TriangleArea:
     """Standard deviation of the area [cm²]."""
     max_deviation_cm2: float
     """Largest absolute deviation from the mean [cm²]."""
+    reference_cm2: float | None = None
+    """The marker set's own area [cm²] (e.g. Table B.1), if one was given."""
+    bias_cm2: float | None = None
+    """``mean_cm2 − reference_cm2`` [cm²]: a constant error the spread cannot show."""
+    biased: bool = False
+    """The bias exceeds :data:`AREA_BIAS_FRACTION` of the reference and 3 standard errors
+    of the mean: the tracker's positions are off by a constant scale or the reference
+    is not this marker set's."""
 
     @property
     def name(self) -> str:
@@ -455,6 +475,22 @@ class AreaCheck:
     """Samples where all four markers were tracked."""
     triangles: tuple[TriangleArea, ...]
     """The four triangles, in the order of :data:`TRIANGLES`."""
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """What the check found wrong, one sentence per finding."""
+        biased = [t for t in self.triangles if t.biased]
+        if not biased:
+            return ()
+        worst = max(biased, key=lambda t: abs(t.bias_cm2 or 0.0) / (t.reference_cm2 or 1.0))
+        assert worst.bias_cm2 is not None and worst.reference_cm2 is not None
+        return (
+            f"{len(biased)} of 4 marker triangles differ from their reference areas (worst "
+            f"{worst.name}: {worst.mean_cm2:.2f} cm² measured, {worst.reference_cm2:.2f} "
+            f"cm² reference, {100.0 * worst.bias_cm2 / worst.reference_cm2:+.1f} %): the "
+            "tracked positions have a constant scale error (recalibrate the motion-capture "
+            "system) or the reference is not this marker set's (give its areas)",
+        )
 
 
 # --- the fit ---------------------------------------------------------------------------
@@ -895,23 +931,38 @@ def calibrate(
 # --- B.3 -------------------------------------------------------------------------------
 
 
-def marker_area_check(log: MocapLog) -> AreaCheck:
+def marker_area_check(
+    log: MocapLog, reference_cm2: Sequence[float] | None = TABLE_B1_AREAS_CM2
+) -> AreaCheck:
     """Areas of the four triangles between the four markers over the log (B.3).
 
     A rigid marker set keeps every area ``A = ½|u × v|`` constant; a spread well above
     what the tracking noise explains points at a loose marker (it shows in the three
-    triangles that contain it) or a swapped marker label.
+    triangles that contain it) or a swapped marker label. A spread says nothing of a
+    *constant* error (a tracker whose scale is off keeps every area constant, and wrong):
+    that shows only against the marker set's own areas, ``reference_cm2`` — the report's
+    Table B.1 unless told (the report compared with those, figure B.5).
 
     Args:
         log: A log with marker columns.
+        reference_cm2: The marker set's four triangle areas [cm²] in the order of
+            :data:`TRIANGLES`; ``None``: no reference (spread only).
 
     Returns:
         Mean, standard deviation and largest deviation of each triangle's area over the
-        samples where all four markers were tracked.
+        samples where all four markers were tracked, and the bias against the reference.
 
     Raises:
-        ValueError: The log has no marker columns or no sample with all four markers.
+        ValueError: The log has no marker columns or no sample with all four markers,
+            or the reference is not four positive finite areas.
     """
+    if reference_cm2 is not None:
+        ref = [float(a) for a in reference_cm2]
+        if len(ref) != len(TRIANGLES) or not all(math.isfinite(a) and a > 0.0 for a in ref):
+            raise ValueError(
+                f"reference areas must be {len(TRIANGLES)} positive numbers [cm²], got "
+                f"{list(reference_cm2)!r}"
+            )
     if log.p_markers_base_m is None:
         raise ValueError("the log has no marker columns (m1_x_m … m4_z_m)")
     m = log.p_markers_base_m
@@ -919,16 +970,26 @@ def marker_area_check(log: MocapLog) -> AreaCheck:
     if m.shape[0] == 0:
         raise ValueError("no sample has all four markers tracked")
     triangles = []
-    for a, b, c in TRIANGLES:
+    for k, (a, b, c) in enumerate(TRIANGLES):
         u, v = m[:, b] - m[:, a], m[:, c] - m[:, a]
         area_cm2 = 0.5 * np.linalg.norm(np.cross(u, v), axis=1) * 1e4
         mean = float(area_cm2.mean())
+        std = float(area_cm2.std())
+        reference = None if reference_cm2 is None else float(reference_cm2[k])
+        bias = None if reference is None else mean - reference
+        biased = bias is not None and reference is not None and (
+            abs(bias) > AREA_BIAS_FRACTION * reference
+            and abs(bias) > 3.0 * std / math.sqrt(m.shape[0])
+        )
         triangles.append(
             TriangleArea(
                 markers=(a + 1, b + 1, c + 1),
                 mean_cm2=mean,
-                std_cm2=float(area_cm2.std()),
+                std_cm2=std,
                 max_deviation_cm2=float(np.max(np.abs(area_cm2 - mean))),
+                reference_cm2=reference,
+                bias_cm2=bias,
+                biased=bool(biased),
             )
         )
     return AreaCheck(n_samples=int(m.shape[0]), triangles=tuple(triangles))
@@ -955,8 +1016,9 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot convert {type(value).__name__} to JSON")
 
 
-def result_to_dict(result: CalibrationResult) -> dict[str, Any]:
-    """The result as plain JSON types; non-finite numbers (``inf``, ``nan``) become ``None``.
+def result_to_dict(result: CalibrationResult | AreaCheck) -> dict[str, Any]:
+    """The result (or an area check) as plain JSON types; non-finite numbers (``inf``,
+    ``nan``) become ``None``.
 
     Args:
         result: A calibration result.
@@ -1032,10 +1094,17 @@ def format_report(result: CalibrationResult, area: AreaCheck | None = None) -> s
         lines += [
             f"  {t.name}: {t.mean_cm2:.2f} cm², std {t.std_cm2:.3f} cm², "
             f"max deviation {t.max_deviation_cm2:.3f} cm²"
+            + (
+                ""
+                if t.reference_cm2 is None or t.bias_cm2 is None
+                else f", reference {t.reference_cm2:.2f} cm² (bias {t.bias_cm2:+.2f} cm²"
+                f"{', BIASED' if t.biased else ''})"
+            )
             for t in area.triangles
         ]
-    if result.warnings:
-        lines += ["", "warnings:"] + [f"  - {w}" for w in result.warnings]
+    warnings = [*result.warnings, *(area.warnings if area is not None else ())]
+    if warnings:
+        lines += ["", "warnings:"] + [f"  - {w}" for w in warnings]
     lines += [
         "",
         "verdict: identifiable, safe to write"

@@ -379,6 +379,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     cal.add_argument("--data-dir", default=None, help="data directory (see 'serve --data-dir')")
     cal.add_argument("--force", action="store_true", help="write even if not identifiable")
+    cal.add_argument(
+        "--marker-areas",
+        type=_marker_areas,
+        default="report",
+        metavar="A1,A2,A3,A4|none",
+        help="the marker set's triangle areas [cm²] for the B.3 check, in the order "
+        "m1-m2-m3, m1-m2-m4, m1-m3-m4, m2-m3-m4 (default: the report's Table B.1, "
+        "45.5,50.9,61.6,67.0); 'none' checks the spread only",
+    )
     cal.add_argument("--json", action="store_true", help="print one JSON object")
 
     camp = sub.add_parser(
@@ -923,6 +932,20 @@ def _print_comparison(compared: dict[str, Any]) -> None:
         )
 
 
+def _marker_areas(text: str) -> tuple[float, ...] | None:
+    """``--marker-areas``: ``report`` (Table B.1), ``none``, or four areas [cm²]."""
+    from hardware.calibration import TABLE_B1_AREAS_CM2
+
+    if text == "report":
+        return TABLE_B1_AREAS_CM2
+    if text == "none":
+        return None
+    areas = _floats(text, 4, "--marker-areas (four triangle areas [cm²], 'report' or 'none')")
+    if not all(a > 0.0 for a in areas):
+        raise argparse.ArgumentTypeError("--marker-areas must be four positive areas [cm²]")
+    return areas
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     from controller.model import ArmModel
     from hardware.calibration import (
@@ -960,9 +983,19 @@ def _calibrate(args: argparse.Namespace) -> int:
         )
         if log.p_markers_base_m is not None:
             progress.stage("checking the marker area")
-        area = marker_area_check(log) if log.p_markers_base_m is not None else None
+        area = (
+            marker_area_check(log, args.marker_areas)
+            if log.p_markers_base_m is not None
+            else None
+        )
     if args.json:
-        print(json.dumps(result_to_dict(result), allow_nan=False))
+        out = result_to_dict(result)
+        if area is not None:
+            out["marker_areas"] = {
+                **result_to_dict(area),
+                "warnings": list(area.warnings),
+            }
+        print(json.dumps(out, allow_nan=False))
     else:
         print(format_report(result, area))
     if args.write:

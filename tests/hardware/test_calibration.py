@@ -14,6 +14,7 @@ import pytest
 from controller.errors import ModelFileError
 from controller.model import ArmModel
 from hardware.calibration import (
+    TABLE_B1_AREAS_CM2,
     AreaCheck,
     CalibrationResult,
     MocapLog,
@@ -425,8 +426,8 @@ def test_rigid_markers_keep_their_areas(arm: ArmModel, config: HardwareConfig) -
     assert exact.n_samples == noisy.n_samples == 450
     for t0, t1 in zip(exact.triangles, noisy.triangles, strict=True):
         assert t0.mean_cm2 > 5.0 and t0.std_cm2 < 1e-9 and t0.max_deviation_cm2 < 1e-9
-        # 1 mm noise on ~5 cm sides: a spread of a few tenths of a cm².
-        assert 0.1 < t1.std_cm2 < 1.0 and t1.max_deviation_cm2 < 2.5
+        # 1 mm noise on the 9–16 cm sides of Table B.1's set: a spread of about 1 cm².
+        assert 0.3 < t1.std_cm2 < 2.0 and t1.max_deviation_cm2 < 6.0
         assert t1.mean_cm2 == pytest.approx(t0.mean_cm2, abs=0.2)
 
 
@@ -437,16 +438,70 @@ def test_a_drifting_marker_shows_in_its_triangles(arm: ArmModel, config: Hardwar
     )  # fmt: skip
     assert log.p_markers_base_m is not None
     markers = log.p_markers_base_m.copy()
-    # Marker 4 comes loose and slides 3 cm away from marker 1 over the log.
+    # Marker 4 comes loose and slides 5 cm away from marker 1 over the log.
     away = markers[:, 3] - markers[:, 0]
     away /= np.linalg.norm(away, axis=1, keepdims=True)
-    markers[:, 3] += np.linspace(0.0, 0.03, log.n_samples)[:, None] * away
+    markers[:, 3] += np.linspace(0.0, 0.05, log.n_samples)[:, None] * away
     rigid = {t.name: t for t in marker_area_check(log).triangles}
     loose = {t.name: t for t in marker_area_check(replace(log, p_markers_base_m=markers)).triangles}
     assert loose["m1-m2-m3"] == rigid["m1-m2-m3"]
     for name in ("m1-m2-m4", "m1-m3-m4", "m2-m3-m4"):
         assert loose[name].std_cm2 > 3.0 * rigid[name].std_cm2, (name, loose[name])
         assert loose[name].max_deviation_cm2 > 2.0 * rigid[name].max_deviation_cm2
+
+
+def test_table_b1_is_a_planar_marker_set_and_the_synthetic_set_is_it(
+    arm: ArmModel, config: HardwareConfig
+) -> None:
+    """Table B.1's four areas, in the order of the check's triangles, satisfy the identity
+    of four coplanar markers in convex order m1-m2-m4-m3; the synthetic logs' marker set
+    has exactly those areas, so their check against the report's reference is clean."""
+    a123, a124, a134, a234 = TABLE_B1_AREAS_CM2
+    assert a124 + a134 == pytest.approx(a123 + a234, abs=1e-9)  # 112.5 cm²
+    log = synthesize_log(
+        arm, config, configured(config), n=300, seed=4, pivot_in_j6_m=PIVOT_M, noise_m=0.0,
+        gap_fraction=0.0,
+    )  # fmt: skip
+    check = marker_area_check(log)
+    for t, ref in zip(check.triangles, TABLE_B1_AREAS_CM2, strict=True):
+        assert t.reference_cm2 == ref and t.mean_cm2 == pytest.approx(ref, abs=0.01)
+        assert not t.biased
+    assert check.warnings == ()
+
+
+def test_a_constant_scale_error_is_seen_against_the_reference_not_in_the_spread(
+    arm: ArmModel, config: HardwareConfig
+) -> None:
+    """A tracker whose lengths are 3 % long (a bad wand calibration) keeps every area
+    constant: the spread (the check's only test before) looks rigid, the reference shows
+    the 6 % bias on all four triangles; 1 % (2 % in area, the threshold) is not flagged."""
+    log = synthesize_log(
+        arm, config, configured(config), n=500, seed=9, pivot_in_j6_m=PIVOT_M, noise_m=1e-3,
+        gap_fraction=0.1,
+    )  # fmt: skip
+    assert log.p_markers_base_m is not None
+
+    def scaled(k: float) -> MocapLog:
+        assert log.p_markers_base_m is not None
+        return replace(log, p_markers_base_m=k * log.p_markers_base_m)
+
+    rigid, long = marker_area_check(log), marker_area_check(scaled(1.03))
+    for t0, t1 in zip(rigid.triangles, long.triangles, strict=True):
+        assert t1.std_cm2 < 1.1 * t0.std_cm2  # the spread cannot tell
+        assert not t0.biased and t1.biased
+        assert t1.bias_cm2 == pytest.approx(0.0609 * t1.reference_cm2, rel=0.05)  # type: ignore[operator]
+    (warning,) = long.warnings
+    assert "4 of 4" in warning and "scale" in warning and "+6." in warning
+    assert not any(t.biased for t in marker_area_check(scaled(1.009)).triangles)
+    # Without a reference only the spread is checked.
+    bare = marker_area_check(scaled(1.03), None)
+    assert all(t.reference_cm2 is None and not t.biased for t in bare.triangles)
+    with pytest.raises(ValueError, match="4 positive numbers"):
+        marker_area_check(log, (45.5, 50.9, 61.6))
+    with pytest.raises(ValueError, match="4 positive numbers"):
+        marker_area_check(log, (45.5, 50.9, 61.6, math.nan))
+    report = format_report(calibrate(log, config, arm, pivot_in_j6_m=PIVOT_M), long)
+    assert "BIASED" in report and "constant scale error" in report
 
 
 def test_synthetic_log_is_what_it_says(arm: ArmModel, config: HardwareConfig) -> None:

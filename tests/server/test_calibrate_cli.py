@@ -53,6 +53,29 @@ def test_calibrate_writes_offsets_the_driver_reads(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, TRUE, atol=1.0)
 
 
+def test_the_marker_check_compares_with_table_b1_unless_told(tmp_path: Path) -> None:
+    csv = _good_log(tmp_path)
+    hw = tmp_path / "arm.toml"
+    shutil.copy(DEFAULT_HARDWARE_PATH, hw)
+    out = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw), "--json")
+    assert out.returncode == 0, out.stderr
+    areas = json.loads(out.stdout)["marker_areas"]
+    assert [t["reference_cm2"] for t in areas["triangles"]] == [45.5, 50.9, 61.6, 67.0]
+    assert areas["warnings"] == [] and not any(t["biased"] for t in areas["triangles"])
+    # Another marker set's areas: every triangle is off, and the text says what to do.
+    other = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw),
+                 "--marker-areas", "40,45,55,60")  # fmt: skip
+    assert other.returncode == 0, other.stderr
+    assert "BIASED" in other.stdout and "give its areas" in other.stdout
+    none = _cli(str(csv), "--pivot", "0.06,0.02,0", "--hardware", str(hw),
+                "--marker-areas", "none", "--json")  # fmt: skip
+    spread_only = json.loads(none.stdout)["marker_areas"]["triangles"]
+    assert all(t["reference_cm2"] is None for t in spread_only)
+    for bad in ("1,2,3", "1,2,3,-4", "a,b,c,d"):
+        refused = _cli(str(csv), "--pivot", "0.06,0.02,0", "--marker-areas", bad)
+        assert refused.returncode == 2 and "--marker-areas" in refused.stderr, bad
+
+
 def test_a_degenerate_log_is_flagged_and_not_written(tmp_path: Path) -> None:
     config = load_hardware_config()
     log = synthesize_log(
