@@ -977,9 +977,13 @@ def marker_area_check(
         std = float(area_cm2.std())
         reference = None if reference_cm2 is None else float(reference_cm2[k])
         bias = None if reference is None else mean - reference
-        biased = bias is not None and reference is not None and (
-            abs(bias) > AREA_BIAS_FRACTION * reference
-            and abs(bias) > 3.0 * std / math.sqrt(m.shape[0])
+        biased = (
+            bias is not None
+            and reference is not None
+            and (
+                abs(bias) > AREA_BIAS_FRACTION * reference
+                and abs(bias) > 3.0 * std / math.sqrt(m.shape[0])
+            )
         )
         triangles.append(
             TriangleArea(

@@ -984,9 +984,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         if log.p_markers_base_m is not None:
             progress.stage("checking the marker area")
         area = (
-            marker_area_check(log, args.marker_areas)
-            if log.p_markers_base_m is not None
-            else None
+            marker_area_check(log, args.marker_areas) if log.p_markers_base_m is not None else None
         )
     if args.json:
         out = result_to_dict(result)
