@@ -653,6 +653,33 @@ TABLE_2 = ReportTable(k_t=0.5, k_o=0.06, k_c=0.0, integral=None, damping=(0.0,) 
 #: Scale applied to the tables in ``seed`` mode; see docs/controller.md for why.
 SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
 
+#: The report's control rate [Hz]: "the update frequency towards the actuators is 16 Hz",
+#: the most its 200 kbps bus, polled one servo at a time from MATLAB, allowed (§3). The
+#: seed mode's default rate.
+REPORT_RATE_HZ = 16.0
+#: The console's control rate [Hz], the improved mode's default.
+CONSOLE_RATE_HZ = 100.0
+#: The control rates the console runs at [Hz]: a period in (1 ms, 100 ms].
+RATE_HZ_RANGE = (10.0, 1000.0)
+
+
+def default_rate_hz(mode: str) -> float:
+    """The control rate a mode runs at unless told [Hz]: the report's 16 Hz for ``seed``
+    (its gains were tuned there, and the seed mode is the report's controller), the
+    console's 100 Hz for ``improved``."""
+    if mode not in ("seed", "improved"):
+        raise ValueError(f"unknown mode {mode!r} (seed or improved)")
+    return REPORT_RATE_HZ if mode == "seed" else CONSOLE_RATE_HZ
+
+
+def check_rate_hz(rate_hz: float) -> float:
+    """``rate_hz`` if the console can run at it, else a :class:`ValueError` saying the
+    range."""
+    lo, hi = RATE_HZ_RANGE
+    if not (math.isfinite(rate_hz) and lo <= rate_hz < hi):
+        raise ValueError(f"the control rate must be in [{lo:g}, {hi:g}) Hz, got {rate_hz!r}")
+    return float(rate_hz)
+
 
 def seed_gains(
     *,

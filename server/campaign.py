@@ -49,7 +49,14 @@ import numpy as np
 
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
-from controller.impedance import Gains, gains_for, seed_gains
+from controller.impedance import (
+    RATE_HZ_RANGE,
+    Gains,
+    check_rate_hz,
+    default_rate_hz,
+    gains_for,
+    seed_gains,
+)
 from controller.model import ArmModel
 from controller.stand import StandFinder
 from controller.tank import Tank, load_tank
@@ -73,12 +80,9 @@ from server.simulate import (
     too_few_reachable,
 )
 
-#: The control rate of a campaign run unless told [Hz] (``Scenario.period_s`` 0.01 s).
-DEFAULT_RATE_HZ = 100.0
-#: The control rates the console accepts [Hz] (``Settings.period_s`` in (0.001, 0.1] s).
-RATE_HZ_RANGE = (10.0, 1000.0)
-#: Bumped when a task's meaning changes, so that ``--resume`` does not reuse old results.
-TASK_VERSION = 1
+#: Bumped when a task's meaning changes, so that ``--resume`` does not reuse old results
+#: (2: a rate left ``None`` is the mode's, 16 Hz in ``seed``; it was 100 Hz).
+TASK_VERSION = 2
 #: The planner's wall-clock budget in a campaign run [s]: far above what a search takes,
 #: so a search ends at its state-check cap (deterministic), never at a deadline that a
 #: loaded machine reaches first (the console's 1 s did, at 4 helpers on 2 cores).
@@ -125,7 +129,8 @@ class Task:
         planner: Global planning on.
         duration_s: Longest simulated time to the latch [s].
         dwell_s: Time latched (``None``: 3 s of settling) [s].
-        rate_hz: Control rate [Hz].
+        rate_hz: Control rate [Hz] (``None``: the mode's,
+            :func:`controller.impedance.default_rate_hz`; see :attr:`control_rate_hz`).
         tank_path: Tank file (``None``: the packaged compartment).
         initial_temperature_c: Servo temperature at start [°C] (``None``: the ambient).
         ambient_c: Tank air temperature [°C] (``None``: the simulator's).
@@ -149,7 +154,7 @@ class Task:
     planner: bool = True
     duration_s: float = 30.0
     dwell_s: float | None = None
-    rate_hz: float = DEFAULT_RATE_HZ
+    rate_hz: float | None = None
     tank_path: str | None = None
     initial_temperature_c: float | None = None
     ambient_c: float | None = None
@@ -161,6 +166,11 @@ class Task:
     u_m: float = math.nan
     v_m: float = math.nan
     carriage: float | str | None = None
+
+    @property
+    def control_rate_hz(self) -> float:
+        """The rate the run controls at [Hz]: ``rate_hz``, or the mode's."""
+        return default_rate_hz(self.mode) if self.rate_hz is None else self.rate_hz
 
     def inputs(self) -> dict[str, Any]:
         """The task as JSON (what its key hashes)."""
@@ -296,7 +306,7 @@ def run_task(task: Task) -> dict[str, Any]:
         mode=task.mode,
         duration_s=task.duration_s + (task.dwell_s or 0.0),
         settle_s=3.0 if task.dwell_s is None else task.dwell_s,
-        period_s=1.0 / task.rate_hz,
+        period_s=1.0 / task.control_rate_hz,
         seed=task.arm_seed,
         sim=sim,
         planner=task.planner,
@@ -712,17 +722,21 @@ def apply_combination(task: Task, combination: dict[str, Any]) -> Task:
 # -- the campaign -----------------------------------------------------------------------
 
 
+def _check_rate(task: Task) -> None:
+    if task.rate_hz is not None:
+        try:
+            check_rate_hz(task.rate_hz)
+        except ValueError as exc:
+            raise SweepError(str(exc).replace("the control rate", "rate_hz")) from None
+
+
 def check_combinations(
     base: Task, combos: Sequence[dict[str, Any]], planner: bool | None
 ) -> list[tuple[Task, Gains]]:
     """Each combination's task template and gains (``planner=None``: the mode's
     default); raises :class:`SweepError` for the first one ``PUT /api/gains`` would
     refuse, before anything runs."""
-    lo, hi = RATE_HZ_RANGE
-    if not lo <= base.rate_hz < hi:
-        raise SweepError(
-            f"rate_hz must be a control rate in [{lo:g}, {hi:g}) Hz, got {base.rate_hz:g}"
-        )
+    _check_rate(base)
     out = []
     for combination in combos:
         task = apply_combination(base, combination)
@@ -757,11 +771,7 @@ def point_campaigns(
 
     if arms is not None and arms < 1:
         raise SweepError(f"arms must be at least 1, got {arms}")
-    lo, hi = RATE_HZ_RANGE
-    if not lo <= base.rate_hz < hi:
-        raise SweepError(
-            f"rate_hz must be a control rate in [{lo:g}, {hi:g}) Hz, got {base.rate_hz:g}"
-        )
+    _check_rate(base)
     per_combo: list[tuple[dict[str, Any], Gains, list[Task]]] = []
     tasks: list[Task] = []
     checked = check_combinations(base, combos, planner)  # all refused before any run
@@ -842,7 +852,7 @@ def summarize(
         "seed": base.seed,
         "arms": arms,
         "runs_total": total,
-        "rate_hz": base.rate_hz,
+        "rate_hz": base.control_rate_hz,
         "draw": draw,
         "carriage": base.carriage,
         "carriage_stops_m": sorted({r["carriage_m"] for r in runs}),
@@ -907,6 +917,11 @@ def summarize(
                     "plan_time_s",
                     "planned_min_clearance_m",
                     "replans",
+                    "initial_position_error_m",
+                    "error_rise_to_switch_m",
+                    "position_error_at_switch_m",
+                    "max_position_error_after_switch_m",
+                    "j2_integral_opposed_late",
                 )
             }
             for r in runs
@@ -951,7 +966,8 @@ def run_campaign(
     ``jobs`` processes or the Dask ``scheduler``, streamed to ``out`` (JSONL; ``resume``
     skips the tasks already there); ``arms``: every point on the simulated arms of seeds
     ``0 .. arms-1`` (``None``: point ``k`` on the arm of seed ``1000 seed + k``, as
-    always). ``rate_hz``: the control rate (``None``: 100 Hz). ``progress``: done/total and
+    always). ``rate_hz``: the control rate (``None``: the mode's, 16 Hz in ``seed``, 100 Hz in
+    ``improved``). ``progress``: done/total and
     ETA on stderr.
 
     ``carriage``: the carriage position for every point [m] (``None``: the tank's
@@ -1029,7 +1045,7 @@ def run_campaign(
             ambient_c=ambient_c,
             seed=seed,
             carriage=carriage,
-            rate_hz=DEFAULT_RATE_HZ if rate_hz is None else rate_hz,
+            rate_hz=rate_hz,
         )
         return point_campaigns(
             drawn,

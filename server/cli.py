@@ -131,6 +131,22 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _rate(text: str) -> float:
+    """``--rate HZ``: a control rate the console can run at."""
+    from controller.impedance import check_rate_hz
+
+    try:
+        return check_rate_hz(float(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+_RATE_HELP = (
+    "control rate [Hz], 10 to <1000 (default: the mode's, the report's 16 Hz in seed "
+    "mode, 100 Hz in improved mode)"
+)
+
+
 def _carriage(text: str) -> float | str:
     """``--carriage``: a position along the rail [m], or ``auto`` (where to stand)."""
     if text.strip().lower() == "auto":
@@ -244,6 +260,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--carriage", type=_carriage, default=None, help=_CARRIAGE_HELP)
     sim.add_argument("--trace", default=None, help="write a per-tick CSV trace here")
     sim.add_argument("--settle", type=float, default=3.0, help="run on after latching [s]")
+    sim.add_argument("--rate", type=_rate, default=None, metavar="HZ", help=_RATE_HELP)
     sim.add_argument(
         "--backend",
         choices=("sim", "dynamixel"),
@@ -307,6 +324,7 @@ def _parser() -> argparse.ArgumentParser:
         "$XDG_DATA_HOME/roboship or ~/.local/share/roboship; or ROBOSHIP_DATA_DIR)",
     )
     serve.add_argument("--mode", choices=("seed", "improved"), default=None)
+    serve.add_argument("--rate", type=_rate, default=None, metavar="HZ", help=_RATE_HELP)
     serve.add_argument(
         "--foxglove",
         nargs="?",
@@ -471,10 +489,13 @@ def _parser() -> argparse.ArgumentParser:
         "joints or a|b|c|d|e|f), scale (the seed tables' factor) or rate_hz",
     )
     camp.add_argument(
+        "--rate",
         "--rate-hz",
-        type=float,
+        dest="rate_hz",
+        type=_rate,
         default=None,
-        help="control rate of the runs [Hz] (default 100, the console's; 10 to <1000)",
+        metavar="HZ",
+        help=_RATE_HELP,
     )
     camp.add_argument(
         "--no-progress",
@@ -555,6 +576,7 @@ def _simulate(args: argparse.Namespace) -> int:
         gravity=not args.no_gravity,
         duration_s=args.duration,
         settle_s=args.settle,
+        period_s=None if args.rate is None else 1.0 / args.rate,
         seed=args.seed,
         carriage_m=carriage_m,
         tank_path=args.tank,
@@ -701,8 +723,6 @@ def _campaign(args: argparse.Namespace) -> int:
         return refuse("--arms must be at least 1")
     if args.jobs is not None and args.jobs < 1:
         return refuse("--jobs must be at least 1 (1: in this process)")
-    if args.rate_hz is not None and not (math.isfinite(args.rate_hz) and 10 <= args.rate_hz < 1000):
-        return refuse("--rate-hz must be a control rate in [10, 1000) Hz")
     try:
         check_out(args.out, args.resume)
     except SweepError as exc:
@@ -814,7 +834,6 @@ def _campaign(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace, jobs: int) -> int:
     """``campaign --sweep``: the product of the values, one summary per combination."""
     from server.campaign import (
-        DEFAULT_RATE_HZ,
         Task,
         check_combinations,
         combinations,
@@ -840,7 +859,7 @@ def _sweep(args: argparse.Namespace, jobs: int) -> int:
         ambient_c=args.ambient,
         seed=args.seed,
         carriage=args.carriage,
-        rate_hz=DEFAULT_RATE_HZ if args.rate_hz is None else args.rate_hz,
+        rate_hz=args.rate_hz,
     )
     check_combinations(base, combos, args.planner)  # a bad value: refused before the draw
     drawn = draw_points(
@@ -1024,6 +1043,7 @@ def _serve(args: argparse.Namespace) -> int:
             "http_port": args.http_port,
             "viser_port": args.viser_port,
             "mode": args.mode,
+            "period_s": None if args.rate is None else 1.0 / args.rate,
             "data_dir": args.data_dir,
             "foxglove_port": args.foxglove,
             **_option_kwargs(args),

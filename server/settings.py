@@ -79,7 +79,9 @@ class Settings(BaseSettings):
         carriage_m: Carriage position along the rail [m]; ``None``: the tank's default.
         mode: Controller gains, ``improved`` or ``seed``.
         seed: Seed of the simulated arm.
-        period_s: Control period [s].
+        period_s: Control period [s]; unless given, the mode's
+            (:func:`controller.impedance.default_rate_hz`: the report's 16 Hz in
+            ``seed``, 100 Hz in ``improved``). ``serve --rate HZ`` sets it as ``1/HZ``.
         host: Address the HTTP server binds (localhost by default).
         http_port: HTTP port.
         viser_port: Port of the 3D view (bound to ``host`` too); the next free one if busy.
@@ -147,6 +149,19 @@ class Settings(BaseSettings):
     load_sharing: bool | None = None
     realtime_priority: int = Field(default=0, ge=0, le=99)
     planner: bool | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _the_modes_rate(cls, data: Any) -> Any:
+        # Every source merged (arguments, environment, file): a period nobody gave is the
+        # mode's. An unknown mode is left to the field's own error.
+        if isinstance(data, dict) and data.get("period_s") is None:
+            from controller.impedance import default_rate_hz
+
+            mode = data.get("mode", "improved")
+            if mode in ("seed", "improved"):
+                data = {**data, "period_s": 1.0 / default_rate_hz(mode)}
+        return data
 
     @field_validator("port")
     @classmethod

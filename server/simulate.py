@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
-from controller.impedance import Gains, Stage, Transition, gains_for
+from controller.impedance import Gains, Stage, Transition, default_rate_hz, gains_for
 from controller.model import ArmModel
 from controller.stand import StandFinder, StopPlan, plan_stops
 from controller.tank import Tank, load_tank
@@ -58,7 +58,8 @@ class Scenario:
         gravity: Gravity compensation on.
         duration_s: Longest simulated time [s].
         settle_s: Time to keep running after the magnet latched [s].
-        period_s: Control period [s].
+        period_s: Control period [s]; ``None``: the mode's (16 Hz in ``seed``, 100 Hz in
+            ``improved``: :func:`controller.impedance.default_rate_hz`).
         seed: Seed of the simulated arm's deviations from the URDF.
         carriage_m: Carriage position along the rail [m]; ``None`` = the tank's default.
         tank_path: Tank file; ``None`` = the packaged compartment.
@@ -92,7 +93,7 @@ class Scenario:
     gravity: bool = True
     duration_s: float = 30.0
     settle_s: float = 3.0
-    period_s: float = 0.01
+    period_s: float | None = None
     seed: int = 0
     carriage_m: float | None = None
     tank_path: str | None = None
@@ -110,6 +111,10 @@ class Scenario:
     def planner_enabled(self) -> bool:
         """Whether this run plans (the option, or the mode's default)."""
         return default_enabled(self.mode) if self.planner is None else self.planner
+
+    def control_period_s(self) -> float:
+        """The period the run controls at [s]: ``period_s``, or the mode's."""
+        return 1.0 / default_rate_hz(self.mode) if self.period_s is None else self.period_s
 
     def gains(self) -> Gains:
         """The controller gains this scenario asks for."""
@@ -138,6 +143,12 @@ class _Watch:
     waypoints: int = 0
     max_temperature_c: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(7))
     stalled: dict[str, Any] | None = None
+    error_at_switch_m: float | None = None
+    max_error_after_switch_m: float | None = None
+    error_rise_m: float = 0.0
+    last_error_m: float | None = None
+    initial_error_m: float | None = None
+    j2_opposed: list[bool] = field(default_factory=list)
 
     def observe(self, rec: Snapshot) -> None:
         """Accumulate the figures every run reports (torques, clearance, temperatures)."""
@@ -155,6 +166,26 @@ class _Watch:
                 c if self.min_clearance_m is None else min(c, self.min_clearance_m)
             )
         self.waypoints = max(self.waypoints, d.waypoint_count)
+        if self.initial_error_m is None:
+            self.initial_error_m = d.position_error_m
+        if d.stage is Stage.INTEGRATE:
+            # The report's integral conflict (figures 10-11): on joint 2 the position and
+            # orientation parts of the task-space integral push opposite ways.
+            self.j2_opposed.append(
+                bool(d.tau_integral_position_nm[1] * d.tau_integral_orientation_nm[1] < 0.0)
+            )
+        if d.stage is Stage.COMPLIANT:
+            if self.error_at_switch_m is None:
+                self.error_at_switch_m = d.position_error_m
+            self.max_error_after_switch_m = max(
+                self.max_error_after_switch_m or 0.0, d.position_error_m
+            )
+        elif self.error_at_switch_m is None:
+            # Up to the switch, every rise of the error (a sag, a swing, an overshoot): a
+            # smooth approach only closes in, and scores 0.
+            if self.last_error_m is not None:
+                self.error_rise_m += max(d.position_error_m - self.last_error_m, 0.0)
+            self.last_error_m = d.position_error_m
         new_bits = reading.errors & ~self.errors_seen
         for i in np.flatnonzero(new_bits):
             self.faults.append(
@@ -250,7 +281,7 @@ def run_scenario(
         arm,
         gains,
         clock,
-        scenario.period_s,
+        scenario.control_period_s(),
         backend_name=scenario.backend,
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, scenario.carriage_m),
@@ -355,6 +386,7 @@ def _run(
         "gravity_compensation": gains.gravity_compensation,
         **options_of(gains),
         "seed": scenario.seed,
+        "rate_hz": round(1.0 / scenario.control_period_s(), 3),
         "reached": watch.t_margin is not None,
         "time_to_margin_s": None if watch.t_margin is None else round(watch.t_margin, 3),
         "stalled": None
@@ -365,6 +397,19 @@ def _run(
         "latched": latched,
         "time_to_latch_s": None if watch.t_latched is None else round(watch.t_latched, 3),
         "position_error_after_latch_m": round(d.position_error_m, 4) if latched else None,
+        "position_error_at_switch_m": None
+        if watch.error_at_switch_m is None
+        else round(watch.error_at_switch_m, 4),
+        "max_position_error_after_switch_m": None
+        if watch.max_error_after_switch_m is None
+        else round(watch.max_error_after_switch_m, 4),
+        "initial_position_error_m": None
+        if watch.initial_error_m is None
+        else round(watch.initial_error_m, 4),
+        "error_rise_to_switch_m": round(watch.error_rise_m, 4),
+        "j2_integral_opposed_late": None
+        if not watch.j2_opposed
+        else round(float(np.mean(watch.j2_opposed[len(watch.j2_opposed) // 2 :])), 3),
         "latch_offset_from_setpoint_m": None if latch_offset is None else round(latch_offset, 4),
         "latch_within_small_stroke": None
         if latch_offset is None
@@ -641,7 +686,7 @@ def run_mission(
     arm: ArmModel,
     dwell_s: float,
     point_timeout_s: float = 30.0,
-    period_s: float = 0.01,
+    period_s: float | None = None,
     seed: int = 0,
     sim: SimConfig | None = None,
     carriage_m: float | None = None,
@@ -659,6 +704,7 @@ def run_mission(
     visited stop by stop, the arm parked and the simulated carriage moved between stops.
 
     ``progress``: points done/total and an ETA on stderr (:class:`server.progress.Progress`).
+    ``period_s``: the control period [s] (``None``: the mode's rate).
 
     The mission ends early if the loop refuses a point (a servo at its limit) or stops
     (a servo shut down: an overheat or an overload puts it in a protective stop).
@@ -668,6 +714,8 @@ def run_mission(
         collisions, joint 2's mean |torque| while latched) and for the mission (faults,
         J2 overheat, peak temperatures, collisions, simulated time).
     """
+    if period_s is None:
+        period_s = 1.0 / default_rate_hz(gains.mode)
     clock = LockstepClock()
     config = replace(sim or SimConfig(), seed=seed)
     if by_stop is not None:
@@ -752,6 +800,7 @@ def run_mission(
     return {
         "mode": gains.mode,
         **options_of(gains),
+        "rate_hz": round(1.0 / period_s, 3),
         "dwell_s": dwell_s,
         "points_total": len(targets),
         "points_visited": len(visited),

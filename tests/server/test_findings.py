@@ -1,8 +1,9 @@
-"""The report's findings, reproduced in the simulator (friction and model error on).
+"""Seed against improved over a campaign, the torque on a new setpoint while latched, and
+the ``simulate`` command (friction and model error on).
 
-Each test runs the real loop body against the simulated arm in lock-step. The
-setpoints are fixed; the assertions are about behaviour (reached or not, which
-got there first, whether the integral parts oppose each other), not numbers.
+The report's findings (a)-(d) are statements over a population of simulated arms in
+``tests/server/test_findings_population.py``; they were single seeds with hand-picked
+setpoints here.
 """
 
 from __future__ import annotations
@@ -12,114 +13,17 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
-from controller.impedance import Diagnostics, Stage, gains_for
-from hardware.backend import JointReading
+from controller.impedance import Stage, gains_for
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
 from server.campaign import run_campaign
-from server.loop import ControlLoop, SetTarget, Snapshot
+from server.loop import ControlLoop, SetTarget
 from server.simulate import Scenario, build, run_scenario
-
-# Setpoints where the PD controller stalls on friction in the default tank.
-PD_STALLS = [("ceiling", 0.9, 0.6), ("inner_hull", 1.3, 0.9), ("inner_hull", 0.9, 0.75)]
-
-
-def _diag(snapshot: Snapshot) -> Diagnostics:
-    assert snapshot.diagnostics is not None
-    return snapshot.diagnostics
-
-
-def _reading(snapshot: Snapshot) -> JointReading:
-    assert snapshot.reading is not None
-    return snapshot.reading
 
 
 def _run(wall: str, u: float, v: float, **kw: object) -> dict[str, object]:
     return run_scenario(Scenario(wall=wall, u_m=u, v_m=v, settle_s=2.0, **kw))  # type: ignore[arg-type]
-
-
-def test_a_pd_stops_outside_the_margin_and_pid_reaches_it() -> None:
-    """Figures 6–7: friction stalls the PD; the integral action gets it in."""
-    for wall, u, v in PD_STALLS:
-        pd = _run(wall, u, v, mode="seed", integral=False, duration_s=20.0)
-        pid = _run(wall, u, v, mode="seed", integral=True, duration_s=40.0)
-        assert not pd["reached"], (wall, u, v)
-        assert pd["final_position_error_m"] > 0.02  # type: ignore[operator]
-        # The PD never leaves the approach; the loop then calls it a stall (issue 13).
-        assert [s["stage"] for s in pd["stages"]] == ["approach", "stalled"]  # type: ignore[union-attr]
-        assert pd["stalled"] is not None
-        assert pid["reached"] and pid["latched"], (wall, u, v)
-        assert "integrate" in [s["stage"] for s in pid["stages"]]  # type: ignore[union-attr]
-
-
-@pytest.mark.parametrize(("wall", "u", "v"), [("inner_hull", 0.9, 0.75), ("shell", 2.0, 0.6)])
-def test_b_without_gravity_compensation_later_or_never(wall: str, u: float, v: float) -> None:
-    """Figures 12–13: without G(q) the arm sags and reaches the margin later or not at all."""
-    with_g = _run(wall, u, v, mode="seed", duration_s=30.0)
-    without = _run(wall, u, v, mode="seed", gravity=False, duration_s=30.0)
-    assert with_g["reached"]
-    t_with = with_g["time_to_margin_s"]
-    t_without = without["time_to_margin_s"]
-    assert t_without is None or t_without > t_with  # type: ignore[operator]
-
-
-def test_c_magnet_pulls_onto_the_wall_error_grows_and_the_arm_stays_stable() -> None:
-    """Figures 14–15: after the switch the magnet pulls the tool onto the wall; the
-    'position error' grows (1 → 3 cm in the report) and the arm stays stable."""
-    scenario = Scenario(wall="inner_hull", u_m=0.9, v_m=0.75, mode="seed", duration_s=40.0)
-    tank, arm, target = build(scenario)
-    clock = LockstepClock()
-    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=0))
-    sim.open()
-    loop = ControlLoop(sim, arm, gains_for("seed"), clock, 0.01, park_on_shutdown=False)
-    loop.open_lockstep()
-    loop.submit(SetTarget(target=target, setpoint_id="c"))
-    log: list[Snapshot] = []
-    loop.run_lockstep(40.0, on_tick=lambda rec: log.append(rec) or False)
-    switch = next(i for i, r in enumerate(log) if r.stage is Stage.COMPLIANT)
-    at_switch = _diag(log[switch]).position_error_m
-    assert at_switch <= 0.02
-    truth = sim.truth()
-    assert truth.latched and truth.contact_wall == "inner_hull"
-    after = [_diag(r).position_error_m for r in log[switch:]]
-    assert max(after) > at_switch + 0.003  # the magnet pulled it away from the setpoint
-    assert max(after) < 0.10  # but the small stroke (10 cm) still reaches the point
-    assert np.linalg.norm(truth.p_tool_world_m - target.p_wall_world_m) < 0.10
-    speeds = np.array([np.abs(_reading(r).dq_rad_s).max() for r in log[switch:]])
-    tail = speeds[-200:]  # the last 2 s
-    assert tail.max() < 0.02  # settled, no growing oscillation
-    assert all(r.stage is Stage.COMPLIANT for r in log[switch:])  # latched
-
-
-def test_d_seed_stalls_in_the_integral_conflict_and_improved_reaches() -> None:
-    """Figures 10–11: the position and orientation integrals push joint 2 opposite ways
-    and the error stays; the improved mode's joint-space integral has no such conflict."""
-    wall, u, v, seed = "ceiling", 0.922, 0.635, 2002
-    scenario = Scenario(wall=wall, u_m=u, v_m=v, mode="seed", seed=seed)
-    tank, arm, target = build(scenario)
-    clock = LockstepClock()
-    sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=seed))
-    sim.open()
-    loop = ControlLoop(sim, arm, gains_for("seed"), clock, 0.01, park_on_shutdown=False)
-    loop.open_lockstep()
-    loop.submit(SetTarget(target=target, setpoint_id="d"))
-    log: list[Snapshot] = []
-    loop.run_lockstep(30.0, on_tick=lambda rec: log.append(rec) or False)
-    integrating = [
-        r.diagnostics for r in log if r.diagnostics is not None and r.stage is Stage.INTEGRATE
-    ]
-    assert integrating and not any(
-        r.diagnostics is not None and r.diagnostics.within_margin for r in log
-    )
-    late = integrating[len(integrating) // 2 :]
-    opposed = [d.tau_integral_position_nm[1] * d.tau_integral_orientation_nm[1] < 0 for d in late]
-    assert all(opposed)  # joint 2: position part and orientation part fight
-    assert late[-1].position_error_m > 0.02
-
-    improved = _run(wall, u, v, mode="improved", seed=seed, duration_s=15.0)
-    assert improved["reached"] and improved["latched"]
 
 
 def test_campaign_improved_beats_seed() -> None:
