@@ -70,6 +70,13 @@ class BusConfig:
             same Goal Torque in one SYNC_WRITE.
         magnet_id: Bus ID of the electromagnet's switch board (see
             :data:`hardware.dynamixel.control_table.MAGNET_TABLE`); 0 = none fitted.
+        scheme: How a control cycle talks to the servos. ``bulk``: one BULK_READ of
+            every device and one SYNC_WRITE of the goals (the console's). ``per_servo``:
+            the report's: one READ and one WRITE per servo, each answered by its status
+            packet before the next goes out (8 READs, the seven servos and the magnet
+            board, and 6–7 WRITEs a cycle: at 200 kbps the wire alone allows about 50
+            cycles/s; with the adapter's turnaround per transaction this is what held
+            the report's MATLAB loop to 16 Hz; ``docs/emulator.md``).
     """
 
     port: str = ""
@@ -79,6 +86,7 @@ class BusConfig:
     max_consecutive_failures: int = 5
     joint2_pairing: Literal["hardware", "commanded"] = "commanded"
     magnet_id: int = 100
+    scheme: Literal["bulk", "per_servo"] = "bulk"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -147,19 +155,22 @@ def load_hardware_config(path: str | Path | None = None) -> HardwareConfig:
         raise ModelFileError(path, sorted(unknown)[0], "unknown key")
     bus_data = data.get("bus", {})
     bus_keys = {"port", "baud", "latency_timer_ms", "retries", "max_consecutive_failures",
-                "joint2_pairing", "magnet_id"}  # fmt: skip
+                "joint2_pairing", "magnet_id", "scheme"}  # fmt: skip
     for key in bus_data:
         if key not in bus_keys:
             raise ModelFileError(path, f"bus.{key}", "unknown key")
     defaults = BusConfig()
     kinds = {"port": str, "baud": int, "latency_timer_ms": float, "retries": int,
-             "max_consecutive_failures": int, "joint2_pairing": str, "magnet_id": int}  # fmt: skip
+             "max_consecutive_failures": int, "joint2_pairing": str, "magnet_id": int,
+             "scheme": str}  # fmt: skip
     values = {k: _field(bus_data, k, kinds[k], path, "bus.") for k in bus_data}
     bus = replace(defaults, **values)
     if bus.baud <= 0:
         raise ModelFileError(path, "bus.baud", "must be positive")
     if bus.joint2_pairing not in ("hardware", "commanded"):
         raise ModelFileError(path, "bus.joint2_pairing", "must be 'hardware' or 'commanded'")
+    if bus.scheme not in ("bulk", "per_servo"):
+        raise ModelFileError(path, "bus.scheme", "must be 'bulk' or 'per_servo'")
     if not 0 <= bus.magnet_id <= 252:
         raise ModelFileError(path, "bus.magnet_id", "must be 0 (none) or a bus ID 1–252")
     if bus.retries < 1 or bus.max_consecutive_failures < 1:
@@ -217,6 +228,7 @@ def dump_hardware_config(config: HardwareConfig) -> str:
         f"max_consecutive_failures = {b.max_consecutive_failures}",
         f'joint2_pairing = "{b.joint2_pairing}"',
         f"magnet_id = {b.magnet_id}",
+        f'scheme = "{b.scheme}"',
     ]
     for s in config.servos:
         lines += [

@@ -149,6 +149,7 @@ class _Watch:
     last_error_m: float | None = None
     initial_error_m: float | None = None
     j2_opposed: list[bool] = field(default_factory=list)
+    first_t_s: float | None = None
 
     def observe(self, rec: Snapshot) -> None:
         """Accumulate the figures every run reports (torques, clearance, temperatures)."""
@@ -157,6 +158,8 @@ class _Watch:
             return
         self.last = rec
         self.ticks += 1
+        if self.first_t_s is None:
+            self.first_t_s = reading.t_s
         np.maximum(self.max_abs_torque, np.abs(d.tau_total_nm), out=self.max_abs_torque)
         self.abs_torque_sum += np.abs(d.tau_total_nm)
         np.maximum(self.max_temperature_c, reading.temperature_c, out=self.max_temperature_c)
@@ -387,6 +390,11 @@ def _run(
         **options_of(gains),
         "seed": scenario.seed,
         "rate_hz": round(1.0 / scenario.control_period_s(), 3),
+        # Ticks per second of the run's own clock: the rate asked for on the simulator;
+        # on a real (or emulated) bus whatever the bus let the loop keep up.
+        "achieved_rate_hz": None
+        if watch.first_t_s is None or last.reading.t_s <= watch.first_t_s
+        else round((watch.ticks - 1) / (last.reading.t_s - watch.first_t_s), 2),
         "reached": watch.t_margin is not None,
         "time_to_margin_s": None if watch.t_margin is None else round(watch.t_margin, 3),
         "stalled": None

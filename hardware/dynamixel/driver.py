@@ -3,7 +3,10 @@
 Every cycle is **one BULK_READ** (Torque Limit .. Present Temperature, addresses
 34–43, of all seven servos, plus the magnet board's state) and **one SYNC_WRITE**
 of Goal Torque to the MX-106s, plus a SYNC_WRITE of the MX-28's Goal Position
-when it changes. Workarounds for dynamixel-sdk 4.1.0 (``shared/notes/dynamixel.md``):
+when it changes. With ``bus.scheme = "per_servo"`` it is the report's scheme
+instead: one READ of the same registers per device and one WRITE of each goal, every
+one answered by its status packet before the next is sent (retried one by one).
+Workarounds for dynamixel-sdk 4.1.0 (``shared/notes/dynamixel.md``):
 
 * ``GroupBulkRead.txPacket`` passes an extra argument to the Protocol 1.0
   handler (TypeError) and ``GroupBulkRead.rxPacket`` drops each servo's status
@@ -59,6 +62,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
+from typing import Any, NoReturn
 
 import dynamixel_sdk
 import numpy as np
@@ -361,11 +365,11 @@ class DynamixelArm:
     def enable_torque(self) -> None:
         """Goal Torque 0, the MX-28 held where it is, then Torque Enable on all servos."""
         port = self._require_open()
-        cycle = self._bulk_read(port)
+        cycle = self._read_cycle(port)
         self._sync_goal_torque([0] * len(self._mx106))
         for s in self._mx28:
             counts = cycle.position[self._servos.index(s)]
-            self._sync_write_word(_GOAL_POSITION, [s.bus_id], [counts])
+            self._goal_word(_GOAL_POSITION, s.bus_id, counts)
             self._last_q6_goal = counts
         self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 1)
         self._torque_enabled = True
@@ -380,7 +384,7 @@ class DynamixelArm:
     def read(self) -> JointReading:
         """One BULK_READ of every servo (retried); never returns stale values."""
         port = self._require_open()
-        cycle = self._bulk_read(port)
+        cycle = self._read_cycle(port)
         t = self._clock.now()
         q = np.zeros(6)
         dq = np.zeros(6)
@@ -438,7 +442,7 @@ class DynamixelArm:
         counts = round(s6.offset_counts + s6.direction * q6 / RAD_PER_COUNT)
         counts = max(0, min(COUNTS_PER_REV - 1, counts))
         if counts != self._last_q6_goal:
-            self._sync_write_word(_GOAL_POSITION, [s6.bus_id], [counts])
+            self._goal_word(_GOAL_POSITION, s6.bus_id, counts)
             self._last_q6_goal = counts
         q6_sent = counts_to_rad(counts, offset_counts=s6.offset_counts, direction=s6.direction)
         return JointCommand(torque_nm=sent, q6_goal_rad=q6_sent, joint2_master_share=master_share)
@@ -561,7 +565,80 @@ class DynamixelArm:
 
     def _sync_goal_torque(self, units: list[int]) -> None:
         raws = [encode_sign_magnitude(u) for u in units]
+        if self.config.bus.scheme == "per_servo":
+            for s, raw in zip(self._mx106, raws, strict=True):
+                self._goal_word(_GOAL_TORQUE, s.bus_id, raw)
+            return
         self._sync_write(_GOAL_TORQUE, 2, [s.bus_id for s in self._mx106], raws)
+
+    def _goal_word(self, address: int, bus_id: int, raw: int) -> None:
+        """A goal of one servo: in the SYNC_WRITE scheme a SYNC_WRITE of its own (no
+        reply), in the report's a WRITE answered by its status packet (retried)."""
+        if self.config.bus.scheme != "per_servo":
+            self._sync_write_word(address, [bus_id], [raw])
+            return
+        port = self._require_open()
+        comm, _ = self._with_retries(
+            lambda: self._packet.write2ByteTxRx(port, bus_id, address, raw), 0
+        )
+        if comm != COMM_SUCCESS:
+            raise CommunicationError(
+                f"WRITE at address {address} to ID {bus_id} failed after "
+                f"{self.config.bus.retries} attempts: {self.stats.last_error}",
+                port=self.port_name,
+                servo_id=bus_id,
+                remedy="check the bus cable and power; the arm is held by the last good "
+                "command until the loop stops it",
+            )
+
+    def _read_cycle(self, port: _PortHandler) -> _Cycle:
+        """One cycle's reading in the configured scheme."""
+        if self.config.bus.scheme == "per_servo":
+            return self._poll_read(port)
+        return self._bulk_read(port)
+
+    def _poll_read(self, port: _PortHandler) -> _Cycle:
+        """The report's scheme: a READ per device, each answered before the next goes
+        out, each retried on its own (``bus.retries``)."""
+        devices = [(s.bus_id, ct.CYCLE_READ_ADDRESS, ct.CYCLE_READ_LENGTH) for s in self._servos]
+        if self.config.bus.magnet_id:
+            devices.append((self.config.bus.magnet_id, _MAGNET_STATE, 1))
+        cycle = _Cycle()
+        magnet = False
+        for bus_id, address, length in devices:
+            result: tuple[Any, ...] = self._with_retries(
+                partial(self._packet.readTxRx, port, bus_id, address, length), 1
+            )
+            data, comm, error = result
+            if comm != COMM_SUCCESS or not isinstance(data, list) or len(data) != length:
+                if comm == COMM_SUCCESS:
+                    self._count_failure(dynamixel_sdk.COMM_RX_CORRUPT)
+                self._cycle_failed(f"READ of ID {bus_id} failed {self.config.bus.retries} times")
+            if length == 1:
+                magnet = bool(data[0])
+            else:
+                _add_status(cycle, data, int(error))
+        cycle = _Cycle(**{**cycle.__dict__, "magnet": magnet})
+        self.stats.cycles += 1
+        self.stats.consecutive_failures = 0
+        return cycle
+
+    def _cycle_failed(self, what: str) -> NoReturn:
+        """Count a failed cycle and raise it (a :class:`BusFaultError` after
+        ``bus.max_consecutive_failures`` in a row)."""
+        self.stats.failed_cycles += 1
+        self.stats.consecutive_failures += 1
+        kind = (
+            BusFaultError
+            if self.stats.consecutive_failures >= self.config.bus.max_consecutive_failures
+            else CommunicationError
+        )
+        raise kind(
+            f"{what} ({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
+            port=self.port_name,
+            remedy="check the bus cable and power; the arm is held by the last good command "
+            "until the loop stops it",
+        )
 
     def _bulk_read(self, port: _PortHandler) -> _Cycle:
         budget_s = math.inf if self.read_budget_s is None else self.read_budget_s
@@ -600,20 +677,9 @@ class DynamixelArm:
                 self.stats.consecutive_failures = 0
                 return cycle
             self._count_failure(comm)
-        self.stats.failed_cycles += 1
-        self.stats.consecutive_failures += 1
-        kind = (
-            BusFaultError
-            if self.stats.consecutive_failures >= self.config.bus.max_consecutive_failures
-            else CommunicationError
-        )
-        raise kind(
+        self._cycle_failed(
             f"bulk read failed {attempts} times"
             + ("" if self.read_budget_s is None else f" in its {budget_s * 1000:.1f} ms budget")
-            + f" ({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
-            port=self.port_name,
-            remedy="check the bus cable and power; the arm is held by the last good command "
-            "until the loop stops it",
         )
 
     def _reply_timeout_s(self) -> float:
@@ -654,14 +720,7 @@ class DynamixelArm:
             if comm != COMM_SUCCESS or len(data) != ct.CYCLE_READ_LENGTH:
                 port.is_using = False
                 return None, comm if comm != COMM_SUCCESS else dynamixel_sdk.COMM_RX_CORRUPT
-            word = [data[k] | (data[k + 1] << 8) for k in (0, 2, 4, 6)]
-            cycle.torque_limit.append(word[0])
-            cycle.position.append(word[1])
-            cycle.speed.append(word[2])
-            cycle.load.append(word[3])
-            cycle.voltage.append(data[8])
-            cycle.temperature.append(data[9])
-            cycle.errors.append(int(error))
+            _add_status(cycle, data, int(error))
         magnet = False
         if self.config.bus.magnet_id:
             data, comm, _ = self._packet.readRx(port, self.config.bus.magnet_id, 1)
@@ -671,6 +730,18 @@ class DynamixelArm:
             magnet = bool(data[0])
         port.is_using = False
         return _Cycle(**{**cycle.__dict__, "magnet": magnet}), COMM_SUCCESS
+
+
+def _add_status(cycle: _Cycle, data: list[int], error: int) -> None:
+    """One servo's registers 34–43 (and its status error byte) into ``cycle``."""
+    word = [data[k] | (data[k + 1] << 8) for k in (0, 2, 4, 6)]
+    cycle.torque_limit.append(word[0])
+    cycle.position.append(word[1])
+    cycle.speed.append(word[2])
+    cycle.load.append(word[3])
+    cycle.voltage.append(data[8])
+    cycle.temperature.append(data[9])
+    cycle.errors.append(error)
 
 
 def cycle_bytes(n_servos: int = 7, n_torque: int = 6, *, read_length: int = 10) -> int:

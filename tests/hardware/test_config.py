@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,10 @@ def test_round_trip(tmp_path: Path) -> None:
     assert dump_hardware_config(again) == dump_hardware_config(config)
     assert [s.bus_id for s in again.servos] == [1, 2, 3, 4, 5, 6, 7]
     assert again.joint_servo(1).name == "J2 master"
+    assert again.bus.scheme == "bulk"
+    report = replace(config, bus=replace(config.bus, scheme="per_servo"), path=None)
+    save_hardware_config(report, path)
+    assert load_hardware_config(path).bus.scheme == "per_servo"
 
 
 def test_new_offsets_move_the_slave_by_the_same_joint_angle() -> None:
@@ -61,6 +66,7 @@ def test_new_offsets_move_the_slave_by_the_same_joint_angle() -> None:
         ),
         ("retries = 3", "retries = 3\nspeed = 4", "bus.speed"),
         ('joint2_pairing = "commanded"', 'joint2_pairing = "glued"', "bus.joint2_pairing"),
+        ('scheme = "bulk"', 'scheme = "matlab"', "bus.scheme"),
     ],
 )
 def test_bad_file_names_the_field(tmp_path: Path, old: str, new: str, field: str) -> None:

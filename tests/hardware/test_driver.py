@@ -223,6 +223,45 @@ def test_200_kbps_works(emulator: EmulatorProcess) -> None:
     assert per_cycle > 0.005
 
 
+def test_the_reports_scheme_polls_one_servo_at_a_time_at_200_kbps() -> None:
+    """``bus.scheme = "per_servo"``: a READ per device and a WRITE per goal, each
+    answered before the next. Its cycle at 200 kbps costs at least the wire time of its
+    14 transactions (13.7 ms: why the report's MATLAB loop could not go past 16 Hz), the
+    bulk scheme's less than that; every status packet parses (no failed cycle) and the
+    readings agree with the bulk scheme's on the joint that does not fall (J1, vertical,
+    torque off between the two)."""
+    base = tolerant_config()
+    per_servo = replace(base, bus=replace(base.bus, scheme="per_servo"))
+    # Bytes on the wire: 7 READs of 10 bytes (8-byte request, 16-byte status), the
+    # magnet board's READ of 1 (8 + 7), 6 WRITEs of Goal Torque (9-byte request, 6-byte
+    # status); 10 bits a byte.
+    wire_s = (7 * (8 + 16) + (8 + 7) + 6 * (9 + 6)) * 10 / 200_000
+    assert wire_s == pytest.approx(0.01365)
+    cycles: dict[str, float] = {}
+    q: dict[str, np.ndarray] = {}
+    with EmulatorProcess(baud=200_000, seed=1) as slow:
+        for name, config in (("per_servo", per_servo), ("bulk", base)):
+            driver = DynamixelArm(config, port=slow.port, baud=200_000)
+            driver.open()
+            try:
+                driver.enable_torque()
+                hold = JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.0)
+                driver.read()
+                t0 = time.perf_counter()
+                for _ in range(10):
+                    reading = driver.read()
+                    driver.write(hold)
+                cycles[name] = (time.perf_counter() - t0) / 10
+                q[name] = reading.q_rad
+                assert driver.stats.cycles >= 11 and driver.stats.failed_cycles == 0
+            finally:
+                driver.close()
+    assert cycles["per_servo"] >= wire_s
+    assert cycles["bulk"] < cycles["per_servo"]
+    assert abs(q["per_servo"][0] - q["bulk"][0]) < 0.01
+    assert np.all(np.isfinite(q["per_servo"]))
+
+
 @pytest.mark.hardware
 def test_real_arm_answers() -> None:
     """Against the real arm: ``pytest --run-hardware -m hardware`` (port in the hardware file)."""
