@@ -264,7 +264,8 @@ def test_sweep_json_is_one_object(capsys: pytest.CaptureFixture[str]) -> None:
         (["--jobs", "0"], "--jobs must be at least 1"),
         (["--arms", "0"], "--arms must be at least 1"),
         (["--resume"], "--resume needs --out FILE"),
-        (["--rate-hz", "5"], "--rate-hz must be a control rate"),
+        (["--rate-hz", "5"], "control rate must be in"),
+        (["--rate", "nan"], "control rate must be in"),
         (["--mission", "--sweep", "scale=1"], "--sweep not with --mission"),
         (["--compare", "--out", "x.jsonl"], "--out not with --compare"),
         (["--sweep", "scale=20"], "with --mode seed"),
@@ -274,7 +275,11 @@ def test_sweep_json_is_one_object(capsys: pytest.CaptureFixture[str]) -> None:
 def test_campaign_refuses_bad_options_before_running(
     args: list[str], message: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["campaign", "--n", "1", *args]) == 2
+    try:
+        code = main(["campaign", "--n", "1", *args])
+    except SystemExit as exc:  # argparse's usage error (a bad --rate)
+        code = exc.code  # type: ignore[assignment]
+    assert code == 2
     captured = capsys.readouterr()
     assert message in captured.err and captured.out == ""
 

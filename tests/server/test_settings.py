@@ -23,6 +23,23 @@ def test_precedence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(Settings().token) >= 16  # generated when not given
 
 
+def test_the_period_is_the_modes_rate_unless_given(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Seed mode runs at the report's 16 Hz, improved at 100 Hz; a period from any source
+    (file, environment, ``serve --rate``) wins over the mode's."""
+    assert Settings().period_s == 0.01
+    assert Settings(mode="seed").period_s == 1.0 / 16.0
+    file = tmp_path / "console.toml"
+    file.write_text('mode = "seed"\n')
+    assert Settings.load(file).period_s == 1.0 / 16.0
+    monkeypatch.setenv("ROBOSHIP_MODE", "seed")
+    assert Settings.load().period_s == 1.0 / 16.0
+    assert Settings.load(period_s=0.01).period_s == 0.01
+    monkeypatch.setenv("ROBOSHIP_PERIOD_S", "0.02")
+    assert Settings.load().period_s == 0.02
+
+
 def test_bad_values_name_the_field(tmp_path: Path) -> None:
     file = tmp_path / "console.toml"
     file.write_text('mode = "turbo"\n')

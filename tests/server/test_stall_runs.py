@@ -72,7 +72,7 @@ def _judged_run(scenario: Scenario, duration_s: float, *, keep_ticks: bool = Fal
         arm,
         gains,
         clock,
-        scenario.period_s,
+        scenario.control_period_s(),
         park_on_shutdown=False,
         obstacles=Obstacles.from_tank(tank, scenario.carriage_m),
     )
@@ -179,8 +179,11 @@ def test_seed_pid_friction_creep_that_reaches_the_margin_is_never_a_stall() -> N
     --duration 40`` (the point of tests/server/test_findings.py::test_d, run past its
     30 s): the report's slow PID creep, stuck for up to 5.3 s at a time while the integral
     winds up, reaches the margin at 31.5 s. Without the integral guard the same ticks would
-    be called a stall."""
-    scenario = Scenario(wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002)
+    be called a stall. At 100 Hz, where the creep was found (the seed mode's own rate is
+    16 Hz since issue 21; the detector's patience is what is tested)."""
+    scenario = Scenario(
+        wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002, period_s=0.01
+    )
     run = _judged_run(scenario, 40.0, keep_ticks=True)
     assert run.verdict is None
     assert run.t_margin is not None and run.t_margin > 25.0

@@ -103,9 +103,19 @@ def test_simulate_prints_the_verdict_and_exits_3() -> None:
 
 def test_the_seed_pid_creep_that_reaches_the_margin_is_never_called_a_stall() -> None:
     """The report's friction-limited creep (seed mode with PID): slow, sticking for
-    seconds, but the integral is still winning; it reaches the margin at ≈ 31.5 s."""
+    seconds, but the integral is still winning; it reaches the margin at ≈ 31.5 s. At
+    100 Hz, where this creep was found (the seed mode's own rate is 16 Hz since issue 21;
+    the stall detector's patience is what is tested)."""
     summary = run_scenario(
-        Scenario(wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002, duration_s=40.0)
+        Scenario(
+            wall="ceiling",
+            u_m=0.922,
+            v_m=0.635,
+            mode="seed",
+            seed=2002,
+            duration_s=40.0,
+            period_s=0.01,
+        )
     )
     assert summary["stalled"] is None
     assert summary["reached"]
