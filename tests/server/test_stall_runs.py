@@ -181,9 +181,7 @@ def test_seed_pid_friction_creep_that_reaches_the_margin_is_never_a_stall() -> N
     winds up, reaches the margin at 31.5 s. Without the integral guard the same ticks would
     be called a stall. At 100 Hz, where the creep was found (the seed mode's own rate is
     16 Hz since issue 21; the detector's patience is what is tested)."""
-    scenario = Scenario(
-        wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002, period_s=0.01
-    )
+    scenario = Scenario(wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002, period_s=0.01)
     run = _judged_run(scenario, 40.0, keep_ticks=True)
     assert run.verdict is None
     assert run.t_margin is not None and run.t_margin > 25.0
