@@ -1185,6 +1185,38 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._previous)
 
 
+#: The commands that import the planner (OMPL's nanobind extension) and pinocchio.
+_PLANNING_COMMANDS = frozenset({"serve", "simulate", "plan", "campaign"})
+
+
+def _import_native_extensions() -> None:
+    """Import OMPL and pinocchio with Ctrl-C held until they are loaded.
+
+    A :class:`KeyboardInterrupt` raised by the SIGINT handler while nanobind runs an
+    extension's module initialisation (OMPL's enums call back into Python) cannot
+    unwind through its C++ frames: ``std::terminate``, SIGABRT, exit −6 and a C++
+    traceback instead of 130 (CI, 8e2eb4b: Ctrl-C 0.4 s into ``campaign``). Held here,
+    the interrupt is raised the moment the imports are done."""
+    on_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGINT) if on_main_thread else None
+    if not callable(previous):  # ignored, the default, or not ours to set
+        _native_imports()
+        return
+    held: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        _native_imports()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held:
+        previous(signal.SIGINT, None)
+
+
+def _native_imports() -> None:
+    import pinocchio  # noqa: F401
+    from ompl import base, geometric, util  # noqa: F401
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``roboship`` console script.
 
@@ -1237,6 +1269,8 @@ def _run(raw: list[str]) -> int:
     log.debug(
         "roboship %s %s (pid %d, version %s)", args.command, tail[1:], os.getpid(), _version()
     )
+    if args.command in _PLANNING_COMMANDS:
+        _import_native_extensions()
     try:
         if args.command == "report":
             from server import report

@@ -245,3 +245,29 @@ def test_no_library_module_configures_logging() -> None:
     assert not offenders, offenders
     cli = (REPO / "server" / "cli.py").read_text()
     assert cli.count("configure_logging(") == 2  # defined once, called once (in main)
+
+
+def test_ctrl_c_while_the_native_extensions_import_waits_for_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A SIGINT during OMPL's import is held until the import is done, then raised
+    (inside nanobind's module initialisation it aborted the process: exit -6)."""
+    from server import cli
+
+    done: list[bool] = []
+
+    def imports() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # an unheld handler would raise here
+        done.append(True)
+
+    monkeypatch.setattr(cli, "_native_imports", imports)
+    with cli._Interrupt() as interrupt:
+        with pytest.raises(KeyboardInterrupt):
+            cli._import_native_extensions()
+        assert done == [True] and interrupt.seen
+        # Without a SIGINT the imports just happen.
+        done.clear()
+        monkeypatch.setattr(cli, "_native_imports", lambda: done.append(True))
+        cli._import_native_extensions()
+        assert done == [True]
