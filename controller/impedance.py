@@ -650,8 +650,12 @@ TABLE_1 = ReportTable(
 #: Table 2: interaction stage.
 TABLE_2 = ReportTable(k_t=0.5, k_o=0.06, k_c=0.0, integral=None, damping=(0.0,) * 6)
 
-#: Scale applied to the tables in ``seed`` mode; see docs/controller.md for why.
-SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
+#: Scale applied to the tables in ``seed`` mode: springs and integral × 10, damping × 1
+#: (``campaign --sweep scale=S`` is this family, damping × S/10). A fit, not a figure of
+#: the report: the factor at which its finding (a) holds on the most runs at its 16 Hz
+#: (``bench/seed_scale.py``, docs/controller.md; ×20, chosen at 100 Hz on four
+#: hand-picked points before, lets the PD through on half of them at 16 Hz).
+SEED_SCALE = {"spring": 10.0, "integral": 10.0, "damping": 1.0}
 
 #: The report's control rate [Hz]: "the update frequency towards the actuators is 16 Hz",
 #: the most its 200 kbps bus, polled one servo at a time from MATLAB, allowed (§3). The

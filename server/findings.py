@@ -117,6 +117,10 @@ def figures(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
             ),
             "pid_reached_fraction": _fraction([bool(r["reached"]) for r in pid["runs"]]),
             "pid_median_time_to_margin_s": pid["median_time_to_margin_s"],
+            # Where the PID does not get in, why (the loop's verdict), and per point.
+            "pid_misses_by_cause": _causes([r for r in pid["runs"] if not r["reached"]]),
+            "pid_reached_by_point": _per_point(pid["runs"]),
+            "pd_reached_by_point": _per_point(pd["runs"]),
             "pd_median_time_to_margin_s": pd["median_time_to_margin_s"],
         },
         "b": {
@@ -163,6 +167,23 @@ def figures(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
             "improved_median_time_to_margin_s": improved["median_time_to_margin_s"],
         },
     }
+
+
+def _causes(runs: list[dict[str, Any]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in runs:
+        cause = "no verdict in the budget" if r["stalled"] is None else r["stalled"]["cause"]
+        out[cause] = out.get(cause, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _per_point(runs: list[dict[str, Any]]) -> dict[str, float]:
+    """Reached fraction over the arms, per point (``wall u,v``)."""
+    points: dict[str, list[bool]] = {}
+    for r in runs:
+        t = r["target"]
+        points.setdefault(f"{t['wall']} {t['u_m']:.3f},{t['v_m']:.3f}", []).append(r["reached"])
+    return {k: round(sum(v) / len(v), 3) for k, v in sorted(points.items())}
 
 
 def _finite(x: float) -> float | None:

@@ -311,16 +311,24 @@ def hold_joint(j: int, start_s: float, end_s: float) -> Override:
 
 
 @pytest.mark.parametrize(
-    ("mode", "tracking_m", "latch_within_s"), [("improved", 0.02, 14.0), ("seed", 0.04, 40.0)]
+    ("mode", "tracking_m", "joints_rad", "held_s", "latch_within_s"),
+    [("improved", 0.02, 0.15, 0.5, 14.0), ("seed", 0.06, 0.20, 4.0, 40.0)],
 )
 def test_the_tool_follows_the_plan_then_latches(
-    world: World, mode: str, tracking_m: float, latch_within_s: float
+    world: World,
+    mode: str,
+    tracking_m: float,
+    joints_rad: float,
+    held_s: float,
+    latch_within_s: float,
 ) -> None:
     """In transit the tool stays within a few cm of FK(q_path(τ)) and the joints near
     q_path(τ); the transit ends at the pre-pose; the last leg and the three stages
-    follow, to the latch, without a collision. Measured: 0.7 cm (improved), 2.7 cm (seed;
-    its softer spring lags more, and its integral creeps to the margin, as without a
-    plan)."""
+    follow, to the latch, without a collision. Measured: 0.7 cm (improved), 4.6 cm (seed;
+    its softer spring, Tables 1-2 x 10 since issue 21, 2.7 cm at x 20, lags more, and its
+    integral creeps to the margin, as without a plan); the joints within 0.18 rad of
+    the path in seed mode (0.15 at x 20), whose lag holds the path's clock: its 5.3 s
+    transit takes 8.4 s (improved: on time)."""
     arm = world.arm
     fk = arm.create_data()
     out = run(world, world.planned, gains_for(mode), latch_within_s, until=compliant_for(1.0))
@@ -339,13 +347,13 @@ def test_the_tool_follows_the_plan_then_latches(
         )
         worst_rad = np.maximum(worst_rad, np.abs(q_path - k.q_rad))
     assert worst_m < tracking_m
-    assert worst_rad.max() < 0.15  # the posture keeps the planned branch (wrist included)
+    assert worst_rad.max() < joints_rad  # the posture keeps the planned branch (wrist too)
     end = transit[-1].diagnostics
     assert end.path_progress == 1.0
     after = out.ticks[len(transit)]
     assert not after.diagnostics.transit and after.diagnostics.path_progress == 1.0
-    # The transit ends at the pre-pose, in time (the path was not held).
-    assert after.t_s < world.plan.transit.duration_s + 0.5
+    # The transit ends at the pre-pose, in time (improved: the path was not held).
+    assert after.t_s < world.plan.transit.duration_s + held_s
     assert np.abs(after.q_rad - world.q_pre).max() < 0.15
     assert out.ticks[-1].diagnostics.stage is Stage.COMPLIANT
     assert out.sim is not None and out.sim.truth().latched

@@ -62,6 +62,7 @@ from controller.impedance import (
     Memory,
     Stage,
     gains_for,
+    seed_gains,
     step,
 )
 from controller.model import ArmModel
@@ -320,12 +321,24 @@ def encode_tick_outputs(
 # --- scenario worlds ---------------------------------------------------------------------------
 
 
+#: The seed mode's scale when the ticks were recorded (Tables 1-2 x 20, damping x 2; the
+#: seed mode's own is x 10 since issue 21): the recorded runs' gains are their inputs.
+RECORDED_SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
+
+
+def recorded_gains(mode: str, **flags: Any) -> Gains:
+    """The gains a scenario was recorded with."""
+    if mode == "seed":
+        return seed_gains(scale=RECORDED_SEED_SCALE, **flags)
+    return gains_for(mode, **flags)
+
+
 def world_of(meta: dict[str, Any]) -> tuple[ArmModel, Gains, Obstacles | None, Any]:
     """The arm, gains and obstacles a scenario ran with (built as the loop had them)."""
     tank = load_tank()
     carriage = meta["carriage_m"]
     arm = ArmModel.load(T_world_base=tank.T_world_base(carriage))
-    gains = gains_for(meta["mode"], **meta["flags"])
+    gains = recorded_gains(meta["mode"], **meta["flags"])
     if "torque_limit_nm" in meta:
         gains = replace(gains, torque_limit_nm=np.array(meta["torque_limit_nm"]))
     obstacles = Obstacles.from_tank(tank, carriage) if meta["obstacles"] else None
@@ -437,7 +450,7 @@ def test_the_recording_covers_the_stages_and_terms(golden: Any) -> None:
     integrating = col("near_shell", "diag.stage") == stage[Stage.INTEGRATE]
     assert ((col("near_shell", "diag.tau_avoidance_nm") != 0).any(axis=1) & integrating).any()
     # The integral's clamp (no gravity compensation: the integral carries the weight).
-    gains = gains_for("seed", gravity=False)
+    gains = recorded_gains("seed", gravity=False)
     xi_limit = gains.integral_limit / gains.free.integral
     assert (np.abs(col("seed_pid_no_gravity", "mem_out.integral")) == xi_limit).any()
     assert (col("seed_pid_no_gravity", "diag.tau_gravity_nm") == 0).all()

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from controller.avoidance import Obstacles
-from controller.impedance import Diagnostics, Stage
+from controller.impedance import Diagnostics, Gains, Stage, seed_gains
 from controller.stall import (
     StallCause,
     StallConfig,
@@ -60,11 +60,18 @@ class _Run:
         return float(t[worse[-1]]) if len(worse) else float(t[0])
 
 
-def _judged_run(scenario: Scenario, duration_s: float, *, keep_ticks: bool = False) -> _Run:
+#: The seed mode's gains where its friction creep was found (Tables 1-2 x 20 at 100 Hz;
+#: the seed mode's own are x 10 at 16 Hz since issue 21).
+CREEP_SEED_SCALE = {"spring": 20.0, "integral": 20.0, "damping": 2.0}
+
+
+def _judged_run(
+    scenario: Scenario, duration_s: float, *, keep_ticks: bool = False, gains: Gains | None = None
+) -> _Run:
     """Run ``scenario`` in lock-step with the stall detector watching; stop at the verdict
     or at the compliant stage."""
     tank, arm, target = build(scenario)
-    gains = scenario.gains()
+    gains = gains if gains is not None else scenario.gains()
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=scenario.seed))
     loop = ControlLoop(
@@ -179,17 +186,19 @@ def test_seed_pid_friction_creep_that_reaches_the_margin_is_never_a_stall() -> N
     --duration 40`` (the point of tests/server/test_findings.py::test_d, run past its
     30 s): the report's slow PID creep, stuck for up to 5.3 s at a time while the integral
     winds up, reaches the margin at 31.5 s. Without the integral guard the same ticks would
-    be called a stall. At 100 Hz, where the creep was found (the seed mode's own rate is
-    16 Hz since issue 21; the detector's patience is what is tested)."""
+    be called a stall. At 100 Hz with Tables 1-2 x 20, where the creep was found (the seed
+    mode's own are 16 Hz and x 10 since issue 21; the detector's patience is what is
+    tested)."""
     scenario = Scenario(wall="ceiling", u_m=0.922, v_m=0.635, mode="seed", seed=2002, period_s=0.01)
-    run = _judged_run(scenario, 40.0, keep_ticks=True)
+    creep = seed_gains(scale=CREEP_SEED_SCALE)
+    run = _judged_run(scenario, 40.0, keep_ticks=True, gains=creep)
     assert run.verdict is None
     assert run.t_margin is not None and run.t_margin > 25.0
     assert run.stages[-1] is Stage.COMPLIANT
 
     # The counterfactual: the error alone (no patience for the integral) calls it a stall.
     impatient = StallConfig(integral_patience_s=0.0)
-    gains = scenario.gains()
+    gains = creep
     memory = StallMemory()
     q_min, q_max = _limits()
     verdicts = []

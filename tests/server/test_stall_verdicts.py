@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.impedance import Stage, gains_for
+from controller.impedance import Stage, gains_for, seed_gains
 from server.app import create_app
 from server.settings import Settings
 from server.simulate import Scenario, build, run_mission, run_scenario
@@ -104,8 +104,9 @@ def test_simulate_prints_the_verdict_and_exits_3() -> None:
 def test_the_seed_pid_creep_that_reaches_the_margin_is_never_called_a_stall() -> None:
     """The report's friction-limited creep (seed mode with PID): slow, sticking for
     seconds, but the integral is still winning; it reaches the margin at ≈ 31.5 s. At
-    100 Hz, where this creep was found (the seed mode's own rate is 16 Hz since issue 21;
-    the stall detector's patience is what is tested)."""
+    100 Hz with Tables 1-2 x 20, where this creep was found (the seed mode's own are 16 Hz
+    and x 10 since issue 21; the stall detector's patience is what is tested)."""
+    creep = seed_gains(scale={"spring": 20.0, "integral": 20.0, "damping": 2.0})
     summary = run_scenario(
         Scenario(
             wall="ceiling",
@@ -115,7 +116,8 @@ def test_the_seed_pid_creep_that_reaches_the_margin_is_never_called_a_stall() ->
             seed=2002,
             duration_s=40.0,
             period_s=0.01,
-        )
+        ),
+        gains=creep,
     )
     assert summary["stalled"] is None
     assert summary["reached"]
