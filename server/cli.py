@@ -136,7 +136,11 @@ def _rate(text: str) -> float:
     from controller.impedance import check_rate_hz
 
     try:
-        return check_rate_hz(float(text))
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a control rate [Hz]") from None
+    try:
+        return check_rate_hz(rate)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
