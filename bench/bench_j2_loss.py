@@ -17,8 +17,10 @@ servo's peak temperature and whether it shut down too, and joint 2's load at the
 
 Goals: fall ≤ 5 cm and no collision in the approach; ≤ 1 cm latched.
 
-Usage: ``.venv/bin/python bench/bench_j2_loss.py [--n 6] [--seed 1] [--after 10]``;
-``--pose q1,...,q6`` runs one case from rest at that pose instead.
+Usage: ``.venv/bin/python bench/bench_j2_loss.py [--n 6] [--seed 1] [--after 10] [--guard]``;
+``--pose q1,...,q6`` runs one case from rest at that pose instead. ``--guard``: the
+planner's joint-2 guard on (:mod:`controller.j2guard`, the console's
+``planner_j2_guard``): points it refuses are reported as skipped, with its reason.
 """
 
 from __future__ import annotations
@@ -86,6 +88,16 @@ def time_to_latch(rig: Rig, target: Target, limit_s: float) -> float | None:
     return None if last is None or not latched(last) else last.t_s
 
 
+def refusal(rig: Rig) -> str | None:
+    """The reason the loop gave for refusing the setpoint, if it did."""
+    reasons = [
+        str(e.get("reason"))
+        for e in rig.loop.events_since(0)[1]
+        if e.get("type") == "rejected" and e.get("command") == "setpoint"
+    ]
+    return reasons[-1] if reasons else None
+
+
 def lose_and_watch(rig: Rig, after_s: float) -> dict[str, Any]:
     """Inject the loss now, run ``after_s``, and measure."""
     sim, loop = rig.sim, rig.loop
@@ -136,6 +148,9 @@ def main() -> None:
     )
     ap.add_argument("--verbose", action="store_true", help="the alarm texts too")
     ap.add_argument(
+        "--guard", action="store_true", help="the planner's joint-2 guard on (planner_j2_guard)"
+    )
+    ap.add_argument(
         "--pose",
         help="only this case: the arm at rest at these 6 joint angles [rad, comma-separated], "
         "held 0.3 s by the loop, then the loss",
@@ -147,7 +162,7 @@ def main() -> None:
             ap.error(f"--pose needs 6 joint angles, got {len(q)}: {args.pose!r}")
         tank = load_tank()
         arm = ArmModel.load(T_world_base=tank.T_world_base())
-        planner = Planner(arm, tank)
+        planner = Planner(arm, tank, j2_guard=args.guard)
         try:
             rig = make_rig(tank, arm, planner, 2, q)
             rig.loop.run_lockstep(0.3)
@@ -161,7 +176,7 @@ def main() -> None:
     t_begin = time.perf_counter()
     tank = load_tank()
     arm = ArmModel.load(T_world_base=tank.T_world_base())
-    planner = Planner(arm, tank)
+    planner = Planner(arm, tank, j2_guard=args.guard)
     points = draw_reachable_points(args.n, args.seed, tank=tank, arm=arm)
     cases: list[dict[str, Any]] = []
     try:
@@ -177,9 +192,11 @@ def main() -> None:
                 rig.loop.run_lockstep(1.0)
                 case = {"stage": "latched", "point": where}
                 cases.append({**case, **lose_and_watch(rig, args.after)})
+            why = refusal(rig)
             rig.loop.close_lockstep()
             if t_latch is None:
-                cases.append({"stage": "approach", "point": where, "skipped": "never latched"})
+                skipped = {"stage": "approach", "point": where, "skipped": "never latched"}
+                cases.append(skipped if why is None else {**skipped, "refused": why})
                 continue
             for f in fractions:
                 rig = make_rig(tank, arm, planner, k)
@@ -206,9 +223,14 @@ def main() -> None:
             "live_servo_peak_c": max(c["live_servo_peak_c"] for c in done),
             "live_servo_tripped": sum(1 for c in done if c["live_servo_down"]),
         }
+    summary["skipped_points"] = sum(1 for c in cases if "skipped" in c)
+    summary["refused_by_guard"] = sum(
+        1 for c in cases if "one J2 servo could hold" in str(c.get("refused", ""))
+    )
     print(
         json.dumps(
             {
+                "guard": args.guard,
                 "summary": summary,
                 "cases": cases,
                 "machine": f"{platform.machine()} {platform.python_version()}",

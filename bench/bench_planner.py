@@ -16,7 +16,11 @@ filtered by reachability first, and planned from the park pose with
 
 Goal (issue 16): p95 planning time <= 1 s.
 
-Usage: ``.venv/bin/python bench/bench_planner.py [--n 200] [--seed 16]``
+With ``--guard`` the joint-2 guard is on (issue 18, :mod:`controller.j2guard`): its
+refusals count under "no path that one J2 servo could hold", and ``"j2_guard"`` counts
+the plans by what it made of them (``held``, ``replanned``).
+
+Usage: ``.venv/bin/python bench/bench_planner.py [--n 200] [--seed 16] [--guard]``
 """
 
 from __future__ import annotations
@@ -38,12 +42,14 @@ from controller.path import path_length_rad
 from controller.planner import plan_to_target
 from controller.tank import Tank, load_tank
 from controller.target import DEFAULT_STANDOFF_M, Target, wall_target
+from server.planning import j2_guard_limits
 
 REASONS = (
     "no IK branch within the joint limits",
     "every branch collides",
     "no straight approach",
     "no collision-free path found",
+    "no path that one J2 servo could hold",
 )
 
 
@@ -87,7 +93,9 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=200, help="points to draw")
     parser.add_argument("--seed", type=int, default=16, help="seed of the draw")
     parser.add_argument("--budget", type=float, default=1.0, help="planning budget [s]")
+    parser.add_argument("--guard", action="store_true", help="the joint-2 guard on")
     args = parser.parse_args()
+    limits = j2_guard_limits() if args.guard else None
     tank = load_tank()
     arm = ArmModel.load(T_world_base=tank.T_world_base())
     t0 = time.perf_counter()
@@ -106,6 +114,7 @@ def main() -> None:
     planners: Counter[str] = Counter()
     refusals: Counter[str] = Counter()
     today = Counter[str]()
+    guarded = Counter[str]()
     for _ in range(args.n):
         wall, u, v = _draw(tank, rng)
         try:
@@ -123,6 +132,7 @@ def main() -> None:
                 data=data,
                 collision_data=cdata,
                 time_budget_s=args.budget,
+                limits=limits,
             )
         except UnreachableTargetError as exc:
             times_all.append(time.perf_counter() - t)
@@ -136,6 +146,7 @@ def main() -> None:
         times_all.append(dt)
         times_planned.append(dt)
         planners[plan.planner] += 1
+        guarded[plan.j2_guard or "off"] += 1
         lengths.append(path_length_rad(plan.transit))
         durations.append(plan.transit.duration_s)
         clearances.append(plan.min_clearance_m)
@@ -155,6 +166,7 @@ def main() -> None:
                 "planned": planned,
                 "success_rate": round(planned / max(args.n, 1), 4),
                 "planners": dict(planners),
+                "j2_guard": dict(guarded),
                 "refusals": dict(refusals),
                 "versus_todays_check": dict(today),
                 "plan_time_s_all": _stats(times_all),

@@ -239,6 +239,56 @@ def fold_load_nm(
     return max(plain, joint2_load_nm(arm, data, sagged, params.payload_margin_kg))
 
 
+def judge_fold(
+    arm: ArmModel,
+    data: pin.Data,
+    q_rad: FloatArray,
+    fold_rad: FloatArray,
+    bound_nm: float,
+    max_tool_drop_m: float,
+    params: FoldParams,
+) -> FoldGoal | None:
+    """A known fold, judged from the pose ``q_rad`` by every rule but the collision check
+    (the caller's one segment check, :meth:`CollisionModel.segment_clear`, with
+    ``params.clearance_m`` and ``params.resolution_rad``): J3 and J5 as in ``fold_rad``
+    (clipped to their limits), the other joints where they are; its load bound
+    (:func:`fold_load_nm`) at most ``bound_nm`` and below the start's, the tool at most
+    ``max_tool_drop_m`` lower anywhere along the way, a start and stop
+    (:func:`fold_accel_rad_s2`) that keep joint 2 under the peak. ``None`` if it moves
+    nothing or fails a rule.
+
+    For a fold found at a nearby pose (the standby fold of :mod:`server.degraded`, the
+    previous sample of :class:`controller.j2guard.LossGuard`): one check instead of a
+    search.
+    """
+    q = np.asarray(q_rad, dtype=np.float64)
+    goal_q = q.copy()
+    for j in FOLD_JOINTS:
+        goal_q[j] = float(np.clip(fold_rad[j], arm.q_min_rad[j], arm.q_max_rad[j]))
+    motion = float(np.max(np.abs(goal_q - q)))
+    if motion == 0.0:
+        return None
+    load0 = fold_load_nm(arm, data, q, params, q_from_rad=q)
+    load = fold_load_nm(arm, data, goal_q, params, q_from_rad=q)
+    if load > bound_nm or load >= load0:
+        return None
+    z0 = float(arm.forward(data, q).translation[2])
+    rise = lowest_rise_m(arm, data, q, goal_q, z0)
+    if rise < -max_tool_drop_m:
+        return None
+    accel = fold_accel_rad_s2(arm, data, q, goal_q, load0, load, params)
+    if accel is None:
+        return None
+    return FoldGoal(
+        q_rad=goal_q,
+        load_nm=load,
+        load_from_nm=load0,
+        motion_rad=motion,
+        tool_rise_m=rise,
+        accel_rad_s2=accel,
+    )
+
+
 @dataclass(frozen=True, kw_only=True)
 class FoldStage:
     """One acceptable outcome of a fold search, in preference order.

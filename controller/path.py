@@ -165,6 +165,10 @@ class Plan:
             [m] (shape ``(M, 3)``), for the preview.
         alternatives: The other collision-free goal branches, best first (for a replan).
         planner: What produced the path (e.g. ``"ompl:RRTConnect"``, ``"direct"``).
+        j2_guard: What the joint-2 guard (:mod:`controller.j2guard`) made of the transit:
+            ``"held"`` (the first path found holds on one J2 servo), ``"replanned"`` (it
+            did not; this one, planned within the guard's direct bound, does), or ``""``
+            (the guard is off).
     """
 
     goal: GoalConfiguration
@@ -178,6 +182,7 @@ class Plan:
     tool_path_world_m: FloatArray
     alternatives: tuple[GoalConfiguration, ...] = field(default=())
     planner: str = "ompl:RRTConnect"
+    j2_guard: str = ""
 
     def summary(self) -> dict[str, object]:
         """JSON-ready figures (CLI ``--json``, ``GET /api/plan``, simulate/campaign)."""

@@ -65,6 +65,7 @@ from ruckig import InputParameter, Result, Ruckig, Trajectory
 from controller.collision import CollisionData, CollisionModel, Release
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.goals import GoalCandidate, GoalParams, find_goals
+from controller.j2guard import GuardParams, LossGuard, PathVerdict, sample_path
 from controller.model import NQ, ArmModel
 from controller.park import PARK_Q_RAD
 from controller.path import JointPath, Plan
@@ -118,6 +119,14 @@ class PlannerLimits:
         max_state_checks: State checks per OMPL search at most (the deterministic end of
             a search that does not connect), >= 1.
         limit_margin_rad: Distance of the search bounds from the joint limits [rad].
+        j2_guard: The joint-2 guard (issue 18, :mod:`controller.j2guard`), or ``None``
+            (off, the default: it refuses most wall points of this arm, see
+            ``docs/server.md``). On, every sample of the transit (but near the start,
+            where the arm already is) and of the last leg must be a pose one J2 servo
+            holds, directly or by the degraded mode's fold; a transit that is not is
+            planned again within the guard's direct bound, and a goal branch whose last
+            leg is not is skipped; with no such path, the point is refused ("no path
+            that one J2 servo could hold all the way").
     """
 
     velocity_rad_s: float = 1.5
@@ -133,6 +142,7 @@ class PlannerLimits:
     shortcut_attempts: int = 40
     max_state_checks: int = 20_000
     limit_margin_rad: float = 0.05
+    j2_guard: GuardParams | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -290,6 +300,50 @@ def _in_interval(interval: tuple[float, float], s: float, e: float) -> bool:
     """Whether the piece ``[s, e]`` (between two cuts) lies in ``interval``."""
     t0, t1 = interval
     return t0 < t1 and t0 <= 0.5 * (s + e) <= t1
+
+
+class _HoldValidity(_Validity):
+    """:class:`_Validity` with the joint-2 guard's direct bound on every state (and on the
+    motions, sampled at the guard's ``sample_rad``), but within ``free_radius_rad`` of the
+    start and ``goal_radius_rad`` of the end: a replan that keeps the transit where one
+    J2 servo holds the arm without a fold (:meth:`LossGuard.holds_directly`, one RNEA:
+    checked before the clearance)."""
+
+    def __init__(
+        self,
+        guard: LossGuard,
+        collision: CollisionModel,
+        data: CollisionData,
+        q_start: FloatArray,
+        limits: PlannerLimits,
+        margin_m: float,
+        *,
+        q_end: FloatArray,
+        end_floor_m: float,
+    ) -> None:
+        super().__init__(
+            collision, data, q_start, limits, margin_m, q_end=q_end, end_floor_m=end_floor_m
+        )
+        self.guard = guard
+        gp = guard.params
+        self.free = ((q_start, gp.free_radius_rad), (np.array(q_end), gp.goal_radius_rad))
+
+    def holds(self, q: FloatArray) -> bool:
+        if any(float(np.max(np.abs(q - c))) <= r for c, r in self.free):
+            return True
+        return self.guard.holds_directly(q)
+
+    def state(self, q: FloatArray) -> bool:
+        if not self.holds(q):
+            self.checks += 1
+            return False
+        return super().state(q)
+
+    def motion(self, qa: FloatArray, qb: FloatArray) -> bool:
+        if not all(self.holds(q) for q in sample_path((qa, qb), self.guard.params.sample_rad)):
+            self.checks += 1
+            return False
+        return super().motion(qa, qb)
 
 
 # --------------------------------------------------------------------------- search
@@ -596,7 +650,22 @@ def plan_to_target(
     chosen: tuple[GoalCandidate, list[FloatArray], str] | None = None
     # Never below what the goal and the last leg keep (nor the planner's own goal margin).
     floor = max(gp.goal_margin_m, lim.goal_margin_m)
+    guard = (
+        None
+        if lim.j2_guard is None
+        else LossGuard(arm, collision, lim.j2_guard, data=data, collision_data=cdata)
+    )
+    #: Collision-free paths the joint-2 guard refused (one per goal branch).
+    held_back: list[tuple[str, PathVerdict]] = []
+    guard_note = ""
     for rank, cand in enumerate(candidates):
+        if guard is not None:
+            # The last leg first (a few samples): the transit must arrive at a pose that
+            # holds, and the law flies the leg free until the magnet latches.
+            leg = guard.check_path(cand.leg_q_rad, tolerate_start=False)
+            if not leg.ok:
+                held_back.append(("on the last leg to the wall", leg))
+                continue
         validity = _Validity(
             collision,
             cdata,
@@ -606,16 +675,57 @@ def plan_to_target(
             q_end=cand.q_pre_rad,
             end_floor_m=floor,
         )
+        last = rank == len(candidates) - 1
         remaining = time_budget_s - (clock() - t_begin) - lim.park_budget_s
-        share = remaining if rank == len(candidates) - 1 else max(0.6 * remaining, 0.1)
+        share = remaining if last else max(0.6 * remaining, 0.1)
         found = _transit(
             arm, validity, q_start, cand.q_pre_rad, lim, share, seed + 7919 * rank, clock
         )
+        if found is not None and guard is not None:
+            verdict = guard.check_path(found[0])
+            guard_note = "held"
+            if not verdict.ok:
+                # Plan again with every state (outside the start's and the pre-pose's
+                # balls) one J2 servo holds without a fold; the result is judged again.
+                held = _HoldValidity(
+                    guard,
+                    collision,
+                    cdata,
+                    q_start,
+                    lim,
+                    lim.clearance_margin_m,
+                    q_end=cand.q_pre_rad,
+                    end_floor_m=floor,
+                )
+                remaining = time_budget_s - (clock() - t_begin) - lim.park_budget_s
+                share = remaining if last else 0.6 * remaining
+                again = _transit(
+                    arm, held, q_start, cand.q_pre_rad, lim, share, seed + 7919 * rank + 1, clock
+                )
+                second = None if again is None else guard.check_path(again[0])
+                if again is not None and second is not None and second.ok:
+                    found, guard_note = again, "replanned"
+                else:
+                    held_back.append(("in the transit", verdict if second is None else second))
+                    found = None
         if found is not None:
             chosen = (cand, found[0], found[1])
             break
         if clock() - t_begin > time_budget_s - lim.park_budget_s:
             break
+    if chosen is None and held_back:
+        assert lim.j2_guard is not None
+        part, first = held_back[0]
+        peak, direct = lim.j2_guard.peak_nm, lim.j2_guard.direct_bound_nm
+        raise UnreachableTargetError(
+            f"{where}: no path that one J2 servo could hold all the way: for "
+            f"{len(held_back)} of {len(candidates)} goal branch(es) the way passes a pose where "
+            "a lost J2 servo would drop the arm (no collision-free path around it found); on "
+            f"the best branch, {part}, {first.describe(peak, direct)}; move the carriage along "
+            "the rail or pick another point",
+            residual_m=0.0,
+            residual_rad=0.0,
+        )
     if chosen is None:
         elapsed = clock() - t_begin
         start_note = (
@@ -662,6 +772,7 @@ def plan_to_target(
         tool_path_world_m=np.array(tool),
         alternatives=alternatives,
         planner=planner_name,
+        j2_guard=guard_note,
     )
 
 

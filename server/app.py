@@ -215,7 +215,14 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
         )
         loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         planner = (
-            Planner(arm, tank, settings.carriage_m, seed=settings.seed, process=True)
+            Planner(
+                arm,
+                tank,
+                settings.carriage_m,
+                seed=settings.seed,
+                process=True,
+                j2_guard=settings.planner_j2_guard,
+            )
             if settings.planner_enabled()
             else None
         )

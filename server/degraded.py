@@ -45,13 +45,14 @@ from controller.fold import (
     FoldParams,
     FoldSearch,
     FoldStage,
-    fold_accel_rad_s2,
     fold_load_nm,
     fold_path,
     joint2_load_nm,
-    lowest_rise_m,
+    judge_fold,
 )
 from controller.impedance import ArmState, ControlCommand
+from controller.j2guard import HOLD_MARGIN_NM, LOSS_TOOL_DROPS_M, loss_stages
+from controller.j2guard import PEAK_MARGIN_NM as GUARD_PEAK_MARGIN_NM
 from controller.model import ArmModel
 from controller.park import ParkGains, ParkMemory, park_step, start_park, start_route
 from controller.path import JointPath
@@ -77,12 +78,14 @@ FloatArray = npt.NDArray[np.float64]
 J2_SERVOS: tuple[int, int] = (1, 2)
 #: A fold aims this far under its bound [N·m]: the payload margin covers the model's
 #: error, this the joint PD's (it stops short of the goal by what the nominal gravity
-#: misses over its stiffness) and the reading's.
-LOAD_MARGIN_NM = 0.3
-#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 5
-#: (the issue's goal for a fall). Allowing 15 and 40 cm as well was measured worse: the
-#: lowered folds became the worst falls of the bench and saved no case that fell.
-FOLD_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.04)
+#: misses over its stiffness) and the reading's. Defined with the stages in
+#: :mod:`controller.j2guard`, whose planner guard proves the same folds.
+LOAD_MARGIN_NM = HOLD_MARGIN_NM
+#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 4
+#: (under the issue's 5 cm goal for a fall). Allowing 15 and 40 cm as well was measured
+#: worse: the lowered folds became the worst falls of the bench and saved no case that
+#: fell.
+FOLD_TOOL_DROPS_M: tuple[float, ...] = LOSS_TOOL_DROPS_M
 #: Fold candidates judged per tick (a segment check counts as 10) once a search is
 #: needed (a loss the standby fold does not cover, an early warning, a second fold):
 #: ≈ 5 ms of a 10 ms period, so no tick waits on a search; the whole grid takes at most
@@ -103,8 +106,8 @@ LAST_DROP_M = 0.10
 LAST_SAG_RAD = 0.1
 LAST_MARGIN_NM = 0.5
 #: A first fold under the peak aims this far under it [N·m]: the live servo must also
-#: win back what joint 2 sagged while the fold moved.
-PEAK_MARGIN_NM = 1.0
+#: win back what joint 2 sagged while the fold moved (:data:`controller.j2guard.PEAK_MARGIN_NM`).
+PEAK_MARGIN_NM = GUARD_PEAK_MARGIN_NM
 #: The fold's joint gains: the park's, faster (the tank is cluttered, but a fold is a
 #: short, collision-checked move and a slow one lets joint 2 sag).
 FOLD_GAINS = ParkGains(
@@ -513,42 +516,20 @@ class J2Pair:
                 q_rad=q.copy(), load_nm=load, load_from_nm=load, motion_rad=0.0, tool_rise_m=0.0
             )
         p = self.params
-        z0 = float(self.arm.forward(self._data, q).translation[2])
-        load0 = fold_load_nm(self.arm, self._data, q, p, q_from_rad=q)
         # Any stage will do here (the loss is now); the worst one bounds the check.
         bound = max(st.bound_nm for st in self._stages())
         drop = max(st.max_tool_drop_m for st in self._stages())
         delta = best.q_rad - q0
         for fold in (best.q_rad, q + delta):
-            goal_q = q.copy()
-            goal_q[[2, 4]] = np.clip(
-                fold[[2, 4]], self.arm.q_min_rad[[2, 4]], self.arm.q_max_rad[[2, 4]]
-            )
-            motion = float(np.max(np.abs(goal_q - q)))
-            if motion == 0.0:
-                continue
-            load = fold_load_nm(self.arm, self._data, goal_q, p, q_from_rad=q)
-            if load > bound or load >= load0:
-                continue
-            rise = lowest_rise_m(self.arm, self._data, q, goal_q, z0)
-            if rise < -drop:
-                continue
-            accel = fold_accel_rad_s2(self.arm, self._data, q, goal_q, load0, load, p)
-            if accel is None:
+            goal = judge_fold(self.arm, self._data, q, fold, bound, drop, p)
+            if goal is None:
                 continue
             # One segment check at most (the tick of the loss stays short).
             if not self.collision.segment_clear(
-                self._cdata, q, goal_q, p.clearance_m, p.resolution_rad
+                self._cdata, q, goal.q_rad, p.clearance_m, p.resolution_rad
             ):
                 return None
-            return FoldGoal(
-                q_rad=goal_q,
-                load_nm=load,
-                load_from_nm=load0,
-                motion_rad=motion,
-                tool_rise_m=rise,
-                accel_rad_s2=accel,
-            )
+            return goal
         return None
 
     def _first_stage(self, goal: FoldGoal) -> bool:
@@ -587,14 +568,9 @@ class J2Pair:
 
     def _stages(self) -> tuple[FoldStage, ...]:
         """What a fold after a loss may end at, best first: under what the live servo
-        holds for good, else under its peak; the tool kept within 2 cm, else 5 cm."""
-        hold = self.hold_nm - LOAD_MARGIN_NM
-        peak = self.peak_nm - PEAK_MARGIN_NM
-        out = []
-        for drop in FOLD_TOOL_DROPS_M:
-            out += [FoldStage(bound_nm=hold, max_tool_drop_m=drop)]
-            out += [FoldStage(bound_nm=peak, max_tool_drop_m=drop)]
-        return tuple(out)
+        holds for good, else under its peak; the tool kept within 2 cm, else 4 cm
+        (:func:`controller.j2guard.loss_stages`, which the planner's guard proves)."""
+        return loss_stages(self.hold_nm, self.peak_nm)
 
     def _search_notice(self) -> J2Notice:
         assert self.live is not None

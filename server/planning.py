@@ -66,6 +66,19 @@ PLANNER_NICE = 5
 START_TOLERANCE_RAD = 0.05
 
 
+def j2_guard_limits(limits: PlannerLimits | None = None) -> PlannerLimits:
+    """``limits`` (default: :class:`~controller.planner.PlannerLimits`) with the joint-2
+    guard on (:mod:`controller.j2guard`) at one MX-106's peak and holding torques
+    (:data:`hardware.servos.MX106_PEAK_NM`, :data:`hardware.servos.MX106_HOLD_NM`)."""
+    from controller.j2guard import GuardParams
+    from controller.planner import PlannerLimits
+    from hardware.servos import MX106_HOLD_NM, MX106_PEAK_NM
+
+    base = PlannerLimits() if limits is None else limits
+    guard = GuardParams(peak_nm=MX106_PEAK_NM, hold_nm=MX106_HOLD_NM)
+    return replace(base, j2_guard=guard)
+
+
 def default_enabled(mode: str) -> bool:
     """Planning is on by default in ``improved`` mode, off in ``seed`` mode (the report's
     direct approach)."""
@@ -147,6 +160,9 @@ class Planner:
             never waits for the planner's GIL) instead of a thread. Its start (imports,
             the collision model) runs in the background from construction on; the first
             request waits for it.
+        j2_guard: Plan only paths one J2 servo could hold all the way (issue 18,
+            :func:`j2_guard_limits`): ``limits`` with the guard on, at the MX-106's
+            peak and holding torques.
     """
 
     def __init__(
@@ -159,12 +175,14 @@ class Planner:
         seed: int = 0,
         limits: PlannerLimits | None = None,
         process: bool = False,
+        j2_guard: bool = False,
     ) -> None:
         self.arm = arm
         self.tank = tank
         self.time_budget_s = time_budget_s
         self.seed = seed
-        self.limits = limits
+        self.limits = j2_guard_limits(limits) if j2_guard else limits
+        limits = self.limits
         self.process = process
         # Imported here: OMPL loads only in a console that plans.
         from controller.collision import CollisionModel

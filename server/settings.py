@@ -115,6 +115,12 @@ class Settings(BaseSettings):
             a collision-free joint-space path, and only setpoints with one are accepted;
             ``None``: on in ``improved`` mode, off in ``seed`` mode (the report's direct
             approach).
+        planner_j2_guard: The planner plans only paths one J2 servo could hold all the
+            way (issue 18, :mod:`controller.j2guard`): a J2 servo lost anywhere on the
+            transit or the last leg leaves a pose the other holds, directly or by a
+            collision-free fold; points with no such path are refused. Off by default:
+            it refuses most wall points of this arm (``docs/server.md``, "Joint 2 on one
+            servo").
     """
 
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
@@ -147,6 +153,7 @@ class Settings(BaseSettings):
     load_sharing: bool | None = None
     realtime_priority: int = Field(default=0, ge=0, le=99)
     planner: bool | None = None
+    planner_j2_guard: bool = False
 
     @field_validator("port")
     @classmethod
