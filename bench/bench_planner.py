@@ -35,7 +35,7 @@ import numpy as np
 
 from controller.avoidance import Obstacles
 from controller.collision import CollisionModel
-from controller.errors import UnreachableTargetError
+from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
 from controller.path import path_length_rad
@@ -120,7 +120,8 @@ def main() -> None:
         try:
             wall_target(tank, arm, data, wall, u, v, q_hint_rad=q_start, obstacles=obstacles)
             accepted_today = True
-        except UnreachableTargetError:
+        except (InvalidTargetError, UnreachableTargetError):
+            # InvalidTargetError: the magnet's face would overhang an opening's rim.
             accepted_today = False
         t = time.perf_counter()
         try:

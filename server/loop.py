@@ -1341,9 +1341,11 @@ class ControlLoop:
                 self._give_up(t, pending.verdict, pending.target, replan_failed=str(exc))
             else:
                 self._setpoint_id = None
+                # The joint-2 guard's refusal is of paths that are collision-free.
+                guard = "one J2 servo could hold" in exc.reason
                 self._reject(
                     "setpoint",
-                    f"no collision-free path: {exc}",
+                    str(exc) if guard else f"no collision-free path: {exc}",
                     setpoint_id=pending.setpoint_id,
                     kind="no_plan",
                 )
