@@ -225,7 +225,9 @@ class PathVerdict:
         )
 
 
-def sample_path(vertices: Sequence[npt.ArrayLike], sample_rad: float) -> list[FloatArray]:
+def sample_path(
+    vertices: Sequence[npt.ArrayLike] | FloatArray, sample_rad: float
+) -> list[FloatArray]:
     """The configurations along the straight segments between ``vertices``, at most
     ``sample_rad`` apart (max-norm), every vertex included, in order."""
     qs = [np.asarray(v, dtype=np.float64).reshape(NQ) for v in vertices]
@@ -319,7 +321,7 @@ class LossGuard:
         return None if best is None or best.motion_rad == 0.0 else best
 
     def check_path(
-        self, vertices: Sequence[npt.ArrayLike], *, tolerate_start: bool = True
+        self, vertices: Sequence[npt.ArrayLike] | FloatArray, *, tolerate_start: bool = True
     ) -> PathVerdict:
         """Judge the straight segments through ``vertices`` (see the module docstring):
         stops at the first sample that does not hold. ``tolerate_start`` False: the
