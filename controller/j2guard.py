@@ -72,13 +72,16 @@ HOLD_MARGIN_NM = 0.3
 #: ... and this far under the peak, when the holding value is out of reach [N·m] (the
 #: live servo must also win back what joint 2 sagged while the fold moved).
 PEAK_MARGIN_NM = 1.0
-#: How much lower a fold after a loss may leave the tool [m], best first.
-LOSS_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.04)
+#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 3.5.
+#: 3.5, not 4: the joint PD lags the fold and joint 2 sags a little meanwhile, and a fold
+#: allowed 4 cm made a 5.09 cm fall on the bench (inner_hull 0.54, 0.55 at 70 %; 4.4 cm
+#: with 3.5, the other cases unchanged).
+LOSS_TOOL_DROPS_M: tuple[float, ...] = (0.02, 0.035)
 
 
 def loss_stages(hold_nm: float, peak_nm: float) -> tuple[FoldStage, ...]:
     """What a fold after a loss may end at, best first (the degraded mode's stages): under
-    the holding value, else under the peak; the tool kept within 2 cm, else 4 cm."""
+    the holding value, else under the peak; the tool kept within 2 cm, else 3.5 cm."""
     out: list[FoldStage] = []
     for drop in LOSS_TOOL_DROPS_M:
         out.append(FoldStage(bound_nm=hold_nm - HOLD_MARGIN_NM, max_tool_drop_m=drop))

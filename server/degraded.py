@@ -81,10 +81,10 @@ J2_SERVOS: tuple[int, int] = (1, 2)
 #: misses over its stiffness) and the reading's. Defined with the stages in
 #: :mod:`controller.j2guard`, whose planner guard proves the same folds.
 LOAD_MARGIN_NM = HOLD_MARGIN_NM
-#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 4
-#: (under the issue's 5 cm goal for a fall). Allowing 15 and 40 cm as well was measured
-#: worse: the lowered folds became the worst falls of the bench and saved no case that
-#: fell.
+#: How much lower a fold after a loss may leave the tool [m], best first: 2 cm, else 3.5
+#: (:data:`controller.j2guard.LOSS_TOOL_DROPS_M`). Allowing 15 and 40 cm as well was
+#: measured worse: the lowered folds became the worst falls of the bench and saved no case
+#: that fell.
 FOLD_TOOL_DROPS_M: tuple[float, ...] = LOSS_TOOL_DROPS_M
 #: Fold candidates judged per tick (a segment check counts as 10) once a search is
 #: needed (a loss the standby fold does not cover, an early warning, a second fold):
@@ -98,7 +98,7 @@ STANDBY_WORK = 8
 #: The standby fold is searched again once the arm moved this far from where it was
 #: searched for [rad, max-norm]; below, a ready one is kept (at rest: searched once).
 STANDBY_MOVED_RAD = 0.05
-#: The last resort's allowance for the tool's dip [m]: when no fold keeps the 2–4 cm and
+#: The last resort's allowance for the tool's dip [m]: when no fold keeps the 2–3.5 cm and
 #: joint 2 is short, it falls to whatever is under it (measured: 1.08 m onto the robot
 #: body), so a fold that dips the tool 10 cm on the way is the lesser fall.
 LAST_DROP_M = 0.10
@@ -568,7 +568,7 @@ class J2Pair:
 
     def _stages(self) -> tuple[FoldStage, ...]:
         """What a fold after a loss may end at, best first: under what the live servo
-        holds for good, else under its peak; the tool kept within 2 cm, else 4 cm
+        holds for good, else under its peak; the tool kept within 2 cm, else 3.5 cm
         (:func:`controller.j2guard.loss_stages`, which the planner's guard proves)."""
         return loss_stages(self.hold_nm, self.peak_nm)
 

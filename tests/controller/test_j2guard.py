@@ -37,8 +37,8 @@ def test_the_stages_are_the_modes_and_the_grid_lies_on_its_grid() -> None:
     assert [(s.bound_nm, s.max_tool_drop_m) for s in stages] == [
         (pytest.approx(4.1), 0.02),
         (pytest.approx(6.0), 0.02),
-        (pytest.approx(4.1), 0.04),
-        (pytest.approx(6.0), 0.04),
+        (pytest.approx(4.1), 0.035),
+        (pytest.approx(6.0), 0.035),
     ]
     assert GuardParams(peak_nm=7.0, hold_nm=4.4).stage.bound_nm == pytest.approx(6.0)
     assert GuardParams().grid_steps == FoldParams().steps
