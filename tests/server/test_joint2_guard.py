@@ -130,3 +130,49 @@ def test_a_point_the_guard_refuses_is_refused_before_the_arm_moves(planner: Plan
         assert np.abs(sim.truth().q_rad - q0).max() < 0.05
     finally:
         loop.close_lockstep()
+
+
+def test_the_benchs_worst_approach_case_falls_under_5_cm_without_the_guard() -> None:
+    """``bench_j2_loss.py --n 6 --after 10``'s worst approach case of the session before
+    (inner_hull 0.536, 0.555, the simulator's seed 4, the loss at 70 % of the time to
+    latch) with the guard off, the default: the bench measured 5.09 cm with the 4 cm fold
+    stage and 4.38 cm with 3.5 cm; this run, with a planner of its own, 4.1 cm (its plan
+    need not be the bench's: the planner's budget is CPU time)."""
+    from controller.tank import load_tank
+
+    tank = load_tank()
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    plain = Planner(arm, tank)
+    try:
+        target = wall_target(tank, arm, arm.create_data(), "inner_hull", 0.536, 0.555)
+
+        def run(until_s: float) -> tuple[SimulatedArm, ControlLoop, Snapshot | None]:
+            clock = LockstepClock()
+            sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(seed=4))
+            loop = ControlLoop(
+                sim,
+                arm,
+                gains_for("improved"),
+                clock,
+                0.01,
+                park_on_shutdown=False,
+                obstacles=Obstacles.from_tank(tank),
+                planner=plain,
+            )
+            loop.open_lockstep()
+            loop.submit(SetTarget(target=target, setpoint_id="p"))
+            return sim, loop, loop.run_lockstep(until_s, on_tick=_latched)
+
+        sim, loop, last = run(25.0)
+        loop.close_lockstep()
+        assert last is not None and _latched(last)
+        sim, loop, _ = run(0.7 * last.t_s)
+        try:
+            assert not loop.tick_once().magnet_on
+            fall, hits = _lose_master(sim, loop, 10.0)
+            assert fall <= 0.05, f"the tool fell {fall * 100:.1f} cm"
+            assert hits == set()
+        finally:
+            loop.close_lockstep()
+    finally:
+        plain.close()
