@@ -128,6 +128,16 @@ class GoalParams:
         clearance_ref_m: Clearance below which a goal pays, linearly up to 1 at 0 [m].
         limit_ref_rad: Joint-limit margin below which a goal pays, linearly up to 1 [rad].
         travel_weight: Cost of π rad of travel (max-norm) from the start.
+        clear_goals: Colliding solutions moved along their task's null space toward more
+            clearance (the best first; 0: none), before they are dropped (see
+            :func:`clearer_goal`): a solution is one pose of a one-parameter family
+            (the rotation about the tool axis is free), and the one an initial guess
+            lands on may graze the carriage body where a neighbour of it does not.
+        clear_from_m: Only solutions at most this far inside the goal margin are moved
+            [m], >= 0 (deeper ones are another branch's business; the null space moves
+            a link a few cm).
+        clear_iterations: Gradient steps at most per moved solution, >= 0.
+        clear_step_rad: First step of each line search (max-norm) [rad], > 0.
     """
 
     goal_margin_m: float = 0.005
@@ -150,10 +160,20 @@ class GoalParams:
     clearance_ref_m: float = 0.05
     limit_ref_rad: float = 0.3
     travel_weight: float = 0.5
+    clear_goals: int = 3
+    clear_from_m: float = 0.05
+    clear_iterations: int = 25
+    clear_step_rad: float = 0.1
     _weights: tuple[float, float, float] = field(default=(1.0, 1.0, 0.5), repr=False)
 
     def __post_init__(self) -> None:
-        for name in ("goal_margin_m", "pre_margin_m", "limit_margin_rad", "travel_weight"):
+        for name in (
+            "goal_margin_m",
+            "pre_margin_m",
+            "limit_margin_rad",
+            "travel_weight",
+            "clear_from_m",
+        ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -167,6 +187,7 @@ class GoalParams:
             "j2_torque_ref_nm",
             "clearance_ref_m",
             "limit_ref_rad",
+            "clear_step_rad",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
@@ -182,6 +203,8 @@ class GoalParams:
             raise ValueError(f"max_goals must be >= 1, got {self.max_goals}")
         if self.random_seeds < 0 or self.iterations < 1 or self.refine_iterations < 0:
             raise ValueError("random_seeds and refine_iterations must be >= 0, iterations >= 1")
+        if self.clear_goals < 0 or self.clear_iterations < 0:
+            raise ValueError("clear_goals and clear_iterations must be >= 0")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -579,11 +602,28 @@ def find_goals(
         solutions.append(q)
     scored: list[GoalConfiguration] = []
     colliding: list[PairClearance] = []
+    clear: list[tuple[FloatArray, float]] = []
+    grazing: list[tuple[float, FloatArray]] = []
     for q in solutions:
         clearance = collision.clearance(cdata, q, release=release)
-        if clearance < p.goal_margin_m:
-            colliding.append(collision.nearest(cdata, q, release=release))
-            continue
+        if clearance >= p.goal_margin_m:
+            clear.append((q, clearance))
+        else:
+            grazing.append((clearance, q))
+    grazing.sort(key=lambda cq: (-cq[0], cq[1].tolist()))
+    for rank, (clearance, q) in enumerate(grazing):
+        if rank < p.clear_goals and clearance >= p.goal_margin_m - p.clear_from_m:
+            q_moved, c_moved = clearer_goal(
+                arm, collision, target, q, release, data=data, collision_data=cdata, params=p
+            )
+            if c_moved >= p.goal_margin_m:
+                if not any(float(np.max(np.abs(q_moved - s))) < 1e-3 for s, _ in clear):
+                    clear.append((q_moved, c_moved))
+                continue
+            if c_moved > clearance:  # the refusal names the nearer miss
+                q = q_moved
+        colliding.append(collision.nearest(cdata, q, release=release))
+    for q, clearance in clear:
         limit_margin = float(np.min(np.minimum(q - arm.q_min_rad, arm.q_max_rad - q)))
         j2 = float(arm.gravity(data, q)[J2])
         travel = float(np.max(np.abs(q - q_start)))
@@ -644,6 +684,102 @@ def find_goals(
         leg_blocked=tuple(leg_blocked),
         leg_branch_rad=p.leg_branch_rad,
     )
+
+
+#: Finest step of :func:`clearer_goal`'s line search (max-norm) [rad].
+_CLEAR_MIN_STEP_RAD = 2e-3
+#: Joint step of its finite-difference gradient [rad].
+_CLEAR_FD_RAD = 1e-3
+
+
+def clearer_goal(
+    arm: ArmModel,
+    collision: CollisionModel,
+    target: Target,
+    q_rad: npt.ArrayLike,
+    release: Release | None,
+    *,
+    data: pin.Data,
+    collision_data: CollisionData,
+    params: GoalParams | None = None,
+) -> tuple[FloatArray, float]:
+    """A solution of ``target``'s goal task moved along the task's null space toward more
+    clearance: ``(q, clearance)`` [rad], [m], the clearance with ``release``.
+
+    The 5-DOF task (tool point and tool axis) leaves the 6-joint arm one degree of
+    freedom, so every IK solution is one pose of a one-parameter family; the one an
+    initial guess lands on may put the upper arm 2 mm inside the carriage body's margin
+    while another pose of the same family (the wrist turned about the tool axis, the
+    elbow lifted) keeps 1.4 cm (shell (2.0, 0.28) at carriage 0.95 m). Each step follows
+    the clearance's gradient (finite differences) projected onto the null space of the
+    task Jacobian, then puts the tool back on the task with the IK (a few iterations from
+    there, so the pose stays on its family); a step is taken only if the clearance grows,
+    else halved down to 2 mrad. It stops at ``goal_margin_m + pre_margin_m`` (clear
+    enough: the margin the transit keeps), after ``clear_iterations`` steps, or where no
+    step helps. The margins are the collision model's own: nothing is relaxed, the pose
+    is only moved.
+
+    Args:
+        arm: The arm model.
+        collision: The compartment's collision model.
+        target: The setpoint (its desired tool point and axis).
+        q_rad: A solution of the task [rad], shape (6,).
+        release: The setpoint wall's hole, or None.
+        data: The caller's ``pin.Data``.
+        collision_data: The caller's collision data.
+        params: ``clear_iterations``, ``clear_step_rad``, the margins and joint limits.
+    """
+    p = GoalParams() if params is None else params
+    lo = arm.q_min_rad + p.limit_margin_rad
+    hi = arm.q_max_rad - p.limit_margin_rad
+    y_target = np.asarray(target.y_desired_world, dtype=np.float64)
+    y_target = y_target / np.linalg.norm(y_target)
+    q = np.clip(np.asarray(q_rad, dtype=np.float64), lo, hi)
+    c = collision.clearance(collision_data, q, release=release)
+    want = p.goal_margin_m + p.pre_margin_m
+    step = p.clear_step_rad
+    for _ in range(p.clear_iterations):
+        if c >= want:
+            break
+        grad = np.empty(NQ)
+        for j in range(NQ):
+            h = _CLEAR_FD_RAD if q[j] + _CLEAR_FD_RAD <= hi[j] else -_CLEAR_FD_RAD
+            qh = q.copy()
+            qh[j] += h
+            grad[j] = (collision.clearance(collision_data, qh, release=release) - c) / h
+        y_ee = arm.forward(data, q).rotation[:, 1]
+        J = arm.jacobian(data, q).copy()
+        J[3:] = pin.skew(y_target) @ pin.skew(y_ee) @ J[3:]  # as solve_tool_pose
+        d = grad - np.linalg.pinv(J, rcond=1e-4) @ (J @ grad)
+        size = float(np.max(np.abs(d)))
+        if size < 1e-9:
+            break
+        d /= size
+        moved = False
+        while step >= _CLEAR_MIN_STEP_RAD:
+            ik = solve_tool_pose(
+                arm,
+                data,
+                target.p_desired_world_m,
+                y_target,
+                q_init_rad=np.clip(q + step * d, lo, hi),
+                restarts=0,
+                iterations=40,
+                tolerance_m=IK_TOLERANCE_M,
+                tolerance_rad=IK_TOLERANCE_RAD,
+                margin_rad=p.limit_margin_rad,
+            )
+            if ik.converged:
+                c_new = collision.clearance(collision_data, ik.q_rad, release=release)
+                if c_new > c:
+                    q, c = np.clip(ik.q_rad, lo, hi), c_new
+                    step = min(2.0 * step, p.clear_step_rad)
+                    moved = True
+                    break
+            step *= 0.5
+        if not moved:
+            break
+    return q, float(c)
 
 
 def goal_configurations(

@@ -21,6 +21,7 @@ from controller.goals import (
     GoalParams,
     GoalSearch,
     LegFailure,
+    clearer_goal,
     find_goals,
     goal_configurations,
     goal_cost,
@@ -462,3 +463,125 @@ def test_a_pre_pose_keeping_the_transit_margin_is_preferred(
     slack = cm.resolution_slack_m(params.resolution_rad)
     assert search.candidates
     assert all(c.pre_clearance_m >= params.pre_margin_m + slack for c in search.candidates)
+
+
+# ------------------------------------------------ below the rail: the null-space move
+
+#: On the shell 0.28 m above the floor, 17 cm below the rail's axis (0.45 m): from the
+#: carriage at 0.95 m every IK solution the seeds land on grazes the carriage body with
+#: the upper arm (the best 1.3 cm from contact, 1.5 cm needed), while a pose of the same
+#: one-parameter family keeps 2.4 cm.
+BELOW_RAIL = ("shell", 2.0, 0.28)
+BELOW_RAIL_STOP_M = 0.95
+
+
+@pytest.fixture(scope="module")
+def arm_below(tank: Tank) -> ArmModel:
+    return ArmModel.load(T_world_base=tank.T_world_base(BELOW_RAIL_STOP_M))
+
+
+@pytest.fixture(scope="module")
+def cm_below(arm_below: ArmModel, tank: Tank) -> CollisionModel:
+    return CollisionModel.build(arm_below, tank, BELOW_RAIL_STOP_M)
+
+
+def _on_task(arm: ArmModel, target: Target, q: np.ndarray) -> None:
+    oMee = arm.forward(arm.create_data(), q)
+    assert np.linalg.norm(oMee.translation - target.p_desired_world_m) < IK_TOLERANCE_M
+    assert float(oMee.rotation[:, 1] @ target.y_desired_world) > math.cos(IK_TOLERANCE_RAD)
+
+
+def test_a_point_below_the_rail_the_seeds_graze_has_a_clear_goal_in_the_null_space(
+    arm_below: ArmModel, cm_below: CollisionModel, tank: Tank
+) -> None:
+    """Without the move every branch collides (link2 against the robot body); with it
+    the goal search finds a pose of the same task clear by the goal margin, with its
+    last leg, and the margins are the model's own (unchanged)."""
+    target = unchecked_target(tank, *BELOW_RAIL)
+    assert target.p_wall_world_m[2] < tank.rail.start_m[2]  # below the rail
+    params = GoalParams()
+    unmoved = find_goals(arm_below, cm_below, target, Q_PARK, params=replace(params, clear_goals=0))
+    assert not unmoved.candidates
+    assert re.search(r"every branch collides.*link2/robot_body", unmoved.refusal(target).reason)
+    search = find_goals(arm_below, cm_below, target, Q_PARK, params=params)
+    assert search.candidates, search.refusal(target).reason
+    cdata = cm_below.create_data()
+    release = cm_below.release_for(target.wall, target.p_wall_world_m)
+    for cand in search.candidates:
+        q = cand.goal.q_rad
+        _on_task(arm_below, target, q)
+        assert np.all(q >= arm_below.q_min_rad + params.limit_margin_rad - 1e-12)
+        assert np.all(q <= arm_below.q_max_rad - params.limit_margin_rad + 1e-12)
+        clearance = cm_below.clearance(cdata, q, release=release)
+        assert clearance >= params.goal_margin_m
+        assert cand.goal.clearance_m == pytest.approx(clearance)
+        nearest = cm_below.nearest(cdata, q, release=release)
+        assert nearest.distance_m >= cm_below.params.margin_for(nearest.obstacle_class)
+
+
+def test_the_null_space_move_keeps_the_task_and_never_lowers_the_clearance(
+    arm_below: ArmModel, cm_below: CollisionModel, tank: Tank
+) -> None:
+    target = unchecked_target(tank, *BELOW_RAIL)
+    data = arm_below.create_data()
+    cdata = cm_below.create_data()
+    release = cm_below.release_for(target.wall, target.p_wall_world_m)
+    p = tank.point_on_wall(*BELOW_RAIL)[0] + 0.01 * target.normal_world
+    moved_clear = 0
+    for guess in seed_configurations(arm_below, p, random_seeds=4, seed=0):
+        ik = solve_tool_pose(
+            arm_below,
+            data,
+            target.p_desired_world_m,
+            target.y_desired_world,
+            q_init_rad=guess,
+            restarts=0,
+            tolerance_m=IK_TOLERANCE_M,
+            tolerance_rad=IK_TOLERANCE_RAD,
+            margin_rad=0.05,
+        )
+        if not ik.converged:
+            continue
+        before = cm_below.clearance(cdata, ik.q_rad, release=release)
+        q, after = clearer_goal(
+            arm_below, cm_below, target, ik.q_rad, release, data=data, collision_data=cdata
+        )
+        _on_task(arm_below, target, q)
+        assert after >= before
+        assert after == pytest.approx(cm_below.clearance(cdata, q, release=release))
+        moved_clear += after >= GoalParams().goal_margin_m > before
+    assert moved_clear >= 1
+
+
+def test_the_floor_is_beyond_the_reach_of_an_arm_on_top_of_the_carriage(
+    arm: ArmModel, cm: CollisionModel, tank: Tank
+) -> None:
+    """Why no floor point is reached (issue 17): the shoulder (J2) is 14 cm above the
+    carriage body's top, so an upper arm clear of the body and rail, even touching them
+    (no margin), leaves the elbow (J3) high; the chain beyond it (J3 to J6, then the
+    tool along the floor's normal) is too short to put the magnet on the floor, and
+    on the side walls too short below about 0.26 m. Sampled over J1 x J2 (J3..J6 do
+    not move link2); the numbers are README's."""
+    data = cm.create_data()
+    link2 = [k for k, name in enumerate(cm.pair_names) if name.startswith("link2/")]
+    margins = cm.pair_margin_m[link2]
+    elbows = []
+    for q1 in np.linspace(-math.pi, math.pi, 49):
+        for q2 in np.linspace(arm.q_min_rad[1], arm.q_max_rad[1], 71):
+            q = np.array([q1, q2, 0.0, 0.0, 0.0, 0.0])
+            cm.clearance(data, q)
+            d = np.array([data.geom_data.distanceResults[k].min_distance for k in link2])
+            if np.all(d + margins >= 0.0):  # not touching (the margins taken off)
+                elbows.append(np.array(data.data.oMi[3].translation))
+    e = np.array(elbows)
+    stretched = arm.create_data()
+    oMee = arm.forward(stretched, arm.neutral())  # q = 0: the chain straight
+    j3, j6 = (np.array(stretched.oMi[j].translation) for j in (3, 6))
+    forearm_m = float(np.linalg.norm(j6 - j3))  # J3 to J6 at most (0.37 m)
+    tool_m = float(np.linalg.norm(oMee.translation - j6)) + 0.01  # to the face, + standoff
+    lowest_j6_m = float(np.min(e[:, 2])) - forearm_m
+    assert lowest_j6_m > tool_m + 0.04  # the floor: out of reach by more than 4 cm
+    shell_gap = np.abs(e[:, 1] - tool_m)
+    ok = shell_gap <= forearm_m
+    lowest_on_shell_m = float(np.min(e[ok, 2] - np.sqrt(forearm_m**2 - shell_gap[ok] ** 2)))
+    assert 0.24 < lowest_on_shell_m < tank.rail.start_m[2]  # below the rail, not the floor
