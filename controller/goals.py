@@ -17,7 +17,11 @@ enters the ranking (travel).
 A goal is kept if it converged, lies :attr:`GoalParams.limit_margin_rad` inside the
 joint limits, and has clearance (surface distance minus the class margin of
 :class:`~controller.avoidance.AvoidanceParams`) at least :attr:`GoalParams.goal_margin_m`
-with the setpoint wall released around the setpoint (C.2). Each kept goal also needs a
+with the setpoint wall released around the setpoint (C.2). A solution below that is
+first moved along its task's null space toward more clearance (:func:`clearer_goal`:
+the IK lands on one pose of a one-parameter family, and low on the side walls, below
+the rail, the pose it lands on may graze the carriage body where a neighbour keeps the
+margins); only if no move clears it is it dropped. Each kept goal also needs a
 pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal (else one
 of :attr:`GoalParams.pre_distances_m`), reached by following the straight line out from
 the goal in steps of at most 2 cm (IK seeded from the previous step, so the pre-pose is
