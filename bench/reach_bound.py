@@ -14,6 +14,8 @@ touching):
   the elbow, and the magnet's face 0.13 m beyond J6 along the wall normal (plus the
   1 cm standoff). That gives the lowest face height on each vertical wall, and the
   lowest J6 against the 0.14 m the floor needs;
+* **within the chain.** J6 must be within the stretched chain J2 to J6 (0.71 m) of the
+  shoulder at some stop along the travel;
 * **the magnet's face on solid wall, clear of the next wall and of the pipes.** The tool
   is a cylinder of the face's radius (4.5 cm) from J6 to the face: a point nearer than
   that to an adjacent wall or to an opening's rim, or whose tool cylinder would pass
@@ -99,6 +101,14 @@ def main() -> None:
         "fore_bulkhead": lowest_face_m(fore, forearm, 0, 3.0 - tool),
     }
     floor_j6 = float(min(e[:, 2].min() for e in (mid, aft, fore))) - forearm
+    # J2 (on the turret axis) over the travel, and the chain J2 to J6 stretched.
+    arm0 = ArmModel.load(T_world_base=tank.T_world_base(lo))
+    at_lo = arm0.create_data()
+    arm0.forward(at_lo, arm0.neutral())
+    j2_lo = np.array(at_lo.oMi[2].translation)
+    j2_x = (float(j2_lo[0]), float(j2_lo[0]) + (hi - lo))
+    j2_yz = (float(j2_lo[1]), float(j2_lo[2]))
+    chain = float(np.linalg.norm(np.array(at_lo.oMi[6].translation) - j2_lo))
 
     def why_not(wall_name: str, u: float, v: float) -> str:
         wall = tank.wall(wall_name)
@@ -114,6 +124,10 @@ def main() -> None:
         if wall_name in lowest and v < lowest[wall_name]:
             return "below_the_lowest"
         p, n = wall.point(u, v), wall.normal
+        j6 = p + tool * n  # where J6 must be (the tool along the normal)
+        x = min(max(float(j6[0]), j2_x[0]), j2_x[1])  # the stop nearest it along the rail
+        if float(np.linalg.norm(j6 - np.array([x, *j2_yz]))) > chain:
+            return "beyond_the_chain"
         s = np.linspace(0.0, 1.0, 15)[:, None]
         tool_axis = p + s * tool * n
         for pipe in tank.pipes:

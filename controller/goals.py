@@ -17,11 +17,12 @@ enters the ranking (travel).
 A goal is kept if it converged, lies :attr:`GoalParams.limit_margin_rad` inside the
 joint limits, and has clearance (surface distance minus the class margin of
 :class:`~controller.avoidance.AvoidanceParams`) at least :attr:`GoalParams.goal_margin_m`
-with the setpoint wall released around the setpoint (C.2). A solution below that is
-first moved along its task's null space toward more clearance (:func:`clearer_goal`:
-the IK lands on one pose of a one-parameter family, and low on the side walls, below
-the rail, the pose it lands on may graze the carriage body where a neighbour keeps the
-margins); only if no move clears it is it dropped. Each kept goal also needs a
+with the setpoint wall released around the setpoint (C.2). Where the solutions as found
+give no goal, the colliding ones are moved along their task's null space toward more
+clearance and tried again (:func:`clearer_goal`: the IK lands on one pose of a
+one-parameter family, and low on the side walls, below the rail, the pose it lands on
+may graze the carriage body where a neighbour keeps the margins); a point that has
+goals without the move keeps exactly those. Each kept goal also needs a
 pre-pose: the tool :attr:`GoalParams.pre_distance_m` out along the wall normal (else one
 of :attr:`GoalParams.pre_distances_m`), reached by following the straight line out from
 the goal in steps of at most 2 cm (IK seeded from the previous step, so the pre-pose is
@@ -132,11 +133,12 @@ class GoalParams:
         clearance_ref_m: Clearance below which a goal pays, linearly up to 1 at 0 [m].
         limit_ref_rad: Joint-limit margin below which a goal pays, linearly up to 1 [rad].
         travel_weight: Cost of π rad of travel (max-norm) from the start.
-        clear_goals: Colliding solutions moved along their task's null space toward more
-            clearance (the best first; 0: none), before they are dropped (see
-            :func:`clearer_goal`): a solution is one pose of a one-parameter family
-            (the rotation about the tool axis is free), and the one an initial guess
-            lands on may graze the carriage body where a neighbour of it does not.
+        clear_goals: Where the solutions as found give no goal, the colliding ones
+            moved along their task's null space toward more clearance (the best first;
+            0: none) and tried again (see :func:`clearer_goal`): a solution is one pose
+            of a one-parameter family (the rotation about the tool axis is free), and
+            the one an initial guess lands on may graze the carriage body where a
+            neighbour of it does not.
         clear_from_m: Only solutions at most this far inside the goal margin are moved
             [m], >= 0 (deeper ones are another branch's business; the null space moves
             a link a few cm).
@@ -604,8 +606,6 @@ def find_goals(
         if any(float(np.max(np.abs(q - s))) < 1e-3 for s in solutions):
             continue
         solutions.append(q)
-    scored: list[GoalConfiguration] = []
-    colliding: list[PairClearance] = []
     clear: list[tuple[FloatArray, float]] = []
     grazing: list[tuple[float, FloatArray]] = []
     for q in solutions:
@@ -614,70 +614,86 @@ def find_goals(
             clear.append((q, clearance))
         else:
             grazing.append((clearance, q))
-    grazing.sort(key=lambda cq: (-cq[0], cq[1].tolist()))
-    for rank, (clearance, q) in enumerate(grazing):
-        if rank < p.clear_goals and clearance >= p.goal_margin_m - p.clear_from_m:
-            q_moved, c_moved = clearer_goal(
-                arm, collision, target, q, release, data=data, collision_data=cdata, params=p
-            )
-            if c_moved >= p.goal_margin_m:
-                if not any(float(np.max(np.abs(q_moved - s))) < 1e-3 for s, _ in clear):
-                    clear.append((q_moved, c_moved))
-                continue
-            if c_moved > clearance:  # the refusal names the nearer miss
-                q = q_moved
-        colliding.append(collision.nearest(cdata, q, release=release))
-    for q, clearance in clear:
-        limit_margin = float(np.min(np.minimum(q - arm.q_min_rad, arm.q_max_rad - q)))
-        j2 = float(arm.gravity(data, q)[J2])
-        travel = float(np.max(np.abs(q - q_start)))
-        cost = goal_cost(
-            clearance_m=clearance,
-            limit_margin_rad=limit_margin,
-            j2_gravity_nm=j2,
-            travel_rad=travel,
-            params=p,
-        )
-        scored.append(
-            GoalConfiguration(
-                q_rad=_readonly(q),
-                branch=branch_name(arm, q, target.p_desired_world_m),
-                cost=cost,
+    candidates: list[GoalCandidate] = []
+    leg_blocked: list[LegFailure] = []
+    names: set[str] = set()
+
+    def keep(pool: list[tuple[FloatArray, float]]) -> None:
+        """Rank the clear solutions of ``pool`` and keep the best with a last leg."""
+        scored: list[GoalConfiguration] = []
+        for q, clearance in pool:
+            limit_margin = float(np.min(np.minimum(q - arm.q_min_rad, arm.q_max_rad - q)))
+            j2 = float(arm.gravity(data, q)[J2])
+            travel = float(np.max(np.abs(q - q_start)))
+            cost = goal_cost(
                 clearance_m=clearance,
                 limit_margin_rad=limit_margin,
                 j2_gravity_nm=j2,
                 travel_rad=travel,
+                params=p,
             )
-        )
-    scored.sort(key=lambda g: (g.cost, g.q_rad.tolist()))
-    candidates: list[GoalCandidate] = []
-    leg_blocked: list[LegFailure] = []
-    names: set[str] = set()
-    for goal in scored:
-        if len(candidates) >= p.max_goals:
-            break
-        if goal.branch in names:
-            continue
-        if any(
-            float(np.max(np.abs(goal.q_rad - c.goal.q_rad))) < p.duplicate_rad for c in candidates
+            scored.append(
+                GoalConfiguration(
+                    q_rad=_readonly(q),
+                    branch=branch_name(arm, q, target.p_desired_world_m),
+                    cost=cost,
+                    clearance_m=clearance,
+                    limit_margin_rad=limit_margin,
+                    j2_gravity_nm=j2,
+                    travel_rad=travel,
+                )
+            )
+        scored.sort(key=lambda g: (g.cost, g.q_rad.tolist()))
+        for goal in scored:
+            if len(candidates) >= p.max_goals:
+                break
+            if goal.branch in names:
+                continue
+            if any(
+                float(np.max(np.abs(goal.q_rad - c.goal.q_rad))) < p.duplicate_rad
+                for c in candidates
+            ):
+                continue
+            leg = _last_leg(arm, collision, data, cdata, target, goal.q_rad, release, p)
+            if isinstance(leg, LegFailure):
+                leg_blocked.append(leg)
+                continue
+            names.add(goal.branch)
+            leg_q, pre_distance, leg_clearance, pre_clearance = leg
+            candidates.append(
+                GoalCandidate(
+                    goal=goal,
+                    q_pre_rad=_readonly(leg_q[0]),
+                    pre_distance_m=pre_distance,
+                    leg_q_rad=_readonly(leg_q),
+                    leg_clearance_m=leg_clearance,
+                    pre_clearance_m=pre_clearance,
+                )
+            )
+
+    keep(clear)
+    # Only where the solutions as found give no goal: the colliding ones, moved along
+    # their null space (the goals of a point that has some are the same as before).
+    grazing.sort(key=lambda cq: (-cq[0], cq[1].tolist()))
+    moved: list[tuple[FloatArray, float]] = []
+    colliding: list[PairClearance] = []
+    for rank, (clearance, q) in enumerate(grazing):
+        if (
+            not candidates
+            and rank < p.clear_goals
+            and clearance >= p.goal_margin_m - p.clear_from_m
         ):
-            continue
-        leg = _last_leg(arm, collision, data, cdata, target, goal.q_rad, release, p)
-        if isinstance(leg, LegFailure):
-            leg_blocked.append(leg)
-            continue
-        names.add(goal.branch)
-        leg_q, pre_distance, leg_clearance, pre_clearance = leg
-        candidates.append(
-            GoalCandidate(
-                goal=goal,
-                q_pre_rad=_readonly(leg_q[0]),
-                pre_distance_m=pre_distance,
-                leg_q_rad=_readonly(leg_q),
-                leg_clearance_m=leg_clearance,
-                pre_clearance_m=pre_clearance,
+            q_moved, c_moved = clearer_goal(
+                arm, collision, target, q, release, data=data, collision_data=cdata, params=p
             )
-        )
+            if c_moved >= p.goal_margin_m:
+                if not any(float(np.max(np.abs(q_moved - m))) < 1e-3 for m, _ in moved):
+                    moved.append((q_moved, c_moved))
+                continue
+            if c_moved > clearance:  # the refusal names the nearer miss
+                q = q_moved
+        colliding.append(collision.nearest(cdata, q, release=release))
+    keep(moved)
     return GoalSearch(
         candidates=tuple(candidates),
         converged=len(solutions),
