@@ -4,9 +4,11 @@ The arm reaches under a metre of a three-metre compartment from one carriage pos
 this module searches the carriage travel for the stops a point can be planned from. It
 is cheap where it can be: the stops of a grid over the travel are tried nearest the
 preferred one first, and only those whose base is within the arm's reach of the point
-(a distance, no IK); at each, first the IK reachability of the point
-(:func:`controller.target.wall_target`) and its collision-free goal branches
-(:func:`controller.goals.goal_configurations`), a few hundred milliseconds at most;
+(a distance, no IK); at each, the point's collision-free goal branches
+(:func:`controller.goals.goal_configurations`, after the IK check of
+:func:`controller.target.wall_target`, which does not veto: its one IK is a knife edge
+at the edge of the reach, the goal search's structured guesses decide), a few hundred
+milliseconds at most;
 only where both pass, a full plan (:func:`controller.planner.plan_to_target`), until
 one succeeds.
 
@@ -31,7 +33,7 @@ from controller.model import ArmModel
 from controller.park import PARK_Q_RAD
 from controller.planner import PlannerLimits, plan_to_target
 from controller.tank import Tank
-from controller.target import Target, wall_target
+from controller.target import Target, unverified_wall_target, wall_target
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -159,7 +161,9 @@ class StandFinder:
         return stop
 
     def goal_ok(self, carriage_m: float, wall: str, u_m: float, v_m: float) -> Target | None:
-        """The point's setpoint at ``carriage_m`` if its IK and goal check pass, else None.
+        """The point's setpoint at ``carriage_m`` if its goal check passes, else None (its
+        ``q_ik_rad`` from :func:`~controller.target.wall_target`, or where that IK misses,
+        the best goal's).
 
         Raises:
             InvalidTargetError: The point is not on the wall (at every stop alike).
@@ -169,11 +173,16 @@ class StandFinder:
         if key in self._goals:
             return self._goals[key]
         try:
-            target = wall_target(self.tank, stop.arm, stop.data, wall, u_m, v_m)
-            goal_configurations(
+            target: Target | None = wall_target(self.tank, stop.arm, stop.data, wall, u_m, v_m)
+        except UnreachableTargetError:
+            # Its one IK is a knife edge at the edge of the reach; the goal search's
+            # structured guesses decide (and their best goal is the evidence).
+            target = None
+        try:
+            goals = goal_configurations(
                 stop.arm,
                 stop.collision,
-                target,
+                unverified_wall_target(self.tank, wall, u_m, v_m) if target is None else target,
                 PARK_Q_RAD,
                 data=stop.data,
                 collision_data=stop.collision_data,
@@ -181,6 +190,10 @@ class StandFinder:
         except UnreachableTargetError:
             self._goals[key] = None
             return None
+        if target is None:
+            target = replace(
+                unverified_wall_target(self.tank, wall, u_m, v_m), q_ik_rad=goals[0].q_rad.copy()
+            )
         self._goals[key] = target
         return target
 

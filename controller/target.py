@@ -261,6 +261,47 @@ def wall_target(
     return _reachable(arm, data, wall, u, v, p, n, standoff, q_hint_rad, obstacles)
 
 
+def unverified_wall_target(
+    tank: Tank,
+    wall: str,
+    u_m: float,
+    v_m: float,
+    *,
+    standoff_m: float = DEFAULT_STANDOFF_M,
+) -> Target:
+    """:func:`wall_target` validated the same way but *not* checked for reach:
+    ``q_ik_rad`` is NaN until a caller proves the setpoint reachable by other means and
+    puts its evidence there (``dataclasses.replace(target, q_ik_rad=...)``).
+
+    For the goal search (:func:`controller.goals.find_goals`), which solves the same
+    task from a fixed set of structured initial guesses: at the edge of the reach
+    :func:`wall_target`'s IK (from the neutral pose, then random restarts) is a knife
+    edge. The aft bulkhead's (0.0753, 1.1557) from carriage 0.35 m is judged out of
+    reach (missed by 1.0 cm and 3.6°) or reachable depending on the last bits of the
+    base placement, while the goal search finds three clear branches.
+
+    Raises:
+        InvalidTargetError: As :func:`wall_target`.
+    """
+    u = _finite(u_m, "u_m")
+    v = _finite(v_m, "v_m")
+    standoff = _finite(standoff_m, "standoff_m")
+    if not 0.0 <= standoff <= 0.05:
+        raise InvalidTargetError("must be between 0 and 0.05 m", field="standoff_m")
+    p, n = solid_wall_point(tank, wall, u, v)
+    return Target(
+        wall=wall,
+        u_m=u,
+        v_m=v,
+        p_wall_world_m=p,
+        normal_world=n,
+        p_desired_world_m=p + standoff * n,
+        y_desired_world=-n,
+        standoff_m=standoff,
+        q_ik_rad=np.full(6, np.nan),
+    )
+
+
 def point_target(
     tank: Tank,
     arm: ArmModel,
