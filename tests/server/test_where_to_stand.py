@@ -5,17 +5,21 @@ in a subprocess); the console's setpoint route says the same."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from controller.errors import InvalidTargetError
 from controller.model import ArmModel
 from controller.stand import StandFinder
 from controller.tank import load_tank
+from controller.target import unverified_wall_target
 
 REPO = Path(__file__).resolve().parents[2]
 #: On the inner hull, 1.3 m along from the default stop's base: out of its reach.
@@ -83,3 +87,37 @@ def test_the_stand_search_tries_only_stops_within_reach_nearest_first() -> None:
     assert list(stand.tried_m) == sorted(stand.tried_m, key=lambda s: abs(s - 0.9))
     reach = finder.within_reach(*FAR)
     assert set(stand.tried_m) <= set(reach) and 0.35 not in reach  # the far end: unseen
+
+
+#: A point of ``campaign --n 100 --seed 1 --draw uniform``, 7.5 cm from the shell and
+#: 24 cm below the ceiling, at the edge of the reach from the aft end of the travel:
+#: ``wall_target``'s one IK judged it out of reach (1.0 cm and 3.6° short) or reachable
+#: depending on the last bits of the base placement.
+EDGE = ("aft_bulkhead", 0.0752615070849219, 1.1556829387509782)
+
+
+def test_a_point_at_the_edge_of_the_reach_is_decided_by_the_goal_search() -> None:
+    tank = load_tank()
+    finder = StandFinder(ArmModel.load(T_world_base=tank.T_world_base()), tank)
+    target = finder.goal_ok(0.35, *EDGE)
+    assert target is not None
+    # Its reachability evidence solves the task at that stop.
+    arm = finder.stop(0.35).arm
+    oMee = arm.forward(arm.create_data(), target.q_ik_rad)
+    assert np.linalg.norm(oMee.translation - target.p_desired_world_m) < 1e-3
+    assert float(oMee.rotation[:, 1] @ target.y_desired_world) > math.cos(math.radians(0.5))
+    stand = finder.find(*EDGE)
+    assert stand.carriage_m == 0.35 and stand.target is not None and stand.target.plan
+
+
+def test_an_unverified_setpoint_is_validated_like_a_checked_one() -> None:
+    tank = load_tank()
+    target = unverified_wall_target(tank, *EDGE)
+    assert np.all(np.isnan(target.q_ik_rad))
+    np.testing.assert_allclose(
+        target.p_desired_world_m, target.p_wall_world_m + 0.01 * target.normal_world
+    )
+    with pytest.raises(InvalidTargetError, match="opening"):
+        unverified_wall_target(tank, "aft_bulkhead", 0.6, 0.5)
+    with pytest.raises(InvalidTargetError):
+        unverified_wall_target(tank, "aft_bulkhead", math.nan, 0.5)
