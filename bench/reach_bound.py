@@ -128,8 +128,8 @@ def main() -> None:
         x = min(max(float(j6[0]), j2_x[0]), j2_x[1])  # the stop nearest it along the rail
         if float(np.linalg.norm(j6 - np.array([x, *j2_yz]))) > chain:
             return "beyond_the_chain"
-        s = np.linspace(0.0, 1.0, 15)[:, None]
-        tool_axis = p + s * tool * n
+        s = np.linspace(DEFAULT_STANDOFF_M, tool, 15)[:, None]  # the face back to J6
+        tool_axis = p + s * n
         for pipe in tank.pipes:
             ab = pipe.end_m - pipe.start_m
             t = np.clip(((tool_axis - pipe.start_m) @ ab) / (ab @ ab), 0.0, 1.0)[:, None]
