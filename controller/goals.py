@@ -728,9 +728,10 @@ def clearer_goal(
 
     The 5-DOF task (tool point and tool axis) leaves the 6-joint arm one degree of
     freedom, so every IK solution is one pose of a one-parameter family; the one an
-    initial guess lands on may put the upper arm 2 mm inside the carriage body's margin
-    while another pose of the same family (the wrist turned about the tool axis, the
-    elbow lifted) keeps 1.4 cm (shell (2.0, 0.28) at carriage 0.95 m). Each step follows
+    initial guess lands on may put the upper arm 1.3 cm from the carriage body where the
+    goal needs 1.5 cm (its 1 cm margin + ``goal_margin_m``), while another pose of the
+    same family (the wrist turned about the tool axis, the elbow lifted) keeps 2.4 cm
+    (shell (2.0, 0.28) at carriage 0.95 m). Each step follows
     the clearance's gradient (finite differences) projected onto the null space of the
     task Jacobian, then puts the tool back on the task with the IK (a few iterations from
     there, so the pose stays on its family); a step is taken only if the clearance grows,
