@@ -50,7 +50,6 @@ import numpy as np
 from controller.avoidance import Obstacles
 from controller.errors import InvalidTargetError, UnreachableTargetError
 from controller.impedance import (
-    RATE_HZ_RANGE,
     Gains,
     check_rate_hz,
     default_rate_hz,
@@ -655,11 +654,10 @@ def _value(key: str, kind: str, text: str) -> Any:
     if kind == "positive" and value <= 0.0:
         raise SweepError(f"--sweep {key}: {text!r} must be > 0")
     if kind == "rate":
-        lo, hi = RATE_HZ_RANGE
-        if not lo <= value < hi:
-            raise SweepError(
-                f"--sweep rate_hz: {text!r} must be a control rate in [{lo:g}, {hi:g}) Hz"
-            )
+        try:
+            check_rate_hz(value)
+        except ValueError as exc:
+            raise SweepError(f"--sweep rate_hz: {text!r}: {exc}") from None
     return value
 
 
@@ -727,7 +725,7 @@ def _check_rate(task: Task) -> None:
         try:
             check_rate_hz(task.rate_hz)
         except ValueError as exc:
-            raise SweepError(str(exc).replace("the control rate", "rate_hz")) from None
+            raise SweepError(f"rate_hz: {exc}") from None
 
 
 def check_combinations(

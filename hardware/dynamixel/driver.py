@@ -90,7 +90,6 @@ from hardware.servos import (
 _ADDR = ct.MX106_TABLE
 _TORQUE_ENABLE = _ADDR["Torque Enable"].address
 _GOAL_TORQUE = _ADDR["Goal Torque"].address
-_GOAL_POSITION = _ADDR["Goal Position"].address
 _TORQUE_LIMIT = _ADDR["Torque Limit"].address
 _MAGNET_ENABLE = ct.MAGNET_TABLE["Magnet Enable"].address
 _MAGNET_STATE = ct.MAGNET_TABLE["Magnet Energised"].address
@@ -159,6 +158,13 @@ class _Cycle:
     temperature: list[int] = field(default_factory=list)
     errors: list[int] = field(default_factory=list)
     magnet: bool = False
+
+
+#: What to do about a failed cycle (the loop holds the arm meanwhile).
+_HELD_REMEDY = (
+    "check the bus cable and power; the arm is held by the last good command until the "
+    "loop stops it"
+)
 
 
 class DynamixelArm:
@@ -369,7 +375,7 @@ class DynamixelArm:
         self._sync_goal_torque([0] * len(self._mx106))
         for s in self._mx28:
             counts = cycle.position[self._servos.index(s)]
-            self._goal_word(_GOAL_POSITION, s.bus_id, counts)
+            self._goal_word("Goal Position", s.bus_id, counts)
             self._last_q6_goal = counts
         self._sync_write_byte(_TORQUE_ENABLE, [s.bus_id for s in self._servos], 1)
         self._torque_enabled = True
@@ -442,7 +448,7 @@ class DynamixelArm:
         counts = round(s6.offset_counts + s6.direction * q6 / RAD_PER_COUNT)
         counts = max(0, min(COUNTS_PER_REV - 1, counts))
         if counts != self._last_q6_goal:
-            self._goal_word(_GOAL_POSITION, s6.bus_id, counts)
+            self._goal_word("Goal Position", s6.bus_id, counts)
             self._last_q6_goal = counts
         q6_sent = counts_to_rad(counts, offset_counts=s6.offset_counts, direction=s6.direction)
         return JointCommand(torque_nm=sent, q6_goal_rad=q6_sent, joint2_master_share=master_share)
@@ -567,29 +573,17 @@ class DynamixelArm:
         raws = [encode_sign_magnitude(u) for u in units]
         if self.config.bus.scheme == "per_servo":
             for s, raw in zip(self._mx106, raws, strict=True):
-                self._goal_word(_GOAL_TORQUE, s.bus_id, raw)
+                self._goal_word("Goal Torque", s.bus_id, raw)
             return
         self._sync_write(_GOAL_TORQUE, 2, [s.bus_id for s in self._mx106], raws)
 
-    def _goal_word(self, address: int, bus_id: int, raw: int) -> None:
+    def _goal_word(self, register: str, bus_id: int, raw: int) -> None:
         """A goal of one servo: in the SYNC_WRITE scheme a SYNC_WRITE of its own (no
         reply), in the report's a WRITE answered by its status packet (retried)."""
-        if self.config.bus.scheme != "per_servo":
-            self._sync_write_word(address, [bus_id], [raw])
-            return
-        port = self._require_open()
-        comm, _ = self._with_retries(
-            lambda: self._packet.write2ByteTxRx(port, bus_id, address, raw), 0
-        )
-        if comm != COMM_SUCCESS:
-            raise CommunicationError(
-                f"WRITE at address {address} to ID {bus_id} failed after "
-                f"{self.config.bus.retries} attempts: {self.stats.last_error}",
-                port=self.port_name,
-                servo_id=bus_id,
-                remedy="check the bus cable and power; the arm is held by the last good "
-                "command until the loop stops it",
-            )
+        if self.config.bus.scheme == "per_servo":
+            self._write(bus_id, register, raw)
+        else:
+            self._sync_write_word(_ADDR[register].address, [bus_id], [raw])
 
     def _read_cycle(self, port: _PortHandler) -> _Cycle:
         """One cycle's reading in the configured scheme."""
@@ -636,8 +630,7 @@ class DynamixelArm:
         raise kind(
             f"{what} ({self.stats.consecutive_failures} cycles in a row): {self.stats.last_error}",
             port=self.port_name,
-            remedy="check the bus cable and power; the arm is held by the last good command "
-            "until the loop stops it",
+            remedy=_HELD_REMEDY,
         )
 
     def _bulk_read(self, port: _PortHandler) -> _Cycle:

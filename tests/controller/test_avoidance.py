@@ -295,7 +295,9 @@ def test_segment_box_distance_matches_brute_force(
     else:
         assert d[0] <= brute + 1e-9
         assert brute - d[0] <= np.linalg.norm(p1 - p0) / 4000.0 + 1e-9
-        assert np.linalg.norm(p[0] - q[0]) == pytest.approx(d[0], abs=1e-9)
+        # |d|: a penetration of a few nm is below the brute force's sampling, so the exact
+        # distance may be (just) negative where the sampled one is positive.
+        assert np.linalg.norm(p[0] - q[0]) == pytest.approx(abs(d[0]), abs=1e-9)
         # q on the box surface, p on the segment, n from q to p
         g = np.abs(q[0] - c) - h
         assert g.max() == pytest.approx(0.0, abs=1e-9)

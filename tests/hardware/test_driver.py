@@ -226,10 +226,11 @@ def test_200_kbps_works(emulator: EmulatorProcess) -> None:
 def test_the_reports_scheme_polls_one_servo_at_a_time_at_200_kbps() -> None:
     """``bus.scheme = "per_servo"``: a READ per device and a WRITE per goal, each
     answered before the next. Its cycle at 200 kbps costs at least the wire time of its
-    14 transactions (13.7 ms: why the report's MATLAB loop could not go past 16 Hz), the
-    bulk scheme's less than that; every status packet parses (no failed cycle) and the
-    readings agree with the bulk scheme's on the joint that does not fall (J1, vertical,
-    torque off between the two)."""
+    14 transactions (13.7 ms: why the report's MATLAB loop could not go past 16 Hz); the
+    emulator counts 14 instruction packets and 14 status packets a cycle against the bulk
+    scheme's 2 and 8; every status packet parses (no failed cycle) and the readings agree
+    with the bulk scheme's on the joint that does not fall (J1, vertical, torque off
+    between the two)."""
     base = tolerant_config()
     per_servo = replace(base, bus=replace(base.bus, scheme="per_servo"))
     # Bytes on the wire: 7 READs of 10 bytes (8-byte request, 16-byte status), the
@@ -238,6 +239,7 @@ def test_the_reports_scheme_polls_one_servo_at_a_time_at_200_kbps() -> None:
     wire_s = (7 * (8 + 16) + (8 + 7) + 6 * (9 + 6)) * 10 / 200_000
     assert wire_s == pytest.approx(0.01365)
     cycles: dict[str, float] = {}
+    traffic: dict[str, tuple[int, int]] = {}
     q: dict[str, np.ndarray] = {}
     with EmulatorProcess(baud=200_000, seed=1) as slow:
         for name, config in (("per_servo", per_servo), ("bulk", base)):
@@ -247,17 +249,26 @@ def test_the_reports_scheme_polls_one_servo_at_a_time_at_200_kbps() -> None:
                 driver.enable_torque()
                 hold = JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.0)
                 driver.read()
+                driver.write(hold)  # the MX-28's goal changes once, here
+                before = slow.command("stats")["stats"]
                 t0 = time.perf_counter()
                 for _ in range(10):
                     reading = driver.read()
                     driver.write(hold)
                 cycles[name] = (time.perf_counter() - t0) / 10
+                after = slow.command("stats")["stats"]
+                traffic[name] = (
+                    after["packets"] - before["packets"],
+                    after["replies"] - before["replies"],
+                )
                 q[name] = reading.q_rad
                 assert driver.stats.cycles >= 11 and driver.stats.failed_cycles == 0
             finally:
                 driver.close()
     assert cycles["per_servo"] >= wire_s
-    assert cycles["bulk"] < cycles["per_servo"]
+    # Per cycle: 8 READs and 6 WRITEs, each answered; one BULK_READ (8 replies) and one
+    # SYNC_WRITE (none).
+    assert traffic == {"per_servo": (140, 140), "bulk": (20, 80)}
     assert abs(q["per_servo"][0] - q["bulk"][0]) < 0.01
     assert np.all(np.isfinite(q["per_servo"]))
 

@@ -20,8 +20,7 @@ from server.findings import ARMS, POINTS, by_task, figures, run_population
 # findings, over a population"; figures from bench/findings_population.py).
 #: (a) figures 6–7: the PD stops outside the margin on at least this fraction of runs...
 PD_STALLS_AT_LEAST = 0.60
-#: ...and the PID reaches the margin on at least this fraction. MISSED: 0.50.
-PID_REACHES_AT_LEAST_PREREGISTERED = 0.90
+# ...and the PID reaches the margin on at least 0.90 of the runs. MISSED: 0.50.
 #: Shown: the PID gets in on half the runs, and whether it does is the point's, not the
 #: arm's (every point all five arms or none); the PD on none.
 PID_REACHES_AT_LEAST = 0.50
