@@ -1124,6 +1124,11 @@ def _serve(args: argparse.Namespace) -> int:
             # Logging is configure_logging's: uvicorn's loggers propagate to its handler.
             log_config=None,
             ws_max_size=65536,
+            # Frames go uncompressed: permessage-deflate compresses each frame once per
+            # client (its context is the client's), which was half the event loop's
+            # time with 100 clients (bench/bench_ws.py); 2.6 kB x 30 /s a client is
+            # nothing to a LAN.
+            ws_per_message_deflate=False,
         )
         uvicorn.Server(config).run(sockets=[sock])
     return 0

@@ -29,27 +29,101 @@ async def ws_state(websocket: WebSocket, events: bool = False) -> None:
         await websocket.close(code=1008, reason="origin not allowed")
         return
     await websocket.accept()
-    period = 1.0 / console.settings.ws_rate_hz
-    last_seq = -1
+    broadcaster = _broadcaster(websocket, console)
+    subscriber = broadcaster.subscribe()
+    sent_seq = -1
     mark = console.loop.events_since(0)[0]
-    clock = asyncio.get_running_loop().time
-    deadline = clock()
     try:
         while True:
+            await subscriber.wake.wait()
+            subscriber.wake.clear()
             if events:
                 mark, new = console.loop.events_since(mark)
                 for event in new:
                     text = json.dumps({"type": "event", "event": event})
-                    await asyncio.wait_for(websocket.send_text(text), timeout=2.0)
-            snap = console.loop.latest()
-            if snap is not None and snap.seq != last_seq:
-                last_seq = snap.seq
-                await asyncio.wait_for(websocket.send_text(console.frame(snap)), timeout=2.0)
-            deadline = next_frame_deadline(deadline, clock(), period)
-            await asyncio.sleep(max(0.0, deadline - clock()))
+                    async with asyncio.timeout(SEND_TIMEOUT_S):
+                        await websocket.send_text(text)
+            if subscriber.seq != sent_seq:
+                sent_seq = subscriber.seq
+                async with asyncio.timeout(SEND_TIMEOUT_S):
+                    await websocket.send_text(subscriber.text)
     except (TimeoutError, WebSocketDisconnect, RuntimeError):
         with contextlib.suppress(Exception):
             await websocket.close()
+    finally:
+        broadcaster.unsubscribe(subscriber)
+
+
+SEND_TIMEOUT_S = 2.0  # a client that takes longer to accept one frame is closed
+
+
+class _Subscriber:
+    """One client's slot: the latest frame's text and sequence number, and a wake-up."""
+
+    __slots__ = ("seq", "text", "wake")
+
+    def __init__(self) -> None:
+        self.seq = -1
+        self.text = ""
+        self.wake = asyncio.Event()
+
+
+class FrameBroadcaster:
+    """One task paces the state frames for every client of a console.
+
+    Every ``1 / ws_rate_hz`` it takes the loop's latest snapshot, serialises it once, and
+    puts the same text in every client's slot, overwriting a frame a slow client has not
+    sent yet (it drops frames; it never slows the others or the loop), then wakes each
+    client's sender. So every client is offered the same snapshots at the same moments
+    (a plot on the page and a planner's log share their points), and a hundred clients
+    cost one timer and one serialisation per frame, not a hundred. The clients are woken
+    every period even when no new snapshot came (a stopped loop), so events still flow.
+    The task runs while there are clients and ends with the last one.
+    """
+
+    def __init__(self, console: Console) -> None:
+        self._console = console
+        self._period_s = 1.0 / console.settings.ws_rate_hz
+        self._subscribers: set[_Subscriber] = set()
+        self._task: asyncio.Task[None] | None = None
+
+    def subscribe(self) -> _Subscriber:
+        subscriber = _Subscriber()
+        self._subscribers.add(subscriber)
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="ws-frames")
+        return subscriber
+
+    def unsubscribe(self, subscriber: _Subscriber) -> None:
+        self._subscribers.discard(subscriber)
+
+    @property
+    def clients(self) -> int:
+        return len(self._subscribers)
+
+    async def _run(self) -> None:
+        clock = asyncio.get_running_loop().time
+        deadline = clock()
+        seq, text = -1, ""
+        while self._subscribers:
+            snap = self._console.loop.latest()
+            if snap is not None and snap.seq != seq:
+                seq, text = snap.seq, self._console.frame(snap)
+            for subscriber in self._subscribers:
+                subscriber.seq, subscriber.text = seq, text
+                subscriber.wake.set()
+            deadline = next_frame_deadline(deadline, clock(), self._period_s)
+            await asyncio.sleep(max(0.0, deadline - clock()))
+
+
+def _broadcaster(websocket: WebSocket, console: Console) -> FrameBroadcaster:
+    """The app's one broadcaster (made by the first client, in the event loop's thread)."""
+    state = websocket.app.state
+    broadcaster: FrameBroadcaster | None = getattr(state, "ws_frames", None)
+    if broadcaster is None or broadcaster._console is not console:
+        broadcaster = FrameBroadcaster(console)
+        state.ws_frames = broadcaster
+    return broadcaster
 
 
 def next_frame_deadline(deadline_s: float, now_s: float, period_s: float) -> float:

@@ -267,9 +267,9 @@ def test_plots_read_hover_link_pause_zoom_and_export_60_s(page: Page, console: C
     )
     assert left0 is not None, "no frame both in the plot and seen by the test"
     frame: dict[str, Any] | None = None
-    # Points are a third of a pixel apart over 60 s, and the page and this test each take
-    # every third or fourth of the loop's 100 Hz snapshots at their own fixed phase: look
-    # around for a point both saw.
+    # Points are a third of a pixel apart over 60 s; the page and this test are offered
+    # the same snapshots (one broadcaster), but either may drop one on a loaded machine:
+    # look around for a point both saw.
     for dx in sorted(range(-40, 41), key=abs):
         page.mouse.move(box["x"] + left0 + dx, y)
         frame = page.evaluate(

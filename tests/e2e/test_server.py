@@ -151,6 +151,41 @@ def test_events_stream_over_the_websocket_when_asked_and_only_then(server: Serve
     assert {f["type"] for f in others} == {"state"}
 
 
+def test_every_websocket_client_is_offered_the_same_snapshots_and_a_stalled_one_slows_none(
+    server: Server,
+) -> None:
+    """One broadcaster for all clients: two clients that keep up receive the same
+    snapshots (the page's plot and a planner's log share their points; with a timer
+    per client each took every third of the loop's 100 Hz snapshots at its own phase
+    and two of them could share none), while a client that never reads only loses
+    frames itself."""
+    url = f"ws://127.0.0.1:{server.port}/ws/state"
+
+    async def run() -> tuple[list[int], list[int]]:
+        async with (
+            websockets.connect(url, max_queue=1) as stalled,
+            websockets.connect(url) as a,
+        ):
+            await a.recv()
+            await asyncio.sleep(0.013)  # a different phase of the loop's 10 ms tick
+            async with websockets.connect(url) as b:
+                await b.recv()
+
+                async def seqs(ws: Any) -> list[int]:
+                    return [
+                        json.loads(await asyncio.wait_for(ws.recv(), 5))["seq"] for _ in range(60)
+                    ]
+
+                seq_a, seq_b = await asyncio.gather(seqs(a), seqs(b))
+            del stalled
+        return seq_a, seq_b
+
+    seq_a, seq_b = asyncio.run(run())
+    common = set(seq_a[5:-5]) & set(seq_b)  # the edges: one may start or end a frame later
+    assert len(common) >= 0.9 * len(seq_a[5:-5]), (seq_a, seq_b)
+    assert seq_a == sorted(seq_a) and len(set(seq_a)) == 60  # fresh frames, in order
+
+
 def test_websocket_from_a_foreign_origin_is_refused(server: Server) -> None:
     async def run() -> None:
         async with websockets.connect(
