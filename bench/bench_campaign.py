@@ -11,13 +11,12 @@ CPU time the runs took (measured in the process that ran each) over the wall tim
 how many cores the campaign actually got: on a shared machine the other load takes the
 rest. The results of the three are compared (the measured times excepted).
 
-The machine's own ceiling, in the same window: this VM's two cores do not always give
-two cores' worth of work (a pure-Python busy loop on a 2-process pool has measured
-1.92× and 1.37× back to back, idle). So each of ``--repeat`` rounds first times 16
-equal pure-Python busy tasks serially and on the same pool (``machine_speedup_2``),
-then the campaign serially and pooled; ``pool_over_machine`` is the campaign's speedup
-over the busy loop's in that round: what the campaign's own overheads (pool start,
-the tail of unequal runs, pickling) leave of what the machine gave.
+The machine's own ceiling, in the same round: two busy cores of this VM do not do two
+cores' worth of work (shared cache, the hypervisor), so the same runs take more CPU on
+the pool than serially. ``cpu_inflation_2`` is that ratio (CPU of the pooled runs over
+the serial runs') and ``speedup_bound_2`` = 2 / it, what a perfectly packed pool could
+reach in that round; ``pool_over_bound`` is the campaign's speedup over it: what the
+campaign's own overheads (pool start, the tail of unequal runs, pickling) leave.
 
 Then the reachable draw of the issue's example (``campaign --n 30 --seed 8675``: IK on
 the candidates until 30 are reachable, the slow part of that campaign's start), in this
@@ -40,7 +39,6 @@ from typing import Any
 
 from server.campaign import (
     Task,
-    _pool,
     draw_points,
     pool_start_method,
     run_tasks,
@@ -61,30 +59,6 @@ def _timeless(value: Any) -> Any:
 def _tasks_cpu_s(results: list[dict[str, Any]]) -> float:
     """The CPU time the runs took, measured in the process that ran each."""
     return sum(r["timing"]["cpu_s"] for r in results)
-
-
-BUSY_ITERATIONS = 2_000_000  # ≈ 0.3 s of pure Python on this VM
-
-
-def _busy(item: tuple[int, int]) -> tuple[int, int]:
-    """A fixed amount of pure-Python work: the machine's ceiling, without the campaign."""
-    i, n = item
-    total = 0
-    for k in range(n):
-        total += k * k % 7
-    return i, total
-
-
-def _busy_wall_s(runs: int, jobs: int) -> float:
-    items = [(i, BUSY_ITERATIONS) for i in range(runs)]
-    t0 = time.perf_counter()
-    if jobs == 1:
-        for item in items:
-            _busy(item)
-    else:
-        for _ in _pool(items, jobs, _busy):
-            pass
-    return time.perf_counter() - t0
 
 
 def _spread(values: list[float]) -> dict[str, float]:
@@ -128,9 +102,6 @@ def main() -> None:
     rounds = []
     for _ in range(args.repeat):
         row: dict[str, Any] = {"load_avg_1min": round(os.getloadavg()[0], 2)}
-        busy_1 = _busy_wall_s(len(tasks), 1)
-        busy_2 = _busy_wall_s(len(tasks), 2)
-        row["machine_speedup_2"] = round(busy_1 / busy_2, 2)
         for name, jobs in (("jobs_1", 1), ("jobs_2", 2)):
             row["start_method"] = pool_start_method()
             t0 = time.perf_counter()
@@ -139,10 +110,13 @@ def main() -> None:
             row[f"{name}_wall_s"] = round(wall_s, 2)
             row[f"{name}_cpus_obtained"] = round(_tasks_cpu_s(results[name]) / wall_s, 2)
         row["speedup_jobs_2"] = round(row["jobs_1_wall_s"] / row["jobs_2_wall_s"], 2)
-        row["pool_over_machine"] = round(row["speedup_jobs_2"] / row["machine_speedup_2"], 2)
+        inflation = _tasks_cpu_s(results["jobs_2"]) / _tasks_cpu_s(results["jobs_1"])
+        row["cpu_inflation_2"] = round(inflation, 3)
+        row["speedup_bound_2"] = round(2.0 / inflation, 2)
+        row["pool_over_bound"] = round(row["speedup_jobs_2"] * inflation / 2.0, 2)
         rounds.append(row)
     out["rounds"] = rounds
-    for key in ("speedup_jobs_2", "machine_speedup_2", "pool_over_machine"):
+    for key in ("speedup_jobs_2", "speedup_bound_2", "pool_over_bound"):
         out[key] = _spread([r[key] for r in rounds])
     # The cluster is compared with the last round's pool.
     out["jobs_1_wall_s"] = rounds[-1]["jobs_1_wall_s"]
