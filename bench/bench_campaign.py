@@ -11,6 +11,10 @@ CPU time the runs took (measured in the process that ran each) over the wall tim
 how many cores the campaign actually got: on a shared machine the other load takes the
 rest. The results of the three are compared (the measured times excepted).
 
+Each round also runs the pool with the tasks queued in their given order
+(``jobs_2_given_order``, ``imap`` as before :class:`server.campaign.LongestFirst`): what
+the longest-first dispatch buys, in the same round.
+
 The machine's own ceiling, in the same round: two busy cores of this VM do not do two
 cores' worth of work (shared cache, the hypervisor), so the same runs take more CPU on
 the pool than serially. ``cpu_inflation_2`` is that ratio (CPU of the pooled runs over
@@ -39,6 +43,7 @@ from typing import Any
 
 from server.campaign import (
     Task,
+    _pool,
     draw_points,
     pool_start_method,
     run_tasks,
@@ -102,25 +107,38 @@ def main() -> None:
     rounds = []
     for _ in range(args.repeat):
         row: dict[str, Any] = {"load_avg_1min": round(os.getloadavg()[0], 2)}
-        for name, jobs in (("jobs_1", 1), ("jobs_2", 2)):
+        for name, jobs in (("jobs_1", 1), ("jobs_2_given_order", 2), ("jobs_2", 2)):
             row["start_method"] = pool_start_method()
             t0 = time.perf_counter()
-            results[name] = run_tasks(tasks, jobs=jobs, progress=False)
+            if name == "jobs_2_given_order":  # the tasks queued in their order (imap)
+                by_index = dict(_pool(list(enumerate(tasks)), jobs))
+                results[name] = [by_index[i] for i in range(len(tasks))]
+            else:
+                results[name] = run_tasks(tasks, jobs=jobs, progress=False)
             wall_s = time.perf_counter() - t0
             row[f"{name}_wall_s"] = round(wall_s, 2)
             row[f"{name}_cpus_obtained"] = round(_tasks_cpu_s(results[name]) / wall_s, 2)
         row["speedup_jobs_2"] = round(row["jobs_1_wall_s"] / row["jobs_2_wall_s"], 2)
+        row["speedup_jobs_2_given_order"] = round(
+            row["jobs_1_wall_s"] / row["jobs_2_given_order_wall_s"], 2
+        )
         inflation = _tasks_cpu_s(results["jobs_2"]) / _tasks_cpu_s(results["jobs_1"])
         row["cpu_inflation_2"] = round(inflation, 3)
         row["speedup_bound_2"] = round(2.0 / inflation, 2)
         row["pool_over_bound"] = round(row["speedup_jobs_2"] * inflation / 2.0, 2)
         rounds.append(row)
     out["rounds"] = rounds
-    for key in ("speedup_jobs_2", "speedup_bound_2", "pool_over_bound"):
+    for key in (
+        "speedup_jobs_2",
+        "speedup_jobs_2_given_order",
+        "speedup_bound_2",
+        "pool_over_bound",
+    ):
         out[key] = _spread([r[key] for r in rounds])
     # The cluster is compared with the last round's pool.
     out["jobs_1_wall_s"] = rounds[-1]["jobs_1_wall_s"]
     out["jobs_2_wall_s"] = rounds[-1]["jobs_2_wall_s"]
+    out["jobs_2_given_order_wall_s"] = rounds[-1]["jobs_2_given_order_wall_s"]
     out["draw_start_method"] = pool_start_method()
     draws = {}
     for name, jobs in (("draw_jobs_1", 1), ("draw_jobs_2", 2)):

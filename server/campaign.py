@@ -38,6 +38,7 @@ import json
 import math
 import multiprocessing
 import os
+import queue
 import signal
 import threading
 import time
@@ -408,10 +409,12 @@ def _pool(
     fn: Callable[[Any], tuple[int, Any]] | None = None,
     *,
     ordered: bool = False,
+    longest_first: bool = False,
 ) -> Generator[tuple[int, Any], None, None]:
     """``fn`` (default: a task's execution) over ``items`` on ``jobs`` worker processes:
-    as they finish, or in the order of ``items`` (``ordered``). Closing the iterator
-    early stops the workers (the draw stops once it has its points)."""
+    as they finish, or in the order of ``items`` (``ordered``), or, for ``(index, task)``
+    items, dispatched one by one by :class:`LongestFirst`. Closing the iterator early
+    stops the workers (the draw stops once it has its points)."""
     fn = _execute_indexed if fn is None else fn
     context = multiprocessing.get_context(pool_start_method())
     if context.get_start_method() == "forkserver":
@@ -429,8 +432,11 @@ def _pool(
                 ready.acquire(timeout=300.0)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a Ctrl-C held back: here
-        mapper = pool.imap if ordered else pool.imap_unordered
-        yield from mapper(fn, items, chunksize=1)
+        if longest_first:
+            yield from _dispatch_longest_first(pool, items, n)
+        else:
+            mapper = pool.imap if ordered else pool.imap_unordered
+            yield from mapper(fn, items, chunksize=1)
     except BaseException as exc:
         # The interrupted frames (the pool's iterator among them) hold the pool: free
         # them, or the pool's semaphores outlive a process that leaves with os._exit.
@@ -448,6 +454,82 @@ def _pool(
         # leaves with os._exit): the resource tracker would report leaked semaphores.
         del pool, ready
         gc.collect()
+
+
+class LongestFirst:
+    """The order a pool runs a campaign's tasks in, decided as workers free up: the
+    longest expected first, so the campaign does not end on one long run while the other
+    workers idle (the tail of a map in the given order cost 5-10 % of a 2-core pool's
+    wall time).
+
+    A run's length is not known before it runs, but its point's is, once one run of it
+    finished: runs of one wall point (the arms of ``--arms``, the combinations of a
+    sweep) take alike long (a refused point 0.1-0.3 s, a far one 1.5 s, within 0.35 s of
+    each other on 16 runs of the bench). So the first run of every point goes first, in
+    the given order (each teaches the length of its point's other runs), and then the
+    rest by the longest mean wall time measured for their point. The order changes only
+    when results arrive; the results themselves are those of any order.
+    """
+
+    def __init__(self, items: Sequence[tuple[int, Task]]) -> None:
+        self._first: list[tuple[int, Task]] = []
+        self._rest: list[tuple[int, Task]] = []
+        seen: set[tuple[Any, ...]] = set()
+        for item in items:
+            group = self.group(item[1])
+            (self._rest if group in seen else self._first).append(item)
+            seen.add(group)
+        self._first.reverse()  # popped from the end: in the given order
+        self._measured_s: dict[tuple[Any, ...], list[float]] = {}
+
+    @staticmethod
+    def group(task: Task) -> tuple[Any, ...]:
+        """The runs expected to take alike long: one wall point, one carriage."""
+        return (task.wall, task.u_m, task.v_m, task.carriage, task.tank_path)
+
+    def __len__(self) -> int:
+        return len(self._first) + len(self._rest)
+
+    def next(self) -> tuple[int, Task]:
+        """The item to run next (raises ``IndexError`` when none is left)."""
+        if self._first:
+            return self._first.pop()
+        if not self._rest:
+            raise IndexError("every task has been handed out")
+
+        def expected_s(k: int) -> float:
+            times = self._measured_s.get(self.group(self._rest[k][1]))
+            return math.inf if not times else sum(times) / len(times)
+
+        return self._rest.pop(max(range(len(self._rest)), key=expected_s))
+
+    def finished(self, task: Task, wall_s: float) -> None:
+        """A run of ``task`` took ``wall_s``."""
+        self._measured_s.setdefault(self.group(task), []).append(wall_s)
+
+
+def _dispatch_longest_first(
+    pool: Any, items: Sequence[tuple[int, Task]], workers: int
+) -> Iterator[tuple[int, dict[str, Any]]]:
+    """Run ``items`` on ``pool`` at most ``workers`` at a time, the next chosen by
+    :class:`LongestFirst` as each finishes (``imap`` would queue them all at once)."""
+    order = LongestFirst(items)
+    tasks = dict(items)
+    done: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    in_flight = 0
+    while order or in_flight:
+        while order and in_flight < workers:
+            pool.apply_async(
+                _execute_indexed, (order.next(),), callback=done.put, error_callback=done.put
+            )
+            in_flight += 1
+        outcome = done.get()
+        in_flight -= 1
+        if isinstance(outcome, BaseException):  # the pool's own failure (not a task's)
+            raise outcome
+        i, result = outcome
+        order.finished(tasks[i], result["timing"]["wall_s"])
+        yield i, result
 
 
 def _reachable_indexed(
@@ -626,7 +708,7 @@ def run_tasks(
             else:
                 if pool_start_method() == "fork":
                     warm_worker()  # once here, for every forked worker
-                mapped = _pool(todo, jobs)
+                mapped = _pool(todo, jobs, longest_first=True)
             for i, result in mapped:
                 results[i] = result
                 if stream is not None:

@@ -89,6 +89,31 @@ def test_a_process_pool_gives_the_serial_results_in_the_serial_order(
     assert os.getpid() not in pids and len(pids) == 2
 
 
+def test_the_pool_runs_one_task_of_every_point_first_then_the_longest_points_first() -> None:
+    """The dispatch order (:class:`LongestFirst`): the first run of each point in the
+    given order, then the other runs by their point's measured length, longest first
+    (a point not measured yet counts as long), so the campaign's last runs are short."""
+    points = [("shell", 2.0, 0.6), ("ceiling", 0.9, 0.6), ("floor", 1.1, 0.4)]
+    items = [
+        (i, Task(wall=w, u_m=u, v_m=v, arm_seed=arm))
+        for i, ((w, u, v), arm) in enumerate((p, a) for p in points for a in range(3))
+    ]
+    order = campaign_module.LongestFirst(items)
+    firsts = [order.next() for _ in range(3)]
+    assert [i for i, _ in firsts] == [0, 3, 6]  # one per point, in the given order
+    for (_, task), wall_s in zip(firsts[:2], (0.5, 1.5), strict=True):
+        order.finished(task, wall_s)  # the floor point's first run is still running
+    # Unmeasured (floor) first, then ceiling (1.5 s) before shell (0.5 s).
+    nxt = order.next()
+    assert nxt[1].wall == "floor"
+    order.finished(firsts[2][1], 0.2)
+    order.finished(nxt[1], 0.3)
+    rest = [order.next()[1].wall for _ in range(len(order))]
+    assert rest == ["ceiling", "ceiling", "shell", "shell", "floor"]
+    with pytest.raises(IndexError):
+        order.next()
+
+
 def test_the_pool_forks_only_a_process_without_other_threads() -> None:
     """A fork copies only the calling thread (a lock another thread holds stays held in
     the child): with a second thread alive, the workers come from the forkserver."""
