@@ -15,8 +15,14 @@ $(STAMP): pyproject.toml setup.py
 	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,bench]'
 	touch $(STAMP)
 
+# Warm-up before the console or the tests: the simulator's numba kernels compiled and
+# cached (≈ 37 s cold), and the project's bytecode (a Python started with
+# PYTHONDONTWRITEBYTECODE=1, as on this CI, would compile every module at every start:
+# 0.25 s of each console, CLI and test subprocess).
+WARM := $(BIN)/python -m compileall -q controller hardware server && $(BIN)/python -m hardware.warm
+
 run: $(STAMP)
-	$(BIN)/python -m hardware.warm
+	$(WARM)
 	$(BIN)/roboship serve
 
 test: lint typecheck pytest
@@ -29,7 +35,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 pytest: $(STAMP) $(CHROMIUM)
-	$(BIN)/python -m hardware.warm
+	$(WARM)
 	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest
 
 $(CHROMIUM):
