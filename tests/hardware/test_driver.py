@@ -158,8 +158,17 @@ def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProc
         # a loaded 2-core machine (load 4.5; a clean-clone CI beside a profiler) the
         # emulated arm had not latched within 15 s.
         last = loop.run_lockstep(30.0, on_tick=stop)
-        assert any(latched)
-        assert last is not None and last.stage is Stage.COMPLIANT
+        assert last is not None
+        # What the loop, the driver and the emulator saw, should it not latch (it failed
+        # twice under load without saying why).
+        story = (
+            f"state {last.state} ({last.reason}), stage {last.stage}, "
+            f"transitions {[(t.stage, t.reason) for t in last.transitions]}, "
+            f"timing {last.timing}, alarms {[a.get('message') for a in last.alarms]}, "
+            f"driver {driver.stats}, emulator {emulator.command('stats')}"
+        )
+        assert any(latched), story
+        assert last.stage is Stage.COMPLIANT, story
         assert last.reading is not None and last.reading.magnet_on
     finally:
         loop.close_lockstep()
