@@ -5,12 +5,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.console import Console
 
 router = APIRouter(tags=["ws"])
+log = logging.getLogger(__name__)
 
 
 @router.websocket("/ws/state")
@@ -97,18 +99,21 @@ class FrameBroadcaster:
     def unsubscribe(self, subscriber: _Subscriber) -> None:
         self._subscribers.discard(subscriber)
 
-    @property
-    def clients(self) -> int:
-        return len(self._subscribers)
-
     async def _run(self) -> None:
         clock = asyncio.get_running_loop().time
         deadline = clock()
         seq, text = -1, ""
+        failures = 0
         while self._subscribers:
             snap = self._console.loop.latest()
             if snap is not None and snap.seq != seq:
-                seq, text = snap.seq, self._console.frame(snap)
+                try:
+                    text = self._console.frame(snap)
+                    seq = snap.seq
+                except Exception:  # one snapshot that does not serialise: log, go on
+                    failures += 1
+                    if failures == 1 or failures % 1000 == 0:
+                        log.exception("state frame %d failed (%d times)", snap.seq, failures)
             for subscriber in self._subscribers:
                 subscriber.seq, subscriber.text = seq, text
                 subscriber.wake.set()
@@ -120,7 +125,7 @@ def _broadcaster(websocket: WebSocket, console: Console) -> FrameBroadcaster:
     """The app's one broadcaster (made by the first client, in the event loop's thread)."""
     state = websocket.app.state
     broadcaster: FrameBroadcaster | None = getattr(state, "ws_frames", None)
-    if broadcaster is None or broadcaster._console is not console:
+    if broadcaster is None:
         broadcaster = FrameBroadcaster(console)
         state.ws_frames = broadcaster
     return broadcaster
