@@ -145,15 +145,34 @@ def finish_step(
     static level against its holding torque, and the rest is solved again.
     """
     n = q.shape[0]
+    idx = np.empty(n, dtype=np.int64)
+    _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, np.empty((2 * n + 2, n)))
+
+
+@njit(cache=True)
+def _finish_step(
+    q: FloatArray,
+    v: FloatArray,
+    a: FloatArray,
+    Minv: FloatArray,
+    stuck: BoolArray,
+    static: FloatArray,
+    n_stuck: int,
+    dt: float,
+    idx: npt.NDArray[np.int64],
+    work: FloatArray,
+) -> None:
+    """:func:`finish_step` with its scratch space passed in (``idx``: n; ``work``:
+    ``(2 n + 2) × n``)."""
+    n = q.shape[0]
     if n_stuck > 0:
         for i in range(n):
             for j in range(i):
                 Minv[i, j] = Minv[j, i]
-        idx = np.empty(n, dtype=np.int64)
-        A = np.empty((n, n))
-        L = np.empty((n, n))
-        rhs = np.empty(n)
-        lam = np.empty(n)
+        A = work[0:n]
+        L = work[n : 2 * n]
+        rhs = work[2 * n]
+        lam = work[2 * n + 1]
         for _ in range(n):
             m = 0
             for i in range(n):
@@ -223,14 +242,40 @@ def wall_contact(
     ``contact`` (in/out): 0 anchor valid (0/1), 1 normal force [N], 2 magnet pull [N].
     ``anchor`` (in/out): stick point of the tangential spring on the wall [m].
     """
-    p = np.empty(3)
+    _wall_contact(
+        q, v, q0, p0, J, y_tool, n, offset, anchor, contact, params, tau_out, np.empty(15)
+    )
+
+
+@njit(cache=True)
+def _wall_contact(
+    q: FloatArray,
+    v: FloatArray,
+    q0: FloatArray,
+    p0: FloatArray,
+    J: FloatArray,
+    y_tool: FloatArray,
+    n: FloatArray,
+    offset: float,
+    anchor: FloatArray,
+    contact: FloatArray,
+    params: FloatArray,
+    tau_out: FloatArray,
+    work: FloatArray,
+) -> None:
+    """:func:`wall_contact` with its scratch space (15 floats) passed in."""
+    p = work[0:3]
+    f = work[3:6]
+    vel = work[6:9]
+    slip = work[9:12]
+    f_t = work[12:15]
     for k in range(3):
         acc = p0[k]
         for j in range(q.shape[0]):
             acc += J[k, j] * (q[j] - q0[j])
         p[k] = acc
     gap = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] - offset
-    f = np.zeros(3)
+    f[:] = 0.0
     contact[1] = 0.0
     contact[2] = 0.0
     if not (gap < 0.0 or (params[7] > 0.5 and gap < params[6])):
@@ -246,7 +291,7 @@ def wall_contact(
             f[k] -= pull * n[k]
         contact[2] = pull
     if gap < 0.0:
-        vel = np.zeros(3)
+        vel[:] = 0.0
         for k in range(3):
             for j in range(v.shape[0]):
                 vel[k] += J[k, j] * v[j]
@@ -256,11 +301,9 @@ def wall_contact(
             for k in range(3):
                 anchor[k] = p[k] - gap * n[k]
             contact[0] = 1.0
-        slip = np.empty(3)
         for k in range(3):
             slip[k] = p[k] - anchor[k]
         s_n = slip[0] * n[0] + slip[1] * n[1] + slip[2] * n[2]
-        f_t = np.empty(3)
         for k in range(3):
             f_t[k] = -params[3] * (slip[k] - s_n * n[k])
         norm_t = math.sqrt(f_t[0] ** 2 + f_t[1] ** 2 + f_t[2] ** 2)
@@ -526,15 +569,15 @@ def joint_transforms(
         x, y, z = axis[i, 0], axis[i, 1], axis[i, 2]
         c, s = math.cos(q[i]), math.sin(q[i])
         C = 1.0 - c
-        Rj = np.empty((3, 3))
-        Rj[0, 0], Rj[0, 1], Rj[0, 2] = c + x * x * C, x * y * C - z * s, x * z * C + y * s
-        Rj[1, 0], Rj[1, 1], Rj[1, 2] = y * x * C + z * s, c + y * y * C, y * z * C - x * s
-        Rj[2, 0], Rj[2, 1], Rj[2, 2] = z * x * C - y * s, z * y * C + x * s, c + z * z * C
+        # exp(axis q) as scalars (a 3 × 3 temporary per joint was a heap allocation).
+        j00, j01, j02 = c + x * x * C, x * y * C - z * s, x * z * C + y * s
+        j10, j11, j12 = y * x * C + z * s, c + y * y * C, y * z * C - x * s
+        j20, j21, j22 = z * x * C - y * s, z * y * C + x * s, c + z * z * C
         for r in range(3):
-            for k in range(3):
-                R_out[i, r, k] = (
-                    R0[i, r, 0] * Rj[0, k] + R0[i, r, 1] * Rj[1, k] + R0[i, r, 2] * Rj[2, k]
-                )
+            a0, a1, a2 = R0[i, r, 0], R0[i, r, 1], R0[i, r, 2]
+            R_out[i, r, 0] = a0 * j00 + a1 * j10 + a2 * j20
+            R_out[i, r, 1] = a0 * j01 + a1 * j11 + a2 * j21
+            R_out[i, r, 2] = a0 * j02 + a1 * j12 + a2 * j22
 
 
 @njit(cache=True)
@@ -550,7 +593,7 @@ def bias_torque(
 ) -> None:
     """``C(q, v) v + g(q)`` (pinocchio's ``nonLinearEffects``) by the recursive
     Newton–Euler algorithm, with ``R`` from :func:`joint_transforms` at ``q``."""
-    _bias_torque(q, v, R, t0, axis, inertia, gravity, out, np.empty((6 * q.shape[0] + 12, 3)))
+    _bias_torque(q, v, R, t0, axis, inertia, gravity, out, np.empty((6 * q.shape[0] + 13, 3)))
 
 
 @njit(cache=True)
@@ -565,7 +608,7 @@ def _bias_torque(
     out: FloatArray,
     work: FloatArray,
 ) -> None:
-    """:func:`bias_torque` with its scratch space (``6 n + 12`` rows of 3) passed in."""
+    """:func:`bias_torque` with its scratch space (``6 n + 13`` rows of 3) passed in."""
     n = q.shape[0]
     vl = work[0:n]
     vw = work[n : 2 * n]
@@ -577,6 +620,7 @@ def _bias_torque(
     pvl, pvw, pal, paw = work[6 * n + 2], work[6 * n + 3], work[6 * n + 4], work[6 * n + 5]
     h, kk, ha = work[6 * n + 6], work[6 * n + 7], work[6 * n + 8]
     Ic = work[6 * n + 9 : 6 * n + 12]
+    s = work[6 * n + 12]
     pvl[:] = 0.0
     pvw[:] = 0.0
     paw[:] = 0.0
@@ -598,7 +642,8 @@ def _bias_torque(
             al[i, k] = Ri[0, k] * tmp2[0] + Ri[1, k] * tmp2[1] + Ri[2, k] * tmp2[2]
             aw[i, k] = Ri[0, k] * paw[0] + Ri[1, k] * paw[1] + Ri[2, k] * paw[2]
         # + v_i × S qd
-        s = axis[i] * qd
+        for k in range(3):
+            s[k] = axis[i, k] * qd
         _cross(vl[i], s, tmp)
         _cross(vw[i], s, tmp2)
         for k in range(3):
@@ -662,7 +707,7 @@ def mass_matrix(
     """The joint-space mass matrix (both triangles, armature on the diagonal) by the
     composite-rigid-body algorithm, with ``R`` from :func:`joint_transforms`."""
     n = axis.shape[0]
-    _mass_matrix(R, t0, axis, inertia, armature, M, np.empty((n, 13)))
+    _mass_matrix(R, t0, axis, inertia, armature, M, np.empty((n + 3, 13)))
 
 
 @njit(cache=True)
@@ -677,7 +722,8 @@ def _mass_matrix(
 ) -> None:
     """:func:`mass_matrix` with its scratch space passed in: per joint the composite
     body's mass, first moment ``h = m c`` and rotational inertia about the joint origin
-    (``n × 13``), kept in 3-vector form rather than as 6 × 6 spatial matrices."""
+    (rows ``0 … n − 1`` of ``comp``, ``(n + 3) × 13``), kept in 3-vector form rather than
+    as 6 × 6 spatial matrices; the last three rows are the recursion's temporaries."""
     n = axis.shape[0]
     for i in range(n):
         m = inertia[i, 0]
@@ -700,13 +746,13 @@ def _mass_matrix(
         comp[i, 8] = iyy + m * (c2 - cy * cy)
         comp[i, 9] = comp[i, 11] = iyz - m * cy * cz
         comp[i, 12] = izz + m * (c2 - cz * cz)
-    fl = np.empty(3)
-    fw = np.empty(3)
-    gl = np.empty(3)
-    gw = np.empty(3)
-    Ir = np.empty((3, 3))
-    RI = np.empty((3, 3))
-    hr = np.empty(3)
+    fl = comp[n, 0:3]
+    fw = comp[n, 3:6]
+    gl = comp[n, 6:9]
+    gw = comp[n, 9:12]
+    hr = comp[n + 1, 0:3]
+    Ir = comp[n + 1, 4:13].reshape((3, 3))
+    RI = comp[n + 2, 4:13].reshape((3, 3))
     for i in range(n - 1, -1, -1):
         m = comp[i, 0]
         h = comp[i, 1:4]
@@ -823,8 +869,8 @@ def _Workspace(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, 
     """Scratch space of :func:`_forward_dynamics`: (R, RNEA rows, CRBA bodies, M, L)."""
     return (
         np.empty((n, 3, 3)),
-        np.empty((6 * n + 12, 3)),
-        np.empty((n, 13)),
+        np.empty((6 * n + 13, 3)),
+        np.empty((n + 3, 13)),
         np.empty((n, n)),
         np.empty((n, n)),
     )
@@ -926,9 +972,12 @@ def run_steps(
     Minv = np.zeros((n, n))
     R0, t0, axis, inertia, armature, gravity = unpack_chain(chain, n)
     ws = _Workspace(n)
+    idx = np.empty(n, dtype=np.int64)
+    work = np.empty((2 * n + 2, n))
+    contact_work = np.empty(15)
     for _ in range(n_steps):
         if near_wall:
-            wall_contact(
+            _wall_contact(
                 q,
                 v,
                 lin_q0,
@@ -941,6 +990,7 @@ def run_steps(
                 contact_state,
                 contact_params,
                 tau_ext,
+                contact_work,
             )
         total = tau_ext
         if lc_n:
@@ -952,7 +1002,7 @@ def run_steps(
         _forward_dynamics(
             q, v, tau, R0, t0, axis, inertia, armature, gravity, ws, a, Minv, n_stuck > 0
         )
-        finish_step(q, v, a, Minv, stuck, static, n_stuck, dt)
+        _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, work)
 
 
 @njit(cache=True)
@@ -1244,13 +1294,17 @@ def collision_depths(
     pair_depth: FloatArray,
     wall_depth: FloatArray,
     body_depth: FloatArray,
+    hit_index: npt.NDArray[np.int64],
+    hit_depth: FloatArray,
 ) -> tuple[float, int]:
     """:meth:`hardware.sim.SimulatedArm._check_collisions` compiled: the penetration
     depth of each capsule pair (``pair_depth``), of each link in each wall's rectangle
     (``wall_depth``, links × walls) and in the robot body (``body_depth``) [m]; −inf
     where there is none. Returns the clearance of the nearest pair [m] (walls taken as
     whole planes, the tool's samples left out of the walls', the shoulder's first
-    sample out of the body's) and how many depths were found."""
+    sample out of the body's) and how many depths were found: their flat indices into
+    (pairs, links × walls, links), in that order, in ``hit_index`` and the depths in
+    ``hit_depth``."""
     nq = q.shape[0]
     oR = np.empty((nq, 3, 3))
     op = np.empty((nq, 3))
@@ -1320,7 +1374,26 @@ def collision_depths(
         if outside < rk and not (k == 0 and idx % n_samples == 0):
             body_depth[k] = max(body_depth[k], rk - outside)
             hits += 1
-    return nearest, hits
+    if hits == 0:
+        return nearest, 0
+    m = 0
+    for i in range(n_pairs):
+        if pair_depth[i] > -np.inf:
+            hit_index[m] = i
+            hit_depth[m] = pair_depth[i]
+            m += 1
+    for k in range(n_links):
+        for w in range(n_walls):
+            if wall_depth[k, w] > -np.inf:
+                hit_index[m] = n_pairs + k * n_walls + w
+                hit_depth[m] = wall_depth[k, w]
+                m += 1
+    for k in range(n_links):
+        if body_depth[k] > -np.inf:
+            hit_index[m] = n_pairs + n_links * n_walls + k
+            hit_depth[m] = body_depth[k]
+            m += 1
+    return nearest, m
 
 
 @njit(cache=True)
@@ -1396,6 +1469,11 @@ def tool_broad_phase(
     return best
 
 
+#: Layout of :func:`quantised_reading`'s output: encoder angle (6), speed (6), Present
+#: Load (7), temperature (7), Torque Limit (7).
+READ_Q, READ_DQ, READ_LOAD, READ_TEMP, READ_LIMIT, READ_SIZE = 0, 6, 12, 19, 26, 33
+
+
 @njit(cache=True)
 def quantised_reading(
     q: FloatArray,
@@ -1408,11 +1486,16 @@ def quantised_reading(
     rad_per_count: float,
     rad_s_per_unit: float,
     magnitude_max: float,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """What the servos report, quantised as theirs (round half to even, as ``np.round``):
-    (encoder angle [rad], speed [rad/s], Present Load, temperature [°C], Torque Limit)."""
-    q_rad = np.rint(q / rad_per_count + offset_counts) * rad_per_count
-    speed = np.minimum(np.maximum(np.rint(v / rad_s_per_unit), -magnitude_max), magnitude_max)
-    load = np.rint(tau_servo / goal_max * 1000.0) / 1000.0
-    torque_limit = np.rint(limit * magnitude_max) / magnitude_max
-    return q_rad, speed * rad_s_per_unit, load, np.rint(temp_c), torque_limit
+    out: FloatArray,
+) -> None:
+    """What the servos report, quantised as theirs (round half to even, as ``np.round``),
+    into ``out`` (``READ_*`` offsets): encoder angle [rad], speed [rad/s], Present Load,
+    temperature [°C], Torque Limit."""
+    for i in range(q.shape[0]):
+        out[READ_Q + i] = np.rint(q[i] / rad_per_count + offset_counts[i]) * rad_per_count
+        speed = min(max(np.rint(v[i] / rad_s_per_unit), -magnitude_max), magnitude_max)
+        out[READ_DQ + i] = speed * rad_s_per_unit
+    for s in range(tau_servo.shape[0]):
+        out[READ_LOAD + s] = np.rint(tau_servo[s] / goal_max[s] * 1000.0) / 1000.0
+        out[READ_TEMP + s] = np.rint(temp_c[s])
+        out[READ_LIMIT + s] = np.rint(limit[s] * magnitude_max) / magnitude_max

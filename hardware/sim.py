@@ -583,6 +583,8 @@ class SimulatedArm:
         self._errors = np.zeros(N_SERVOS, dtype=np.int64)
         self._sat_time_s = np.zeros(N_SERVOS)
         self._voltage_v = cfg.supply_voltage_v
+        self._read_volts = math.nan
+        self._read_voltage = _frozen_copy(np.full(N_SERVOS, math.nan))
         self._supply_v = cfg.supply_voltage_v
         self._near_wall = False
         self._candidate_wall = -1
@@ -642,7 +644,8 @@ class SimulatedArm:
     def read(self) -> JointReading:
         self._require_open()
         self.advance_to(self._clock.now())
-        q_rad, dq_rad_s, load, temperature_c, torque_limit = kernels.quantised_reading(
+        out = np.empty(kernels.READ_SIZE)  # fresh each read: the reading's arrays view it
+        kernels.quantised_reading(
             self._q,
             self._v,
             self.true_arm.encoder_offset_counts,
@@ -653,16 +656,22 @@ class SimulatedArm:
             RAD_PER_COUNT,
             RAD_S_PER_SPEED_UNIT,
             float(MAGNITUDE_MAX),
+            out,
         )
-        return JointReading(
+        out.flags.writeable = False  # and so are its views
+        volts = round(self._voltage_v, 1)
+        if volts != self._read_volts:  # a frozen array is shared until the voltage moves
+            self._read_volts = volts
+            self._read_voltage = _frozen_copy(np.full(N_SERVOS, volts))
+        return _fresh_reading(
             t_s=self._t,
-            q_rad=q_rad,
-            dq_rad_s=dq_rad_s,
-            load=load,
-            temperature_c=temperature_c,
-            voltage_v=np.full(N_SERVOS, round(self._voltage_v, 1)),
-            errors=self._errors,  # JointReading keeps a frozen copy
-            torque_limit=torque_limit,
+            q_rad=out[kernels.READ_Q : kernels.READ_DQ],
+            dq_rad_s=out[kernels.READ_DQ : kernels.READ_LOAD],
+            load=out[kernels.READ_LOAD : kernels.READ_TEMP],
+            temperature_c=out[kernels.READ_TEMP : kernels.READ_LIMIT],
+            voltage_v=self._read_voltage,
+            errors=_frozen_copy(self._errors.copy()),
+            torque_limit=out[kernels.READ_LIMIT : kernels.READ_SIZE],
             torque_enabled=self._torque_enabled,
             magnet_on=self._magnet_on,
         )
@@ -1119,6 +1128,14 @@ class SimulatedArm:
         self._pair_depth = np.zeros(len(labels))
         self._wall_depth = np.zeros((len(names), len(self._wall_names)))
         self._body_depth = np.zeros(len(names))
+        # The compiled check's hits by flat index: pairs, links × walls, links (the body).
+        self._hit_labels = (
+            list(labels)
+            + [(name, wall) for name in names for wall in self._wall_names]
+            + [(name, "robot_body") for name in names]
+        )
+        self._hit_index = np.zeros(len(self._hit_labels), dtype=np.int64)
+        self._hit_depth = np.zeros(len(self._hit_labels))
         self._pair_turret_set = frozenset(int(i) for i in self._pair_turret)
         self._link_names = names
         self._link_radius = np.array([link[1] for link in _LINKS])
@@ -1317,18 +1334,20 @@ class SimulatedArm:
             self._pair_depth,
             self._wall_depth,
             self._body_depth,
+            self._hit_index,
+            self._hit_depth,
         )
         # Clearance of the nearest pair, for gating the contact linearisation.
         self._nearest_m = nearest
         if not hits and not self._collisions:
             return
-        found: dict[tuple[str, str], float] = {}
-        for k in np.flatnonzero(self._pair_depth > -math.inf):
-            found[self._pair_labels[k]] = float(self._pair_depth[k])
-        for k, w in zip(*np.nonzero(self._wall_depth > -math.inf), strict=True):
-            found[(self._link_names[k], self._wall_names[w])] = float(self._wall_depth[k, w])
-        for k in np.flatnonzero(self._body_depth > -math.inf):
-            found[(self._link_names[k], "robot_body")] = float(self._body_depth[k])
+        labels = self._hit_labels
+        found = {
+            labels[k]: depth
+            for k, depth in zip(
+                self._hit_index[:hits].tolist(), self._hit_depth[:hits].tolist(), strict=True
+            )
+        }
         self._record_collisions(found)
 
     def _check_collisions_reference(self) -> None:
@@ -1384,7 +1403,8 @@ class SimulatedArm:
             if event is None:
                 event = CollisionEvent(t_s=self._t, link=link, obstacle=obstacle, depth_m=depth)
                 self.collision_log.append(event)
-            else:  # the same contact, its depth now (not dataclasses.replace: 4× slower)
+            elif event.depth_m != depth:  # the same contact, its depth now (not
+                # dataclasses.replace: 4× slower); at rest the depth stays and so does the event
                 event = CollisionEvent(t_s=event.t_s, link=link, obstacle=obstacle, depth_m=depth)
             current[(link, obstacle)] = event
         self._collisions = current
@@ -1452,3 +1472,19 @@ def _fault_value(name: str, value: object, bounds: tuple[float, float], unit: st
     if not (math.isfinite(v) and lo <= v <= hi):
         raise ValueError(f"{name} must be finite, in [{lo:g}, {hi:g}] {unit} (got {v!r})")
     return v
+
+
+def _frozen_copy(a: npt.NDArray[np.generic]) -> npt.NDArray[np.generic]:
+    """``a`` (an array nobody else holds) made read-only, as :class:`JointReading` keeps it."""
+    a.flags.writeable = False
+    return a
+
+
+def _fresh_reading(**fields: object) -> JointReading:
+    """A :class:`JointReading` from arrays :meth:`SimulatedArm.read` has just made, of the
+    right shapes and dtypes and read-only: what ``JointReading.__post_init__`` checks and
+    copies is true by construction here, and its seven copies and checks were a fifth of a
+    simulated servo period (tests/hardware/test_sim.py checks the two agree)."""
+    reading = object.__new__(JointReading)
+    reading.__dict__.update(fields)
+    return reading

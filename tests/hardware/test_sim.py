@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -12,7 +12,7 @@ from controller.avoidance import Obstacles, clearances
 from controller.ik import solve_tool_pose
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
-from hardware.backend import JointCommand
+from hardware.backend import JointCommand, JointReading
 from hardware.clock import LockstepClock
 from hardware.errors import BackendStateError
 from hardware.servos import MX_106, RAD_PER_COUNT, RAD_S_PER_SPEED_UNIT, ServoError
@@ -239,6 +239,34 @@ def test_overheat_cannot_be_cleared_while_hot() -> None:
     assert r.errors[3] & ServoError.OVERHEATING and r.torque_limit[3] == 0.0
     sim.restore_torque_limit(3)
     assert sim.read().torque_limit[3] == 0.0
+
+
+def test_a_reading_holds_what_the_checked_constructor_would() -> None:
+    """``read()`` builds its JointReading without ``__post_init__``'s checks and copies:
+    the same values, shapes and dtypes, read-only, and each reading its own arrays
+    (the next read or a fault changes nothing in the one already taken)."""
+    sim, clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    clock.sleep_until(0.05)
+    r = sim.read()
+    names = [f.name for f in fields(JointReading)]
+    checked = JointReading(**{name: getattr(r, name) for name in names})
+    for name in names:
+        got, want = getattr(r, name), getattr(checked, name)
+        if isinstance(want, np.ndarray):
+            assert (got.shape, got.dtype, got.flags.writeable) == (want.shape, want.dtype, False)
+            np.testing.assert_array_equal(got, want)
+            with pytest.raises(ValueError, match="read-only"):
+                got[0] = 1
+        else:
+            assert type(got) is type(want) and got == want
+    before = {name: np.array(getattr(r, name)) for name in names}
+    sim.set_supply_voltage(5.0)
+    sim.set_temperature(3, 90.0)
+    clock.sleep_until(0.1)
+    later = sim.read()
+    assert later.errors[3] and later.voltage_v[0] < 6.0
+    for name in names:
+        np.testing.assert_array_equal(getattr(r, name), before[name])
 
 
 def test_low_supply_voltage_flags_input_voltage() -> None:

@@ -3,6 +3,8 @@ steps against the step-by-step path they replaced."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -130,7 +132,8 @@ def test_compiled_reading_quantises_as_numpy() -> None:
         q = np.where(rng.random(6) < 0.5, half * RAD_PER_COUNT, rng.uniform(-3, 3, 6))
         v = rng.uniform(-150.0, 150.0, 6) * RAD_S_PER_SPEED_UNIT * 10
         tau, temp, limit = rng.uniform(-9, 9, 7), rng.uniform(20, 90, 7), rng.random(7)
-        got = kernels.quantised_reading(
+        out = np.empty(kernels.READ_SIZE)
+        kernels.quantised_reading(
             q,
             v,
             offsets,
@@ -141,7 +144,11 @@ def test_compiled_reading_quantises_as_numpy() -> None:
             RAD_PER_COUNT,
             RAD_S_PER_SPEED_UNIT,
             float(MAGNITUDE_MAX),
+            out,
         )
+        bounds = (kernels.READ_Q, kernels.READ_DQ, kernels.READ_LOAD, kernels.READ_TEMP)
+        bounds += (kernels.READ_LIMIT, kernels.READ_SIZE)
+        got = [out[a:b] for a, b in itertools.pairwise(bounds)]
         speed = np.clip(np.round(v / RAD_S_PER_SPEED_UNIT), -MAGNITUDE_MAX, MAGNITUDE_MAX)
         want = (
             np.round(q / RAD_PER_COUNT + offsets) * RAD_PER_COUNT,
