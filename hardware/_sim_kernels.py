@@ -379,6 +379,37 @@ def pack_servo(
 
 
 @njit(cache=True)
+def servo_goals(
+    torque_nm: FloatArray,
+    master_share: float,
+    unit_nm: FloatArray,
+    quantize: bool,
+    magnitude_max: float,
+    servo_joint: npt.NDArray[np.int64],
+    goal_out: FloatArray,
+) -> None:
+    """The output torque each servo is asked for [N·m], as its Goal Torque register holds
+    it: joint torques (J1..J5) split per servo as
+    :meth:`hardware.backend.JointCommand.servo_torques_nm` (servo 1, the J2 master,
+    ``master_share`` of joint 2's; servo 2, the slave, the rest), in register units
+    (rounded half to even if ``quantize``), clipped to ±``magnitude_max``; 0 for J6 (the
+    position servo, the last)."""
+    n = goal_out.shape[0]
+    for s in range(n - 1):
+        t = torque_nm[servo_joint[s]]
+        if s == 1:
+            t *= master_share
+        elif s == 2:
+            t *= 1.0 - master_share
+        units = t / unit_nm[s]
+        if quantize:
+            units = np.rint(units)
+        units = min(max(units, -magnitude_max), magnitude_max)
+        goal_out[s] = units * unit_nm[s]
+    goal_out[n - 1] = 0.0 * unit_nm[n - 1]
+
+
+@njit(cache=True)
 def servo_tick(
     servo: FloatArray,
     const: FloatArray,

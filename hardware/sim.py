@@ -439,6 +439,7 @@ class SimulatedArm:
             else (tank.carriage.position_m if carriage_m is None else float(carriage_m))
         )
         self.true_arm = _draw_true_arm(self.config)
+        self._offset6 = float(self.true_arm.encoder_offset_counts[5])
         self.model = _build_true_model(nominal, self.config, self.true_arm)
         self._data = self.model.createData()
         self._chain = _pack_chain(self.model)
@@ -459,6 +460,7 @@ class SimulatedArm:
         self._ee_R = np.array(ee_frame.placement.rotation, dtype=np.float64)
         self._lo = np.asarray(self.model.lowerPositionLimit, dtype=np.float64).copy()
         self._hi = np.asarray(self.model.upperPositionLimit, dtype=np.float64).copy()
+        self._lo6, self._hi6 = float(self._lo[5]), float(self._hi[5])
         specs = [s.spec for s in SERVOS]
         self._stall12 = np.array([s.stall_torque_nm for s in specs])
         self._wnl12 = np.array([s.no_load_speed_rad_s for s in specs])
@@ -681,26 +683,30 @@ class SimulatedArm:
         if not self._torque_enabled:
             raise BackendStateError("torque is disabled; call enable_torque() before write()")
         self.advance_to(self._clock.now())
-        per_servo = command.servo_torques_nm()
-        units = per_servo / self._unit_nm
-        if self.config.torque_quantization:
-            units = np.round(units)
-        units = np.clip(units, -MAGNITUDE_MAX, MAGNITUDE_MAX)
-        units[_J6] = 0.0
-        self._goal_servo = units * self._unit_nm
-        offset6 = float(self.true_arm.encoder_offset_counts[5])
-        goal_counts = round(
-            float(np.clip(command.q6_goal_rad, self._lo[5], self._hi[5])) / RAD_PER_COUNT
+        kernels.servo_goals(
+            command.torque_nm,
+            command.joint2_master_share,
+            self._unit_nm,
+            self.config.torque_quantization,
+            float(MAGNITUDE_MAX),
+            _SJ,
+            self._goal_servo,
         )
         # The servo drives its encoder reading to the goal; the truth is offset from it.
-        self._q6_goal = (goal_counts - offset6) * RAD_PER_COUNT
+        goal_counts = round(min(max(command.q6_goal_rad, self._lo6), self._hi6) / RAD_PER_COUNT)
+        self._q6_goal = (goal_counts - self._offset6) * RAD_PER_COUNT
         self._refresh_servos()
         sent = _S[:N_TORQUE_JOINTS] @ self._goal_servo
-        return JointCommand(
+        sent.flags.writeable = False
+        # What was sent, from a command already checked: valid by construction (the
+        # checked constructor's copies cost as much as the rest of write()).
+        reply = object.__new__(JointCommand)
+        reply.__dict__.update(
             torque_nm=sent,
             q6_goal_rad=goal_counts * RAD_PER_COUNT,
             joint2_master_share=command.joint2_master_share,
         )
+        return reply
 
     def set_magnet(self, on: bool) -> None:
         self._require_open()

@@ -159,3 +159,30 @@ def test_compiled_reading_quantises_as_numpy() -> None:
         )
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_compiled_servo_goals_split_and_quantise_as_the_command() -> None:
+    """What ``write`` asks each servo for: the command's own split of joint 2
+    (``servo_torques_nm``), in whole register units (half to even), clipped, J6 none;
+    with torques at half units and beyond the register's range."""
+    from hardware.servos import MAGNITUDE_MAX, SERVO_JOINT, SERVOS
+
+    unit = np.array([s.spec.nm_per_torque_unit for s in SERVOS])
+    servo_joint = np.array(SERVO_JOINT, dtype=np.int64)
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        share = float(rng.choice([0.0, 0.5, 1.0, rng.random()]))
+        halves = (rng.integers(-900, 900, 5) + 0.5) * unit[[0, 1, 3, 4, 5]]
+        tau = np.where(rng.random(5) < 0.3, halves, rng.uniform(-1.5, 1.5, 5) * 10.0)
+        cmd = JointCommand(torque_nm=tau, q6_goal_rad=0.0, joint2_master_share=share)
+        for quantize in (True, False):
+            goal = np.empty(7)
+            kernels.servo_goals(
+                cmd.torque_nm, share, unit, quantize, float(MAGNITUDE_MAX), servo_joint, goal
+            )
+            units = cmd.servo_torques_nm() / unit
+            if quantize:
+                units = np.round(units)
+            units = np.clip(units, -MAGNITUDE_MAX, MAGNITUDE_MAX)
+            units[6] = 0.0
+            np.testing.assert_array_equal(goal, units * unit)
