@@ -30,8 +30,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from controller.avoidance import ARM_CAPSULES, TURRET_CAPSULE, Obstacles, clearances
-from controller.ik import solve_tool_pose
+from controller.avoidance import ARM_CAPSULES, TURRET_CAPSULE
 from controller.impedance import gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
@@ -39,6 +38,7 @@ from controller.target import wall_target
 from hardware.backend import JointCommand
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
+from hardware.sim_poses import pose_facing_wall
 from server.loop import ControlLoop, SetTarget
 
 SIM_S = 20.0
@@ -71,19 +71,7 @@ def limp_fall() -> dict[str, float]:
 
 def facing_wall(tank: Tank, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
     """A pose with the tool HOLD_GAP_M off the wall, every link clear (as the sim tests)."""
-    data = arm.create_data()
-    obstacles = Obstacles.from_tank(tank)
-    p, n = tank.point_on_wall(WALL, WALL_U_M, WALL_V_M)
-    rng = np.random.default_rng(1)
-    for _ in range(40):
-        q_init = rng.uniform(arm.q_min_rad, arm.q_max_rad)
-        ik = solve_tool_pose(arm, data, p + HOLD_GAP_M * n, -n, q_init_rad=q_init)
-        if not ik.converged:
-            continue
-        cl = clearances(arm, data, ik.q_rad, obstacles, target_wall=WALL, target_point=p)
-        if min(c.distance_m for c in cl) > 0.005:
-            return ik.q_rad, n
-    raise RuntimeError("no collision-free pose facing the wall")
+    return pose_facing_wall(tank, arm, WALL, WALL_U_M, WALL_V_M, HOLD_GAP_M)
 
 
 def wall_hold() -> dict[str, float]:

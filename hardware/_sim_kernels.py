@@ -1126,6 +1126,37 @@ def _normal_row(
 
 
 @njit(cache=True)
+def _pair_segments(
+    a: FloatArray,
+    b: FloatArray,
+    op: FloatArray,
+    pair_link: npt.NDArray[np.int64],
+    pair_q0: FloatArray,
+    pair_q1: FloatArray,
+    pair_turret: BoolArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The two segments of each capsule pair at the present pose, as (p0, p1, q0, q1):
+    the link's axis (``a[k]``, ``b[k]`` of :func:`link_segments`, ``k = pair_link[i]``)
+    and the obstacle's, its own (``pair_q0``, ``pair_q1``) or, for a turret pair, the
+    turret's axis J1→J2 (``op[0]``, ``op[1]`` of :func:`forward_kinematics`)."""
+    n_pairs = pair_link.shape[0]
+    p0 = np.empty((n_pairs, 3))
+    p1 = np.empty((n_pairs, 3))
+    q0 = pair_q0.copy()
+    q1 = pair_q1.copy()
+    for i in range(n_pairs):
+        k = pair_link[i]
+        for r in range(3):
+            p0[i, r] = a[k, r]
+            p1[i, r] = b[k, r]
+        if pair_turret[i]:
+            for r in range(3):
+                q0[i, r] = op[0, r]
+                q1[i, r] = op[1, r]
+    return p0, p1, q0, q1
+
+
+@njit(cache=True)
 def link_broad_phase(
     q: FloatArray,
     chain: FloatArray,
@@ -1176,19 +1207,7 @@ def link_broad_phase(
     m = 0
     # Capsule obstacles (rail, posts, pipes) and the turret: exact closest points.
     if n_pairs:
-        p0 = np.empty((n_pairs, 3))
-        p1 = np.empty((n_pairs, 3))
-        q0 = pair_q0.copy()
-        q1 = pair_q1.copy()
-        for i in range(n_pairs):
-            k = pair_link[i]
-            for r in range(3):
-                p0[i, r] = a[k, r]
-                p1[i, r] = b[k, r]
-            if pair_turret[i]:
-                for r in range(3):
-                    q0[i, r] = op[0, r]
-                    q1[i, r] = op[1, r]
+        p0, p1, q0, q1 = _pair_segments(a, b, op, pair_link, pair_q0, pair_q1, pair_turret)
         dist = np.empty(n_pairs)
         sp = np.empty(n_pairs)
         tq = np.empty(n_pairs)
@@ -1347,19 +1366,7 @@ def collision_depths(
     hits = 0
     n_pairs = pair_link.shape[0]
     if n_pairs:
-        p0 = np.empty((n_pairs, 3))
-        p1 = np.empty((n_pairs, 3))
-        q0 = pair_q0.copy()
-        q1 = pair_q1.copy()
-        for i in range(n_pairs):
-            k = pair_link[i]
-            for r in range(3):
-                p0[i, r] = a[k, r]
-                p1[i, r] = b[k, r]
-            if pair_turret[i]:
-                for r in range(3):
-                    q0[i, r] = op[0, r]
-                    q1[i, r] = op[1, r]
+        p0, p1, q0, q1 = _pair_segments(a, b, op, pair_link, pair_q0, pair_q1, pair_turret)
         dist = np.empty(n_pairs)
         segment_distances(p0, p1, q0, q1, dist)
         for i in range(n_pairs):

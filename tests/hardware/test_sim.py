@@ -8,8 +8,6 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from controller.avoidance import Obstacles, clearances
-from controller.ik import solve_tool_pose
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from hardware.backend import JointCommand, JointReading
@@ -17,6 +15,7 @@ from hardware.clock import LockstepClock
 from hardware.errors import BackendStateError
 from hardware.servos import MX_106, RAD_PER_COUNT, RAD_S_PER_SPEED_UNIT, ServoError
 from hardware.sim import SimConfig, SimulatedArm
+from hardware.sim_poses import pose_facing_wall
 
 # A pose with J6's axis vertical (pitches J2 + J3 + J5 sum to zero): J6 carries no gravity.
 Q_SIDE = (0.2, 0.4, -0.6, 0.0, 0.2, 0.3)
@@ -283,19 +282,15 @@ def _facing_wall(tank: Tank, gap_m: float) -> tuple[np.ndarray, np.ndarray]:
     """A pose with the tool ``gap_m`` off the inner hull and every link clear of the
     rail, the carriage and the walls (the links push off obstacles in the simulator)."""
     arm = ArmModel.load(T_world_base=tank.T_world_base())
-    data = arm.create_data()
-    obstacles = Obstacles.from_tank(tank)
-    p, n = tank.point_on_wall("inner_hull", 0.9, 0.75)
-    rng = np.random.default_rng(1)
-    for _ in range(40):
-        q_init = rng.uniform(arm.q_min_rad, arm.q_max_rad)
-        ik = solve_tool_pose(arm, data, p + gap_m * n, -n, q_init_rad=q_init)
-        if not ik.converged:
-            continue
-        cl = clearances(arm, data, ik.q_rad, obstacles, target_wall="inner_hull", target_point=p)
-        if min(c.distance_m for c in cl) > 0.005:
-            return ik.q_rad, n
-    raise AssertionError("no collision-free pose facing the wall")
+    return pose_facing_wall(tank, arm, "inner_hull", 0.9, 0.75, gap_m)
+
+
+def test_pose_facing_wall_says_when_there_is_none(tank: Tank) -> None:
+    """Out of reach (the tool 3 m off the wall): a ValueError naming the point and
+    what to change, not a pose."""
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    with pytest.raises(ValueError, match=r"3\.0 m off inner_hull .*move the point"):
+        pose_facing_wall(tank, arm, "inner_hull", 0.9, 0.75, 3.0, tries=3)
 
 
 @pytest.mark.parametrize(("gap_m", "latches"), [(0.012, True), (0.02, True), (0.06, False)])
