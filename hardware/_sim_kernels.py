@@ -37,6 +37,34 @@ N_JOINT_ROWS = 8
 N_SCALARS = 8
 _J6_SERVO = 6
 
+# The simulator's state and parameters that the physics steps read and write, packed in
+# one float array (``hardware.sim.SimulatedArm`` holds views of it) so that a call of
+# :func:`run_steps` passes one array, not twenty: where each part starts (6 joints,
+# 7 servos, at most ``DYN_MAX_LINK_CONTACTS`` link contacts).
+DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS = 6, 7, 32
+D_Q = 0  # joint angles [rad] (6)
+D_V = D_Q + DYN_NQ  # joint speeds [rad/s] (6)
+D_TAU_EXT = D_V + DYN_NQ  # tool-wall contact and magnet torque [N·m] (6)
+D_TAU_LINKS = D_TAU_EXT + DYN_NQ  # link contact torque [N·m] (6)
+D_TAU_SERVO = D_TAU_LINKS + DYN_NQ  # delivered torque per servo [N·m] (7)
+D_ANCHOR = D_TAU_SERVO + DYN_NS  # the tangential spring's stick point [m] (3)
+D_CONTACT = D_ANCHOR + 3  # anchor valid, normal force [N], magnet pull [N] (3)
+D_CONTACT_PARAMS = D_CONTACT + 3  # :func:`wall_contact`'s params (8)
+D_LIN_Q0 = D_CONTACT_PARAMS + 8  # the tool linearised at the wall: at q0 (6),
+D_LIN_P0 = D_LIN_Q0 + DYN_NQ  # tool point [m] (3),
+D_LIN_Y = D_LIN_P0 + 3  # tool y axis (3),
+D_LIN_N = D_LIN_Y + 3  # wall normal (3),
+D_LIN_J = D_LIN_N + 3  # linear Jacobian rows (3 × 6)
+D_LC_Q0 = D_LIN_J + 3 * DYN_NQ  # link contacts linearised at q0 (6),
+D_LC_GAP0 = D_LC_Q0 + DYN_NQ  # clearances [m] (32),
+D_LC_JN = D_LC_GAP0 + DYN_MAX_LINK_CONTACTS  # normal rows (32 × 6)
+D_LINK_PARAMS = D_LC_JN + DYN_MAX_LINK_CONTACTS * DYN_NQ  # link stiffness, damping (2)
+D_SCALARS = D_LINK_PARAMS + 2  # ``scalars`` of the module doc (8)
+D_SERVO = D_SCALARS + N_SCALARS  # ``servo`` (8 × 7)
+D_JOINT = D_SERVO + N_SERVO_ROWS * DYN_NS  # ``joint`` (8 × 6)
+D_STATIC = D_JOINT + N_JOINT_ROWS * DYN_NQ  # static friction per joint [N·m] (6)
+D_SIZE = D_STATIC + DYN_NQ
+
 
 @njit(cache=True)
 def prepare_step(
@@ -473,11 +501,6 @@ def servo_tick(
 
 
 @njit(cache=True)
-def _dot3(x: FloatArray, y: FloatArray) -> float:
-    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
-
-
-@njit(cache=True)
 def segment_distances(
     p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatArray, out: FloatArray
 ) -> None:
@@ -504,22 +527,24 @@ def segment_closest(
     """:func:`segment_distances` with the closest points' parameters: the closest point
     on ``P`` is ``p0 + s (p1 − p0)``, on ``Q`` ``q0 + t (q1 − q0)``."""
     for i in range(out.shape[0]):
-        d1 = p1[i] - p0[i]
-        d2 = q1[i] - q0[i]
-        r = p0[i] - q0[i]
-        a = _dot3(d1, d1)
-        e = _dot3(d2, d2)
-        f = _dot3(d2, r)
+        # The segments' directions d1, d2 and r = p0 − q0 as scalars (as arrays they were
+        # three heap allocations a pair).
+        d10, d11, d12 = p1[i, 0] - p0[i, 0], p1[i, 1] - p0[i, 1], p1[i, 2] - p0[i, 2]
+        d20, d21, d22 = q1[i, 0] - q0[i, 0], q1[i, 1] - q0[i, 1], q1[i, 2] - q0[i, 2]
+        r0, r1, r2 = p0[i, 0] - q0[i, 0], p0[i, 1] - q0[i, 1], p0[i, 2] - q0[i, 2]
+        a = d10 * d10 + d11 * d11 + d12 * d12
+        e = d20 * d20 + d21 * d21 + d22 * d22
+        f = d20 * r0 + d21 * r1 + d22 * r2
         if a <= 1e-24 and e <= 1e-24:
             s, t = 0.0, 0.0
         elif a <= 1e-24:
             s, t = 0.0, min(max(f / e, 0.0), 1.0)
         else:
-            c = _dot3(d1, r)
+            c = d10 * r0 + d11 * r1 + d12 * r2
             if e <= 1e-24:
                 t, s = 0.0, min(max(-c / a, 0.0), 1.0)
             else:
-                b = _dot3(d1, d2)
+                b = d10 * d20 + d11 * d21 + d12 * d22
                 denom = a * e - b * b
                 s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-14 * a * e else 0.0
                 t = (b * s + f) / e
@@ -527,9 +552,9 @@ def segment_closest(
                     t, s = 0.0, min(max(-c / a, 0.0), 1.0)
                 elif t > 1.0:
                     t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
-        dx = r[0] + s * d1[0] - t * d2[0]
-        dy = r[1] + s * d1[1] - t * d2[1]
-        dz = r[2] + s * d1[2] - t * d2[2]
+        dx = r0 + s * d10 - t * d20
+        dy = r1 + s * d11 - t * d21
+        dz = r2 + s * d12 - t * d22
         out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
         s_out[i] = s
         t_out[i] = t
@@ -944,25 +969,72 @@ def _forward_dynamics(
 
 #: Floats per joint in the packed chain: R0 (9), t0 (3), axis (3), inertia (10), armature (1).
 CHAIN_STRIDE = 26
+#: Where each field of the packed chain starts, in floats per joint (field-major: all
+#: joints' R0, then all t0, …, so that each field is one contiguous block, viewed in place).
+CHAIN_R0, CHAIN_T0, CHAIN_AXIS, CHAIN_INERTIA, CHAIN_ARMATURE = 0, 9, 12, 15, 25
 
 
 @njit(cache=True)
 def unpack_chain(
     chain: FloatArray, n: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Views of the packed chain: (R0, t0, axis, inertia, armature, gravity)."""
-    body = chain[: n * CHAIN_STRIDE].reshape((n, CHAIN_STRIDE))
-    R0 = np.ascontiguousarray(body[:, 0:9]).reshape((n, 3, 3))
-    t0 = np.ascontiguousarray(body[:, 9:12])
-    axis = np.ascontiguousarray(body[:, 12:15])
-    inertia = np.ascontiguousarray(body[:, 15:25])
-    armature = np.ascontiguousarray(body[:, 25])
-    gravity = chain[n * CHAIN_STRIDE : n * CHAIN_STRIDE + 3]
+    """Views of the packed chain (no copies): (R0, t0, axis, inertia, armature, gravity)."""
+    R0 = chain[CHAIN_R0 * n : CHAIN_T0 * n].reshape((n, 3, 3))
+    t0 = chain[CHAIN_T0 * n : CHAIN_AXIS * n].reshape((n, 3))
+    axis = chain[CHAIN_AXIS * n : CHAIN_INERTIA * n].reshape((n, 3))
+    inertia = chain[CHAIN_INERTIA * n : CHAIN_ARMATURE * n].reshape((n, 10))
+    armature = chain[CHAIN_ARMATURE * n : CHAIN_STRIDE * n]
+    gravity = chain[CHAIN_STRIDE * n : CHAIN_STRIDE * n + 3]
     return R0, t0, axis, inertia, armature, gravity
 
 
 @njit(cache=True)
 def run_steps(
+    n_steps: int,
+    dt: float,
+    near_wall: bool,
+    lin_offset: float,
+    lc_n: int,
+    dyn: FloatArray,
+    chain: FloatArray,
+) -> None:
+    """``n_steps`` physics steps in one call (:func:`_run_steps`), on the packed state
+    ``dyn`` (``D_*`` offsets), the tool near a wall (``near_wall``, its plane's offset
+    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised."""
+    nq, ns, nc = DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS
+    _run_steps(
+        n_steps,
+        dt,
+        dyn[D_Q : D_Q + nq],
+        dyn[D_V : D_V + nq],
+        chain,
+        near_wall,
+        dyn[D_LIN_Q0 : D_LIN_Q0 + nq],
+        dyn[D_LIN_P0 : D_LIN_P0 + 3],
+        dyn[D_LIN_J : D_LIN_J + 3 * nq].reshape((3, nq)),
+        dyn[D_LIN_Y : D_LIN_Y + 3],
+        dyn[D_LIN_N : D_LIN_N + 3],
+        lin_offset,
+        dyn[D_ANCHOR : D_ANCHOR + 3],
+        dyn[D_CONTACT : D_CONTACT + 3],
+        dyn[D_CONTACT_PARAMS : D_CONTACT_PARAMS + 8],
+        dyn[D_TAU_EXT : D_TAU_EXT + nq],
+        lc_n,
+        dyn[D_LC_Q0 : D_LC_Q0 + nq],
+        dyn[D_LC_JN : D_LC_JN + nc * nq].reshape((nc, nq)),
+        dyn[D_LC_GAP0 : D_LC_GAP0 + nc],
+        dyn[D_LINK_PARAMS : D_LINK_PARAMS + 2],
+        dyn[D_TAU_LINKS : D_TAU_LINKS + nq],
+        dyn[D_SERVO : D_SERVO + N_SERVO_ROWS * ns].reshape((N_SERVO_ROWS, ns)),
+        dyn[D_JOINT : D_JOINT + N_JOINT_ROWS * nq].reshape((N_JOINT_ROWS, nq)),
+        dyn[D_SCALARS : D_SCALARS + N_SCALARS],
+        dyn[D_TAU_SERVO : D_TAU_SERVO + ns],
+        dyn[D_STATIC : D_STATIC + nq],
+    )
+
+
+@njit(cache=True)
+def _run_steps(
     n_steps: int,
     dt: float,
     q: FloatArray,
@@ -1113,16 +1185,17 @@ def _normal_row(
     rigidly with ``joint`` (1-based, pinocchio's numbering): column ``j ≤ joint`` is
     ``n · (ω_j × (p − o_j))`` with ``ω_j`` the joint's world axis."""
     n = oR.shape[0]
-    body = chain[: n * CHAIN_STRIDE].reshape((n, CHAIN_STRIDE))
-    w = np.empty(3)
-    r = np.empty(3)
-    c = np.empty(3)
+    ax = chain[CHAIN_AXIS * n : CHAIN_INERTIA * n].reshape((n, 3))
     for j in range(joint):
-        for k in range(3):
-            w[k] = oR[j, k, 0] * body[j, 12] + oR[j, k, 1] * body[j, 13] + oR[j, k, 2] * body[j, 14]
-            r[k] = point[k] - op[j, k]
-        _cross(w, r, c)
-        row[j] += sign * (c[0] * normal[0] + c[1] * normal[1] + c[2] * normal[2])
+        a0, a1, a2 = ax[j, 0], ax[j, 1], ax[j, 2]
+        w0 = oR[j, 0, 0] * a0 + oR[j, 0, 1] * a1 + oR[j, 0, 2] * a2
+        w1 = oR[j, 1, 0] * a0 + oR[j, 1, 1] * a1 + oR[j, 1, 2] * a2
+        w2 = oR[j, 2, 0] * a0 + oR[j, 2, 1] * a1 + oR[j, 2, 2] * a2
+        r0, r1, r2 = point[0] - op[j, 0], point[1] - op[j, 1], point[2] - op[j, 2]
+        c0 = w1 * r2 - w2 * r1
+        c1 = w2 * r0 - w0 * r2
+        c2 = w0 * r1 - w1 * r0
+        row[j] += sign * (c0 * normal[0] + c1 * normal[1] + c2 * normal[2])
 
 
 @njit(cache=True)
@@ -1272,11 +1345,11 @@ def link_broad_phase(
                 c_gap[m] = d - r_pts[idx]
                 c_turret[m] = False
                 m += 1
+    rel = np.empty(3)
+    g = np.empty(3)
     for idx in range(n_pts):
         if idx // n_samples == 0 and idx % n_samples == 0:
             continue  # the shoulder sits on the body by design
-        rel = np.empty(3)
-        g = np.empty(3)
         outside_sq = 0.0
         gmax = -np.inf
         for r in range(3):
@@ -1489,14 +1562,14 @@ def tool_broad_phase(
             best, best_d = w, d
     if best < 0 or not best_d < near_m:
         return -1
-    body = chain[: nq * CHAIN_STRIDE].reshape((nq, CHAIN_STRIDE))
+    ax = chain[CHAIN_AXIS * nq : CHAIN_INERTIA * nq].reshape((nq, 3))
     wj = np.empty(3)
     rj = np.empty(3)
     c = np.empty(3)
     for j in range(nq):
         for k in range(3):
-            wj[k] = oR[j, k, 0] * body[j, 12] + oR[j, k, 1] * body[j, 13]
-            wj[k] += oR[j, k, 2] * body[j, 14]
+            wj[k] = oR[j, k, 0] * ax[j, 0] + oR[j, k, 1] * ax[j, 1]
+            wj[k] += oR[j, k, 2] * ax[j, 2]
             rj[k] = p_out[k] - op[j, k]
         _cross(wj, rj, c)
         for k in range(3):

@@ -33,6 +33,7 @@ Time comes from an injected :class:`~hardware.clock.Clock`: each ``read`` and
 
 from __future__ import annotations
 
+import itertools
 import math
 import operator
 from collections.abc import Sequence
@@ -340,14 +341,15 @@ _UNIT_AXES = {
 def _pack_chain(model: pin.Model) -> FloatArray:
     """The model's serial chain packed for the compiled dynamics
     (:func:`hardware._sim_kernels.forward_dynamics`): per joint its placement in the
-    parent, rotation axis, body inertia and armature, then gravity.
+    parent, rotation axis, body inertia and armature, each field for all joints in one
+    block (:data:`hardware._sim_kernels.CHAIN_R0` …), then gravity.
 
     Raises:
         ValueError: The model is not a chain of revolute joints, each on the previous.
     """
     n = model.nv
     stride = kernels.CHAIN_STRIDE
-    chain = np.zeros(n * stride + 3)
+    rows = np.zeros((n, stride))  # one joint a row; the chain holds them field by field
     for i in range(1, model.njoints):
         joint = model.joints[i]
         kind = joint.shortname()
@@ -362,7 +364,7 @@ def _pack_chain(model: pin.Model) -> FloatArray:
         placement = model.jointPlacements[i]
         inertia = model.inertias[i]
         I_c = inertia.inertia
-        row = chain[(i - 1) * stride : i * stride]
+        row = rows[i - 1]
         row[0:9] = placement.rotation.reshape(-1)
         row[9:12] = placement.translation
         row[12:15] = axis / np.linalg.norm(axis)
@@ -370,6 +372,17 @@ def _pack_chain(model: pin.Model) -> FloatArray:
         row[16:19] = inertia.lever
         row[19:25] = (I_c[0, 0], I_c[0, 1], I_c[1, 1], I_c[0, 2], I_c[1, 2], I_c[2, 2])
         row[25] = model.armature[i - 1]
+    chain = np.zeros(n * stride + 3)
+    starts = (
+        kernels.CHAIN_R0,
+        kernels.CHAIN_T0,
+        kernels.CHAIN_AXIS,
+        kernels.CHAIN_INERTIA,
+        kernels.CHAIN_ARMATURE,
+        stride,
+    )
+    for a, b in itertools.pairwise(starts):
+        chain[a * n : b * n] = rows[:, a:b].reshape(-1)
     chain[n * stride :] = model.gravity.linear
     return chain
 
@@ -398,7 +411,7 @@ _NOT_EE_SAMPLE = _SAMPLE_LINK != _EE_LINK
 #: than 1.5 m/s cannot close the rest before the next check.
 _LINK_CONTACT_GATE_M = 0.045
 #: Link contacts linearised per servo tick at most.
-_MAX_LINK_CONTACTS = 32
+_MAX_LINK_CONTACTS = kernels.DYN_MAX_LINK_CONTACTS
 #: A link pair this close (surface to surface) is linearised for contact [m]: more
 #: than a link moves in one servo period.
 _LINK_CONTACT_MARGIN_M = 0.015
@@ -475,17 +488,36 @@ class SimulatedArm:
         self._heat_c = np.where(_MX106, heat_c[0], heat_c[1])
         self._heat_r = np.where(_MX106, heat_r[0], heat_r[1])
         truth = self.true_arm
+        # What the physics steps read and write, in one packed array (see
+        # hardware._sim_kernels.D_*); the attributes below are views of it.
+        self._dyn = np.zeros(kernels.D_SIZE)
+        dyn = self._dyn_view
+        self._q, self._v = dyn(kernels.D_Q, NQ), dyn(kernels.D_V, NQ)
+        self._tau_ext, self._tau_links = dyn(kernels.D_TAU_EXT, NQ), dyn(kernels.D_TAU_LINKS, NQ)
+        self._tau_servo = dyn(kernels.D_TAU_SERVO, N_SERVOS)  # delivered per servo [N·m]
+        self._anchor, self._contact_state = dyn(kernels.D_ANCHOR, 3), dyn(kernels.D_CONTACT, 3)
+        self._contact_params = dyn(kernels.D_CONTACT_PARAMS, 8)
+        # The tool kinematics linearised at the wall (set by the broad phase near one).
+        self._lin_q0, self._lin_p0 = dyn(kernels.D_LIN_Q0, NQ), dyn(kernels.D_LIN_P0, 3)
+        self._lin_y, self._lin_n = dyn(kernels.D_LIN_Y, 3), dyn(kernels.D_LIN_N, 3)
+        self._lin_J = dyn(kernels.D_LIN_J, 3, NQ)
+        self._lc_q0 = dyn(kernels.D_LC_Q0, NQ)
+        self._lc_gap0 = dyn(kernels.D_LC_GAP0, _MAX_LINK_CONTACTS)
+        self._lc_jn = dyn(kernels.D_LC_JN, _MAX_LINK_CONTACTS, NQ)
+        self._link_contact_params = dyn(kernels.D_LINK_PARAMS, 2)
+        self._scalars = dyn(kernels.D_SCALARS, kernels.N_SCALARS)
+        self._servo_params = dyn(kernels.D_SERVO, kernels.N_SERVO_ROWS, N_SERVOS)
+        self._joint_params = dyn(kernels.D_JOINT, kernels.N_JOINT_ROWS, NQ)
+        self._static = dyn(kernels.D_STATIC, NQ)
+        self._static[:] = truth.static_nm
         self._coulomb = truth.coulomb_nm
-        self._static = truth.static_nm
         self._viscous = truth.viscous_nm_s_rad
         self._stribeck_extra = truth.static_nm - truth.coulomb_nm
         self._inv_stribeck = 1.0 / self.config.stribeck_rad_s
         self._stick_speed = self.config.stick_speed_rad_s
         has_friction = bool(truth.static_nm.any() or truth.viscous_nm_s_rad.any())
         cfg = self.config
-        self._servo_params = np.zeros((kernels.N_SERVO_ROWS, N_SERVOS))
         self._servo_params[7] = _SJ
-        self._joint_params = np.zeros((kernels.N_JOINT_ROWS, NQ))
         J = self._joint_params
         J[0], J[1], J[2], J[3], J[4], J[5] = (
             self._lo,
@@ -495,7 +527,6 @@ class SimulatedArm:
             self._viscous,
             self._stribeck_extra,
         )
-        self._scalars = np.zeros(kernels.N_SCALARS)
         self._scalars[2:] = (
             cfg.mx28_full_pwm_error_rad,
             self._inv_stribeck,
@@ -534,18 +565,11 @@ class SimulatedArm:
         self._hk[kernels.H_FULL_PWM] = cfg.mx28_full_pwm_error_rad
         self._wall_geometry()
         self._collision_pairs()
-        self._link_contact_params = np.array([cfg.link_stiffness_n_m, cfg.link_damping_n_s_m])
-        self._lc_jn = np.zeros((_MAX_LINK_CONTACTS, NQ))
-        self._lc_gap0 = np.zeros(_MAX_LINK_CONTACTS)
-        self._lc_q0 = np.zeros(NQ)
+        self._link_contact_params[:] = (cfg.link_stiffness_n_m, cfg.link_damping_n_s_m)
         self._lc_n = 0
-        self._tau_links = np.zeros(NQ)
-        # The tool kinematics linearised at the wall (set by the broad phase near one).
-        self._lin_q0, self._lin_p0 = np.zeros(NQ), np.zeros(3)
-        self._lin_J, self._lin_y, self._lin_n = np.zeros((3, NQ)), np.zeros(3), np.zeros(3)
         self._lin_offset = 0.0
         self._tau_sum = np.zeros(NQ)
-        self._contact_params = np.array(
+        self._contact_params[:] = np.array(
             [
                 cfg.wall_stiffness_n_m,
                 cfg.wall_damping_n_s_m,
@@ -569,16 +593,16 @@ class SimulatedArm:
         q = np.array(cfg.initial_q_rad if q_rad is None else q_rad, dtype=np.float64)
         if q.shape != (NQ,) or not np.all(np.isfinite(q)):
             raise ValueError(f"reset needs {NQ} finite joint angles")
-        self._q = q
-        self._v = np.zeros(NQ)
+        self._q[:] = q
+        self._v[:] = 0.0
         self._t = self._clock.now()
         self._step_count = 0
         self._torque_enabled = False
         self._magnet_on = False
         self._goal_servo = np.zeros(N_SERVOS)  # requested output torque per servo [N·m]
         self._q6_goal = float(q[5])  # J6 goal, true-angle frame [rad]
-        self._tau_servo = np.zeros(N_SERVOS)  # delivered output torque per servo [N·m]
-        self._tau_ext = np.zeros(NQ)
+        self._tau_servo[:] = 0.0
+        self._tau_ext[:] = 0.0
         t0 = cfg.ambient_c if cfg.initial_temperature_c is None else cfg.initial_temperature_c
         self._temp_c = np.full(N_SERVOS, t0)
         self._limit = np.ones(N_SERVOS)  # Torque Limit as a fraction of Max Torque
@@ -590,8 +614,8 @@ class SimulatedArm:
         self._supply_v = cfg.supply_voltage_v
         self._near_wall = False
         self._candidate_wall = -1
-        self._anchor = np.zeros(3)
-        self._contact_state = np.zeros(3)  # anchor valid, normal force [N], magnet pull [N]
+        self._anchor[:] = 0.0
+        self._contact_state[:] = 0.0  # anchor valid, normal force [N], magnet pull [N]
         self._collisions: dict[tuple[str, str], CollisionEvent] = {}
         self.collision_log: list[CollisionEvent] = []
         self._lc_n = 0
@@ -840,6 +864,10 @@ class SimulatedArm:
             if self._step_count % per_check == 0:
                 self._check_collisions()
 
+    def _dyn_view(self, start: int, *shape: int) -> FloatArray:
+        """A view of the packed state ``self._dyn`` from ``start``, of ``shape``."""
+        return self._dyn[start : start + math.prod(shape)].reshape(shape)
+
     def _refresh_servos(self) -> None:
         """Recompute what stays constant between physics steps (voltage-dependent stall
         torque and back-EMF, register caps, the goal) into the kernels' packed arrays."""
@@ -860,31 +888,11 @@ class SimulatedArm:
         kernels.run_steps(
             n_steps,
             self._dt,
-            self._q,
-            self._v,
-            self._chain,
             self._near_wall,
-            self._lin_q0,
-            self._lin_p0,
-            self._lin_J,
-            self._lin_y,
-            self._lin_n,
             self._lin_offset,
-            self._anchor,
-            self._contact_state,
-            self._contact_params,
-            self._tau_ext,
             self._lc_n,
-            self._lc_q0,
-            self._lc_jn,
-            self._lc_gap0,
-            self._link_contact_params,
-            self._tau_links,
-            self._servo_params,
-            self._joint_params,
-            self._scalars,
-            self._tau_servo,
-            self._static,
+            self._dyn,
+            self._chain,
         )
 
     def _physics_step(self) -> None:
@@ -1064,20 +1072,20 @@ class SimulatedArm:
             if i != self._candidate_wall:
                 self._contact_state[0] = 0.0  # a new wall: a new stick point
             self._candidate_wall = i
-            self._lin_q0 = self._q.copy()
-            self._lin_p0 = oM.translation.copy()
-            self._lin_J = np.array(
-                pin.getFrameJacobian(self.model, self._data, self._ee, pin.LOCAL_WORLD_ALIGNED)[:3]
-            )
-            self._lin_y = oM.rotation[:, 1].copy()
-            self._lin_n = self._w_n[i].copy()
+            self._lin_q0[:] = self._q
+            self._lin_p0[:] = oM.translation
+            self._lin_J[:] = pin.getFrameJacobian(
+                self.model, self._data, self._ee, pin.LOCAL_WORLD_ALIGNED
+            )[:3]
+            self._lin_y[:] = oM.rotation[:, 1]
+            self._lin_n[:] = self._w_n[i]
             self._lin_offset = float(self._w_offset[i])
             self._contact_params[7] = 1.0 if self._magnet_on else 0.0
-            self._tau_ext = np.zeros(NQ)
+            self._tau_ext[:] = 0.0
         else:
             self._candidate_wall = -1
             self._contact_state[:] = 0.0
-            self._tau_ext = np.zeros(NQ)
+            self._tau_ext[:] = 0.0
         self._near_wall = near
 
     @property
