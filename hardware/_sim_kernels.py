@@ -63,7 +63,9 @@ D_SCALARS = D_LINK_PARAMS + 2  # ``scalars`` of the module doc (8)
 D_SERVO = D_SCALARS + N_SCALARS  # ``servo`` (8 × 7)
 D_JOINT = D_SERVO + N_SERVO_ROWS * DYN_NS  # ``joint`` (8 × 6)
 D_STATIC = D_JOINT + N_JOINT_ROWS * DYN_NQ  # static friction per joint [N·m] (6)
-D_SIZE = D_STATIC + DYN_NQ
+D_SKIP_REPEATS = D_STATIC + DYN_NQ  # 1: skip a step that repeats a fixed point (see run_steps)
+D_REPEATS_SKIPPED = D_SKIP_REPEATS + 1  # how many steps were so skipped (a count)
+D_SIZE = D_REPEATS_SKIPPED + 1
 
 
 @njit(cache=True)
@@ -1000,9 +1002,18 @@ def run_steps(
 ) -> None:
     """``n_steps`` physics steps in one call (:func:`_run_steps`), on the packed state
     ``dyn`` (``D_*`` offsets), the tool near a wall (``near_wall``, its plane's offset
-    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised."""
+    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised.
+
+    Within one call nothing but the arm's state changes: a step is a function of the
+    joint angles and speeds and the tool's stick anchor and contact state alone, the
+    rest (servo goals and caps, the contact linearisations, the torque of a wall not
+    near) held since the last servo tick. So once a step leaves that state bit for bit
+    as it found it (an arm at rest, every joint stuck or stopped), each further step of
+    the call would compute the same again, and with ``dyn[D_SKIP_REPEATS]`` set they
+    are not computed: the result is the same to the last bit. ``dyn[D_REPEATS_SKIPPED]``
+    counts them."""
     nq, ns, nc = DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS
-    _run_steps(
+    done = _run_steps(
         n_steps,
         dt,
         dyn[D_Q : D_Q + nq],
@@ -1030,7 +1041,15 @@ def run_steps(
         dyn[D_SCALARS : D_SCALARS + N_SCALARS],
         dyn[D_TAU_SERVO : D_TAU_SERVO + ns],
         dyn[D_STATIC : D_STATIC + nq],
+        dyn[D_SKIP_REPEATS] > 0.5,
     )
+    dyn[D_REPEATS_SKIPPED] += n_steps - done
+
+
+@njit(cache=True)
+def _same_bits(x: float, y: float) -> bool:
+    """``x`` and ``y`` are the same float to the bit (a zero's sign too; NaN is never)."""
+    return x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
 
 
 @njit(cache=True)
@@ -1062,12 +1081,16 @@ def _run_steps(
     scalars: FloatArray,
     tau_servo: FloatArray,
     static: FloatArray,
-) -> None:
+    skip_repeats: bool,
+) -> int:
     """``n_steps`` physics steps in one call: per step the tool-wall and link contacts,
     :func:`prepare_step`, the forward dynamics and :func:`finish_step`, exactly the
     sequence of :meth:`hardware.sim.SimulatedArm._physics_step` (whose ``pin.aba`` and
-    ``pin.computeMinverse`` are :func:`forward_dynamics` here)."""
+    ``pin.computeMinverse`` are :func:`forward_dynamics` here). With ``skip_repeats``,
+    stops once a step left (q, v, anchor, contact state) unchanged to the bit (see
+    :func:`run_steps`). Returns how many steps it computed."""
     n = q.shape[0]
+    before = np.empty(2 * n + 6)
     tau = np.empty(n)
     tau_sum = np.empty(n)
     stuck = np.zeros(n, dtype=np.bool_)
@@ -1078,7 +1101,22 @@ def _run_steps(
     idx = np.empty(n, dtype=np.int64)
     work = np.empty((2 * n + 2, n))
     contact_work = np.empty(15)
-    for _ in range(n_steps):
+    for step in range(n_steps):
+        if skip_repeats:
+            if step > 0:
+                repeat = True
+                for i in range(n):
+                    repeat = repeat and _same_bits(q[i], before[i])
+                    repeat = repeat and _same_bits(v[i], before[n + i])
+                for k in range(3):
+                    repeat = repeat and _same_bits(anchor[k], before[2 * n + k])
+                    repeat = repeat and _same_bits(contact_state[k], before[2 * n + 3 + k])
+                if repeat:
+                    return step  # every further step would be this one again
+            for i in range(n):
+                before[i], before[n + i] = q[i], v[i]
+            for k in range(3):
+                before[2 * n + k], before[2 * n + 3 + k] = anchor[k], contact_state[k]
         if near_wall:
             _wall_contact(
                 q,
@@ -1106,6 +1144,7 @@ def _run_steps(
             q, v, tau, R0, t0, axis, inertia, armature, gravity, ws, a, Minv, n_stuck > 0
         )
         _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, work)
+    return n_steps
 
 
 @njit(cache=True)

@@ -510,6 +510,9 @@ class SimulatedArm:
         self._joint_params = dyn(kernels.D_JOINT, kernels.N_JOINT_ROWS, NQ)
         self._static = dyn(kernels.D_STATIC, NQ)
         self._static[:] = truth.static_nm
+        # A step that repeats a fixed point is not computed again (exact: see
+        # kernels.run_steps); False computes every step (for the test and the benchmark).
+        self._dyn[kernels.D_SKIP_REPEATS] = 1.0
         self._coulomb = truth.coulomb_nm
         self._viscous = truth.viscous_nm_s_rad
         self._stribeck_extra = truth.static_nm - truth.coulomb_nm

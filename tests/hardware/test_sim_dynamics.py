@@ -119,6 +119,46 @@ def test_batched_steps_match_the_step_by_step_path_in_a_latched_hold(tank: Tank)
     assert new.truth().latched
 
 
+@pytest.mark.parametrize("scene", ["latched_hold", "limp_fall"])
+def test_steps_repeating_a_fixed_point_are_skipped_to_the_same_bits(tank: Tank, scene: str) -> None:
+    """Held on the wall the arm comes to a state that a step leaves unchanged to the bit;
+    the rest of that servo period's steps are then not computed (each would be the same
+    step again). The run is, bit for bit, the run that computes every step (reads at 7 ms
+    split the servo periods): held, where the skipping happens, and lying on the rail,
+    where the arm keeps creeping by micro-radians (never to the bit the same)."""
+    held = scene == "latched_hold"
+    q = _facing_wall(tank, 0.012)[0] if held else np.zeros(6)
+    clock = LockstepClock()
+    config = SimConfig(seed=3, initial_q_rad=tuple(q))
+    skipping = SimulatedArm(clock, tank=tank, config=config)
+    every = SimulatedArm(clock, tank=tank, config=config)
+    every._dyn[kernels.D_SKIP_REPEATS] = 0.0
+    for sim in (skipping, every):
+        sim.open()
+        if held:
+            sim.enable_torque()
+            sim.set_magnet(True)
+    for k in range(400):
+        for sim in (skipping, every):
+            if held:
+                tau = sim.gravity_torque()[:5]
+                sim.write(JointCommand(torque_nm=tau, q6_goal_rad=float(q[5])))
+        clock.sleep_until((k + 1) * 0.007)
+        a, b = skipping.read(), every.read()
+        for x, y in zip(vars(a).values(), vars(b).values(), strict=True):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+        ta, tb = skipping.truth(), every.truth()
+        assert ta.q_rad.tobytes() == tb.q_rad.tobytes()
+        assert ta.dq_rad_s.tobytes() == tb.dq_rad_s.tobytes()
+        assert (ta.contact_force_n, ta.magnet_force_n) == (tb.contact_force_n, tb.magnet_force_n)
+    assert every._dyn[kernels.D_REPEATS_SKIPPED] == 0
+    if held:
+        assert skipping.truth().latched
+        assert skipping._dyn[kernels.D_REPEATS_SKIPPED] > 1000
+    else:
+        assert skipping.collisions  # on the rail
+
+
 def test_compiled_reading_quantises_as_numpy() -> None:
     """Round half to even like ``np.round``, clipped speed, on values at and near the
     half-count boundaries."""
