@@ -6,6 +6,9 @@ Measured in one run so ratios are comparable on a noisy machine, 20 s simulated 
   resting there (friction, stick-slip, link contact the whole time);
 * ``wall_hold``: the arm held on the inner hull by the magnet under gravity
   compensation and a 30 N push (tool contact every step, servo loop, thermal);
+  ``wall_hold_every_step_computed`` the same with the simulator's skipping of steps that
+  repeat a fixed point turned off (``repeats_skipped``: the fraction of physics steps
+  so skipped, the result the same to the bit; see hardware/_sim_kernels.run_steps);
 * ``approach``: a whole approach and latch under the improved controller at 100 Hz,
   the simulator's share of the time reported separately from the controller's;
 * ``mujoco``: the same true arm (the seed's perturbed masses, centres of mass,
@@ -35,6 +38,7 @@ from controller.impedance import gains_for
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
 from controller.target import wall_target
+from hardware import _sim_kernels as kernels
 from hardware.backend import JointCommand
 from hardware.clock import LockstepClock
 from hardware.sim import SimConfig, SimulatedArm
@@ -54,6 +58,11 @@ def _rates(run: Callable[[], None]) -> dict[str, float]:
     return {"real_time_factor": round(SIM_S / wall, 1), "cpu_time_factor": round(SIM_S / cpu, 1)}
 
 
+def _skipped(sim: SimulatedArm) -> float:
+    """The fraction of physics steps not computed because they repeated a fixed point."""
+    return round(float(sim._dyn[kernels.D_REPEATS_SKIPPED]) / max(sim._step_count, 1), 3)
+
+
 def limp_fall() -> dict[str, float]:
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=load_tank(), config=SimConfig(initial_q_rad=(0, 0, 0, 0, 0, 0)))
@@ -66,6 +75,7 @@ def limp_fall() -> dict[str, float]:
 
     out = _rates(run)
     assert sim.collisions, "the limp arm should lie on the rail"
+    out["repeats_skipped"] = _skipped(sim)
     return out
 
 
@@ -74,12 +84,13 @@ def facing_wall(tank: Tank, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
     return pose_facing_wall(tank, arm, WALL, WALL_U_M, WALL_V_M, HOLD_GAP_M)
 
 
-def wall_hold() -> dict[str, float]:
+def wall_hold(skip_repeats: bool = True) -> dict[str, float]:
     tank = load_tank()
     arm = ArmModel.load(T_world_base=tank.T_world_base())
     q, n = facing_wall(tank, arm)
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=tank, nominal=arm, config=SimConfig(initial_q_rad=tuple(q)))
+    sim._dyn[kernels.D_SKIP_REPEATS] = 1.0 if skip_repeats else 0.0
     sim.open()
     sim.enable_torque()
     sim.set_magnet(True)
@@ -95,6 +106,7 @@ def wall_hold() -> dict[str, float]:
 
     out = _rates(run)
     assert sim.truth().contact_wall == WALL, "the tool should be held on the wall"
+    out["repeats_skipped"] = _skipped(sim)
     return out
 
 
@@ -289,7 +301,12 @@ def approach() -> dict[str, float]:
 
 def main() -> None:
     limp_fall()  # compile the kernels outside the timing
-    results = {"limp_fall": limp_fall(), "wall_hold": wall_hold(), **approach()}
+    results = {
+        "limp_fall": limp_fall(),
+        "wall_hold": wall_hold(),
+        "wall_hold_every_step_computed": wall_hold(skip_repeats=False),
+        **approach(),
+    }
     mj = mujoco_runs()
     print(
         json.dumps(
@@ -310,6 +327,11 @@ def main() -> None:
                     ),
                     "wall_hold": round(
                         results["wall_hold"]["cpu_time_factor"]
+                        / mj["wall_hold"]["cpu_time_factor"],  # type: ignore[index]
+                        2,
+                    ),
+                    "wall_hold_every_step_computed": round(
+                        results["wall_hold_every_step_computed"]["cpu_time_factor"]
                         / mj["wall_hold"]["cpu_time_factor"],  # type: ignore[index]
                         2,
                     ),
