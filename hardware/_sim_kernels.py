@@ -806,8 +806,6 @@ def _mass_matrix(
         comp[i, 12] = izz + m * (c2 - cz * cz)
     fl = comp[n, 0:3]
     fw = comp[n, 3:6]
-    gl = comp[n, 6:9]
-    gw = comp[n, 9:12]
     hr = comp[n + 1, 0:3]
     Ir = comp[n + 1, 4:13].reshape((3, 3))
     RI = comp[n + 2, 4:13].reshape((3, 3))
@@ -821,19 +819,24 @@ def _mass_matrix(
         for r in range(3):
             fw[r] = Io[r, 0] * a[0] + Io[r, 1] * a[1] + Io[r, 2] * a[2]
         M[i, i] = a[0] * fw[0] + a[1] * fw[1] + a[2] * fw[2] + armature[i]
+        # The force (f, n) carried down the chain in scalars (registers, not memory).
+        f0, f1, f2, n0, n1, n2 = fl[0], fl[1], fl[2], fw[0], fw[1], fw[2]
         j = i
         while j > 0:
             # (f, n) to the parent's frame: (R f, R n + t × R f)
-            Rj = R[j]
-            for r in range(3):
-                gl[r] = Rj[r, 0] * fl[0] + Rj[r, 1] * fl[1] + Rj[r, 2] * fl[2]
-                gw[r] = Rj[r, 0] * fw[0] + Rj[r, 1] * fw[1] + Rj[r, 2] * fw[2]
-            _cross(t0[j], gl, fw)
-            for r in range(3):
-                fl[r] = gl[r]
-                fw[r] += gw[r]
+            g0 = R[j, 0, 0] * f0 + R[j, 0, 1] * f1 + R[j, 0, 2] * f2
+            g1 = R[j, 1, 0] * f0 + R[j, 1, 1] * f1 + R[j, 1, 2] * f2
+            g2 = R[j, 2, 0] * f0 + R[j, 2, 1] * f1 + R[j, 2, 2] * f2
+            w0 = R[j, 0, 0] * n0 + R[j, 0, 1] * n1 + R[j, 0, 2] * n2
+            w1 = R[j, 1, 0] * n0 + R[j, 1, 1] * n1 + R[j, 1, 2] * n2
+            w2 = R[j, 2, 0] * n0 + R[j, 2, 1] * n1 + R[j, 2, 2] * n2
+            tx, ty, tz = t0[j, 0], t0[j, 1], t0[j, 2]
+            n0 = (ty * g2 - tz * g1) + w0
+            n1 = (tz * g0 - tx * g2) + w1
+            n2 = (tx * g1 - ty * g0) + w2
+            f0, f1, f2 = g0, g1, g2
             j -= 1
-            M[i, j] = M[j, i] = axis[j, 0] * fw[0] + axis[j, 1] * fw[1] + axis[j, 2] * fw[2]
+            M[i, j] = M[j, i] = axis[j, 0] * n0 + axis[j, 1] * n1 + axis[j, 2] * n2
         if i > 0:
             # The composite body in the parent's frame and about its origin.
             Ri = R[i]
@@ -960,13 +963,32 @@ def _forward_dynamics(
         a_out[i] = tau[i] - a_out[i]
     _cholesky_solve(L, a_out, a_out)
     if want_minv:
-        # Columns of M⁻¹: solve for each unit vector (M's scratch rows as the vectors).
-        for j in range(n):
-            for i in range(n):
-                M[j, i] = 1.0 if i == j else 0.0
-            _cholesky_solve(L, M[j], M[j])
-            for i in range(n):
-                Minv_out[i, j] = M[j, i]
+        _cholesky_inverse(L, Minv_out, M[0])  # M's first row as scratch
+
+
+@njit(cache=True)
+def _cholesky_inverse(L: FloatArray, Minv_out: FloatArray, x: FloatArray) -> None:
+    """``M⁻¹`` from ``M``'s Cholesky factor ``L``: column ``j`` is
+    :func:`_cholesky_solve` of the unit vector ``e_j``, to the bit. The forward pass
+    starts at row ``j``: above it ``x`` is exactly +0 (and so are the products with it
+    that the full solve subtracts, from +0 or 1: nothing changes), at it ``1 / L_jj``."""
+    n = L.shape[0]
+    for j in range(n):
+        for i in range(j):
+            x[i] = 0.0
+        x[j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            acc = 0.0
+            for k in range(j, i):
+                acc -= L[i, k] * x[k]
+            x[i] = acc / L[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = x[i]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * x[k]
+            x[i] = acc / L[i, i]
+        for i in range(n):
+            Minv_out[i, j] = x[i]
 
 
 #: Floats per joint in the packed chain: R0 (9), t0 (3), axis (3), inertia (10), armature (1).
