@@ -37,6 +37,36 @@ N_JOINT_ROWS = 8
 N_SCALARS = 8
 _J6_SERVO = 6
 
+# The simulator's state and parameters that the physics steps read and write, packed in
+# one float array (``hardware.sim.SimulatedArm`` holds views of it) so that a call of
+# :func:`run_steps` passes one array, not twenty: where each part starts (6 joints,
+# 7 servos, at most ``DYN_MAX_LINK_CONTACTS`` link contacts).
+DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS = 6, 7, 32
+D_Q = 0  # joint angles [rad] (6)
+D_V = D_Q + DYN_NQ  # joint speeds [rad/s] (6)
+D_TAU_EXT = D_V + DYN_NQ  # tool-wall contact and magnet torque [N·m] (6)
+D_TAU_LINKS = D_TAU_EXT + DYN_NQ  # link contact torque [N·m] (6)
+D_TAU_SERVO = D_TAU_LINKS + DYN_NQ  # delivered torque per servo [N·m] (7)
+D_ANCHOR = D_TAU_SERVO + DYN_NS  # the tangential spring's stick point [m] (3)
+D_CONTACT = D_ANCHOR + 3  # anchor valid, normal force [N], magnet pull [N] (3)
+D_CONTACT_PARAMS = D_CONTACT + 3  # :func:`wall_contact`'s params (8)
+D_LIN_Q0 = D_CONTACT_PARAMS + 8  # the tool linearised at the wall: at q0 (6),
+D_LIN_P0 = D_LIN_Q0 + DYN_NQ  # tool point [m] (3),
+D_LIN_Y = D_LIN_P0 + 3  # tool y axis (3),
+D_LIN_N = D_LIN_Y + 3  # wall normal (3),
+D_LIN_J = D_LIN_N + 3  # linear Jacobian rows (3 × 6)
+D_LC_Q0 = D_LIN_J + 3 * DYN_NQ  # link contacts linearised at q0 (6),
+D_LC_GAP0 = D_LC_Q0 + DYN_NQ  # clearances [m] (32),
+D_LC_JN = D_LC_GAP0 + DYN_MAX_LINK_CONTACTS  # normal rows (32 × 6)
+D_LINK_PARAMS = D_LC_JN + DYN_MAX_LINK_CONTACTS * DYN_NQ  # link stiffness, damping (2)
+D_SCALARS = D_LINK_PARAMS + 2  # ``scalars`` of the module doc (8)
+D_SERVO = D_SCALARS + N_SCALARS  # ``servo`` (8 × 7)
+D_JOINT = D_SERVO + N_SERVO_ROWS * DYN_NS  # ``joint`` (8 × 6)
+D_STATIC = D_JOINT + N_JOINT_ROWS * DYN_NQ  # static friction per joint [N·m] (6)
+D_SKIP_REPEATS = D_STATIC + DYN_NQ  # 1: skip a step that repeats a fixed point (see run_steps)
+D_REPEATS_SKIPPED = D_SKIP_REPEATS + 1  # how many steps were so skipped (a count)
+D_SIZE = D_REPEATS_SKIPPED + 1
+
 
 @njit(cache=True)
 def prepare_step(
@@ -145,15 +175,34 @@ def finish_step(
     static level against its holding torque, and the rest is solved again.
     """
     n = q.shape[0]
+    idx = np.empty(n, dtype=np.int64)
+    _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, np.empty((2 * n + 2, n)))
+
+
+@njit(cache=True)
+def _finish_step(
+    q: FloatArray,
+    v: FloatArray,
+    a: FloatArray,
+    Minv: FloatArray,
+    stuck: BoolArray,
+    static: FloatArray,
+    n_stuck: int,
+    dt: float,
+    idx: npt.NDArray[np.int64],
+    work: FloatArray,
+) -> None:
+    """:func:`finish_step` with its scratch space passed in (``idx``: n; ``work``:
+    ``(2 n + 2) × n``)."""
+    n = q.shape[0]
     if n_stuck > 0:
         for i in range(n):
             for j in range(i):
                 Minv[i, j] = Minv[j, i]
-        idx = np.empty(n, dtype=np.int64)
-        A = np.empty((n, n))
-        L = np.empty((n, n))
-        rhs = np.empty(n)
-        lam = np.empty(n)
+        A = work[0:n]
+        L = work[n : 2 * n]
+        rhs = work[2 * n]
+        lam = work[2 * n + 1]
         for _ in range(n):
             m = 0
             for i in range(n):
@@ -223,14 +272,40 @@ def wall_contact(
     ``contact`` (in/out): 0 anchor valid (0/1), 1 normal force [N], 2 magnet pull [N].
     ``anchor`` (in/out): stick point of the tangential spring on the wall [m].
     """
-    p = np.empty(3)
+    _wall_contact(
+        q, v, q0, p0, J, y_tool, n, offset, anchor, contact, params, tau_out, np.empty(15)
+    )
+
+
+@njit(cache=True)
+def _wall_contact(
+    q: FloatArray,
+    v: FloatArray,
+    q0: FloatArray,
+    p0: FloatArray,
+    J: FloatArray,
+    y_tool: FloatArray,
+    n: FloatArray,
+    offset: float,
+    anchor: FloatArray,
+    contact: FloatArray,
+    params: FloatArray,
+    tau_out: FloatArray,
+    work: FloatArray,
+) -> None:
+    """:func:`wall_contact` with its scratch space (15 floats) passed in."""
+    p = work[0:3]
+    f = work[3:6]
+    vel = work[6:9]
+    slip = work[9:12]
+    f_t = work[12:15]
     for k in range(3):
         acc = p0[k]
         for j in range(q.shape[0]):
             acc += J[k, j] * (q[j] - q0[j])
         p[k] = acc
     gap = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] - offset
-    f = np.zeros(3)
+    f[:] = 0.0
     contact[1] = 0.0
     contact[2] = 0.0
     if not (gap < 0.0 or (params[7] > 0.5 and gap < params[6])):
@@ -246,7 +321,7 @@ def wall_contact(
             f[k] -= pull * n[k]
         contact[2] = pull
     if gap < 0.0:
-        vel = np.zeros(3)
+        vel[:] = 0.0
         for k in range(3):
             for j in range(v.shape[0]):
                 vel[k] += J[k, j] * v[j]
@@ -256,11 +331,9 @@ def wall_contact(
             for k in range(3):
                 anchor[k] = p[k] - gap * n[k]
             contact[0] = 1.0
-        slip = np.empty(3)
         for k in range(3):
             slip[k] = p[k] - anchor[k]
         s_n = slip[0] * n[0] + slip[1] * n[1] + slip[2] * n[2]
-        f_t = np.empty(3)
         for k in range(3):
             f_t[k] = -params[3] * (slip[k] - s_n * n[k])
         norm_t = math.sqrt(f_t[0] ** 2 + f_t[1] ** 2 + f_t[2] ** 2)
@@ -336,6 +409,37 @@ def pack_servo(
 
 
 @njit(cache=True)
+def servo_goals(
+    torque_nm: FloatArray,
+    master_share: float,
+    unit_nm: FloatArray,
+    quantize: bool,
+    magnitude_max: float,
+    servo_joint: npt.NDArray[np.int64],
+    goal_out: FloatArray,
+) -> None:
+    """The output torque each servo is asked for [N·m], as its Goal Torque register holds
+    it: joint torques (J1..J5) split per servo as
+    :meth:`hardware.backend.JointCommand.servo_torques_nm` (servo 1, the J2 master,
+    ``master_share`` of joint 2's; servo 2, the slave, the rest), in register units
+    (rounded half to even if ``quantize``), clipped to ±``magnitude_max``; 0 for J6 (the
+    position servo, the last)."""
+    n = goal_out.shape[0]
+    for s in range(n - 1):
+        t = torque_nm[servo_joint[s]]
+        if s == 1:
+            t *= master_share
+        elif s == 2:
+            t *= 1.0 - master_share
+        units = t / unit_nm[s]
+        if quantize:
+            units = np.rint(units)
+        units = min(max(units, -magnitude_max), magnitude_max)
+        goal_out[s] = units * unit_nm[s]
+    goal_out[n - 1] = 0.0 * unit_nm[n - 1]
+
+
+@njit(cache=True)
 def servo_tick(
     servo: FloatArray,
     const: FloatArray,
@@ -399,11 +503,6 @@ def servo_tick(
 
 
 @njit(cache=True)
-def _dot3(x: FloatArray, y: FloatArray) -> float:
-    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
-
-
-@njit(cache=True)
 def segment_distances(
     p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatArray, out: FloatArray
 ) -> None:
@@ -430,22 +529,24 @@ def segment_closest(
     """:func:`segment_distances` with the closest points' parameters: the closest point
     on ``P`` is ``p0 + s (p1 − p0)``, on ``Q`` ``q0 + t (q1 − q0)``."""
     for i in range(out.shape[0]):
-        d1 = p1[i] - p0[i]
-        d2 = q1[i] - q0[i]
-        r = p0[i] - q0[i]
-        a = _dot3(d1, d1)
-        e = _dot3(d2, d2)
-        f = _dot3(d2, r)
+        # The segments' directions d1, d2 and r = p0 − q0 as scalars (as arrays they were
+        # three heap allocations a pair).
+        d10, d11, d12 = p1[i, 0] - p0[i, 0], p1[i, 1] - p0[i, 1], p1[i, 2] - p0[i, 2]
+        d20, d21, d22 = q1[i, 0] - q0[i, 0], q1[i, 1] - q0[i, 1], q1[i, 2] - q0[i, 2]
+        r0, r1, r2 = p0[i, 0] - q0[i, 0], p0[i, 1] - q0[i, 1], p0[i, 2] - q0[i, 2]
+        a = d10 * d10 + d11 * d11 + d12 * d12
+        e = d20 * d20 + d21 * d21 + d22 * d22
+        f = d20 * r0 + d21 * r1 + d22 * r2
         if a <= 1e-24 and e <= 1e-24:
             s, t = 0.0, 0.0
         elif a <= 1e-24:
             s, t = 0.0, min(max(f / e, 0.0), 1.0)
         else:
-            c = _dot3(d1, r)
+            c = d10 * r0 + d11 * r1 + d12 * r2
             if e <= 1e-24:
                 t, s = 0.0, min(max(-c / a, 0.0), 1.0)
             else:
-                b = _dot3(d1, d2)
+                b = d10 * d20 + d11 * d21 + d12 * d22
                 denom = a * e - b * b
                 s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-14 * a * e else 0.0
                 t = (b * s + f) / e
@@ -453,9 +554,9 @@ def segment_closest(
                     t, s = 0.0, min(max(-c / a, 0.0), 1.0)
                 elif t > 1.0:
                     t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
-        dx = r[0] + s * d1[0] - t * d2[0]
-        dy = r[1] + s * d1[1] - t * d2[1]
-        dz = r[2] + s * d1[2] - t * d2[2]
+        dx = r0 + s * d10 - t * d20
+        dy = r1 + s * d11 - t * d21
+        dz = r2 + s * d12 - t * d22
         out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
         s_out[i] = s
         t_out[i] = t
@@ -526,15 +627,15 @@ def joint_transforms(
         x, y, z = axis[i, 0], axis[i, 1], axis[i, 2]
         c, s = math.cos(q[i]), math.sin(q[i])
         C = 1.0 - c
-        Rj = np.empty((3, 3))
-        Rj[0, 0], Rj[0, 1], Rj[0, 2] = c + x * x * C, x * y * C - z * s, x * z * C + y * s
-        Rj[1, 0], Rj[1, 1], Rj[1, 2] = y * x * C + z * s, c + y * y * C, y * z * C - x * s
-        Rj[2, 0], Rj[2, 1], Rj[2, 2] = z * x * C - y * s, z * y * C + x * s, c + z * z * C
+        # exp(axis q) as scalars (a 3 × 3 temporary per joint was a heap allocation).
+        j00, j01, j02 = c + x * x * C, x * y * C - z * s, x * z * C + y * s
+        j10, j11, j12 = y * x * C + z * s, c + y * y * C, y * z * C - x * s
+        j20, j21, j22 = z * x * C - y * s, z * y * C + x * s, c + z * z * C
         for r in range(3):
-            for k in range(3):
-                R_out[i, r, k] = (
-                    R0[i, r, 0] * Rj[0, k] + R0[i, r, 1] * Rj[1, k] + R0[i, r, 2] * Rj[2, k]
-                )
+            a0, a1, a2 = R0[i, r, 0], R0[i, r, 1], R0[i, r, 2]
+            R_out[i, r, 0] = a0 * j00 + a1 * j10 + a2 * j20
+            R_out[i, r, 1] = a0 * j01 + a1 * j11 + a2 * j21
+            R_out[i, r, 2] = a0 * j02 + a1 * j12 + a2 * j22
 
 
 @njit(cache=True)
@@ -550,7 +651,7 @@ def bias_torque(
 ) -> None:
     """``C(q, v) v + g(q)`` (pinocchio's ``nonLinearEffects``) by the recursive
     Newton–Euler algorithm, with ``R`` from :func:`joint_transforms` at ``q``."""
-    _bias_torque(q, v, R, t0, axis, inertia, gravity, out, np.empty((6 * q.shape[0] + 12, 3)))
+    _bias_torque(q, v, R, t0, axis, inertia, gravity, out, np.empty((6 * q.shape[0] + 13, 3)))
 
 
 @njit(cache=True)
@@ -565,7 +666,7 @@ def _bias_torque(
     out: FloatArray,
     work: FloatArray,
 ) -> None:
-    """:func:`bias_torque` with its scratch space (``6 n + 12`` rows of 3) passed in."""
+    """:func:`bias_torque` with its scratch space (``6 n + 13`` rows of 3) passed in."""
     n = q.shape[0]
     vl = work[0:n]
     vw = work[n : 2 * n]
@@ -577,6 +678,7 @@ def _bias_torque(
     pvl, pvw, pal, paw = work[6 * n + 2], work[6 * n + 3], work[6 * n + 4], work[6 * n + 5]
     h, kk, ha = work[6 * n + 6], work[6 * n + 7], work[6 * n + 8]
     Ic = work[6 * n + 9 : 6 * n + 12]
+    s = work[6 * n + 12]
     pvl[:] = 0.0
     pvw[:] = 0.0
     paw[:] = 0.0
@@ -598,7 +700,8 @@ def _bias_torque(
             al[i, k] = Ri[0, k] * tmp2[0] + Ri[1, k] * tmp2[1] + Ri[2, k] * tmp2[2]
             aw[i, k] = Ri[0, k] * paw[0] + Ri[1, k] * paw[1] + Ri[2, k] * paw[2]
         # + v_i × S qd
-        s = axis[i] * qd
+        for k in range(3):
+            s[k] = axis[i, k] * qd
         _cross(vl[i], s, tmp)
         _cross(vw[i], s, tmp2)
         for k in range(3):
@@ -662,7 +765,7 @@ def mass_matrix(
     """The joint-space mass matrix (both triangles, armature on the diagonal) by the
     composite-rigid-body algorithm, with ``R`` from :func:`joint_transforms`."""
     n = axis.shape[0]
-    _mass_matrix(R, t0, axis, inertia, armature, M, np.empty((n, 13)))
+    _mass_matrix(R, t0, axis, inertia, armature, M, np.empty((n + 3, 13)))
 
 
 @njit(cache=True)
@@ -677,7 +780,8 @@ def _mass_matrix(
 ) -> None:
     """:func:`mass_matrix` with its scratch space passed in: per joint the composite
     body's mass, first moment ``h = m c`` and rotational inertia about the joint origin
-    (``n × 13``), kept in 3-vector form rather than as 6 × 6 spatial matrices."""
+    (rows ``0 … n − 1`` of ``comp``, ``(n + 3) × 13``), kept in 3-vector form rather than
+    as 6 × 6 spatial matrices; the last three rows are the recursion's temporaries."""
     n = axis.shape[0]
     for i in range(n):
         m = inertia[i, 0]
@@ -700,13 +804,11 @@ def _mass_matrix(
         comp[i, 8] = iyy + m * (c2 - cy * cy)
         comp[i, 9] = comp[i, 11] = iyz - m * cy * cz
         comp[i, 12] = izz + m * (c2 - cz * cz)
-    fl = np.empty(3)
-    fw = np.empty(3)
-    gl = np.empty(3)
-    gw = np.empty(3)
-    Ir = np.empty((3, 3))
-    RI = np.empty((3, 3))
-    hr = np.empty(3)
+    fl = comp[n, 0:3]
+    fw = comp[n, 3:6]
+    hr = comp[n + 1, 0:3]
+    Ir = comp[n + 1, 4:13].reshape((3, 3))
+    RI = comp[n + 2, 4:13].reshape((3, 3))
     for i in range(n - 1, -1, -1):
         m = comp[i, 0]
         h = comp[i, 1:4]
@@ -717,19 +819,24 @@ def _mass_matrix(
         for r in range(3):
             fw[r] = Io[r, 0] * a[0] + Io[r, 1] * a[1] + Io[r, 2] * a[2]
         M[i, i] = a[0] * fw[0] + a[1] * fw[1] + a[2] * fw[2] + armature[i]
+        # The force (f, n) carried down the chain in scalars (registers, not memory).
+        f0, f1, f2, n0, n1, n2 = fl[0], fl[1], fl[2], fw[0], fw[1], fw[2]
         j = i
         while j > 0:
             # (f, n) to the parent's frame: (R f, R n + t × R f)
-            Rj = R[j]
-            for r in range(3):
-                gl[r] = Rj[r, 0] * fl[0] + Rj[r, 1] * fl[1] + Rj[r, 2] * fl[2]
-                gw[r] = Rj[r, 0] * fw[0] + Rj[r, 1] * fw[1] + Rj[r, 2] * fw[2]
-            _cross(t0[j], gl, fw)
-            for r in range(3):
-                fl[r] = gl[r]
-                fw[r] += gw[r]
+            g0 = R[j, 0, 0] * f0 + R[j, 0, 1] * f1 + R[j, 0, 2] * f2
+            g1 = R[j, 1, 0] * f0 + R[j, 1, 1] * f1 + R[j, 1, 2] * f2
+            g2 = R[j, 2, 0] * f0 + R[j, 2, 1] * f1 + R[j, 2, 2] * f2
+            w0 = R[j, 0, 0] * n0 + R[j, 0, 1] * n1 + R[j, 0, 2] * n2
+            w1 = R[j, 1, 0] * n0 + R[j, 1, 1] * n1 + R[j, 1, 2] * n2
+            w2 = R[j, 2, 0] * n0 + R[j, 2, 1] * n1 + R[j, 2, 2] * n2
+            tx, ty, tz = t0[j, 0], t0[j, 1], t0[j, 2]
+            n0 = (ty * g2 - tz * g1) + w0
+            n1 = (tz * g0 - tx * g2) + w1
+            n2 = (tx * g1 - ty * g0) + w2
+            f0, f1, f2 = g0, g1, g2
             j -= 1
-            M[i, j] = M[j, i] = axis[j, 0] * fw[0] + axis[j, 1] * fw[1] + axis[j, 2] * fw[2]
+            M[i, j] = M[j, i] = axis[j, 0] * n0 + axis[j, 1] * n1 + axis[j, 2] * n2
         if i > 0:
             # The composite body in the parent's frame and about its origin.
             Ri = R[i]
@@ -823,8 +930,8 @@ def _Workspace(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, 
     """Scratch space of :func:`_forward_dynamics`: (R, RNEA rows, CRBA bodies, M, L)."""
     return (
         np.empty((n, 3, 3)),
-        np.empty((6 * n + 12, 3)),
-        np.empty((n, 13)),
+        np.empty((6 * n + 13, 3)),
+        np.empty((n + 3, 13)),
         np.empty((n, n)),
         np.empty((n, n)),
     )
@@ -856,36 +963,119 @@ def _forward_dynamics(
         a_out[i] = tau[i] - a_out[i]
     _cholesky_solve(L, a_out, a_out)
     if want_minv:
-        # Columns of M⁻¹: solve for each unit vector (M's scratch rows as the vectors).
-        for j in range(n):
-            for i in range(n):
-                M[j, i] = 1.0 if i == j else 0.0
-            _cholesky_solve(L, M[j], M[j])
-            for i in range(n):
-                Minv_out[i, j] = M[j, i]
+        _cholesky_inverse(L, Minv_out, M[0])  # M's first row as scratch
+
+
+@njit(cache=True)
+def _cholesky_inverse(L: FloatArray, Minv_out: FloatArray, x: FloatArray) -> None:
+    """``M⁻¹`` from ``M``'s Cholesky factor ``L``: column ``j`` is
+    :func:`_cholesky_solve` of the unit vector ``e_j``, to the bit. The forward pass
+    starts at row ``j``: above it ``x`` is exactly +0 (and so are the products with it
+    that the full solve subtracts, from +0 or 1: nothing changes), at it ``1 / L_jj``."""
+    n = L.shape[0]
+    for j in range(n):
+        for i in range(j):
+            x[i] = 0.0
+        x[j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            acc = 0.0
+            for k in range(j, i):
+                acc -= L[i, k] * x[k]
+            x[i] = acc / L[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = x[i]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * x[k]
+            x[i] = acc / L[i, i]
+        for i in range(n):
+            Minv_out[i, j] = x[i]
 
 
 #: Floats per joint in the packed chain: R0 (9), t0 (3), axis (3), inertia (10), armature (1).
 CHAIN_STRIDE = 26
+#: Where each field of the packed chain starts, in floats per joint (field-major: all
+#: joints' R0, then all t0, …, so that each field is one contiguous block, viewed in place).
+CHAIN_R0, CHAIN_T0, CHAIN_AXIS, CHAIN_INERTIA, CHAIN_ARMATURE = 0, 9, 12, 15, 25
 
 
 @njit(cache=True)
 def unpack_chain(
     chain: FloatArray, n: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Views of the packed chain: (R0, t0, axis, inertia, armature, gravity)."""
-    body = chain[: n * CHAIN_STRIDE].reshape((n, CHAIN_STRIDE))
-    R0 = np.ascontiguousarray(body[:, 0:9]).reshape((n, 3, 3))
-    t0 = np.ascontiguousarray(body[:, 9:12])
-    axis = np.ascontiguousarray(body[:, 12:15])
-    inertia = np.ascontiguousarray(body[:, 15:25])
-    armature = np.ascontiguousarray(body[:, 25])
-    gravity = chain[n * CHAIN_STRIDE : n * CHAIN_STRIDE + 3]
+    """Views of the packed chain (no copies): (R0, t0, axis, inertia, armature, gravity)."""
+    R0 = chain[CHAIN_R0 * n : CHAIN_T0 * n].reshape((n, 3, 3))
+    t0 = chain[CHAIN_T0 * n : CHAIN_AXIS * n].reshape((n, 3))
+    axis = chain[CHAIN_AXIS * n : CHAIN_INERTIA * n].reshape((n, 3))
+    inertia = chain[CHAIN_INERTIA * n : CHAIN_ARMATURE * n].reshape((n, 10))
+    armature = chain[CHAIN_ARMATURE * n : CHAIN_STRIDE * n]
+    gravity = chain[CHAIN_STRIDE * n : CHAIN_STRIDE * n + 3]
     return R0, t0, axis, inertia, armature, gravity
 
 
 @njit(cache=True)
 def run_steps(
+    n_steps: int,
+    dt: float,
+    near_wall: bool,
+    lin_offset: float,
+    lc_n: int,
+    dyn: FloatArray,
+    chain: FloatArray,
+) -> None:
+    """``n_steps`` physics steps in one call (:func:`_run_steps`), on the packed state
+    ``dyn`` (``D_*`` offsets), the tool near a wall (``near_wall``, its plane's offset
+    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised.
+
+    Within one call nothing but the arm's state changes: a step is a function of the
+    joint angles and speeds and the tool's stick anchor and contact state alone, the
+    rest (servo goals and caps, the contact linearisations, the torque of a wall not
+    near) held since the last servo tick. So once a step leaves that state bit for bit
+    as it found it (an arm at rest, every joint stuck or stopped), each further step of
+    the call would compute the same again, and with ``dyn[D_SKIP_REPEATS]`` set they
+    are not computed: the result is the same to the last bit. ``dyn[D_REPEATS_SKIPPED]``
+    counts them."""
+    nq, ns, nc = DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS
+    done = _run_steps(
+        n_steps,
+        dt,
+        dyn[D_Q : D_Q + nq],
+        dyn[D_V : D_V + nq],
+        chain,
+        near_wall,
+        dyn[D_LIN_Q0 : D_LIN_Q0 + nq],
+        dyn[D_LIN_P0 : D_LIN_P0 + 3],
+        dyn[D_LIN_J : D_LIN_J + 3 * nq].reshape((3, nq)),
+        dyn[D_LIN_Y : D_LIN_Y + 3],
+        dyn[D_LIN_N : D_LIN_N + 3],
+        lin_offset,
+        dyn[D_ANCHOR : D_ANCHOR + 3],
+        dyn[D_CONTACT : D_CONTACT + 3],
+        dyn[D_CONTACT_PARAMS : D_CONTACT_PARAMS + 8],
+        dyn[D_TAU_EXT : D_TAU_EXT + nq],
+        lc_n,
+        dyn[D_LC_Q0 : D_LC_Q0 + nq],
+        dyn[D_LC_JN : D_LC_JN + nc * nq].reshape((nc, nq)),
+        dyn[D_LC_GAP0 : D_LC_GAP0 + nc],
+        dyn[D_LINK_PARAMS : D_LINK_PARAMS + 2],
+        dyn[D_TAU_LINKS : D_TAU_LINKS + nq],
+        dyn[D_SERVO : D_SERVO + N_SERVO_ROWS * ns].reshape((N_SERVO_ROWS, ns)),
+        dyn[D_JOINT : D_JOINT + N_JOINT_ROWS * nq].reshape((N_JOINT_ROWS, nq)),
+        dyn[D_SCALARS : D_SCALARS + N_SCALARS],
+        dyn[D_TAU_SERVO : D_TAU_SERVO + ns],
+        dyn[D_STATIC : D_STATIC + nq],
+        dyn[D_SKIP_REPEATS] > 0.5,
+    )
+    dyn[D_REPEATS_SKIPPED] += n_steps - done
+
+
+@njit(cache=True)
+def _same_bits(x: float, y: float) -> bool:
+    """``x`` and ``y`` are the same float to the bit (a zero's sign too; NaN is never)."""
+    return x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
+
+
+@njit(cache=True)
+def _run_steps(
     n_steps: int,
     dt: float,
     q: FloatArray,
@@ -913,12 +1103,16 @@ def run_steps(
     scalars: FloatArray,
     tau_servo: FloatArray,
     static: FloatArray,
-) -> None:
+    skip_repeats: bool,
+) -> int:
     """``n_steps`` physics steps in one call: per step the tool-wall and link contacts,
     :func:`prepare_step`, the forward dynamics and :func:`finish_step`, exactly the
     sequence of :meth:`hardware.sim.SimulatedArm._physics_step` (whose ``pin.aba`` and
-    ``pin.computeMinverse`` are :func:`forward_dynamics` here)."""
+    ``pin.computeMinverse`` are :func:`forward_dynamics` here). With ``skip_repeats``,
+    stops once a step left (q, v, anchor, contact state) unchanged to the bit (see
+    :func:`run_steps`). Returns how many steps it computed."""
     n = q.shape[0]
+    before = np.empty(2 * n + 6)
     tau = np.empty(n)
     tau_sum = np.empty(n)
     stuck = np.zeros(n, dtype=np.bool_)
@@ -926,9 +1120,27 @@ def run_steps(
     Minv = np.zeros((n, n))
     R0, t0, axis, inertia, armature, gravity = unpack_chain(chain, n)
     ws = _Workspace(n)
-    for _ in range(n_steps):
+    idx = np.empty(n, dtype=np.int64)
+    work = np.empty((2 * n + 2, n))
+    contact_work = np.empty(15)
+    for step in range(n_steps):
+        if skip_repeats:
+            if step > 0:
+                repeat = True
+                for i in range(n):
+                    repeat = repeat and _same_bits(q[i], before[i])
+                    repeat = repeat and _same_bits(v[i], before[n + i])
+                for k in range(3):
+                    repeat = repeat and _same_bits(anchor[k], before[2 * n + k])
+                    repeat = repeat and _same_bits(contact_state[k], before[2 * n + 3 + k])
+                if repeat:
+                    return step  # every further step would be this one again
+            for i in range(n):
+                before[i], before[n + i] = q[i], v[i]
+            for k in range(3):
+                before[2 * n + k], before[2 * n + 3 + k] = anchor[k], contact_state[k]
         if near_wall:
-            wall_contact(
+            _wall_contact(
                 q,
                 v,
                 lin_q0,
@@ -941,6 +1153,7 @@ def run_steps(
                 contact_state,
                 contact_params,
                 tau_ext,
+                contact_work,
             )
         total = tau_ext
         if lc_n:
@@ -952,7 +1165,8 @@ def run_steps(
         _forward_dynamics(
             q, v, tau, R0, t0, axis, inertia, armature, gravity, ws, a, Minv, n_stuck > 0
         )
-        finish_step(q, v, a, Minv, stuck, static, n_stuck, dt)
+        _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, work)
+    return n_steps
 
 
 @njit(cache=True)
@@ -1032,16 +1246,48 @@ def _normal_row(
     rigidly with ``joint`` (1-based, pinocchio's numbering): column ``j ≤ joint`` is
     ``n · (ω_j × (p − o_j))`` with ``ω_j`` the joint's world axis."""
     n = oR.shape[0]
-    body = chain[: n * CHAIN_STRIDE].reshape((n, CHAIN_STRIDE))
-    w = np.empty(3)
-    r = np.empty(3)
-    c = np.empty(3)
+    ax = chain[CHAIN_AXIS * n : CHAIN_INERTIA * n].reshape((n, 3))
     for j in range(joint):
-        for k in range(3):
-            w[k] = oR[j, k, 0] * body[j, 12] + oR[j, k, 1] * body[j, 13] + oR[j, k, 2] * body[j, 14]
-            r[k] = point[k] - op[j, k]
-        _cross(w, r, c)
-        row[j] += sign * (c[0] * normal[0] + c[1] * normal[1] + c[2] * normal[2])
+        a0, a1, a2 = ax[j, 0], ax[j, 1], ax[j, 2]
+        w0 = oR[j, 0, 0] * a0 + oR[j, 0, 1] * a1 + oR[j, 0, 2] * a2
+        w1 = oR[j, 1, 0] * a0 + oR[j, 1, 1] * a1 + oR[j, 1, 2] * a2
+        w2 = oR[j, 2, 0] * a0 + oR[j, 2, 1] * a1 + oR[j, 2, 2] * a2
+        r0, r1, r2 = point[0] - op[j, 0], point[1] - op[j, 1], point[2] - op[j, 2]
+        c0 = w1 * r2 - w2 * r1
+        c1 = w2 * r0 - w0 * r2
+        c2 = w0 * r1 - w1 * r0
+        row[j] += sign * (c0 * normal[0] + c1 * normal[1] + c2 * normal[2])
+
+
+@njit(cache=True)
+def _pair_segments(
+    a: FloatArray,
+    b: FloatArray,
+    op: FloatArray,
+    pair_link: npt.NDArray[np.int64],
+    pair_q0: FloatArray,
+    pair_q1: FloatArray,
+    pair_turret: BoolArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The two segments of each capsule pair at the present pose, as (p0, p1, q0, q1):
+    the link's axis (``a[k]``, ``b[k]`` of :func:`link_segments`, ``k = pair_link[i]``)
+    and the obstacle's, its own (``pair_q0``, ``pair_q1``) or, for a turret pair, the
+    turret's axis J1→J2 (``op[0]``, ``op[1]`` of :func:`forward_kinematics`)."""
+    n_pairs = pair_link.shape[0]
+    p0 = np.empty((n_pairs, 3))
+    p1 = np.empty((n_pairs, 3))
+    q0 = pair_q0.copy()
+    q1 = pair_q1.copy()
+    for i in range(n_pairs):
+        k = pair_link[i]
+        for r in range(3):
+            p0[i, r] = a[k, r]
+            p1[i, r] = b[k, r]
+        if pair_turret[i]:
+            for r in range(3):
+                q0[i, r] = op[0, r]
+                q1[i, r] = op[1, r]
+    return p0, p1, q0, q1
 
 
 @njit(cache=True)
@@ -1095,19 +1341,7 @@ def link_broad_phase(
     m = 0
     # Capsule obstacles (rail, posts, pipes) and the turret: exact closest points.
     if n_pairs:
-        p0 = np.empty((n_pairs, 3))
-        p1 = np.empty((n_pairs, 3))
-        q0 = pair_q0.copy()
-        q1 = pair_q1.copy()
-        for i in range(n_pairs):
-            k = pair_link[i]
-            for r in range(3):
-                p0[i, r] = a[k, r]
-                p1[i, r] = b[k, r]
-            if pair_turret[i]:
-                for r in range(3):
-                    q0[i, r] = op[0, r]
-                    q1[i, r] = op[1, r]
+        p0, p1, q0, q1 = _pair_segments(a, b, op, pair_link, pair_q0, pair_q1, pair_turret)
         dist = np.empty(n_pairs)
         sp = np.empty(n_pairs)
         tq = np.empty(n_pairs)
@@ -1172,11 +1406,11 @@ def link_broad_phase(
                 c_gap[m] = d - r_pts[idx]
                 c_turret[m] = False
                 m += 1
+    rel = np.empty(3)
+    g = np.empty(3)
     for idx in range(n_pts):
         if idx // n_samples == 0 and idx % n_samples == 0:
             continue  # the shoulder sits on the body by design
-        rel = np.empty(3)
-        g = np.empty(3)
         outside_sq = 0.0
         gmax = -np.inf
         for r in range(3):
@@ -1244,13 +1478,17 @@ def collision_depths(
     pair_depth: FloatArray,
     wall_depth: FloatArray,
     body_depth: FloatArray,
+    hit_index: npt.NDArray[np.int64],
+    hit_depth: FloatArray,
 ) -> tuple[float, int]:
     """:meth:`hardware.sim.SimulatedArm._check_collisions` compiled: the penetration
     depth of each capsule pair (``pair_depth``), of each link in each wall's rectangle
     (``wall_depth``, links × walls) and in the robot body (``body_depth``) [m]; −inf
     where there is none. Returns the clearance of the nearest pair [m] (walls taken as
     whole planes, the tool's samples left out of the walls', the shoulder's first
-    sample out of the body's) and how many depths were found."""
+    sample out of the body's) and how many depths were found: their flat indices into
+    (pairs, links × walls, links), in that order, in ``hit_index`` and the depths in
+    ``hit_depth``."""
     nq = q.shape[0]
     oR = np.empty((nq, 3, 3))
     op = np.empty((nq, 3))
@@ -1262,19 +1500,7 @@ def collision_depths(
     hits = 0
     n_pairs = pair_link.shape[0]
     if n_pairs:
-        p0 = np.empty((n_pairs, 3))
-        p1 = np.empty((n_pairs, 3))
-        q0 = pair_q0.copy()
-        q1 = pair_q1.copy()
-        for i in range(n_pairs):
-            k = pair_link[i]
-            for r in range(3):
-                p0[i, r] = a[k, r]
-                p1[i, r] = b[k, r]
-            if pair_turret[i]:
-                for r in range(3):
-                    q0[i, r] = op[0, r]
-                    q1[i, r] = op[1, r]
+        p0, p1, q0, q1 = _pair_segments(a, b, op, pair_link, pair_q0, pair_q1, pair_turret)
         dist = np.empty(n_pairs)
         segment_distances(p0, p1, q0, q1, dist)
         for i in range(n_pairs):
@@ -1320,7 +1546,26 @@ def collision_depths(
         if outside < rk and not (k == 0 and idx % n_samples == 0):
             body_depth[k] = max(body_depth[k], rk - outside)
             hits += 1
-    return nearest, hits
+    if hits == 0:
+        return nearest, 0
+    m = 0
+    for i in range(n_pairs):
+        if pair_depth[i] > -np.inf:
+            hit_index[m] = i
+            hit_depth[m] = pair_depth[i]
+            m += 1
+    for k in range(n_links):
+        for w in range(n_walls):
+            if wall_depth[k, w] > -np.inf:
+                hit_index[m] = n_pairs + k * n_walls + w
+                hit_depth[m] = wall_depth[k, w]
+                m += 1
+    for k in range(n_links):
+        if body_depth[k] > -np.inf:
+            hit_index[m] = n_pairs + n_links * n_walls + k
+            hit_depth[m] = body_depth[k]
+            m += 1
+    return nearest, m
 
 
 @njit(cache=True)
@@ -1378,14 +1623,14 @@ def tool_broad_phase(
             best, best_d = w, d
     if best < 0 or not best_d < near_m:
         return -1
-    body = chain[: nq * CHAIN_STRIDE].reshape((nq, CHAIN_STRIDE))
+    ax = chain[CHAIN_AXIS * nq : CHAIN_INERTIA * nq].reshape((nq, 3))
     wj = np.empty(3)
     rj = np.empty(3)
     c = np.empty(3)
     for j in range(nq):
         for k in range(3):
-            wj[k] = oR[j, k, 0] * body[j, 12] + oR[j, k, 1] * body[j, 13]
-            wj[k] += oR[j, k, 2] * body[j, 14]
+            wj[k] = oR[j, k, 0] * ax[j, 0] + oR[j, k, 1] * ax[j, 1]
+            wj[k] += oR[j, k, 2] * ax[j, 2]
             rj[k] = p_out[k] - op[j, k]
         _cross(wj, rj, c)
         for k in range(3):
@@ -1394,6 +1639,11 @@ def tool_broad_phase(
         y_out[r] = oR[last, r, 0] * ee_R[0, 1] + oR[last, r, 1] * ee_R[1, 1]
         y_out[r] += oR[last, r, 2] * ee_R[2, 1]
     return best
+
+
+#: Layout of :func:`quantised_reading`'s output: encoder angle (6), speed (6), Present
+#: Load (7), temperature (7), Torque Limit (7).
+READ_Q, READ_DQ, READ_LOAD, READ_TEMP, READ_LIMIT, READ_SIZE = 0, 6, 12, 19, 26, 33
 
 
 @njit(cache=True)
@@ -1408,11 +1658,16 @@ def quantised_reading(
     rad_per_count: float,
     rad_s_per_unit: float,
     magnitude_max: float,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """What the servos report, quantised as theirs (round half to even, as ``np.round``):
-    (encoder angle [rad], speed [rad/s], Present Load, temperature [°C], Torque Limit)."""
-    q_rad = np.rint(q / rad_per_count + offset_counts) * rad_per_count
-    speed = np.minimum(np.maximum(np.rint(v / rad_s_per_unit), -magnitude_max), magnitude_max)
-    load = np.rint(tau_servo / goal_max * 1000.0) / 1000.0
-    torque_limit = np.rint(limit * magnitude_max) / magnitude_max
-    return q_rad, speed * rad_s_per_unit, load, np.rint(temp_c), torque_limit
+    out: FloatArray,
+) -> None:
+    """What the servos report, quantised as theirs (round half to even, as ``np.round``),
+    into ``out`` (``READ_*`` offsets): encoder angle [rad], speed [rad/s], Present Load,
+    temperature [°C], Torque Limit."""
+    for i in range(q.shape[0]):
+        out[READ_Q + i] = np.rint(q[i] / rad_per_count + offset_counts[i]) * rad_per_count
+        speed = min(max(np.rint(v[i] / rad_s_per_unit), -magnitude_max), magnitude_max)
+        out[READ_DQ + i] = speed * rad_s_per_unit
+    for s in range(tau_servo.shape[0]):
+        out[READ_LOAD + s] = np.rint(tau_servo[s] / goal_max[s] * 1000.0) / 1000.0
+        out[READ_TEMP + s] = np.rint(temp_c[s])
+        out[READ_LIMIT + s] = np.rint(limit[s] * magnitude_max) / magnitude_max

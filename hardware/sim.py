@@ -33,6 +33,7 @@ Time comes from an injected :class:`~hardware.clock.Clock`: each ``read`` and
 
 from __future__ import annotations
 
+import itertools
 import math
 import operator
 from collections.abc import Sequence
@@ -340,14 +341,15 @@ _UNIT_AXES = {
 def _pack_chain(model: pin.Model) -> FloatArray:
     """The model's serial chain packed for the compiled dynamics
     (:func:`hardware._sim_kernels.forward_dynamics`): per joint its placement in the
-    parent, rotation axis, body inertia and armature, then gravity.
+    parent, rotation axis, body inertia and armature, each field for all joints in one
+    block (:data:`hardware._sim_kernels.CHAIN_R0` …), then gravity.
 
     Raises:
         ValueError: The model is not a chain of revolute joints, each on the previous.
     """
     n = model.nv
     stride = kernels.CHAIN_STRIDE
-    chain = np.zeros(n * stride + 3)
+    rows = np.zeros((n, stride))  # one joint a row; the chain holds them field by field
     for i in range(1, model.njoints):
         joint = model.joints[i]
         kind = joint.shortname()
@@ -362,7 +364,7 @@ def _pack_chain(model: pin.Model) -> FloatArray:
         placement = model.jointPlacements[i]
         inertia = model.inertias[i]
         I_c = inertia.inertia
-        row = chain[(i - 1) * stride : i * stride]
+        row = rows[i - 1]
         row[0:9] = placement.rotation.reshape(-1)
         row[9:12] = placement.translation
         row[12:15] = axis / np.linalg.norm(axis)
@@ -370,6 +372,17 @@ def _pack_chain(model: pin.Model) -> FloatArray:
         row[16:19] = inertia.lever
         row[19:25] = (I_c[0, 0], I_c[0, 1], I_c[1, 1], I_c[0, 2], I_c[1, 2], I_c[2, 2])
         row[25] = model.armature[i - 1]
+    chain = np.zeros(n * stride + 3)
+    starts = (
+        kernels.CHAIN_R0,
+        kernels.CHAIN_T0,
+        kernels.CHAIN_AXIS,
+        kernels.CHAIN_INERTIA,
+        kernels.CHAIN_ARMATURE,
+        stride,
+    )
+    for a, b in itertools.pairwise(starts):
+        chain[a * n : b * n] = rows[:, a:b].reshape(-1)
     chain[n * stride :] = model.gravity.linear
     return chain
 
@@ -398,7 +411,7 @@ _NOT_EE_SAMPLE = _SAMPLE_LINK != _EE_LINK
 #: than 1.5 m/s cannot close the rest before the next check.
 _LINK_CONTACT_GATE_M = 0.045
 #: Link contacts linearised per servo tick at most.
-_MAX_LINK_CONTACTS = 32
+_MAX_LINK_CONTACTS = kernels.DYN_MAX_LINK_CONTACTS
 #: A link pair this close (surface to surface) is linearised for contact [m]: more
 #: than a link moves in one servo period.
 _LINK_CONTACT_MARGIN_M = 0.015
@@ -439,6 +452,7 @@ class SimulatedArm:
             else (tank.carriage.position_m if carriage_m is None else float(carriage_m))
         )
         self.true_arm = _draw_true_arm(self.config)
+        self._offset6 = float(self.true_arm.encoder_offset_counts[5])
         self.model = _build_true_model(nominal, self.config, self.true_arm)
         self._data = self.model.createData()
         self._chain = _pack_chain(self.model)
@@ -459,6 +473,7 @@ class SimulatedArm:
         self._ee_R = np.array(ee_frame.placement.rotation, dtype=np.float64)
         self._lo = np.asarray(self.model.lowerPositionLimit, dtype=np.float64).copy()
         self._hi = np.asarray(self.model.upperPositionLimit, dtype=np.float64).copy()
+        self._lo6, self._hi6 = float(self._lo[5]), float(self._hi[5])
         specs = [s.spec for s in SERVOS]
         self._stall12 = np.array([s.stall_torque_nm for s in specs])
         self._wnl12 = np.array([s.no_load_speed_rad_s for s in specs])
@@ -473,17 +488,39 @@ class SimulatedArm:
         self._heat_c = np.where(_MX106, heat_c[0], heat_c[1])
         self._heat_r = np.where(_MX106, heat_r[0], heat_r[1])
         truth = self.true_arm
+        # What the physics steps read and write, in one packed array (see
+        # hardware._sim_kernels.D_*); the attributes below are views of it.
+        self._dyn = np.zeros(kernels.D_SIZE)
+        dyn = self._dyn_view
+        self._q, self._v = dyn(kernels.D_Q, NQ), dyn(kernels.D_V, NQ)
+        self._tau_ext, self._tau_links = dyn(kernels.D_TAU_EXT, NQ), dyn(kernels.D_TAU_LINKS, NQ)
+        self._tau_servo = dyn(kernels.D_TAU_SERVO, N_SERVOS)  # delivered per servo [N·m]
+        self._anchor, self._contact_state = dyn(kernels.D_ANCHOR, 3), dyn(kernels.D_CONTACT, 3)
+        self._contact_params = dyn(kernels.D_CONTACT_PARAMS, 8)
+        # The tool kinematics linearised at the wall (set by the broad phase near one).
+        self._lin_q0, self._lin_p0 = dyn(kernels.D_LIN_Q0, NQ), dyn(kernels.D_LIN_P0, 3)
+        self._lin_y, self._lin_n = dyn(kernels.D_LIN_Y, 3), dyn(kernels.D_LIN_N, 3)
+        self._lin_J = dyn(kernels.D_LIN_J, 3, NQ)
+        self._lc_q0 = dyn(kernels.D_LC_Q0, NQ)
+        self._lc_gap0 = dyn(kernels.D_LC_GAP0, _MAX_LINK_CONTACTS)
+        self._lc_jn = dyn(kernels.D_LC_JN, _MAX_LINK_CONTACTS, NQ)
+        self._link_contact_params = dyn(kernels.D_LINK_PARAMS, 2)
+        self._scalars = dyn(kernels.D_SCALARS, kernels.N_SCALARS)
+        self._servo_params = dyn(kernels.D_SERVO, kernels.N_SERVO_ROWS, N_SERVOS)
+        self._joint_params = dyn(kernels.D_JOINT, kernels.N_JOINT_ROWS, NQ)
+        self._static = dyn(kernels.D_STATIC, NQ)
+        self._static[:] = truth.static_nm
+        # A step that repeats a fixed point is not computed again (exact: see
+        # kernels.run_steps); False computes every step (for the test and the benchmark).
+        self._dyn[kernels.D_SKIP_REPEATS] = 1.0
         self._coulomb = truth.coulomb_nm
-        self._static = truth.static_nm
         self._viscous = truth.viscous_nm_s_rad
         self._stribeck_extra = truth.static_nm - truth.coulomb_nm
         self._inv_stribeck = 1.0 / self.config.stribeck_rad_s
         self._stick_speed = self.config.stick_speed_rad_s
         has_friction = bool(truth.static_nm.any() or truth.viscous_nm_s_rad.any())
         cfg = self.config
-        self._servo_params = np.zeros((kernels.N_SERVO_ROWS, N_SERVOS))
         self._servo_params[7] = _SJ
-        self._joint_params = np.zeros((kernels.N_JOINT_ROWS, NQ))
         J = self._joint_params
         J[0], J[1], J[2], J[3], J[4], J[5] = (
             self._lo,
@@ -493,7 +530,6 @@ class SimulatedArm:
             self._viscous,
             self._stribeck_extra,
         )
-        self._scalars = np.zeros(kernels.N_SCALARS)
         self._scalars[2:] = (
             cfg.mx28_full_pwm_error_rad,
             self._inv_stribeck,
@@ -532,18 +568,11 @@ class SimulatedArm:
         self._hk[kernels.H_FULL_PWM] = cfg.mx28_full_pwm_error_rad
         self._wall_geometry()
         self._collision_pairs()
-        self._link_contact_params = np.array([cfg.link_stiffness_n_m, cfg.link_damping_n_s_m])
-        self._lc_jn = np.zeros((_MAX_LINK_CONTACTS, NQ))
-        self._lc_gap0 = np.zeros(_MAX_LINK_CONTACTS)
-        self._lc_q0 = np.zeros(NQ)
+        self._link_contact_params[:] = (cfg.link_stiffness_n_m, cfg.link_damping_n_s_m)
         self._lc_n = 0
-        self._tau_links = np.zeros(NQ)
-        # The tool kinematics linearised at the wall (set by the broad phase near one).
-        self._lin_q0, self._lin_p0 = np.zeros(NQ), np.zeros(3)
-        self._lin_J, self._lin_y, self._lin_n = np.zeros((3, NQ)), np.zeros(3), np.zeros(3)
         self._lin_offset = 0.0
         self._tau_sum = np.zeros(NQ)
-        self._contact_params = np.array(
+        self._contact_params[:] = np.array(
             [
                 cfg.wall_stiffness_n_m,
                 cfg.wall_damping_n_s_m,
@@ -567,27 +596,29 @@ class SimulatedArm:
         q = np.array(cfg.initial_q_rad if q_rad is None else q_rad, dtype=np.float64)
         if q.shape != (NQ,) or not np.all(np.isfinite(q)):
             raise ValueError(f"reset needs {NQ} finite joint angles")
-        self._q = q
-        self._v = np.zeros(NQ)
+        self._q[:] = q
+        self._v[:] = 0.0
         self._t = self._clock.now()
         self._step_count = 0
         self._torque_enabled = False
         self._magnet_on = False
         self._goal_servo = np.zeros(N_SERVOS)  # requested output torque per servo [N·m]
         self._q6_goal = float(q[5])  # J6 goal, true-angle frame [rad]
-        self._tau_servo = np.zeros(N_SERVOS)  # delivered output torque per servo [N·m]
-        self._tau_ext = np.zeros(NQ)
+        self._tau_servo[:] = 0.0
+        self._tau_ext[:] = 0.0
         t0 = cfg.ambient_c if cfg.initial_temperature_c is None else cfg.initial_temperature_c
         self._temp_c = np.full(N_SERVOS, t0)
         self._limit = np.ones(N_SERVOS)  # Torque Limit as a fraction of Max Torque
         self._errors = np.zeros(N_SERVOS, dtype=np.int64)
         self._sat_time_s = np.zeros(N_SERVOS)
         self._voltage_v = cfg.supply_voltage_v
+        self._read_volts = math.nan
+        self._read_voltage = _frozen_copy(np.full(N_SERVOS, math.nan))
         self._supply_v = cfg.supply_voltage_v
         self._near_wall = False
         self._candidate_wall = -1
-        self._anchor = np.zeros(3)
-        self._contact_state = np.zeros(3)  # anchor valid, normal force [N], magnet pull [N]
+        self._anchor[:] = 0.0
+        self._contact_state[:] = 0.0  # anchor valid, normal force [N], magnet pull [N]
         self._collisions: dict[tuple[str, str], CollisionEvent] = {}
         self.collision_log: list[CollisionEvent] = []
         self._lc_n = 0
@@ -642,7 +673,8 @@ class SimulatedArm:
     def read(self) -> JointReading:
         self._require_open()
         self.advance_to(self._clock.now())
-        q_rad, dq_rad_s, load, temperature_c, torque_limit = kernels.quantised_reading(
+        out = np.empty(kernels.READ_SIZE)  # fresh each read: the reading's arrays view it
+        kernels.quantised_reading(
             self._q,
             self._v,
             self.true_arm.encoder_offset_counts,
@@ -653,16 +685,22 @@ class SimulatedArm:
             RAD_PER_COUNT,
             RAD_S_PER_SPEED_UNIT,
             float(MAGNITUDE_MAX),
+            out,
         )
-        return JointReading(
+        out.flags.writeable = False  # and so are its views
+        volts = round(self._voltage_v, 1)
+        if volts != self._read_volts:  # a frozen array is shared until the voltage moves
+            self._read_volts = volts
+            self._read_voltage = _frozen_copy(np.full(N_SERVOS, volts))
+        return _fresh_reading(
             t_s=self._t,
-            q_rad=q_rad,
-            dq_rad_s=dq_rad_s,
-            load=load,
-            temperature_c=temperature_c,
-            voltage_v=np.full(N_SERVOS, round(self._voltage_v, 1)),
-            errors=self._errors,  # JointReading keeps a frozen copy
-            torque_limit=torque_limit,
+            q_rad=out[kernels.READ_Q : kernels.READ_DQ],
+            dq_rad_s=out[kernels.READ_DQ : kernels.READ_LOAD],
+            load=out[kernels.READ_LOAD : kernels.READ_TEMP],
+            temperature_c=out[kernels.READ_TEMP : kernels.READ_LIMIT],
+            voltage_v=self._read_voltage,
+            errors=_frozen_copy(self._errors.copy()),
+            torque_limit=out[kernels.READ_LIMIT : kernels.READ_SIZE],
             torque_enabled=self._torque_enabled,
             magnet_on=self._magnet_on,
         )
@@ -672,26 +710,30 @@ class SimulatedArm:
         if not self._torque_enabled:
             raise BackendStateError("torque is disabled; call enable_torque() before write()")
         self.advance_to(self._clock.now())
-        per_servo = command.servo_torques_nm()
-        units = per_servo / self._unit_nm
-        if self.config.torque_quantization:
-            units = np.round(units)
-        units = np.clip(units, -MAGNITUDE_MAX, MAGNITUDE_MAX)
-        units[_J6] = 0.0
-        self._goal_servo = units * self._unit_nm
-        offset6 = float(self.true_arm.encoder_offset_counts[5])
-        goal_counts = round(
-            float(np.clip(command.q6_goal_rad, self._lo[5], self._hi[5])) / RAD_PER_COUNT
+        kernels.servo_goals(
+            command.torque_nm,
+            command.joint2_master_share,
+            self._unit_nm,
+            self.config.torque_quantization,
+            float(MAGNITUDE_MAX),
+            _SJ,
+            self._goal_servo,
         )
         # The servo drives its encoder reading to the goal; the truth is offset from it.
-        self._q6_goal = (goal_counts - offset6) * RAD_PER_COUNT
+        goal_counts = round(min(max(command.q6_goal_rad, self._lo6), self._hi6) / RAD_PER_COUNT)
+        self._q6_goal = (goal_counts - self._offset6) * RAD_PER_COUNT
         self._refresh_servos()
         sent = _S[:N_TORQUE_JOINTS] @ self._goal_servo
-        return JointCommand(
+        sent.flags.writeable = False
+        # What was sent, from a command already checked: valid by construction (the
+        # checked constructor's copies cost as much as the rest of write()).
+        reply = object.__new__(JointCommand)
+        reply.__dict__.update(
             torque_nm=sent,
             q6_goal_rad=goal_counts * RAD_PER_COUNT,
             joint2_master_share=command.joint2_master_share,
         )
+        return reply
 
     def set_magnet(self, on: bool) -> None:
         self._require_open()
@@ -825,6 +867,10 @@ class SimulatedArm:
             if self._step_count % per_check == 0:
                 self._check_collisions()
 
+    def _dyn_view(self, start: int, *shape: int) -> FloatArray:
+        """A view of the packed state ``self._dyn`` from ``start``, of ``shape``."""
+        return self._dyn[start : start + math.prod(shape)].reshape(shape)
+
     def _refresh_servos(self) -> None:
         """Recompute what stays constant between physics steps (voltage-dependent stall
         torque and back-EMF, register caps, the goal) into the kernels' packed arrays."""
@@ -845,31 +891,11 @@ class SimulatedArm:
         kernels.run_steps(
             n_steps,
             self._dt,
-            self._q,
-            self._v,
-            self._chain,
             self._near_wall,
-            self._lin_q0,
-            self._lin_p0,
-            self._lin_J,
-            self._lin_y,
-            self._lin_n,
             self._lin_offset,
-            self._anchor,
-            self._contact_state,
-            self._contact_params,
-            self._tau_ext,
             self._lc_n,
-            self._lc_q0,
-            self._lc_jn,
-            self._lc_gap0,
-            self._link_contact_params,
-            self._tau_links,
-            self._servo_params,
-            self._joint_params,
-            self._scalars,
-            self._tau_servo,
-            self._static,
+            self._dyn,
+            self._chain,
         )
 
     def _physics_step(self) -> None:
@@ -1049,20 +1075,20 @@ class SimulatedArm:
             if i != self._candidate_wall:
                 self._contact_state[0] = 0.0  # a new wall: a new stick point
             self._candidate_wall = i
-            self._lin_q0 = self._q.copy()
-            self._lin_p0 = oM.translation.copy()
-            self._lin_J = np.array(
-                pin.getFrameJacobian(self.model, self._data, self._ee, pin.LOCAL_WORLD_ALIGNED)[:3]
-            )
-            self._lin_y = oM.rotation[:, 1].copy()
-            self._lin_n = self._w_n[i].copy()
+            self._lin_q0[:] = self._q
+            self._lin_p0[:] = oM.translation
+            self._lin_J[:] = pin.getFrameJacobian(
+                self.model, self._data, self._ee, pin.LOCAL_WORLD_ALIGNED
+            )[:3]
+            self._lin_y[:] = oM.rotation[:, 1]
+            self._lin_n[:] = self._w_n[i]
             self._lin_offset = float(self._w_offset[i])
             self._contact_params[7] = 1.0 if self._magnet_on else 0.0
-            self._tau_ext = np.zeros(NQ)
+            self._tau_ext[:] = 0.0
         else:
             self._candidate_wall = -1
             self._contact_state[:] = 0.0
-            self._tau_ext = np.zeros(NQ)
+            self._tau_ext[:] = 0.0
         self._near_wall = near
 
     @property
@@ -1119,6 +1145,14 @@ class SimulatedArm:
         self._pair_depth = np.zeros(len(labels))
         self._wall_depth = np.zeros((len(names), len(self._wall_names)))
         self._body_depth = np.zeros(len(names))
+        # The compiled check's hits by flat index: pairs, links × walls, links (the body).
+        self._hit_labels = (
+            list(labels)
+            + [(name, wall) for name in names for wall in self._wall_names]
+            + [(name, "robot_body") for name in names]
+        )
+        self._hit_index = np.zeros(len(self._hit_labels), dtype=np.int64)
+        self._hit_depth = np.zeros(len(self._hit_labels))
         self._pair_turret_set = frozenset(int(i) for i in self._pair_turret)
         self._link_names = names
         self._link_radius = np.array([link[1] for link in _LINKS])
@@ -1317,18 +1351,20 @@ class SimulatedArm:
             self._pair_depth,
             self._wall_depth,
             self._body_depth,
+            self._hit_index,
+            self._hit_depth,
         )
         # Clearance of the nearest pair, for gating the contact linearisation.
         self._nearest_m = nearest
         if not hits and not self._collisions:
             return
-        found: dict[tuple[str, str], float] = {}
-        for k in np.flatnonzero(self._pair_depth > -math.inf):
-            found[self._pair_labels[k]] = float(self._pair_depth[k])
-        for k, w in zip(*np.nonzero(self._wall_depth > -math.inf), strict=True):
-            found[(self._link_names[k], self._wall_names[w])] = float(self._wall_depth[k, w])
-        for k in np.flatnonzero(self._body_depth > -math.inf):
-            found[(self._link_names[k], "robot_body")] = float(self._body_depth[k])
+        labels = self._hit_labels
+        found = {
+            labels[k]: depth
+            for k, depth in zip(
+                self._hit_index[:hits].tolist(), self._hit_depth[:hits].tolist(), strict=True
+            )
+        }
         self._record_collisions(found)
 
     def _check_collisions_reference(self) -> None:
@@ -1384,7 +1420,8 @@ class SimulatedArm:
             if event is None:
                 event = CollisionEvent(t_s=self._t, link=link, obstacle=obstacle, depth_m=depth)
                 self.collision_log.append(event)
-            else:  # the same contact, its depth now (not dataclasses.replace: 4× slower)
+            elif event.depth_m != depth:  # the same contact, its depth now (not
+                # dataclasses.replace: 4× slower); at rest the depth stays and so does the event
                 event = CollisionEvent(t_s=event.t_s, link=link, obstacle=obstacle, depth_m=depth)
             current[(link, obstacle)] = event
         self._collisions = current
@@ -1452,3 +1489,19 @@ def _fault_value(name: str, value: object, bounds: tuple[float, float], unit: st
     if not (math.isfinite(v) and lo <= v <= hi):
         raise ValueError(f"{name} must be finite, in [{lo:g}, {hi:g}] {unit} (got {v!r})")
     return v
+
+
+def _frozen_copy(a: npt.NDArray[np.generic]) -> npt.NDArray[np.generic]:
+    """``a`` (an array nobody else holds) made read-only, as :class:`JointReading` keeps it."""
+    a.flags.writeable = False
+    return a
+
+
+def _fresh_reading(**fields: object) -> JointReading:
+    """A :class:`JointReading` from arrays :meth:`SimulatedArm.read` has just made, of the
+    right shapes and dtypes and read-only: what ``JointReading.__post_init__`` checks and
+    copies is true by construction here, and its seven copies and checks were a fifth of a
+    simulated servo period (tests/hardware/test_sim.py checks the two agree)."""
+    reading = object.__new__(JointReading)
+    reading.__dict__.update(fields)
+    return reading

@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 
-from controller.avoidance import Obstacles, clearances
-from controller.ik import solve_tool_pose
 from controller.model import ArmModel
 from controller.tank import Tank, load_tank
-from hardware.backend import JointCommand
+from hardware.backend import JointCommand, JointReading
 from hardware.clock import LockstepClock
 from hardware.errors import BackendStateError
 from hardware.servos import MX_106, RAD_PER_COUNT, RAD_S_PER_SPEED_UNIT, ServoError
 from hardware.sim import SimConfig, SimulatedArm
+from hardware.sim_poses import pose_facing_wall
 
 # A pose with J6's axis vertical (pitches J2 + J3 + J5 sum to zero): J6 carries no gravity.
 Q_SIDE = (0.2, 0.4, -0.6, 0.0, 0.2, 0.3)
@@ -241,6 +240,34 @@ def test_overheat_cannot_be_cleared_while_hot() -> None:
     assert sim.read().torque_limit[3] == 0.0
 
 
+def test_a_reading_holds_what_the_checked_constructor_would() -> None:
+    """``read()`` builds its JointReading without ``__post_init__``'s checks and copies:
+    the same values, shapes and dtypes, read-only, and each reading its own arrays
+    (the next read or a fault changes nothing in the one already taken)."""
+    sim, clock = make(SimConfig(initial_q_rad=Q_SIDE))
+    clock.sleep_until(0.05)
+    r = sim.read()
+    names = [f.name for f in fields(JointReading)]
+    checked = JointReading(**{name: getattr(r, name) for name in names})
+    for name in names:
+        got, want = getattr(r, name), getattr(checked, name)
+        if isinstance(want, np.ndarray):
+            assert (got.shape, got.dtype, got.flags.writeable) == (want.shape, want.dtype, False)
+            np.testing.assert_array_equal(got, want)
+            with pytest.raises(ValueError, match="read-only"):
+                got[0] = 1
+        else:
+            assert type(got) is type(want) and got == want
+    before = {name: np.array(getattr(r, name)) for name in names}
+    sim.set_supply_voltage(5.0)
+    sim.set_temperature(3, 90.0)
+    clock.sleep_until(0.1)
+    later = sim.read()
+    assert later.errors[3] and later.voltage_v[0] < 6.0
+    for name in names:
+        np.testing.assert_array_equal(getattr(r, name), before[name])
+
+
 def test_low_supply_voltage_flags_input_voltage() -> None:
     sim, clock = make(SimConfig(initial_q_rad=Q_SIDE))
     sim.set_supply_voltage(5.0)
@@ -255,19 +282,15 @@ def _facing_wall(tank: Tank, gap_m: float) -> tuple[np.ndarray, np.ndarray]:
     """A pose with the tool ``gap_m`` off the inner hull and every link clear of the
     rail, the carriage and the walls (the links push off obstacles in the simulator)."""
     arm = ArmModel.load(T_world_base=tank.T_world_base())
-    data = arm.create_data()
-    obstacles = Obstacles.from_tank(tank)
-    p, n = tank.point_on_wall("inner_hull", 0.9, 0.75)
-    rng = np.random.default_rng(1)
-    for _ in range(40):
-        q_init = rng.uniform(arm.q_min_rad, arm.q_max_rad)
-        ik = solve_tool_pose(arm, data, p + gap_m * n, -n, q_init_rad=q_init)
-        if not ik.converged:
-            continue
-        cl = clearances(arm, data, ik.q_rad, obstacles, target_wall="inner_hull", target_point=p)
-        if min(c.distance_m for c in cl) > 0.005:
-            return ik.q_rad, n
-    raise AssertionError("no collision-free pose facing the wall")
+    return pose_facing_wall(tank, arm, "inner_hull", 0.9, 0.75, gap_m)
+
+
+def test_pose_facing_wall_says_when_there_is_none(tank: Tank) -> None:
+    """Out of reach (the tool 3 m off the wall): a ValueError naming the point and
+    what to change, not a pose."""
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    with pytest.raises(ValueError, match=r"3\.0 m off inner_hull .*move the point"):
+        pose_facing_wall(tank, arm, "inner_hull", 0.9, 0.75, 3.0, tries=3)
 
 
 @pytest.mark.parametrize(("gap_m", "latches"), [(0.012, True), (0.02, True), (0.06, False)])

@@ -3,6 +3,8 @@ steps against the step-by-step path they replaced."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -117,6 +119,46 @@ def test_batched_steps_match_the_step_by_step_path_in_a_latched_hold(tank: Tank)
     assert new.truth().latched
 
 
+@pytest.mark.parametrize("scene", ["latched_hold", "limp_fall"])
+def test_steps_repeating_a_fixed_point_are_skipped_to_the_same_bits(tank: Tank, scene: str) -> None:
+    """Held on the wall the arm comes to a state that a step leaves unchanged to the bit;
+    the rest of that servo period's steps are then not computed (each would be the same
+    step again). The run is, bit for bit, the run that computes every step (reads at 7 ms
+    split the servo periods): held, where the skipping happens, and lying on the rail,
+    where the arm keeps creeping by micro-radians (never to the bit the same)."""
+    held = scene == "latched_hold"
+    q = _facing_wall(tank, 0.012)[0] if held else np.zeros(6)
+    clock = LockstepClock()
+    config = SimConfig(seed=3, initial_q_rad=tuple(q))
+    skipping = SimulatedArm(clock, tank=tank, config=config)
+    every = SimulatedArm(clock, tank=tank, config=config)
+    every._dyn[kernels.D_SKIP_REPEATS] = 0.0
+    for sim in (skipping, every):
+        sim.open()
+        if held:
+            sim.enable_torque()
+            sim.set_magnet(True)
+    for k in range(400):
+        for sim in (skipping, every):
+            if held:
+                tau = sim.gravity_torque()[:5]
+                sim.write(JointCommand(torque_nm=tau, q6_goal_rad=float(q[5])))
+        clock.sleep_until((k + 1) * 0.007)
+        a, b = skipping.read(), every.read()
+        for x, y in zip(vars(a).values(), vars(b).values(), strict=True):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+        ta, tb = skipping.truth(), every.truth()
+        assert ta.q_rad.tobytes() == tb.q_rad.tobytes()
+        assert ta.dq_rad_s.tobytes() == tb.dq_rad_s.tobytes()
+        assert (ta.contact_force_n, ta.magnet_force_n) == (tb.contact_force_n, tb.magnet_force_n)
+    assert every._dyn[kernels.D_REPEATS_SKIPPED] == 0
+    if held:
+        assert skipping.truth().latched
+        assert skipping._dyn[kernels.D_REPEATS_SKIPPED] > 1000
+    else:
+        assert skipping.collisions  # on the rail
+
+
 def test_compiled_reading_quantises_as_numpy() -> None:
     """Round half to even like ``np.round``, clipped speed, on values at and near the
     half-count boundaries."""
@@ -130,7 +172,8 @@ def test_compiled_reading_quantises_as_numpy() -> None:
         q = np.where(rng.random(6) < 0.5, half * RAD_PER_COUNT, rng.uniform(-3, 3, 6))
         v = rng.uniform(-150.0, 150.0, 6) * RAD_S_PER_SPEED_UNIT * 10
         tau, temp, limit = rng.uniform(-9, 9, 7), rng.uniform(20, 90, 7), rng.random(7)
-        got = kernels.quantised_reading(
+        out = np.empty(kernels.READ_SIZE)
+        kernels.quantised_reading(
             q,
             v,
             offsets,
@@ -141,7 +184,11 @@ def test_compiled_reading_quantises_as_numpy() -> None:
             RAD_PER_COUNT,
             RAD_S_PER_SPEED_UNIT,
             float(MAGNITUDE_MAX),
+            out,
         )
+        bounds = (kernels.READ_Q, kernels.READ_DQ, kernels.READ_LOAD, kernels.READ_TEMP)
+        bounds += (kernels.READ_LIMIT, kernels.READ_SIZE)
+        got = [out[a:b] for a, b in itertools.pairwise(bounds)]
         speed = np.clip(np.round(v / RAD_S_PER_SPEED_UNIT), -MAGNITUDE_MAX, MAGNITUDE_MAX)
         want = (
             np.round(q / RAD_PER_COUNT + offsets) * RAD_PER_COUNT,
@@ -152,3 +199,30 @@ def test_compiled_reading_quantises_as_numpy() -> None:
         )
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_compiled_servo_goals_split_and_quantise_as_the_command() -> None:
+    """What ``write`` asks each servo for: the command's own split of joint 2
+    (``servo_torques_nm``), in whole register units (half to even), clipped, J6 none;
+    with torques at half units and beyond the register's range."""
+    from hardware.servos import MAGNITUDE_MAX, SERVO_JOINT, SERVOS
+
+    unit = np.array([s.spec.nm_per_torque_unit for s in SERVOS])
+    servo_joint = np.array(SERVO_JOINT, dtype=np.int64)
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        share = float(rng.choice([0.0, 0.5, 1.0, rng.random()]))
+        halves = (rng.integers(-900, 900, 5) + 0.5) * unit[[0, 1, 3, 4, 5]]
+        tau = np.where(rng.random(5) < 0.3, halves, rng.uniform(-1.5, 1.5, 5) * 10.0)
+        cmd = JointCommand(torque_nm=tau, q6_goal_rad=0.0, joint2_master_share=share)
+        for quantize in (True, False):
+            goal = np.empty(7)
+            kernels.servo_goals(
+                cmd.torque_nm, share, unit, quantize, float(MAGNITUDE_MAX), servo_joint, goal
+            )
+            units = cmd.servo_torques_nm() / unit
+            if quantize:
+                units = np.round(units)
+            units = np.clip(units, -MAGNITUDE_MAX, MAGNITUDE_MAX)
+            units[6] = 0.0
+            np.testing.assert_array_equal(goal, units * unit)
