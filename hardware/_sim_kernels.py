@@ -24,6 +24,7 @@ Packed parameters, to keep the call overhead low:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -1021,21 +1022,26 @@ def run_steps(
     lc_n: int,
     dyn: FloatArray,
     chain: FloatArray,
-) -> None:
+    broad: Any,
+) -> int:
     """``n_steps`` physics steps in one call (:func:`_run_steps`), on the packed state
     ``dyn`` (``D_*`` offsets), the tool near a wall (``near_wall``, its plane's offset
-    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised.
+    ``lin_offset`` [m]) and ``lc_n`` link contacts linearised. While there are link
+    contacts they are linearised again after every step (``broad``: the arguments of
+    :func:`link_broad_phase` between ``chain`` and its outputs), and the call returns
+    how many there are at its end.
 
     Within one call nothing but the arm's state changes: a step is a function of the
     joint angles and speeds and the tool's stick anchor and contact state alone, the
-    rest (servo goals and caps, the contact linearisations, the torque of a wall not
-    near) held since the last servo tick. So once a step leaves that state bit for bit
+    rest (servo goals and caps, the tool's linearisation at the wall, the torque of a
+    wall not near) held since the last servo tick and the link contacts' linearisation
+    a function of the joint angles. So once a step leaves that state bit for bit
     as it found it (an arm at rest, every joint stuck or stopped), each further step of
     the call would compute the same again, and with ``dyn[D_SKIP_REPEATS]`` set they
     are not computed: the result is the same to the last bit. ``dyn[D_REPEATS_SKIPPED]``
     counts them."""
     nq, ns, nc = DYN_NQ, DYN_NS, DYN_MAX_LINK_CONTACTS
-    done = _run_steps(
+    done, lc_n = _run_steps(
         n_steps,
         dt,
         dyn[D_Q : D_Q + nq],
@@ -1064,8 +1070,31 @@ def run_steps(
         dyn[D_TAU_SERVO : D_TAU_SERVO + ns],
         dyn[D_STATIC : D_STATIC + nq],
         dyn[D_SKIP_REPEATS] > 0.5,
+        broad,
     )
     dyn[D_REPEATS_SKIPPED] += n_steps - done
+    return lc_n
+
+
+@njit(cache=True)
+def relinearise_links(
+    q: FloatArray,
+    chain: FloatArray,
+    broad: Any,
+    lc_q0: FloatArray,
+    lc_jn: FloatArray,
+    lc_gap0: FloatArray,
+) -> int:
+    """The link contacts linearised at ``q`` (:func:`link_broad_phase` with the
+    arguments ``broad``), ``lc_q0`` set to ``q``; returns how many."""
+    b = broad
+    n = link_broad_phase(
+        q, chain, b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8], b[9], b[10], b[11],
+        b[12], b[13], b[14], b[15], b[16], b[17], b[18], b[19], b[20], lc_jn, lc_gap0,
+    )  # fmt: skip
+    for j in range(q.shape[0]):
+        lc_q0[j] = q[j]
+    return n
 
 
 @njit(cache=True)
@@ -1104,13 +1133,15 @@ def _run_steps(
     tau_servo: FloatArray,
     static: FloatArray,
     skip_repeats: bool,
-) -> int:
+    broad: Any,
+) -> tuple[int, int]:
     """``n_steps`` physics steps in one call: per step the tool-wall and link contacts,
     :func:`prepare_step`, the forward dynamics and :func:`finish_step`, exactly the
     sequence of :meth:`hardware.sim.SimulatedArm._physics_step` (whose ``pin.aba`` and
     ``pin.computeMinverse`` are :func:`forward_dynamics` here). With ``skip_repeats``,
     stops once a step left (q, v, anchor, contact state) unchanged to the bit (see
-    :func:`run_steps`). Returns how many steps it computed."""
+    :func:`run_steps`). Returns how many steps it computed, and how many link contacts
+    are linearised at its end."""
     n = q.shape[0]
     before = np.empty(2 * n + 6)
     tau = np.empty(n)
@@ -1134,7 +1165,7 @@ def _run_steps(
                     repeat = repeat and _same_bits(anchor[k], before[2 * n + k])
                     repeat = repeat and _same_bits(contact_state[k], before[2 * n + 3 + k])
                 if repeat:
-                    return step  # every further step would be this one again
+                    return step, lc_n  # every further step would be this one again
             for i in range(n):
                 before[i], before[n + i] = q[i], v[i]
             for k in range(3):
@@ -1166,7 +1197,12 @@ def _run_steps(
             q, v, tau, R0, t0, axis, inertia, armature, gravity, ws, a, Minv, n_stuck > 0
         )
         _finish_step(q, v, a, Minv, stuck, static, n_stuck, dt, idx, work)
-    return n_steps
+        if lc_n:
+            # In contact, the linearisation is renewed at every step: held for a whole
+            # servo period, its jumps at each renewal fed a limit cycle (a limp arm on
+            # the rail swung J5 by ±2 mrad at up to 0.17 rad/s for ever).
+            lc_n = relinearise_links(q, chain, broad, lc_q0, lc_jn, lc_gap0)
+    return n_steps, lc_n
 
 
 @njit(cache=True)

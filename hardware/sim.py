@@ -39,7 +39,7 @@ import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -399,6 +399,7 @@ _TURRET_RADIUS_M = TURRET_CAPSULE.radius_m
 
 _N_SAMPLES = 4
 _SAMPLES = np.linspace(0.0, 1.0, _N_SAMPLES)[None, :, None]
+_SAMPLES_FLAT = _SAMPLES.reshape(-1)
 _SAMPLES_1 = 1.0 - _SAMPLES
 _SAMPLE_LINK = np.repeat(np.arange(len(_LINKS)), _N_SAMPLES)
 #: The joint each link capsule rides on (link2 = J2→J3 moves with J2; ee with J6).
@@ -844,6 +845,8 @@ class SimulatedArm:
         if self._reference_path:
             for _ in range(n):
                 self._physics_step()
+                if self._lc_n:  # in contact: linearised again after every step
+                    self._link_broad_phase()
                 self._t += self._dt
                 self._step_count += 1
                 if self._step_count % self._steps_per_servo_tick == 0:
@@ -888,7 +891,7 @@ class SimulatedArm:
 
     def _run_steps(self, n_steps: int) -> None:
         """``n_steps`` physics steps in one compiled call (:func:`kernels.run_steps`)."""
-        kernels.run_steps(
+        self._lc_n = kernels.run_steps(
             n_steps,
             self._dt,
             self._near_wall,
@@ -896,6 +899,7 @@ class SimulatedArm:
             self._lc_n,
             self._dyn,
             self._chain,
+            self._broad_args,
         )
 
     def _physics_step(self) -> None:
@@ -1159,6 +1163,8 @@ class SimulatedArm:
         if self.tank is not None:
             body = self.tank.robot_body(self.carriage_m)
             self._body_center, self._body_half = body.center_m, body.half_extents_m
+        else:  # no obstacle, no link contact: placeholders of the kernels' types
+            self._body_center, self._body_half = np.zeros(3), np.zeros(3)
 
     def mount_at(self, carriage_m: float) -> None:
         """Move the arm's base (and the robot body) to ``carriage_m`` [m] along the rail,
@@ -1198,9 +1204,15 @@ class SimulatedArm:
         self._lc_n = 0
         if self.tank is None:
             return
-        self._lc_n = kernels.link_broad_phase(
-            self._q,
-            self._chain,
+        self._lc_n = kernels.relinearise_links(
+            self._q, self._chain, self._broad_args, self._lc_q0, self._lc_jn, self._lc_gap0
+        )
+
+    @property
+    def _broad_args(self) -> tuple[Any, ...]:
+        """The link broad phase's inputs besides the joint angles and the chain (its
+        obstacles follow the carriage), as :func:`kernels.link_broad_phase` takes them."""
+        return (
             self._ee_t,
             _EE_TRIM_M,
             self._link_radius,
@@ -1219,13 +1231,10 @@ class SimulatedArm:
             self._op_box,
             self._body_center,
             self._body_half,
-            _SAMPLES.reshape(-1),
+            _SAMPLES_FLAT,
             _LINK_CONTACT_MARGIN_M,
             WALL_EXTENT_TOL_M,
-            self._lc_jn,
-            self._lc_gap0,
         )
-        self._lc_q0[:] = self._q
 
     def _link_broad_phase_reference(self) -> None:
         """:meth:`_link_broad_phase` in numpy and pinocchio (the reference path)."""

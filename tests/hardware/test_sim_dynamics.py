@@ -102,6 +102,30 @@ def test_batched_steps_match_the_step_by_step_path_for_a_limp_fall_onto_the_rail
     assert new.collisions  # it lies on the rail
 
 
+def test_a_limp_arm_fallen_onto_the_rail_comes_to_rest(tank: Tank) -> None:
+    """The arm lying on the rail and against the robot body stops: friction and contact
+    damping take the energy of the fall, and nothing gives it back. With its link
+    contacts linearised once a servo period (10 ms) it never did: each renewal of the
+    linearisation moved the contact force by a step, and those steps kept J5 swinging
+    through ±2 mrad at up to 0.17 rad/s from 4 s to the end (a sampled-data limit
+    cycle; linearised every 2 ms, 0.03 rad/s; every step, at rest)."""
+    for reference in (False, True):
+        clock = LockstepClock()
+        sim = SimulatedArm(clock, tank=tank, config=SimConfig(initial_q_rad=(0.0,) * 6))
+        sim._reference_path = reference
+        sim.open()
+        speeds, angles = [], []
+        for k in range(1000):
+            clock.sleep_until((k + 1) * 0.01)
+            reading = sim.read()
+            if k >= 600:  # 6 s to 10 s
+                speeds.append(np.abs(sim.truth().dq_rad_s).max())
+                angles.append(reading.q_rad)
+        assert {(c.link, c.obstacle) for c in sim.truth().collisions} >= {("ee", "rail")}
+        assert max(speeds) == 0.0, (reference, max(speeds))
+        assert np.ptp(np.array(angles), axis=0).max() == 0.0  # not one encoder count
+
+
 def test_batched_steps_match_the_step_by_step_path_in_a_latched_hold(tank: Tank) -> None:
     """Torque on, the magnet latching from 1.2 cm, the tool held on the wall (contact,
     stick spring, thermal model and servo loop all running)."""
