@@ -457,10 +457,10 @@ def _pool(
 
 
 class LongestFirst:
-    """The order a pool runs a campaign's tasks in, decided as workers free up: the
-    longest expected first, so the campaign does not end on one long run while the other
-    workers idle (the tail of a map in the given order cost 5-10 % of a 2-core pool's
-    wall time).
+    """The order a pool or a cluster runs a campaign's tasks in, decided as workers free
+    up: the longest expected first, so the campaign does not end on one long run while
+    the other workers idle (the tail of a map in the given order cost up to 10 % of a
+    2-core pool's wall time).
 
     A run's length is not known before it runs, but its point's is, once one run of it
     finished: runs of one wall point (the arms of ``--arms``, the combinations of a
@@ -612,12 +612,30 @@ def _dask(
             ) from None
         with client:
             client.run(warm_worker)
-            futures = {
-                client.submit(execute, task, key=f"roboship-task-{i}-{task.key()}", pure=False): i
-                for i, task in items
-            }
-            for future in as_completed(list(futures), loop=client.loop):
-                yield futures[future], future.result()
+            # Handed out as on a pool (LongestFirst), two a worker thread in flight: one
+            # running, one queued, so a worker does not wait for the round trip.
+            order = LongestFirst(items)
+            tasks = dict(items)
+            in_flight = 2 * max(1, sum(client.nthreads().values()))
+            futures: dict[Any, int] = {}
+            running = as_completed(loop=client.loop)
+
+            def submit() -> None:
+                i, task = order.next()
+                key = f"roboship-task-{i}-{task.key()}"
+                future = client.submit(execute, task, key=key, pure=False)
+                futures[future] = i
+                running.add(future)
+
+            for _ in range(min(in_flight, len(order))):
+                submit()
+            for future in running:
+                i = futures.pop(future)
+                result = future.result()
+                order.finished(tasks[i], result["timing"]["wall_s"])
+                if order:
+                    submit()
+                yield i, result
     finally:
         if cluster is not None:
             cluster.close()
