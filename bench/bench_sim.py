@@ -3,7 +3,9 @@
 Measured in one run so ratios are comparable on a noisy machine, 20 s simulated each:
 
 * ``limp_fall``: a limp arm falling from the stretched pose onto the rail and
-  resting there (friction, stick-slip, link contact the whole time);
+  resting there (friction, stick-slip, link contact the whole time; at rest from
+  about 5 s, where steps repeating a fixed point are skipped, and
+  ``limp_fall_every_step_computed`` without that);
 * ``wall_hold``: the arm held on the inner hull by the magnet under gravity
   compensation and a 30 N push (tool contact every step, servo loop, thermal);
   ``wall_hold_every_step_computed`` the same with the simulator's skipping of steps that
@@ -63,9 +65,10 @@ def _skipped(sim: SimulatedArm) -> float:
     return round(float(sim._dyn[kernels.D_REPEATS_SKIPPED]) / max(sim._step_count, 1), 3)
 
 
-def limp_fall() -> dict[str, float]:
+def limp_fall(skip_repeats: bool = True) -> dict[str, float]:
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=load_tank(), config=SimConfig(initial_q_rad=(0, 0, 0, 0, 0, 0)))
+    sim._dyn[kernels.D_SKIP_REPEATS] = 1.0 if skip_repeats else 0.0
     sim.open()
 
     def run() -> None:
@@ -303,6 +306,7 @@ def main() -> None:
     limp_fall()  # compile the kernels outside the timing
     results = {
         "limp_fall": limp_fall(),
+        "limp_fall_every_step_computed": limp_fall(skip_repeats=False),
         "wall_hold": wall_hold(),
         "wall_hold_every_step_computed": wall_hold(skip_repeats=False),
         **approach(),
@@ -322,6 +326,11 @@ def main() -> None:
                 "ours_over_mujoco": {
                     "limp_fall": round(
                         results["limp_fall"]["cpu_time_factor"]
+                        / mj["limp_fall"]["cpu_time_factor"],  # type: ignore[index]
+                        2,
+                    ),
+                    "limp_fall_every_step_computed": round(
+                        results["limp_fall_every_step_computed"]["cpu_time_factor"]
                         / mj["limp_fall"]["cpu_time_factor"],  # type: ignore[index]
                         2,
                     ),
