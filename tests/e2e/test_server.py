@@ -163,7 +163,8 @@ def test_every_websocket_client_is_offered_the_same_snapshots_and_a_stalled_one_
 
     async def run() -> tuple[list[int], list[int]]:
         async with (
-            websockets.connect(url, max_queue=1) as stalled,
+            # It never reads, so its closing handshake would wait out the default 10 s.
+            websockets.connect(url, max_queue=1, close_timeout=0.5) as stalled,
             websockets.connect(url) as a,
         ):
             await a.recv()
