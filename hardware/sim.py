@@ -1165,6 +1165,7 @@ class SimulatedArm:
             self._body_center, self._body_half = body.center_m, body.half_extents_m
         else:  # no obstacle, no link contact: placeholders of the kernels' types
             self._body_center, self._body_half = np.zeros(3), np.zeros(3)
+        self._broad_args = self._pack_broad_args()
 
     def mount_at(self, carriage_m: float) -> None:
         """Move the arm's base (and the robot body) to ``carriage_m`` [m] along the rail,
@@ -1208,10 +1209,10 @@ class SimulatedArm:
             self._q, self._chain, self._broad_args, self._lc_q0, self._lc_jn, self._lc_gap0
         )
 
-    @property
-    def _broad_args(self) -> tuple[Any, ...]:
-        """The link broad phase's inputs besides the joint angles and the chain (its
-        obstacles follow the carriage), as :func:`kernels.link_broad_phase` takes them."""
+    def _pack_broad_args(self) -> tuple[Any, ...]:
+        """The link broad phase's inputs besides the joint angles and the chain, as
+        :func:`kernels.link_broad_phase` takes them: packed once by
+        :meth:`_collision_pairs` (its obstacles follow the carriage), not per call."""
         return (
             self._ee_t,
             _EE_TRIM_M,
