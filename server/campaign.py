@@ -583,11 +583,49 @@ def draw_points(
     raise too_few_reachable(len(found))
 
 
+#: Dask settings for the workers of a campaign: their housekeeping is cut down to what
+#: runs of a few seconds need. With the defaults an *idle* 2-worker LocalCluster took
+#: 15 % of a core (each worker 4.4 %, the process of the scheduler and the nannies
+#: 6.1 %; 1.2 % and 0.4 % with these), on the same cores as the runs and, in the
+#: workers, taking the GIL from them: the event loop's blocked-loop check every 20 ms,
+#: the statistical profiler sampling every thread's stack every 10 ms, the system
+#: monitor every 0.5 s, the nanny's memory check every 0.1 s. A worker started by hand
+#: takes them as environment variables (:func:`dask_worker_environment`, in the README).
+QUIET_WORKER_CONFIG: dict[str, Any] = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.profile.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
+def dask_worker_environment() -> dict[str, str]:
+    """:data:`QUIET_WORKER_CONFIG` as Dask reads it from the environment
+    (``DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL=1s`` …), for ``dask worker``."""
+    return {
+        "DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value)
+        for key, value in QUIET_WORKER_CONFIG.items()
+    }
+
+
+def local_cluster(n_workers: int) -> Any:
+    """A :class:`distributed.LocalCluster` of ``n_workers`` one-thread worker processes
+    (a run is CPU-bound Python), no dashboard, with :data:`QUIET_WORKER_CONFIG` (the
+    nannies hand the configuration in force when they start to their workers)."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(QUIET_WORKER_CONFIG):
+        return LocalCluster(
+            n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
+        )
+
+
 def _dask(
     items: Sequence[tuple[int, Task]], scheduler: str, jobs: int
 ) -> Iterator[tuple[int, dict[str, Any]]]:
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, as_completed
     except ImportError:
         raise SweepError(
             "--scheduler needs Dask distributed: pip install 'roboship[cluster]' "
@@ -595,9 +633,7 @@ def _dask(
         ) from None
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(
-            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None
-        )
+        cluster = local_cluster(jobs)
         address: Any = cluster
     else:
         address = scheduler

@@ -138,11 +138,31 @@ def test_a_dask_cluster_gives_the_serial_results_in_the_serial_order(
     tasks: list[Task], serial: list[dict[str, Any]]
 ) -> None:
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
-    ) as cluster:
+    with campaign_module.local_cluster(2) as cluster:
+        with distributed.Client(cluster.scheduler_address, set_as_default=False) as client:
+            # The workers run with the campaign's quiet housekeeping (the nannies handed
+            # it on), as a worker started with dask_worker_environment() would.
+            settings = client.run(_worker_settings)
         clustered = run_tasks(tasks, scheduler=cluster.scheduler_address, progress=False)
     assert _timeless(clustered) == _timeless(serial)
+    assert len(settings) == 2
+    for got in settings.values():
+        assert got == campaign_module.QUIET_WORKER_CONFIG
+
+
+def _worker_settings() -> dict[str, Any]:
+    import dask
+
+    return {key: dask.config.get(key) for key in campaign_module.QUIET_WORKER_CONFIG}
+
+
+def test_the_worker_environment_is_the_quiet_config_as_dask_reads_it() -> None:
+    dask_config = pytest.importorskip("dask.config")
+    env = campaign_module.dask_worker_environment()
+    assert env["DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL"] == "1s"
+    read = dask_config.collect_env(env)
+    for key, value in campaign_module.QUIET_WORKER_CONFIG.items():
+        assert dask_config.get(key, config=read) == value
 
 
 def test_the_draw_on_a_pool_gives_the_serial_points_in_the_serial_order() -> None:
