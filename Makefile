@@ -7,6 +7,12 @@ STAMP := $(VENV)/.installed-stamp
 CHROMIUM ?= /usr/bin/chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
+# pytest-xdist workers (tests/conftest.py groups the tests: a file runs whole on one
+# worker, all the browser tests on one). Many tests wait on real time (consoles at
+# 100 Hz, a browser's page), so three beat two on two cores; PYTEST_WORKERS=0 runs them
+# in-process, one after another.
+PYTEST_WORKERS ?= 3
+
 .PHONY: run test lint typecheck pytest bench clean
 
 $(STAMP): pyproject.toml setup.py
@@ -36,7 +42,7 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP) $(CHROMIUM)
 	$(WARM)
-	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest
+	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest -n $(PYTEST_WORKERS) --dist loadgroup
 
 $(CHROMIUM):
 	@echo "Installing Debian's chromium package for the browser tests"

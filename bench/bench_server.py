@@ -37,6 +37,12 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   millisecond, handing the GIL over each time), to see what the spin buys.
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
+
+``BENCH_BROWSER=1`` also opens the operator page in a headless Chromium beside each
+phase's clients (``BENCH_CHROMIUM``, default ``/usr/bin/chromium``; software WebGL, as
+the browser tests run it), loaded before the window opens: the issue's "with the page
+open in Chromium on the same machine". The phase reports the CPU Chromium's processes
+took over the window (``browser_cpus``).
 """
 
 from __future__ import annotations
@@ -73,6 +79,25 @@ from hardware.realtime import (
 DURATION_S = float(os.environ.get("BENCH_SECONDS", "60"))
 PROBE_S = float(os.environ.get("BENCH_PROBE_SECONDS", "5"))
 PRIORITY = int(os.environ.get("BENCH_PRIORITY", "50"))
+BROWSER = os.environ.get("BENCH_BROWSER", "0") == "1"
+CHROMIUM = os.environ.get("BENCH_CHROMIUM", "/usr/bin/chromium")
+#: Headless Chromium in a closed network, as root in a container, WebGL in software
+#: (SwiftShader): the flags the browser tests use.
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--window-size=1600,1000",
+    "--remote-debugging-port=0",  # keeps the headless browser open on the page
+]
 # name: (loop thread in SCHED_FIFO, GIL switch interval override [s], clock's sleep)
 VARIANT_OPTIONS: dict[str, tuple[bool, float | None, str]] = {
     "as_is": (False, None, "spin"),
@@ -391,6 +416,20 @@ async def _load(port: int, pid: int, t0: float, t1: float) -> tuple[list[float],
 # --- one phase -----------------------------------------------------------------------------------
 
 
+def _group_cpu_s(pgid: int) -> float:
+    """CPU time [s] of the live processes of process group ``pgid`` (Chromium's)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:  # pgrp, after state and ppid
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
 def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]:
     fifo, switch_interval_s, clock = VARIANT_OPTIONS[variant]
     env = {
@@ -425,6 +464,8 @@ def _phase(variant: str) -> dict[str, Any]:
         port = s.getsockname()[1]
     proc = _start_server(variant, tmp, port)
     bare: dict[str, subprocess.Popen[bytes]] = {}
+    browser: subprocess.Popen[bytes] | None = None
+    browser_cpus: float | None = None
     try:
         for _ in range(600):
             try:
@@ -444,6 +485,16 @@ def _phase(variant: str) -> dict[str, Any]:
             json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75},
             timeout=30,
         )
+        if BROWSER:
+            # The page's address as `roboship serve` prints it: the token in the fragment.
+            page = f"{base}/#token={TOKEN}"
+            browser = subprocess.Popen(
+                [CHROMIUM, *CHROMIUM_ARGS, f"--user-data-dir={tmp / 'chromium'}", page],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+            time.sleep(8.0)  # the page, its uPlot charts and the 3D view's WebGL loaded
         # The window opens once the bare loops have imported numpy and settled.
         t0 = time.perf_counter() + 3.0
         t1 = t0 + DURATION_S
@@ -453,10 +504,17 @@ def _phase(variant: str) -> dict[str, Any]:
                 env=_env(),
                 cwd=ROOT,
             )
+        browser_cpu_0 = _group_cpu_s(browser.pid) if browser is not None else 0.0
         latencies, window = asyncio.run(_load(port, proc.pid, t0, t1))
+        if browser is not None:
+            browser_cpus = round((_group_cpu_s(browser.pid) - browser_cpu_0) / (t1 - t0), 2)
         for p in bare.values():
             p.wait(60)
     finally:
+        if browser is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(browser.pid, signal.SIGKILL)
+            browser.wait(10)
         for p in bare.values():
             if p.poll() is None:
                 p.kill()
@@ -506,6 +564,8 @@ def _phase(variant: str) -> dict[str, Any]:
         "window_s": DURATION_S,
         "machine": window["machine"],
         "viser_messages_received": window["viser_messages_received"],
+        "browser_page_open": BROWSER,
+        "browser_cpus": browser_cpus,
         "loops": loops,
         "jitter_p99_ratio": {
             "server_to_bare_normal": ratio(server, ref_n),
@@ -536,6 +596,7 @@ def main() -> None:
         "websocket_clients": CLIENTS,
         "stalled_clients": 1,
         "viser_clients": 1,
+        "browser_page_open": BROWSER,
         "machine": {
             "arch": platform.machine(),
             "python": platform.python_version(),

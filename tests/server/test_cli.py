@@ -261,12 +261,18 @@ def test_ctrl_c_while_the_native_extensions_import_waits_for_them(
         done.append(True)
 
     monkeypatch.setattr(cli, "_native_imports", imports)
-    with cli._Interrupt() as interrupt:
-        with pytest.raises(KeyboardInterrupt):
+    # SIGINT as a shell's foreground command has it (a pytest-xdist worker, like any
+    # process started in the background, inherits it ignored, which _Interrupt keeps).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with cli._Interrupt() as interrupt:
+            with pytest.raises(KeyboardInterrupt):
+                cli._import_native_extensions()
+            assert done == [True] and interrupt.seen
+            # Without a SIGINT the imports just happen.
+            done.clear()
+            monkeypatch.setattr(cli, "_native_imports", lambda: done.append(True))
             cli._import_native_extensions()
-        assert done == [True] and interrupt.seen
-        # Without a SIGINT the imports just happen.
-        done.clear()
-        monkeypatch.setattr(cli, "_native_imports", lambda: done.append(True))
-        cli._import_native_extensions()
-        assert done == [True]
+            assert done == [True]
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -98,7 +98,8 @@ def test_enqueue_on_the_event_loop_puts_at_once() -> None:
 def test_many_concurrent_setpoint_posts_get_distinct_ids(tmp_path: Path) -> None:
     """Through the app: sync routes on FastAPI's thread pool, all at once. (Eight IK
     solves at once starve the loop thread of the GIL: its watchdog is off here, this is
-    about the ids.)"""
+    about the ids; so is the lease's longest life: 32 solves took 21 s beside two other
+    test workers, past the default 10 s since the only heartbeat, the lease taken.)"""
     settings = Settings(
         data_dir=tmp_path,
         token=TOKEN,
@@ -106,6 +107,7 @@ def test_many_concurrent_setpoint_posts_get_distinct_ids(tmp_path: Path) -> None
         scene=False,
         allowed_hosts=["testserver"],
         overrun_limit=1_000_000,
+        lease_ttl_s=60.0,
     )
     with TestClient(create_app(settings)) as client:
         headers = lease(client)
