@@ -10,7 +10,8 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # pytest-xdist workers (tests/conftest.py groups the tests: a file runs whole on one
 # worker, all the browser tests on one). Many tests wait on real time (consoles at
 # 100 Hz, a browser's page), so three beat two on two cores; PYTEST_WORKERS=0 runs them
-# in-process, one after another.
+# in-process, one after another. The tests marked `alone` (real-time bus traffic over a
+# pty, which three workers on two cores made time out) run after, by themselves.
 PYTEST_WORKERS ?= 3
 
 .PHONY: run test lint typecheck pytest bench clean
@@ -42,7 +43,8 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP) $(CHROMIUM)
 	$(WARM)
-	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest -n $(PYTEST_WORKERS) --dist loadgroup
+	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest -n $(PYTEST_WORKERS) --dist loadgroup -m "not alone"
+	ROBOSHIP_CHROMIUM=$(CHROMIUM) $(BIN)/pytest -m alone
 
 $(CHROMIUM):
 	@echo "Installing Debian's chromium package for the browser tests"

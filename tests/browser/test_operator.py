@@ -183,9 +183,18 @@ def test_joint_bars_match_the_state(page: Page, console: Console) -> None:
         expect(page.locator(f'.joint[data-joint="{j["name"]}"]')).to_have_attribute(
             "data-zone", zone
         )
-    for s in state["servos"]:
-        cell = page.locator(f'.servo-cell[data-servo="{s["name"]}"]')
-        expect(cell.locator(".temp")).to_have_text(re.compile(rf"^{s['temperature_c']:.0f}°$"))
+
+    # The temperatures as the state has them (they rise while the arm pushes on the wall:
+    # compared with a fresh state each time, not the one read above, 25.4 then 25.6 °C).
+    def temperatures_match() -> bool:
+        shown = page.evaluate(
+            "() => Object.fromEntries([...document.querySelectorAll('.servo-cell')]"
+            ".map((c) => [c.dataset.servo, c.querySelector('.temp').textContent]))"
+        )
+        now = {s["name"]: f"{s['temperature_c']:.0f}°" for s in console.state()["servos"]}
+        return all(shown[n] == now[n] for n in now)
+
+    wait_for(temperatures_match, 20, "the servo cells to show the state's temperatures")
 
     # The load moves tick by tick (the integral works in contact): the cells show the
     # state's loads within 5 % of the maximum at some moment, all servos at once.

@@ -35,6 +35,10 @@ from hardware.servos import ServoError
 from server.loop import ControlLoop, SetTarget, Snapshot
 from server.simulate import Scenario, build
 
+# Real-time bus traffic over a pty: run after the parallel tests, with the machine to itself
+# (under three pytest-xdist workers at load 7 a closed loop over the bus saw timeouts).
+pytestmark = pytest.mark.alone
+
 
 def tolerant_config() -> HardwareConfig:
     """The packaged configuration with the SDK's default reply budget (16 ms): this

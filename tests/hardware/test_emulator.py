@@ -53,6 +53,10 @@ from hardware.servos import (
     encode_sign_magnitude,
 )
 
+# Real-time bus traffic over a pty: run after the parallel tests, with the machine to itself
+# (under three pytest-xdist workers at load 7 a closed loop over the bus saw timeouts).
+pytestmark = pytest.mark.alone
+
 BAUD = 200_000
 REG = ct.MX106_TABLE
 CONFIG = load_hardware_config()
@@ -475,9 +479,17 @@ def test_the_adapter_is_on_by_default_and_3_mbps_works_through_the_pty() -> None
             answers = []
             for s in CONFIG.servos:
                 for _ in range(3):  # a stall of this machine, see Bus
-                    answer = ph.ping(port, s.bus_id)
+                    try:
+                        answer = ph.ping(port, s.bus_id)
+                    except IndexError:
+                        # The SDK's ping is a PING then a READ of the model number; after
+                        # a stall the late status of the PING came as the READ's (no
+                        # data: the SDK indexes an empty list). Seen at load 7.
+                        answer = (0, COMM_RX_CORRUPT, 0)
                     if answer[1] == COMM_SUCCESS:
                         break
+                    time.sleep(0.05)
+                    port.clearPort()  # a late status left over must not answer the next
                 answers.append(answer)
         finally:
             port.closePort()

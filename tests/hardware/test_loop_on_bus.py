@@ -18,6 +18,10 @@ from hardware.dynamixel.emulator import EmulatorProcess
 from server.loop import ControlLoop, LoopState, RecoverServo, Resume, Snapshot
 from server.simulate import Scenario, build
 
+# Real-time bus traffic over a pty: run after the parallel tests, with the machine to itself
+# (under three pytest-xdist workers at load 7 a closed loop over the bus saw timeouts).
+pytestmark = pytest.mark.alone
+
 
 def tolerant_config() -> HardwareConfig:
     """The SDK's default reply budget (16 ms): this shared machine stalls processes."""
