@@ -7,12 +7,14 @@ STAMP := $(VENV)/.installed-stamp
 CHROMIUM ?= /usr/bin/chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-# pytest-xdist workers (tests/conftest.py groups the tests: a file runs whole on one
-# worker, all the browser tests on one). Many tests wait on real time (consoles at
-# 100 Hz, a browser's page), so three beat two on two cores; PYTEST_WORKERS=0 runs them
-# in-process, one after another. The tests marked `alone` (real-time bus traffic over a
-# pty, which three workers on two cores made time out) run after, by themselves.
-PYTEST_WORKERS ?= 3
+# pytest-xdist workers: 0 runs the tests in-process, one after another (the default, what
+# CI runs). `make test PYTEST_WORKERS=3` takes 13-15 min instead of 21 on two cores
+# (tests/conftest.py groups the tests: a file whole on one worker, every browser test on
+# one), but beside three workers on two cores (load 7) a test with a wall-clock deadline
+# fails now and then: see the README's Development section. Either way the tests marked
+# `alone` (the bus over a pty, the wall clock's sleeps, the end-to-end consoles that must
+# stop within seconds) run after the rest, by themselves.
+PYTEST_WORKERS ?= 0
 
 .PHONY: run test lint typecheck pytest bench clean
 

@@ -38,7 +38,8 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 
-``BENCH_BROWSER=1`` also opens the operator page in a headless Chromium beside each
+``BENCH_BROWSER=1`` (or a variant named ``NAME+page``, e.g. ``as_is,as_is+page`` to
+have both in one run) also opens the operator page in a headless Chromium beside the
 phase's clients (``BENCH_CHROMIUM``, default ``/usr/bin/chromium``; software WebGL, as
 the browser tests run it), loaded before the window opens: the issue's "with the page
 open in Chromium on the same machine". The phase reports the CPU Chromium's processes
@@ -457,7 +458,9 @@ def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]
         )
 
 
-def _phase(variant: str) -> dict[str, Any]:
+def _phase(phase: str) -> dict[str, Any]:
+    variant, _, extra = phase.partition("+")
+    with_page = BROWSER or extra == "page"
     tmp = Path(tempfile.mkdtemp(prefix=f"roboship-bench-{variant}-"))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -485,7 +488,7 @@ def _phase(variant: str) -> dict[str, Any]:
             json={"wall": "inner_hull", "u_m": 0.9, "v_m": 0.75},
             timeout=30,
         )
-        if BROWSER:
+        if with_page:
             # The page's address as `roboship serve` prints it: the token in the fragment.
             page = f"{base}/#token={TOKEN}"
             browser = subprocess.Popen(
@@ -560,11 +563,11 @@ def _phase(variant: str) -> dict[str, Any]:
         return round(a["jitter_p99_ms"] / max(b["jitter_p99_ms"], 1e-6), 2)
 
     return {
-        "variant": variant,
+        "variant": phase,
         "window_s": DURATION_S,
         "machine": window["machine"],
         "viser_messages_received": window["viser_messages_received"],
-        "browser_page_open": BROWSER,
+        "browser_page_open": with_page,
         "browser_cpus": browser_cpus,
         "loops": loops,
         "jitter_p99_ratio": {
@@ -596,7 +599,7 @@ def main() -> None:
         "websocket_clients": CLIENTS,
         "stalled_clients": 1,
         "viser_clients": 1,
-        "browser_page_open": BROWSER,
+        "browser_page_open_in_every_phase": BROWSER,
         "machine": {
             "arch": platform.machine(),
             "python": platform.python_version(),

@@ -22,10 +22,14 @@ from mcap.reader import make_reader
 from server.recorder import STATE_TOPIC, ReadStatus, iter_recording
 from tests.net import free_port
 
-# The server runs in a subprocess that the test kills -9 on purpose.
-pytestmark = pytest.mark.filterwarnings(
-    "ignore::ResourceWarning", "ignore::pytest.PytestUnraisableExceptionWarning"
-)
+# The server runs in a subprocess that the test kills -9 on purpose; it must stop within
+# seconds of a signal: run with the machine to itself (marker ``alone``).
+pytestmark = [
+    pytest.mark.filterwarnings(
+        "ignore::ResourceWarning", "ignore::pytest.PytestUnraisableExceptionWarning"
+    ),
+    pytest.mark.alone,
+]
 
 TOKEN = "e2e-kill-token-0123456789ab"
 REPO = Path(__file__).resolve().parents[2]

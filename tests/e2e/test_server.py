@@ -23,6 +23,9 @@ from tests.signals import default_sigint
 
 TOKEN = "e2e-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+# Real consoles that must stop within seconds of a signal, frame rates counted: run with
+# the machine to itself (marker ``alone``).
+pytestmark = pytest.mark.alone
 
 
 class Server:

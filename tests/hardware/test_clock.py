@@ -9,6 +9,10 @@ import pytest
 
 from hardware.clock import Clock, LockstepClock, PacedClock, RealTimeClock
 
+# Sleeps timed against the wall clock: run with the machine to itself (beside three
+# pytest-xdist workers, 25 sleeps of 4 ms took 170 ms).
+pytestmark = pytest.mark.alone
+
 
 def test_lockstep_clock_jumps_and_never_goes_back() -> None:
     clock = LockstepClock(start_s=1.0)
