@@ -586,7 +586,7 @@ def draw_points(
 #: Dask settings for the workers of a campaign: their housekeeping is cut down to what
 #: runs of a few seconds need. With the defaults an *idle* 2-worker LocalCluster took
 #: 15 % of a core (each worker 4.4 %, the process of the scheduler and the nannies
-#: 6.1 %; 1.2 % and 0.4 % with these), on the same cores as the runs and, in the
+#: 6.1 %; 0.4 % and 1.2 % with these), on the same cores as the runs and, in the
 #: workers, taking the GIL from them: the event loop's blocked-loop check every 20 ms,
 #: the statistical profiler sampling every thread's stack every 10 ms, the system
 #: monitor every 0.5 s, the nanny's memory check every 0.1 s. A worker started by hand
