@@ -128,7 +128,16 @@ def test_full_cycle_reads_and_moves_the_arm(arm: DynamixelArm) -> None:
     arm.write(JointCommand(torque_nm=np.zeros(5), q6_goal_rad=0.2))
 
 
-def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProcess) -> None:
+def test_closed_loop_reaches_a_wall_setpoint_over_the_bus() -> None:
+    # A bus of its own, with the arm at rest where the simulator starts it: the module's
+    # emulator holds whatever pose the tests before this one left (the full-cycle test pushes
+    # J1 and lets the limp arm fall), and from one such pose a CI run saw J2 saturate and the
+    # setpoint stall at 7.3 cm, 77 deg.
+    with EmulatorProcess(baud=1_000_000, seed=0, adapter_latency_ms=1.0) as emulator:
+        _closed_loop_to_the_wall(emulator)
+
+
+def _closed_loop_to_the_wall(emulator: EmulatorProcess) -> None:
     _, model, target = build(Scenario(wall="inner_hull", u_m=0.9, v_m=0.75))
     clock = RealTimeClock()
     driver = DynamixelArm(tolerant_config(), port=emulator.port, baud=emulator.baud, clock=clock)
@@ -161,12 +170,20 @@ def test_closed_loop_reaches_a_wall_setpoint_over_the_bus(emulator: EmulatorProc
         # 30 s of real time at most (it latches in about 3 s and stops 1 s later): twice on
         # a loaded 2-core machine (load 4.5; a clean-clone CI beside a profiler) the
         # emulated arm had not latched within 15 s.
-        last = loop.run_lockstep(30.0, on_tick=stop)
+        first: list[Snapshot] = []
+
+        def stop_and_keep_the_first(rec: Snapshot) -> bool:
+            if not first:
+                first.append(rec)
+            return stop(rec)
+
+        last = loop.run_lockstep(30.0, on_tick=stop_and_keep_the_first)
         assert last is not None
+        start_q = first[0].reading.q_rad.round(3).tolist() if first[0].reading else None
         # What the loop, the driver and the emulator saw, should it not latch (it failed
         # twice under load without saying why).
         story = (
-            f"state {last.state} ({last.reason}), stage {last.stage}, "
+            f"start q {start_q} rad, state {last.state} ({last.reason}), stage {last.stage}, "
             f"transitions {[(t.stage, t.reason) for t in last.transitions]}, "
             f"timing {last.timing}, alarms {[a.get('message') for a in last.alarms]}, "
             f"driver {driver.stats}, emulator {emulator.command('stats')}"
