@@ -34,7 +34,12 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   show what the CLI's 0.5 ms buys,
 * ``*_plain_sleep``, ``*_yield_sleep``: the loop's clock sleeping all the way (no
   spin), or doing as ``RealTimeClock`` did before (``sleep(0)`` in the last
-  millisecond, handing the GIL over each time), to see what the spin buys.
+  millisecond, handing the GIL over each time), to see what the spin buys,
+* ``as_is_no_record``, ``as_is_no_scene``, ``as_is_bare`` (both off): ``as_is`` with the
+  MCAP recorder or the viser 3D view off (``ROBOSHIP_RECORD`` / ``ROBOSHIP_SCENE``);
+  ``as_is_no_ws``: without the bench's WebSocket clients (the viser client stays, and
+  finds no view where it is off): which of the process's other threads the tick waits
+  for (attribution).
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 
@@ -112,6 +117,17 @@ VARIANT_OPTIONS: dict[str, tuple[bool, float | None, str]] = {
     "fifo_plain_sleep": (True, None, "plain"),
     "fifo_yield_sleep": (True, None, "yield"),
 }
+# Attribution: the console as ``as_is`` with one of its GIL users left out (its settings),
+# or without the bench's WebSocket clients.
+VARIANT_ENV: dict[str, dict[str, str]] = {
+    "as_is_no_record": {"ROBOSHIP_RECORD": "false"},
+    "as_is_no_scene": {"ROBOSHIP_SCENE": "false"},
+    "as_is_no_ws": {},
+    "as_is_bare": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
+}
+VARIANT_OPTIONS.update({name: VARIANT_OPTIONS["as_is"] for name in VARIANT_ENV})
+#: Variants without the WebSocket clients (state frames, the stalled one).
+NO_WS_VARIANTS = ("as_is_no_ws", "as_is_bare")
 VARIANTS = [
     v.strip() for v in os.environ.get("BENCH_VARIANTS", "as_is,fifo,fifo_swi5").split(",") if v
 ]
@@ -401,14 +417,17 @@ async def _window(port: int, pid: int, t0: float, t1: float) -> dict[str, Any]:
     return out
 
 
-async def _load(port: int, pid: int, t0: float, t1: float) -> tuple[list[float], dict[str, Any]]:
-    latencies: list[list[float]] = [[] for _ in range(CLIENTS)]
+async def _load(
+    port: int, pid: int, t0: float, t1: float, *, websockets: bool = True
+) -> tuple[list[float], dict[str, Any]]:
+    clients = CLIENTS if websockets else 0
+    latencies: list[list[float]] = [[] for _ in range(clients)]
     viser_messages = [0]
     results = await asyncio.gather(
         _window(port, pid, t0, t1),
-        _stalled(port, t1),
+        *([_stalled(port, t1)] if websockets else []),
         _viser_client(port, t1, viser_messages),
-        *(_client(port, t0, t1, latencies[i]) for i in range(CLIENTS)),
+        *(_client(port, t0, t1, latencies[i]) for i in range(clients)),
     )
     results[0]["viser_messages_received"] = viser_messages[0]
     return [x for lat in latencies for x in lat], results[0]
@@ -440,6 +459,7 @@ def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]
         "BENCH_INFO": str(tmp / "info.json"),
         "BENCH_TICKS": str(tmp / "ticks.bin"),
         "BENCH_CLOCK": clock,
+        **VARIANT_ENV.get(variant, {}),
     }
     if fifo:
         if _has_setting("realtime_priority"):
@@ -508,7 +528,9 @@ def _phase(phase: str) -> dict[str, Any]:
                 cwd=ROOT,
             )
         browser_cpu_0 = _group_cpu_s(browser.pid) if browser is not None else 0.0
-        latencies, window = asyncio.run(_load(port, proc.pid, t0, t1))
+        latencies, window = asyncio.run(
+            _load(port, proc.pid, t0, t1, websockets=variant not in NO_WS_VARIANTS)
+        )
         if browser is not None:
             browser_cpus = round((_group_cpu_s(browser.pid) - browser_cpu_0) / (t1 - t0), 2)
         for p in bare.values():

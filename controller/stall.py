@@ -75,6 +75,7 @@ FloatArray = npt.NDArray[np.float64]
 
 _NQ = 6
 _TASK_LABELS = ("x", "y", "z", "rx", "ry", "rz")
+_JOINT_LABELS = tuple(f"J{j + 1}" for j in range(_NQ))
 
 
 class StallCause(StrEnum):
@@ -290,10 +291,10 @@ def integral_clamped(gains: Gains, memory: Memory) -> tuple[str, ...]:
     gain = gains.free.integral
     output = np.abs(gain * memory.integral)
     at = (gain > 0.0) & (output >= gains.integral_limit * (1.0 - 1e-9))
-    labels = (
-        _TASK_LABELS if gains.integral_space == "task" else tuple(f"J{j + 1}" for j in range(_NQ))
-    )
-    return tuple(label for label, hit in zip(labels, at, strict=True) if hit)
+    if not at.any():  # (every tick asks; nearly always none is)
+        return ()
+    labels = _TASK_LABELS if gains.integral_space == "task" else _JOINT_LABELS
+    return tuple(label for label, hit in zip(labels, at.tolist(), strict=True) if hit)
 
 
 def _add(times: tuple[float, ...], hit: npt.NDArray[np.bool_], dt: float) -> tuple[float, ...]:

@@ -104,7 +104,7 @@ class JointCommand:
 
     def __post_init__(self) -> None:
         tau = _frozen(self.torque_nm, (N_TORQUE_JOINTS,), "torque_nm")
-        if not np.all(np.isfinite(tau)) or not np.isfinite(self.q6_goal_rad):
+        if not np.isfinite(tau).all() or not np.isfinite(self.q6_goal_rad):
             raise ValueError("JointCommand must be finite")
         if not 0.0 <= self.joint2_master_share <= 1.0:
             raise ValueError(

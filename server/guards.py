@@ -127,7 +127,7 @@ def _all_clear(reading: JointReading) -> bool:
     asks; the servo-by-servo reasons cost ten times more)."""
     values = (reading.temperature_c, reading.voltage_v, reading.load, reading.torque_limit)
     return bool(
-        all(np.isfinite(v).all() for v in values)
+        np.isfinite(np.concatenate(values)).all()
         and (reading.torque_limit > 0.0).all()
         and not (reading.errors & int(HEALTH_BITS)).any()
         and (reading.temperature_c < _TEMPERATURE_LIMITS_C).all()

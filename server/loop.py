@@ -1827,13 +1827,19 @@ def _blocked_text(blockers: tuple[ServoBlocker, ...]) -> str:
     return "a servo cannot hold the arm: " + "; ".join(b.sentence for b in blockers)
 
 
+_FINITE_FIELDS = ("q_rad", "dq_rad_s", "temperature_c", "voltage_v", "load", "torque_limit")
+
+
 def _check_finite(reading: JointReading) -> None:
     """A reading with a non-finite value is a failed read (the controller must not see
     it); it clears by itself once the values are real numbers again."""
-    for name in ("q_rad", "dq_rad_s", "temperature_c", "voltage_v", "load", "torque_limit"):
-        values = getattr(reading, name)
-        if not np.all(np.isfinite(values)):
-            raise CommunicationError(f"the bus returned non-finite {name}: {values.tolist()}")
+    # Every tick: one check of all the values; the field is looked for only on a failure.
+    values = [getattr(reading, name) for name in _FINITE_FIELDS]
+    if np.isfinite(np.concatenate(values)).all():
+        return
+    for name, v in zip(_FINITE_FIELDS, values, strict=True):
+        if not np.isfinite(v).all():
+            raise CommunicationError(f"the bus returned non-finite {name}: {v.tolist()}")
 
 
 def _state(reading: JointReading) -> ArmState:

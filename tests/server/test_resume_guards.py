@@ -298,3 +298,39 @@ def test_the_all_clear_shortcut_gives_the_servo_by_servo_verdict() -> None:
         seen_clear += not expected
         seen_blocked += bool(expected)
     assert seen_clear > 100 and seen_blocked > 100  # both branches were exercised
+
+
+@pytest.mark.parametrize(
+    "field", ["q_rad", "dq_rad_s", "temperature_c", "voltage_v", "load", "torque_limit"]
+)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_value_fails_the_read_and_names_its_field(field: str, bad: float) -> None:
+    """The loop's check of every reading: one non-finite value anywhere is a failed read
+    that says which field; a reading of real numbers passes."""
+    from hardware.errors import CommunicationError
+    from hardware.servos import N_SERVOS
+    from server.loop import _check_finite
+
+    values: dict[str, Any] = {
+        "q_rad": np.zeros(6),
+        "dq_rad_s": np.zeros(6),
+        "load": np.zeros(N_SERVOS),
+        "temperature_c": np.full(N_SERVOS, 30.0),
+        "voltage_v": np.full(N_SERVOS, 12.0),
+        "torque_limit": np.ones(N_SERVOS),
+    }
+
+    def reading() -> JointReading:
+        return JointReading(
+            t_s=0.0,
+            errors=np.zeros(N_SERVOS, dtype=np.int64),
+            torque_enabled=True,
+            magnet_on=False,
+            **values,
+        )
+
+    _check_finite(reading())  # all real numbers: no error
+    values[field] = values[field].copy()
+    values[field][2] = bad
+    with pytest.raises(CommunicationError, match=f"non-finite {field}:"):
+        _check_finite(reading())
