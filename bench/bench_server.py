@@ -23,15 +23,16 @@ neither: the host), which no scheduling class can win back.
 
 Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_swi5``):
 
-* ``as_is``: the server as ``roboship serve`` runs it (normal priority; the CLI sets
-  the GIL switch interval to 0.5 ms),
+* ``as_is``: the server as ``roboship serve`` runs it (its loop thread in SCHED_FIFO
+  where the OS grants it; the CLI sets the GIL switch interval to 0.1 ms),
 * ``fifo``: the loop thread in ``SCHED_FIFO`` (``BENCH_PRIORITY``, default 50) with the
   process's memory locked; through the server's own setting when it has one
   (``ROBOSHIP_REALTIME_PRIORITY``; then ``/api/health`` field ``loop_realtime`` says
   whether it was applied), else injected by the wrapper at the top of
   ``ControlLoop._run``,
 * ``fifo_swi5``, ``as_is_swi5``: with CPython's default 5 ms GIL switch interval, to
-  show what the CLI's 0.5 ms buys,
+  show what the CLI's 0.1 ms buys; ``as_is_swi05``: at the 0.5 ms the CLI set until
+  session 11,
 * ``*_plain_sleep``, ``*_yield_sleep``: the loop's clock sleeping all the way (no
   spin), or doing as ``RealTimeClock`` did before (``sleep(0)`` in the last
   millisecond, handing the GIL over each time), to see what the spin buys,
@@ -39,7 +40,7 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   MCAP recorder or the viser 3D view off (``ROBOSHIP_RECORD`` / ``ROBOSHIP_SCENE``);
   ``as_is_no_ws``: without the bench's WebSocket clients (the viser client stays, and
   finds no view where it is off): which of the process's other threads the tick waits
-  for (attribution).
+  for (attribution); ``as_is_bare_swi05``: the bare one at a 0.5 ms switch interval.
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 
@@ -114,6 +115,7 @@ VARIANT_OPTIONS: dict[str, tuple[bool, float | None, str]] = {
     "fifo_swi5": (True, 0.005, "spin"),
     "fifo_swi01": (True, 0.0001, "spin"),
     "as_is_swi01": (False, 0.0001, "spin"),
+    "as_is_swi05": (False, 0.0005, "spin"),
     "fifo_plain_sleep": (True, None, "plain"),
     "fifo_yield_sleep": (True, None, "yield"),
 }
@@ -124,10 +126,13 @@ VARIANT_ENV: dict[str, dict[str, str]] = {
     "as_is_no_scene": {"ROBOSHIP_SCENE": "false"},
     "as_is_no_ws": {},
     "as_is_bare": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
+    "as_is_bare_swi05": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
 }
-VARIANT_OPTIONS.update({name: VARIANT_OPTIONS["as_is"] for name in VARIANT_ENV})
+VARIANT_OPTIONS.update(
+    {name: VARIANT_OPTIONS["as_is_swi05" if "swi05" in name else "as_is"] for name in VARIANT_ENV}
+)
 #: Variants without the WebSocket clients (state frames, the stalled one).
-NO_WS_VARIANTS = ("as_is_no_ws", "as_is_bare")
+NO_WS_VARIANTS = ("as_is_no_ws", "as_is_bare", "as_is_bare_swi05")
 VARIANTS = [
     v.strip() for v in os.environ.get("BENCH_VARIANTS", "as_is,fifo,fifo_swi5").split(",") if v
 ]

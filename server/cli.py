@@ -44,6 +44,12 @@ EXIT_STALLED = 3
 #: Interrupted by SIGINT (Ctrl-C): 128 + 2, as a shell reports it.
 EXIT_INTERRUPTED = 130
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+#: ``serve``'s GIL switch interval [s]. Measured with ``bench/bench_server.py`` on the
+#: README's 2-core VM, six 30 s phases at 0.1 ms each beside one at 0.5 ms in the same run
+#: (load 0.4-2.9): loop period jitter p99 median 0.47 ms (0.35-1.32) against 0.88 ms
+#: (0.51-1.26), lower in five pairs of six; with the page open in Chromium 1.55 against
+#: 2.55 ms. WebSocket frame age p95 20-23 ms against 17-22 ms, the same frame counts.
+SERVE_GIL_SWITCH_INTERVAL_S = 0.0001
 #: Loggers that follow ``--log-level``; everything else (numba, matplotlib, asyncio,
 #: websockets, ...) logs warnings and above only.
 OWN_LOGGERS = ("controller", "hardware", "server", "uvicorn")
@@ -1079,9 +1085,9 @@ def _serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_BAD_INPUT
-    # Hand the GIL over every 0.5 ms instead of 5 ms: the control-loop thread waits
-    # less behind the web server's and the recorder's Python work.
-    sys.setswitchinterval(0.0005)
+    # Hand the GIL over every 0.1 ms instead of CPython's 5 ms: the control-loop thread
+    # waits less behind the web server's, the 3D view's and the recorder's Python work.
+    sys.setswitchinterval(SERVE_GIL_SWITCH_INTERVAL_S)
     host = settings.host
     url = f"http://{'localhost' if host in ('127.0.0.1', '0.0.0.0') else host}:{settings.http_port}"
     print(f"RoboShip console on the {settings.backend}: open {url}/#token={settings.token}")
