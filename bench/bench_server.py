@@ -32,7 +32,7 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   ``ControlLoop._run``,
 * ``fifo_swi5``, ``as_is_swi5``: with CPython's default 5 ms GIL switch interval, to
   show what the CLI's 0.1 ms buys; ``as_is_swi05``: at the 0.5 ms the CLI set until
-  session 11,
+  session 11; ``as_is_swi005``, ``as_is_swi002``: at 50 and 20 µs,
 * ``*_plain_sleep``, ``*_yield_sleep``: the loop's clock sleeping all the way (no
   spin), or doing as ``RealTimeClock`` did before (``sleep(0)`` in the last
   millisecond, handing the GIL over each time), to see what the spin buys,
@@ -40,7 +40,12 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   MCAP recorder or the viser 3D view off (``ROBOSHIP_RECORD`` / ``ROBOSHIP_SCENE``);
   ``as_is_no_ws``: without the bench's WebSocket clients (the viser client stays, and
   finds no view where it is off): which of the process's other threads the tick waits
-  for (attribution); ``as_is_bare_swi05``: the bare one at a 0.5 ms switch interval.
+  for (attribution); ``as_is_bare_swi05``: the bare one at a 0.5 ms switch interval,
+* ``as_is_no_freeze``: ``as_is`` without the ``gc.collect()`` and ``gc.freeze()`` that
+  ``serve`` does before its loop starts (the collector's full passes then walk the whole
+  heap: the phase's
+  ``garbage_collector`` entry times every pass, and names the generation of any pass
+  inside a period that was off by more than 1 ms).
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 
@@ -116,6 +121,8 @@ VARIANT_OPTIONS: dict[str, tuple[bool, float | None, str]] = {
     "fifo_swi01": (True, 0.0001, "spin"),
     "as_is_swi01": (False, 0.0001, "spin"),
     "as_is_swi05": (False, 0.0005, "spin"),
+    "as_is_swi002": (False, 0.00002, "spin"),
+    "as_is_swi005": (False, 0.00005, "spin"),
     "fifo_plain_sleep": (True, None, "plain"),
     "fifo_yield_sleep": (True, None, "yield"),
 }
@@ -127,6 +134,7 @@ VARIANT_ENV: dict[str, dict[str, str]] = {
     "as_is_no_ws": {},
     "as_is_bare": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
     "as_is_bare_swi05": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
+    "as_is_no_freeze": {"BENCH_NO_FREEZE": "1"},
 }
 VARIANT_OPTIONS.update(
     {name: VARIANT_OPTIONS["as_is_swi05" if "swi05" in name else "as_is"] for name in VARIANT_ENV}
@@ -160,6 +168,17 @@ swi = os.environ.get("BENCH_SWITCH_INTERVAL_S")
 ticks = array("d")
 info = {"wrapper_promotion": None, "switch_interval_s": None}
 run, tick = L.ControlLoop._run, L.ControlLoop._tick
+# The garbage collector's passes: (generation, start, end) on perf_counter.
+import gc
+gc_passes, gc_start = array("d"), [0.0]
+
+def _gc_timer(phase, gc_info):
+    if phase == "start":
+        gc_start[0] = time.perf_counter()
+    else:
+        gc_passes.extend((gc_info["generation"], gc_start[0], time.perf_counter()))
+
+gc.callbacks.append(_gc_timer)
 
 def _run(self):
     name_current_thread("control-loop")
@@ -173,6 +192,8 @@ def _run(self):
     finally:  # the loop thread ends with the console (the CLI may leave by os._exit)
         with open(ticks_path, "wb") as f:
             ticks.tofile(f)
+        with open(ticks_path + ".gc", "wb") as f:
+            gc_passes.tofile(f)
 
 def _tick(self, t):
     ticks.append(time.perf_counter())
@@ -199,6 +220,10 @@ def _plain_sleep(self, t_s):
 clock_mode = os.environ.get("BENCH_CLOCK", "spin")
 if clock_mode != "spin":  # spin: RealTimeClock as it is
     C.RealTimeClock.sleep_until = {"yield": _yield_sleep, "plain": _plain_sleep}[clock_mode]
+if os.environ.get("BENCH_NO_FREEZE"):  # serve as before: no collection and no freeze
+    import gc                            # before the loop starts
+    gc.freeze = lambda: None
+    gc.collect = lambda generation=2: 0
 if swi:  # override the CLI's own setswitchinterval
     sys.setswitchinterval(float(swi))
     sys.setswitchinterval = lambda _interval: None
@@ -330,6 +355,32 @@ def _tick_stats(ticks: np.ndarray, t0: float, t1: float) -> dict[str, Any]:
         "jitter_max_ms": round(float(jitter.max()), 3),
         "periods_off_by_more_than_1ms": int((jitter > 1.0).sum()),
     }
+
+
+def _gc_stats(passes: np.ndarray, ticks: np.ndarray, t0: float, t1: float) -> dict[str, Any]:
+    """The server's garbage-collector passes in the window, per generation, and how many
+    of the periods off by more than 1 ms had a pass of the collector inside them."""
+    rows = passes.reshape(-1, 3)
+    rows = rows[(rows[:, 1] >= t0) & (rows[:, 2] <= t1)]
+    out: dict[str, Any] = {}
+    for gen in (0, 1, 2):
+        r = rows[rows[:, 0] == gen]
+        ms = (r[:, 2] - r[:, 1]) * 1e3
+        out[f"gen{gen}"] = {
+            "passes": int(r.shape[0]),
+            "max_ms": round(float(ms.max()), 3) if ms.size else None,
+            "total_ms": round(float(ms.sum()), 3),
+        }
+    t = ticks[(ticks >= t0) & (ticks <= t1)]
+    late = np.flatnonzero(np.abs(np.diff(t) - PERIOD_S) > 1e-3)
+    with_gc = [
+        int(rows[(rows[:, 1] < t[k + 1]) & (rows[:, 2] > t[k]), 0].max(initial=-1)) for k in late
+    ]
+    out["late_periods"] = int(late.size)
+    out["late_periods_with_a_pass_by_generation"] = {
+        str(g): with_gc.count(g) for g in (0, 1, 2) if with_gc.count(g)
+    }
+    return out
 
 
 def _thread(c: ThreadCounters | None, window_s: float) -> dict[str, Any] | None:
@@ -580,6 +631,9 @@ def _phase(phase: str) -> dict[str, Any]:
         "last_work_ms": window.pop("last_work_ms"),
         "thread": window.pop("loop_thread"),
         "self_reported_last_60s_ms": window.pop("loop_self_reported_last_60s"),
+        "garbage_collector": _gc_stats(
+            np.fromfile(tmp / "ticks.bin.gc", dtype=np.float64), server_ticks, t0, t1
+        ),
     }
     lat = np.array(latencies) * 1e3
     server, ref_n, ref_f = loops["server"], loops["bare_normal"], loops["bare_fifo"]

@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import dataclasses
 import functools
+import gc
 import importlib.metadata
 import json
 import logging
@@ -186,8 +187,19 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI:
-    """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one)."""
+def create_app(
+    settings: Settings, backend: ArmBackend | None = None, *, freeze_heap: bool = False
+) -> FastAPI:
+    """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one).
+
+    With ``freeze_heap`` (``roboship serve``) the lifespan collects the garbage and
+    freezes what is left (:func:`gc.freeze`: the models, the scene, the modules) just
+    before the loop starts, and unfreezes it at shutdown. The collector's full passes then
+    walk only what was made since: one such pass over the whole heap held the GIL for
+    89 ms in a 30 s window of ``bench/bench_server.py``, and the loop waited out all of
+    it (its longest period). A test process that builds many apps leaves it off: frozen
+    objects are never collected.
+    """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -307,6 +319,11 @@ def create_app(settings: Settings, backend: ArmBackend | None = None) -> FastAPI
             if planner is not None:
                 # Its process's start (imports, collision model) before the loop's real time.
                 await asyncio.to_thread(planner.wait_ready)
+            if freeze_heap:
+                gc.collect()
+                gc.freeze()
+                stack.callback(gc.unfreeze)
+                log.info("heap frozen before the loop starts: %d objects", gc.get_freeze_count())
             await asyncio.to_thread(loop.start)
             stack.push_async_callback(asyncio.to_thread, loop.stop)
             if recorder is not None:

@@ -1124,7 +1124,7 @@ def _serve(args: argparse.Namespace) -> int:
             return EXIT_BAD_INPUT
     with sock:
         config = uvicorn.Config(
-            create_app(settings),
+            create_app(settings, freeze_heap=True),
             host=host,
             port=settings.http_port,
             # Logging is configure_logging's: uvicorn's loggers propagate to its handler.

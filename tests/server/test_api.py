@@ -385,3 +385,30 @@ def test_confirming_a_proposal_needs_it_to_be_the_latest(tmp_path: Path) -> None
         r = c.post("/api/setpoint", json=body, headers=headers)
         assert r.status_code == 409 and f"now #{second.id}" in r.json()["detail"]
         assert c.get("/api/state").json()["setpoint"]["id"] == "sp-1"  # nothing new sent
+
+
+@pytest.mark.parametrize("freeze_heap", [True, False])
+def test_serve_freezes_the_heap_before_the_loop_starts_and_unfreezes_at_shutdown(
+    tmp_path: Path, freeze_heap: bool
+) -> None:
+    """``roboship serve`` (``freeze_heap``) collects and freezes what the start-up built,
+    so that the collector's full passes, which hold the GIL while they walk the heap,
+    walk only what came since; the lifespan's end unfreezes it. An app built without it
+    (the tests' own) leaves the collector as it was."""
+    import gc
+
+    settings = Settings(
+        data_dir=tmp_path, token=TOKEN, record=False, scene=False, allowed_hosts=["testserver"]
+    )
+    assert gc.get_freeze_count() == 0
+    try:
+        with TestClient(create_app(settings, freeze_heap=freeze_heap)) as c:
+            assert c.get("/api/health").status_code == 200
+            frozen = gc.get_freeze_count()
+        if freeze_heap:
+            assert frozen > 10_000  # the models, the modules, the app
+        else:
+            assert frozen == 0
+        assert gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()
