@@ -29,6 +29,7 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 from collections.abc import Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -101,8 +102,11 @@ def _start_worker(
 ) -> None:
     """The worker process's planner: the same arm, tank and carriage as the console's,
     at a lower CPU priority than the console (on a 2-core PC the control loop comes
-    first; a plan may take a little longer)."""
+    first; a plan may take a little longer). It ignores SIGINT: a Ctrl-C in the terminal
+    reaches the whole process group, and the console, which stops the pool as it shuts
+    down, is the one to answer it (the worker printed a KeyboardInterrupt traceback)."""
     global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(PLANNER_NICE)
     arm = ArmModel.load(urdf_path, T_world_base=pin.SE3(T_world_base))

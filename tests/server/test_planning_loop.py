@@ -250,3 +250,25 @@ def test_a_plan_whose_start_the_arm_has_left_is_made_again_then_refused(rig: Rig
     (refusal,) = rig.events("rejected")
     assert refusal["kind"] == "no_plan" and "kept moving" in refusal["reason"]
     assert s.target is None and s.setpoint_id is None
+
+
+def test_the_planner_process_ignores_a_ctrl_c_and_keeps_working() -> None:
+    """A Ctrl-C in the terminal reaches the whole process group: the console's planner
+    process ignores it (the console stops the pool as it shuts down), so it neither
+    prints a KeyboardInterrupt traceback nor dies under a console that goes on."""
+    import os
+    import signal
+
+    tank = load_tank()
+    arm = ArmModel.load(T_world_base=tank.T_world_base())
+    planner = Planner(arm, tank, process=True)
+    try:
+        planner.wait_ready()
+        executor = planner._executor
+        handler = executor.submit(signal.getsignal, signal.SIGINT).result(timeout=30)
+        assert handler == signal.SIG_IGN
+        for pid in list(getattr(executor, "_processes", {})):
+            os.kill(pid, signal.SIGINT)
+        assert executor.submit(os.getpid).result(timeout=30) > 0  # still there
+    finally:
+        planner.close()
