@@ -42,10 +42,10 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   finds no view where it is off): which of the process's other threads the tick waits
   for (attribution); ``as_is_bare_swi05``: the bare one at a 0.5 ms switch interval,
 * ``as_is_no_freeze``: ``as_is`` without the ``gc.collect()`` and ``gc.freeze()`` that
-  ``serve`` does before its loop starts (the collector's full passes then walk the whole
-  heap: the phase's
-  ``garbage_collector`` entry times every pass, and names the generation of any pass
-  inside a period that was off by more than 1 ms).
+  ``serve`` does before its loop starts, so the collector's full passes walk the whole
+  heap, as before session 11. Every phase's ``garbage_collector`` entry times each pass
+  of the collector in the server and names the generation of any pass inside a period
+  that was off by more than 1 ms.
 
 ``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
 
@@ -220,8 +220,7 @@ def _plain_sleep(self, t_s):
 clock_mode = os.environ.get("BENCH_CLOCK", "spin")
 if clock_mode != "spin":  # spin: RealTimeClock as it is
     C.RealTimeClock.sleep_until = {"yield": _yield_sleep, "plain": _plain_sleep}[clock_mode]
-if os.environ.get("BENCH_NO_FREEZE"):  # serve as before: no collection and no freeze
-    import gc                            # before the loop starts
+if os.environ.get("BENCH_NO_FREEZE"):  # no collection and no freeze before the loop starts
     gc.freeze = lambda: None
     gc.collect = lambda generation=2: 0
 if swi:  # override the CLI's own setswitchinterval
