@@ -150,7 +150,8 @@ def _closed_loop_to_the_wall(emulator: EmulatorProcess) -> None:
         backend_name="dynamixel",
         park_on_shutdown=False,
     )
-    loop.open_lockstep()
+    opened = loop.open_lockstep()
+    start_q = opened.reading.q_rad.round(3).tolist() if opened.reading is not None else None
     try:
         loop.submit(SetTarget(target=target, setpoint_id="bus"))
         latched: list[bool] = []
@@ -170,16 +171,8 @@ def _closed_loop_to_the_wall(emulator: EmulatorProcess) -> None:
         # 30 s of real time at most (it latches in about 3 s and stops 1 s later): twice on
         # a loaded 2-core machine (load 4.5; a clean-clone CI beside a profiler) the
         # emulated arm had not latched within 15 s.
-        first: list[Snapshot] = []
-
-        def stop_and_keep_the_first(rec: Snapshot) -> bool:
-            if not first:
-                first.append(rec)
-            return stop(rec)
-
-        last = loop.run_lockstep(30.0, on_tick=stop_and_keep_the_first)
+        last = loop.run_lockstep(30.0, on_tick=stop)
         assert last is not None
-        start_q = first[0].reading.q_rad.round(3).tolist() if first[0].reading else None
         # What the loop, the driver and the emulator saw, should it not latch (it failed
         # twice under load without saying why).
         story = (

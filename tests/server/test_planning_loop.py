@@ -267,7 +267,9 @@ def test_the_planner_process_ignores_a_ctrl_c_and_keeps_working() -> None:
         executor = planner._executor
         handler = executor.submit(signal.getsignal, signal.SIGINT).result(timeout=30)
         assert handler == signal.SIG_IGN
-        for pid in list(getattr(executor, "_processes", {})):
+        workers = list(getattr(executor, "_processes", None) or ())
+        assert workers, "the pool's worker processes were not found"
+        for pid in workers:
             os.kill(pid, signal.SIGINT)
         assert executor.submit(os.getpid).result(timeout=30) > 0  # still there
     finally:
