@@ -33,10 +33,7 @@ from controller.model import ArmModel
 from controller.tank import DEFAULT_TANK_PATH, Tank, load_tank
 from controller.target import wall_target
 from hardware.backend import ArmBackend
-from hardware.clock import Clock, PacedClock, RealTimeClock
 from hardware.config import DEFAULT_HARDWARE_PATH
-from hardware.sim import SimConfig
-from server.backends import build_backend, build_carriage_drive
 from server.console import Console
 from server.errors import TrustedHosts
 from server.foxglove_view import FoxgloveRecording, FoxgloveView
@@ -46,7 +43,8 @@ from server.inspection import (
     carriage_now_m,
     records_from_dicts,
 )
-from server.loop import ControlLoop, Snapshot
+from server.loop import LoopHandle, Snapshot
+from server.loop_process import LoopProcess, build_control_loop
 from server.mission_run import MissionRun, PlannedPoint, PointStarted
 from server.missions import MissionPoint, MissionStore, PointResult, PointState
 from server.mounting import mount_at
@@ -75,7 +73,7 @@ class _RecorderFeed:
     thread owns it, so through its queue), cleared once a new file is being written.
     """
 
-    def __init__(self, recorder: Recorder, loop: ControlLoop) -> None:
+    def __init__(self, recorder: Recorder, loop: LoopHandle) -> None:
         self._recorder = recorder
         self._loop = loop
         self._events = 0
@@ -93,7 +91,7 @@ class _RecorderFeed:
         self._thread.join(10.0)
 
     @staticmethod
-    def report_failure(loop: ControlLoop, error: str) -> None:
+    def report_failure(loop: LoopHandle, error: str) -> None:
         from server.alarms import AlarmKind, Severity
         from server.loop import ExternalAlarm
 
@@ -108,7 +106,7 @@ class _RecorderFeed:
         )
 
     @staticmethod
-    def report_recovered(loop: ControlLoop, path: Path) -> None:
+    def report_recovered(loop: LoopHandle, path: Path) -> None:
         from server.alarms import AlarmKind
         from server.loop import ExternalAlarm
 
@@ -188,7 +186,11 @@ def _jsonable(value: Any) -> Any:
 
 
 def create_app(
-    settings: Settings, backend: ArmBackend | None = None, *, freeze_heap: bool = False
+    settings: Settings,
+    backend: ArmBackend | None = None,
+    *,
+    freeze_heap: bool = False,
+    loop_process: bool | None = None,
 ) -> FastAPI:
     """The FastAPI app; its lifespan starts the loop on ``backend`` (or the configured one).
 
@@ -199,33 +201,16 @@ def create_app(
     89 ms in a 30 s window of ``bench/bench_server.py``, and the loop waited out all of
     it (its longest period). A test process that builds many apps leaves it off: frozen
     objects are never collected.
+
+    ``loop_process`` (``None``: ``settings.loop_process``) runs the loop in a process of
+    its own (:class:`server.loop_process.LoopProcess`; ``serve`` does), unless a
+    ``backend`` object is given: that one lives in this process, and so does its loop.
     """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         tank = load_tank(settings.tank_file)
         arm = ArmModel.load(T_world_base=tank.T_world_base(settings.carriage_m))
-        # The simulator's time waits for a late loop instead of jumping with the wall
-        # clock: at most 1.5 periods per tick (the law holds still with every command that
-        # late, tests/server/test_loop.py; at 2 periods it shakes); the servos' physics
-        # does not wait.
-        clock: Clock = (
-            PacedClock(max_lead_s=1.5 * settings.period_s)
-            if settings.backend == "sim"
-            else RealTimeClock()
-        )
-        arm_backend = backend or build_backend(
-            settings.backend,
-            clock=clock,
-            tank=tank,
-            arm=arm,
-            sim=SimConfig(seed=settings.seed),
-            hardware_file=settings.hardware_file,
-            port=settings.port,
-            baud=settings.baud,
-            carriage_m=settings.carriage_m,
-        )
-        loop_clock: Clock = getattr(arm_backend, "_clock", clock)
         planner = (
             Planner(
                 arm,
@@ -240,23 +225,16 @@ def create_app(
         )
         # One obstacle model for the law (avoidance), setpoint checks and the 3D view.
         obstacles = Obstacles.from_tank(tank, settings.carriage_m)
-        loop = ControlLoop(
-            arm_backend,
-            arm,
-            settings.controller_gains(),
-            loop_clock,
-            settings.period_s,
-            backend_name=settings.backend,
-            overrun_limit=settings.overrun_limit,
-            comm_failure_limit=settings.comm_failure_limit,
-            park_on_shutdown=settings.backend == "dynamixel",
-            obstacles=obstacles,
-            realtime_priority=settings.realtime_priority,
-            planner=planner,
-            tank=tank,
-            carriage=build_carriage_drive(arm_backend, tank, settings.carriage_m),
-            carriage_m=settings.carriage_m,
-        )
+        in_process = loop_process if loop_process is not None else bool(settings.loop_process)
+        loop: LoopHandle
+        if in_process and backend is None:
+            # The loop in a process of its own (server/loop_process.py): its tick waits
+            # for no thread of this one.
+            loop = LoopProcess(settings, tank, arm, planner=planner, freeze_heap=freeze_heap)
+        else:
+            loop = build_control_loop(
+                settings, tank, arm, backend=backend, planner=planner, obstacles=obstacles
+            )
         # Everything opened is closed whatever fails later, newest first: the loop (park,
         # torque off) before the 3D view, the recorder and the database.
         async with contextlib.AsyncExitStack() as stack:

@@ -344,6 +344,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="also start Foxglove's WebSocket server (live 3D view) on PORT (default 8765)",
     )
+    serve.add_argument(
+        "--loop-thread",
+        action="store_true",
+        help="run the control loop in a thread of this process, not in a process of its "
+        "own (the default: its tick then waits for no thread of the web server)",
+    )
     _add_option_flags(serve)
 
     emu = sub.add_parser(
@@ -1124,7 +1130,11 @@ def _serve(args: argparse.Namespace) -> int:
             return EXIT_BAD_INPUT
     with sock:
         config = uvicorn.Config(
-            create_app(settings, freeze_heap=True),
+            create_app(
+                settings,
+                freeze_heap=True,
+                loop_process=False if args.loop_thread else settings.loop_process is not False,
+            ),
             host=host,
             port=settings.http_port,
             # Logging is configure_logging's: uvicorn's loggers propagate to its handler.

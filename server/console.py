@@ -22,7 +22,7 @@ from controller.avoidance import Obstacles
 from controller.model import ArmModel
 from controller.stand import Stand, StandFinder, StopPlan, plan_stops
 from controller.tank import Tank
-from server.loop import ControlLoop, Snapshot
+from server.loop import LoopHandle, Snapshot
 from server.missions import MissionStore
 from server.mounting import Mount, mount_at
 from server.planning import Planner
@@ -46,7 +46,7 @@ class Console:
     settings: Settings
     tank: Tank
     arm: ArmModel
-    loop: ControlLoop
+    loop: LoopHandle
     gate: Gatekeeper
     store: MissionStore
     recorder: Recorder | None

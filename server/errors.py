@@ -233,6 +233,7 @@ PROBLEM_TITLES: dict[str, str] = {
     "communication": "The servo bus did not answer",
     "refused": "The console refused the command",
     "loop-not-running": "The loop is stopped",
+    "loop-lost": "The control loop's process is gone",
     "servo-blocked": "A servo cannot hold the arm",
     "stale-proposal": "The proposal is no longer the one confirmed",
     "carriage": "The carriage cannot move now",
@@ -459,6 +460,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     # Imported here: the layers below know nothing of HTTP, this is where they meet it.
     from controller.errors import InvalidTargetError, RoboshipError, UnreachableTargetError
     from hardware.errors import BackendStateError, CommunicationError
+    from server.loop import LoopLostError
     from server.security import AuthError, LeaseError
 
     install_validation_errors(app)
@@ -525,6 +527,7 @@ def install_problem_handlers(app: FastAPI) -> None:
         (LeaseError, 409, "lease"),
         (BackendStateError, 409, "backend-state"),
         (CommunicationError, 503, "communication"),
+        (LoopLostError, 503, "loop-lost"),
         (RoboshipError, 400, "refused"),
     ):
 

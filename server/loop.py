@@ -31,13 +31,13 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from controller.avoidance import Obstacles
-from controller.errors import UnreachableTargetError
+from controller.errors import RoboshipError, UnreachableTargetError
 from controller.impedance import (
     ArmState,
     ControlCommand,
@@ -152,6 +152,8 @@ __all__ = [  # the commands and the state are importable from here, as before
     "EmergencyStop",
     "ExternalAlarm",
     "InjectFault",
+    "LoopHandle",
+    "LoopLostError",
     "LoopState",
     "ProtectiveStop",
     "RecoverServo",
@@ -286,6 +288,35 @@ class _PendingPlan:
 #: Plans from the measured pose a setpoint gets when the arm keeps moving away from each
 #: plan's start while it is made (a hold still settling); then it is refused.
 MAX_PLAN_ATTEMPTS = 3
+
+
+class LoopLostError(RoboshipError):
+    """A command for a loop whose process is gone (:mod:`server.loop_process`): nothing
+    commands the arm; the console must be restarted."""
+
+
+class LoopHandle(Protocol):
+    """What the console's routes, recorder and views use of a loop: a
+    :class:`ControlLoop` in this process, or :class:`server.loop_process.LoopProcess`
+    driving one in a process of its own."""
+
+    period_s: float
+    backend_name: str
+    realtime: str
+    mount: Mount | None
+
+    @property
+    def arm(self) -> ArmModel: ...
+    @property
+    def gains(self) -> Gains: ...
+    @property
+    def running(self) -> bool: ...
+    def add_sink(self, sink: Callable[[Snapshot], None]) -> None: ...
+    def submit(self, command: Command) -> None: ...
+    def latest(self) -> Snapshot | None: ...
+    def events_since(self, index: int) -> tuple[int, list[dict[str, Any]]]: ...
+    def start(self, timeout_s: float = ...) -> None: ...
+    def stop(self, timeout_s: float = ...) -> None: ...
 
 
 class ControlLoop:

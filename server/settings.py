@@ -129,6 +129,11 @@ class Settings(BaseSettings):
             collision-free fold; points with no such path are refused. Off by default:
             it refuses most wall points of this arm (``docs/server.md``, "Joint 2 on one
             servo").
+        loop_process: Run the control loop in a process of its own
+            (:mod:`server.loop_process`: its tick then waits for no thread of the web
+            server, the 3D view or the recorder); ``None``: as the caller chooses
+            (``roboship serve``: yes, ``serve --loop-thread``: no; an app built in code,
+            the tests': no).
     """
 
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
@@ -162,6 +167,7 @@ class Settings(BaseSettings):
     realtime_priority: int = Field(default=DEFAULT_REALTIME_PRIORITY, ge=0, le=99)
     planner: bool | None = None
     planner_j2_guard: bool = False
+    loop_process: bool | None = None
 
     @model_validator(mode="before")
     @classmethod

@@ -229,10 +229,14 @@ def test_ctrl_c_exits_130_without_a_traceback(
 
 
 def test_no_library_module_configures_logging() -> None:
-    """Only the CLI entry (``server.cli.configure_logging``) sets handlers or levels."""
+    """Only the entry points set handlers or levels: the CLI (``server.cli.configure_logging``)
+    and the loop's process (``server.loop_process._child_logging``, at the CLI's levels)."""
     pattern = re.compile(
         r"basicConfig|dictConfig|fileConfig|addHandler|\.handlers\b|getLogger\([^)]*\)\.setLevel"
     )
+    child = (REPO / "server" / "loop_process.py").read_text()
+    child_entry = child[child.index("def _child_logging(") :]
+    child_entry = child_entry[: child_entry.index("\ndef ")]
     offenders = [
         f"{path.relative_to(REPO)}:{n}: {line.strip()}"
         for package in ("controller", "hardware", "server")
@@ -240,8 +244,10 @@ def test_no_library_module_configures_logging() -> None:
         if path != REPO / "server" / "cli.py"
         for n, line in enumerate(path.read_text().splitlines(), 1)
         if pattern.search(line)
+        and not (path.name == "loop_process.py" and line in child_entry.splitlines())
     ]
     assert not offenders, offenders
+    assert len([line for line in child_entry.splitlines() if pattern.search(line)]) == 2
     cli = (REPO / "server" / "cli.py").read_text()
     assert cli.count("configure_logging(") == 2  # defined once, called once (in main)
 
