@@ -23,8 +23,11 @@ neither: the host), which no scheduling class can win back.
 
 Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_swi5``):
 
-* ``as_is``: the server as ``roboship serve`` runs it (its loop thread in SCHED_FIFO
-  where the OS grants it; the CLI sets the GIL switch interval to 0.1 ms),
+* ``as_is``: the server as ``roboship serve`` runs it (the loop in a process of its own
+  since session 12, its thread in SCHED_FIFO where the OS grants it; the CLI sets the
+  console's GIL switch interval to 0.1 ms); ``as_is_thread``: the loop in a thread of
+  the console's process, as before (``ROBOSHIP_LOOP_PROCESS=false``, ``serve
+  --loop-thread``); ``as_is_thread_bare``: that, without the recorder and the 3D view,
 * ``fifo``: the loop thread in ``SCHED_FIFO`` (``BENCH_PRIORITY``, default 50) with the
   process's memory locked; through the server's own setting when it has one
   (``ROBOSHIP_REALTIME_PRIORITY``; then ``/api/health`` field ``loop_realtime`` says
@@ -135,6 +138,13 @@ VARIANT_ENV: dict[str, dict[str, str]] = {
     "as_is_bare": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
     "as_is_bare_swi05": {"ROBOSHIP_RECORD": "false", "ROBOSHIP_SCENE": "false"},
     "as_is_no_freeze": {"BENCH_NO_FREEZE": "1"},
+    # The loop in a thread of the console's process, as serve ran it until session 12.
+    "as_is_thread": {"ROBOSHIP_LOOP_PROCESS": "false"},
+    "as_is_thread_bare": {
+        "ROBOSHIP_LOOP_PROCESS": "false",
+        "ROBOSHIP_RECORD": "false",
+        "ROBOSHIP_SCENE": "false",
+    },
 }
 VARIANT_OPTIONS.update(
     {name: VARIANT_OPTIONS["as_is_swi05" if "swi05" in name else "as_is"] for name in VARIANT_ENV}
@@ -156,7 +166,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # The server, wrapped: timestamps each tick, names the loop thread and, when asked and
 # the server has no setting for it, promotes the loop thread (the hook proposed for
 # ControlLoop._run). Writes what it did to BENCH_INFO at start and the ticks at exit.
-_SERVER = r"""
+_PRELUDE = r"""
 import json, os, sys, time
 from array import array
 from hardware.realtime import name_current_thread, promote_current_thread
@@ -190,10 +200,11 @@ def _run(self):
     try:
         run(self)
     finally:  # the loop thread ends with the console (the CLI may leave by os._exit)
-        with open(ticks_path, "wb") as f:
-            ticks.tofile(f)
         with open(ticks_path + ".gc", "wb") as f:
             gc_passes.tofile(f)
+        with open(ticks_path + ".part", "wb") as f:  # whole or absent: the bench waits
+            ticks.tofile(f)
+        os.replace(ticks_path + ".part", ticks_path)
 
 def _tick(self, t):
     ticks.append(time.perf_counter())
@@ -226,6 +237,10 @@ if os.environ.get("BENCH_NO_FREEZE"):  # no collection and no freeze before the 
 if swi:  # override the CLI's own setswitchinterval
     sys.setswitchinterval(float(swi))
     sys.setswitchinterval = lambda _interval: None
+"""
+# The console runs the prelude itself; the loop's process runs it too, before its loop is
+# built (ROBOSHIP_LOOP_PRELUDE, server/loop_process.py): the ticks are timed where they run.
+_SERVER = _PRELUDE + r"""
 from server.cli import main
 main(sys.argv[1:])
 """
@@ -450,10 +465,24 @@ async def _viser_client(port: int, t1: float, counts: list[int]) -> None:
             counts[0] += 1
 
 
+def _loop_thread(pid: int) -> tuple[int, int | None]:
+    """The process and thread of the console's loop: its own process's or, with the loop
+    in a process of its own (serve's default), a child's."""
+    tid = find_thread(pid, "control-loop")
+    if tid is not None:
+        return pid, tid
+    with contextlib.suppress(OSError):
+        for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+            tid = find_thread(int(child), "control-loop")
+            if tid is not None:
+                return int(child), tid
+    return pid, None
+
+
 async def _window(port: int, pid: int, t0: float, t1: float) -> dict[str, Any]:
     """Counters and the loop's own figures at the window's two ends."""
-    tid = find_thread(pid, "control-loop")
-    out: dict[str, Any] = {"loop_tid": tid}
+    pid, tid = _loop_thread(pid)
+    out: dict[str, Any] = {"loop_pid": pid, "loop_tid": tid}
     async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=10) as http:
         await asyncio.sleep(max(t0 - time.perf_counter(), 0.0))
         m0, c0 = read_machine_counters(), read_thread_counters(pid, tid)
@@ -507,12 +536,15 @@ def _group_cpu_s(pgid: int) -> float:
 
 def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]:
     fifo, switch_interval_s, clock = VARIANT_OPTIONS[variant]
+    prelude = tmp / "prelude.py"
+    prelude.write_text(_PRELUDE)
     env = {
         **_env(),
         "ROBOSHIP_TOKEN": TOKEN,
         "ROBOSHIP_DATA_DIR": str(tmp / "data"),
         "BENCH_INFO": str(tmp / "info.json"),
         "BENCH_TICKS": str(tmp / "ticks.bin"),
+        "ROBOSHIP_LOOP_PRELUDE": str(prelude),
         "BENCH_CLOCK": clock,
         **VARIANT_ENV.get(variant, {}),
     }
@@ -604,6 +636,10 @@ def _phase(phase: str) -> dict[str, Any]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
+    # The loop's process writes its ticks as it ends, which may be after the console's.
+    deadline = time.monotonic() + 30.0
+    while not (tmp / "ticks.bin").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
     info = json.loads((tmp / "info.json").read_text())
     server_ticks = np.fromfile(tmp / "ticks.bin", dtype=np.float64)
     loops: dict[str, Any] = {}

@@ -615,7 +615,7 @@ class LoopProcess:
         self._reader.start()
         self._writer.start()
         if not self._started.wait(timeout_s):
-            self._kill()
+            self._join(0.0)  # terminated, and this side's threads ended
             raise TimeoutError(
                 f"the control loop's process did not become ready in {timeout_s:.0f} s"
             )

@@ -59,7 +59,7 @@ def test_frames_come_out_whole_and_in_order_however_the_bytes_are_cut() -> None:
     stream = b"".join(_frame(m) for m in messages)
     rng = np.random.default_rng(3)
     cuts = np.sort(rng.choice(len(stream), size=200, replace=False))
-    frames, out = _Frames(), []
+    frames, out = _Frames(), list[Any]()
     for a, b in zip([0, *cuts], [*cuts, len(stream)], strict=True):
         out.extend(frames.feed(stream[a:b]))
     assert [m[:3] for m in out] == [m[:3] for m in messages]
@@ -83,7 +83,7 @@ def test_the_outbox_never_blocks_drops_only_droppable_frames_and_keeps_the_order
         assert all(kept)
         assert outbox.dropped == sent.count(False) > 0
         os.set_blocking(r, False)
-        frames, out = _Frames(), []
+        frames, out = _Frames(), list[Any]()
         deadline = time.monotonic() + 10.0
         while len(out) < sent.count(True) + 5 and time.monotonic() < deadline:
             try:
