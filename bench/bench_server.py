@@ -471,11 +471,12 @@ def _loop_thread(pid: int) -> tuple[int, int | None]:
     tid = find_thread(pid, "control-loop")
     if tid is not None:
         return pid, tid
-    with contextlib.suppress(OSError):
-        for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-            tid = find_thread(int(child), "control-loop")
-            if tid is not None:
-                return int(child), tid
+    with contextlib.suppress(OSError):  # a child is listed under the thread that made it
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                tid = find_thread(int(child), "control-loop")
+                if tid is not None:
+                    return int(child), tid
     return pid, None
 
 

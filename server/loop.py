@@ -617,13 +617,16 @@ class ControlLoop:
                 self._last_period = start - self._last_tick_start
                 self._last_tick_start = start
                 self._periods[self._seq % self._periods.size] = self._last_period
+                self._tick(start)
+                self._last_work = self.clock.now() - start
                 if self._seq % max(int(1.0 / self.period_s), 1) == 0:
+                    # After the tick, in its slack: the percentiles of a minute of periods
+                    # take 0.1-0.3 ms, which before the tick made every hundredth one late
+                    # (the loop's whole jitter p99 in its own process, bench_server).
                     window = self._periods[self._periods > 0.0]
                     if window.size > 10:
                         p50, p99 = np.percentile(window, [50, 99])
                         self._period_stats = (float(p50), float(p99), float(window.max()))
-                self._tick(start)
-                self._last_work = self.clock.now() - start
                 next_t += self.period_s
                 if self._last_work > self.period_s:
                     self._overruns += 1
