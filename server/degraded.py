@@ -35,7 +35,7 @@ import math
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -69,6 +69,9 @@ from hardware.servos import (
 )
 from server.alarms import Alarm, AlarmKind
 from server.planning import Planner
+
+if TYPE_CHECKING:
+    from controller.collision import CollisionModel
 
 log = logging.getLogger(__name__)
 
@@ -233,9 +236,18 @@ class J2Pair:
         #: When and how the last loss's search ended (for the bench).
         self.fold_found: dict[str, Any] | None = None
 
+    def remount(self, arm: ArmModel, collision: CollisionModel | None) -> None:
+        """The arm re-mounted where the carriage stopped: its model and the collision
+        model folds are proved on (the planner's is the old stop's until then)."""
+        self.arm = arm
+        self._data = arm.create_data()
+        self.collision = collision
+        self._cdata = None if collision is None else collision.create_data()
+
     # --- the command map -------------------------------------------------------------------
 
     @property
+
     def active(self) -> bool:
         """One servo of the pair is lost (the command map is changed)."""
         return self.live is not None

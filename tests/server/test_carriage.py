@@ -274,3 +274,45 @@ def test_the_carriage_never_moves_with_the_magnet_on_or_the_arm_unparked(
         loop.run_lockstep(command[1] if verb == "run" else 0.3, on_tick=watch)
     loop.close_lockstep()
     assert not violations, violations
+
+
+def test_joint2s_fold_proofs_move_with_the_carriage() -> None:
+    """After a move, joint 2's pair proves its folds on the arm and the collision model of
+    the new stop, not the planner's model of the stop the console started at."""
+    from server.planning import Planner
+
+    arm = ArmModel.load(T_world_base=TANK.T_world_base())
+    clock = LockstepClock()
+    sim = SimulatedArm(clock, tank=TANK, nominal=arm, config=SimConfig(seed=0))
+    planner = Planner(arm, TANK)
+    loop = ControlLoop(
+        sim,
+        arm,
+        gains_for("improved"),
+        clock,
+        0.01,
+        park_on_shutdown=False,
+        obstacles=Obstacles.from_tank(TANK),
+        tank=TANK,
+        carriage=SimCarriageDrive(TANK.carriage.position_m, TRAVEL, sim=sim),
+        planner=planner,
+    )
+    try:
+        loop.open_lockstep()
+        assert loop.joint2.collision is not None
+        assert loop.joint2.collision.carriage_m == TANK.carriage.position_m
+        loop.submit(Park())
+        loop.run_lockstep(30.0, on_tick=lambda s: bool(s.carriage and s.carriage["parked"]))
+        loop.submit(MoveCarriage(position_m=1.5))
+        there = loop.run_lockstep(
+            20.0,
+            on_tick=lambda s: s.carriage_m == 1.5 and not s.carriage["moving"],  # type: ignore[index]
+        )
+        assert there is not None and there.carriage_m == 1.5
+        assert loop.joint2.collision.carriage_m == 1.5
+        assert np.allclose(
+            loop.joint2.arm.T_world_base.translation, TANK.T_world_base(1.5).translation
+        )
+    finally:
+        loop.close_lockstep()
+        planner.close()
