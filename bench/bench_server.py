@@ -14,7 +14,7 @@ clients plus one that never reads, and runs beside it, over the same window:
 Every loop's tick times (``time.perf_counter``, the same ``CLOCK_MONOTONIC`` in every
 process) are recorded and cut to the window: the server's through a wrapper that
 timestamps ``ControlLoop._tick`` and names the loop thread ``control-loop`` (so its
-scheduler counters can be read from ``/proc``). Jitter is ``|period - 10 ms|``.
+scheduler counters can be read from ``/proc``). Jitter is ``|period - the period|`` (10 ms at 100 Hz).
 Attribution: per loop thread, involuntary context switches and run-queue wait; per
 machine, steal time (hypervisor), CPU pressure (PSI) and load average. An optional
 probe phase first spins a ``SCHED_FIFO`` thread and counts the gaps in its own time
@@ -50,7 +50,9 @@ Server variants (``BENCH_VARIANTS``, comma-separated; default ``as_is,fifo,fifo_
   of the collector in the server and names the generation of any pass inside a period
   that was off by more than 1 ms.
 
-``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none).
+``BENCH_SECONDS`` (default 60) per phase, ``BENCH_PROBE_SECONDS`` (default 5, 0: none),
+``BENCH_RATE_HZ`` (default 100: the loop's ``serve --rate`` and the bare loops' rate;
+every phase also gives its jitter p99 as a fraction of the period).
 
 ``BENCH_BROWSER=1`` (or a variant named ``NAME+page``, e.g. ``as_is,as_is+page`` to
 have both in one run) also opens the operator page in a headless Chromium beside the
@@ -156,7 +158,9 @@ VARIANTS = [
 ]
 CLIENTS = 10
 TOKEN = "bench-token-0123456789ab"
-PERIOD_S = 0.01
+#: The loop's rate (``BENCH_RATE_HZ``, default 100; ``serve --rate``), the bare loops' too.
+RATE_HZ = float(os.environ.get("BENCH_RATE_HZ", "100"))
+PERIOD_S = 1.0 / RATE_HZ
 GOAL_JITTER_P99_MS = 1.0
 GOAL_WS_P95_MS = 50.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,22 +244,26 @@ if swi:  # override the CLI's own setswitchinterval
 """
 # The console runs the prelude itself; the loop's process runs it too, before its loop is
 # built (ROBOSHIP_LOOP_PRELUDE, server/loop_process.py): the ticks are timed where they run.
-_SERVER = _PRELUDE + r"""
+_SERVER = (
+    _PRELUDE
+    + r"""
 from server.cli import main
 main(sys.argv[1:])
 """
+)
 
-# A bare 100 Hz loop on the same clock and the same skip-nothing catch-up as the server.
+# A bare loop at the server's rate on the same clock and the same skip-nothing catch-up.
 _BARE_LOOP = r"""
 import dataclasses, json, sys, time
 from hardware.clock import RealTimeClock
 from hardware.realtime import promote_current_thread, read_thread_counters
 prio, t_start, t_end, out = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+period = float(sys.argv[5])
 promotion = promote_current_thread(prio)
 clock, ticks, c0, c1 = RealTimeClock(), [], None, None
 t_next = clock.now()
 while True:
-    t_next += 0.01
+    t_next += period
     clock.sleep_until(t_next)
     now = time.perf_counter()
     ticks.append(now)
@@ -367,6 +375,9 @@ def _tick_stats(ticks: np.ndarray, t0: float, t1: float) -> dict[str, Any]:
         "jitter_p99_ms": pct(jitter, 99),
         "jitter_p99_9_ms": pct(jitter, 99.9),
         "jitter_max_ms": round(float(jitter.max()), 3),
+        "jitter_p99_fraction_of_period": round(
+            float(np.percentile(jitter, 99)) / (PERIOD_S * 1e3), 5
+        ),
         "periods_off_by_more_than_1ms": int((jitter > 1.0).sum()),
     }
 
@@ -558,7 +569,8 @@ def _start_server(variant: str, tmp: Path, port: int) -> subprocess.Popen[bytes]
         env["BENCH_SWITCH_INTERVAL_S"] = str(switch_interval_s)
     with open(tmp / "server.log", "wb") as log:  # the child keeps its own descriptor
         return subprocess.Popen(
-            [sys.executable, "-c", _SERVER, "serve", "--http-port", str(port)],
+            [sys.executable, "-c", _SERVER, "serve", "--http-port", str(port)]
+            + ([] if RATE_HZ == 100.0 else ["--rate", f"{RATE_HZ:g}"]),
             env=env,
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
@@ -611,7 +623,16 @@ def _phase(phase: str) -> dict[str, Any]:
         t1 = t0 + DURATION_S
         for name, prio in (("bare_normal", 0), ("bare_fifo", PRIORITY)):
             bare[name] = subprocess.Popen(
-                [sys.executable, "-c", _BARE_LOOP, str(prio), str(t0), str(t1), str(tmp / name)],
+                [
+                    sys.executable,
+                    "-c",
+                    _BARE_LOOP,
+                    str(prio),
+                    str(t0),
+                    str(t1),
+                    str(tmp / name),
+                    str(PERIOD_S),
+                ],
                 env=_env(),
                 cwd=ROOT,
             )

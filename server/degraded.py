@@ -247,7 +247,6 @@ class J2Pair:
     # --- the command map -------------------------------------------------------------------
 
     @property
-
     def active(self) -> bool:
         """One servo of the pair is lost (the command map is changed)."""
         return self.live is not None

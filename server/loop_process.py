@@ -605,7 +605,6 @@ class LoopProcess:
         # Only the child holds its ends now: when it dies, this side reads EOF.
         commands_r.close()
         frames_w.close()
-        self._commands_w, self._frames_r = commands_w, frames_r
         self._reader = threading.Thread(
             target=self._read, args=(frames_r,), name="loop-link-reader", daemon=True
         )
@@ -783,7 +782,9 @@ class LoopProcess:
         alarm = book.raise_alarm(
             last.t_s, AlarmKind.WATCHDOG, "loop", reason, severity=Severity.CRITICAL
         )
-        alarm_dict = book.to_dict(alarm)
+        with self._events_lock:  # an id none of the loop's alarms has (the page keys by it)
+            ids = [a.get("id", 0) for a in (*last.alarms, *self._events) if "id" in a]
+        alarm_dict = {**book.to_dict(alarm), "id": max(ids, default=0) + 1}
         event_loop = {
             "t_s": round(last.t_s, 3),
             "type": "loop",

@@ -24,6 +24,7 @@ from server.loop import LoopLostError, LoopState, ProtectiveStop, Resume, SetTar
 from server.loop_process import LoopProcess, _frame, _Frames, _Inbox, _Outbox
 from server.planning import Planner
 from server.settings import Settings
+from server.wire import validate_event
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -174,7 +175,8 @@ def test_a_setpoint_sent_to_the_child_is_pursued_to_the_wall(process: LoopProces
 def test_a_child_that_dies_is_shown_faulted_with_a_critical_alarm_and_refuses_commands(
     process: LoopProcess,
 ) -> None:
-    _wait("ticks", lambda: process.latest() is not None)
+    process.submit(ProtectiveStop(reason="an alarm of the loop's own first"))
+    _wait("the loop's alarm", lambda: (s := process.latest()) is not None and s.alarms)
     mark, _ = process.events_since(0)
     assert process.pid is not None
     os.kill(process.pid, signal.SIGKILL)
@@ -187,6 +189,10 @@ def test_a_child_that_dies_is_shown_faulted_with_a_critical_alarm_and_refuses_co
     assert any(a["severity"] == "critical" and a["source"] == "loop" for a in snap.alarms)
     _, events = process.events_since(mark)
     assert [e["type"] for e in events] == ["alarm", "loop"]
+    for event in events:
+        validate_event(event)  # the wire's own models: a client parses them as any other
+    others = [a["id"] for a in snap.alarms if a["kind"] != "watchdog"]
+    assert others and events[0]["id"] not in others  # the page keys alarms by id
     assert not process.running
     with pytest.raises(LoopLostError, match="restart the console"):
         process.submit(SetTarget(target=process.latest().target, setpoint_id="x"))  # type: ignore[arg-type,union-attr]
