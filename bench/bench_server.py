@@ -14,7 +14,8 @@ clients plus one that never reads, and runs beside it, over the same window:
 Every loop's tick times (``time.perf_counter``, the same ``CLOCK_MONOTONIC`` in every
 process) are recorded and cut to the window: the server's through a wrapper that
 timestamps ``ControlLoop._tick`` and names the loop thread ``control-loop`` (so its
-scheduler counters can be read from ``/proc``). Jitter is ``|period - the period|`` (10 ms at 100 Hz).
+scheduler counters can be read from ``/proc``). Jitter is ``|period - the period|``
+(10 ms at 100 Hz).
 Attribution: per loop thread, involuntary context switches and run-queue wait; per
 machine, steal time (hypervisor), CPU pressure (PSI) and load average. An optional
 probe phase first spins a ``SCHED_FIFO`` thread and counts the gaps in its own time
