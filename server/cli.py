@@ -1082,6 +1082,17 @@ def _serve(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return EXIT_BAD_INPUT
+        device = settings.port or hardware.bus.port
+        if not os.path.exists(device):
+            # The driver says the same at open, from inside uvicorn's startup: a traceback
+            # above the one line that matters (in the loop's process as in a thread).
+            from hardware.dynamixel.driver import PORT_REMEDY
+
+            print(
+                f"roboship serve: serial port {device} does not exist — {PORT_REMEDY}",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
     try:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -141,6 +141,20 @@ def test_simulate_on_the_dynamixel_backend_never_falls_back_to_the_simulator(
     assert "setpoint inner_hull" not in out.stdout
 
 
+def test_serve_on_a_port_that_does_not_exist_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    """Checked before anything starts: the driver's own message came out of uvicorn's
+    startup below a traceback."""
+    out = _roboship(
+        tmp_path,
+        *("serve", "--backend", "dynamixel", "--port", str(tmp_path / "ttyUSB9")),
+        *("--http-port", "0", "--data-dir", str(tmp_path / "data")),
+    )
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    line = _one_line(out)
+    assert "ttyUSB9 does not exist" in line and "dialout" in line
+    assert "Traceback" not in out.stderr and "RoboShip console on" not in out.stdout
+
+
 def _wait_for(predicate: object, what: str, proc: subprocess.Popen[bytes], log: Path) -> None:
     assert callable(predicate)
     t0 = time.monotonic()
