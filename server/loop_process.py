@@ -34,7 +34,7 @@ It keeps its own collision model of the arm's mounting (joint 2's folds are prov
 it, :mod:`server.degraded`).
 
 Failure: a child that dies (a crash, the OOM killer) is noticed at once (its pipe
-closes); the console shows the loop ``faulted`` with a critical alarm and says that
+closes); the console shows the loop ``lost`` with a critical alarm and says that
 nothing commands the servos. A console that dies is noticed by the child the same way:
 it stops as on a stop request (parks a real arm, then torque off). The child ignores
 SIGINT: a Ctrl-C in the terminal reaches the whole process group, and the console stops
@@ -788,7 +788,7 @@ class LoopProcess:
         event_loop = {
             "t_s": round(last.t_s, 3),
             "type": "loop",
-            "state": "faulted",
+            "state": LoopState.LOST.value,
             "reason": reason,
         }
         with self._events_lock:
@@ -801,8 +801,11 @@ class LoopProcess:
                 last,
                 seq=last.seq + 1,
                 wall_time=time.time(),
-                state=LoopState.FAULTED,
+                state=LoopState.LOST,
                 reason=reason,
+                # Nothing is read any more: no live pose, error or servo state to show.
+                reading=None,
+                diagnostics=None,
                 alarms=(*last.alarms, alarm_dict),
             )
         )

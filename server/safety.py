@@ -45,6 +45,9 @@ class LoopState(StrEnum):
     ESTOPPED = "estopped"
     FAULTED = "faulted"
     STOPPED = "stopped"
+    #: The loop's process is gone (:mod:`server.loop_process`): nothing commands the arm.
+    #: Only the console's side says it; the loop itself never enters it.
+    LOST = "lost"
 
 
 class Hold(StrEnum):

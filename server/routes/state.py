@@ -41,7 +41,7 @@ router = APIRouter(tags=["state"])
 def health(console: ConsoleDep) -> Health:
     """Liveness: is the loop running, and how; is the run being recorded, and where.
 
-    ``status`` is ``degraded`` while the loop is faulted or stopped, or while the
+    ``status`` is ``degraded`` while the loop is faulted, stopped or lost, or while the
     recorder's run file has failed (it restarts on a new file by itself; ``recorder``
     says which file, the last error, and how often it restarted).
     """
@@ -50,7 +50,7 @@ def health(console: ConsoleDep) -> Health:
     recorder = console.recorder.health() if console.recorder is not None else {"state": "off"}
     ok = (
         console.loop.running
-        and state not in ("faulted", "stopped")
+        and state not in ("faulted", "stopped", "lost")
         and recorder["state"] not in ("failed", "stopped")
     )
     return Health(

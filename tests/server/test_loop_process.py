@@ -172,7 +172,7 @@ def test_a_setpoint_sent_to_the_child_is_pursued_to_the_wall(process: LoopProces
     assert any(e["type"] == "stage" for e in events)
 
 
-def test_a_child_that_dies_is_shown_faulted_with_a_critical_alarm_and_refuses_commands(
+def test_a_child_that_dies_is_shown_lost_with_a_critical_alarm_and_refuses_commands(
     process: LoopProcess,
 ) -> None:
     process.submit(ProtectiveStop(reason="an alarm of the loop's own first"))
@@ -181,10 +181,11 @@ def test_a_child_that_dies_is_shown_faulted_with_a_critical_alarm_and_refuses_co
     assert process.pid is not None
     os.kill(process.pid, signal.SIGKILL)
     snap = _wait(
-        "shown faulted",
-        lambda: (s := process.latest()) is not None and s.state is LoopState.FAULTED and s,
+        "shown lost",
+        lambda: (s := process.latest()) is not None and s.state is LoopState.LOST and s,
         timeout_s=10.0,
     )
+    assert snap.reading is None and snap.diagnostics is None  # nothing live is claimed
     assert "exit code -9" in snap.reason and "hardwired e-stop" in snap.reason
     assert any(a["severity"] == "critical" and a["source"] == "loop" for a in snap.alarms)
     _, events = process.events_since(mark)
@@ -288,7 +289,7 @@ def test_the_api_drives_a_loop_in_its_own_process_and_answers_503_once_it_is_gon
         )
         assert loop.pid is not None
         os.kill(loop.pid, signal.SIGKILL)
-        _wait("faulted", lambda: client.get("/api/state").json()["loop"]["state"] == "faulted")
+        _wait("lost", lambda: client.get("/api/state").json()["loop"]["state"] == "lost")
         r = client.post("/api/stop", headers=AUTH)
         assert r.status_code == 503, r.text
         problem = r.json()

@@ -153,7 +153,12 @@ export function updateHeader(frame) {
   // Draw the eye to Resume when the loop waits for it — unless a servo blocks it.
   const blockers = F.resumeBlockers(frame);
   const resume = $("resume");
-  const blockedBy = blockers.length ? `Refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered (see the banner)` : "";
+  const blockedBy =
+    s.pill.state === "lost"
+      ? "The control loop's process is gone: restart the console"
+      : blockers.length
+        ? `Refused until ${blockers.map((b) => b.servo).join(", ")} ${blockers.length > 1 ? "are" : "is"} recovered (see the banner)`
+        : "";
   if ((resume.dataset.blocked || "") !== blockedBy) setBlocked(resume, blockedBy);
   resume.classList.toggle("primary", !blockedBy && s.pill.state !== "running" && s.pill.state !== "starting");
   if (document.title !== s.title) document.title = s.title;

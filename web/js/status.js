@@ -26,10 +26,12 @@ import * as F from "./frame.js";
 
 export const STAGES = ["hold", "approach", "integrate", "compliant", "stalled"];
 
-const STOPPED_STATES = new Set(["protective_stop", "estop_parking", "estopped", "faulted", "stopped"]);
+const STOPPED_STATES = new Set(["protective_stop", "estop_parking", "estopped", "faulted", "stopped", "lost"]);
 
 /** Torque on, off, or unknown (null) from the frame. */
 export function torqueOn(frame) {
+  // The loop's process is gone: nothing reads the servos, so the page cannot know.
+  if (F.loopState(frame) === "lost") return null;
   const field = F.torqueOnField(frame);
   if (typeof field === "boolean") return field;
   const state = F.loopState(frame);
@@ -74,6 +76,9 @@ function loopPill(frame, torque, latched) {
       break;
     case "faulted":
       label = "FAULTED (holding the joints)";
+      break;
+    case "lost":
+      label = "LOOP LOST: nothing commands the arm";
       break;
     case "stopped":
       label = torque === true ? "stopped" : "stopped (torque off)";
@@ -188,6 +193,8 @@ function activityLine(frame, pill, torque, latched) {
       return "holding the pose; no setpoint";
     case "starting":
       return "starting";
+    case "lost":
+      return "no live data: the control loop's process is gone (the last frame is shown)";
     default: {
       const facts = [];
       facts.push(latched ? "latched on the wall (magnet on)" : F.magnetOn(frame) ? "magnet on" : "magnet off");
@@ -212,6 +219,7 @@ function readout(frame, pill, torque) {
   if (pill.state === "estopped") {
     return { kind: "none", text: torque === false ? "torque off" : "holding (joint space)", progress: null };
   }
+  if (pill.state === "lost") return { kind: "none", text: "— (no live data)", progress: null };
   const pos = F.positionError(frame);
   const ori = F.orientationError(frame);
   if (pos === null || pos === undefined || !Number.isFinite(pos)) {
@@ -254,6 +262,8 @@ function banner(frame, pill, torque, latched) {
       next = torque === false ? "Resume turns the torque on and holds the parked pose." : "Resume holds the pose reached.";
     } else if (pill.state === "faulted") {
       next = "Resume re-seeds the controller from the measured pose (hold).";
+    } else if (pill.state === "lost") {
+      next = "Resume cannot help: nothing takes commands. Use the hardwired e-stop, then restart the console.";
     }
   }
   if (blockers.length) {
