@@ -53,6 +53,7 @@ def test_a_lost_loop_is_said_as_lost_with_nothing_claimed_about_the_arm(
     expect(page.locator("#stop-next")).to_contain_text("hardwired e-stop")
     expect(page.locator("#stop-cause")).to_contain_text("exit code -9")
     expect(page.locator("#err-readout")).to_have_text("— (no live data)")
+    expect(page.locator("#stage-reason")).to_contain_text("stage: unknown (the loop is gone")
     banner = page.locator("#stop-banner").inner_text()
     assert "holding" not in banner and "torque on" not in banner, banner
     expect(page.locator("#resume")).to_have_attribute(

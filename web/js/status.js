@@ -105,6 +105,7 @@ function lastTransition(frame) {
 function stageLine(frame, latched) {
   const stage = F.stage(frame);
   if (!stage) return "stage: —";
+  if (F.loopState(frame) === "lost") return `stage: unknown (the loop is gone; it was ${stage})`;
   const last = lastTransition(frame);
   const sp = F.setpoint(frame);
   let line;
