@@ -35,12 +35,15 @@ from server.loop import (
     SetTarget,
     Snapshot,
 )
+from server.planning import Planner
 
 TANK = load_tank()
 TRAVEL = (TANK.carriage.travel_min_m, TANK.carriage.travel_max_m)
 
 
-def make_loop(manual: bool = False) -> tuple[ControlLoop, SimulatedArm]:
+def make_loop(
+    manual: bool = False, planner: Planner | None = None
+) -> tuple[ControlLoop, SimulatedArm]:
     arm = ArmModel.load(T_world_base=TANK.T_world_base())
     clock = LockstepClock()
     sim = SimulatedArm(clock, tank=TANK, nominal=arm, config=SimConfig(seed=0))
@@ -58,6 +61,7 @@ def make_loop(manual: bool = False) -> tuple[ControlLoop, SimulatedArm]:
         obstacles=Obstacles.from_tank(TANK),
         tank=TANK,
         carriage=drive,
+        planner=planner,
     )
     loop.open_lockstep()
     return loop, sim
@@ -279,26 +283,9 @@ def test_the_carriage_never_moves_with_the_magnet_on_or_the_arm_unparked(
 def test_joint2s_fold_proofs_move_with_the_carriage() -> None:
     """After a move, joint 2's pair proves its folds on the arm and the collision model of
     the new stop, not the planner's model of the stop the console started at."""
-    from server.planning import Planner
-
-    arm = ArmModel.load(T_world_base=TANK.T_world_base())
-    clock = LockstepClock()
-    sim = SimulatedArm(clock, tank=TANK, nominal=arm, config=SimConfig(seed=0))
-    planner = Planner(arm, TANK)
-    loop = ControlLoop(
-        sim,
-        arm,
-        gains_for("improved"),
-        clock,
-        0.01,
-        park_on_shutdown=False,
-        obstacles=Obstacles.from_tank(TANK),
-        tank=TANK,
-        carriage=SimCarriageDrive(TANK.carriage.position_m, TRAVEL, sim=sim),
-        planner=planner,
-    )
+    planner = Planner(ArmModel.load(T_world_base=TANK.T_world_base()), TANK)
+    loop, _ = make_loop(planner=planner)
     try:
-        loop.open_lockstep()
         assert loop.joint2.collision is not None
         assert loop.joint2.collision.carriage_m == TANK.carriage.position_m
         loop.submit(Park())
