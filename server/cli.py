@@ -1082,16 +1082,13 @@ def _serve(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return EXIT_BAD_INPUT
-        device = settings.port or hardware.bus.port
-        if not os.path.exists(device):
-            # The driver says the same at open, from inside uvicorn's startup: a traceback
-            # above the one line that matters (in the loop's process as in a thread).
-            from hardware.dynamixel.driver import PORT_REMEDY
+        # The driver's own check at open, made here: from inside uvicorn's startup it
+        # comes out below a traceback (in the loop's process as in a thread).
+        from hardware.dynamixel.driver import missing_port
 
-            print(
-                f"roboship serve: serial port {device} does not exist — {PORT_REMEDY}",
-                file=sys.stderr,
-            )
+        missing = missing_port(settings.port or hardware.bus.port)
+        if missing is not None:
+            print(f"roboship serve: {missing}", file=sys.stderr)
             return EXIT_BAD_INPUT
     try:
         settings.data_dir.mkdir(parents=True, exist_ok=True)

@@ -246,17 +246,39 @@ class _Walk:
 _Plan = _JointHold | _Handover | _Walk
 
 
+class EventLog:
+    """The last ``keep`` events (transitions, alarms) and how many there have been:
+    written by one thread, read by any (the loop's, and the console's copy of a loop in a
+    process of its own, :mod:`server.loop_process`)."""
+
+    def __init__(self, keep: int = 1000) -> None:
+        self._events: deque[dict[str, Any]] = deque(maxlen=keep)
+        self._total = 0
+        #: Guards both together: copying a deque while another thread appends raises
+        #: "deque mutated during iteration" (the recorder died of it).
+        self._lock = threading.Lock()
+
+    def extend(self, events: list[dict[str, Any]]) -> None:
+        with self._lock:
+            self._events.extend(events)
+            self._total += len(events)
+
+    def since(self, index: int) -> tuple[int, list[dict[str, Any]]]:
+        """Events appended after ``index``; returns the new index."""
+        with self._lock:
+            total = self._total
+            events = list(self._events)
+        first = total - len(events)
+        return total, events[max(index - first, 0) :]
+
+
 @dataclass
 class _Shared:
     """The only mutable state shared across threads: the snapshot reference (swapped
-    atomically) and the event deque (under its lock)."""
+    atomically) and the event log."""
 
     snapshot: Snapshot | None = None
-    events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=1000))
-    events_total: int = 0
-    #: Guards ``events`` and ``events_total`` together: copying a deque while another
-    #: thread appends raises "deque mutated during iteration" (the recorder died of it).
-    events_lock: threading.Lock = field(default_factory=threading.Lock)
+    events: EventLog = field(default_factory=EventLog)
 
 
 @dataclass
@@ -526,11 +548,7 @@ class ControlLoop:
 
     def events_since(self, index: int) -> tuple[int, list[dict[str, Any]]]:
         """Events (transitions, alarms) appended after ``index``; returns the new index."""
-        with self._shared.events_lock:
-            total = self._shared.events_total
-            events = list(self._shared.events)
-        first = total - len(events)
-        return total, events[max(index - first, 0) :]
+        return self._shared.events.since(index)
 
     # --- lock-step: the same tick in the caller's thread (simulate, campaign, tests) --------------
 
@@ -1759,9 +1777,7 @@ class ControlLoop:
             # Every event is one of the wire's models (server/wire.py): a made-up dict
             # fails here, where it is made, not in a client. (Rare: a few per second.)
             validate_event(event)
-        with self._shared.events_lock:
-            self._shared.events.append(event)
-            self._shared.events_total += 1
+        self._shared.events.extend([event])
 
     def _publish(self, t: float, reading: JointReading | None, diag: Diagnostics | None) -> None:
         self._seq += 1

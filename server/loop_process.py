@@ -60,7 +60,6 @@ import signal
 import struct
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -78,15 +77,16 @@ from hardware.sim import SimConfig
 from server.alarms import AlarmBook, AlarmKind, Severity
 from server.backends import build_backend, build_carriage_drive
 from server.commands import Command, SetGains
-from server.loop import ControlLoop, LoopLostError, LoopState, Snapshot
+from server.loop import ControlLoop, EventLog, LoopLostError, LoopState, Snapshot
 from server.mounting import Mount, mount_at
 from server.planning import Planner
 from server.settings import Settings
 
 log = logging.getLogger(__name__)
 
-#: Snapshots the child keeps for a console that does not read, at most [bytes]: about
-#: 4 s of snapshots at 100 Hz. Events, planner requests and the last frames always go.
+#: Snapshots the child keeps for a console that does not read, at most [bytes]: 13 s of
+#: a holding arm's (3.2 kB pickled each) at 100 Hz, less with a planned path in them.
+#: Events, planner requests and the last frames always go.
 OUTBOX_LIMIT_BYTES = 4 << 20
 #: The pipes' kernel buffer asked for [bytes] (Linux caps it at
 #: ``/proc/sys/fs/pipe-max-size``, 1 MiB by default): what a console busy for a moment
@@ -296,7 +296,6 @@ class _RemotePlanner:
         self._outbox = outbox
         #: Joint 2's folds are proved on this one (:class:`server.degraded.J2Pair`).
         self.collision = CollisionModel.build(arm, tank, carriage_m)
-        self.carriage_m = self.collision.carriage_m
         self._futures: dict[int, Future[Any]] = {}
         self._next = 0
 
@@ -320,7 +319,6 @@ class _RemotePlanner:
         return self._ask("submit_move", qa, qb)
 
     def set_carriage(self, carriage_m: float) -> Future[Any]:
-        self.carriage_m = float(carriage_m)
         return self._ask("set_carriage", float(carriage_m))
 
     def answer(self, request: int, ok: bool, value: Any) -> None:
@@ -374,7 +372,7 @@ class _Publisher:
         total, events = self._loop.events_since(self._mark)
         # Events are never dropped: a snapshot that cannot go takes them to the next one.
         if self._outbox.send(
-            ("tick", snapshot, events, total, self._outbox.dropped), droppable=not events
+            ("tick", snapshot, events, self._outbox.dropped), droppable=not events
         ):
             self._mark = total
 
@@ -496,7 +494,6 @@ class LoopProcess:
         planner: Planner | None = None,
         freeze_heap: bool = False,
     ) -> None:
-        self._settings = settings
         self._tank = tank
         self._planner = planner
         self._recipe = LoopRecipe(settings, planner is not None, freeze_heap, _log_levels())
@@ -511,18 +508,16 @@ class LoopProcess:
         self.dropped_snapshots = 0
         self._sinks: list[Callable[[Snapshot], None]] = []
         self._snapshot: Snapshot | None = None
-        self._events: deque[dict[str, Any]] = deque(maxlen=1000)
-        self._events_total = 0
-        self._events_lock = threading.Lock()
+        self._events = EventLog()
         self._outgoing: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
         self._process: Any = None
         self._reader: threading.Thread | None = None
         self._writer: threading.Thread | None = None
         self._started = threading.Event()
-        self._start_outcome: BaseException | str | None = None
+        self._start_outcome: BaseException | None = None
         self._closed = threading.Event()
         self._stopping = False
-        self._lost = False
+        #: Why the loop's process is gone, when it ended unasked ("": it has not).
         self._lost_reason = ""
 
     # --- what the routes use (server.loop.LoopHandle) -------------------------------------------
@@ -565,7 +560,7 @@ class LoopProcess:
         Raises:
             LoopLostError: The loop's process is gone (nothing would take the command).
         """
-        if self._lost:
+        if self._lost_reason:
             raise LoopLostError(self._lost_reason)
         if isinstance(command, SetGains):
             self._gains = command.gains
@@ -577,11 +572,7 @@ class LoopProcess:
 
     def events_since(self, index: int) -> tuple[int, list[dict[str, Any]]]:
         """Events (transitions, alarms) appended after ``index``; returns the new index."""
-        with self._events_lock:
-            total = self._events_total
-            events = list(self._events)
-        first = total - len(events)
-        return total, events[max(index - first, 0) :]
+        return self._events.since(index)
 
     # --- lifecycle -------------------------------------------------------------------------------
 
@@ -618,7 +609,7 @@ class LoopProcess:
             raise TimeoutError(
                 f"the control loop's process did not become ready in {timeout_s:.0f} s"
             )
-        if isinstance(self._start_outcome, BaseException):
+        if self._start_outcome is not None:
             self._join(5.0)
             raise self._start_outcome
         # Its first snapshot follows at once: the routes then never see "no loop yet".
@@ -690,11 +681,15 @@ class LoopProcess:
     def _take(self, message: tuple[Any, ...]) -> None:
         kind = message[0]
         if kind == "tick":
-            _, snapshot, events, total, dropped = message
-            if events:
-                with self._events_lock:
-                    self._events.extend(events)
-                    self._events_total = total
+            _, snapshot, events, dropped = message
+            self._events.extend(events)  # in order, none dropped: the loop's own indices
+            if dropped > self.dropped_snapshots:
+                log.warning(
+                    "the loop's process dropped %d snapshots (%d in all): this process did "
+                    "not read them in time; events are never dropped",
+                    dropped - self.dropped_snapshots,
+                    dropped,
+                )
             self.dropped_snapshots = dropped
             self._follow_mount(snapshot)
             self._publish(snapshot)
@@ -771,7 +766,6 @@ class LoopProcess:
         )
         log.critical(reason)
         self._lost_reason = reason
-        self._lost = True
         self._lost_snapshot(reason)
 
     def _lost_snapshot(self, reason: str) -> None:
@@ -782,8 +776,8 @@ class LoopProcess:
         alarm = book.raise_alarm(
             last.t_s, AlarmKind.WATCHDOG, "loop", reason, severity=Severity.CRITICAL
         )
-        with self._events_lock:  # an id none of the loop's alarms has (the page keys by it)
-            ids = [a.get("id", 0) for a in (*last.alarms, *self._events) if "id" in a]
+        # An id none of the loop's alarms has (the page keys alarms by it).
+        ids = [a["id"] for a in (*last.alarms, *self._events.since(0)[1]) if "id" in a]
         alarm_dict = {**book.to_dict(alarm), "id": max(ids, default=0) + 1}
         event_loop = {
             "t_s": round(last.t_s, 3),
@@ -791,11 +785,9 @@ class LoopProcess:
             "state": LoopState.LOST.value,
             "reason": reason,
         }
-        with self._events_lock:
-            self._events.extend(
-                [{"t_s": round(last.t_s, 3), "type": "alarm", **alarm_dict}, event_loop]
-            )
-            self._events_total += 2
+        self._events.extend(
+            [{"t_s": round(last.t_s, 3), "type": "alarm", **alarm_dict}, event_loop]
+        )
         self._publish(
             dataclasses.replace(
                 last,

@@ -111,6 +111,18 @@ PORT_REMEDY = (
 )
 
 
+def missing_port(port: str | None) -> CommunicationError | None:
+    """What is wrong with ``port`` before it is opened (none given, no such device), or
+    ``None``: what :meth:`DynamixelArm.open` raises, and ``serve`` checks first."""
+    if not port:
+        return CommunicationError("no serial port configured", remedy=PORT_REMEDY)
+    if not os.path.exists(port):
+        return CommunicationError(
+            f"serial port {port} does not exist", port=port, remedy=PORT_REMEDY
+        )
+    return None
+
+
 log = logging.getLogger(__name__)
 
 #: Where Linux's usb-serial drivers (``ftdi_sio``) publish each port's attributes.
@@ -305,14 +317,9 @@ class DynamixelArm:
             CommunicationError: No port, a port that does not open, or servos that
                 are missing or of the wrong model (all listed at once, with a remedy).
         """
-        if not self.port_name:
-            raise CommunicationError("no serial port configured", remedy=PORT_REMEDY)
-        if not os.path.exists(self.port_name):
-            raise CommunicationError(
-                f"serial port {self.port_name} does not exist",
-                port=self.port_name,
-                remedy=PORT_REMEDY,
-            )
+        missing = missing_port(self.port_name)
+        if missing is not None:
+            raise missing
         self._check_adapter_latency()
         dynamixel_sdk.port_handler.LATENCY_TIMER = self.config.bus.latency_timer_ms
         port = _PortHandler(self.port_name)

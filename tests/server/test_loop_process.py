@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -77,11 +78,18 @@ def test_the_outbox_never_blocks_drops_only_droppable_frames_and_keeps_the_order
     try:
         outbox = _Outbox(w, limit_bytes=200_000)
         payload = b"s" * 10_000
-        t0 = time.monotonic()
-        sent = [outbox.send(("tick", i, payload), droppable=True) for i in range(2000)]
-        kept = [outbox.send(("event", i)) for i in range(5)]  # never dropped
-        assert time.monotonic() - t0 < 10.0  # 20 MB into a pipe nobody reads: it returned
-        assert all(kept)
+        sent: list[bool] = []
+        kept: list[bool] = []
+
+        def push() -> None:  # 20 MB into a pipe nobody reads: a blocking write never returns
+            sent.extend(outbox.send(("tick", i, payload), droppable=True) for i in range(2000))
+            kept.extend(outbox.send(("event", i)) for i in range(5))  # never dropped
+
+        pusher = threading.Thread(target=push, daemon=True)
+        pusher.start()
+        pusher.join(60.0)
+        assert not pusher.is_alive(), "the outbox blocked on a full pipe"
+        assert len(kept) == 5 and all(kept)
         assert outbox.dropped == sent.count(False) > 0
         os.set_blocking(r, False)
         frames, out = _Frames(), list[Any]()
@@ -141,7 +149,7 @@ def test_the_child_runs_the_loop_and_every_snapshot_and_event_crosses(
     _wait("ticks", lambda: len(seen) > 100)
     seqs = [s.seq for s in seen]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost, none doubled
-    assert process.latest() is seen[-1] or process.latest().seq >= seen[-1].seq  # type: ignore[union-attr]
+    assert process.latest().seq >= seen[-1].seq  # type: ignore[union-attr]
     assert seen[-1].state is LoopState.RUNNING and seen[-1].reading is not None
     process.submit(ProtectiveStop(reason="from the test"))
     stopped = _wait(

@@ -271,6 +271,6 @@ def test_the_planner_process_ignores_a_ctrl_c_and_keeps_working() -> None:
         assert workers, "the pool's worker processes were not found"
         for pid in workers:
             os.kill(pid, signal.SIGINT)
-        assert executor.submit(os.getpid).result(timeout=30) > 0  # still there
+        assert executor.submit(os.getpid).result(timeout=30) in workers  # the same one, alive
     finally:
         planner.close()
